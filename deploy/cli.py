@@ -1,0 +1,50 @@
+"""The ``archer`` command: one subcommand per module in :mod:`deploy.commands`.
+
+Each command module exposes ``register(subparsers)``, which adds its parser and
+sets ``func`` (called with the parsed namespace, returning an exit code).
+Modules are imported lazily by name so a missing optional part never breaks the
+others.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+#: Command modules under ``deploy.commands``, in help order.
+COMMAND_MODULES = ("model",)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="archer",
+        description="ARCHER hopping-robot MPC: hardware-in-the-loop deployment service.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"deploy.commands.{name}").register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except Exception as exc:  # every package's root error becomes a one-line message
+        from core.errors import CoreError
+
+        if isinstance(exc, CoreError) or type(exc).__name__.endswith("Error") and hasattr(exc, "__module__") and (
+            exc.__module__.split(".")[0] in {"core", "service", "lowlevel", "hil", "sim", "dashboard", "deploy"}
+        ):
+            print(f"archer {args.command}: error: {exc}", file=sys.stderr)
+            return 2
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

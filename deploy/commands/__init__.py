@@ -1,0 +1,1 @@
+"""Subcommands of the `archer` CLI (one module each, see deploy.cli)."""
