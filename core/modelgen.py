@@ -12,6 +12,9 @@ Both describe the same tree:
   ``travel``; a contact sphere at the foot origin. In the MJCF the joint carries
   the spring (stiffness of the limits profile, rest at ℓ = 0) and its damper,
   and a pull-only ``foot_cable`` motor (force in N along ℓ, ``[0, F_max]``).
+  Its range is the hard stop, made as stiff as MuJoCo's constraint solver
+  allows at the step size (see :data:`FOOT_LIMIT_SOLIMP` and
+  :func:`foot_limit_solref`).
 
 Pure functions of the parameters: strings in, strings out.
 """
@@ -33,6 +36,10 @@ FOOT_CONTACT_FRAME = "foot_contact"
 WHEEL_MOTORS = ("wheel_1_motor", "wheel_2_motor", "wheel_3_motor")
 FOOT_MOTOR = "foot_cable"
 
+#: Impedance of the foot's travel limits (MuJoCo ``solimplimit``: d0, d_width, width, mid, power).
+#: Near-rigid (d → 0.999 within 1 mm) so the stop is an inelastic impact, as in the MPC's lift-off map.
+FOOT_LIMIT_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
+
 # Visual-only sizes (no mass): what the dashboard and viewers draw.
 _WHEEL_VISUAL_RADIUS = 0.045
 _WHEEL_VISUAL_LENGTH = 0.012
@@ -52,6 +59,17 @@ def wheel_frame_rotation(axis: np.ndarray) -> np.ndarray:
     k = v / s
     kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
     return np.eye(3) + s * kx + (1.0 - c) * (kx @ kx)
+
+
+def foot_limit_solref(timestep: float) -> tuple[float, float]:
+    """MuJoCo ``solreflimit`` of the foot's travel limits: time constant 2·dt, critically damped.
+
+    2·dt is the stiffest time constant MuJoCo accepts without clamping. With the
+    default (0.02 s) a foot released from full compression overshoots its hard
+    stop by ~8 cm at a 1 ms step; with this one the overshoot is bounded by about
+    one step of travel at the impact speed (the stop is only seen once crossed).
+    """
+    return 2.0 * timestep, 1.0
 
 
 def _rpy(r: np.ndarray) -> tuple[float, float, float]:
@@ -172,7 +190,8 @@ def mjcf(robot: Robot, *, timestep: float = 0.001) -> str:
     out.append(
         f'      <body name="{FOOT_BODY}" pos="0 0 {f.rest_offset_z!r}">\n'
         f'        <joint name="{FOOT_JOINT}" type="slide" axis="0 0 1" range="{_f(*f.travel)}" '
-        f'stiffness="{lim.spring_stiffness!r}" springref="0" damping="{f.spring_damping!r}"/>\n'
+        f'stiffness="{lim.spring_stiffness!r}" springref="0" damping="{f.spring_damping!r}" '
+        f'solreflimit="{_f(*foot_limit_solref(timestep))}" solimplimit="{_f(*FOOT_LIMIT_SOLIMP)}"/>\n'
         f'        <inertial pos="0 0 0" mass="{f.mass!r}" diaginertia="{_f(*f.inertia_diag)}"/>\n'
         f'        <geom type="capsule" fromto="0 0 0 0 0 {leg_len!r}" size="{_LEG_VISUAL_RADIUS}" '
         'contype="0" conaffinity="0" rgba="0.7 0.7 0.75 1"/>\n'

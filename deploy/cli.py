@@ -13,6 +13,8 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from core.errors import CoreError
+
 #: Command modules under ``deploy.commands``, in help order.
 COMMAND_MODULES = ("model",)
 
@@ -35,15 +37,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
-    except Exception as exc:  # every package's root error becomes a one-line message
-        from core.errors import CoreError
-
-        if isinstance(exc, CoreError) or type(exc).__name__.endswith("Error") and hasattr(exc, "__module__") and (
-            exc.__module__.split(".")[0] in {"core", "service", "lowlevel", "hil", "sim", "dashboard", "deploy"}
-        ):
-            print(f"archer {args.command}: error: {exc}", file=sys.stderr)
-            return 2
-        raise
+    except CoreError as exc:  # every package's root error subclasses CoreError
+        print(f"archer {args.command}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -14,8 +14,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("format", choices=("urdf", "mjcf"), help="which model to print")
     p.add_argument("--limits", choices=LIMITS_PROFILES, default="sim", help="limits profile (default: sim)")
     p.add_argument("--robot-config", default=None, help="robot TOML (default: configs/robot.toml)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a robot.toml value, e.g. --set torso.mass=4.8")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a robot.toml value, e.g. --set torso.mass=4.8",
+    )
     p.set_defaults(func=run)
 
 
