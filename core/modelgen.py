@@ -160,7 +160,7 @@ def mjcf(robot: Robot, *, timestep: float = 0.001) -> str:
         f'<mujoco model="{robot.robot.id}">\n',
         '  <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>\n',
         f'  <option timestep="{timestep!r}" gravity="0 0 {-robot.gravity!r}" integrator="implicitfast"/>\n',
-        "  <visual><global offwidth=\"1280\" offheight=\"720\"/></visual>\n",
+        '  <visual><global offwidth="1280" offheight="720"/></visual>\n',
         "  <asset>\n"
         '    <texture name="grid" type="2d" builtin="checker" rgb1="0.25 0.27 0.3" rgb2="0.32 0.34 0.37" '
         'width="512" height="512"/>\n'

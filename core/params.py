@@ -36,12 +36,12 @@ def _check_inertia(diag: Vec3) -> None:
         raise ValueError(f"inertia_diag {diag} violates the triangle inequality")
 
 
-class RobotInfo(_Frozen):
+class RobotInfo(_Frozen, frozen=True, forbid_unknown_fields=True):
     id: str
     gravity: Positive
 
 
-class Torso(_Frozen):
+class Torso(_Frozen, frozen=True, forbid_unknown_fields=True):
     mass: Positive
     inertia_diag: Vec3
     collision_radius: Positive
@@ -51,7 +51,7 @@ class Torso(_Frozen):
         _check_inertia(self.inertia_diag)
 
 
-class Wheels(_Frozen):
+class Wheels(_Frozen, frozen=True, forbid_unknown_fields=True):
     mass: Positive
     inertia_diag: Vec3
     positions: tuple[Vec3, Vec3, Vec3]
@@ -62,7 +62,8 @@ class Wheels(_Frozen):
         axes = np.asarray(self.axes)
         for i, axis in enumerate(axes):
             if abs(np.linalg.norm(axis) - 1.0) > 1e-9:
-                raise ValueError(f"axes[{i}] = {tuple(axis)} is not a unit vector (|a| = {np.linalg.norm(axis):.6g})")
+                shown = tuple(float(x) for x in axis)
+                raise ValueError(f"axes[{i}] = {shown} is not a unit vector (|a| = {np.linalg.norm(axis):.6g})")
         gram = axes @ axes.T
         if np.max(np.abs(gram - np.eye(3))) > 1.5e-3:
             raise ValueError("axes must form an orthogonal triad (|dot| <= 0.0015)")
@@ -75,7 +76,7 @@ class Wheels(_Frozen):
         return np.asarray(self.axes, dtype=float).T
 
 
-class Foot(_Frozen):
+class Foot(_Frozen, frozen=True, forbid_unknown_fields=True):
     mass: Positive
     inertia_diag: Vec3
     rest_offset_z: float
@@ -103,23 +104,23 @@ class Foot(_Frozen):
         return self.motor_torque_max * self.gear_ratio / self.pulley_radius
 
 
-class Actuators(_Frozen):
+class Actuators(_Frozen, frozen=True, forbid_unknown_fields=True):
     wheel_torque_constant: Positive
     wheel_current_max: Positive
     wheel_encoder_counts_per_rev: Annotated[int, msgspec.Meta(gt=0)]
 
 
-class Sensors(_Frozen):
+class Sensors(_Frozen, frozen=True, forbid_unknown_fields=True):
     mocap_marker_offset: Vec3
 
 
-class Limits(_Frozen):
+class Limits(_Frozen, frozen=True, forbid_unknown_fields=True):
     wheel_torque_max: Positive
     wheel_speed_max: Positive
     spring_stiffness: Positive
 
 
-class RobotFile(_Frozen):
+class RobotFile(_Frozen, frozen=True, forbid_unknown_fields=True):
     """The file as written: all limits profiles."""
 
     robot: RobotInfo
@@ -136,7 +137,7 @@ class RobotFile(_Frozen):
             raise ValueError(f"limits: missing profile(s) {missing}")
 
 
-class Robot(_Frozen):
+class Robot(_Frozen, frozen=True, forbid_unknown_fields=True):
     """The robot with one limits profile selected."""
 
     robot: RobotInfo

@@ -5,7 +5,7 @@
 - ``mj_model``: the MuJoCo model compiled from the generated MJCF (``sim`` profile).
 
 The models are shared by every test of the session: never modify them in place
-(copy a MuJoCo model with ``copy.copy`` / build a fresh Pinocchio model for variants).
+(``copy.copy`` of a MuJoCo model is a deep copy; build a fresh Pinocchio model for variants).
 Pinocchio algorithms overwrite the shared ``data`` they are given; make your own
 with ``pin_model.model.createData()`` when a test keeps results across calls.
 """

@@ -1,0 +1,674 @@
+"""The wire contract: every message exchanged over Zenoh, as JSON-encoded ``msgspec`` structs.
+
+Every message carries an envelope: ``schema`` (the wire schema version,
+:data:`SCHEMA_VERSION`), ``seq`` (the producer's sequence number, ≥ 0) and ``t``
+(robot time in seconds: the lowlevel loop's monotonic clock). All envelope
+fields have defaults, so a client may send ``{"position": [0.5, 0.0]}`` as a
+:class:`Setpoint`.
+
+Frames and units: positions and linear velocities are in the world frame (m,
+m/s, z up); angular velocities are in the torso (body) frame (rad/s);
+quaternions are ``w, x, y, z`` (Hamilton, body → world), named ``quat_wxyz``.
+Torques are N·m, forces N, times s, durations in fields ending ``_ms`` are ms.
+
+Validation happens in two places, both raising :class:`core.errors.WireError`
+with ``.field`` set to the offending field path (``$.position[1]``):
+
+- on construction (``__post_init__``): finiteness of every float, vector
+  lengths, ranges, unit quaternions, consistent :class:`Plan` shapes, schema
+  version. A producer bug (a NaN estimate) fails where it is made.
+- on :func:`decode`: additionally malformed JSON, wrong types, unknown
+  fields, missing fields and bad enum values (msgspec's checks, at C speed).
+
+Structs are frozen; arrays are tuples of floats (use :func:`as_vec3`,
+:func:`as_rows` ... to convert numpy arrays, which ``msgspec`` does not encode).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Mapping, Sequence
+from types import MappingProxyType
+from typing import Annotated, Any, Literal, TypeVar
+
+import msgspec
+
+from core.errors import WireError
+
+#: Wire schema version carried in every message's ``schema`` field.
+SCHEMA_VERSION = 1
+
+#: Largest accepted |coordinate| of any position on the wire, m.
+POSITION_LIMIT_M = 1000.0
+#: Largest accepted deviation of a quaternion's norm from 1.
+QUAT_NORM_TOLERANCE = 1e-3
+#: Accepted foot deflection ℓ (compression positive), m.
+FOOT_DEFLECTION_RANGE_M = (-0.01, 0.15)
+#: Largest trajectory size (square half-size / Lissajous amplitude), m.
+TRAJECTORY_SIZE_MAX_M = 10.0
+#: Largest flip apex boost, m.
+TRAJECTORY_HEIGHT_MAX_M = 5.0
+#: Largest 16-bit CANopen value (statusword, EMCY code).
+UINT16_MAX = 0xFFFF
+#: Largest 32-bit value (injected fault codes).
+UINT32_MAX = 0xFFFF_FFFF
+
+#: Supervisor states of the lowlevel process, in order of the nominal sequence.
+SUPERVISOR_STATES = ("IDLE", "ARMED", "RUNNING", "SAFE", "FAULT")
+#: Hybrid modes of a plan knot.
+MODES = ("flight", "ground")
+#: Kinds of generated reference trajectories.
+TRAJECTORY_KINDS = ("hold", "square", "lissajous", "flip")
+#: Body axes a flip may rotate about (roll = body x, pitch = body y).
+FLIP_AXES = ("roll", "pitch")
+
+SupervisorState = Literal["IDLE", "ARMED", "RUNNING", "SAFE", "FAULT"]
+Mode = Literal["flight", "ground"]
+TrajectoryKind = Literal["hold", "square", "lissajous", "flip"]
+FlipAxis = Literal["roll", "pitch"]
+
+NonNegInt = Annotated[int, msgspec.Meta(ge=0)]
+NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
+Coord = Annotated[float, msgspec.Meta(ge=-POSITION_LIMIT_M, le=POSITION_LIMIT_M)]
+Vec2 = tuple[float, float]
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+Position2 = tuple[Coord, Coord]
+Position3 = tuple[Coord, Coord, Coord]
+NodeId = Annotated[int, msgspec.Meta(ge=1, le=127)]
+FootDeflection = Annotated[float, msgspec.Meta(ge=FOOT_DEFLECTION_RANGE_M[0], le=FOOT_DEFLECTION_RANGE_M[1])]
+Probability = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+NonEmptyStr = Annotated[str, msgspec.Meta(min_length=1)]
+
+M = TypeVar("M", bound=msgspec.Struct)
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def _fail(field: str, problem: str) -> WireError:
+    return WireError(f"{field}: {problem}", field=field)
+
+
+def _finite(field: str, x: float) -> None:
+    if not math.isfinite(x):
+        raise _fail(field, f"must be finite, got {x!r}")
+
+
+def _range(field: str, x: float, lo: float, hi: float) -> None:
+    if not (lo <= x <= hi):
+        raise _fail(field, f"must be within [{lo!r}, {hi!r}], got {x!r}")
+
+
+def _nonneg(field: str, x: float) -> None:
+    _finite(field, x)
+    if x < 0.0:
+        raise _fail(field, f"must be >= 0, got {x!r}")
+
+
+def _int_range(field: str, x: int, lo: int, hi: int | None = None) -> None:
+    if x < lo or (hi is not None and x > hi):
+        bound = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
+        raise _fail(field, f"must be {bound}, got {x!r}")
+
+
+def _vec(field: str, v: Sequence[float], n: int, limit: float | None = None) -> None:
+    """``v`` has ``n`` finite entries, each within ±``limit`` when given."""
+    if len(v) != n:
+        raise _fail(field, f"must have {n} entries, got {len(v)}")
+    if not math.isfinite(sum(v)):
+        for i, x in enumerate(v):
+            _finite(f"{field}[{i}]", x)
+    if limit is not None and (max(v) > limit or min(v) < -limit):
+        for i, x in enumerate(v):
+            _range(f"{field}[{i}]", x, -limit, limit)
+
+
+def _quat(field: str, q: Sequence[float]) -> None:
+    """``q`` is a finite quaternion with norm within :data:`QUAT_NORM_TOLERANCE` of 1."""
+    _vec(field, q, 4)
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
+        raise _fail(field, f"must be a unit quaternion (|q| within {QUAT_NORM_TOLERANCE}), got |q| = {norm:.6g}")
+
+
+def _rows(field: str, rows: Sequence[Sequence[float]], n_rows: int, width: int, limit: float | None = None) -> None:
+    if len(rows) != n_rows:
+        raise _fail(field, f"must have {n_rows} rows, got {len(rows)}")
+    for i, row in enumerate(rows):
+        _vec(f"{field}[{i}]", row, width, limit)
+
+
+def _finite_values(field: str, d: Mapping[str, Any]) -> None:
+    for k, v in d.items():
+        if isinstance(v, float):
+            _finite(f"{field}[{k!r}]", v)
+
+
+# --------------------------------------------------------------------------- conversion helpers
+
+
+def as_vec2(values: Iterable[Any]) -> Vec2:
+    """Two Python floats from any sequence or numpy array (``msgspec`` does not encode numpy)."""
+    x, y = (float(v) for v in values)
+    return (x, y)
+
+
+def as_vec3(values: Iterable[Any]) -> Vec3:
+    """Three Python floats from any sequence or numpy array."""
+    x, y, z = (float(v) for v in values)
+    return (x, y, z)
+
+
+def as_quat_wxyz(values: Iterable[Any]) -> Quat:
+    """Four Python floats (w, x, y, z) from any sequence or numpy array."""
+    w, x, y, z = (float(v) for v in values)
+    return (w, x, y, z)
+
+
+def as_floats(values: Iterable[Any]) -> tuple[float, ...]:
+    """A tuple of Python floats from any 1-D sequence or numpy array."""
+    return tuple(float(v) for v in values)
+
+
+def as_rows(rows: Iterable[Iterable[Any]]) -> tuple[tuple[float, ...], ...]:
+    """A tuple of float tuples from any 2-D sequence or numpy array (e.g. ``(N+1) × 3`` positions)."""
+    return tuple(tuple(float(v) for v in row) for row in rows)
+
+
+# --------------------------------------------------------------------------- bases
+
+
+class WireStruct(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """Base of every wire struct: keyword-only, immutable, unknown fields rejected."""
+
+
+class Message(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """Base of every top-level message: the envelope.
+
+    Fields: ``schema`` (wire schema version, must equal :data:`SCHEMA_VERSION`),
+    ``seq`` (producer sequence number, ≥ 0), ``t`` (robot time, s).
+    """
+
+    schema: int = SCHEMA_VERSION
+    seq: NonNegInt = 0
+    t: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.schema != SCHEMA_VERSION:
+            raise _fail("$.schema", f"wire schema version {self.schema!r} is not supported (expected {SCHEMA_VERSION})")
+        _int_range("$.seq", self.seq, 0)
+        _finite("$.t", self.t)
+
+
+# --------------------------------------------------------------------------- state
+
+
+class _Kinematics(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    position: Position3
+    quat_wxyz: Quat
+    velocity: Vec3
+    angular_velocity_body: Vec3
+    contact: bool
+    wheel_angles: Vec3
+    wheel_speeds: Vec3
+    foot_deflection: FootDeflection
+    foot_velocity: float
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _vec("$.position", self.position, 3, POSITION_LIMIT_M)
+        _quat("$.quat_wxyz", self.quat_wxyz)
+        _vec("$.velocity", self.velocity, 3)
+        _vec("$.angular_velocity_body", self.angular_velocity_body, 3)
+        _vec("$.wheel_angles", self.wheel_angles, 3)
+        _vec("$.wheel_speeds", self.wheel_speeds, 3)
+        _finite("$.foot_deflection", self.foot_deflection)
+        _range("$.foot_deflection", self.foot_deflection, *FOOT_DEFLECTION_RANGE_M)
+        _finite("$.foot_velocity", self.foot_velocity)
+
+
+class State(_Kinematics, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """The lowlevel's state estimate (topic ``state``).
+
+    ``position`` torso [x, y, z] world m; ``quat_wxyz`` torso orientation (body →
+    world, unit within 1e-3); ``velocity`` torso linear velocity, world m/s;
+    ``angular_velocity_body`` torso rate, body rad/s; ``contact`` foot on the
+    ground; ``wheel_angles`` [3] rad; ``wheel_speeds`` [3] rad/s (relative to the
+    torso); ``foot_deflection`` ℓ m (compression positive, in [-0.01, 0.15]);
+    ``foot_velocity`` dℓ/dt m/s.
+    """
+
+
+class Truth(_Kinematics, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """The twin's ground truth (topic ``truth``); same fields and frames as :class:`State`."""
+
+
+# --------------------------------------------------------------------------- plan
+
+
+class Plan(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """The MPC's horizon (topic ``plan``), N intervals / N+1 knots.
+
+    ``t`` is the robot time of the state the plan was computed from,
+    ``state_seq`` that state's ``seq``. Per knot (N+1 rows): ``times`` absolute
+    robot times s (strictly increasing), ``modes`` ("flight" | "ground"),
+    ``positions`` world m, ``quats_wxyz`` (body → world, unit),
+    ``velocities`` world m/s, ``angular_velocities_body`` body rad/s. Per
+    interval (N rows): ``inputs`` wheel torques N·m. ``status`` e.g. "solved",
+    "shifted"; ``flagged`` is True when this is the previous plan shifted in
+    time after a failed solve; ``deadline`` robot time s after which the plan
+    must not be used.
+    """
+
+    state_seq: NonNegInt = 0
+    times: tuple[float, ...]
+    modes: tuple[Mode, ...]
+    positions: tuple[Position3, ...]
+    quats_wxyz: tuple[Quat, ...]
+    velocities: tuple[Vec3, ...]
+    angular_velocities_body: tuple[Vec3, ...]
+    inputs: tuple[Vec3, ...]
+    status: str
+    flagged: bool = False
+    deadline: float
+
+    @property
+    def horizon(self) -> int:
+        """N, the number of intervals (rows of ``inputs``)."""
+        return len(self.inputs)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _int_range("$.state_seq", self.state_seq, 0)
+        knots = len(self.times)
+        if knots < 2:
+            raise _fail("$.times", f"must have at least 2 knots (N >= 1), got {knots}")
+        _vec("$.times", self.times, knots)
+        for i in range(1, knots):
+            if not self.times[i] > self.times[i - 1]:
+                raise _fail(
+                    f"$.times[{i}]", f"must be strictly increasing, got {self.times[i]!r} after {self.times[i - 1]!r}"
+                )
+        if len(self.modes) != knots:
+            raise _fail("$.modes", f"must have {knots} entries (len(times)), got {len(self.modes)}")
+        for i, mode in enumerate(self.modes):
+            if mode not in MODES:
+                raise _fail(f"$.modes[{i}]", f"must be one of {MODES}, got {mode!r}")
+        _rows("$.positions", self.positions, knots, 3, POSITION_LIMIT_M)
+        if len(self.quats_wxyz) != knots:
+            raise _fail("$.quats_wxyz", f"must have {knots} rows, got {len(self.quats_wxyz)}")
+        for i, q in enumerate(self.quats_wxyz):
+            _quat(f"$.quats_wxyz[{i}]", q)
+        _rows("$.velocities", self.velocities, knots, 3)
+        _rows("$.angular_velocities_body", self.angular_velocities_body, knots, 3)
+        _rows("$.inputs", self.inputs, knots - 1, 3)
+        _finite("$.deadline", self.deadline)
+
+
+# --------------------------------------------------------------------------- setpoint
+
+
+class Trajectory(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """A generated reference (the scenario's ``[trajectory]`` table); see :mod:`core.trajectory`.
+
+    ``kind`` "hold" | "square" | "lissajous" | "flip"; ``size`` m (square
+    half-size / Lissajous amplitude, in (0, 10]); ``period`` s (> 0); ``axis``
+    "roll" | "pitch" (flip); ``at`` s after ``t0`` the flip starts (≥ 0);
+    ``center`` [x, y] world m; ``height`` flip apex boost m (0 = none); ``t0``
+    robot time s the trajectory starts.
+    """
+
+    kind: TrajectoryKind
+    size: Annotated[float, msgspec.Meta(gt=0.0, le=TRAJECTORY_SIZE_MAX_M)] = 1.0
+    period: Annotated[float, msgspec.Meta(gt=0.0)] = 20.0
+    axis: FlipAxis = "pitch"
+    at: NonNeg = 3.0
+    center: Position2 = (0.0, 0.0)
+    height: Annotated[float, msgspec.Meta(ge=0.0, le=TRAJECTORY_HEIGHT_MAX_M)] = 0.0
+    t0: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in TRAJECTORY_KINDS:
+            raise _fail("$.kind", f"must be one of {TRAJECTORY_KINDS}, got {self.kind!r}")
+        if self.axis not in FLIP_AXES:
+            raise _fail("$.axis", f"must be one of {FLIP_AXES}, got {self.axis!r}")
+        _finite("$.size", self.size)
+        if not 0.0 < self.size <= TRAJECTORY_SIZE_MAX_M:
+            raise _fail("$.size", f"must be within (0, {TRAJECTORY_SIZE_MAX_M}], got {self.size!r}")
+        _finite("$.period", self.period)
+        if self.period <= 0.0:
+            raise _fail("$.period", f"must be > 0, got {self.period!r}")
+        _nonneg("$.at", self.at)
+        _vec("$.center", self.center, 2, POSITION_LIMIT_M)
+        _finite("$.height", self.height)
+        _range("$.height", self.height, 0.0, TRAJECTORY_HEIGHT_MAX_M)
+        _finite("$.t0", self.t0)
+
+
+class Setpoint(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """A target for the MPC (topic ``setpoint``).
+
+    ``position`` [x, y] world m; ``trajectory`` a generated reference that
+    replaces ``position`` when given; ``source`` who sent it (free text).
+    """
+
+    position: Position2
+    trajectory: Trajectory | None = None
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _vec("$.position", self.position, 2, POSITION_LIMIT_M)
+
+
+# --------------------------------------------------------------------------- stats and status
+
+
+class MpcStats(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """One MPC update's statistics (topic ``mpc/stats``).
+
+    ``solve_ms`` total update time ms; ``stages_ms`` per-stage times ms;
+    ``status`` plan status ("solved", "shifted", ...); ``qp_status`` OSQP's
+    status string; ``iterations`` OSQP iterations summed over SQP iterations;
+    ``sqp_iterations``; ``primal_residual`` / ``dual_residual`` of the last QP
+    (None when the solver reported none or a non-finite value);
+    ``qp_failures`` cumulative failed QPs; ``flagged`` the published plan is a
+    shifted previous one; ``state_seq`` the state's ``seq``; ``state_age_ms``
+    age of that state when the plan was published, ms.
+    """
+
+    solve_ms: NonNeg
+    stages_ms: dict[str, NonNeg] = {}
+    status: str
+    qp_status: str = ""
+    iterations: NonNegInt = 0
+    sqp_iterations: NonNegInt = 0
+    primal_residual: NonNeg | None = None
+    dual_residual: NonNeg | None = None
+    qp_failures: NonNegInt = 0
+    flagged: bool = False
+    state_seq: NonNegInt = 0
+    state_age_ms: float = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _nonneg("$.solve_ms", self.solve_ms)
+        for name, ms in self.stages_ms.items():
+            _nonneg(f"$.stages_ms[{name!r}]", ms)
+        _int_range("$.iterations", self.iterations, 0)
+        _int_range("$.sqp_iterations", self.sqp_iterations, 0)
+        if self.primal_residual is not None:
+            _nonneg("$.primal_residual", self.primal_residual)
+        if self.dual_residual is not None:
+            _nonneg("$.dual_residual", self.dual_residual)
+        _int_range("$.qp_failures", self.qp_failures, 0)
+        _int_range("$.state_seq", self.state_seq, 0)
+        _finite("$.state_age_ms", self.state_age_ms)
+
+
+class Fault(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """A fault the lowlevel recorded: robot time ``t`` s, a short ``code``, a human ``message``."""
+
+    t: float
+    code: NonEmptyStr
+    message: str = ""
+
+    def __post_init__(self) -> None:
+        _finite("$.t", self.t)
+        if not self.code:
+            raise _fail("$.code", "must not be empty")
+
+
+class DriveStatus(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """One CiA 402 drive as the master sees it.
+
+    ``node`` CANopen node id 1..127; ``state`` CiA 402 state name; ``statusword``
+    0x6041 value; ``last_emcy`` last EMCY error code (0 = none); ``last_emcy_t``
+    robot time s of that EMCY.
+    """
+
+    node: NodeId
+    state: str
+    statusword: Annotated[int, msgspec.Meta(ge=0, le=UINT16_MAX)]
+    last_emcy: Annotated[int, msgspec.Meta(ge=0, le=UINT16_MAX)] = 0
+    last_emcy_t: float = 0.0
+
+    def __post_init__(self) -> None:
+        _int_range("$.node", self.node, 1, 127)
+        _int_range("$.statusword", self.statusword, 0, UINT16_MAX)
+        _int_range("$.last_emcy", self.last_emcy, 0, UINT16_MAX)
+        _finite("$.last_emcy_t", self.last_emcy_t)
+
+
+class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """The lowlevel's health (topic ``lowlevel/status``).
+
+    ``state`` supervisor state (IDLE, ARMED, RUNNING, SAFE, FAULT) and the
+    ``reason`` of the last transition; ``backend`` ("twin", "canopen", ...);
+    loop period percentiles ms; ``overruns`` count; ``plan_age_ms`` age of the
+    plan in use (None when no plan was received); ``wheel_torques`` last
+    commanded [3] N·m; ``foot_force`` last commanded cable force N (≥ 0);
+    ``faults`` recent faults; ``decode_errors`` count of rejected payloads;
+    ``drives`` per-drive status (canopen backend); ``recording``.
+    """
+
+    state: SupervisorState
+    reason: str = ""
+    backend: str
+    loop_period_ms_p50: NonNeg
+    loop_period_ms_p99: NonNeg
+    loop_period_ms_max: NonNeg
+    overruns: NonNegInt = 0
+    plan_age_ms: NonNeg | None = None
+    wheel_torques: Vec3
+    foot_force: NonNeg
+    faults: tuple[Fault, ...] = ()
+    decode_errors: NonNegInt = 0
+    drives: tuple[DriveStatus, ...] = ()
+    recording: bool = False
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.state not in SUPERVISOR_STATES:
+            raise _fail("$.state", f"must be one of {SUPERVISOR_STATES}, got {self.state!r}")
+        _nonneg("$.loop_period_ms_p50", self.loop_period_ms_p50)
+        _nonneg("$.loop_period_ms_p99", self.loop_period_ms_p99)
+        _nonneg("$.loop_period_ms_max", self.loop_period_ms_max)
+        _int_range("$.overruns", self.overruns, 0)
+        if self.plan_age_ms is not None:
+            _nonneg("$.plan_age_ms", self.plan_age_ms)
+        _vec("$.wheel_torques", self.wheel_torques, 3)
+        _nonneg("$.foot_force", self.foot_force)
+        _int_range("$.decode_errors", self.decode_errors, 0)
+
+
+# --------------------------------------------------------------------------- mocap
+
+
+class Mocap(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """A motion-capture sample (topic ``mocap``).
+
+    ``position`` marker [x, y, z] world m; ``latency`` s between the
+    measurement and ``t`` (the sample describes the robot at ``t - latency``).
+    """
+
+    position: Position3
+    latency: NonNeg = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _vec("$.position", self.position, 3, POSITION_LIMIT_M)
+        _nonneg("$.latency", self.latency)
+
+
+# --------------------------------------------------------------------------- commands
+
+
+class FaultSpec(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """A fault to inject (``cmd/inject_fault``).
+
+    ``kind`` fault name (interpreted by the HIL bus / twin); ``node`` CANopen
+    node id (0 = not node-specific); ``code`` e.g. an EMCY code; ``probability``
+    per-opportunity probability in [0, 1]; ``duration`` s (0 = one shot /
+    until reset).
+    """
+
+    kind: NonEmptyStr
+    node: Annotated[int, msgspec.Meta(ge=0, le=127)] = 0
+    code: Annotated[int, msgspec.Meta(ge=0, le=UINT32_MAX)] = 0
+    probability: Probability = 1.0
+    duration: NonNeg = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.kind:
+            raise _fail("$.kind", "must not be empty")
+        _int_range("$.node", self.node, 0, 127)
+        _int_range("$.code", self.code, 0, UINT32_MAX)
+        _finite("$.probability", self.probability)
+        _range("$.probability", self.probability, 0.0, 1.0)
+        _nonneg("$.duration", self.duration)
+
+
+class CommandRequest(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """The payload of a ``cmd/<verb>`` query (every field optional).
+
+    ``operator`` who asks; ``token`` an authorization token (hardware
+    profile); ``reason`` free text recorded with the transition; ``params``
+    name → value for ``set_params``; ``fault`` for ``inject_fault``.
+    """
+
+    operator: str = ""
+    token: str = ""
+    reason: str = ""
+    params: dict[str, float] = {}
+    fault: FaultSpec | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _finite_values("$.params", self.params)
+
+
+class CommandReply(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """The reply to a ``cmd/<verb>`` query.
+
+    ``ok``; ``error`` why not; ``state`` the supervisor state after the
+    command; ``detail`` extra name → value.
+    """
+
+    ok: bool
+    error: str = ""
+    state: str = ""
+    detail: dict[str, str | float | int | bool] = {}
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _finite_values("$.detail", self.detail)
+
+
+# --------------------------------------------------------------------------- codec
+
+#: Every top-level message type, by class name.
+MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
+    {
+        cls.__name__: cls
+        for cls in (State, Truth, Plan, Setpoint, MpcStats, LowlevelStatus, Mocap, CommandRequest, CommandReply)
+    }
+)
+#: Nested (envelope-less) wire structs, by class name.
+NESTED_TYPES: Mapping[str, type[WireStruct]] = MappingProxyType(
+    {cls.__name__: cls for cls in (Trajectory, Fault, DriveStatus, FaultSpec)}
+)
+
+
+class _Envelope(msgspec.Struct):
+    """Reads only the schema version of any message (unknown fields ignored)."""
+
+    schema: int = SCHEMA_VERSION
+
+
+_ENCODER = msgspec.json.Encoder()
+_DECODERS: Mapping[type, msgspec.json.Decoder[Any]] = MappingProxyType(
+    {cls: msgspec.json.Decoder(cls) for cls in (*MESSAGE_TYPES.values(), *NESTED_TYPES.values())}
+)
+_ENVELOPE_DECODER = msgspec.json.Decoder(_Envelope)
+_AT_PATH = re.compile(r"^(?P<msg>.*) - at `(?P<path>\$[^`]*)`$", re.DOTALL)
+_NAMED_FIELD = re.compile(r"(?:unknown|required) field `(?P<name>[^`]+)`")
+
+
+def encode(msg: msgspec.Struct) -> bytes:
+    """JSON bytes of a wire struct. Raises :class:`WireError` if a field holds an unencodable value (numpy)."""
+    try:
+        return _ENCODER.encode(msg)
+    except TypeError as exc:
+        raise WireError(
+            f"{type(msg).__name__}: cannot encode: {exc} (convert numpy values with as_vec3 / as_rows / float())"
+        ) from None
+
+
+def _join(prefix: str, rel: str) -> str:
+    """``$.trajectory`` + ``$.size`` → ``$.trajectory.size``."""
+    return prefix + rel[1:] if rel.startswith("$") else f"{prefix}.{rel}"
+
+
+def _validation_error(exc: msgspec.ValidationError, where: str, key: str | None) -> WireError:
+    text = str(exc)
+    m = _AT_PATH.match(text)
+    reason, prefix = (m.group("msg"), m.group("path")) if m else (text, "$")
+    cause = exc.__cause__
+    if isinstance(cause, WireError) and cause.field is not None:
+        field = _join(prefix, cause.field)
+        reason = str(cause).split(": ", 1)[-1]
+    elif (named := _NAMED_FIELD.search(reason)) is not None:
+        field = _join(prefix, named.group("name"))
+    else:
+        field = prefix
+    if reason == "Number out of range":
+        reason = "Number out of range (overflows a float: non-finite values are rejected)"
+    return WireError(f"{where}: {field}: {reason}", field=field, key=key)
+
+
+def decode(data: bytes | bytearray | memoryview | str, cls: type[M], *, key: str | None = None) -> M:
+    """Decode and validate a JSON payload into ``cls`` (a type of :data:`MESSAGE_TYPES` or :data:`NESTED_TYPES`).
+
+    Raises :class:`WireError` (``.field`` the offending path, ``.key`` = ``key``)
+    for malformed JSON, wrong types, unknown or missing fields, non-finite or
+    out-of-range values, non-unit quaternions, inconsistent plans and a
+    schema version other than :data:`SCHEMA_VERSION`.
+    """
+    decoder = _DECODERS.get(cls)
+    if decoder is None:
+        raise TypeError(f"decode: {cls!r} is not a wire type (have {sorted(MESSAGE_TYPES) + sorted(NESTED_TYPES)})")
+    where = cls.__name__ if key is None else f"{cls.__name__} on {key!r}"
+    try:
+        result: M = decoder.decode(data)
+    except msgspec.ValidationError as exc:
+        if issubclass(cls, Message):
+            try:
+                version = _ENVELOPE_DECODER.decode(data).schema
+            except msgspec.DecodeError:
+                version = SCHEMA_VERSION
+            if version != SCHEMA_VERSION:
+                reason = f"wire schema version {version!r} is not supported (expected {SCHEMA_VERSION})"
+                raise WireError(f"{where}: $.schema: {reason}", field="$.schema", key=key) from None
+        raise _validation_error(exc, where, key) from None
+    except msgspec.DecodeError as exc:
+        raise WireError(f"{where}: malformed JSON: {exc}", field=None, key=key) from None
+    return result
+
+
+def json_schema(cls: type[msgspec.Struct]) -> dict[str, Any]:
+    """A JSON Schema (Draft 2020-12) of a wire struct, with the struct itself at the root.
+
+    Nested structs are under ``$defs``; the struct's docstring is its ``description``.
+    """
+    raw = msgspec.json.schema(cls)
+    defs: dict[str, Any] = dict(raw.get("$defs", {}))
+    root = defs.pop(cls.__name__, None)
+    if root is None:
+        raise TypeError(f"json_schema: {cls!r} is not a msgspec Struct")
+    schema: dict[str, Any] = {"$schema": "https://json-schema.org/draft/2020-12/schema", **root}
+    if defs:
+        schema["$defs"] = defs
+    return schema

@@ -1,0 +1,452 @@
+r"""The MPC's quadratic program (paper eq. 14): a pure builder and an OSQP executor.
+
+The QP over one linearization of the horizon (k = 0 … N−1, z₀ fixed):
+
+    min  Σ_{k=1..N} (z_k − r_k)ᵀ Q_k (z_k − r_k) + Σ_{k=0..N−1} u_kᵀ R u_k      (V = Q_N)
+    s.t. z_{k+1} = Ad_k z_k + Bd_k u_k + cd_k                                   (affine, absolute)
+         −u_max ≤ u_k ≤ u_max                                                   (wheel torques, N·m)
+         ω_lo ≤ θ̇(z_k) ≤ ω_hi,  k = 1..N                                         (wheel rates, rad/s; optional)
+
+written for OSQP as ``min ½ xᵀ P x + qᵀ x  s.t.  l ≤ A x ≤ u`` (P upper triangle,
+CSC). Two formulations of the same problem:
+
+- ``"condensed"``: x = (u_0 … u_{N−1}) (3N variables). With the prediction
+  z_k = G_k x + g_k (G_k = Ad_{k−1} G_{k−1} + [… Bd_{k−1} …], g_k = Ad_{k−1} g_{k−1} + cd_{k−1},
+  g_0 = z₀): P = 2 (Σ G_kᵀ Q_k G_k + R̄), q = 2 Σ G_kᵀ Q_k (g_k − r_k). A = [I; wheel rows of G].
+- ``"sparse"``: x = (z_1 … z_N, u_0 … u_{N−1}); the dynamics are equality rows.
+
+Both keep a fixed *structural* sparsity pattern for given (formulation, N,
+wheel constraints): the condensed P is the dense upper triangle and its wheel
+rows the block lower triangle; the sparse A holds full Ad/Bd blocks and the
+sparse P the entries allowed by ``q_mask``. Values that happen to be zero stay
+explicit, so the executor can ``update(Px=, Ax=)`` without a new setup.
+
+Outcomes are data: :class:`QpSolution` (never an exception for a failed solve).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from service.errors import ServiceError
+
+Formulation = Literal["condensed", "sparse"]
+
+#: Index of the wheel rates θ̇ in the MPC state z (docs/mpc-interface.md).
+WHEEL_RATE_SLICE = slice(16, 19)
+
+
+class QpError(ServiceError, ValueError):
+    """A QP argument has the wrong shape or an unknown formulation; the message names it."""
+
+
+@dataclass(frozen=True)
+class QpProblem:
+    """``min ½ xᵀ P x + qᵀ x  s.t.  l ≤ A x ≤ u`` with P (upper triangle) and A in CSC."""
+
+    P: sp.csc_matrix
+    q: np.ndarray
+    A: sp.csc_matrix
+    l: np.ndarray
+    u: np.ndarray
+
+    def save(self, path: Path | str) -> None:
+        """Write the problem to an ``.npz`` file (pattern and values, loss-free)."""
+        np.savez(
+            Path(path),
+            P_data=self.P.data,
+            P_indices=self.P.indices,
+            P_indptr=self.P.indptr,
+            P_shape=np.asarray(self.P.shape),
+            A_data=self.A.data,
+            A_indices=self.A.indices,
+            A_indptr=self.A.indptr,
+            A_shape=np.asarray(self.A.shape),
+            q=self.q,
+            l=self.l,
+            u=self.u,
+        )
+
+    @classmethod
+    def load(cls, path: Path | str) -> QpProblem:
+        """Read a problem written by :meth:`save`."""
+        with np.load(Path(path)) as f:
+            P = sp.csc_matrix((f["P_data"], f["P_indices"], f["P_indptr"]), shape=tuple(f["P_shape"]))
+            A = sp.csc_matrix((f["A_data"], f["A_indices"], f["A_indptr"]), shape=tuple(f["A_shape"]))
+            return cls(P=P, q=f["q"].copy(), A=A, l=f["l"].copy(), u=f["u"].copy())
+
+
+@dataclass(frozen=True)
+class QpSolution:
+    """One OSQP outcome. ``ok`` iff status is ``"solved"`` and x is finite.
+
+    ``x`` primal, ``y`` dual; residuals are OSQP's (unscaled, ∞-norm);
+    ``solve_ms`` the wall time of data update plus solve (ms).
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    status: str
+    iterations: int
+    primal_residual: float
+    dual_residual: float
+    solve_ms: float
+    ok: bool
+
+
+class _Pattern:
+    """A fixed CSC sparsity pattern with a map from a canonical value order to CSC data order."""
+
+    def __init__(self, shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray):
+        order = np.lexsort((rows, cols))
+        self.shape = shape
+        self.perm = order
+        self.rows = rows[order]
+        self.cols = cols[order]
+        self.indices = self.rows.astype(np.int64)
+        self.indptr = np.searchsorted(self.cols, np.arange(shape[1] + 1)).astype(np.int64)
+
+    def matrix(self, canonical_values: np.ndarray) -> sp.csc_matrix:
+        """The CSC matrix whose entries, in the canonical order given at construction, are the values."""
+        return sp.csc_matrix((canonical_values[self.perm], self.indices, self.indptr), shape=self.shape)
+
+
+class QpBuilder:
+    """Builds :class:`QpProblem` s of one layout (formulation, N, nz, nu, wheel rows, Q pattern).
+
+    The layout (patterns, index maps) is computed once here; :meth:`build` is
+    then a pure function of its arguments.
+    """
+
+    def __init__(
+        self,
+        formulation: Formulation,
+        horizon: int,
+        nz: int = 20,
+        nu: int = 3,
+        *,
+        wheel_speed_constraints: bool = True,
+        q_mask: np.ndarray | None = None,
+    ):
+        if formulation not in ("condensed", "sparse"):
+            raise QpError(f"QpBuilder: unknown formulation {formulation!r} (expected 'condensed' or 'sparse')")
+        self.formulation: Formulation = formulation
+        self.n = horizon
+        self.nz = nz
+        self.nu = nu
+        self.wheel = wheel_speed_constraints
+        self.nw = WHEEL_RATE_SLICE.stop - WHEEL_RATE_SLICE.start if wheel_speed_constraints else 0
+        mask = np.ones((nz, nz), dtype=bool) if q_mask is None else np.asarray(q_mask, dtype=bool)
+        if mask.shape != (nz, nz):
+            raise QpError(f"QpBuilder: q_mask shape {mask.shape}, expected {(nz, nz)}")
+        self.q_mask = mask | mask.T
+        n, nw = horizon, self.nw
+        self.n_var = nu * n if formulation == "condensed" else (nz + nu) * n
+        self.n_con = (nu + nw) * n if formulation == "condensed" else (nz + nu + nw) * n
+        if formulation == "condensed":
+            self._layout_condensed()
+        else:
+            self._layout_sparse()
+
+    # ------------------------------------------------------------------ layouts
+
+    def _layout_condensed(self) -> None:
+        n, nu, nw = self.n, self.nu, self.nw
+        nv = nu * n
+        iu, ju = np.triu_indices(nv)
+        self._p_rows, self._p_cols = iu, ju
+        self.P_pattern = _Pattern((nv, nv), iu, ju)
+        rows = [np.arange(nv)]
+        cols = [np.arange(nv)]
+        # wheel rows of node k (1..N) depend on inputs 0..k−1 (block lower triangle)
+        for k in range(1, n + 1):
+            r = nv + nw * (k - 1) + np.arange(nw)
+            c = np.arange(nu * k)
+            rr, cc = np.meshgrid(r, c, indexing="ij")
+            rows.append(rr.ravel())
+            cols.append(cc.ravel())
+        self._a_rows = np.concatenate(rows)
+        self._a_cols = np.concatenate(cols)
+        self.A_pattern = _Pattern((self.n_con, nv), self._a_rows, self._a_cols)
+        self._a_dense = np.zeros((self.n_con, nv))
+        self._a_dense[np.arange(nv), np.arange(nv)] = 1.0
+
+    def _layout_sparse(self) -> None:
+        n, nz, nu, nw = self.n, self.nz, self.nu, self.nw
+        nzv = nz * n
+        # P: upper triangle of the masked Q blocks (z_1..z_N), then the R diagonal.
+        qi, qj = np.nonzero(np.triu(self.q_mask))
+        self._q_iu, self._q_ju = qi, qj
+        k = np.arange(n)[:, None]
+        p_rows = np.concatenate([(k * nz + qi).ravel(), nzv + np.arange(nu * n)])
+        p_cols = np.concatenate([(k * nz + qj).ravel(), nzv + np.arange(nu * n)])
+        self.P_pattern = _Pattern((self.n_var, self.n_var), p_rows, p_cols)
+        # A canonical order: I on z_{k+1}; −Ad_k on z_k (k ≥ 1); −Bd_k on u_k; I on u; I on θ̇(z_k).
+        rows, cols = [], []
+        rows.append(np.arange(nzv))
+        cols.append(np.arange(nzv))
+        ii, jj = np.meshgrid(np.arange(nz), np.arange(nz), indexing="ij")
+        for kk in range(1, n):
+            rows.append((kk * nz + ii).ravel())
+            cols.append(((kk - 1) * nz + jj).ravel())
+        bi, bj = np.meshgrid(np.arange(nz), np.arange(nu), indexing="ij")
+        for kk in range(n):
+            rows.append((kk * nz + bi).ravel())
+            cols.append((nzv + kk * nu + bj).ravel())
+        rows.append(nzv + np.arange(nu * n))
+        cols.append(nzv + np.arange(nu * n))
+        if nw:
+            w = np.arange(WHEEL_RATE_SLICE.start, WHEEL_RATE_SLICE.stop)
+            rows.append(nzv + nu * n + np.arange(nw * n))
+            cols.append((np.arange(n)[:, None] * nz + w).ravel())
+        self.A_pattern = _Pattern((self.n_con, self.n_var), np.concatenate(rows), np.concatenate(cols))
+        self._a_const_ones_head = np.ones(nzv)
+        self._a_const_ones_tail = np.ones(nu * n + nw * n)
+
+    # ------------------------------------------------------------------ build
+
+    def _check(self, z0: np.ndarray, Ad: np.ndarray, Bd: np.ndarray, cd: np.ndarray, Q: np.ndarray, r: np.ndarray) -> None:
+        n, nz, nu = self.n, self.nz, self.nu
+        for name, arr, shape in (
+            ("z0", z0, (nz,)),
+            ("Ad", Ad, (n, nz, nz)),
+            ("Bd", Bd, (n, nz, nu)),
+            ("cd", cd, (n, nz)),
+            ("Q", Q, (n, nz, nz)),
+            ("z_ref", r, (n, nz)),
+        ):
+            if arr.shape != shape:
+                raise QpError(f"build: {name} has shape {arr.shape}, expected {shape}")
+
+    def build(
+        self,
+        z0: np.ndarray,
+        Ad: np.ndarray,
+        Bd: np.ndarray,
+        cd: np.ndarray,
+        Q: np.ndarray,
+        z_ref: np.ndarray,
+        R: np.ndarray,
+        u_max: np.ndarray,
+        wheel_lo: np.ndarray | None = None,
+        wheel_hi: np.ndarray | None = None,
+    ) -> QpProblem:
+        """The QP for one linearization (shapes: z0 (nz,), Ad (N,nz,nz), Bd (N,nz,nu), cd (N,nz)).
+
+        ``Q`` (N, nz, nz) and ``z_ref`` (N, nz) weigh and target z_1 … z_N (the
+        last is the terminal cost); ``R`` (nu, nu) diagonal used; ``u_max`` (nu,)
+        N·m; ``wheel_lo``/``wheel_hi`` (N, 3) rad/s bounds on θ̇(z_1 … z_N) when
+        the layout has wheel rows.
+        """
+        self._check(z0, Ad, Bd, cd, Q, z_ref)
+        n, nu = self.n, self.nu
+        u_lo = np.tile(-np.asarray(u_max, dtype=float), n)
+        u_hi = -u_lo
+        if self.nw and (wheel_lo is None or wheel_hi is None):
+            raise QpError("build: this layout has wheel-speed rows; pass wheel_lo and wheel_hi (N, 3)")
+        if self.formulation == "condensed":
+            return self._build_condensed(z0, Ad, Bd, cd, Q, z_ref, np.diag(R), u_lo, u_hi, wheel_lo, wheel_hi)
+        return self._build_sparse(z0, Ad, Bd, cd, Q, z_ref, np.diag(R), u_lo, u_hi, wheel_lo, wheel_hi)
+
+    def predict(
+        self, z0: np.ndarray, Ad: np.ndarray, Bd: np.ndarray, cd: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Condensed prediction: G (N, nz, nu N) and g (N, nz) with z_k = G_{k−1} u + g_{k−1}, k = 1..N."""
+        n, nz, nu = self.n, self.nz, self.nu
+        G = np.zeros((n, nz, nu * n))
+        g = np.empty((n, nz))
+        G[0, :, :nu] = Bd[0]
+        g[0] = Ad[0] @ z0 + cd[0]
+        for k in range(1, n):
+            m = nu * k
+            np.matmul(Ad[k], G[k - 1, :, :m], out=G[k, :, :m])
+            G[k, :, m : m + nu] = Bd[k]
+            g[k] = Ad[k] @ g[k - 1] + cd[k]
+        return G, g
+
+    def _build_condensed(
+        self,
+        z0: np.ndarray,
+        Ad: np.ndarray,
+        Bd: np.ndarray,
+        cd: np.ndarray,
+        Q: np.ndarray,
+        r: np.ndarray,
+        rdiag: np.ndarray,
+        u_lo: np.ndarray,
+        u_hi: np.ndarray,
+        wheel_lo: np.ndarray | None,
+        wheel_hi: np.ndarray | None,
+    ) -> QpProblem:
+        n, nz, nu = self.n, self.nz, self.nu
+        nv = nu * n
+        G, g = self.predict(z0, Ad, Bd, cd)
+        QG = np.matmul(Q, G)  # (N, nz, nv)
+        Gf = G.reshape(n * nz, nv)
+        H = Gf.T @ QG.reshape(n * nz, nv)
+        H[np.arange(nv), np.arange(nv)] += np.tile(rdiag, n)
+        H *= 2.0
+        err = (g - r)[:, :, None]
+        qvec = 2.0 * (QG.transpose(0, 2, 1) @ err).sum(axis=0)[:, 0]
+        # the condensed Hessian is symmetric up to rounding: symmetrize the triangle OSQP reads
+        p_vals = 0.5 * (H[self._p_rows, self._p_cols] + H[self._p_cols, self._p_rows])
+        P = self.P_pattern.matrix(p_vals)
+        if self.nw:
+            assert wheel_lo is not None and wheel_hi is not None
+            wg = G[:, WHEEL_RATE_SLICE, :].reshape(n * self.nw, nv)
+            self._a_dense[nv:, :] = wg
+            off = g[:, WHEEL_RATE_SLICE].ravel()
+            lo = np.concatenate([u_lo, np.asarray(wheel_lo, dtype=float).ravel() - off])
+            hi = np.concatenate([u_hi, np.asarray(wheel_hi, dtype=float).ravel() - off])
+        else:
+            lo, hi = u_lo, u_hi
+        A = self.A_pattern.matrix(self._a_dense[self._a_rows, self._a_cols])
+        return QpProblem(P=P, q=qvec, A=A, l=lo, u=hi)
+
+    def _build_sparse(
+        self,
+        z0: np.ndarray,
+        Ad: np.ndarray,
+        Bd: np.ndarray,
+        cd: np.ndarray,
+        Q: np.ndarray,
+        r: np.ndarray,
+        rdiag: np.ndarray,
+        u_lo: np.ndarray,
+        u_hi: np.ndarray,
+        wheel_lo: np.ndarray | None,
+        wheel_hi: np.ndarray | None,
+    ) -> QpProblem:
+        n, nz, nu = self.n, self.nz, self.nu
+        qsym = 0.5 * (Q + Q.transpose(0, 2, 1))
+        p_vals = np.concatenate([2.0 * qsym[:, self._q_iu, self._q_ju].ravel(), 2.0 * np.tile(rdiag, n)])
+        P = self.P_pattern.matrix(p_vals)
+        qz = -2.0 * np.einsum("kij,kj->ki", qsym, r).ravel()
+        qvec = np.concatenate([qz, np.zeros(nu * n)])
+        a_vals = np.concatenate(
+            [self._a_const_ones_head, -Ad[1:].ravel(), -Bd.ravel(), self._a_const_ones_tail]
+        )
+        A = self.A_pattern.matrix(a_vals)
+        eq = cd.copy()
+        eq[0] += Ad[0] @ z0
+        lo = [eq.ravel(), u_lo]
+        hi = [eq.ravel(), u_hi]
+        if self.nw:
+            assert wheel_lo is not None and wheel_hi is not None
+            lo.append(np.asarray(wheel_lo, dtype=float).ravel())
+            hi.append(np.asarray(wheel_hi, dtype=float).ravel())
+        return QpProblem(P=P, q=qvec, A=A, l=np.concatenate(lo), u=np.concatenate(hi))
+
+    # ------------------------------------------------------------------ helpers
+
+    def inputs(self, x: np.ndarray) -> np.ndarray:
+        """The input sequence (N, nu) of a solution vector."""
+        if self.formulation == "condensed":
+            return x.reshape(self.n, self.nu)
+        return x[self.nz * self.n :].reshape(self.n, self.nu)
+
+    def primal_guess(self, inputs: np.ndarray, states: np.ndarray | None) -> np.ndarray:
+        """A primal warm start from inputs (N, nu) and, for ``"sparse"``, states z_1..z_N (N, nz)."""
+        if self.formulation == "condensed":
+            return np.asarray(inputs, dtype=float).ravel().copy()
+        if states is None:
+            raise QpError("primal_guess: the sparse formulation needs the states z_1..z_N")
+        return np.concatenate([np.asarray(states, dtype=float).ravel(), np.asarray(inputs, dtype=float).ravel()])
+
+
+def build_qp(
+    formulation: Formulation,
+    z0: np.ndarray,
+    Ad: np.ndarray,
+    Bd: np.ndarray,
+    cd: np.ndarray,
+    Q: np.ndarray,
+    z_ref: np.ndarray,
+    R: np.ndarray,
+    u_max: np.ndarray,
+    wheel_lo: np.ndarray | None = None,
+    wheel_hi: np.ndarray | None = None,
+) -> QpProblem:
+    """Pure one-shot builder (layout from the shapes; see :class:`QpBuilder` to reuse a layout)."""
+    n, nz, nu = Bd.shape
+    builder = QpBuilder(formulation, n, nz, nu, wheel_speed_constraints=wheel_lo is not None)
+    return builder.build(z0, Ad, Bd, cd, Q, z_ref, R, u_max, wheel_lo, wheel_hi)
+
+
+class QpSolver:
+    """OSQP executor: set up once per sparsity pattern, then ``update`` values and warm start.
+
+    ``settings`` are OSQP 1.1 setup keywords (``service.config.OsqpConfig.settings()``).
+    The solver keeps OSQP's internal iterate between calls (warm start across
+    SQP iterations and MPC updates); :meth:`solve` can override it with a guess.
+    """
+
+    def __init__(self, settings: dict[str, Any]):
+        self.settings = dict(settings)
+        self._solver: osqp.OSQP | None = None
+        self._p_pattern: tuple[np.ndarray, np.ndarray] | None = None
+        self._a_pattern: tuple[np.ndarray, np.ndarray] | None = None
+        self.setups = 0
+
+    def reset(self) -> None:
+        """Forget the factorization and the warm start (the next solve sets up afresh)."""
+        self._solver = None
+        self._p_pattern = None
+        self._a_pattern = None
+
+    def _same_pattern(self, problem: QpProblem) -> bool:
+        if self._p_pattern is None or self._a_pattern is None:
+            return False
+        pi, pp = self._p_pattern
+        ai, ap = self._a_pattern
+        return (
+            np.array_equal(pp, problem.P.indptr)
+            and np.array_equal(pi, problem.P.indices)
+            and np.array_equal(ap, problem.A.indptr)
+            and np.array_equal(ai, problem.A.indices)
+        )
+
+    def solve(self, problem: QpProblem, x0: np.ndarray | None = None, y0: np.ndarray | None = None) -> QpSolution:
+        """Solve ``problem``; ``x0``/``y0`` warm start (None keeps OSQP's previous iterate)."""
+        start = time.perf_counter()
+        if self._solver is None or not self._same_pattern(problem):
+            self._solver = osqp.OSQP()
+            self._solver.setup(problem.P, problem.q, problem.A, problem.l, problem.u, **self.settings)
+            self._p_pattern = (problem.P.indices.copy(), problem.P.indptr.copy())
+            self._a_pattern = (problem.A.indices.copy(), problem.A.indptr.copy())
+            self.setups += 1
+        else:
+            self._solver.update(q=problem.q, l=problem.l, u=problem.u, Px=problem.P.data, Ax=problem.A.data)
+        if x0 is not None or y0 is not None:
+            self._solver.warm_start(x=x0, y=y0)
+        res = self._solver.solve(raise_error=False)
+        solve_ms = (time.perf_counter() - start) * 1e3
+        x = np.array(res.x, dtype=float)
+        y = np.array(res.y, dtype=float)
+        status = str(res.info.status)
+        ok = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED and bool(np.all(np.isfinite(x)))
+        if not ok:
+            # a failed solve leaves OSQP's iterate unusable as a warm start
+            self.reset()
+        return QpSolution(
+            x=x,
+            y=y,
+            status=status,
+            iterations=int(res.info.iter),
+            primal_residual=float(res.info.prim_res),
+            dual_residual=float(res.info.dual_res),
+            solve_ms=solve_ms,
+            ok=ok,
+        )
+
+
+def solve_once(problem: QpProblem, settings: dict[str, Any]) -> QpSolution:
+    """Solve ``problem`` from a cold start with ``settings`` (tests, saved-QP replays)."""
+    return QpSolver(settings).solve(problem)

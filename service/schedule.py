@@ -1,0 +1,238 @@
+r"""The hybrid mode schedule over the MPC horizon.
+
+A pure function of the measured state, the robot's parameters and the
+schedule config: node times, the mode of every node and where the impacts fall.
+
+Flight → touchdown (ballistic, with the ½ g t² the reference code omitted). The
+foot contact point is the lowest point of the foot sphere at the *current* tilt,
+
+    h   = p_z + R₃₃ (z_rest + ℓ) − r_foot,
+    ḣ   = v_z + (R (ω × e₃))_z (z_rest + ℓ) + R₃₃ ℓ̇,
+
+(R = R(q) body → world, z_rest < 0 the foot offset, ℓ the deflection), and the
+touchdown time is the first t ≥ 0 with ``h + ḣ t − ½ g t² = 0``:
+``t = (ḣ + √(ḣ² + 2 g h)) / g`` (0 if the foot is already at or below the ground).
+
+Ground → lift-off (spring–mass phase). With the foot pinned and the cable
+released (the low level releases it in stance), the leg deflection obeys
+``m ℓ̈ = −k ℓ + m g cos(tilt)`` (m the mass above the spring, damping neglected:
+ζ ≈ 0.01). With ω₀ = √(k/m), ℓₑ = m g cos(tilt)/k and
+``ℓ(t) − ℓₑ = C cos(ω₀ t − φ)``, lift-off is the first decreasing crossing of ℓ = 0:
+``t = ((arccos(−ℓₑ/C) + φ) mod 2π) / ω₀``. From a touchdown at ℓ ≈ 0 this is the
+half period π/ω₀ (≈ 0.07 s with the sim spring, the paper's assumption). For a
+touchdown predicted in the horizon the phase starts from the held deflection and
+the torso's predicted approach speed along the leg. ``ground_duration`` may
+instead fix the stance time of a predicted touchdown (a stance already under
+way always uses the measured phase: the touchdown time is not in the state).
+
+After a predicted lift-off the next touchdown is ``next_touchdown_s`` later.
+
+Nodes: step k lasts ``dt_flight`` or ``dt_ground`` by the mode of node k; a step
+that would cross a predicted impact is shortened so that the impact falls on
+the node boundary (but never below ``min_step_s``). ``impacts[k]`` names the
+impact applied at the end of step k (between node k and node k + 1).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from core import so3
+from core.params import Robot
+from service.config import ScheduleConfig
+
+FLIGHT = "flight"
+GROUND = "ground"
+TOUCHDOWN = "touchdown"
+LIFTOFF = "liftoff"
+
+
+class StateLike(Protocol):
+    """What the MPC reads from a state (the wire ``State`` message has exactly these)."""
+
+    @property
+    def t(self) -> float: ...
+    @property
+    def position(self) -> npt.ArrayLike: ...
+    @property
+    def quat_wxyz(self) -> npt.ArrayLike: ...
+    @property
+    def velocity(self) -> npt.ArrayLike: ...
+    @property
+    def angular_velocity_body(self) -> npt.ArrayLike: ...
+    @property
+    def wheel_angles(self) -> npt.ArrayLike: ...
+    @property
+    def wheel_speeds(self) -> npt.ArrayLike: ...
+    @property
+    def foot_deflection(self) -> float: ...
+    @property
+    def foot_velocity(self) -> float: ...
+    @property
+    def contact(self) -> bool: ...
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Node times and modes over the horizon.
+
+    ``times`` (N+1,) absolute robot times, s; ``dts`` (N,) step lengths, s;
+    ``modes`` (N+1,) ``"flight"``/``"ground"`` (the mode of the step starting at
+    each node; node N's is the terminal mode); ``impacts`` (N,) the impact at the
+    end of step k (``"touchdown"``, ``"liftoff"`` or ``None``);
+    ``t_touchdown``/``t_liftoff`` the first predicted events (absolute, s) or None.
+    """
+
+    times: np.ndarray
+    dts: np.ndarray
+    modes: tuple[str, ...]
+    impacts: tuple[str | None, ...]
+    t_touchdown: float | None
+    t_liftoff: float | None
+
+    @property
+    def n(self) -> int:
+        return len(self.dts)
+
+
+def foot_height(robot: Robot, position: npt.ArrayLike, quat_wxyz: npt.ArrayLike, foot_deflection: float) -> float:
+    """Height (m, world z) of the lowest point of the foot sphere: ``p_z + R₃₃ (z_rest + ℓ) − r``."""
+    q = np.asarray(quat_wxyz, dtype=float)
+    r33 = so3.quat_to_matrix_wxyz(q)[2, 2]
+    return float(np.asarray(position, dtype=float)[2] + r33 * (robot.foot.rest_offset_z + foot_deflection)) - float(
+        robot.foot.contact_radius
+    )
+
+
+def foot_height_rate(
+    robot: Robot,
+    quat_wxyz: npt.ArrayLike,
+    velocity_world: npt.ArrayLike,
+    angular_velocity_body: npt.ArrayLike,
+    foot_deflection: float,
+    foot_velocity: float,
+) -> float:
+    """d/dt of :func:`foot_height` (m/s): ``v_z + (R (ω × e₃))_z (z_rest + ℓ) + R₃₃ ℓ̇``."""
+    rot = so3.quat_to_matrix_wxyz(np.asarray(quat_wxyz, dtype=float))
+    w = np.asarray(angular_velocity_body, dtype=float)
+    w_cross_e3 = np.array([w[1], -w[0], 0.0])
+    lever = robot.foot.rest_offset_z + foot_deflection
+    return float(np.asarray(velocity_world, dtype=float)[2] + (rot[2] @ w_cross_e3) * lever + rot[2, 2] * foot_velocity)
+
+
+def time_to_touchdown(height: float, height_rate: float, gravity: float) -> float:
+    """First t ≥ 0 (s) with ``h + ḣ t − ½ g t² = 0``; 0 if the foot is at/below ground and not rising out."""
+    disc = height_rate * height_rate + 2.0 * gravity * height
+    if height <= 0.0 or disc <= 0.0:
+        return 0.0
+    return (height_rate + math.sqrt(disc)) / gravity
+
+
+def time_to_liftoff(deflection: float, deflection_rate: float, stiffness: float, mass: float, gravity_along_leg: float) -> float:
+    """First t ≥ 0 (s) at which the undamped spring–mass deflection decreases through ℓ = 0.
+
+    ``ℓ̈ = −(k/m) ℓ + g_leg``. If the oscillation never reaches ℓ = 0 (amplitude
+    below the static deflection) the half period π/ω₀ is returned.
+    """
+    w0 = math.sqrt(stiffness / mass)
+    l_eq = gravity_along_leg / (w0 * w0)
+    a = deflection - l_eq
+    b = deflection_rate / w0
+    amp = math.hypot(a, b)
+    if amp <= abs(l_eq) or amp == 0.0:
+        return math.pi / w0
+    phase = math.atan2(b, a)
+    alpha = math.acos(max(-1.0, min(1.0, -l_eq / amp)))
+    angle = (alpha + phase) % (2.0 * math.pi)
+    if angle > 2.0 * math.pi - 1e-9:
+        angle = 0.0
+    return angle / w0
+
+
+def stance_mass(robot: Robot) -> float:
+    """Mass (kg) the spring carries with the foot pinned: everything but the foot."""
+    return robot.total_mass - robot.foot.mass
+
+
+def stance_duration(robot: Robot, cfg: ScheduleConfig, deflection: float, deflection_rate: float, cos_tilt: float) -> float:
+    """Stance time (s) from a touchdown state: fixed ``ground_duration`` or the spring–mass phase."""
+    if cfg.ground_duration != "spring":
+        return float(cfg.ground_duration)
+    return time_to_liftoff(
+        deflection, deflection_rate, robot.limits.spring_stiffness, stance_mass(robot), robot.gravity * cos_tilt
+    )
+
+
+def build_schedule(state: StateLike, robot: Robot, cfg: ScheduleConfig, horizon: int) -> Schedule:
+    """The mode schedule for ``horizon`` steps from ``state`` (see the module docstring)."""
+    t0 = float(state.t)
+    g = robot.gravity
+    quat = np.asarray(state.quat_wxyz, dtype=float)
+    rot = so3.quat_to_matrix_wxyz(quat)
+    cos_tilt = max(float(rot[2, 2]), 0.0)
+    ell = float(state.foot_deflection)
+    ell_dot = float(state.foot_velocity)
+
+    # Predicted events (absolute times) in order, alternating from the current mode.
+    events: list[tuple[float, str]] = []
+    if bool(state.contact):
+        mode0 = GROUND
+        # In stance the remaining time always comes from the measured spring phase
+        # (the touchdown time is not part of the state).
+        t_lo = t0 + time_to_liftoff(ell, ell_dot, robot.limits.spring_stiffness, stance_mass(robot), g * cos_tilt)
+        events.append((t_lo, LIFTOFF))
+        events.append((t_lo + cfg.next_touchdown_s, TOUCHDOWN))
+    else:
+        mode0 = FLIGHT
+        vel = np.asarray(state.velocity, dtype=float)
+        h = foot_height(robot, state.position, quat, ell)
+        hdot = foot_height_rate(robot, quat, vel, state.angular_velocity_body, ell, ell_dot)
+        t_td = time_to_touchdown(h, hdot, g)
+        v_td = vel - np.array([0.0, 0.0, g * t_td])
+        approach = -float(v_td @ rot[:, 2])
+        t_lo = t_td + stance_duration(robot, cfg, ell, max(approach, 0.0), cos_tilt)
+        events.append((t0 + t_td, TOUCHDOWN))
+        events.append((t0 + t_lo, LIFTOFF))
+        events.append((t0 + t_lo + cfg.next_touchdown_s, TOUCHDOWN))
+
+    t_touchdown = next((te for te, kind in events if kind == TOUCHDOWN), None)
+    t_liftoff = next((te for te, kind in events if kind == LIFTOFF), None)
+
+    times = np.empty(horizon + 1)
+    dts = np.empty(horizon)
+    modes: list[str] = [mode0]
+    impacts: list[str | None] = []
+    times[0] = t0
+    mode = mode0
+    ev = 0
+    t = t0
+    for k in range(horizon):
+        dt = cfg.dt_flight if mode == FLIGHT else cfg.dt_ground
+        impact: str | None = None
+        if ev < len(events) and events[ev][0] <= t + dt:
+            dt = max(events[ev][0] - t, cfg.min_step_s)
+            impact = events[ev][1]
+            mode = GROUND if impact == TOUCHDOWN else FLIGHT
+            ev += 1
+            # An event swallowed by the minimum step shifts the later ones by the same amount.
+            lag = t + dt - events[ev - 1][0]
+            if lag > 0.0:
+                events[ev:] = [(te + lag, kind) for te, kind in events[ev:]]
+        t = t + dt
+        dts[k] = dt
+        times[k + 1] = t
+        modes.append(mode)
+        impacts.append(impact)
+    return Schedule(
+        times=times,
+        dts=dts,
+        modes=tuple(modes),
+        impacts=tuple(impacts),
+        t_touchdown=t_touchdown,
+        t_liftoff=t_liftoff,
+    )
