@@ -9,6 +9,7 @@ from service.config import OsqpConfig
 from service.qp import WHEEL_RATE_SLICE, QpBuilder, QpError, QpProblem, QpSolver, build_qp, solve_once
 
 N, NZ, NU = 20, 20, 3
+WHEEL = 2.0
 TIGHT = {**OsqpConfig(eps_abs=1e-10, eps_rel=1e-10, max_iter=200_000, polishing=True).settings()}
 
 
@@ -34,8 +35,8 @@ def random_system(seed: int, n: int = N) -> dict[str, np.ndarray]:
         "z_ref": rng.normal(size=(n, NZ)),
         "R": 1e-3 * np.eye(NU),
         "u_max": np.full(NU, 0.5),
-        "wheel_lo": np.full((n, 3), -1.0),
-        "wheel_hi": np.full((n, 3), 1.0),
+        "wheel_lo": np.full((n, 3), -WHEEL),
+        "wheel_hi": np.full((n, 3), WHEEL),
     }
 
 
@@ -54,7 +55,7 @@ def cost(sysd: dict[str, np.ndarray], u: np.ndarray) -> float:
 
 @pytest.mark.parametrize("formulation", ["condensed", "sparse"])
 def test_solution_satisfies_dynamics_and_bounds(formulation: str) -> None:
-    sysd = random_system(1)
+    sysd = random_system(8)  # a seed where input and wheel-rate bounds are both active
     builder = QpBuilder(formulation, N)  # type: ignore[arg-type]
     prob = builder.build(**sysd)
     sol = solve_once(prob, TIGHT)
@@ -63,7 +64,8 @@ def test_solution_satisfies_dynamics_and_bounds(formulation: str) -> None:
     assert np.all(np.abs(u) <= 0.5 + 1e-6)
     z = rollout(sysd, u)
     w = z[1:, WHEEL_RATE_SLICE]
-    assert np.all(w >= -1.0 - 1e-6) and np.all(w <= 1.0 + 1e-6)
+    assert np.all(np.abs(w) <= WHEEL + 1e-6)
+    assert np.max(np.abs(w)) > WHEEL - 1e-4  # wheel-rate rows active too
     assert np.max(np.abs(u)) > 0.49  # the bounds are active: the test exercises them
     if formulation == "sparse":
         zs = sol.x[: N * NZ].reshape(N, NZ)
@@ -75,7 +77,7 @@ def test_solution_satisfies_dynamics_and_bounds(formulation: str) -> None:
         du = 1e-3 * rng.normal(size=u.shape)
         cand = np.clip(u + du, -0.5, 0.5)
         zc = rollout(sysd, cand)[1:, WHEEL_RATE_SLICE]
-        if np.all(np.abs(zc) <= 1.0):
+        if np.all(np.abs(zc) <= WHEEL):
             assert cost(sysd, cand) >= base - 1e-7
 
 
