@@ -120,6 +120,13 @@ class Limits(_Frozen, frozen=True, forbid_unknown_fields=True):
     spring_stiffness: Positive
 
 
+class LimitsProfiles(_Frozen, frozen=True, forbid_unknown_fields=True):
+    """The ``[limits.*]`` tables: one per name in :data:`LIMITS_PROFILES`."""
+
+    sim: Limits
+    hardware: Limits
+
+
 class RobotFile(_Frozen, frozen=True, forbid_unknown_fields=True):
     """The file as written: all limits profiles."""
 
@@ -129,12 +136,7 @@ class RobotFile(_Frozen, frozen=True, forbid_unknown_fields=True):
     foot: Foot
     actuators: Actuators
     sensors: Sensors
-    limits: dict[str, Limits]
-
-    def __post_init__(self) -> None:
-        missing = [p for p in LIMITS_PROFILES if p not in self.limits]
-        if missing:
-            raise ValueError(f"limits: missing profile(s) {missing}")
+    limits: LimitsProfiles
 
 
 class Robot(_Frozen, frozen=True, forbid_unknown_fields=True):
@@ -161,8 +163,8 @@ class Robot(_Frozen, frozen=True, forbid_unknown_fields=True):
 def robot_from_table(table: dict[str, Any], profile: str = "sim", *, source: str = "robot.toml") -> Robot:
     """Validate a robot table and select the limits ``profile``."""
     rf = config.convert(table, RobotFile, source=source)
-    if profile not in rf.limits:
-        raise config.ConfigError(f"{source}: unknown limits profile {profile!r}; have {sorted(rf.limits)}")
+    if profile not in LIMITS_PROFILES:
+        raise config.ConfigError(f"{source}: unknown limits profile {profile!r}; have {list(LIMITS_PROFILES)}")
     return Robot(
         robot=rf.robot,
         torso=rf.torso,
@@ -170,7 +172,7 @@ def robot_from_table(table: dict[str, Any], profile: str = "sim", *, source: str
         foot=rf.foot,
         actuators=rf.actuators,
         sensors=rf.sensors,
-        limits=rf.limits[profile],
+        limits=getattr(rf.limits, profile),
         profile=profile,
     )
 

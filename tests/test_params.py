@@ -105,7 +105,7 @@ def test_both_limits_profiles(robot: Robot, robot_hw: Robot) -> None:
 
 
 def test_unknown_profile_is_named() -> None:
-    with pytest.raises(ConfigError, match=r"unknown limits profile 'lab'.*\['hardware', 'sim'\]") as info:
+    with pytest.raises(ConfigError, match=r"unknown limits profile 'lab'.*\['sim', 'hardware'\]") as info:
         load_robot("lab")
     assert "robot.toml" in str(info.value)
 
@@ -174,8 +174,8 @@ BAD_FILES = [
     ("foot.spring_damping", -1.0, [r">= 0", r"\$\.foot\.spring_damping"]),
     ("robot.id", 3, [r"Expected `str`, got `int`", r"\$\.robot\.id"]),
     ("actuators.wheel_encoder_counts_per_rev", 1.5, [r"Expected `int`", r"wheel_encoder_counts_per_rev"]),
-    ("limits.hardware", ..., [r"missing profile", r"hardware"]),
-    ("limits.hardware.spring_stiffness", -6213.0, [r"> 0", r"spring_stiffness"]),
+    ("limits.hardware", ..., [r"missing required field", r"hardware", r"limits"]),
+    ("limits.hardware.spring_stiffness", -6213.0, [r"> 0", r"limits\.hardware\.spring_stiffness"]),
 ]
 
 
