@@ -25,7 +25,7 @@ class _Frozen(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """Base: immutable, unknown keys rejected."""
 
 
-class AttitudeConfig(_Frozen):
+class AttitudeConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     """Gains of ``u_body = −Kp Im(q_d* ⊗ q_a) − Kd (ω_a − ω_d)`` (paper Table I).
 
     ``kp_*`` in N·m per unit of ``Im(q)`` (≈ N·m per half-radian), ``kd_*`` in
@@ -38,7 +38,7 @@ class AttitudeConfig(_Frozen):
     kd_yaw: Positive = 1.0
 
 
-class FootConfig(_Frozen):
+class FootConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     """Foot compression regulation (see :mod:`lowlevel.foot`).
 
     ``target_compression`` ℓ* m pre-loaded in flight; ``kp`` N/m and ``kd`` N·s/m
@@ -58,12 +58,13 @@ class FootConfig(_Frozen):
     release_time: NonNegative = 0.0
 
 
-class EstimatorConfig(_Frozen):
+class EstimatorConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     """State estimation (see :mod:`lowlevel.estimator`).
 
     ``gyro_bias_body`` rad/s subtracted from the gyro; ``contact_on`` /
     ``contact_off`` m: thresholds (with hysteresis, on > off) on the excess foot
     deflection (the part of ℓ the spring, damper and cable do not explain);
+    ``contact_min_flight`` s after a lift-off before a new contact may be declared;
     ``foot_velocity_tau`` s: time constant of the low-pass on the differenced
     deflection; ``mocap_alpha`` / ``mocap_beta`` the position / velocity gains of
     the α-β filter on mocap (dimensionless, per sample); ``mocap_period`` s the
@@ -77,6 +78,7 @@ class EstimatorConfig(_Frozen):
     gyro_bias_body: Vec3 = (0.0, 0.0, 0.0)
     contact_on: Positive = 0.003
     contact_off: Positive = 0.001
+    contact_min_flight: NonNegative = 0.03
     foot_velocity_tau: NonNegative = 0.002
     mocap_alpha: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.4
     mocap_beta: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.1
@@ -93,7 +95,7 @@ class EstimatorConfig(_Frozen):
             )
 
 
-class LowlevelConfig(_Frozen):
+class LowlevelConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     """The lowlevel process: loop rate, publishing, plan handling, gains.
 
     ``rate_hz`` loop rate Hz; ``state_decimation`` loop cycles per published
@@ -125,7 +127,7 @@ class LowlevelConfig(_Frozen):
         return self.rate_hz / self.state_decimation
 
 
-class LowlevelFile(_Frozen):
+class LowlevelFile(_Frozen, frozen=True, forbid_unknown_fields=True):
     """``configs/lowlevel.toml`` as written: one ``[lowlevel]`` table."""
 
     lowlevel: LowlevelConfig

@@ -27,7 +27,7 @@ import math
 import numpy as np
 
 from service.errors import ModelError
-from service.model import FloatArray, RobotModel, quat_wxyz_to_xyzw, quat_xyzw_to_wxyz
+from service.model import FloatArray, RobotModel, quat_wxyz_to_xyzw
 
 #: Below this angle (rad) the coefficients of Jr⁻¹ and of its derivative switch to
 #: their Taylor series (relative error < 1e-10 on both sides of the switch).
@@ -115,21 +115,69 @@ def _skew(w: FloatArray) -> FloatArray:
 def dexp_inv_and_derivative(xi: FloatArray, omega: FloatArray) -> tuple[FloatArray, FloatArray]:
     r"""``(Jr(ξ)⁻¹, D)`` with D = ∂(Jr(ξ)⁻¹ ω)/∂ξ (3×3 each, ω held fixed).
 
-    From ``Jr⁻¹ ω = ω + ½ ξ×ω + c(θ) ξ×(ξ×ω)`` and ``ξ×(ξ×ω) = ξ (ξ·ω) − θ² ω``::
+    From ``Jr⁻¹ ω = ω + ½ ξ×ω + c(θ) ξ×(ξ×ω)`` and ``ξ×(ξ×ω) = ξ (ξ·ω) − θ² ω =: g``::
 
-        D = −½ [ω]× + c(θ) ((ξ·ω) I + ξ ωᵀ − 2 ω ξᵀ) + (c'(θ)/θ) (ξ×(ξ×ω)) ξᵀ.
+        Jr⁻¹ = I + ½ [ξ]× + c(θ) (ξ ξᵀ − θ² I),
+        D = −½ [ω]× + c(θ) ((ξ·ω) I + ξ ωᵀ − 2 ω ξᵀ) + (c'(θ)/θ) g ξᵀ.
 
-    Valid for |ξ| < 2π (Jr is singular at 2π).
+    Valid for |ξ| < 2π (Jr is singular at 2π). Scalar arithmetic: ~3 µs.
     """
-    theta = float(np.linalg.norm(xi))
-    c, dc = _c_and_dc_over_theta(theta)
-    k = _skew(xi)
-    kw = k @ omega
-    kkw = k @ kw
-    jinv = np.eye(3) + 0.5 * k + c * (k @ k)
-    d = -0.5 * _skew(omega) + c * (float(xi @ omega) * np.eye(3) + np.outer(xi, omega) - 2.0 * np.outer(omega, xi))
-    d += dc * np.outer(kkw, xi)
+    x0, x1, x2 = float(xi[0]), float(xi[1]), float(xi[2])
+    w0, w1, w2 = float(omega[0]), float(omega[1]), float(omega[2])
+    t2 = x0 * x0 + x1 * x1 + x2 * x2
+    c, dc = _c_and_dc_over_theta(math.sqrt(t2))
+    xw = x0 * w0 + x1 * w1 + x2 * w2
+    g0, g1, g2 = x0 * xw - t2 * w0, x1 * xw - t2 * w1, x2 * xw - t2 * w2
+    diag = 1.0 - c * t2
+    jinv = np.array(
+        [
+            [diag + c * x0 * x0, -0.5 * x2 + c * x0 * x1, 0.5 * x1 + c * x0 * x2],
+            [0.5 * x2 + c * x1 * x0, diag + c * x1 * x1, -0.5 * x0 + c * x1 * x2],
+            [-0.5 * x1 + c * x2 * x0, 0.5 * x0 + c * x2 * x1, diag + c * x2 * x2],
+        ]
+    )
+    cxw = c * xw
+    d = np.array(
+        [
+            [
+                cxw + c * (x0 * w0 - 2.0 * w0 * x0) + dc * g0 * x0,
+                0.5 * w2 + c * (x0 * w1 - 2.0 * w0 * x1) + dc * g0 * x1,
+                -0.5 * w1 + c * (x0 * w2 - 2.0 * w0 * x2) + dc * g0 * x2,
+            ],
+            [
+                -0.5 * w2 + c * (x1 * w0 - 2.0 * w1 * x0) + dc * g1 * x0,
+                cxw + c * (x1 * w1 - 2.0 * w1 * x1) + dc * g1 * x1,
+                0.5 * w0 + c * (x1 * w2 - 2.0 * w1 * x2) + dc * g1 * x2,
+            ],
+            [
+                0.5 * w1 + c * (x2 * w0 - 2.0 * w2 * x0) + dc * g2 * x0,
+                -0.5 * w0 + c * (x2 * w1 - 2.0 * w2 * x1) + dc * g2 * x1,
+                cxw + c * (x2 * w2 - 2.0 * w2 * x2) + dc * g2 * x2,
+            ],
+        ]
+    )
     return jinv, d
+
+
+def chart_xi(quat_xyzw: FloatArray, quat_base_wxyz: FloatArray) -> FloatArray:
+    """ξ = log(q̄⁻¹ ⊗ q) (rad, |ξ| ≤ π) of a Pinocchio quaternion (x, y, z, w) about q̄ (w, x, y, z)."""
+    bw, bx, by, bz = (
+        float(quat_base_wxyz[0]),
+        float(quat_base_wxyz[1]),
+        float(quat_base_wxyz[2]),
+        float(quat_base_wxyz[3]),
+    )
+    qx, qy, qz, qw = float(quat_xyzw[0]), float(quat_xyzw[1]), float(quat_xyzw[2]), float(quat_xyzw[3])
+    # conj(b) ⊗ q
+    rel = np.array(
+        [
+            bw * qw + bx * qx + by * qy + bz * qz,
+            bw * qx - bx * qw - by * qz + bz * qy,
+            bw * qy + bx * qz - by * qw - bz * qx,
+            bw * qz - bx * qy + by * qx - bz * qw,
+        ]
+    )
+    return quat_log_wxyz(rel)
 
 
 def z_from_qv(rm: RobotModel, q: FloatArray, v: FloatArray, quat_base_wxyz: FloatArray) -> FloatArray:
@@ -139,7 +187,7 @@ def z_from_qv(rm: RobotModel, q: FloatArray, v: FloatArray, quat_base_wxyz: Floa
     qb = _base(quat_base_wxyz, "z_from_qv")
     z = np.empty(20)
     z[0:3] = q[0:3]
-    z[3:6] = quat_log_wxyz(quat_mul_wxyz(quat_conj_wxyz(qb), quat_xyzw_to_wxyz(q[3:7])))
+    z[3:6] = chart_xi(q[3:7], qb)
     z[6:9] = np.arctan2(q[rm.wheel_q + 1], q[rm.wheel_q])
     z[9] = q[rm.foot_q]
     z[10:20] = v[rm.perm]

@@ -102,20 +102,22 @@ class QpSolution:
 
 
 class _Pattern:
-    """A fixed CSC sparsity pattern with a map from a canonical value order to CSC data order."""
+    """A fixed CSC sparsity pattern filled from a flat source vector.
 
-    def __init__(self, shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray):
+    Entry i of the canonical order sits at (rows[i], cols[i]) and takes
+    ``source[src[i]]``; the CSC data order is computed once.
+    """
+
+    def __init__(self, shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray, src: np.ndarray):
         order = np.lexsort((rows, cols))
         self.shape = shape
-        self.perm = order
-        self.rows = rows[order]
-        self.cols = cols[order]
-        self.indices = self.rows.astype(np.int64)
-        self.indptr = np.searchsorted(self.cols, np.arange(shape[1] + 1)).astype(np.int64)
+        self.src = np.ascontiguousarray(src[order])
+        self.indices = rows[order].astype(np.int64)
+        self.indptr = np.searchsorted(cols[order], np.arange(shape[1] + 1)).astype(np.int64)
 
-    def matrix(self, canonical_values: np.ndarray) -> sp.csc_matrix:
-        """The CSC matrix whose entries, in the canonical order given at construction, are the values."""
-        return sp.csc_matrix((canonical_values[self.perm], self.indices, self.indptr), shape=self.shape)
+    def matrix(self, source: np.ndarray) -> sp.csc_matrix:
+        """The CSC matrix with every structural entry taken from the flat ``source``."""
+        return sp.csc_matrix((np.take(source, self.src), self.indices, self.indptr), shape=self.shape)
 
 
 class QpBuilder:
@@ -161,58 +163,64 @@ class QpBuilder:
         n, nu, nw = self.n, self.nu, self.nw
         nv = nu * n
         iu, ju = np.triu_indices(nv)
-        self._p_rows, self._p_cols = iu, ju
-        self.P_pattern = _Pattern((nv, nv), iu, ju)
+        # P source: the dense Hessian H (nv, nv), row-major
+        self.P_pattern = _Pattern((nv, nv), iu, ju, iu * nv + ju)
+        # A source: [1, wheel rows of G (N, nw, nv) row-major]; input-bound rows take the leading 1
         rows = [np.arange(nv)]
         cols = [np.arange(nv)]
-        # wheel rows of node k (1..N) depend on inputs 0..k−1 (block lower triangle)
-        for k in range(1, n + 1):
-            r = nv + nw * (k - 1) + np.arange(nw)
-            c = np.arange(nu * k)
-            rr, cc = np.meshgrid(r, c, indexing="ij")
-            rows.append(rr.ravel())
+        src = [np.zeros(nv, dtype=np.int64)]
+        for k in range(1, n + 1):  # wheel rows of node k depend on inputs 0..k−1 (block lower triangle)
+            rr, cc = np.meshgrid(np.arange(nw), np.arange(nu * k), indexing="ij")
+            rows.append((nv + nw * (k - 1) + rr).ravel())
             cols.append(cc.ravel())
-        self._a_rows = np.concatenate(rows)
-        self._a_cols = np.concatenate(cols)
-        self.A_pattern = _Pattern((self.n_con, nv), self._a_rows, self._a_cols)
-        self._a_dense = np.zeros((self.n_con, nv))
-        self._a_dense[np.arange(nv), np.arange(nv)] = 1.0
+            src.append((1 + ((k - 1) * nw + rr) * nv + cc).ravel())
+        self.A_pattern = _Pattern((self.n_con, nv), np.concatenate(rows), np.concatenate(cols), np.concatenate(src))
+        self._a_source = np.ones(1 + n * nw * nv)
 
     def _layout_sparse(self) -> None:
         n, nz, nu, nw = self.n, self.nz, self.nu, self.nw
         nzv = nz * n
-        # P: upper triangle of the masked Q blocks (z_1..z_N), then the R diagonal.
+        # P source: [2 Q (N, nz, nz) row-major, 2 R diagonal (N nu)]; entries: upper triangle of the mask.
         qi, qj = np.nonzero(np.triu(self.q_mask))
-        self._q_iu, self._q_ju = qi, qj
         k = np.arange(n)[:, None]
         p_rows = np.concatenate([(k * nz + qi).ravel(), nzv + np.arange(nu * n)])
         p_cols = np.concatenate([(k * nz + qj).ravel(), nzv + np.arange(nu * n)])
-        self.P_pattern = _Pattern((self.n_var, self.n_var), p_rows, p_cols)
-        # A canonical order: I on z_{k+1}; −Ad_k on z_k (k ≥ 1); −Bd_k on u_k; I on u; I on θ̇(z_k).
-        rows, cols = [], []
-        rows.append(np.arange(nzv))
-        cols.append(np.arange(nzv))
+        p_src = np.concatenate([(k * nz * nz + qi * nz + qj).ravel(), n * nz * nz + np.arange(nu * n)])
+        self.P_pattern = _Pattern((self.n_var, self.n_var), p_rows, p_cols, p_src)
+        # A source: [1, −Ad (N, nz, nz) row-major, −Bd (N, nz, nu) row-major].
+        # Rows: I on z_{k+1} and −Ad_k on z_k (k ≥ 1), −Bd_k on u_k; I on u; I on θ̇(z_k).
+        off_ad = 1
+        off_bd = 1 + n * nz * nz
+        rows, cols, src = [np.arange(nzv)], [np.arange(nzv)], [np.zeros(nzv, dtype=np.int64)]
         ii, jj = np.meshgrid(np.arange(nz), np.arange(nz), indexing="ij")
         for kk in range(1, n):
             rows.append((kk * nz + ii).ravel())
             cols.append(((kk - 1) * nz + jj).ravel())
+            src.append((off_ad + kk * nz * nz + ii * nz + jj).ravel())
         bi, bj = np.meshgrid(np.arange(nz), np.arange(nu), indexing="ij")
         for kk in range(n):
             rows.append((kk * nz + bi).ravel())
             cols.append((nzv + kk * nu + bj).ravel())
+            src.append((off_bd + kk * nz * nu + bi * nu + bj).ravel())
         rows.append(nzv + np.arange(nu * n))
         cols.append(nzv + np.arange(nu * n))
+        src.append(np.zeros(nu * n, dtype=np.int64))
         if nw:
             w = np.arange(WHEEL_RATE_SLICE.start, WHEEL_RATE_SLICE.stop)
             rows.append(nzv + nu * n + np.arange(nw * n))
             cols.append((np.arange(n)[:, None] * nz + w).ravel())
-        self.A_pattern = _Pattern((self.n_con, self.n_var), np.concatenate(rows), np.concatenate(cols))
-        self._a_const_ones_head = np.ones(nzv)
-        self._a_const_ones_tail = np.ones(nu * n + nw * n)
+            src.append(np.zeros(nw * n, dtype=np.int64))
+        self.A_pattern = _Pattern(
+            (self.n_con, self.n_var), np.concatenate(rows), np.concatenate(cols), np.concatenate(src)
+        )
+        self._a_source = np.ones(1 + n * nz * nz + n * nz * nu)
+        self._p_source = np.empty(n * nz * nz + n * nu)
 
     # ------------------------------------------------------------------ build
 
-    def _check(self, z0: np.ndarray, Ad: np.ndarray, Bd: np.ndarray, cd: np.ndarray, Q: np.ndarray, r: np.ndarray) -> None:
+    def _check(
+        self, z0: np.ndarray, Ad: np.ndarray, Bd: np.ndarray, cd: np.ndarray, Q: np.ndarray, r: np.ndarray
+    ) -> None:
         n, nz, nu = self.n, self.nz, self.nu
         for name, arr, shape in (
             ("z0", z0, (nz,)),
@@ -255,9 +263,7 @@ class QpBuilder:
             return self._build_condensed(z0, Ad, Bd, cd, Q, z_ref, np.diag(R), u_lo, u_hi, wheel_lo, wheel_hi)
         return self._build_sparse(z0, Ad, Bd, cd, Q, z_ref, np.diag(R), u_lo, u_hi, wheel_lo, wheel_hi)
 
-    def predict(
-        self, z0: np.ndarray, Ad: np.ndarray, Bd: np.ndarray, cd: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, z0: np.ndarray, Ad: np.ndarray, Bd: np.ndarray, cd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Condensed prediction: G (N, nz, nu N) and g (N, nz) with z_k = G_{k−1} u + g_{k−1}, k = 1..N."""
         n, nz, nu = self.n, self.nz, self.nu
         G = np.zeros((n, nz, nu * n))
@@ -289,25 +295,21 @@ class QpBuilder:
         nv = nu * n
         G, g = self.predict(z0, Ad, Bd, cd)
         QG = np.matmul(Q, G)  # (N, nz, nv)
-        Gf = G.reshape(n * nz, nv)
-        H = Gf.T @ QG.reshape(n * nz, nv)
-        H[np.arange(nv), np.arange(nv)] += np.tile(rdiag, n)
+        H = G.reshape(n * nz, nv).T @ QG.reshape(n * nz, nv)
+        H.flat[:: nv + 1] += np.tile(rdiag, n)
         H *= 2.0
-        err = (g - r)[:, :, None]
-        qvec = 2.0 * (QG.transpose(0, 2, 1) @ err).sum(axis=0)[:, 0]
-        # the condensed Hessian is symmetric up to rounding: symmetrize the triangle OSQP reads
-        p_vals = 0.5 * (H[self._p_rows, self._p_cols] + H[self._p_cols, self._p_rows])
-        P = self.P_pattern.matrix(p_vals)
+        qvec = 2.0 * np.einsum("kzv,kz->v", QG, g - r)
+        P = self.P_pattern.matrix(H.ravel())  # OSQP reads the upper triangle only
         if self.nw:
             assert wheel_lo is not None and wheel_hi is not None
-            wg = G[:, WHEEL_RATE_SLICE, :].reshape(n * self.nw, nv)
-            self._a_dense[nv:, :] = wg
+            src = self._a_source
+            src[1:] = G[:, WHEEL_RATE_SLICE, :].ravel()
             off = g[:, WHEEL_RATE_SLICE].ravel()
             lo = np.concatenate([u_lo, np.asarray(wheel_lo, dtype=float).ravel() - off])
             hi = np.concatenate([u_hi, np.asarray(wheel_hi, dtype=float).ravel() - off])
         else:
             lo, hi = u_lo, u_hi
-        A = self.A_pattern.matrix(self._a_dense[self._a_rows, self._a_cols])
+        A = self.A_pattern.matrix(self._a_source)
         return QpProblem(P=P, q=qvec, A=A, l=lo, u=hi)
 
     def _build_sparse(
@@ -326,14 +328,16 @@ class QpBuilder:
     ) -> QpProblem:
         n, nz, nu = self.n, self.nz, self.nu
         qsym = 0.5 * (Q + Q.transpose(0, 2, 1))
-        p_vals = np.concatenate([2.0 * qsym[:, self._q_iu, self._q_ju].ravel(), 2.0 * np.tile(rdiag, n)])
-        P = self.P_pattern.matrix(p_vals)
+        ps = self._p_source
+        ps[: n * nz * nz] = 2.0 * qsym.ravel()
+        ps[n * nz * nz :] = 2.0 * np.tile(rdiag, n)
+        P = self.P_pattern.matrix(ps)
         qz = -2.0 * np.einsum("kij,kj->ki", qsym, r).ravel()
         qvec = np.concatenate([qz, np.zeros(nu * n)])
-        a_vals = np.concatenate(
-            [self._a_const_ones_head, -Ad[1:].ravel(), -Bd.ravel(), self._a_const_ones_tail]
-        )
-        A = self.A_pattern.matrix(a_vals)
+        a_src = self._a_source
+        a_src[1 : 1 + n * nz * nz] = -Ad.ravel()
+        a_src[1 + n * nz * nz :] = -Bd.ravel()
+        A = self.A_pattern.matrix(a_src)
         eq = cd.copy()
         eq[0] += Ad[0] @ z0
         lo = [eq.ravel(), u_lo]

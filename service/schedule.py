@@ -4,12 +4,15 @@ A pure function of the measured state, the robot's parameters and the
 schedule config: node times, the mode of every node and where the impacts fall.
 
 Flight → touchdown (ballistic, with the ½ g t² the reference code omitted). The
-foot contact point is the lowest point of the foot sphere at the *current* tilt,
+foot contact point is the model's ``foot_contact`` frame (the point r below the
+foot origin along the leg, the point the stance model pins and whose height is
+the touchdown guard), at the *current* tilt:
 
-    h   = p_z + R₃₃ (z_rest + ℓ) − r_foot,
-    ḣ   = v_z + (R (ω × e₃))_z (z_rest + ℓ) + R₃₃ ℓ̇,
+    h   = p_z + R₃₃ (z_rest + ℓ − r),
+    ḣ   = v_z + (R (ω × e₃))_z (z_rest + ℓ − r) + R₃₃ ℓ̇,
 
-(R = R(q) body → world, z_rest < 0 the foot offset, ℓ the deflection), and the
+(R = R(q) body → world, z_rest < 0 the foot offset, ℓ the deflection, r the foot
+sphere radius), and the
 touchdown time is the first t ≥ 0 with ``h + ḣ t − ½ g t² = 0``:
 ``t = (ḣ + √(ḣ² + 2 g h)) / g`` (0 if the foot is already at or below the ground).
 
@@ -50,6 +53,9 @@ FLIGHT = "flight"
 GROUND = "ground"
 TOUCHDOWN = "touchdown"
 LIFTOFF = "liftoff"
+
+#: An event this close past a regular node boundary (rounding of summed steps) lands on it.
+_EVENT_TOLERANCE_S = 1e-9
 
 
 class StateLike(Protocol):
@@ -101,12 +107,10 @@ class Schedule:
 
 
 def foot_height(robot: Robot, position: npt.ArrayLike, quat_wxyz: npt.ArrayLike, foot_deflection: float) -> float:
-    """Height (m, world z) of the lowest point of the foot sphere: ``p_z + R₃₃ (z_rest + ℓ) − r``."""
-    q = np.asarray(quat_wxyz, dtype=float)
-    r33 = so3.quat_to_matrix_wxyz(q)[2, 2]
-    return float(np.asarray(position, dtype=float)[2] + r33 * (robot.foot.rest_offset_z + foot_deflection)) - float(
-        robot.foot.contact_radius
-    )
+    """Height (m, world z) of the foot contact point: ``p_z + R₃₃ (z_rest + ℓ − r)``."""
+    r33 = so3.quat_to_matrix_wxyz(np.asarray(quat_wxyz, dtype=float))[2, 2]
+    lever = robot.foot.rest_offset_z + foot_deflection - robot.foot.contact_radius
+    return float(np.asarray(position, dtype=float)[2] + r33 * lever)
 
 
 def foot_height_rate(
@@ -117,11 +121,11 @@ def foot_height_rate(
     foot_deflection: float,
     foot_velocity: float,
 ) -> float:
-    """d/dt of :func:`foot_height` (m/s): ``v_z + (R (ω × e₃))_z (z_rest + ℓ) + R₃₃ ℓ̇``."""
+    """d/dt of :func:`foot_height` (m/s): ``v_z + (R (ω × e₃))_z (z_rest + ℓ − r) + R₃₃ ℓ̇``."""
     rot = so3.quat_to_matrix_wxyz(np.asarray(quat_wxyz, dtype=float))
     w = np.asarray(angular_velocity_body, dtype=float)
     w_cross_e3 = np.array([w[1], -w[0], 0.0])
-    lever = robot.foot.rest_offset_z + foot_deflection
+    lever = robot.foot.rest_offset_z + foot_deflection - robot.foot.contact_radius
     return float(np.asarray(velocity_world, dtype=float)[2] + (rot[2] @ w_cross_e3) * lever + rot[2, 2] * foot_velocity)
 
 
@@ -133,7 +137,9 @@ def time_to_touchdown(height: float, height_rate: float, gravity: float) -> floa
     return (height_rate + math.sqrt(disc)) / gravity
 
 
-def time_to_liftoff(deflection: float, deflection_rate: float, stiffness: float, mass: float, gravity_along_leg: float) -> float:
+def time_to_liftoff(
+    deflection: float, deflection_rate: float, stiffness: float, mass: float, gravity_along_leg: float
+) -> float:
     """First t ≥ 0 (s) at which the undamped spring–mass deflection decreases through ℓ = 0.
 
     ``ℓ̈ = −(k/m) ℓ + g_leg``. If the oscillation never reaches ℓ = 0 (amplitude
@@ -159,7 +165,9 @@ def stance_mass(robot: Robot) -> float:
     return robot.total_mass - robot.foot.mass
 
 
-def stance_duration(robot: Robot, cfg: ScheduleConfig, deflection: float, deflection_rate: float, cos_tilt: float) -> float:
+def stance_duration(
+    robot: Robot, cfg: ScheduleConfig, deflection: float, deflection_rate: float, cos_tilt: float
+) -> float:
     """Stance time (s) from a touchdown state: fixed ``ground_duration`` or the spring–mass phase."""
     if cfg.ground_duration != "spring":
         return float(cfg.ground_duration)
@@ -214,7 +222,7 @@ def build_schedule(state: StateLike, robot: Robot, cfg: ScheduleConfig, horizon:
     for k in range(horizon):
         dt = cfg.dt_flight if mode == FLIGHT else cfg.dt_ground
         impact: str | None = None
-        if ev < len(events) and events[ev][0] <= t + dt:
+        if ev < len(events) and events[ev][0] <= t + dt + _EVENT_TOLERANCE_S:
             dt = max(events[ev][0] - t, cfg.min_step_s)
             impact = events[ev][1]
             mode = GROUND if impact == TOUCHDOWN else FLIGHT

@@ -1,0 +1,884 @@
+"""The dashboard: a Viser web app that watches the robot over Zenoh and lets one operator steer it.
+
+Threads and costs (it must never slow the control loop, which runs in
+other processes, nor hog the CPU they share):
+
+- Zenoh callbacks (:class:`dashboard.telemetry.Telemetry`) only decode and
+  keep the latest message per topic;
+- one render thread wakes at ``rates.scene_hz`` (30 Hz): poses of the robot
+  and its ghost from the latest ``state`` / ``truth`` (a few quaternion
+  products, :mod:`dashboard.kinematics`), the plan line when a new plan came,
+  one sample into the plot windows; every ``scene_hz / plots_hz`` frames
+  (10 Hz) the plots, the reference path and the text panels. Work per frame
+  is bounded whatever the input rates;
+- Viser's own threads serve the browsers; GUI callbacks (buttons, clicks)
+  publish setpoints and send commands.
+
+Who may do what: every browser starts as a read-only viewer. The operator
+controls (arm, disarm, reset, setpoints, presets, tuning) live in per-client
+GUI elements, disabled until that client enters the operator token; the
+:class:`~dashboard.gate.OperatorGate` checks every action again on the server
+(a viewer's browser could send a click on a disabled element), and gives
+control to one client at a time, released on disconnect. E-STOP is for
+everyone.
+
+Setpoints and the service's answer: a setpoint is ``put`` on ``setpoint``
+(congestion BLOCK) and shown as "sent #seq"; the wire has no per-setpoint
+acknowledgement, so the panel shows the service's own view next to it: the
+latest ``mpc/stats`` status and its age. The reference drawn (and plotted) is
+the latest setpoint seen on the wire, from any client: what the service
+follows.
+
+Commands: ``cmd/<verb>`` is a Zenoh ``get`` with a
+:class:`~core.messages.CommandRequest` payload; the first
+:class:`~core.messages.CommandReply` is shown (ok or its error), a Zenoh error
+reply as an error, and no reply within ``rates.command_timeout_s`` as "nobody
+answered".
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import viser
+import viser.uplot as uplot
+import zenoh
+
+from core import topics
+from core.errors import WireError
+from core.messages import (
+    CommandReply,
+    CommandRequest,
+    LowlevelStatus,
+    MpcStats,
+    Plan,
+    Setpoint,
+    State,
+    Trajectory,
+    Truth,
+    decode,
+    encode,
+)
+from core.params import Robot
+from core.so3 import quat_to_rpy_wxyz
+from core.trajectory import reference_positions, reference_quats_wxyz
+from dashboard.config import DashboardConfig, TuningBound
+from dashboard.errors import DashboardError
+from dashboard.gate import OperatorGate, Unlock
+from dashboard.history import Window
+from dashboard.kinematics import (
+    LinkPoses,
+    RobotGeometry,
+    link_poses,
+    plan_position_at,
+    ray_ground_point,
+    touchdown_indices,
+)
+from dashboard.scene import GHOST_COLOR, GHOST_ROOT, ROBOT_ROOT, PlanVisual, ReferenceVisual, RobotVisual, add_floor
+from dashboard.server import start_viser
+from dashboard.telemetry import Telemetry
+
+log = logging.getLogger(__name__)
+
+#: Verbs only the operator may send (E-STOP is for everyone).
+OPERATOR_VERBS = ("arm", "disarm", "reset", "set_params", "inject_fault")
+#: Telemetry older than this is shown as stale, s.
+STALE_AFTER_S = 1.0
+#: Samples in the reference path drawn on the floor.
+REFERENCE_SAMPLES = 200
+#: How often the CPU share is re-measured, s.
+CPU_MEASURE_PERIOD_S = 2.0
+PRESET_KINDS = ("hold", "square", "lissajous", "flip")
+VIEWER_MESSAGE = "viewer: enter the operator token to unlock the controls"
+
+
+@dataclass(frozen=True)
+class ActionResult:
+    """What happened to an operator action: ``ok``, a human ``message``, the reply or setpoint when any."""
+
+    ok: bool
+    message: str
+    reply: CommandReply | None = None
+    setpoint: Setpoint | None = None
+
+
+def setpoint_from_click(
+    ray_origin: Sequence[float],
+    ray_direction: Sequence[float],
+    *,
+    seq: int = 0,
+    t: float = 0.0,
+    source: str = "dashboard",
+) -> Setpoint | None:
+    """The setpoint at the point where a click's ray meets the floor (z = 0); None if it does not."""
+    point = ray_ground_point(ray_origin, ray_direction)
+    if point is None:
+        return None
+    try:
+        return Setpoint(position=point, seq=seq, t=t, source=source)
+    except WireError:
+        return None
+
+
+def process_cpu_seconds() -> float:
+    """User + system CPU time of this process, s (``os.times``; no psutil)."""
+    t = os.times()
+    return t.user + t.system
+
+
+@dataclass
+class _ClientControls:
+    """One browser's own GUI elements (operator controls are disabled until it unlocks)."""
+
+    name: viser.GuiTextHandle
+    token: viser.GuiTextHandle
+    feedback: viser.GuiMarkdownHandle
+    gated: list[Any] = field(default_factory=list)
+    target_x: Any = None
+    target_y: Any = None
+    preset: Any = None
+    size: Any = None
+    period: Any = None
+    axis: Any = None
+    at: Any = None
+    tuning: dict[str, Any] = field(default_factory=dict)
+
+
+class DashboardApp:
+    """The dashboard on a Zenoh ``session``: :meth:`start` serves it, :meth:`stop` ends it.
+
+    ``operator_token`` None means nobody can operate. ``tuning_values`` are the
+    sliders' initial values (by weight name, see ``configs/dashboard.toml``).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        cfg: DashboardConfig,
+        robot: Robot,
+        *,
+        operator_token: str | None,
+        tuning_values: Mapping[str, float] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.robot_id = cfg.robot_id
+        self.session = session
+        self.geometry = RobotGeometry.from_robot(robot)
+        self.gate = OperatorGate(operator_token)
+        self._token = operator_token or ""
+        self.telemetry = Telemetry(cfg.robot_id)
+        self._tuning_bounds: dict[str, TuningBound] = dict(cfg.tuning)
+        initial = dict(tuning_values or {})
+        self._tuning_values = {n: b.clamp(initial.get(n, b.min)) for n, b in self._tuning_bounds.items()}
+        self._server: viser.ViserServer | None = None
+        self._publisher: Any = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._setpoint_seq = 0
+        self._sent: tuple[Setpoint, float] | None = None
+        self._last_command = "none yet"
+        self._clients: dict[int, _ClientControls] = {}
+        self._frames = 0
+        self._cpu_share = 0.0
+        self._cpu_mark = (time.monotonic(), process_cpu_seconds())
+        self.last_poses: LinkPoses | None = None
+        self._seen: dict[str, object] = {}
+        capacity = int(math.ceil(cfg.rates.window_s * cfg.rates.scene_hz)) + 8
+        window = cfg.rates.window_s
+        self.windows = {
+            "position": Window(6, capacity, window),
+            "attitude": Window(6, capacity, window),
+            "wheel_speeds": Window(5, capacity, window),
+            "wheel_torques": Window(5, capacity, window),
+            "mpc": Window(1, capacity, window),
+            "loop": Window(3, capacity, window),
+        }
+
+    # ------------------------------------------------------------------ lifecycle
+
+    @property
+    def server(self) -> viser.ViserServer:
+        if self._server is None:
+            raise DashboardError("dashboard: not started")
+        return self._server
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.cfg.host}:{self.port}"
+
+    def start(self, *, render_thread: bool = True) -> None:
+        """Serve on ``cfg.host:cfg.port`` (refusing a taken port), subscribe, start rendering.
+
+        ``render_thread=False`` leaves frames to :meth:`render_frame` (deterministic tests).
+        """
+        self._server = start_viser(self.cfg.host, self.cfg.port, label=f"ARCHER · {self.robot_id}")
+        try:
+            self._build()
+            self._publisher = self.session.declare_publisher(
+                topics.key(self.robot_id, "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            self.telemetry.subscribe(self.session)
+        except BaseException:
+            self._server.stop()
+            raise
+        if render_thread:
+            self._thread = threading.Thread(target=self._render_loop, name="dashboard-render", daemon=True)
+            self._thread.start()
+        log.info("dashboard serving %s (robot %s)", self.url, self.robot_id)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        self.telemetry.close()
+        if self._publisher is not None:
+            self._publisher.undeclare()
+            self._publisher = None
+        if self._server is not None:
+            self._server.stop()
+            self._server = None
+
+    def __enter__(self) -> DashboardApp:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ building the page
+
+    def _build(self) -> None:
+        server = self.server
+        server.gui.configure_theme(show_share_button=False, control_width="large", brand_color=(217, 115, 26))
+        server.scene.set_up_direction("+z")
+        server.initial_camera.position = (1.6, -1.9, 1.3)
+        server.initial_camera.look_at = (0.0, 0.0, 0.35)
+        scene = server.scene
+        add_floor(scene)
+        self.robot_visual = RobotVisual(scene, self.geometry, ROBOT_ROOT)
+        self.ghost_visual = RobotVisual(
+            scene, self.geometry, GHOST_ROOT, opacity=0.25, color=GHOST_COLOR, visible=False
+        )
+        self._ghost_shown = False
+        self.plan_visual = PlanVisual(scene)
+        self.reference_visual = ReferenceVisual(scene)
+        scene.on_click()(self._on_scene_click)
+
+        gui = server.gui
+        self.estop_button = gui.add_button("E-STOP", color="red", icon=viser.Icon.HAND_STOP, order=0.0)
+        self.estop_button.on_click(lambda event: self.send_command(event.client_id, "estop"))
+        self.status_md = gui.add_markdown("waiting for telemetry…", order=1.0)
+        tabs = gui.add_tab_group(order=2.0)
+        self.operator_tab = tabs.add_tab("Operator", viser.Icon.STEERING_WHEEL)
+        plots_tab = tabs.add_tab("Plots", viser.Icon.CHART_LINE)
+        health_tab = tabs.add_tab("Health", viser.Icon.HEART_RATE_MONITOR)
+        with self.operator_tab:
+            self.control_md = gui.add_markdown(self._control_text(), order=0.0)
+        with plots_tab:
+            self._build_plots(gui)
+        with health_tab:
+            self.alive_md = gui.add_markdown("**Processes**: none seen yet")
+            self.supervisor_md = gui.add_markdown("**Supervisor**: no lowlevel status yet")
+            self.faults_md = gui.add_markdown("**Faults**: none")
+            self.drives_md = gui.add_markdown("")
+            self.commands_md = gui.add_markdown(f"**Last command**: {self._last_command}")
+            self.errors_md = gui.add_markdown("")
+        server.on_client_connect(self._on_client_connect)
+        server.on_client_disconnect(self._on_client_disconnect)
+
+    def _build_plots(self, gui: viser.GuiApi) -> None:
+        lim_tau = self.geometry.wheel_torque_max
+        lim_w = self.geometry.wheel_speed_max
+
+        def series(*labels: tuple[str, str, bool]) -> tuple[uplot.Series, ...]:
+            out: list[uplot.Series] = [{"label": "t (s)"}]
+            for label, stroke, dashed in labels:
+                s: uplot.Series = {"label": label, "stroke": stroke, "width": 1.5}
+                if dashed:
+                    s["dash"] = (6.0, 4.0)
+                out.append(s)
+            return tuple(out)
+
+        def plot(name: str, title: str, labels: tuple[tuple[str, str, bool], ...]) -> viser.GuiUplotHandle:
+            empty = tuple(np.zeros(0) for _ in range(len(labels) + 1))
+            return gui.add_uplot(
+                empty, series(*labels), title=title, scales={"x": {"time": False}}, aspect=2.0, height=190
+            )
+
+        red, green, blue, grey = "#d62728", "#2ca02c", "#1f77b4", "#888888"
+        self.plots = {
+            "position": plot(
+                "position",
+                "position (m): actual — reference - -",
+                (
+                    ("x", red, False),
+                    ("x ref", red, True),
+                    ("y", green, False),
+                    ("y ref", green, True),
+                    ("z", blue, False),
+                    ("z plan", blue, True),
+                ),
+            ),
+            "attitude": plot(
+                "attitude",
+                "roll / pitch / yaw (deg)",
+                (
+                    ("roll", red, False),
+                    ("roll ref", red, True),
+                    ("pitch", green, False),
+                    ("pitch ref", green, True),
+                    ("yaw", blue, False),
+                    ("yaw ref", blue, True),
+                ),
+            ),
+            "wheel_torques": plot(
+                "wheel_torques",
+                f"wheel torques (N·m), limit ±{lim_tau:g}",
+                (("τ1", red, False), ("τ2", green, False), ("τ3", blue, False), ("+max", grey, True), ("−max", grey, True)),
+            ),
+            "wheel_speeds": plot(
+                "wheel_speeds",
+                f"wheel speeds (rad/s), limit ±{lim_w:g}",
+                (("ω1", red, False), ("ω2", green, False), ("ω3", blue, False), ("+max", grey, True), ("−max", grey, True)),
+            ),
+            "mpc": plot("mpc", "MPC solve time (ms)", (("solve", blue, False),)),
+            "loop": plot(
+                "loop",
+                "lowlevel loop period (ms)",
+                (("p50", green, False), ("p99", red, False), ("max", grey, True)),
+            ),
+        }
+        self.mpc_md = gui.add_markdown("**QP**: —")
+
+    def _on_client_connect(self, client: viser.ClientHandle) -> None:
+        cid = client.client_id
+        g = client.gui
+        with self.operator_tab:
+            name = g.add_text("Your name", f"operator {cid}", order=1.0)
+            token = g.add_text("Operator token", "", order=2.0, hint="unlocks the operator controls")
+            unlock = g.add_button("Take control", icon=viser.Icon.LOCK_OPEN, order=3.0)
+            release = g.add_button("Release control", icon=viser.Icon.LOCK, order=4.0, disabled=True)
+            feedback = g.add_markdown(VIEWER_MESSAGE, order=5.0)
+            controls = _ClientControls(name=name, token=token, feedback=feedback)
+            controls.gated.append(release)
+            arm = g.add_button_group("Supervisor", ("arm", "disarm", "reset"), order=6.0, disabled=True)
+            controls.gated.append(arm)
+            with g.add_folder("Target", order=7.0):
+                controls.target_x = g.add_number("x (m)", 0.0, step=0.05, disabled=True)
+                controls.target_y = g.add_number("y (m)", 0.0, step=0.05, disabled=True)
+                send_target = g.add_button("Send target", disabled=True)
+                g.add_markdown("or click on the floor")
+            with g.add_folder("Trajectory", order=8.0):
+                controls.preset = g.add_dropdown("kind", PRESET_KINDS, initial_value="square", disabled=True)
+                controls.size = g.add_number("size (m)", 0.5, min=0.05, max=10.0, step=0.05, disabled=True)
+                controls.period = g.add_number("period (s)", 20.0, min=0.5, max=600.0, step=0.5, disabled=True)
+                controls.axis = g.add_dropdown("flip axis", ("pitch", "roll"), initial_value="pitch", disabled=True)
+                controls.at = g.add_number("flip at (s)", 3.0, min=0.0, max=600.0, step=0.1, disabled=True)
+                send_traj = g.add_button("Send trajectory", disabled=True)
+            with g.add_folder("MPC tuning", order=9.0, expand_by_default=False):
+                for wname, bound in self._tuning_bounds.items():
+                    controls.tuning[wname] = g.add_slider(
+                        wname, bound.min, bound.max, bound.step, self._tuning_values[wname], disabled=True
+                    )
+                apply = g.add_button("Apply tuning", disabled=True)
+        controls.gated += [controls.target_x, controls.target_y, send_target, controls.preset, controls.size]
+        controls.gated += [controls.period, controls.axis, controls.at, send_traj, apply, *controls.tuning.values()]
+        with self._lock:
+            self._clients[cid] = controls
+
+        unlock.on_click(lambda _: self._on_unlock(client, controls, unlock))
+        release.on_click(lambda _: self._on_release(client, controls, unlock))
+        arm.on_click(lambda event: self._feedback(controls, self.send_command(cid, str(event.target.value))))
+        send_target.on_click(
+            lambda _: self._feedback(
+                controls, self.send_setpoint(cid, (float(controls.target_x.value), float(controls.target_y.value)))
+            )
+        )
+        send_traj.on_click(lambda _: self._feedback(controls, self._send_preset(cid, controls)))
+        apply.on_click(
+            lambda _: self._feedback(
+                controls, self.send_tuning(cid, {n: float(h.value) for n, h in controls.tuning.items()})
+            )
+        )
+
+    def _on_client_disconnect(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            self._clients.pop(client.client_id, None)
+        if self.gate.release(client.client_id):
+            log.info("operator %s disconnected: control released", client.client_id)
+        self._refresh_control_text()
+
+    def _on_unlock(self, client: viser.ClientHandle, controls: _ClientControls, unlock: viser.GuiButtonHandle) -> None:
+        outcome = self.unlock(client.client_id, str(controls.token.value), str(controls.name.value))
+        controls.token.value = ""
+        if outcome in (Unlock.GRANTED, Unlock.ALREADY_HELD):
+            for handle in controls.gated:
+                handle.disabled = False
+            unlock.disabled = True
+            controls.feedback.content = f"**operator**: you hold control ({outcome.value})"
+        else:
+            controls.feedback.content = f"**refused**: {outcome.value}"
+
+    def _on_release(self, client: viser.ClientHandle, controls: _ClientControls, unlock: viser.GuiButtonHandle) -> None:
+        self.release(client.client_id)
+        self._lock_controls(controls)
+        unlock.disabled = False
+
+    @staticmethod
+    def _lock_controls(controls: _ClientControls) -> None:
+        for handle in controls.gated:
+            handle.disabled = True
+        controls.feedback.content = VIEWER_MESSAGE
+
+    def _feedback(self, controls: _ClientControls, result: ActionResult) -> None:
+        mark = "ok" if result.ok else "refused / failed"
+        controls.feedback.content = f"**{mark}**: {result.message}"
+
+    def _on_scene_click(self, event: viser.SceneClickEvent) -> None:
+        result = self.click_setpoint(event.client_id, event.ray_origin, event.ray_direction)
+        with self._lock:
+            controls = self._clients.get(event.client_id)
+        if controls is not None:
+            self._feedback(controls, result)
+            if result.ok and result.setpoint is not None:
+                controls.target_x.value = round(result.setpoint.position[0], 3)
+                controls.target_y.value = round(result.setpoint.position[1], 3)
+
+    # ------------------------------------------------------------------ operator API
+
+    def unlock(self, client_id: int, token: str, name: str = "") -> Unlock:
+        """Give operator control to ``client_id`` if ``token`` is right and nobody else holds it."""
+        outcome = self.gate.unlock(client_id, token, name)
+        log.info("client %s asked for control: %s", client_id, outcome.value)
+        self._refresh_control_text()
+        return outcome
+
+    def release(self, client_id: int) -> None:
+        self.gate.release(client_id)
+        with self._lock:
+            controls = self._clients.get(client_id)
+        if controls is not None:
+            self._lock_controls(controls)
+        self._refresh_control_text()
+
+    def _refused(self, client_id: int | None) -> ActionResult | None:
+        if self.gate.is_operator(client_id):
+            return None
+        holder = self.gate.holder
+        who = f"; {holder.name} holds control" if holder is not None else ""
+        return ActionResult(False, f"refused: client {client_id} is a viewer (no operator token){who}")
+
+    def _robot_time(self) -> float:
+        state = self.telemetry.message("state")
+        return float(state.t) if state is not None else 0.0
+
+    def _next_seq(self) -> int:
+        with self._lock:
+            self._setpoint_seq += 1
+            return self._setpoint_seq
+
+    def _operator_name(self, client_id: int | None) -> str:
+        holder = self.gate.holder
+        return holder.name if holder is not None and holder.client_id == client_id else ""
+
+    def send_setpoint(
+        self, client_id: int | None, position: Sequence[float], trajectory: Trajectory | None = None
+    ) -> ActionResult:
+        """Publish a :class:`Setpoint` (congestion BLOCK) for the operator ``client_id``; viewers are refused."""
+        refused = self._refused(client_id)
+        if refused is not None:
+            return refused
+        try:
+            sp = Setpoint(
+                position=(float(position[0]), float(position[1])),
+                trajectory=trajectory,
+                seq=self._next_seq(),
+                t=self._robot_time(),
+                source=f"dashboard:{self._operator_name(client_id)}",
+            )
+        except WireError as exc:
+            return ActionResult(False, f"invalid setpoint: {exc}")
+        return self._publish_setpoint(sp)
+
+    def click_setpoint(
+        self, client_id: int | None, ray_origin: Sequence[float], ray_direction: Sequence[float]
+    ) -> ActionResult:
+        """A click in the scene: its ray ∩ the floor becomes the target (operator only)."""
+        refused = self._refused(client_id)
+        if refused is not None:
+            return refused
+        sp = setpoint_from_click(
+            ray_origin,
+            ray_direction,
+            seq=self._next_seq(),
+            t=self._robot_time(),
+            source=f"dashboard:{self._operator_name(client_id)}",
+        )
+        if sp is None:
+            return ActionResult(False, "the click did not hit the floor")
+        return self._publish_setpoint(sp)
+
+    def _publish_setpoint(self, sp: Setpoint) -> ActionResult:
+        if self._publisher is None:
+            return ActionResult(False, "dashboard not started")
+        self._publisher.put(encode(sp))
+        with self._lock:
+            self._sent = (sp, time.time())
+        what = sp.trajectory.kind if sp.trajectory is not None else f"({sp.position[0]:.2f}, {sp.position[1]:.2f})"
+        log.info("setpoint #%d sent: %s", sp.seq, what)
+        return ActionResult(True, f"setpoint #{sp.seq} sent: {what}", setpoint=sp)
+
+    def _send_preset(self, client_id: int, controls: _ClientControls) -> ActionResult:
+        try:
+            traj = Trajectory(
+                kind=str(controls.preset.value),  # type: ignore[arg-type]
+                size=float(controls.size.value),
+                period=float(controls.period.value),
+                axis=str(controls.axis.value),  # type: ignore[arg-type]
+                at=float(controls.at.value),
+                center=(float(controls.target_x.value), float(controls.target_y.value)),
+                t0=self._robot_time(),
+            )
+        except WireError as exc:
+            return ActionResult(False, f"invalid trajectory: {exc}")
+        return self.send_setpoint(client_id, traj.center, traj)
+
+    def send_tuning(self, client_id: int | None, values: Mapping[str, float]) -> ActionResult:
+        """``cmd/set_params`` with ``weights.<name>`` for every known weight, each clamped to its bounds."""
+        params = {
+            f"weights.{name}": self._tuning_bounds[name].clamp(float(v))
+            for name, v in values.items()
+            if name in self._tuning_bounds
+        }
+        if not params:
+            return ActionResult(False, "no tunable parameter given")
+        return self.send_command(client_id, "set_params", params=params)
+
+    def send_command(self, client_id: int | None, verb: str, *, params: Mapping[str, float] | None = None) -> ActionResult:
+        """Query ``cmd/<verb>`` and wait for the reply (``rates.command_timeout_s``); E-STOP for everyone."""
+        if verb not in topics.COMMAND_VERBS:
+            return ActionResult(False, f"unknown command {verb!r}")
+        if verb != "estop":
+            refused = self._refused(client_id)
+            if refused is not None:
+                self._record_command(verb, refused)
+                return refused
+        operator = self._operator_name(client_id)
+        request = CommandRequest(
+            operator=operator or f"viewer {client_id}",
+            token=self._token if operator else "",
+            reason=f"dashboard {verb}",
+            params=dict(params or {}),
+        )
+        key = topics.cmd_key(self.robot_id, verb)
+        timeout = self.cfg.rates.command_timeout_s
+        result: ActionResult | None = None
+        for reply in self.session.get(key, payload=encode(request), timeout=timeout):
+            if result is not None:
+                continue
+            if reply.ok is not None:
+                try:
+                    answer = decode(reply.ok.payload.to_bytes(), CommandReply, key=key)
+                except WireError as exc:
+                    result = ActionResult(False, f"{verb}: unreadable reply: {exc}")
+                    continue
+                text = f"{verb}: ok" if answer.ok else f"{verb}: error: {answer.error}"
+                if answer.state:
+                    text += f" (state {answer.state})"
+                result = ActionResult(answer.ok, text, reply=answer)
+            elif reply.err is not None:
+                result = ActionResult(False, f"{verb}: error reply: {reply.err.payload.to_string()}")
+        if result is None:
+            result = ActionResult(False, f"{verb}: nobody answered on {key} within {timeout:g} s (is lowlevel running?)")
+        self._record_command(verb, result)
+        return result
+
+    def _record_command(self, verb: str, result: ActionResult) -> None:
+        stamp = time.strftime("%H:%M:%S")
+        with self._lock:
+            self._last_command = f"{stamp} {result.message}"
+        log.info("command %s: %s", verb, result.message)
+        if self._server is not None:
+            self.commands_md.content = f"**Last command**: {self._last_command}"
+
+    @property
+    def last_command(self) -> str:
+        with self._lock:
+            return self._last_command
+
+    def _control_text(self) -> str:
+        if not self.gate.configured:
+            return "**Control**: no operator token configured: everyone is a viewer (E-STOP still works)"
+        holder = self.gate.holder
+        return "**Control**: free" if holder is None else f"**Control**: held by **{holder.name}**"
+
+    def _refresh_control_text(self) -> None:
+        if self._server is not None:
+            self.control_md.content = self._control_text()
+
+    # ------------------------------------------------------------------ rendering
+
+    @property
+    def cpu_share(self) -> float:
+        """This process's CPU time over wall time in the last measurement period (1.0 = one core)."""
+        return self._cpu_share
+
+    def _render_loop(self) -> None:
+        period = 1.0 / self.cfg.rates.scene_hz
+        deadline = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self.render_frame()
+            except Exception:
+                log.exception("dashboard render frame failed")
+            deadline += period
+            delay = deadline - time.monotonic()
+            if delay < -period:  # fell behind (a stall): skip frames rather than catch up
+                deadline = time.monotonic()
+                delay = 0.0
+            self._stop.wait(max(0.0, delay))
+
+    def _new(self, name: str) -> Any:
+        """The latest message of ``name`` if it differs from the one last rendered, else None."""
+        msg = self.telemetry.message(name)
+        if msg is None or self._seen.get(name) is msg:
+            return None
+        self._seen[name] = msg
+        return msg
+
+    def render_frame(self) -> None:
+        """One frame: scene poses (every frame), plots and panels (every ``scene_hz / plots_hz`` frames)."""
+        self._frames += 1
+        server = self.server
+        state: State | None = self._new("state")
+        truth: Truth | None = self._new("truth")
+        plan: Plan | None = self._new("plan")
+        with server.atomic():
+            if state is not None:
+                poses = link_poses(self.geometry, state.position, state.quat_wxyz, state.wheel_angles, state.foot_deflection)
+                self.robot_visual.update(poses, state.contact)
+                self.last_poses = poses
+                self._sample_state(state)
+            if truth is not None:
+                ghost = link_poses(self.geometry, truth.position, truth.quat_wxyz, truth.wheel_angles, truth.foot_deflection)
+                self.ghost_visual.update(ghost, truth.contact)
+            self._show_ghost()
+            if plan is not None:
+                self._draw_plan(plan)
+        status: LowlevelStatus | None = self._new("lowlevel_status")
+        if status is not None:
+            self._sample_status(status)
+        stats: MpcStats | None = self._new("mpc_stats")
+        if stats is not None:
+            self.windows["mpc"].append(stats.t, (stats.solve_ms,))
+        every = max(1, round(self.cfg.rates.scene_hz / self.cfg.rates.plots_hz))
+        if self._frames % every == 0:
+            self._update_slow()
+
+    def _show_ghost(self) -> None:
+        received = self.telemetry.latest("truth")
+        show = received is not None and time.monotonic() - received.arrived < STALE_AFTER_S
+        if show != self._ghost_shown:
+            self.ghost_visual.frame.visible = show
+            self._ghost_shown = show
+
+    def _draw_plan(self, plan: Plan) -> None:
+        positions = np.asarray(plan.positions, dtype=float)
+        touchdowns = [plan.positions[i] for i in touchdown_indices(plan.modes)]
+        self.plan_visual.update(positions, plan.quats_wxyz[-1], touchdowns)
+
+    def _active_setpoint(self) -> Setpoint | None:
+        wire: Setpoint | None = self.telemetry.message("setpoint")
+        if wire is not None:
+            return wire
+        with self._lock:
+            return None if self._sent is None else self._sent[0]
+
+    def _sample_state(self, state: State) -> None:
+        t = state.t
+        sp = self._active_setpoint()
+        if sp is not None:
+            ref_xy = reference_positions(sp, t)[0]
+            ref_rpy = quat_to_rpy_wxyz(reference_quats_wxyz(sp, t)[0])
+        else:
+            ref_xy = np.array([math.nan, math.nan])
+            ref_rpy = (math.nan, math.nan, math.nan)
+        plan: Plan | None = self.telemetry.message("plan")
+        z_plan = plan_position_at(plan, t) if plan is not None else None
+        x, y, z = state.position
+        self.windows["position"].append(
+            t, (x, ref_xy[0], y, ref_xy[1], z, math.nan if z_plan is None else z_plan[2])
+        )
+        roll, pitch, yaw = (math.degrees(a) for a in quat_to_rpy_wxyz(np.asarray(state.quat_wxyz)))
+        rr, rp, ry = (math.degrees(a) for a in ref_rpy)
+        self.windows["attitude"].append(t, (roll, rr, pitch, rp, yaw, ry))
+        w_max = self.geometry.wheel_speed_max
+        self.windows["wheel_speeds"].append(t, (*state.wheel_speeds, w_max, -w_max))
+
+    def _sample_status(self, status: LowlevelStatus) -> None:
+        tau = self.geometry.wheel_torque_max
+        self.windows["wheel_torques"].append(status.t, (*status.wheel_torques, tau, -tau))
+        self.windows["loop"].append(
+            status.t, (status.loop_period_ms_p50, status.loop_period_ms_p99, status.loop_period_ms_max)
+        )
+
+    def _update_slow(self) -> None:
+        """Plots, reference path and text panels (at ``plots_hz``)."""
+        now = time.monotonic()
+        mark_t, mark_cpu = self._cpu_mark
+        if now - mark_t >= CPU_MEASURE_PERIOD_S:
+            cpu = process_cpu_seconds()
+            self._cpu_share = (cpu - mark_cpu) / (now - mark_t)
+            self._cpu_mark = (now, cpu)
+        for name, handle in self.plots.items():
+            window = self.windows[name]
+            if len(window):
+                handle.data = window.columns()
+        self._draw_reference()
+        self._set_text(self.status_md, self._status_text())
+        self._set_text(self.mpc_md, self._mpc_text())
+        self._set_text(self.alive_md, self._alive_text())
+        self._set_text(self.supervisor_md, self._supervisor_text())
+        self._set_text(self.faults_md, self._faults_text())
+        self._set_text(self.drives_md, self._drives_text())
+        self._set_text(self.errors_md, self._errors_text())
+
+    @staticmethod
+    def _set_text(handle: viser.GuiMarkdownHandle, text: str) -> None:
+        if handle.content != text:
+            handle.content = text
+
+    def _draw_reference(self) -> None:
+        sp = self._active_setpoint()
+        if sp is None:
+            return
+        state: State | None = self.telemetry.message("state")
+        t_now = state.t if state is not None else (sp.trajectory.t0 if sp.trajectory is not None else 0.0)
+        path = None
+        now_xy = None
+        if sp.trajectory is not None and sp.trajectory.kind in ("square", "lissajous"):
+            span = min(self.cfg.rates.reference_lookahead_s, sp.trajectory.period)
+            times = t_now + np.linspace(0.0, span, REFERENCE_SAMPLES)
+            path = reference_positions(sp, times)
+            now_xy = path[0]
+        target = sp.trajectory.center if sp.trajectory is not None else sp.position
+        self.reference_visual.update(target, path, now_xy)
+
+    # ------------------------------------------------------------------ text panels
+
+    def _age(self, name: str) -> float | None:
+        received = self.telemetry.latest(name)
+        return None if received is None else time.monotonic() - received.arrived
+
+    def _status_text(self) -> str:
+        lines = []
+        status: LowlevelStatus | None = self.telemetry.message("lowlevel_status")
+        if status is None:
+            lines.append("**Supervisor**: — (no lowlevel/status)")
+        else:
+            reason = f" — {status.reason}" if status.reason else ""
+            lines.append(f"**Supervisor**: `{status.state}`{reason}")
+        state: State | None = self.telemetry.message("state")
+        age = self._age("state")
+        if state is None or age is None:
+            lines.append("**State**: none received")
+        else:
+            stale = " **STALE**" if age > STALE_AFTER_S else ""
+            contact = "🟥 ground" if state.contact else "⬜ flight"
+            p = state.position
+            lines.append(f"**State**: t = {state.t:.2f} s, ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m, {contact}{stale}")
+        with self._lock:
+            sent = self._sent
+        stats: MpcStats | None = self.telemetry.message("mpc_stats")
+        service = "no mpc/stats" if stats is None else f"mpc/stats `{stats.status}` ({(self._age('mpc_stats') or 0.0):.1f} s ago)"
+        if sent is None:
+            lines.append(f"**Setpoint**: none sent · service: {service}")
+        else:
+            sp, wall = sent
+            what = sp.trajectory.kind if sp.trajectory is not None else f"({sp.position[0]:.2f}, {sp.position[1]:.2f})"
+            lines.append(f"**Setpoint**: #{sp.seq} {what} sent {time.strftime('%H:%M:%S', time.localtime(wall))} · service: {service}")
+        lines.append(f"{self._control_text()} · dashboard CPU {100.0 * self._cpu_share:.0f} %")
+        return "  \n".join(lines)
+
+    def _mpc_text(self) -> str:
+        stats: MpcStats | None = self.telemetry.message("mpc_stats")
+        if stats is None:
+            return "**QP**: no mpc/stats"
+        flagged = " **flagged (shifted plan)**" if stats.flagged else ""
+        return (
+            f"**MPC**: `{stats.status}` · QP `{stats.qp_status or '—'}` · {stats.solve_ms:.2f} ms · "
+            f"{stats.iterations} it · {stats.qp_failures} QP failures{flagged}"
+        )
+
+    def _alive_text(self) -> str:
+        alive = self.telemetry.liveliness
+        if not alive:
+            return "**Processes**: none seen yet (liveliness tokens under alive/*)"
+        rows = ["**Processes**", "", "| process | state | since |", "|---|---|---|"]
+        for process, liveness in sorted(alive.items()):
+            mark = "🟢 alive" if liveness.alive else "🔴 gone"
+            rows.append(f"| {process} | {mark} | {time.strftime('%H:%M:%S', time.localtime(liveness.since))} |")
+        return "\n".join(rows)
+
+    def _supervisor_text(self) -> str:
+        status: LowlevelStatus | None = self.telemetry.message("lowlevel_status")
+        if status is None:
+            return "**Supervisor**: no lowlevel status yet"
+        plan_age = "—" if status.plan_age_ms is None else f"{status.plan_age_ms:.1f} ms"
+        return (
+            f"**Supervisor**: `{status.state}` — {status.reason or 'no reason given'}  \n"
+            f"backend `{status.backend}` · plan age {plan_age} · overruns {status.overruns} · "
+            f"recording {'yes' if status.recording else 'no'} · lowlevel decode errors {status.decode_errors}"
+        )
+
+    def _faults_text(self) -> str:
+        status: LowlevelStatus | None = self.telemetry.message("lowlevel_status")
+        if status is None or not status.faults:
+            return "**Faults**: none"
+        rows = ["**Faults**", "", "| t (s) | code | message |", "|---|---|---|"]
+        rows += [f"| {f.t:.3f} | `{f.code}` | {f.message} |" for f in status.faults[-12:]]
+        return "\n".join(rows)
+
+    def _drives_text(self) -> str:
+        status: LowlevelStatus | None = self.telemetry.message("lowlevel_status")
+        if status is None or not status.drives:
+            return ""
+        rows = ["**Drives (CiA 402)**", "", "| node | state | statusword | last EMCY |", "|---|---|---|---|"]
+        for d in status.drives:
+            emcy = "—" if d.last_emcy == 0 else f"0x{d.last_emcy:04X} at {d.last_emcy_t:.3f} s"
+            rows.append(f"| {d.node} | {d.state} | 0x{d.statusword:04X} | {emcy} |")
+        return "\n".join(rows)
+
+    def _errors_text(self) -> str:
+        errors = self.telemetry.decode_errors
+        total = sum(errors.values())
+        if total == 0:
+            return "**Decode errors**: 0"
+        counts = ", ".join(f"{k} {v}" for k, v in errors.items() if v)
+        return f"**Decode errors**: {total} ({counts})  \nlast: `{self.telemetry.last_decode_error[:200]}`"
+
+
+def run_forever(app: DashboardApp, stop: threading.Event, on_started: Callable[[DashboardApp], None] | None = None) -> None:
+    """Start ``app``, block until ``stop`` is set, stop it."""
+    app.start()
+    try:
+        if on_started is not None:
+            on_started(app)
+        while not stop.wait(0.5):
+            pass
+    finally:
+        app.stop()

@@ -1,0 +1,236 @@
+"""A synthetic hopper: plausible ``state`` / ``truth`` / ``plan`` / ``lowlevel/status`` / ``mpc/stats`` streams.
+
+For exercising the dashboard without the service, the lowlevel or the twin
+(its tests, its screenshot, its CPU measurement): a torso hopping on a
+ballistic arc between stances of spring compression, drifting around a
+circle, wobbling slightly, with spinning wheels; a 21-knot plan that predicts
+the same motion (flight and ground knots, so touchdowns show). Pure functions
+of time, plus :class:`Feeder`, a thread that publishes them at given rates.
+
+``python -m dashboard.synthetic --connect tcp/127.0.0.1:7447 --seconds 30``
+feeds a running dashboard (200 Hz state, 100 Hz plan by default).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import threading
+import time
+from collections.abc import Sequence
+
+import zenoh
+
+from core import topics
+from core.messages import LowlevelStatus, MpcStats, Plan, State, Truth, encode
+from core.params import Robot
+
+G = 9.81
+APEX_HEIGHT_M = 0.17
+STANCE_S = 0.07
+COMPRESSION_M = 0.03
+DRIFT_RADIUS_M = 0.3
+DRIFT_PERIOD_S = 12.0
+WOBBLE_RAD = 0.06
+PLAN_KNOTS = 21
+PLAN_DT_S = 0.02
+
+
+class Hopper:
+    """The synthetic motion of ``robot``: :meth:`state` / :meth:`plan` at robot time ``t``."""
+
+    def __init__(self, robot: Robot) -> None:
+        self.touch_z = -robot.foot.rest_offset_z + robot.foot.contact_radius
+        self.v_takeoff = math.sqrt(2.0 * G * APEX_HEIGHT_M)
+        self.flight_s = 2.0 * self.v_takeoff / G
+        self.hop_s = self.flight_s + STANCE_S
+        self.torque_max = robot.limits.wheel_torque_max
+
+    def _vertical(self, t: float) -> tuple[float, float, bool, float]:
+        """(z, vz, contact, ℓ) at ``t``: flight first, then stance, periodic."""
+        tau = t % self.hop_s
+        if tau < self.flight_s:
+            return self.touch_z + self.v_takeoff * tau - 0.5 * G * tau * tau, self.v_takeoff - G * tau, False, 0.0
+        s = (tau - self.flight_s) / STANCE_S
+        ell = COMPRESSION_M * math.sin(math.pi * s)
+        return self.touch_z - ell, -COMPRESSION_M * math.pi / STANCE_S * math.cos(math.pi * s), True, ell
+
+    def _pose(self, t: float) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+        w = 2.0 * math.pi / DRIFT_PERIOD_S
+        x, y = DRIFT_RADIUS_M * math.cos(w * t), DRIFT_RADIUS_M * math.sin(w * t)
+        z = self._vertical(t)[0]
+        roll = WOBBLE_RAD * math.sin(3.1 * t)
+        pitch = WOBBLE_RAD * math.cos(2.3 * t)
+        cr, sr, cp, sp = math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2), math.sin(pitch / 2)
+        return (x, y, z), (cr * cp, sr * cp, cr * sp, -sr * sp)
+
+    def state(self, t: float, seq: int = 0, cls: type[State] | type[Truth] = State) -> State | Truth:
+        (x, y, z), q = self._pose(t)
+        _, vz, contact, ell = self._vertical(t)
+        w = 2.0 * math.pi / DRIFT_PERIOD_S
+        speeds = (40.0 * math.sin(0.5 * t), -30.0 * math.cos(0.4 * t), 20.0)
+        angles = (-80.0 * math.cos(0.5 * t), -75.0 * math.sin(0.4 * t), 20.0 * t)
+        return cls(
+            t=t,
+            seq=seq,
+            position=(x, y, z),
+            quat_wxyz=q,
+            velocity=(-DRIFT_RADIUS_M * w * math.sin(w * t), DRIFT_RADIUS_M * w * math.cos(w * t), vz),
+            angular_velocity_body=(0.0, 0.0, 0.0),
+            contact=contact,
+            wheel_angles=angles,
+            wheel_speeds=speeds,
+            foot_deflection=ell,
+            foot_velocity=0.0,
+        )
+
+    def plan(self, t: float, seq: int = 0) -> Plan:
+        times = tuple(t + PLAN_DT_S * k for k in range(PLAN_KNOTS))
+        poses = [self._pose(tk) for tk in times]
+        modes = tuple("ground" if self._vertical(tk)[2] else "flight" for tk in times)
+        return Plan(
+            t=t,
+            seq=seq,
+            state_seq=seq,
+            times=times,
+            modes=modes,  # type: ignore[arg-type]
+            positions=tuple(p for p, _ in poses),
+            quats_wxyz=tuple(q for _, q in poses),
+            velocities=tuple((0.0, 0.0, 0.0) for _ in times),
+            angular_velocities_body=tuple((0.0, 0.0, 0.0) for _ in times),
+            inputs=tuple((0.0, 0.0, 0.0) for _ in times[1:]),
+            status="solved",
+            deadline=t + 0.03,
+        )
+
+    def status(self, t: float, seq: int = 0) -> LowlevelStatus:
+        a = 0.4 * self.torque_max
+        return LowlevelStatus(
+            t=t,
+            seq=seq,
+            state="RUNNING",
+            reason="synthetic feed",
+            backend="synthetic",
+            loop_period_ms_p50=1.0,
+            loop_period_ms_p99=1.3 + 0.2 * math.sin(t),
+            loop_period_ms_max=2.0 + math.sin(0.3 * t) ** 2,
+            plan_age_ms=4.0,
+            wheel_torques=(a * math.sin(2.0 * t), a * math.cos(1.7 * t), 0.5 * a * math.sin(3.1 * t)),
+            foot_force=0.0,
+        )
+
+    def stats(self, t: float, seq: int = 0) -> MpcStats:
+        return MpcStats(
+            t=t, seq=seq, solve_ms=2.0 + 0.5 * math.sin(5.0 * t) ** 2, status="solved", qp_status="solved", iterations=30
+        )
+
+
+class Feeder:
+    """Publishes a :class:`Hopper`'s streams on ``session`` at the given rates (Hz) from one thread."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        robot: Robot,
+        robot_id: str = topics.DEFAULT_ROBOT_ID,
+        *,
+        state_hz: float = 200.0,
+        plan_hz: float = 100.0,
+        status_hz: float = 20.0,
+        truth: bool = True,
+    ) -> None:
+        self.hopper = Hopper(robot)
+        self._rates = {"state": state_hz, "plan": plan_hz, "lowlevel_status": status_hz, "mpc_stats": plan_hz}
+        if truth:
+            self._rates["truth"] = state_hz
+        self._pubs = {
+            name: session.declare_publisher(
+                topics.key(robot_id, name),
+                congestion_control=zenoh.CongestionControl.BLOCK
+                if topics.TOPICS[name].congestion == "block"
+                else zenoh.CongestionControl.DROP,
+            )
+            for name in self._rates
+        }
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.published = 0
+
+    def publish_at(self, t: float, names: Sequence[str] | None = None, seq: int = 0) -> None:
+        """Publish one message of each topic in ``names`` (default: all) for robot time ``t``."""
+        makers = {
+            "state": lambda: self.hopper.state(t, seq),
+            "truth": lambda: self.hopper.state(t, seq, Truth),
+            "plan": lambda: self.hopper.plan(t, seq),
+            "lowlevel_status": lambda: self.hopper.status(t, seq),
+            "mpc_stats": lambda: self.hopper.stats(t, seq),
+        }
+        for name in names if names is not None else self._rates:
+            if name in self._pubs:
+                self._pubs[name].put(encode(makers[name]()))
+                self.published += 1
+
+    def _run(self) -> None:
+        start = time.monotonic()
+        base = min(1.0 / r for r in self._rates.values())
+        next_due = dict.fromkeys(self._rates, 0.0)
+        seq = 0
+        while not self._stop.is_set():
+            t = time.monotonic() - start
+            due = [n for n, when in next_due.items() if t >= when]
+            if due:
+                seq += 1
+                self.publish_at(t, due, seq)
+                for n in due:
+                    next_due[n] = max(next_due[n] + 1.0 / self._rates[n], t)
+            self._stop.wait(base / 2.0)
+
+    def start(self) -> Feeder:
+        self._thread = threading.Thread(target=self._run, name="synthetic-feeder", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        for pub in self._pubs.values():
+            pub.undeclare()
+
+
+def loopback_config(listen_port: int | None, connect: Sequence[str] = ()) -> zenoh.Config:
+    """A loopback-only Zenoh peer config: listens on ``tcp/127.0.0.1:listen_port`` (None: no listener),
+    connects to ``connect``; multicast scouting and gossip off."""
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"peer"')
+    listen = [f"tcp/127.0.0.1:{listen_port}"] if listen_port is not None else []
+    cfg.insert_json5("listen/endpoints", str(listen).replace("'", '"'))
+    cfg.insert_json5("connect/endpoints", str(list(connect)).replace("'", '"'))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "false")
+    return cfg
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from core.params import load_robot
+
+    p = argparse.ArgumentParser(prog="python -m dashboard.synthetic", description=__doc__.split("\n")[0])
+    p.add_argument("--connect", default=topics.DEFAULT_ZENOH_ENDPOINT, help="Zenoh endpoint to connect to")
+    p.add_argument("--robot", default=topics.DEFAULT_ROBOT_ID)
+    p.add_argument("--seconds", type=float, default=30.0)
+    p.add_argument("--state-hz", type=float, default=200.0)
+    p.add_argument("--plan-hz", type=float, default=100.0)
+    p.add_argument("--no-truth", action="store_true")
+    args = p.parse_args(argv)
+    with zenoh.open(loopback_config(None, [args.connect])) as session:
+        feeder = Feeder(
+            session, load_robot("sim"), args.robot, state_hz=args.state_hz, plan_hz=args.plan_hz, truth=not args.no_truth
+        ).start()
+        time.sleep(args.seconds)
+        feeder.stop()
+        print(f"published {feeder.published} messages in {args.seconds:g} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,358 @@
+"""``archer up``: run the whole stack of a profile (``configs/profiles/<name>.toml``) under the process supervisor.
+
+A profile lists the processes to run (validated by :class:`Profile`; unknown keys
+are errors)::
+
+    description = "the stack on the MuJoCo twin"
+    autostart = true                 # arm and hop without an operator (false on hardware)
+
+    [stop]                           # seconds; SIGINT → grace → SIGTERM → term_timeout → SIGKILL
+    grace = 5.0
+
+    [processes.lowlevel]
+    cmd = ["lowlevel", "--backend", "twin"]   # an `archer` subcommand and its arguments
+    autostart_args = ["--autostart"]          # appended when autostart is on
+    set = ["lowlevel.rate_hz=1000"]           # passed as --set KEY=VALUE
+
+    [processes.recorder]
+    cmd = ["record", "--sessions-dir", "${sessions_dir}"]
+    optional = true                  # may die with a warning
+
+    [processes.bridge]
+    argv = ["${python}", "-m", "some.tool"]   # a program outside `archer` (no common arguments)
+
+Each ``cmd`` process runs as ``python -m deploy.cli CMD... --zenoh-config FILE
+--robot ID [--set KEY=VALUE ...] [autostart_args]``; ``argv`` processes run as
+written. Both get ``$ARCHER_ZENOH_CONFIG`` and may use the placeholders
+``${python}``, ``${robot}``, ``${zenoh_config}``, ``${sessions_dir}``,
+``${profile}`` (``$$`` is a literal ``$``).
+
+Before anything starts, ``archer up`` checks that every ``cmd`` subcommand is
+registered in :mod:`deploy.cli` and accepts the full command line it will get
+(parsed in-process); a missing command or a rejected argument fails at once,
+naming the process. ``--set PROCESS.KEY=VALUE`` passes ``--set KEY=VALUE`` to
+the process named PROCESS (e.g. ``--set lowlevel.lowlevel.rate_hz=500``).
+``--no-record`` / ``--no-dashboard`` leave out the processes named ``recorder``
+/ ``dashboard``. The dashboard's URL (``configs/dashboard.toml``'s host and port,
+or :data:`core.topics.DEFAULT_DASHBOARD_URL`) is printed once it is up: when it
+prints a URL, or when its port accepts connections.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import os
+import string
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Annotated
+from urllib.parse import urlsplit
+
+import msgspec
+
+from core import config as core_config
+from core.errors import ConfigError
+from core.topics import DEFAULT_DASHBOARD_URL, DEFAULT_ROBOT_ID, ZENOH_CONFIG_ENV, validate_robot_id
+from deploy.errors import DeployError
+from deploy.procman import ProcessManager, ProcessSpec, ReadyProbe, StopPolicy
+
+#: Profiles shipped in ``configs/profiles/``.
+PROFILES = ("sim", "hil", "hardware")
+#: Default Zenoh config, relative to the configs directory.
+DEFAULT_ZENOH_CONFIG = "zenoh/local.json5"
+#: Default directory of recorded sessions.
+DEFAULT_SESSIONS_DIR = "sessions"
+#: Process names that --no-dashboard / --no-record leave out.
+DASHBOARD = "dashboard"
+RECORDER = "recorder"
+#: A URL with an explicit port in the dashboard's output.
+DASHBOARD_URL_PATTERN = r"(https?://[A-Za-z0-9.\-]+:\d+)"
+
+Seconds = Annotated[float, msgspec.Meta(gt=0.0, le=600.0)]
+ProcessName = Annotated[str, msgspec.Meta(pattern=r"^[a-z0-9_-]{1,64}$")]
+
+
+class StopSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Seconds to wait after SIGINT (``grace``), SIGTERM (``term_timeout``) and SIGKILL (``kill_timeout``)."""
+
+    grace: Seconds = 5.0
+    term_timeout: Seconds = 3.0
+    kill_timeout: Seconds = 2.0
+
+
+class ProcessEntry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """One ``[processes.<name>]`` table: exactly one of ``cmd`` (an ``archer`` subcommand) or ``argv``.
+
+    ``optional`` may exit with a warning; ``enabled`` false leaves it out;
+    ``autostart_args`` appended when autostart is on; ``set`` KEY=VALUE strings
+    passed as ``--set`` (``cmd`` only); ``env`` extra environment.
+    """
+
+    cmd: tuple[str, ...] = ()
+    argv: tuple[str, ...] = ()
+    optional: bool = False
+    enabled: bool = True
+    autostart_args: tuple[str, ...] = ()
+    set: tuple[str, ...] = ()
+    env: dict[str, str] = {}
+
+    def __post_init__(self) -> None:
+        if bool(self.cmd) == bool(self.argv):
+            raise ValueError("give exactly one of `cmd` (an archer subcommand) or `argv` (a program)")
+        if self.argv and (self.set or self.autostart_args):
+            raise ValueError("`set` and `autostart_args` apply to `cmd` processes only")
+
+
+class Profile(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """A ``configs/profiles/<name>.toml`` file."""
+
+    processes: dict[ProcessName, ProcessEntry]
+    autostart: bool
+    description: str = ""
+    stop: StopSettings = StopSettings()
+
+    def __post_init__(self) -> None:
+        if not self.processes:
+            raise ValueError("a profile needs at least one [processes.<name>] table")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("up", help="run the whole stack of a profile (service, lowlevel, dashboard, recorder, ...)")
+    p.add_argument(
+        "--profile",
+        default="sim",
+        metavar="NAME|FILE",
+        help=f"a profile in configs/profiles ({', '.join(PROFILES)}) or a profile TOML file (default: sim)",
+    )
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop everything after S seconds")
+    p.add_argument(
+        "--no-autostart", action="store_true", help="do not arm by itself; wait for an operator's command"
+    )
+    p.add_argument("--no-record", action="store_true", help=f"leave out the {RECORDER} process")
+    p.add_argument("--no-dashboard", action="store_true", help=f"leave out the {DASHBOARD} process")
+    p.add_argument(
+        "--zenoh-config",
+        default=None,
+        metavar="FILE",
+        help=f"Zenoh config for every process (default: ${ZENOH_CONFIG_ENV} or configs/{DEFAULT_ZENOH_CONFIG})",
+    )
+    p.add_argument("--robot", default=DEFAULT_ROBOT_ID, metavar="ID", help=f"robot id (default: {DEFAULT_ROBOT_ID})")
+    p.add_argument(
+        "--sessions-dir",
+        default=DEFAULT_SESSIONS_DIR,
+        metavar="DIR",
+        help=f"where recordings go (default: ./{DEFAULT_SESSIONS_DIR})",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="PROCESS.KEY=VALUE",
+        help="pass --set KEY=VALUE to one process, e.g. --set lowlevel.lowlevel.rate_hz=500",
+    )
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    profile_path = profile_file(args.profile)
+    profile = load_profile(profile_path)
+    if args.duration is not None and not args.duration > 0.0:
+        raise DeployError(f"--duration must be > 0 s, got {args.duration!r}")
+    specs = build_specs(
+        profile,
+        profile_name=profile_path.stem,
+        zenoh_config=resolve_zenoh_config(args.zenoh_config),
+        robot=validate_robot_id(args.robot),
+        sessions_dir=Path(args.sessions_dir).resolve(),
+        autostart=profile.autostart and not args.no_autostart,
+        without=tuple(name for name, off in ((RECORDER, args.no_record), (DASHBOARD, args.no_dashboard)) if off),
+        overrides=tuple(args.overrides),
+    )
+    check_commands(specs, profile_path.stem)
+    url = dashboard_url()
+    children = [_with_dashboard_probe(spec, url) if spec.name == DASHBOARD else spec for spec, _ in specs]
+    stop = StopPolicy(profile.stop.grace, profile.stop.term_timeout, profile.stop.kill_timeout)
+
+    def on_ready(name: str, detail: str) -> None:
+        if name == DASHBOARD:
+            shown = detail if detail.startswith(("http://", "https://")) else url
+            print(f"[archer] dashboard: {shown}", flush=True)
+
+    manager = ProcessManager(children, stop=stop, on_ready=on_ready)
+    summary = manager.run(duration=args.duration)
+    print(summary.format(), flush=True)
+    print(f"[archer] {summary.reason}", flush=True)
+    return summary.exit_code
+
+
+# --------------------------------------------------------------------------- profile
+
+
+def profile_file(profile: str) -> Path:
+    """``configs/profiles/<profile>.toml``, or ``profile`` itself when it is a path to a ``.toml`` file."""
+    if profile.endswith(".toml") or os.sep in profile:
+        path = Path(profile)
+    else:
+        path = core_config.config_path(f"profiles/{profile}.toml")
+    if not path.is_file():
+        available = sorted(p.stem for p in core_config.config_path("profiles").glob("*.toml"))
+        raise DeployError(f"profile {profile!r}: no file {path} (profiles: {', '.join(available) or 'none'})")
+    return path
+
+
+def load_profile(path: Path) -> Profile:
+    """Read and validate a profile; unknown keys, wrong types and bad tables raise :class:`ConfigError`."""
+    table = core_config.read_toml(path)
+    try:
+        return msgspec.convert(table, Profile, strict=True)
+    except msgspec.ValidationError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+def resolve_zenoh_config(option: str | None) -> Path:
+    """``--zenoh-config``, else ``$ARCHER_ZENOH_CONFIG``, else ``configs/zenoh/local.json5``; it must exist."""
+    if option:
+        path, source = Path(option), "--zenoh-config"
+    elif os.environ.get(ZENOH_CONFIG_ENV):
+        path, source = Path(os.environ[ZENOH_CONFIG_ENV]), f"${ZENOH_CONFIG_ENV}"
+    else:
+        path, source = core_config.config_path(DEFAULT_ZENOH_CONFIG), "the default"
+    if not path.is_file():
+        raise DeployError(f"Zenoh config {path} ({source}) does not exist")
+    return path.resolve()
+
+
+def dashboard_url() -> str:
+    """``http://host:port`` from ``configs/dashboard.toml`` when it exists, else the default."""
+    path = core_config.config_path("dashboard.toml")
+    default = urlsplit(DEFAULT_DASHBOARD_URL)
+    if not path.is_file():
+        return DEFAULT_DASHBOARD_URL
+    table = core_config.read_toml(path)
+    host = table.get("host", default.hostname)
+    port = table.get("port", default.port)
+    if not isinstance(host, str) or not isinstance(port, int) or isinstance(port, bool):
+        raise ConfigError(f"{path}: host must be a string and port an integer, got {host!r}, {port!r}")
+    return f"http://{host}:{port}"
+
+
+def build_specs(
+    profile: Profile,
+    *,
+    profile_name: str,
+    zenoh_config: Path,
+    robot: str,
+    sessions_dir: Path,
+    autostart: bool,
+    without: Sequence[str] = (),
+    overrides: Sequence[str] = (),
+) -> list[tuple[ProcessSpec, tuple[str, ...]]]:
+    """The children to launch, each with its archer command line (``()`` for ``argv`` processes)."""
+    routed = _route_overrides(profile, overrides)
+    values = {
+        "python": sys.executable,
+        "robot": robot,
+        "zenoh_config": str(zenoh_config),
+        "sessions_dir": str(sessions_dir),
+        "profile": profile_name,
+    }
+    out: list[tuple[ProcessSpec, tuple[str, ...]]] = []
+    for name, entry in profile.processes.items():
+        if not entry.enabled or name in without:
+            continue
+        env = {ZENOH_CONFIG_ENV: str(zenoh_config), **entry.env}
+        if entry.argv:
+            spec = ProcessSpec(name, _substitute(name, entry.argv, values), env=env, optional=entry.optional)
+            out.append((spec, ()))
+            continue
+        sets = [*entry.set, *routed.get(name, ())]
+        command = (
+            *_substitute(name, entry.cmd, values),
+            "--zenoh-config",
+            str(zenoh_config),
+            "--robot",
+            robot,
+            *(arg for kv in sets for arg in ("--set", kv)),
+            *(_substitute(name, entry.autostart_args, values) if autostart else ()),
+        )
+        argv = (sys.executable, "-m", "deploy.cli", *command)
+        out.append((ProcessSpec(name, argv, env=env, optional=entry.optional), command))
+    if not out:
+        raise DeployError(f"profile {profile_name!r}: every process is disabled or left out")
+    return out
+
+
+def _route_overrides(profile: Profile, overrides: Sequence[str]) -> dict[str, list[str]]:
+    routed: dict[str, list[str]] = {}
+    for text in overrides:
+        path, _ = core_config.parse_override(text)
+        name = path[0]
+        entry = profile.processes.get(name)
+        if entry is None or len(path) < 2:
+            raise DeployError(
+                f"--set {text!r}: expected PROCESS.KEY=VALUE with PROCESS one of {', '.join(profile.processes)}"
+            )
+        if not entry.cmd:
+            raise DeployError(f"--set {text!r}: process {name} is not an archer command (it takes no --set)")
+        routed.setdefault(name, []).append(text.split(".", 1)[1])
+    return routed
+
+
+def _substitute(name: str, args: Sequence[str], values: Mapping[str, str]) -> tuple[str, ...]:
+    try:
+        return tuple(string.Template(a).substitute(values) for a in args)
+    except (KeyError, ValueError) as exc:
+        raise DeployError(
+            f"process {name}: bad placeholder {exc} in {list(args)} (known: {', '.join('${' + k + '}' for k in values)})"
+        ) from None
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def check_commands(specs: Sequence[tuple[ProcessSpec, tuple[str, ...]]], profile_name: str) -> None:
+    """Fail unless every archer subcommand is registered and accepts its command line (parsed here)."""
+    from deploy.cli import COMMAND_MODULES, build_parser
+
+    parser = build_parser()
+    commands = _subcommands(parser)
+    missing = [(spec.name, command[0]) for spec, command in specs if command and command[0] not in commands]
+    if missing:
+        listed = ", ".join(f"`archer {cmd}` (process {name})" for name, cmd in missing)
+        raise DeployError(
+            f"profile {profile_name!r} needs {listed}, not available in this build; registered commands: "
+            f"{', '.join(sorted(commands))} (deploy/cli.py COMMAND_MODULES = {list(COMMAND_MODULES)}). "
+            "Leave processes out with --no-dashboard / --no-record or disable them in the profile."
+        )
+    for spec, command in specs:
+        if not command:
+            continue
+        stderr = io.StringIO()
+        try:
+            with contextlib.redirect_stderr(stderr), contextlib.redirect_stdout(io.StringIO()):
+                commands[command[0]].parse_args(list(command[1:]))
+        except SystemExit:
+            lines = [line for line in stderr.getvalue().splitlines() if line.strip()]
+            detail = lines[-1] if lines else "rejected"
+            raise DeployError(
+                f"process {spec.name}: `archer {' '.join(command)}` is not accepted by `archer {command[0]}`: {detail}"
+            ) from None
+
+
+def _subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return dict(action.choices)
+    return {}
+
+
+def _with_dashboard_probe(spec: ProcessSpec, url: str) -> ProcessSpec:
+    """``spec`` with a readiness probe: a URL in its output, or the configured port accepting connections."""
+    parts = urlsplit(url)
+    tcp = (parts.hostname, parts.port) if parts.hostname and parts.port else None
+    probe = ReadyProbe(pattern=DASHBOARD_URL_PATTERN, tcp=tcp)
+    return ProcessSpec(spec.name, spec.argv, env=spec.env, optional=spec.optional, cwd=spec.cwd, ready=probe)

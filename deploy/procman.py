@@ -1,0 +1,505 @@
+"""The process supervisor behind ``archer up``: start children, stream their output, stop them cleanly.
+
+:class:`ProcessManager` runs a list of :class:`ProcessSpec` (a name, a command
+line, extra environment, whether it is optional, an optional readiness probe):
+
+- each child runs in its own session (so its own process group): a Ctrl-C in the
+  terminal reaches only the supervisor, which then stops the children itself;
+- each child's stdout and stderr (merged, so their order is kept) are streamed
+  line by line to ``out`` behind an aligned ``[name]`` prefix, colored when
+  ``out`` is a terminal (and ``NO_COLOR`` is not set); the supervisor's own lines
+  carry ``[archer]``; ``PYTHONUNBUFFERED=1`` is set so Python children stream;
+- the run ends on SIGINT / SIGTERM, after ``duration`` seconds, when a required
+  child exits (any exit of a long-running process is a failure: the rest are
+  stopped and the result is non-zero) or when every child has exited; an optional
+  child that exits only gives a warning. A child's exit is reported with its
+  name, exit code / signal, runtime and the last lines of its output;
+- stopping is an escalation, every step bounded: SIGINT to every child's process
+  group, wait ``grace`` s; SIGTERM, wait ``term_timeout`` s; SIGKILL, wait
+  ``kill_timeout`` s. Another Ctrl-C while stopping skips to the next step.
+  Once a child has exited, whatever is left in its process group is killed, so
+  no grandchild outlives it;
+- :meth:`ProcessManager.run` returns a :class:`RunSummary`: the exit code (0 when
+  the stop was requested — duration or signal — and no required child failed, 1
+  otherwise), the reason, and per child its exit code, runtime and how it ended.
+
+Readiness (:class:`ReadyProbe`): a child is *ready* when a line of its output
+matches ``pattern`` (the first group, or the whole match, is the detail) or when
+a TCP connection to ``tcp`` succeeds; ``on_ready(name, detail)`` is called once.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from types import FrameType
+from typing import IO, Literal, TextIO
+
+from deploy.errors import DeployError
+
+#: How a child ended: it exited by itself, or after the supervisor's SIGINT / SIGTERM / SIGKILL;
+#: "not started" when the run ended before it was launched; "unreaped" when even SIGKILL did not end it in time.
+Ending = Literal["exited", "SIGINT", "SIGTERM", "SIGKILL", "not started", "unreaped"]
+
+#: Name of the supervisor's own output prefix.
+LABEL = "archer"
+#: Seconds between checks of the children, the clock and the signals.
+POLL_S = 0.05
+#: Seconds between TCP readiness attempts.
+TCP_PROBE_PERIOD_S = 0.25
+#: Seconds waited for the rest of an exited child's output before reporting it.
+TAIL_WAIT_S = 1.0
+#: Seconds waited for a reader thread after its child's pipe closed.
+READER_JOIN_S = 1.0
+
+_ENDINGS: Mapping[signal.Signals, Ending] = {
+    signal.SIGINT: "SIGINT",
+    signal.SIGTERM: "SIGTERM",
+    signal.SIGKILL: "SIGKILL",
+}
+_COLORS = ("36", "33", "35", "32", "34", "91", "96", "93", "95", "92")
+_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+@dataclass(frozen=True, slots=True)
+class ReadyProbe:
+    """When a child counts as ready: an output line matching ``pattern``, or ``tcp`` = (host, port) accepting."""
+
+    pattern: str | None = None
+    tcp: tuple[str, int] | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class ProcessSpec:
+    """A child: ``name`` (``[A-Za-z0-9_.-]``), ``argv``, ``env`` added to the supervisor's environment,
+    ``optional`` (may exit with a warning), ``cwd``, ``ready`` probe."""
+
+    name: str
+    argv: tuple[str, ...]
+    env: Mapping[str, str] = field(default_factory=dict)
+    optional: bool = False
+    cwd: str | None = None
+    ready: ReadyProbe | None = None
+
+    def __post_init__(self) -> None:
+        if not _NAME.match(self.name):
+            raise DeployError(f"process name {self.name!r}: must be 1+ characters of [A-Za-z0-9_.-]")
+        if not self.argv:
+            raise DeployError(f"process {self.name}: empty command line")
+
+
+@dataclass(frozen=True, slots=True)
+class StopPolicy:
+    """Seconds to wait after SIGINT (``grace``), after SIGTERM (``term_timeout``), after SIGKILL (``kill_timeout``)."""
+
+    grace: float = 5.0
+    term_timeout: float = 3.0
+    kill_timeout: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name in ("grace", "term_timeout", "kill_timeout"):
+            if not getattr(self, name) > 0.0:
+                raise DeployError(f"stop policy {name} must be > 0 s, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class ChildResult:
+    """How one child ended: ``returncode`` (negative: killed by that signal; None: not started / unreaped),
+    ``runtime`` s, ``ended`` (see :data:`Ending`), the ``last_lines`` of its output."""
+
+    name: str
+    argv: tuple[str, ...]
+    optional: bool
+    returncode: int | None
+    runtime: float
+    ended: Ending
+    last_lines: tuple[str, ...]
+
+    @property
+    def exit_description(self) -> str:
+        return _describe_exit(self.returncode)
+
+
+@dataclass(frozen=True, slots=True)
+class RunSummary:
+    """The result of a run: ``exit_code`` (0 = requested stop, no required failure), ``reason``, ``children``."""
+
+    exit_code: int
+    reason: str
+    children: tuple[ChildResult, ...]
+
+    def child(self, name: str) -> ChildResult:
+        for c in self.children:
+            if c.name == name:
+                return c
+        raise KeyError(name)
+
+    def format(self) -> str:
+        """A small table: one row per child."""
+        width = max([len("process"), *(len(c.name) for c in self.children)])
+        rows = [f"{'process':<{width}}  {'result':<22}  {'runtime':>9}  ended"]
+        for c in self.children:
+            kind = " (optional)" if c.optional else ""
+            rows.append(f"{c.name:<{width}}  {c.exit_description:<22}  {c.runtime:>8.1f}s  {c.ended}{kind}")
+        return "\n".join(rows)
+
+
+def _describe_exit(returncode: int | None) -> str:
+    if returncode is None:
+        return "no exit code"
+    if returncode < 0:
+        try:
+            return f"killed by {signal.Signals(-returncode).name}"
+        except ValueError:
+            return f"killed by signal {-returncode}"
+    return f"exit code {returncode}"
+
+
+class _Child:
+    """Bookkeeping of one launched child."""
+
+    def __init__(self, spec: ProcessSpec, tail_lines: int) -> None:
+        self.spec = spec
+        self.popen: subprocess.Popen[bytes] | None = None
+        self.reader: threading.Thread | None = None
+        self.started_at = 0.0
+        self.ended_at: float | None = None
+        self.returncode: int | None = None
+        self.stop_signal: Ending = "exited"
+        self.eof = False
+        self.ready = False
+        self.next_tcp_probe = 0.0
+        self.tail: deque[str] = deque(maxlen=tail_lines)
+        self.pattern = re.compile(spec.ready.pattern) if spec.ready and spec.ready.pattern else None
+
+    @property
+    def running(self) -> bool:
+        return self.popen is not None and self.returncode is None
+
+
+class ProcessManager:
+    """Runs :class:`ProcessSpec` children until a stop; see the module docstring.
+
+    ``out`` receives every line; ``color`` forces colors on/off (None: when ``out``
+    is a terminal and ``NO_COLOR`` is unset); ``tail_lines`` lines of each child's
+    output are kept for its exit report; ``on_ready(name, detail)`` is called
+    when a child's :class:`ReadyProbe` fires (default: a line on ``out``);
+    ``clock`` is the monotonic clock used for runtimes and the duration.
+    """
+
+    def __init__(
+        self,
+        specs: Sequence[ProcessSpec],
+        *,
+        out: TextIO | None = None,
+        color: bool | None = None,
+        stop: StopPolicy | None = None,
+        tail_lines: int = 20,
+        on_ready: Callable[[str, str], None] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        names = [s.name for s in specs]
+        duplicates = sorted({n for n in names if names.count(n) > 1})
+        if duplicates:
+            raise DeployError(f"duplicate process names: {', '.join(duplicates)}")
+        if LABEL in names:
+            raise DeployError(f"process name {LABEL!r} is reserved for the supervisor's own messages")
+        self._out = out if out is not None else sys.stdout
+        if color is None:
+            color = _isatty(self._out) and not os.environ.get("NO_COLOR")
+        self._color = color
+        self._stop = stop if stop is not None else StopPolicy()
+        self._on_ready = on_ready
+        self._clock = clock
+        self._children = [_Child(s, tail_lines) for s in specs]
+        self._width = max(len(n) for n in [*names, LABEL]) + 2
+        self._lines: queue.Queue[tuple[int, str | None]] = queue.Queue()
+        self._signals: list[int] = []
+        self._stop_reason = ""
+        self._used = False
+
+    # ------------------------------------------------------------------ public
+
+    def run(self, duration: float | None = None) -> RunSummary:
+        """Start every child, supervise until a stop, stop them all; at most once per manager."""
+        if self._used:
+            raise DeployError("a ProcessManager runs once; make a new one")
+        self._used = True
+        if duration is not None and not duration > 0.0:
+            raise DeployError(f"duration must be > 0 s, got {duration!r}")
+        previous = self._install_signal_handlers()
+        try:
+            exit_code, reason = self._start_all()
+            if not reason:
+                exit_code, reason = self._supervise(duration)
+            self._say(f"stopping: {reason}")
+            self._stop_all()
+            self._join_readers()
+        finally:
+            self._restore_signal_handlers(previous)
+        return self._summary(exit_code, reason)
+
+    def request_stop(self, reason: str) -> None:
+        """Ask a running :meth:`run` to stop everything (e.g. from an ``on_ready`` callback); the run exits 0."""
+        if not self._stop_reason:
+            self._stop_reason = reason or "stop requested"
+
+    # ------------------------------------------------------------------ phases
+
+    def _start_all(self) -> tuple[int, str]:
+        env_base = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        for index, child in enumerate(self._children):
+            if self._signals:
+                return 0, f"{signal.Signals(self._signals[0]).name} received while starting"
+            spec = child.spec
+            try:
+                child.popen = subprocess.Popen(
+                    list(spec.argv),
+                    stdin=subprocess.DEVNULL,
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.STDOUT,
+                    env={**env_base, **spec.env},
+                    cwd=spec.cwd,
+                    start_new_session=True,
+                )
+            except OSError as exc:
+                self._say(f"could not start {spec.name} ({' '.join(spec.argv)}): {exc}")
+                return 1, f"could not start {spec.name}: {exc}"
+            child.started_at = self._clock()
+            child.next_tcp_probe = child.started_at
+            assert child.popen.stdout is not None
+            child.reader = threading.Thread(
+                target=_read_lines,
+                args=(index, child.popen.stdout, self._lines),
+                name=f"procman-{spec.name}",
+                daemon=True,
+            )
+            child.reader.start()
+            kind = " (optional)" if spec.optional else ""
+            self._say(f"started {spec.name}{kind} pid {child.popen.pid}: {' '.join(spec.argv)}")
+        return 0, ""
+
+    def _supervise(self, duration: float | None) -> tuple[int, str]:
+        started = self._clock()
+        while True:
+            self._pump(POLL_S)
+            self._probe_ready()
+            for child in self._children:
+                if child.running and self._reap(child):
+                    failure = self._report_exit(child)
+                    if failure:
+                        return 1, failure
+            if self._signals:
+                return 0, f"{signal.Signals(self._signals[0]).name} received"
+            if self._stop_reason:
+                return 0, self._stop_reason
+            if duration is not None and self._clock() - started >= duration:
+                return 0, f"duration {duration:g} s reached"
+            if not any(c.running for c in self._children):
+                return 0, "every process exited"
+
+    def _stop_all(self) -> None:
+        steps = (
+            (signal.SIGINT, self._stop.grace),
+            (signal.SIGTERM, self._stop.term_timeout),
+            (signal.SIGKILL, self._stop.kill_timeout),
+        )
+        for sig, timeout in steps:
+            alive = [c for c in self._children if c.running and not self._reap(c)]
+            if not alive:
+                break
+            if sig != signal.SIGINT:
+                self._say(f"{', '.join(c.spec.name for c in alive)} still running: sending {sig.name}")
+            for child in alive:
+                child.stop_signal = _ENDINGS[sig]
+                self._signal_group(child, sig)
+            signals_before = len(self._signals)
+            deadline = self._clock() + timeout
+            while self._clock() < deadline and len(self._signals) == signals_before:
+                self._pump(min(POLL_S, max(0.0, deadline - self._clock())))
+                if not [c for c in alive if c.running and not self._reap(c)]:
+                    break
+        for child in self._children:
+            if child.running and not self._reap(child):
+                child.stop_signal = "unreaped"
+                self._say(f"{child.spec.name} (pid {child.popen.pid if child.popen else '?'}) did not exit after SIGKILL")
+        self._pump(0.0)
+
+    def _join_readers(self) -> None:
+        deadline = self._clock() + READER_JOIN_S
+        for child in self._children:
+            if child.reader is not None:
+                child.reader.join(timeout=max(0.0, deadline - self._clock()))
+        self._pump(0.0)
+
+    # ------------------------------------------------------------------ children
+
+    def _reap(self, child: _Child) -> bool:
+        """True once ``child`` has exited; kills what is left of its process group, then reaps it."""
+        popen = child.popen
+        if popen is None:
+            return False
+        if child.returncode is not None:
+            return True
+        try:
+            info = os.waitid(os.P_PID, popen.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT)
+        except ChildProcessError:
+            info = None
+            if popen.poll() is None:
+                return False
+        else:
+            if info is None:
+                return False
+            # The exited leader is a zombie until reaped, so its group id cannot be reused yet.
+            self._signal_group(child, signal.SIGKILL)
+        child.returncode = popen.wait(timeout=READER_JOIN_S)
+        child.ended_at = self._clock()
+        return True
+
+    def _signal_group(self, child: _Child, sig: signal.Signals) -> None:
+        if child.popen is None:
+            return
+        try:
+            os.killpg(child.popen.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+    def _report_exit(self, child: _Child) -> str:
+        """Report an unrequested exit; the failure reason when the child was required, else ""."""
+        deadline = self._clock() + TAIL_WAIT_S
+        while not child.eof and self._clock() < deadline:
+            self._pump(POLL_S)
+        spec = child.spec
+        runtime = (child.ended_at or self._clock()) - child.started_at
+        what = _describe_exit(child.returncode)
+        if spec.optional:
+            self._say(f"warning: optional process {spec.name} ended ({what}) after {runtime:.1f} s; continuing")
+        else:
+            self._say(f"required process {spec.name} ended ({what}) after {runtime:.1f} s")
+        if child.tail:
+            self._say(f"last output of {spec.name}:")
+            for line in child.tail:
+                self._say(f"  | {line}")
+        return "" if spec.optional else f"required process {spec.name} ended ({what})"
+
+    def _probe_ready(self) -> None:
+        now = self._clock()
+        for child in self._children:
+            probe = child.spec.ready
+            if child.ready or probe is None or probe.tcp is None or not child.running or now < child.next_tcp_probe:
+                continue
+            child.next_tcp_probe = now + TCP_PROBE_PERIOD_S
+            host, port = probe.tcp
+            try:
+                with socket.create_connection((host, port), timeout=0.1):
+                    pass
+            except OSError:
+                continue
+            self._mark_ready(child, f"{host}:{port}")
+
+    def _mark_ready(self, child: _Child, detail: str) -> None:
+        child.ready = True
+        if self._on_ready is not None:
+            self._on_ready(child.spec.name, detail)
+        else:
+            self._say(f"{child.spec.name} ready: {detail}")
+
+    # ------------------------------------------------------------------ output
+
+    def _pump(self, timeout: float) -> None:
+        """Print every queued line, waiting up to ``timeout`` s for the first."""
+        try:
+            item = self._lines.get(timeout=timeout) if timeout > 0.0 else self._lines.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            index, line = item
+            child = self._children[index]
+            if line is None:
+                child.eof = True
+            else:
+                child.tail.append(line)
+                self._write(child.spec.name, index, line)
+                if child.pattern is not None and not child.ready:
+                    match = child.pattern.search(line)
+                    if match:
+                        self._mark_ready(child, match.group(1) if match.groups() else match.group(0))
+            try:
+                item = self._lines.get_nowait()
+            except queue.Empty:
+                return
+
+    def _say(self, text: str) -> None:
+        self._write(LABEL, None, text)
+
+    def _write(self, name: str, index: int | None, text: str) -> None:
+        prefix = f"[{name}]".ljust(self._width)
+        if self._color:
+            code = "1" if index is None else _COLORS[index % len(_COLORS)]
+            prefix = f"\x1b[{code}m{prefix}\x1b[0m"
+        self._out.write(f"{prefix} {text}\n")
+        self._out.flush()
+
+    def _summary(self, exit_code: int, reason: str) -> RunSummary:
+        results = []
+        for child in self._children:
+            if child.popen is None:
+                results.append(ChildResult(child.spec.name, child.spec.argv, child.spec.optional, None, 0.0, "not started", ()))
+                continue
+            end = child.ended_at if child.ended_at is not None else self._clock()
+            results.append(
+                ChildResult(
+                    name=child.spec.name,
+                    argv=child.spec.argv,
+                    optional=child.spec.optional,
+                    returncode=child.returncode,
+                    runtime=end - child.started_at,
+                    ended=child.stop_signal,
+                    last_lines=tuple(child.tail),
+                )
+            )
+        return RunSummary(exit_code=exit_code, reason=reason, children=tuple(results))
+
+    # ------------------------------------------------------------------ signals
+
+    def _install_signal_handlers(self) -> dict[int, object]:
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+        previous: dict[int, object] = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, self._on_signal)
+        return previous
+
+    def _restore_signal_handlers(self, previous: Mapping[int, object]) -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)  # type: ignore[arg-type]
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        self._signals.append(signum)
+
+
+def _read_lines(index: int, pipe: IO[bytes], lines: queue.Queue[tuple[int, str | None]]) -> None:
+    """Reader thread: queue each line of ``pipe`` (decoded, without its newline), then ``None`` at EOF."""
+    try:
+        for raw in iter(pipe.readline, b""):
+            lines.put((index, raw.decode("utf-8", errors="replace").rstrip("\r\n")))
+    finally:
+        pipe.close()
+        lines.put((index, None))
+
+
+def _isatty(stream: TextIO) -> bool:
+    try:
+        return stream.isatty()
+    except (AttributeError, ValueError):
+        return False

@@ -1,0 +1,260 @@
+r"""State estimation from the robot's sensors (IMU, mocap, encoders); never from the twin's truth.
+
+- **Orientation, rate**: the IMU quaternion (normalized, wxyz) and the gyro minus
+  the configured bias ``gyro_bias_body`` (rad/s).
+- **Foot**: ℓ from the encoder; ℓ̇ by differencing ℓ over the loop period and a
+  first-order low-pass of time constant ``foot_velocity_tau`` s.
+- **Contact** from the foot deflection, with hysteresis. The cable may hold the
+  spring compressed in flight, so the test is on the *excess* deflection, the
+  part that the spring, its damper and the known cable force ``f`` (the last
+  command) do not explain — the ground force over k:
+
+      ε = ℓ + (b ℓ̇ − f) / k,    contact ← ε > contact_on,    no contact ← ε < contact_off.
+
+  With the cable slack (``f = 0``) this is ``ℓ + b ℓ̇/k > threshold``. A new
+  contact is not declared within ``contact_min_flight`` s of the last lift-off:
+  the foot rebounding off its hard stop right after lift-off makes ε ring by up
+  to ≈ 2.6 mm (measured in the twin), close to ``contact_on``.
+- **Position, velocity** of the torso origin (world m, m/s): an α-β filter on
+  mocap with latency compensation. Between samples the estimate is propagated
+  each loop: in flight ballistically (``a = −g e_z``); in stance with the leg
+  force along the leg, ``a = −g e_z + R e_z k ε / m``, and the velocity pulled
+  (time constant ``stance_velocity_tau``) towards the leg kinematics of a pinned
+  foot, ``v_kin = −R (ω × d + ℓ̇ e_z)``, ``d = (0, 0, z_foot + ℓ − r_foot)``.
+  A mocap sample of the marker taken at ``t_s`` (``mocap_t``, or ``t −
+  mocap_latency`` when unstamped) is converted to the torso origin with the
+  orientation estimated at ``t_s``, ``p_s = p_marker − R(q(t_s)) r_marker``, and
+  compared with the estimate kept in the history at ``t_s``:
+  ``e = p_s − p̂(t_s)``. The correction ``δp = α e``, ``δv = β e / T_mocap`` is
+  applied at ``t_s`` and carried forward to every later history entry and to now
+  with the linear propagation model: ``p(t_i) += δp + δv (t_i − t_s)``,
+  ``v(t_i) += δv``. So a delayed sample corrects the present, not the past.
+- **Wheels**: the encoder angles and speeds as read.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from core import messages
+from core.params import Robot
+from core.so3 import quat_normalize_wxyz, quat_rotate_wxyz
+from lowlevel.config import EstimatorConfig
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class SensorReadingLike(Protocol):
+    """What a backend's sensors give each loop (``sim.sensors.SensorReading`` has these)."""
+
+    @property
+    def imu_quat_wxyz(self) -> FloatArray: ...
+    @property
+    def imu_gyro_body(self) -> FloatArray: ...
+    @property
+    def mocap_position(self) -> FloatArray | None: ...
+    @property
+    def mocap_t(self) -> float | None: ...
+    @property
+    def wheel_angles(self) -> FloatArray: ...
+    @property
+    def wheel_speeds(self) -> FloatArray: ...
+    @property
+    def foot_deflection(self) -> float: ...
+
+
+@dataclass(frozen=True, slots=True)
+class Estimate:
+    """The estimated state at robot time ``t`` (s), with the wire ``State`` field names.
+
+    ``position`` torso origin world m, ``quat_wxyz`` body → world, ``velocity``
+    world m/s, ``angular_velocity_body`` rad/s, ``contact`` foot on the ground,
+    ``wheel_angles`` rad, ``wheel_speeds`` rad/s, ``foot_deflection`` m,
+    ``foot_velocity`` m/s; ``position_valid`` False before the first mocap sample
+    or after ``mocap_timeout`` s without one; ``excess_deflection`` ε m (the
+    contact statistic).
+    """
+
+    t: float
+    position: FloatArray
+    quat_wxyz: FloatArray
+    velocity: FloatArray
+    angular_velocity_body: FloatArray
+    contact: bool
+    wheel_angles: FloatArray
+    wheel_speeds: FloatArray
+    foot_deflection: float
+    foot_velocity: float
+    position_valid: bool
+    excess_deflection: float
+
+    def to_message(self, seq: int = 0) -> messages.State:
+        """The wire ``State`` message of this estimate."""
+        return messages.State(
+            seq=seq,
+            t=self.t,
+            position=messages.as_vec3(self.position),
+            quat_wxyz=messages.as_quat_wxyz(self.quat_wxyz),
+            velocity=messages.as_vec3(self.velocity),
+            angular_velocity_body=messages.as_vec3(self.angular_velocity_body),
+            contact=self.contact,
+            wheel_angles=messages.as_vec3(self.wheel_angles),
+            wheel_speeds=messages.as_vec3(self.wheel_speeds),
+            foot_deflection=self.foot_deflection,
+            foot_velocity=self.foot_velocity,
+        )
+
+
+class Estimator:
+    """The lowlevel's estimator; :meth:`update` once per loop with the sensor reading."""
+
+    def __init__(self, robot: Robot, config: EstimatorConfig, *, dt: float) -> None:
+        self.config = config
+        self.gravity = float(robot.gravity)
+        self.mass = float(robot.total_mass)
+        self.stiffness = float(robot.limits.spring_stiffness)
+        self.damping = float(robot.foot.spring_damping)
+        self.foot_offset_z = float(robot.foot.rest_offset_z - robot.foot.contact_radius)
+        self.marker_offset_body = np.asarray(robot.sensors.mocap_marker_offset, dtype=np.float64)
+        self.gyro_bias_body = np.asarray(config.gyro_bias_body, dtype=np.float64)
+        self._n_history = max(2, math.ceil(config.history / dt) + 2)
+        self._hist_t = np.full(self._n_history, -math.inf)
+        self._hist_p = np.zeros((self._n_history, 3))
+        self._hist_v = np.zeros((self._n_history, 3))
+        self._hist_q = np.zeros((self._n_history, 4))
+        self.mocap_rejected = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything: no position until the next mocap sample, no contact."""
+        self._t: float | None = None
+        self._p = np.zeros(3)
+        self._v = np.zeros(3)
+        self._q = np.array([1.0, 0.0, 0.0, 0.0])
+        self._omega = np.zeros(3)
+        self._deflection = 0.0
+        self._deflection_rate = 0.0
+        self._excess = 0.0
+        self._contact = False
+        self._t_liftoff = -math.inf
+        self._wheel_angles = np.zeros(3)
+        self._wheel_speeds = np.zeros(3)
+        self._position_init = False
+        self._t_last_mocap = -math.inf
+        self._hist_t[:] = -math.inf
+        self._head = 0
+
+    @property
+    def estimate(self) -> Estimate:
+        """The latest estimate (copies)."""
+        t = self._t if self._t is not None else 0.0
+        return Estimate(
+            t=t,
+            position=self._p.copy(),
+            quat_wxyz=self._q.copy(),
+            velocity=self._v.copy(),
+            angular_velocity_body=self._omega.copy(),
+            contact=self._contact,
+            wheel_angles=self._wheel_angles.copy(),
+            wheel_speeds=self._wheel_speeds.copy(),
+            foot_deflection=self._deflection,
+            foot_velocity=self._deflection_rate,
+            position_valid=self._position_init and (t - self._t_last_mocap) <= self.config.mocap_timeout,
+            excess_deflection=self._excess,
+        )
+
+    def update(self, reading: SensorReadingLike, t: float, foot_force_n: float) -> Estimate:
+        """Fold in one reading at robot time ``t`` (s); ``foot_force_n`` the cable force in effect (N).
+
+        The reading must be finite (the controller checks before calling).
+        """
+        cfg = self.config
+        dt = 0.0 if self._t is None else t - self._t
+        self._q = quat_normalize_wxyz(np.asarray(reading.imu_quat_wxyz, dtype=np.float64))
+        self._omega = np.asarray(reading.imu_gyro_body, dtype=np.float64) - self.gyro_bias_body
+        self._wheel_angles = np.asarray(reading.wheel_angles, dtype=np.float64).copy()
+        self._wheel_speeds = np.asarray(reading.wheel_speeds, dtype=np.float64).copy()
+
+        deflection = float(reading.foot_deflection)
+        if dt > 0.0:
+            raw_rate = (deflection - self._deflection) / dt
+            gain = dt / (cfg.foot_velocity_tau + dt)
+            self._deflection_rate += gain * (raw_rate - self._deflection_rate)
+        self._deflection = deflection
+        self._excess = deflection + (self.damping * self._deflection_rate - foot_force_n) / self.stiffness
+        if self._contact and self._excess < cfg.contact_off:
+            self._contact = False
+            self._t_liftoff = t
+        elif not self._contact and self._excess > cfg.contact_on and t - self._t_liftoff >= cfg.contact_min_flight:
+            self._contact = True
+
+        if self._position_init and dt > 0.0:
+            self._propagate(dt)
+        self._t = t
+        self._push_history()
+        if reading.mocap_position is not None:
+            t_sample = reading.mocap_t if reading.mocap_t is not None else t - cfg.mocap_latency
+            self._fuse_mocap(np.asarray(reading.mocap_position, dtype=np.float64), float(t_sample), t)
+        return self.estimate
+
+    def _propagate(self, dt: float) -> None:
+        """Advance p̂, v̂ by ``dt`` s: ballistic in flight, leg force and leg kinematics in stance."""
+        acc = np.array([0.0, 0.0, -self.gravity])
+        if self._contact:
+            leg_force = max(0.0, self.stiffness * self._excess)
+            acc = acc + quat_rotate_wxyz(self._q, np.array([0.0, 0.0, leg_force / self.mass]))
+        self._p = self._p + self._v * dt + 0.5 * acc * dt * dt
+        self._v = self._v + acc * dt
+        if self._contact and self.config.stance_velocity_tau > 0.0:
+            d = np.array([0.0, 0.0, self.foot_offset_z + self._deflection])
+            v_leg = -quat_rotate_wxyz(self._q, np.cross(self._omega, d) + np.array([0.0, 0.0, self._deflection_rate]))
+            gain = dt / (self.config.stance_velocity_tau + dt)
+            self._v = self._v + gain * (v_leg - self._v)
+
+    def _push_history(self) -> None:
+        i = self._head
+        self._hist_t[i] = self._t if self._t is not None else 0.0
+        self._hist_p[i] = self._p
+        self._hist_v[i] = self._v
+        self._hist_q[i] = self._q
+        self._head = (i + 1) % self._n_history
+
+    def _fuse_mocap(self, marker_world: FloatArray, t_sample: float, t_now: float) -> None:
+        """α-β correction from a marker sample taken at ``t_sample`` (s), carried forward to ``t_now``."""
+        cfg = self.config
+        if not (np.all(np.isfinite(marker_world)) and math.isfinite(t_sample)) or t_sample > t_now + 1e-9:
+            self.mocap_rejected += 1
+            return
+        valid = np.isfinite(self._hist_t) & (self._hist_t <= t_sample + 1e-9)
+        if not np.any(valid):
+            if self._position_init:
+                self.mocap_rejected += 1
+                return
+            index = (self._head - 1) % self._n_history
+        else:
+            candidates = np.where(valid, self._hist_t, -math.inf)
+            index = int(np.argmax(candidates))
+        q_sample = self._hist_q[index]
+        measured = marker_world - quat_rotate_wxyz(q_sample, self.marker_offset_body)
+        self._t_last_mocap = t_now
+        if not self._position_init:
+            self._p = measured
+            self._v = np.zeros(3)
+            self._position_init = True
+            self._hist_t[:] = -math.inf
+            self._push_history()
+            return
+        error = measured - self._hist_p[index]
+        delta_p = cfg.mocap_alpha * error
+        delta_v = (cfg.mocap_beta / cfg.mocap_period) * error
+        later = np.isfinite(self._hist_t) & (self._hist_t >= self._hist_t[index])
+        lag = np.where(later, self._hist_t - self._hist_t[index], 0.0)
+        self._hist_p[later] += delta_p + np.outer(lag[later], delta_v)
+        self._hist_v[later] += delta_v
+        self._p = self._p + delta_p + delta_v * (t_now - self._hist_t[index])
+        self._v = self._v + delta_v

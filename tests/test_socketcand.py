@@ -1,0 +1,268 @@
+"""The socketcand server: protocol functions, real python-can clients over TCP on 127.0.0.1."""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import pytest
+from can.interfaces.socketcand.socketcand import (
+    convert_ascii_message_to_can_message,
+    convert_can_message_to_ascii_message,
+)
+
+from hil.errors import ProtocolError
+from hil.socketcand import (
+    Echo,
+    LineSplitter,
+    Mode,
+    Open,
+    Send,
+    SocketcandServer,
+    format_frame,
+    frame_bits,
+    parse_line,
+)
+
+
+def _client(server: SocketcandServer) -> can.BusABC:
+    return can.Bus(interface="socketcand", host="127.0.0.1", port=server.port, channel="can0")
+
+
+def _frames() -> list[can.Message]:
+    frames = []
+    for n in range(9):
+        frames.append(can.Message(arbitration_id=0x100 + n, data=bytes(range(n)), is_extended_id=False))
+        frames.append(can.Message(arbitration_id=0x1ABC_DE00 + n, data=bytes(range(255, 255 - n, -1)), is_extended_id=True))
+    frames.append(can.Message(arbitration_id=0x7FF, data=b"\x00" * 8, is_extended_id=False))
+    frames.append(can.Message(arbitration_id=0x000, data=b"", is_extended_id=False))
+    return frames
+
+
+def _recv_all(bus: can.BusABC, n: int) -> list[can.Message]:
+    out = []
+    while len(out) < n:
+        msg = bus.recv(timeout=5.0)
+        assert msg is not None, f"received {len(out)} of {n} frames"
+        out.append(msg)
+    return out
+
+
+@pytest.fixture
+def server() -> Iterator[SocketcandServer]:
+    with SocketcandServer(port=0) as srv:
+        yield srv
+
+
+# --- pure functions ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("msg", _frames())
+def test_send_lines_from_python_can_parse_back(msg: can.Message) -> None:
+    line = convert_can_message_to_ascii_message(msg).encode()
+    command = parse_line(line)
+    assert isinstance(command, Send)
+    parsed = command.message
+    assert (parsed.arbitration_id, parsed.is_extended_id, bytes(parsed.data)) == (
+        msg.arbitration_id,
+        msg.is_extended_id,
+        bytes(msg.data),
+    )
+
+
+@pytest.mark.parametrize("msg", _frames())
+def test_format_frame_is_what_python_can_parses(msg: can.Message) -> None:
+    msg.timestamp = 1234.000567
+    parsed = convert_ascii_message_to_can_message(format_frame(msg).decode())
+    assert parsed is not None
+    assert parsed.arbitration_id == msg.arbitration_id
+    assert parsed.is_extended_id == msg.is_extended_id
+    assert bytes(parsed.data) == bytes(msg.data)
+    assert parsed.timestamp == pytest.approx(1234.000567, abs=1e-6)
+
+
+def test_error_frame_format_is_parsed_as_error() -> None:
+    msg = can.Message(arbitration_id=0x40, is_error_frame=True, timestamp=5.5)
+    parsed = convert_ascii_message_to_can_message(format_frame(msg).decode())
+    assert parsed is not None and parsed.is_error_frame and parsed.arbitration_id == 0x40
+
+
+def test_parse_line_commands() -> None:
+    assert parse_line(b"< open can0 >") == Open("can0")
+    assert parse_line(b"< rawmode >") == Mode("rawmode")
+    assert parse_line(b"< echo >") == Echo()
+
+
+@pytest.mark.parametrize(
+    "line",
+    [
+        b"< send 800 1 0 >",  # 11-bit id too large
+        b"< send 123 9 0 0 0 0 0 0 0 0 0 >",  # dlc > 8
+        b"< send 123 2 1 >",  # fewer bytes than dlc
+        b"< send 123 1 100 >",  # byte with 3 digits
+        b"< send 12G 1 0 >",  # not hex
+        b"< send 123456789 0 >",  # 9-digit id
+        b"< fly me >",
+        b"< >",
+        b"send 123 0",
+        b"< open >",
+        b"< send \xff 0 >",
+    ],
+)
+def test_parse_line_rejects_garbage(line: bytes) -> None:
+    with pytest.raises(ProtocolError):
+        parse_line(line)
+
+
+def test_line_splitter_discards_garbage_and_handles_partial_elements() -> None:
+    splitter = LineSplitter()
+    assert splitter.feed(b"junk< hi") == []
+    assert splitter.feed(b" >< send 1") == [b"< hi >"]
+    assert splitter.feed(b"23 0  >") == [b"< send 123 0  >"]
+    assert splitter.discarded == 1
+    assert splitter.feed(b"< broken < echo >") == [b"< echo >"]
+    assert splitter.discarded == 2
+    assert splitter.feed(b"<" + b"x" * 300) == []
+    assert splitter.discarded == 3
+
+
+def test_frame_bits_bounds_and_stuffing() -> None:
+    # 11-bit, 8 bytes: 111 bits without stuffing, at most 24 stuff bits.
+    for data in (bytes(8), b"\xff" * 8, b"\x55" * 8, bytes(range(8))):
+        bits = frame_bits(can.Message(arbitration_id=0x181, data=data, is_extended_id=False))
+        assert 111 <= bits <= 135
+    alternating = frame_bits(can.Message(arbitration_id=0x2AA, data=b"\x55" * 8, is_extended_id=False))
+    zeros = frame_bits(can.Message(arbitration_id=0x000, data=bytes(8), is_extended_id=False))
+    assert zeros > alternating  # long runs of equal bits cost stuff bits
+    ext = frame_bits(can.Message(arbitration_id=0x1234567, data=bytes(8), is_extended_id=True))
+    assert ext > zeros - 24 + 20  # 20 more header bits
+
+
+# --- server over TCP --------------------------------------------------------------------------
+
+
+def test_two_clients_exchange_frames_in_order(server: SocketcandServer) -> None:
+    a, b = _client(server), _client(server)
+    try:
+        assert server.wait_for_clients(2)
+        sent = _frames() * 3
+        for msg in sent:
+            a.send(msg)
+        got = _recv_all(b, len(sent))
+        assert [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in got] == [
+            (m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in sent
+        ]
+        b.send(can.Message(arbitration_id=0x321, data=b"\x01", is_extended_id=False))
+        reply = a.recv(timeout=5.0)
+        assert reply is not None and reply.arbitration_id == 0x321  # a never sees its own frames
+        assert server.stats().frames == len(sent) + 1
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_garbage_from_a_client_is_ignored_and_counted(server: SocketcandServer) -> None:
+    b = _client(server)
+    raw = socket.create_connection(("127.0.0.1", server.port))
+    try:
+        assert raw.recv(64) == b"< hi >"
+        raw.sendall(b"< open can0 >")
+        assert raw.recv(64) == b"< ok >"
+        raw.sendall(b"< rawmode >")
+        assert raw.recv(64) == b"< ok >"
+        raw.sendall(b"hello < send 999 1 0 >< nonsense >< send 123 2 a b >")
+        msg = b.recv(timeout=5.0)
+        assert msg is not None and msg.arbitration_id == 0x123 and bytes(msg.data) == b"\x0a\x0b"
+        assert server.garbage_elements >= 3
+    finally:
+        raw.close()
+        b.shutdown()
+
+
+def test_wrong_channel_is_refused() -> None:
+    with SocketcandServer(port=0, channel="can1") as srv, pytest.raises(can.CanError):
+        _client(srv)
+
+
+def test_disconnecting_client_does_not_affect_others(server: SocketcandServer) -> None:
+    a, b, c = _client(server), _client(server), _client(server)
+    try:
+        assert server.wait_for_clients(3)
+        c.shutdown()
+        a.send(can.Message(arbitration_id=0x10, data=b"\x01", is_extended_id=False))
+        msg = b.recv(timeout=5.0)
+        assert msg is not None and msg.arbitration_id == 0x10
+        raw = socket.create_connection(("127.0.0.1", server.port))
+        raw.close()  # vanishes mid-handshake
+        a.send(can.Message(arbitration_id=0x11, data=b"\x02", is_extended_id=False))
+        msg = b.recv(timeout=5.0)
+        assert msg is not None and msg.arbitration_id == 0x11
+        assert server.clients_dropped >= 1
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_taps_and_tcp_clients_share_the_bus(server: SocketcandServer) -> None:
+    tap = server.open_tap("sim")
+    a = _client(server)
+    try:
+        assert server.wait_for_clients(1)
+        tap.send(can.Message(arbitration_id=0x181, data=b"\x27\x06", is_extended_id=False))
+        msg = a.recv(timeout=5.0)
+        assert msg is not None and msg.arbitration_id == 0x181 and bytes(msg.data) == b"\x27\x06"
+        a.send(can.Message(arbitration_id=0x201, data=b"\x0f\x00", is_extended_id=False))
+        got = tap.recv(timeout=5.0)
+        assert got is not None and got.arbitration_id == 0x201 and got.channel == "can0"
+        assert tap.recv(timeout=0.0) is None  # a tap does not hear itself
+    finally:
+        a.shutdown()
+        tap.shutdown()
+
+
+def test_error_frames_reach_clients(server: SocketcandServer) -> None:
+    a = _client(server)
+    try:
+        assert server.wait_for_clients(1)
+        server.send_error(0x040)
+        msg = a.recv(timeout=5.0)
+        assert msg is not None and msg.is_error_frame
+        assert server.stats().error_frames == 1
+    finally:
+        a.shutdown()
+
+
+@pytest.mark.parametrize("suffix", [".log", ".blf"])
+def test_traffic_log_reads_back(tmp_path: Path, suffix: str) -> None:
+    path = tmp_path / f"bus{suffix}"
+    sent = _frames()
+    with SocketcandServer(port=0, log_path=path) as srv:
+        a, b = _client(srv), _client(srv)
+        try:
+            assert srv.wait_for_clients(2)
+            for msg in sent:
+                a.send(msg)
+            _recv_all(b, len(sent))
+        finally:
+            a.shutdown()
+            b.shutdown()
+    logged = list(can.LogReader(str(path)))
+    assert [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in logged] == [
+        (m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in sent
+    ]
+
+
+def test_bus_load_statistics(server: SocketcandServer) -> None:
+    tap, other = server.open_tap("a"), server.open_tap("b")
+    try:
+        for _ in range(100):
+            tap.send(can.Message(arbitration_id=0x181, data=bytes(8), is_extended_id=False))
+        stats = server.stats()
+        assert stats.frames == 100
+        assert 100 * 111 <= stats.bits <= 100 * 135
+        assert stats.load_fraction > 0.0
+    finally:
+        tap.shutdown()
+        other.shutdown()
