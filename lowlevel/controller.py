@@ -188,8 +188,12 @@ class LowlevelController:
         self.last_command = command
         return command
 
-    def step(self, reading: SensorReadingLike, t: float) -> Command:
-        """One loop at measured robot time ``t`` (s); never raises on bad input."""
+    def step(self, reading: SensorReadingLike, t: float, *, track_plan: bool = True) -> Command:
+        """One loop at measured robot time ``t`` (s); never raises on bad input.
+
+        ``track_plan=False`` (the supervisor's SAFE state) holds the attitude with no
+        feed-forward even when a fresh plan is held.
+        """
         fault = reading_fault(reading, t)
         if fault is not None:
             if isinstance(t, int | float) and math.isfinite(t):
@@ -198,7 +202,7 @@ class LowlevelController:
         self._record_time(float(t))
         try:
             est = self.estimator.update(reading, float(t), self._last_foot_force)
-            sample = self.tracker.sample(float(t))
+            sample = self.tracker.sample(float(t)) if track_plan else None
             if sample is not None:
                 self._hold_quat_wxyz = None
                 quat_d, rate_d, u_ff = sample.quat_wxyz, sample.angular_velocity_body, sample.wheel_torques_nm

@@ -158,6 +158,7 @@ class Twin:
         self._applied_foot_force = 0.0
         self._applied_disturbance = np.zeros(3)
         self._contact = False
+        self._held_root: FloatArray | None = None
         self.reset()
 
     @property
@@ -208,6 +209,21 @@ class Twin:
         self.sensors.reset()
         return self._measure()
 
+    @property
+    def held(self) -> bool:
+        """True while the torso is held in place ("on the stand": see :meth:`hold`)."""
+        return self._held_root is not None
+
+    def hold(self, held: bool = True) -> None:
+        """Hold the torso at its current pose with zero velocity (``True``) or let it go (``False``).
+
+        While held, wheels and foot move freely but the floating base is restored after
+        every step — the simulated counterpart of the robot on its stand before an
+        operator releases it.
+        """
+        r = self._qadr_root
+        self._held_root = self.data.qpos[r : r + 7].copy() if held else None
+
     def add_disturbance(self, t_start: float, t_end: float, force_world: FloatArray | tuple[float, ...]) -> None:
         """Push the torso CoM with ``force_world`` (N, world frame) for ``t_start ≤ t < t_end`` (s)."""
         if not (math.isfinite(t_start) and math.isfinite(t_end) and t_end > t_start):
@@ -250,6 +266,10 @@ class Twin:
         self._applied_foot_force = f
         self._applied_disturbance = force
         mujoco.mj_step(self.model, d)
+        if self._held_root is not None:
+            r, v = self._qadr_root, self._vadr_root
+            d.qpos[r : r + 7] = self._held_root
+            d.qvel[v : v + 6] = 0.0
         mujoco.mj_fwdPosition(self.model, d)
         self._contact = self._foot_touching()
         return self._measure()

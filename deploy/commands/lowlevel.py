@@ -1,0 +1,61 @@
+"""``archer lowlevel --backend twin|canopen``: the real-time loop as a Zenoh process."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from core import topics
+from core.params import LIMITS_PROFILES, load_robot
+from deploy import zenoh_session
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("lowlevel", help="run the lowlevel loop (estimator, PD + feed-forward, safety)")
+    p.add_argument("--backend", default="twin", help="twin (in-process MuJoCo) or canopen (default: twin)")
+    p.add_argument("--limits", choices=LIMITS_PROFILES, default="sim", help="robot.toml limits profile")
+    p.add_argument("--robot", default=topics.DEFAULT_ROBOT_ID, help="robot id (key prefix archer/<id>/)")
+    p.add_argument("--autostart", action="store_true", help="arm at start (sim/hil profiles)")
+    p.add_argument("--auto-resume", action="store_true", help="a fresh plan takes SAFE back to RUNNING")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of robot time")
+    p.add_argument("--lockstep", action="store_true", help="twin: one physics step per cycle, no real-time pacing")
+    p.add_argument("--seed", type=int, default=0, help="twin sensor-noise seed")
+    p.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override lowlevel.toml"
+    )
+    zenoh_session.add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from lowlevel.backends import open_backend
+    from lowlevel.config import load_lowlevel_config
+    from lowlevel.loop import LowlevelLoop
+    from lowlevel.node import LowlevelNode, install_signal_handlers
+    from lowlevel.supervisor import SupervisorConfig
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.duration is not None and not args.duration > 0:
+        raise SystemExit("archer lowlevel: --duration must be > 0 s")
+    robot = load_robot(args.limits)
+    config = load_lowlevel_config(overrides=tuple(args.overrides))
+    options: dict[str, object] = {}
+    if args.backend == "twin":
+        options = {"seed": args.seed, "realtime": not args.lockstep}
+    backend = open_backend(args.backend, robot, **options)
+    loop = LowlevelLoop(
+        robot,
+        config,
+        backend,
+        supervisor_config=SupervisorConfig.from_lowlevel(config, auto_resume=args.auto_resume),
+        autostart=args.autostart,
+    )
+    with zenoh_session.open_session(args.zenoh_config) as session:
+        node = LowlevelNode(loop, session, robot_id=args.robot)
+        install_signal_handlers(node)
+        print(f"lowlevel: backend {backend.name}, robot {args.robot}, {config.rate_hz:.0f} Hz", flush=True)
+        try:
+            node.run(args.duration)
+        finally:
+            node.close()
+    return 0

@@ -1,0 +1,116 @@
+"""The ``twin`` backend: the MuJoCo twin stepped in-process, in real time or lockstep.
+
+Robot time is the twin's simulated time. In real time (``realtime=True``) the
+plant does not wait for the controller: :meth:`TwinBackend.wait_next` sleeps
+until the next period and then advances the physics by however many 1 ms steps
+wall-clock time requires (holding the last command, as a real drive would), at
+most ``max_catchup`` at once — a stalled loop has physical consequences, and
+they are counted in :attr:`TwinBackend.late_steps`. In lockstep
+(``realtime=False``, for deterministic tests) every cycle is exactly one step.
+
+Until the drives are first enabled the twin holds the torso in place (the robot
+"on its stand", :meth:`sim.twin.Twin.hold`); it is released when tracking starts
+(:meth:`release`), so the robot never drops unactuated.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from core.params import Robot
+from lowlevel.backends.base import FloatArray
+from sim.sensors import SensorConfig, SensorReading
+from sim.twin import ModelError, TruthSample, Twin
+
+
+class TwinBackend:
+    """Sensors from and commands to an in-process :class:`sim.twin.Twin`."""
+
+    name = "twin"
+
+    def __init__(
+        self,
+        robot: Robot,
+        *,
+        seed: int = 0,
+        sensors: SensorConfig | None = None,
+        model_error: ModelError | None = None,
+        initial_position: tuple[float, float, float] = (0.0, 0.0, 0.55),
+        realtime: bool = True,
+        max_catchup: int = 50,
+        clock: Any = time.monotonic,
+    ) -> None:
+        self.twin = Twin(robot, seed=seed, sensors=sensors, model_error=model_error)
+        self.period_s = self.twin.dt
+        self.realtime = realtime
+        self.max_catchup = max_catchup
+        self._clock = clock
+        self._reading: SensorReading = self.twin.reset(position=initial_position)
+        self.twin.hold(True)
+        self._torques = np.zeros(3)
+        self._foot_force = 0.0
+        self._enabled = False
+        self._wall0: float | None = None
+        self._steps = 0
+        self.late_steps = 0
+
+    def start(self) -> None:
+        """Start the clock: robot time 0 is now."""
+        self._wall0 = self._clock()
+        self._steps = 0
+
+    def release(self) -> None:
+        """Let the torso go (tracking has started)."""
+        self.twin.hold(False)
+
+    def wait_next(self) -> float:
+        """Advance the physics to the next period (sleeping in real time); robot time, s."""
+        if self._wall0 is None:
+            self.start()
+        assert self._wall0 is not None
+        n = 1
+        if self.realtime:
+            target = self._wall0 + (self._steps + 1) * self.period_s
+            delay = target - self._clock()
+            if delay > 0.0:
+                time.sleep(delay)
+            due = int((self._clock() - self._wall0) / self.period_s)
+            n = min(max(due - self._steps, 1), self.max_catchup)
+            self.late_steps += n - 1
+        for _ in range(n):
+            self._reading = self.twin.step(self._torques, self._foot_force)
+        self._steps += n
+        return self.twin.t
+
+    def read(self) -> SensorReading:
+        return self._reading
+
+    def write(self, wheel_torques_nm: FloatArray, foot_force_n: float) -> None:
+        """Command for the coming period(s); zero whenever the drives are not enabled."""
+        if self._enabled:
+            self._torques = np.asarray(wheel_torques_nm, dtype=float).copy()
+            self._foot_force = float(foot_force_n)
+        else:
+            self._torques = np.zeros(3)
+            self._foot_force = 0.0
+
+    def set_enabled(self, enabled: bool) -> None:
+        self._enabled = bool(enabled)
+        if not enabled:
+            self._torques = np.zeros(3)
+            self._foot_force = 0.0
+
+    def quick_stop(self) -> None:
+        self.set_enabled(False)
+
+    def poll_faults(self) -> list[tuple[str, str]]:
+        return []
+
+    def truth(self) -> TruthSample:
+        return self.twin.truth()
+
+    def close(self) -> None:
+        self.set_enabled(False)

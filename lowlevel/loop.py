@@ -1,0 +1,198 @@
+"""The lowlevel loop: backend + estimator/controller + supervisor, one cycle at a time.
+
+Per cycle (robot time ``t`` from the backend's clock):
+
+1. take the newest plan and the queued operator commands (handed over from
+   other threads through :meth:`LowlevelLoop.submit_plan` / :meth:`command`);
+2. tick the supervisor (plan deadline, SAFE timeout) and feed it backend faults,
+   repeated sensor faults and limit violations (tilt beyond ``fault_tilt``);
+3. read the sensors, run :class:`lowlevel.controller.LowlevelController` — tracking
+   the plan in RUNNING, attitude hold without feed-forward in SAFE;
+4. write the command, or zero torque whenever the supervisor does not allow
+   torque (IDLE, ARMED, FAULT). Drive enable / quick stop follow the supervisor's
+   output on every change.
+
+No Zenoh here (see :mod:`lowlevel.node`); the same object runs in-process.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from core import messages
+from core.params import Robot
+from core.so3 import tilt_angle_wxyz
+from lowlevel.backends.base import Backend
+from lowlevel.config import LowlevelConfig
+from lowlevel.controller import Command, LowlevelController
+from lowlevel.errors import PlanError
+from lowlevel.supervisor import RUNNING, CommandResult, Supervisor, SupervisorConfig
+
+#: Verbs :meth:`LowlevelLoop.command` understands (the rest of ``cmd/*`` belongs to others).
+LOOP_VERBS = ("arm", "disarm", "estop", "reset")
+
+
+@dataclass(frozen=True, slots=True)
+class CycleResult:
+    """What one cycle did: robot time, the command written and the supervisor state."""
+
+    t: float
+    command: Command
+    wheel_torques_nm: np.ndarray
+    foot_force_n: float
+    state: str
+
+
+class LowlevelLoop:
+    """The real-time loop logic over any :class:`~lowlevel.backends.base.Backend`."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        config: LowlevelConfig,
+        backend: Backend,
+        *,
+        supervisor_config: SupervisorConfig | None = None,
+        autostart: bool = False,
+        fault_tilt_rad: float = math.radians(60.0),
+        sensor_fault_cycles: int = 10,
+    ) -> None:
+        self.robot = robot
+        self.config = config
+        self.backend = backend
+        self.controller = LowlevelController(robot, config)
+        self.supervisor = Supervisor(supervisor_config or SupervisorConfig.from_lowlevel(config))
+        self.autostart = autostart
+        self.fault_tilt_rad = fault_tilt_rad
+        self.sensor_fault_cycles = sensor_fault_cycles
+        self._lock = threading.Lock()
+        self._pending_plan: messages.Plan | None = None
+        self.plan_errors = 0
+        self.plans_received = 0
+        self._sensor_fault_run = 0
+        self._enabled = False
+        self._released = False
+        self.t = 0.0
+        self.last: CycleResult | None = None
+
+    def start(self) -> None:
+        """Start the backend's clock (and arm when ``autostart``)."""
+        self.backend.start()
+        if self.autostart:
+            self.supervisor.arm(0.0, "autostart")
+
+    # Thread-safe hand-over -------------------------------------------------
+    def submit_plan(self, plan: messages.Plan) -> None:
+        """Hand over a decoded plan (any thread); the newest one wins."""
+        with self._lock:
+            self._pending_plan = plan
+            self.plans_received += 1
+
+    def command(self, verb: str, request: messages.CommandRequest | None = None) -> messages.CommandReply:
+        """Execute an operator command (any thread) and reply ok or why not."""
+        if verb not in LOOP_VERBS:
+            return messages.CommandReply(ok=False, error=f"unknown command {verb!r}; have {list(LOOP_VERBS)}")
+        reason = request.reason if request is not None and request.reason else f"cmd/{verb}"
+        if request is not None and request.operator:
+            reason = f"{reason} (by {request.operator})"
+        with self._lock:
+            result: CommandResult = getattr(self.supervisor, verb)(self.t, reason)
+        return messages.CommandReply(ok=result.ok, error="" if result.ok else result.reason, state=result.state)
+
+    def service_lost(self) -> None:
+        """The MPC service's liveliness token vanished."""
+        with self._lock:
+            self.supervisor.service_lost(self.t)
+
+    # The cycle -----------------------------------------------------------------
+    def cycle(self) -> CycleResult:
+        """Run one period; never raises on bad sensors or plans (the supervisor takes over)."""
+        t = self.backend.wait_next()
+        with self._lock:
+            self.t = t
+            plan, self._pending_plan = self._pending_plan, None
+            sup = self.supervisor
+            if plan is not None:
+                self._take_plan(plan, t)
+            for code, message in self.backend.poll_faults():
+                sup.fault(t, code, message)
+            sup.tick(t)
+            out = sup.output
+            self._apply_drive_state(out.torque_enabled, out.quick_stop)
+            command = self.controller.step(self.backend.read(), t, track_plan=out.track_plan)
+            self._check_limits(command, t)
+            out = sup.output
+            active = out.torque_enabled and (out.track_plan or out.attitude_hold)
+            state = sup.state
+        if active:
+            torques, foot = command.wheel_torques_nm, command.foot_force_n
+        else:
+            torques, foot = np.zeros(3), 0.0
+        self.backend.write(torques, foot)
+        self.last = CycleResult(t, command, torques, foot, state)
+        return self.last
+
+    def _take_plan(self, plan: messages.Plan, t: float) -> None:
+        try:
+            self.controller.set_plan(plan)
+        except PlanError as exc:
+            self.plan_errors += 1
+            self.supervisor.plan_invalid(t, f"invalid plan: {exc}")
+            return
+        if plan.flagged:
+            self.supervisor.plan_invalid(t, f"plan flagged by the service ({plan.status})")
+            return
+        self.supervisor.plan_received(t, plan_t=plan.t, deadline=plan.deadline)
+        if self.supervisor.state == RUNNING and not self._released:
+            release = getattr(self.backend, "release", None)
+            if release is not None:
+                release()
+            self._released = True
+
+    def _apply_drive_state(self, enabled: bool, quick_stop: bool) -> None:
+        if quick_stop and self._enabled:
+            self.backend.quick_stop()
+            self._enabled = False
+        elif enabled != self._enabled:
+            self.backend.set_enabled(enabled)
+            self._enabled = enabled
+
+    def _check_limits(self, command: Command, t: float) -> None:
+        if command.info.fault is not None:
+            self._sensor_fault_run += 1
+            if self._sensor_fault_run == self.sensor_fault_cycles:
+                self.supervisor.fault(t, "sensor", f"{self.sensor_fault_cycles} faulted cycles: {command.info.fault}")
+            return
+        self._sensor_fault_run = 0
+        tilt = tilt_angle_wxyz(self.controller.estimate.quat_wxyz)
+        if self._released and tilt > self.fault_tilt_rad:
+            self.supervisor.fault(
+                t, "tilt_limit", f"tilt {math.degrees(tilt):.0f}° beyond {math.degrees(self.fault_tilt_rad):.0f}°"
+            )
+
+    # Status ----------------------------------------------------------------------
+    def status(self) -> messages.LowlevelStatus:
+        """The ``lowlevel/status`` message now."""
+        with self._lock:
+            stats = self.controller.loop_stats()
+            last = self.last
+            age = self.controller.tracker.age(self.t)
+            return messages.LowlevelStatus(
+                t=self.t,
+                state=self.supervisor.state,
+                reason=self.supervisor.reason,
+                backend=self.backend.name,
+                loop_period_ms_p50=stats.period_ms_p50,
+                loop_period_ms_p99=stats.period_ms_p99,
+                loop_period_ms_max=stats.period_ms_max,
+                overruns=stats.overruns,
+                plan_age_ms=None if age is None else max(0.0, 1e3 * age),
+                wheel_torques=messages.as_vec3(last.wheel_torques_nm if last else np.zeros(3)),
+                foot_force=float(last.foot_force_n) if last else 0.0,
+                faults=self.supervisor.faults,
+                decode_errors=self.plan_errors,
+            )
