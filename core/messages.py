@@ -376,7 +376,8 @@ class MpcStats(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
     (None when the solver reported none or a non-finite value);
     ``qp_failures`` cumulative failed QPs; ``flagged`` the published plan is a
     shifted previous one; ``state_seq`` the state's ``seq``; ``state_age_ms``
-    age of that state when the plan was published, ms.
+    age of that state when the plan was published, ms; ``setpoint_status`` the
+    service's word on the last setpoint ("accepted hold at (x, y)" or "refused: why").
     """
 
     solve_ms: NonNeg
@@ -391,6 +392,7 @@ class MpcStats(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
     flagged: bool = False
     state_seq: NonNegInt = 0
     state_age_ms: float = 0.0
+    setpoint_status: str = ""
 
     def __post_init__(self) -> None:
         super().__post_init__()

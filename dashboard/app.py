@@ -3,8 +3,9 @@
 Threads and costs (it must never slow the control loop, which runs in
 other processes, nor hog the CPU they share):
 
-- Zenoh callbacks (:class:`dashboard.telemetry.Telemetry`) only decode and
-  keep the latest message per topic;
+- Zenoh intake (:class:`dashboard.telemetry.Telemetry`) keeps only the
+  latest message per topic (a one-sample ring for the fast streams, decoded
+  once per frame; a decode-and-store callback for the slow ones);
 - one render thread wakes at ``rates.scene_hz`` (30 Hz): poses of the robot
   and its ghost from the latest ``state`` / ``truth`` (a few quaternion
   products, :mod:`dashboard.kinematics`), the plan line when a new plan came,
@@ -97,6 +98,9 @@ REFERENCE_SAMPLES = 200
 #: How often the CPU share is re-measured, s.
 CPU_MEASURE_PERIOD_S = 2.0
 PRESET_KINDS = ("hold", "square", "lissajous", "flip")
+#: Where a new browser's camera starts (world m): behind-right of the origin, looking at hop height.
+CAMERA_POSITION = (1.3, -1.6, 1.0)
+CAMERA_LOOK_AT = (0.0, 0.0, 0.3)
 VIEWER_MESSAGE = "viewer: enter the operator token to unlock the controls"
 
 
@@ -192,7 +196,7 @@ class DashboardApp:
         self._cpu_mark = (time.monotonic(), process_cpu_seconds())
         self.last_poses: LinkPoses | None = None
         self._seen: dict[str, object] = {}
-        capacity = int(math.ceil(cfg.rates.window_s * cfg.rates.scene_hz)) + 8
+        capacity = math.ceil(cfg.rates.window_s * cfg.rates.scene_hz) + 8
         window = cfg.rates.window_s
         self.windows = {
             "position": Window(6, capacity, window),
@@ -265,11 +269,11 @@ class DashboardApp:
         server = self.server
         server.gui.configure_theme(show_share_button=False, control_width="large", brand_color=(217, 115, 26))
         server.scene.set_up_direction("+z")
-        server.initial_camera.position = (1.6, -1.9, 1.3)
-        server.initial_camera.look_at = (0.0, 0.0, 0.35)
+        server.initial_camera.position = CAMERA_POSITION
+        server.initial_camera.look_at = CAMERA_LOOK_AT
         scene = server.scene
         add_floor(scene)
-        self.robot_visual = RobotVisual(scene, self.geometry, ROBOT_ROOT)
+        self.robot_visual = RobotVisual(scene, self.geometry, ROBOT_ROOT, visible=False)  # shown at the first state
         self.ghost_visual = RobotVisual(
             scene, self.geometry, GHOST_ROOT, opacity=0.25, color=GHOST_COLOR, visible=False
         )
@@ -280,16 +284,14 @@ class DashboardApp:
 
         gui = server.gui
         self.estop_button = gui.add_button("E-STOP", color="red", icon=viser.Icon.HAND_STOP, order=0.0)
-        self.estop_button.on_click(lambda event: self.send_command(event.client_id, "estop"))
+        self.estop_button.on_click(self._on_estop)
         self.status_md = gui.add_markdown("waiting for telemetry…", order=1.0)
         tabs = gui.add_tab_group(order=2.0)
         self.operator_tab = tabs.add_tab("Operator", viser.Icon.STEERING_WHEEL)
-        plots_tab = tabs.add_tab("Plots", viser.Icon.CHART_LINE)
         health_tab = tabs.add_tab("Health", viser.Icon.HEART_RATE_MONITOR)
         with self.operator_tab:
             self.control_md = gui.add_markdown(self._control_text(), order=0.0)
-        with plots_tab:
-            self._build_plots(gui)
+        self._build_plots(gui)
         with health_tab:
             self.alive_md = gui.add_markdown("**Processes**: none seen yet")
             self.supervisor_md = gui.add_markdown("**Supervisor**: no lowlevel status yet")
@@ -301,71 +303,62 @@ class DashboardApp:
         server.on_client_disconnect(self._on_client_disconnect)
 
     def _build_plots(self, gui: viser.GuiApi) -> None:
+        """The tracking plots, in their own panel docked left (three tabs of two plots)."""
         lim_tau = self.geometry.wheel_torque_max
         lim_w = self.geometry.wheel_speed_max
+        red, green, blue, grey = "#d62728", "#2ca02c", "#1f77b4", "#888888"
 
-        def series(*labels: tuple[str, str, bool]) -> tuple[uplot.Series, ...]:
-            out: list[uplot.Series] = [{"label": "t (s)"}]
+        def plot(title: str, labels: tuple[tuple[str, str, bool], ...]) -> viser.GuiUplotHandle:
+            series: list[uplot.Series] = [{"label": "t (s)"}]
             for label, stroke, dashed in labels:
                 s: uplot.Series = {"label": label, "stroke": stroke, "width": 1.5}
                 if dashed:
                     s["dash"] = (6.0, 4.0)
-                out.append(s)
-            return tuple(out)
-
-        def plot(name: str, title: str, labels: tuple[tuple[str, str, bool], ...]) -> viser.GuiUplotHandle:
+                series.append(s)
             empty = tuple(np.zeros(0) for _ in range(len(labels) + 1))
-            return gui.add_uplot(
-                empty, series(*labels), title=title, scales={"x": {"time": False}}, aspect=2.0, height=190
+            return gui.add_uplot(empty, tuple(series), title=title, scales={"x": {"time": False}}, aspect=1.6)
+
+        def actual_vs_ref(names: tuple[str, str, str], ref: tuple[str, str, str]) -> tuple[tuple[str, str, bool], ...]:
+            return tuple(
+                item
+                for name, r, color in zip(names, ref, (red, green, blue), strict=True)
+                for item in ((name, color, False), (r, color, True))
             )
 
-        red, green, blue, grey = "#d62728", "#2ca02c", "#1f77b4", "#888888"
-        self.plots = {
-            "position": plot(
-                "position",
-                "position (m): actual — reference - -",
-                (
-                    ("x", red, False),
-                    ("x ref", red, True),
-                    ("y", green, False),
-                    ("y ref", green, True),
-                    ("z", blue, False),
-                    ("z plan", blue, True),
-                ),
-            ),
-            "attitude": plot(
-                "attitude",
+        limits = (("+max", grey, True), ("−max", grey, True))
+        self.plots_panel = gui.add_panel()
+        self.plots = {}
+        with self.plots_panel.add_tab("Tracking", viser.Icon.CHART_LINE):
+            self.plots["position"] = plot(
+                "position (m): actual, reference dashed (= actual when none)",
+                actual_vs_ref(("x", "y", "z"), ("x ref", "y ref", "z plan")),
+            )
+            self.plots["attitude"] = plot(
                 "roll / pitch / yaw (deg)",
-                (
-                    ("roll", red, False),
-                    ("roll ref", red, True),
-                    ("pitch", green, False),
-                    ("pitch ref", green, True),
-                    ("yaw", blue, False),
-                    ("yaw ref", blue, True),
-                ),
-            ),
-            "wheel_torques": plot(
-                "wheel_torques",
+                actual_vs_ref(("roll", "pitch", "yaw"), ("roll ref", "pitch ref", "yaw ref")),
+            )
+        with self.plots_panel.add_tab("Wheels", viser.Icon.STEERING_WHEEL):
+            self.plots["wheel_torques"] = plot(
                 f"wheel torques (N·m), limit ±{lim_tau:g}",
-                (("τ1", red, False), ("τ2", green, False), ("τ3", blue, False), ("+max", grey, True), ("−max", grey, True)),
-            ),
-            "wheel_speeds": plot(
-                "wheel_speeds",
+                (("τ1", red, False), ("τ2", green, False), ("τ3", blue, False), *limits),
+            )
+            self.plots["wheel_speeds"] = plot(
                 f"wheel speeds (rad/s), limit ±{lim_w:g}",
-                (("ω1", red, False), ("ω2", green, False), ("ω3", blue, False), ("+max", grey, True), ("−max", grey, True)),
-            ),
-            "mpc": plot("mpc", "MPC solve time (ms)", (("solve", blue, False),)),
-            "loop": plot(
-                "loop",
-                "lowlevel loop period (ms)",
-                (("p50", green, False), ("p99", red, False), ("max", grey, True)),
-            ),
-        }
-        self.mpc_md = gui.add_markdown("**QP**: —")
+                (("ω1", red, False), ("ω2", green, False), ("ω3", blue, False), *limits),
+            )
+        with self.plots_panel.add_tab("Timing", viser.Icon.CLOCK):
+            self.mpc_md = gui.add_markdown("**QP**: —")
+            self.plots["mpc"] = plot("MPC solve time (ms)", (("solve", blue, False),))
+            self.plots["loop"] = plot(
+                "lowlevel loop period (ms)", (("p50", green, False), ("p99", red, False), ("max", grey, True))
+            )
+        self.plots_panel.dock_left()
+        self.plots_panel.set_width(430)
 
     def _on_client_connect(self, client: viser.ClientHandle) -> None:
         cid = client.client_id
+        client.camera.position = CAMERA_POSITION
+        client.camera.look_at = CAMERA_LOOK_AT
         g = client.gui
         with self.operator_tab:
             name = g.add_text("Your name", f"operator {cid}", order=1.0)
@@ -375,8 +368,14 @@ class DashboardApp:
             feedback = g.add_markdown(VIEWER_MESSAGE, order=5.0)
             controls = _ClientControls(name=name, token=token, feedback=feedback)
             controls.gated.append(release)
-            arm = g.add_button_group("Supervisor", ("arm", "disarm", "reset"), order=6.0, disabled=True)
-            controls.gated.append(arm)
+            # Separate buttons, not a button group: Viser 1.1's client ignores a group's later `disabled` updates.
+            verbs = {
+                verb: g.add_button(verb, icon=icon, order=6.0 + 0.1 * i, disabled=True)
+                for i, (verb, icon) in enumerate(
+                    (("arm", viser.Icon.POWER), ("disarm", viser.Icon.PLAYER_PAUSE), ("reset", viser.Icon.REFRESH))
+                )
+            }
+            controls.gated += list(verbs.values())
             with g.add_folder("Target", order=7.0):
                 controls.target_x = g.add_number("x (m)", 0.0, step=0.05, disabled=True)
                 controls.target_y = g.add_number("y (m)", 0.0, step=0.05, disabled=True)
@@ -402,7 +401,8 @@ class DashboardApp:
 
         unlock.on_click(lambda _: self._on_unlock(client, controls, unlock))
         release.on_click(lambda _: self._on_release(client, controls, unlock))
-        arm.on_click(lambda event: self._feedback(controls, self.send_command(cid, str(event.target.value))))
+        for verb, button in verbs.items():
+            button.on_click(self._command_button(cid, controls, verb))
         send_target.on_click(
             lambda _: self._feedback(
                 controls, self.send_setpoint(cid, (float(controls.target_x.value), float(controls.target_y.value)))
@@ -415,6 +415,14 @@ class DashboardApp:
             )
         )
 
+    def _command_button(
+        self, cid: int, controls: _ClientControls, verb: str
+    ) -> Callable[[viser.GuiEvent[viser.GuiButtonHandle]], None]:
+        def on_click(_: viser.GuiEvent[viser.GuiButtonHandle]) -> None:
+            self._feedback(controls, self.send_command(cid, verb))
+
+        return on_click
+
     def _on_client_disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
             self._clients.pop(client.client_id, None)
@@ -424,7 +432,7 @@ class DashboardApp:
 
     def _on_unlock(self, client: viser.ClientHandle, controls: _ClientControls, unlock: viser.GuiButtonHandle) -> None:
         outcome = self.unlock(client.client_id, str(controls.token.value), str(controls.name.value))
-        controls.token.value = ""
+        controls.token.value = ""  # type: ignore[misc]  # viser types GuiTextHandle.value read-only; it has a setter
         if outcome in (Unlock.GRANTED, Unlock.ALREADY_HELD):
             for handle in controls.gated:
                 handle.disabled = False
@@ -447,6 +455,13 @@ class DashboardApp:
     def _feedback(self, controls: _ClientControls, result: ActionResult) -> None:
         mark = "ok" if result.ok else "refused / failed"
         controls.feedback.content = f"**{mark}**: {result.message}"
+
+    def _on_estop(self, event: viser.GuiEvent[viser.GuiButtonHandle]) -> None:
+        result = self.send_command(event.client_id, "estop")
+        with self._lock:
+            controls = self._clients.get(event.client_id) if event.client_id is not None else None
+        if controls is not None:
+            self._feedback(controls, result)
 
     def _on_scene_click(self, event: viser.SceneClickEvent) -> None:
         result = self.click_setpoint(event.client_id, event.ray_origin, event.ray_direction)
@@ -568,7 +583,9 @@ class DashboardApp:
             return ActionResult(False, "no tunable parameter given")
         return self.send_command(client_id, "set_params", params=params)
 
-    def send_command(self, client_id: int | None, verb: str, *, params: Mapping[str, float] | None = None) -> ActionResult:
+    def send_command(
+        self, client_id: int | None, verb: str, *, params: Mapping[str, float] | None = None
+    ) -> ActionResult:
         """Query ``cmd/<verb>`` and wait for the reply (``rates.command_timeout_s``); E-STOP for everyone."""
         if verb not in topics.COMMAND_VERBS:
             return ActionResult(False, f"unknown command {verb!r}")
@@ -603,7 +620,9 @@ class DashboardApp:
             elif reply.err is not None:
                 result = ActionResult(False, f"{verb}: error reply: {reply.err.payload.to_string()}")
         if result is None:
-            result = ActionResult(False, f"{verb}: nobody answered on {key} within {timeout:g} s (is lowlevel running?)")
+            result = ActionResult(
+                False, f"{verb}: nobody answered on {key} within {timeout:g} s (is lowlevel running?)"
+            )
         self._record_command(verb, result)
         return result
 
@@ -664,17 +683,24 @@ class DashboardApp:
         """One frame: scene poses (every frame), plots and panels (every ``scene_hz / plots_hz`` frames)."""
         self._frames += 1
         server = self.server
+        self.telemetry.poll()
         state: State | None = self._new("state")
         truth: Truth | None = self._new("truth")
         plan: Plan | None = self._new("plan")
         with server.atomic():
             if state is not None:
-                poses = link_poses(self.geometry, state.position, state.quat_wxyz, state.wheel_angles, state.foot_deflection)
+                poses = link_poses(
+                    self.geometry, state.position, state.quat_wxyz, state.wheel_angles, state.foot_deflection
+                )
                 self.robot_visual.update(poses, state.contact)
+                if self.last_poses is None:
+                    self.robot_visual.frame.visible = True
                 self.last_poses = poses
                 self._sample_state(state)
             if truth is not None:
-                ghost = link_poses(self.geometry, truth.position, truth.quat_wxyz, truth.wheel_angles, truth.foot_deflection)
+                ghost = link_poses(
+                    self.geometry, truth.position, truth.quat_wxyz, truth.wheel_angles, truth.foot_deflection
+                )
                 self.ghost_visual.update(ghost, truth.contact)
             self._show_ghost()
             if plan is not None:
@@ -709,21 +735,22 @@ class DashboardApp:
             return None if self._sent is None else self._sent[0]
 
     def _sample_state(self, state: State) -> None:
+        """One sample into the state plots. Where there is no reference (no setpoint seen, no plan covering
+        ``t``) the reference series repeats the actual value: uPlot draws nothing at all with NaNs."""
         t = state.t
+        x, y, z = state.position
+        actual_rpy = quat_to_rpy_wxyz(np.asarray(state.quat_wxyz))
         sp = self._active_setpoint()
         if sp is not None:
-            ref_xy = reference_positions(sp, t)[0]
+            ref_x, ref_y = (float(v) for v in reference_positions(sp, t)[0])
             ref_rpy = quat_to_rpy_wxyz(reference_quats_wxyz(sp, t)[0])
         else:
-            ref_xy = np.array([math.nan, math.nan])
-            ref_rpy = (math.nan, math.nan, math.nan)
+            ref_x, ref_y, ref_rpy = x, y, actual_rpy
         plan: Plan | None = self.telemetry.message("plan")
-        z_plan = plan_position_at(plan, t) if plan is not None else None
-        x, y, z = state.position
-        self.windows["position"].append(
-            t, (x, ref_xy[0], y, ref_xy[1], z, math.nan if z_plan is None else z_plan[2])
-        )
-        roll, pitch, yaw = (math.degrees(a) for a in quat_to_rpy_wxyz(np.asarray(state.quat_wxyz)))
+        at_t = plan_position_at(plan, t) if plan is not None else None
+        z_plan = z if at_t is None else at_t[2]
+        self.windows["position"].append(t, (x, ref_x, y, ref_y, z, z_plan))
+        roll, pitch, yaw = (math.degrees(a) for a in actual_rpy)
         rr, rp, ry = (math.degrees(a) for a in ref_rpy)
         self.windows["attitude"].append(t, (roll, rr, pitch, rp, yaw, ry))
         w_max = self.geometry.wheel_speed_max
@@ -798,19 +825,24 @@ class DashboardApp:
             lines.append("**State**: none received")
         else:
             stale = " **STALE**" if age > STALE_AFTER_S else ""
-            contact = "🟥 ground" if state.contact else "⬜ flight"
+            contact = "**ground contact**" if state.contact else "flight"
             p = state.position
             lines.append(f"**State**: t = {state.t:.2f} s, ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m, {contact}{stale}")
         with self._lock:
             sent = self._sent
         stats: MpcStats | None = self.telemetry.message("mpc_stats")
-        service = "no mpc/stats" if stats is None else f"mpc/stats `{stats.status}` ({(self._age('mpc_stats') or 0.0):.1f} s ago)"
+        service = (
+            "no mpc/stats"
+            if stats is None
+            else f"mpc/stats `{stats.status}` ({(self._age('mpc_stats') or 0.0):.1f} s ago)"
+        )
         if sent is None:
             lines.append(f"**Setpoint**: none sent · service: {service}")
         else:
             sp, wall = sent
             what = sp.trajectory.kind if sp.trajectory is not None else f"({sp.position[0]:.2f}, {sp.position[1]:.2f})"
-            lines.append(f"**Setpoint**: #{sp.seq} {what} sent {time.strftime('%H:%M:%S', time.localtime(wall))} · service: {service}")
+            sent_at = time.strftime("%H:%M:%S", time.localtime(wall))
+            lines.append(f"**Setpoint**: #{sp.seq} {what} sent {sent_at} · service: {service}")
         lines.append(f"{self._control_text()} · dashboard CPU {100.0 * self._cpu_share:.0f} %")
         return "  \n".join(lines)
 
@@ -830,7 +862,7 @@ class DashboardApp:
             return "**Processes**: none seen yet (liveliness tokens under alive/*)"
         rows = ["**Processes**", "", "| process | state | since |", "|---|---|---|"]
         for process, liveness in sorted(alive.items()):
-            mark = "🟢 alive" if liveness.alive else "🔴 gone"
+            mark = "alive" if liveness.alive else "**gone**"
             rows.append(f"| {process} | {mark} | {time.strftime('%H:%M:%S', time.localtime(liveness.since))} |")
         return "\n".join(rows)
 
@@ -870,15 +902,3 @@ class DashboardApp:
             return "**Decode errors**: 0"
         counts = ", ".join(f"{k} {v}" for k, v in errors.items() if v)
         return f"**Decode errors**: {total} ({counts})  \nlast: `{self.telemetry.last_decode_error[:200]}`"
-
-
-def run_forever(app: DashboardApp, stop: threading.Event, on_started: Callable[[DashboardApp], None] | None = None) -> None:
-    """Start ``app``, block until ``stop`` is set, stop it."""
-    app.start()
-    try:
-        if on_started is not None:
-            on_started(app)
-        while not stop.wait(0.5):
-            pass
-    finally:
-        app.stop()

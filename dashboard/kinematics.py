@@ -134,7 +134,7 @@ def touchdown_indices(modes: Sequence[str]) -> list[int]:
     return [i for i in range(1, len(modes)) if modes[i - 1] == "flight" and modes[i] == "ground"]
 
 
-def polyline_segments(points: FloatArray) -> FloatArray:
+def polyline_segments(points: NDArray[np.floating]) -> NDArray[np.float32]:
     """Line segments (n−1, 2, 3) joining consecutive rows of ``points`` (n, 3), float32 for the wire."""
     p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
     if p.shape[0] == 0:

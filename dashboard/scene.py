@@ -118,7 +118,12 @@ class PlanVisual:
 
     def __init__(self, scene: viser.SceneApi) -> None:
         self.line = scene.add_line_segments(
-            "/plan/line", np.zeros((1, 2, 3), np.float32), PLAN_COLOR, thickness=0.008, visible=False
+            "/plan/line",
+            np.zeros((1, 2, 3), np.float32),
+            PLAN_COLOR,
+            thickness=3.0,
+            thickness_units="screen",
+            visible=False,
         )
         self.end = scene.add_frame("/plan/end", axes_length=0.12, axes_radius=0.006, visible=False)
         self.touchdowns = [
@@ -134,12 +139,12 @@ class PlanVisual:
     ) -> None:
         self.line.points = polyline_segments(positions)
         self.line.visible = True
-        self.end.position = tuple(float(v) for v in positions[-1])
-        self.end.wxyz = tuple(float(v) for v in end_quat_wxyz)
+        self.end.position = np.asarray(positions[-1], dtype=float)
+        self.end.wxyz = np.asarray(end_quat_wxyz, dtype=float)
         self.end.visible = True
         for i, mark in enumerate(self.touchdowns):
             if i < len(touchdown_positions):
-                mark.position = tuple(float(v) for v in touchdown_positions[i])
+                mark.position = np.asarray(touchdown_positions[i], dtype=float)
                 mark.visible = True
             elif mark.visible:
                 mark.visible = False
@@ -150,7 +155,12 @@ class ReferenceVisual:
 
     def __init__(self, scene: viser.SceneApi) -> None:
         self.line = scene.add_line_segments(
-            "/reference/line", np.zeros((1, 2, 3), np.float32), REFERENCE_COLOR, thickness=0.01, visible=False
+            "/reference/line",
+            np.zeros((1, 2, 3), np.float32),
+            REFERENCE_COLOR,
+            thickness=3.0,
+            thickness_units="screen",
+            visible=False,
         )
         self.now = scene.add_icosphere("/reference/now", radius=0.03, color=REFERENCE_COLOR, visible=False)
         self.target = scene.add_cylinder(

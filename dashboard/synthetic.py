@@ -7,8 +7,9 @@ circle, wobbling slightly, with spinning wheels; a 21-knot plan that predicts
 the same motion (flight and ground knots, so touchdowns show). Pure functions
 of time, plus :class:`Feeder`, a thread that publishes them at given rates.
 
-``python -m dashboard.synthetic --connect tcp/127.0.0.1:7447 --seconds 30``
-feeds a running dashboard (200 Hz state, 100 Hz plan by default).
+``python -m dashboard.synthetic --seconds 30`` feeds a running dashboard over
+the default Zenoh config (200 Hz state and truth, 100 Hz plan and stats,
+20 Hz lowlevel status).
 """
 
 from __future__ import annotations
@@ -121,7 +122,12 @@ class Hopper:
 
     def stats(self, t: float, seq: int = 0) -> MpcStats:
         return MpcStats(
-            t=t, seq=seq, solve_ms=2.0 + 0.5 * math.sin(5.0 * t) ** 2, status="solved", qp_status="solved", iterations=30
+            t=t,
+            seq=seq,
+            solve_ms=2.0 + 0.5 * math.sin(5.0 * t) ** 2,
+            status="solved",
+            qp_status="solved",
+            iterations=30,
         )
 
 
@@ -198,33 +204,27 @@ class Feeder:
             pub.undeclare()
 
 
-def loopback_config(listen_port: int | None, connect: Sequence[str] = ()) -> zenoh.Config:
-    """A loopback-only Zenoh peer config: listens on ``tcp/127.0.0.1:listen_port`` (None: no listener),
-    connects to ``connect``; multicast scouting and gossip off."""
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"peer"')
-    listen = [f"tcp/127.0.0.1:{listen_port}"] if listen_port is not None else []
-    cfg.insert_json5("listen/endpoints", str(listen).replace("'", '"'))
-    cfg.insert_json5("connect/endpoints", str(list(connect)).replace("'", '"'))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("scouting/gossip/enabled", "false")
-    return cfg
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     from core.params import load_robot
+    from deploy.zenoh_session import add_arguments, open_session
 
-    p = argparse.ArgumentParser(prog="python -m dashboard.synthetic", description=__doc__.split("\n")[0])
-    p.add_argument("--connect", default=topics.DEFAULT_ZENOH_ENDPOINT, help="Zenoh endpoint to connect to")
+    p = argparse.ArgumentParser(prog="python -m dashboard.synthetic", description="Feed synthetic hopping telemetry.")
+    add_arguments(p)
+    p.add_argument("--endpoint", default=None, help="strict loopback endpoint instead of the config (tests)")
     p.add_argument("--robot", default=topics.DEFAULT_ROBOT_ID)
     p.add_argument("--seconds", type=float, default=30.0)
     p.add_argument("--state-hz", type=float, default=200.0)
     p.add_argument("--plan-hz", type=float, default=100.0)
     p.add_argument("--no-truth", action="store_true")
     args = p.parse_args(argv)
-    with zenoh.open(loopback_config(None, [args.connect])) as session:
+    with open_session(args.zenoh_config, endpoint=args.endpoint) as session:
         feeder = Feeder(
-            session, load_robot("sim"), args.robot, state_hz=args.state_hz, plan_hz=args.plan_hz, truth=not args.no_truth
+            session,
+            load_robot("sim"),
+            args.robot,
+            state_hz=args.state_hz,
+            plan_hz=args.plan_hz,
+            truth=not args.no_truth,
         ).start()
         time.sleep(args.seconds)
         feeder.stop()

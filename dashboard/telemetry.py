@@ -1,12 +1,20 @@
 """The dashboard's intake: Zenoh callbacks that only decode and keep the latest message of each topic.
 
-A callback does three things: decode the payload with
-:func:`core.messages.decode`, store the result under its topic (replacing
-the previous one), count it. An invalid payload is counted per topic and
-its error kept for display, never raised. The render thread reads the
-latest values with :meth:`Telemetry.latest`; all heavy work happens there,
-at its own decimated rates, so a 1 kHz publisher costs one decode per
-message here and nothing more.
+Two intake paths, both ending in :meth:`Telemetry.ingest` (decode with
+:func:`core.messages.decode`, keep the result as the topic's latest, count
+it; an invalid payload is counted per topic and its error kept for display,
+never raised):
+
+- latest-wins streams (:data:`SAMPLED_TOPICS`: ``state``, ``truth``, ``plan``,
+  ``mpc/stats``, 100–200 Hz) go into a Zenoh ``RingChannel`` of one sample:
+  Zenoh itself keeps only the newest, without running any Python per
+  message, and the render thread's :meth:`Telemetry.poll` decodes that one
+  at the scene rate. A Python callback per message cost ~6 % of a core at
+  600 messages/s here before doing anything. Decode errors on these topics
+  are therefore counted among the samples the dashboard looks at;
+- low-rate streams where every message matters (:data:`EVERY_TOPICS`:
+  ``lowlevel/status``, ``setpoint``) use a callback that decodes and stores
+  each one.
 
 Liveliness tokens under ``archer/<robot>/alive/*`` (subscribed with history,
 so processes that were up before the dashboard are seen) are kept as a table
@@ -27,8 +35,11 @@ from core import topics
 from core.errors import WireError
 from core.messages import decode
 
-#: Topics the dashboard reads (names of :data:`core.topics.TOPICS`).
-SUBSCRIBED_TOPICS = ("state", "truth", "plan", "setpoint", "mpc_stats", "lowlevel_status")
+#: Latest-wins topics, sampled by :meth:`Telemetry.poll` (names of :data:`core.topics.TOPICS`).
+SAMPLED_TOPICS = ("state", "truth", "plan", "mpc_stats")
+#: Topics of which every message is decoded in a callback.
+EVERY_TOPICS = ("lowlevel_status", "setpoint")
+SUBSCRIBED_TOPICS = SAMPLED_TOPICS + EVERY_TOPICS
 
 
 @dataclass(frozen=True)
@@ -59,6 +70,7 @@ class Telemetry:
         self._last_error: str = ""
         self._alive: dict[str, Liveness] = {}
         self._subscribers: list[Any] = []
+        self._rings: list[tuple[str, Any]] = []
 
     # ------------------------------------------------------------------ intake
 
@@ -85,8 +97,12 @@ class Telemetry:
     # ------------------------------------------------------------------ zenoh
 
     def subscribe(self, session: zenoh.Session) -> None:
-        """Declare the subscribers (topics and liveliness) on ``session``; callbacks only call :meth:`ingest`."""
-        for name in SUBSCRIBED_TOPICS:
+        """Declare the subscribers (topics and liveliness) on ``session``."""
+        for name in SAMPLED_TOPICS:
+            sub = session.declare_subscriber(topics.key(self.robot_id, name), zenoh.handlers.RingChannel(1))
+            self._subscribers.append(sub)
+            self._rings.append((name, sub.handler))
+        for name in EVERY_TOPICS:
             key = topics.key(self.robot_id, name)
             self._subscribers.append(session.declare_subscriber(key, self._topic_callback(name)))
         self._subscribers.append(
@@ -105,11 +121,22 @@ class Telemetry:
         process = str(sample.key_expr).rsplit("/", 1)[-1]
         self.set_alive(process, sample.kind == zenoh.SampleKind.PUT)
 
+    def poll(self) -> int:
+        """Decode the newest sample waiting on each latest-wins topic (the render thread calls this); how many."""
+        taken = 0
+        for name, handler in self._rings:
+            sample = handler.try_recv()
+            if sample is not None:
+                self.ingest(name, sample.payload.to_bytes(), str(sample.key_expr))
+                taken += 1
+        return taken
+
     def close(self) -> None:
         """Undeclare the subscribers."""
         for sub in self._subscribers:
             sub.undeclare()
         self._subscribers.clear()
+        self._rings.clear()
 
     # ------------------------------------------------------------------ reading
 
@@ -136,4 +163,3 @@ class Telemetry:
     def liveliness(self) -> Mapping[str, Liveness]:
         with self._lock:
             return dict(self._alive)
-

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from core.errors import CoreError
 
 #: Command modules under ``deploy.commands``, in help order.
-COMMAND_MODULES = ("model", "up", "lowlevel", "bench", "dashboard", "record", "log", "sim")
+COMMAND_MODULES = ("model", "up", "service", "lowlevel", "bench", "dashboard", "record", "log", "sim")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -33,6 +33,7 @@ from __future__ import annotations
 import os
 import queue
 import re
+import shlex
 import signal
 import socket
 import subprocess
@@ -154,6 +155,11 @@ class RunSummary:
         return "\n".join(rows)
 
 
+def show_command(argv: Sequence[str]) -> str:
+    """``argv`` as one shell-quoted line; multi-line arguments (``-c`` scripts) are abbreviated."""
+    return shlex.join(a if "\n" not in a else f"<{len(a.splitlines())}-line script>" for a in argv)
+
+
 def _describe_exit(returncode: int | None) -> str:
     if returncode is None:
         return "no exit code"
@@ -242,12 +248,18 @@ class ProcessManager:
             exit_code, reason = self._start_all()
             if not reason:
                 exit_code, reason = self._supervise(duration)
+            # a signal that caused the stop is not an escalation; any later one is
+            baseline = min(len(self._signals), 1)
             self._say(f"stopping: {reason}")
-            self._stop_all()
+            self._stop_all(baseline)
             self._join_readers()
         finally:
             self._restore_signal_handlers(previous)
         return self._summary(exit_code, reason)
+
+    def say(self, text: str) -> None:
+        """Write one line behind the supervisor's own ``[archer]`` prefix."""
+        self._say(text)
 
     def request_stop(self, reason: str) -> None:
         """Ask a running :meth:`run` to stop everything (e.g. from an ``on_ready`` callback); the run exits 0."""
@@ -273,7 +285,7 @@ class ProcessManager:
                     start_new_session=True,
                 )
             except OSError as exc:
-                self._say(f"could not start {spec.name} ({' '.join(spec.argv)}): {exc}")
+                self._say(f"could not start {spec.name} ({show_command(spec.argv)}): {exc}")
                 return 1, f"could not start {spec.name}: {exc}"
             child.started_at = self._clock()
             child.next_tcp_probe = child.started_at
@@ -286,7 +298,7 @@ class ProcessManager:
             )
             child.reader.start()
             kind = " (optional)" if spec.optional else ""
-            self._say(f"started {spec.name}{kind} pid {child.popen.pid}: {' '.join(spec.argv)}")
+            self._say(f"started {spec.name}{kind} pid {child.popen.pid}: {show_command(spec.argv)}")
         return 0, ""
 
     def _supervise(self, duration: float | None) -> tuple[int, str]:
@@ -308,7 +320,9 @@ class ProcessManager:
             if not any(c.running for c in self._children):
                 return 0, "every process exited"
 
-    def _stop_all(self) -> None:
+    def _stop_all(self, baseline: int) -> None:
+        """Escalate SIGINT → SIGTERM → SIGKILL; each signal received beyond ``baseline`` cuts one wait short."""
+        skipped = 0
         steps = (
             (signal.SIGINT, self._stop.grace),
             (signal.SIGTERM, self._stop.term_timeout),
@@ -323,16 +337,20 @@ class ProcessManager:
             for child in alive:
                 child.stop_signal = _ENDINGS[sig]
                 self._signal_group(child, sig)
-            signals_before = len(self._signals)
             deadline = self._clock() + timeout
-            while self._clock() < deadline and len(self._signals) == signals_before:
+            while self._clock() < deadline:
+                if len(self._signals) - baseline > skipped:
+                    skipped += 1
+                    break
                 self._pump(min(POLL_S, max(0.0, deadline - self._clock())))
                 if not [c for c in alive if c.running and not self._reap(c)]:
                     break
         for child in self._children:
             if child.running and not self._reap(child):
                 child.stop_signal = "unreaped"
-                self._say(f"{child.spec.name} (pid {child.popen.pid if child.popen else '?'}) did not exit after SIGKILL")
+                self._say(
+                    f"{child.spec.name} (pid {child.popen.pid if child.popen else '?'}) did not exit after SIGKILL"
+                )
         self._pump(0.0)
 
     def _join_readers(self) -> None:
@@ -454,7 +472,9 @@ class ProcessManager:
         results = []
         for child in self._children:
             if child.popen is None:
-                results.append(ChildResult(child.spec.name, child.spec.argv, child.spec.optional, None, 0.0, "not started", ()))
+                results.append(
+                    ChildResult(child.spec.name, child.spec.argv, child.spec.optional, None, 0.0, "not started", ())
+                )
                 continue
             end = child.ended_at if child.ended_at is not None else self._clock()
             results.append(

@@ -177,6 +177,12 @@ class DriveBus:
             for drive in self.drives.values():
                 drive.connection_lost("bus-off")
 
+    @property
+    def bus_off_active(self) -> bool:
+        """True while a :meth:`bus_off` lasts."""
+        with self.lock:
+            return self.clock() < self._bus_off_until
+
     def inject_fault(self, node_id: int, code: int, *, persistent: bool = False) -> None:
         """Fault ``code`` in one drive; its EMCY goes on the bus."""
         with self.lock:
@@ -220,9 +226,9 @@ class DriveBus:
         if now < self._bus_off_until:
             self.counters.dropped += 1
             return
-        msg = self._apply_faults(msg, now, inbound=True)
-        if msg is not None:
-            self._deliver(msg, now)
+        faulted = self._apply_faults(msg, now, inbound=True)
+        if faulted is not None:
+            self._deliver(faulted, now)
 
     def _deliver(self, msg: can.Message, now: float) -> None:
         out: list[can.Message] = []

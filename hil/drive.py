@@ -637,7 +637,8 @@ class Drive:
     # --- object-dictionary hooks -------------------------------------------------------------
 
     def _validate(self, index: int, sub: int, value: Value) -> None:
-        assert isinstance(value, int | float | str | bytes)
+        if not isinstance(value, int):
+            return  # every object with a rule is an integer
         if 0x1400 <= index <= 0x1403 or 0x1800 <= index <= 0x1803:
             self._validate_pdo_comm(index, sub, int(value))
         elif 0x1600 <= index <= 0x1603 or 0x1A00 <= index <= 0x1A03:

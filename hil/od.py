@@ -25,7 +25,7 @@ from lowlevel.drivers.cia301 import SdoAbortCode
 EDS_PATH = Path(__file__).with_name("eds") / "elmo_gold_twitter.eds"
 
 Key = tuple[int, int]
-Value = int | float | str | bytes
+Value = int | float | str | bytes | bytearray
 
 
 class SdoAbort(HilError):

@@ -420,6 +420,7 @@ class SocketcandServer:
     ):
         self.host = host
         self.channel = channel
+        self.bitrate = bitrate
         self.join_grace = join_grace
         self.send_timeout = send_timeout
         self._requested_port = port
@@ -614,6 +615,7 @@ class SocketcandServer:
     def _handle(self, client: _Client, command: Command) -> None:
         if isinstance(command, Open):
             if client.opened or command.channel != self.channel:
+                client.write(b"< error could not open bus >")
                 raise ProtocolError(f"cannot open {command.channel!r} (serving {self.channel!r})")
             client.opened = True
             client.write(b"< ok >")

@@ -14,9 +14,9 @@ Measured per update, in the same run:
 - ``stages_ms``: the update's own per-stage times;
 - ``kernel_floor_ms``: the time of only the Pinocchio derivative calls of the same
   update (replayed on the same linearization points: the dynamics derivatives of
-  every node and the impact derivatives, for every SQP pass) plus the OSQP update
-  and solve times of its QPs; ``ratio_to_floor`` = p50(update) / p50(floor) shows the
-  Python overhead on top of the unavoidable kernels.
+  every node and the impact derivatives, for every SQP pass) plus OSQP's own
+  update and solve times of its QPs (``QpSolution.osqp_ms``); ``ratio_to_floor`` =
+  p50(update) / p50(floor) shows the Python overhead on top of the unavoidable kernels.
 """
 
 from __future__ import annotations
@@ -179,7 +179,7 @@ def bench_mpc(
         tic = time.perf_counter()
         result = mpc.update(state, reference)
         elapsed = (time.perf_counter() - tic) * 1e3
-        floor = kernel_ms(mpc.rm, mpc.last_points) + sum(s.solve_ms for s in mpc.last_qp_solutions)
+        floor = kernel_ms(mpc.rm, mpc.last_points) + sum(s.osqp_ms for s in mpc.last_qp_solutions)
         if i >= warmup:
             update_ms.append(elapsed)
             floor_ms.append(floor)

@@ -27,7 +27,7 @@ import math
 import numpy as np
 
 from service.errors import ModelError
-from service.model import FloatArray, RobotModel, quat_wxyz_to_xyzw
+from service.model import FloatArray, RobotModel, quat_wxyz_to_xyzw, quat_xyzw_to_wxyz
 
 #: Below this angle (rad) the coefficients of Jr⁻¹ and of its derivative switch to
 #: their Taylor series (relative error < 1e-10 on both sides of the switch).
@@ -112,72 +112,115 @@ def _skew(w: FloatArray) -> FloatArray:
     return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
 
 
+def _c_and_dc_over_theta_batch(theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """:func:`_c_and_dc_over_theta` for an array of angles (same formulas and switch)."""
+    small = theta < _SMALL_ANGLE
+    t = np.where(small, 1.0, theta)
+    inv_t = 1.0 / t
+    inv_t2 = inv_t * inv_t
+    sin_half = np.sin(0.5 * t)
+    half_cot_over_t = 0.5 * np.cos(0.5 * t) / sin_half * inv_t
+    c = inv_t2 - half_cot_over_t
+    dc = (-2.0 * inv_t2 + 0.25 / (sin_half * sin_half) + half_cot_over_t) * inv_t2
+    if small.any():
+        t2 = theta[small] ** 2
+        c[small] = 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0
+        dc[small] = 1.0 / 360.0 + t2 / 7560.0 + t2 * t2 / 201600.0
+    return c, dc
+
+
+#: vec([e_k]×) for k = 0, 1, 2: ``[w]× = (w @ _SKEW_BASIS).reshape(3, 3)``.
+_SKEW_BASIS = np.array(
+    [
+        [0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0],
+        [0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+    ]
+)
+
+
+def skew_batch(w: FloatArray) -> FloatArray:
+    """[w]× for a stack of vectors (n, 3) → (n, 3, 3)."""
+    return (w @ _SKEW_BASIS).reshape(-1, 3, 3)
+
+
 def dexp_inv_and_derivative(xi: FloatArray, omega: FloatArray) -> tuple[FloatArray, FloatArray]:
-    r"""``(Jr(ξ)⁻¹, D)`` with D = ∂(Jr(ξ)⁻¹ ω)/∂ξ (3×3 each, ω held fixed).
+    r"""``(Jr(ξ)⁻¹, D)`` with D = ∂(Jr(ξ)⁻¹ ω)/∂ξ (ω held fixed), for stacks ξ, ω of shape
+    (n, 3); returns two (n, 3, 3) stacks.
 
     From ``Jr⁻¹ ω = ω + ½ ξ×ω + c(θ) ξ×(ξ×ω)`` and ``ξ×(ξ×ω) = ξ (ξ·ω) − θ² ω =: g``::
 
-        Jr⁻¹ = I + ½ [ξ]× + c(θ) (ξ ξᵀ − θ² I),
-        D = −½ [ω]× + c(θ) ((ξ·ω) I + ξ ωᵀ − 2 ω ξᵀ) + (c'(θ)/θ) g ξᵀ.
+        Jr⁻¹ = (1 − c θ²) I + ½ [ξ]× + c ξ ξᵀ,
+        D = c (ξ·ω) I − ½ [ω]× + c ξ ωᵀ + (c'(θ)/θ g − 2 c ω) ξᵀ,
 
-    Valid for |ξ| < 2π (Jr is singular at 2π). Scalar arithmetic: ~3 µs.
+    with ``c(θ) = 1/θ² − cot(θ/2)/(2θ)``. Valid for |ξ| < 2π (Jr is singular at 2π).
     """
-    x0, x1, x2 = float(xi[0]), float(xi[1]), float(xi[2])
-    w0, w1, w2 = float(omega[0]), float(omega[1]), float(omega[2])
-    t2 = x0 * x0 + x1 * x1 + x2 * x2
-    c, dc = _c_and_dc_over_theta(math.sqrt(t2))
-    xw = x0 * w0 + x1 * w1 + x2 * w2
-    g0, g1, g2 = x0 * xw - t2 * w0, x1 * xw - t2 * w1, x2 * xw - t2 * w2
-    diag = 1.0 - c * t2
-    jinv = np.array(
-        [
-            [diag + c * x0 * x0, -0.5 * x2 + c * x0 * x1, 0.5 * x1 + c * x0 * x2],
-            [0.5 * x2 + c * x1 * x0, diag + c * x1 * x1, -0.5 * x0 + c * x1 * x2],
-            [-0.5 * x1 + c * x2 * x0, 0.5 * x0 + c * x2 * x1, diag + c * x2 * x2],
-        ]
-    )
-    cxw = c * xw
-    d = np.array(
-        [
-            [
-                cxw + c * (x0 * w0 - 2.0 * w0 * x0) + dc * g0 * x0,
-                0.5 * w2 + c * (x0 * w1 - 2.0 * w0 * x1) + dc * g0 * x1,
-                -0.5 * w1 + c * (x0 * w2 - 2.0 * w0 * x2) + dc * g0 * x2,
-            ],
-            [
-                -0.5 * w2 + c * (x1 * w0 - 2.0 * w1 * x0) + dc * g1 * x0,
-                cxw + c * (x1 * w1 - 2.0 * w1 * x1) + dc * g1 * x1,
-                0.5 * w0 + c * (x1 * w2 - 2.0 * w1 * x2) + dc * g1 * x2,
-            ],
-            [
-                0.5 * w1 + c * (x2 * w0 - 2.0 * w2 * x0) + dc * g2 * x0,
-                -0.5 * w0 + c * (x2 * w1 - 2.0 * w2 * x1) + dc * g2 * x1,
-                cxw + c * (x2 * w2 - 2.0 * w2 * x2) + dc * g2 * x2,
-            ],
-        ]
-    )
+    xi = np.asarray(xi, dtype=float)
+    omega = np.asarray(omega, dtype=float)
+    n = xi.shape[0]
+    t2 = np.einsum("ni,ni->n", xi, xi)
+    xw = np.einsum("ni,ni->n", xi, omega)
+    c, dc = _c_and_dc_over_theta_batch(np.sqrt(t2))
+    cxi = c[:, None] * xi
+    h = dc[:, None] * (xi * xw[:, None] - omega * t2[:, None]) - 2.0 * c[:, None] * omega
+    jinv = cxi[:, :, None] * xi[:, None, :]
+    d = cxi[:, :, None] * omega[:, None, :] + h[:, :, None] * xi[:, None, :]
+    skews = (np.concatenate([0.5 * xi, -0.5 * omega]).reshape(2 * n, 3) @ _SKEW_BASIS).reshape(2, n, 3, 3)
+    jinv += skews[0]
+    d += skews[1]
+    diag = np.arange(3)
+    jinv[:, diag, diag] += (1.0 - c * t2)[:, None]
+    d[:, diag, diag] += (c * xw)[:, None]
     return jinv, d
+
+
+def _conj_base_product_tensor() -> FloatArray:
+    """T (16, 4) with ``vec(b ⊗ qᵀ) @ T = conj(b) ⊗ q`` for b in (w, x, y, z) and q in
+    Pinocchio's (x, y, z, w) order (the result in w, x, y, z)."""
+    t = np.zeros((4, 4, 4))
+    basis = np.eye(4)
+    for j in range(4):
+        for k in range(4):
+            q_wxyz = np.roll(basis[k], 1)  # q's (x, y, z, w) slot k as a (w, x, y, z) vector
+            t[j, k] = quat_mul_wxyz(quat_conj_wxyz(basis[j]), q_wxyz)
+    return t.reshape(16, 4)
+
+
+_CONJ_BASE_PRODUCT = _conj_base_product_tensor()
+
+
+def chart_xi_batch(quat_xyzw: FloatArray, quat_base_wxyz: FloatArray) -> FloatArray:
+    """ξ = log(q̄⁻¹ ⊗ q) (rad, |ξ| ≤ π) for stacks of Pinocchio quaternions (n, 4; x y z w)
+    and bases (n, 4; w x y z) → (n, 3)."""
+    n = quat_xyzw.shape[0]
+    rel = (quat_base_wxyz[:, :, None] * quat_xyzw[:, None, :]).reshape(n, 16) @ _CONJ_BASE_PRODUCT
+    rel *= np.where(rel[:, :1] < 0.0, -1.0, 1.0)  # w ≥ 0 hemisphere
+    w = rel[:, 0]
+    vec = rel[:, 1:4]
+    norm = np.sqrt(np.einsum("ni,ni->n", vec, vec))
+    k = 2.0 * np.arctan2(norm, w) / np.where(norm < 1e-6, 1.0, norm)
+    tiny = norm < 1e-6
+    if tiny.any():
+        wt, nt = w[tiny], norm[tiny]
+        k[tiny] = 2.0 / wt * (1.0 - nt * nt / (3.0 * wt * wt))
+    return vec * k[:, None]
+
+
+def rotation_batch(quat_xyzw: FloatArray) -> FloatArray:
+    """R(q) (n, 3, 3), body → world, of a stack of unit quaternions (n, 4; x y z w):
+    ``R = (w² − |v|²) I + 2 v vᵀ + 2 w [v]×``."""
+    vec = quat_xyzw[:, 0:3]
+    w = quat_xyzw[:, 3]
+    out = 2.0 * vec[:, :, None] * vec[:, None, :]
+    out += ((2.0 * w)[:, None] * vec @ _SKEW_BASIS).reshape(-1, 3, 3)
+    diag = np.arange(3)
+    out[:, diag, diag] += (w * w - np.einsum("ni,ni->n", vec, vec))[:, None]
+    return out
 
 
 def chart_xi(quat_xyzw: FloatArray, quat_base_wxyz: FloatArray) -> FloatArray:
     """ξ = log(q̄⁻¹ ⊗ q) (rad, |ξ| ≤ π) of a Pinocchio quaternion (x, y, z, w) about q̄ (w, x, y, z)."""
-    bw, bx, by, bz = (
-        float(quat_base_wxyz[0]),
-        float(quat_base_wxyz[1]),
-        float(quat_base_wxyz[2]),
-        float(quat_base_wxyz[3]),
-    )
-    qx, qy, qz, qw = float(quat_xyzw[0]), float(quat_xyzw[1]), float(quat_xyzw[2]), float(quat_xyzw[3])
-    # conj(b) ⊗ q
-    rel = np.array(
-        [
-            bw * qw + bx * qx + by * qy + bz * qz,
-            bw * qx - bx * qw - by * qz + bz * qy,
-            bw * qy + bx * qz - by * qw - bz * qx,
-            bw * qz - bx * qy + by * qx - bz * qw,
-        ]
-    )
-    return quat_log_wxyz(rel)
+    return quat_log_wxyz(quat_mul_wxyz(quat_conj_wxyz(quat_base_wxyz), quat_xyzw_to_wxyz(quat_xyzw)))
 
 
 def z_from_qv(rm: RobotModel, q: FloatArray, v: FloatArray, quat_base_wxyz: FloatArray) -> FloatArray:

@@ -24,7 +24,7 @@ class _Frozen(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """Base: immutable, unknown keys rejected."""
 
 
-class ScheduleConfig(_Frozen):
+class ScheduleConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     """Mode-schedule settings (s).
 
     ``ground_duration`` is ``"spring"`` (stance time from the spring–mass phase of
@@ -38,7 +38,7 @@ class ScheduleConfig(_Frozen):
     min_step_s: Annotated[float, msgspec.Meta(gt=0.0, le=0.01)] = 1e-4
 
 
-class Weights(_Frozen):
+class Weights(_Frozen, frozen=True, forbid_unknown_fields=True):
     """Diagonal stage weights Q (terminal V = Q) and the input weight R.
 
     Position and linear-velocity errors are weighted in the world frame with a
@@ -54,7 +54,7 @@ class Weights(_Frozen):
     input: Positive = 0.001
 
 
-class OsqpConfig(_Frozen):
+class OsqpConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     """OSQP 1.1 settings passed to ``OSQP.setup`` (same names)."""
 
     eps_abs: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 1e-6
@@ -79,7 +79,7 @@ class OsqpConfig(_Frozen):
         }
 
 
-class MpcConfig(_Frozen):
+class MpcConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     """Everything the optimizer layer (schedule, QP, SQP) needs besides the robot."""
 
     horizon: Annotated[int, msgspec.Meta(ge=1, le=200)] = 20

@@ -199,7 +199,9 @@ def simulate(
       ℓ = 0 and the same map as Δ_{g→f} (event ``"hard_stop"``);
     - ground: S_g crossed (ℓ ≤ 0 with ℓ̇ < 0) → ℓ = 0, Δ_{g→f}, mode flight.
 
-    Guard crossings are located to within one step.
+    Guard crossings are located to within one step. As in the MPC's hybrid model, the
+    stance contact is bilateral (the foot leaves the ground only at S_g; the sign of the
+    normal force and the friction cone are not checked).
     """
     check_mode(mode, "simulate")
     if not (duration > 0.0 and dt > 0.0):

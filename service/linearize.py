@@ -32,10 +32,12 @@ identity and the velocity rows ``[∂v⁺/∂q · T, ∂v⁺/∂v]``:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import pinocchio as pin
 
-from service.chart import chart_xi, dexp_inv_and_derivative, z_from_qv
+from service.chart import chart_xi_batch, dexp_inv_and_derivative, rotation_batch, skew_batch, z_from_qv
 from service.errors import ModelError
 from service.model import FLIGHT, IMPACTS, TOUCHDOWN, FloatArray, RobotModel, check_mode
 
@@ -44,32 +46,100 @@ _EYE10 = np.eye(10)
 
 
 def _tangent_to_chart(rm: RobotModel, d_dq: FloatArray, rot: FloatArray, jr: FloatArray) -> FloatArray:
-    """Chart columns ``d_dq · T`` (rows unchanged, 10 × 10) of a derivative taken in Pinocchio's
-    tangent at q (Pinocchio column order): ``[· Rᵀ | · Jr(ξ) | wheels | ℓ]``."""
-    out = np.empty((d_dq.shape[0], 10))
-    out[:, 0:3] = d_dq[:, 0:3] @ rot.T
-    out[:, 3:6] = d_dq[:, 3:6] @ jr
-    out[:, 6:10] = d_dq[:, rm.perm[6:10]]
+    """Chart columns ``d_dq · T`` (rows unchanged) of derivatives taken in Pinocchio's tangent
+    at q (Pinocchio column order), for stacks (n, rows, 10): ``[· Rᵀ | · Jr(ξ) | wheels | ℓ]``."""
+    out = np.empty((d_dq.shape[0], d_dq.shape[1], 10))
+    np.matmul(d_dq[:, :, 0:3], rot.transpose(0, 2, 1), out=out[:, :, 0:3])
+    np.matmul(d_dq[:, :, 3:6], jr, out=out[:, :, 3:6])
+    out[:, :, 6:10] = d_dq[:, :, rm.perm[6:10]]
     return out
 
 
-def _rotation_xyzw(quat_xyzw: FloatArray) -> FloatArray:
-    """R(q) (3×3, body → world) of a unit quaternion (x, y, z, w)."""
-    x, y, z, w = float(quat_xyzw[0]), float(quat_xyzw[1]), float(quat_xyzw[2]), float(quat_xyzw[3])
-    return np.array(
-        [
-            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
-            [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
-            [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
-        ]
-    )
+def _stack(x: FloatArray, shape: tuple[int, ...], name: str) -> FloatArray:
+    arr = np.asarray(x, dtype=float)
+    if arr.shape != shape:
+        raise ModelError(f"linearize_modes: {name} must have shape {shape}, got {arr.shape}")
+    return arr
 
 
-def _check_base(quat_base_wxyz: FloatArray, where: str) -> FloatArray:
-    qb = np.asarray(quat_base_wxyz, dtype=float)
-    if qb.shape != (4,) or abs(float(qb @ qb) - 1.0) > 2e-6:
-        raise ModelError(f"{where}: quat_base_wxyz must be a unit quaternion of shape (4,), got {qb!r}")
-    return qb
+def linearize_modes(
+    rm: RobotModel,
+    modes: Sequence[str],
+    q: FloatArray,
+    v: FloatArray,
+    u: FloatArray,
+    foot_force_n: FloatArray,
+    quat_base_wxyz: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:func:`linearize_mode` for n nodes at once: ``modes`` (n,), ``q`` (n, nq), ``v`` (n, nv),
+    ``u`` (n, 3), ``foot_force_n`` (n,), ``quat_base_wxyz`` (n, 4, one chart base per node);
+    returns ``A`` (n, 20, 20), ``B`` (n, 20, 3), ``f`` (n, 20). The Pinocchio calls run per
+    node, the assembly of the chart model is vectorized over the nodes."""
+    n = len(modes)
+    for mode in modes:
+        check_mode(mode, "linearize_modes")
+    q = _stack(q, (n, rm.nq), "q")
+    v = _stack(v, (n, rm.nv), "v")
+    u = _stack(u, (n, 3), "u")
+    ff = _stack(foot_force_n, (n,), "foot_force_n")
+    qb = _stack(quat_base_wxyz, (n, 4), "quat_base_wxyz")
+    norm2 = np.einsum("ni,ni->n", qb, qb)
+    if np.any(np.abs(norm2 - 1.0) > 2e-6):
+        raise ModelError(f"linearize_modes: every quat_base_wxyz must be a unit quaternion, got {qb}")
+    qb = qb / np.sqrt(norm2)[:, None]
+    tau = np.zeros((n, rm.nv))
+    tau[:, rm.wheel_v] = u
+    tau[:, rm.foot_v] = -rm.spring_stiffness * q[:, rm.foot_q] - rm.spring_damping * v[:, rm.foot_v] + ff
+    da_dq = np.empty((n, 10, 10))
+    da_dv = np.empty((n, 10, 10))
+    da_dtau = np.empty((n, 10, 10))
+    acc = np.empty((n, 10))
+    xi = chart_xi_batch(q[:, 3:7], qb)
+    jr = np.empty((n, 3, 3))
+    model, data = rm.model, rm.data
+    for i, mode in enumerate(modes):
+        if mode == FLIGHT:
+            da_dq[i], da_dv[i], da_dtau[i] = pin.computeABADerivatives(model, data, q[i], v[i], tau[i])
+            acc[i] = data.ddq
+        else:
+            acc[i] = pin.constraintDynamics(
+                model, data, q[i], v[i], tau[i], rm.contact_models, rm.contact_datas, rm.prox_settings
+            )
+            da_dq[i], da_dv[i], da_dtau[i] = pin.computeConstraintDynamicsDerivatives(
+                model, data, rm.contact_models, rm.contact_datas, rm.prox_settings
+            )[:3]
+        jr[i] = pin.Jexp3(xi[i])
+
+    perm = rm.perm
+    v_lin = v[:, 0:3]
+    omega = v[:, 3:6]
+    rot = rotation_batch(q[:, 3:7])
+    jinv, djinv = dexp_inv_and_derivative(xi, omega)
+    tau_foot_column = da_dtau[:, :, rm.foot_v]
+
+    A = np.zeros((n, 20, 20))
+    A[:, 0:3, 3:6] = -(rot @ skew_batch(v_lin) @ jr)
+    A[:, 0:3, 10:13] = rot
+    A[:, 3:6, 3:6] = djinv
+    A[:, 3:6, 13:16] = jinv
+    A[:, 6:10, 16:20] = _EYE4
+    # Velocity rows in Pinocchio's row order, permuted once at the end.
+    rows = np.empty((n, 10, 20))
+    rows[:, :, 0:10] = _tangent_to_chart(rm, da_dq, rot, jr)
+    rows[:, :, 9] -= rm.spring_stiffness * tau_foot_column
+    rows[:, :, 10:20] = da_dv[:, :, perm]
+    rows[:, :, 19] -= rm.spring_damping * tau_foot_column
+    A[:, 10:20] = rows[:, perm]
+
+    B = np.zeros((n, 20, 3))
+    B[:, 10:20] = da_dtau[:, perm][:, :, rm.wheel_v]
+
+    f = np.empty((n, 20))
+    f[:, 0:3] = (rot @ v_lin[:, :, None])[:, :, 0]
+    f[:, 3:6] = (jinv @ omega[:, :, None])[:, :, 0]
+    f[:, 6:10] = v[:, perm[6:10]]
+    f[:, 10:20] = acc[:, perm]
+    return A, B, f
 
 
 def linearize_mode(
@@ -86,52 +156,16 @@ def linearize_mode(
     ``f`` is ż at the linearization point, B the map of the wheel torques (N·m)."""
     check_mode(mode, "linearize_mode")
     q, v = rm.check_qv(q, v, "linearize_mode")
-    qb = _check_base(quat_base_wxyz, "linearize_mode")
-    u = np.asarray(u, dtype=float)
-    if u.shape != (3,):
-        raise ModelError(f"linearize_mode: u must have shape (3,) (wheel torques, N·m), got {u.shape}")
-    tau = rm.generalized_force(q, v, u, foot_force_n)
-    if mode == FLIGHT:
-        da_dq, da_dv, da_dtau = pin.computeABADerivatives(rm.model, rm.data, q, v, tau)
-        a = rm.data.ddq
-    else:
-        a = pin.constraintDynamics(rm.model, rm.data, q, v, tau, rm.contact_models, rm.contact_datas, rm.prox_settings)
-        da_dq, da_dv, da_dtau = pin.computeConstraintDynamicsDerivatives(
-            rm.model, rm.data, rm.contact_models, rm.contact_datas, rm.prox_settings
-        )[:3]
-    perm = rm.perm
-    xi = chart_xi(q[3:7], qb)
-    v_lin = v[0:3]
-    omega = v[3:6]
-    rot = _rotation_xyzw(q[3:7])
-    jr = pin.Jexp3(xi)
-    jinv, djinv = dexp_inv_and_derivative(xi, omega)
-    tau_foot_column = da_dtau[:, rm.foot_v]
-
-    A = np.zeros((20, 20))
-    vx, vy, vz = float(v_lin[0]), float(v_lin[1]), float(v_lin[2])
-    A[0:3, 3:6] = rot @ np.array([[0.0, vz, -vy], [-vz, 0.0, vx], [vy, -vx, 0.0]]) @ jr  # −R [v_lin]× Jr
-    A[0:3, 10:13] = rot
-    A[3:6, 3:6] = djinv
-    A[3:6, 13:16] = jinv
-    A[6:10, 16:20] = _EYE4
-    # Velocity rows in Pinocchio's row order, permuted once at the end.
-    rows = np.empty((10, 20))
-    rows[:, 0:10] = _tangent_to_chart(rm, da_dq, rot, jr)
-    rows[:, 9] -= rm.spring_stiffness * tau_foot_column
-    rows[:, 10:20] = da_dv[:, perm]
-    rows[:, 19] -= rm.spring_damping * tau_foot_column
-    A[10:20] = rows[perm]
-
-    B = np.zeros((20, 3))
-    B[10:20] = da_dtau[perm][:, rm.wheel_v]
-
-    f = np.empty(20)
-    f[0:3] = rot @ v_lin
-    f[3:6] = jinv @ omega
-    f[6:10] = v[perm[6:10]]
-    f[10:20] = a[perm]
-    return A, B, f
+    A, B, f = linearize_modes(
+        rm,
+        (mode,),
+        q[None],
+        v[None],
+        np.asarray(u, dtype=float)[None],
+        np.array([float(foot_force_n)]),
+        np.asarray(quat_base_wxyz, dtype=float)[None],
+    )
+    return A[0], B[0], f[0]
 
 
 def linearize_impact(
@@ -164,10 +198,10 @@ def linearize_impact(
         dvp_dq = -(alpha / s) * dy_dq + (alpha / (s * s)) * np.outer(y, dy_dq[rm.foot_v])
         dvp_dv = _EYE10 - np.outer(y, e) / s
     perm = rm.perm
-    rot = _rotation_xyzw(q[3:7])
-    jr = pin.Jexp3(z0[3:6])
+    rot = rotation_batch(q[None, 3:7])
+    jr = pin.Jexp3(z0[3:6])[None]
     J = np.eye(20)
-    J[10:20, 0:10] = _tangent_to_chart(rm, dvp_dq, rot, jr)[perm]
+    J[10:20, 0:10] = _tangent_to_chart(rm, dvp_dq[None], rot, jr)[0][perm]
     J[10:20, 10:20] = dvp_dv[perm][:, perm]
     z_plus = z0.copy()
     z_plus[10:20] = v_plus[perm]

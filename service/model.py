@@ -33,10 +33,11 @@ foot (N, along +ℓ, i.e. compressing).
 
 from __future__ import annotations
 
-from typing import Final
+from typing import Final, TypedDict
 
 import numpy as np
 import pinocchio as pin
+from numpy.typing import ArrayLike
 
 from core import modelgen
 from core.params import Robot
@@ -71,7 +72,21 @@ def check_mode(mode: str, where: str) -> None:
         raise ModelError(f"{where}: unknown mode {mode!r}; expected one of {MODES}")
 
 
-def _vector(x: object, size: int, name: str, where: str) -> FloatArray:
+class StateParts(TypedDict):
+    """Named physical quantities of a Pinocchio state (see :meth:`RobotModel.split`)."""
+
+    position: FloatArray
+    quat_wxyz: FloatArray
+    velocity_world: FloatArray
+    velocity_body: FloatArray
+    angular_velocity_body: FloatArray
+    wheel_angles: FloatArray
+    wheel_speeds: FloatArray
+    foot_deflection: float
+    foot_velocity: float
+
+
+def _vector(x: ArrayLike, size: int, name: str, where: str) -> FloatArray:
     arr = np.asarray(x, dtype=float)
     if arr.shape != (size,):
         raise ModelError(f"{where}: {name} must have shape ({size},), got {arr.shape}")
@@ -153,9 +168,9 @@ class RobotModel:
     # ------------------------------------------------------------------ coordinates
     def q_from(
         self,
-        position: FloatArray,
-        quat_wxyz: FloatArray,
-        wheel_angles: FloatArray,
+        position: ArrayLike,
+        quat_wxyz: ArrayLike,
+        wheel_angles: ArrayLike,
         foot_deflection: float,
     ) -> FloatArray:
         """Pinocchio configuration (nq,) from position (world, m), torso quaternion (w, x, y, z;
@@ -176,9 +191,9 @@ class RobotModel:
 
     def v_from(
         self,
-        velocity_body: FloatArray,
-        angular_velocity_body: FloatArray,
-        wheel_speeds: FloatArray,
+        velocity_body: ArrayLike,
+        angular_velocity_body: ArrayLike,
+        wheel_speeds: ArrayLike,
         foot_velocity: float,
     ) -> FloatArray:
         """Pinocchio velocity (nv,) from the torso linear velocity (body frame, m/s), angular
@@ -190,7 +205,7 @@ class RobotModel:
         v[self.foot_v] = float(foot_velocity)
         return v
 
-    def check_qv(self, q: FloatArray, v: FloatArray, where: str) -> tuple[FloatArray, FloatArray]:
+    def check_qv(self, q: ArrayLike, v: ArrayLike, where: str) -> tuple[FloatArray, FloatArray]:
         """``(q, v)`` as float arrays of shapes (nq,), (nv,); :class:`ModelError` otherwise."""
         return _vector(q, self.nq, "q", where), _vector(v, self.nv, "v", where)
 
@@ -198,24 +213,24 @@ class RobotModel:
         """R(q) (3×3): torso orientation, body → world."""
         return pin.Quaternion(q[3:7]).toRotationMatrix()
 
-    def split(self, q: FloatArray, v: FloatArray) -> dict[str, FloatArray | float]:
+    def split(self, q: FloatArray, v: FloatArray) -> StateParts:
         """Named physical quantities of ``(q, v)``: ``position`` (world, m), ``quat_wxyz``,
         ``velocity_world`` = R v_lin (m/s), ``velocity_body``, ``angular_velocity_body`` (rad/s),
         ``wheel_angles`` (rad, in (−π, π]), ``wheel_speeds`` (rad/s), ``foot_deflection`` ℓ (m),
         ``foot_velocity`` ℓ̇ (m/s)."""
         q, v = self.check_qv(q, v, "RobotModel.split")
         rot = self.rotation(q)
-        return {
-            "position": q[0:3].copy(),
-            "quat_wxyz": quat_xyzw_to_wxyz(q[3:7]),
-            "velocity_world": rot @ v[0:3],
-            "velocity_body": v[0:3].copy(),
-            "angular_velocity_body": v[3:6].copy(),
-            "wheel_angles": np.arctan2(q[self.wheel_q + 1], q[self.wheel_q]),
-            "wheel_speeds": v[self.wheel_v].copy(),
-            "foot_deflection": float(q[self.foot_q]),
-            "foot_velocity": float(v[self.foot_v]),
-        }
+        return StateParts(
+            position=q[0:3].copy(),
+            quat_wxyz=quat_xyzw_to_wxyz(q[3:7]),
+            velocity_world=rot @ v[0:3],
+            velocity_body=v[0:3].copy(),
+            angular_velocity_body=v[3:6].copy(),
+            wheel_angles=np.arctan2(q[self.wheel_q + 1], q[self.wheel_q]),
+            wheel_speeds=v[self.wheel_v].copy(),
+            foot_deflection=float(q[self.foot_q]),
+            foot_velocity=float(v[self.foot_v]),
+        )
 
     def generalized_force(self, q: FloatArray, v: FloatArray, u: FloatArray, foot_force_n: float) -> FloatArray:
         """τ(q, v, u, f) (nv,): wheel torques ``u`` (N·m), spring −k ℓ, damper −b ℓ̇ and cable force

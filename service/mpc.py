@@ -38,6 +38,24 @@ measured deflection in flight, 0 after a lift-off inside the horizon), so the mo
 does not predict a spurious spring release; in stance 0 (released, the spring
 drives the push-off).
 
+Wheel speeds: hard bounds |θ̇_k| ≤ max(wheel_speed_max, |θ̇₀|) per wheel, i.e. relaxed to
+the measured speed when that already exceeds the limit, so the bound alone never makes
+the QP infeasible at the initial state.
+
+Discretization: ``"expm"`` (default, the paper's). Measured in closed loop on the
+benchmark's hopping plant: ``"euler"`` lost attitude (max tilt 51°, 37 of 200 updates
+flagged), ``"expm"`` held it within 3°.
+
+Charts, measured (pitch flip 2π in 0.4 s, flight, 55 updates, each new state the
+previous plan's knot 1): ``per_node`` executed orientation error to the reference max
+0.43 rad, mean 0.20, final 0.03, all QPs solved; ``single`` max 2.99 rad, mean 0.56 (it
+loses the reference once that is > π from the current orientation). Default: ``per_node``.
+
+Speed: the nodes are linearized by the model layer's batched ``linearize_modes`` (one
+Pinocchio derivative call per node, the chart rows stacked), chart states and chart
+changes are evaluated for all knots at once, and the rollout uses the model layer's
+Lie–Euler step without its argument checks (:meth:`Mpc.step`, checked against it).
+
 Failures are data: a QP that is not ``"solved"`` in the first SQP pass (or a
 non-finite rollout) makes :meth:`Mpc.update` return the previous plan shifted in
 time with ``flagged = True`` (a zero-input rollout if there is none); a failure in
@@ -58,15 +76,36 @@ from core.params import Robot
 from service import chart, dynamics, linearize
 from service.config import MpcConfig
 from service.discretize import discretize
+from service.errors import ServiceError
 from service.model import FLIGHT, TOUCHDOWN, RobotModel, quat_xyzw_to_wxyz
-from service.qp import QpBuilder, QpSolution, QpSolver
+from service.qp import QpBuilder, QpProblem, QpSolution, QpSolver
 from service.reference import ReferenceLike
 from service.schedule import Schedule, StateLike, build_schedule
 
 STAGES = ("schedule", "linearize", "discretize", "qp_build", "qp_solve", "rollout")
 
-#: Structural nonzeros of a stage weight Q: the diagonal and the body-frame velocity block.
-Q_MASK = np.eye(20, dtype=bool)
+_STATE_FIELDS = (
+    "t",
+    "position",
+    "quat_wxyz",
+    "velocity",
+    "angular_velocity_body",
+    "wheel_angles",
+    "wheel_speeds",
+    "foot_deflection",
+    "foot_velocity",
+)
+
+
+class MpcError(ServiceError, ValueError):
+    """An invalid input to the MPC (a non-finite state); the message names the field."""
+
+
+#: Structural nonzeros of a stage weight Q: the diagonal of p, ξ, ω and the body-frame
+#: velocity block (θ, ℓ, θ̇, ℓ̇ carry no weight).
+Q_MASK = np.zeros((20, 20), dtype=bool)
+Q_MASK[np.arange(6), np.arange(6)] = True
+Q_MASK[np.arange(13, 16), np.arange(13, 16)] = True
 Q_MASK[10:13, 10:13] = True
 
 
@@ -166,6 +205,24 @@ class LinearizationPoint:
     impacts: dict[int, tuple[str, np.ndarray, np.ndarray]]
 
 
+@dataclass
+class Horizon:
+    """What one update fixes before the SQP: schedule, initial state (Pinocchio q, v), references
+    per knot (positions, world velocities, orientations, body rates), chart bases (N+1, 4),
+    cable forces per step (N), wheel-rate bounds (N, 3)."""
+
+    sched: Schedule
+    q0: np.ndarray
+    v0: np.ndarray
+    pos_ref: np.ndarray
+    vel_ref: np.ndarray
+    quat_ref: np.ndarray
+    omega_ref: np.ndarray
+    bases: np.ndarray
+    forces: np.ndarray
+    wheel_hi: np.ndarray
+
+
 class Mpc:
     """The MPC of one robot. ``update(state, reference)`` → :class:`MpcResult`."""
 
@@ -187,6 +244,7 @@ class Mpc:
         self.previous: MpcResult | None = None
         self.last_points: list[LinearizationPoint] = []
         self.last_qp_solutions: list[QpSolution] = []
+        self.last_qp_problems: list[QpProblem] = []
         w = config.weights
         self._r = np.eye(3) * w.input
         self._w_pos = np.array([w.position, w.position, w.position_z])
@@ -195,12 +253,27 @@ class Mpc:
     # ------------------------------------------------------------------ pieces
 
     def initial_state(self, state: StateLike) -> tuple[np.ndarray, np.ndarray]:
-        """Pinocchio ``(q, v)`` of a measured state (world velocity rotated into the body frame)."""
+        """Pinocchio ``(q, v)`` of a measured state (world velocity rotated into the body frame).
+
+        Raises :class:`MpcError` for a non-finite field or a zero quaternion (an invalid
+        input, unlike a failed solve).
+        """
+        for name in _STATE_FIELDS:
+            value = np.asarray(getattr(state, name), dtype=float)
+            if not np.all(np.isfinite(value)):
+                raise MpcError(f"Mpc.update: state.{name} = {value.tolist()} is not finite")
         quat = np.asarray(state.quat_wxyz, dtype=float)
-        quat = quat / np.linalg.norm(quat)
-        q = self.rm.q_from(state.position, quat, state.wheel_angles, float(state.foot_deflection))
+        norm = float(np.linalg.norm(quat))
+        if norm < 1e-6:
+            raise MpcError(f"Mpc.update: state.quat_wxyz = {quat.tolist()} has zero norm")
+        quat = quat / norm
+        position = np.asarray(state.position, dtype=float)
+        wheel_angles = np.asarray(state.wheel_angles, dtype=float)
+        q = self.rm.q_from(position, quat, wheel_angles, float(state.foot_deflection))
         v_body = self.rm.rotation(q).T @ np.asarray(state.velocity, dtype=float)
-        v = self.rm.v_from(v_body, state.angular_velocity_body, state.wheel_speeds, float(state.foot_velocity))
+        omega = np.asarray(state.angular_velocity_body, dtype=float)
+        wheel_speeds = np.asarray(state.wheel_speeds, dtype=float)
+        v = self.rm.v_from(v_body, omega, wheel_speeds, float(state.foot_velocity))
         return q, v
 
     def foot_forces(self, state: StateLike, sched: Schedule) -> np.ndarray:
@@ -279,29 +352,57 @@ class Mpc:
 
     # ------------------------------------------------------------------ update
 
+    def prepare(self, state: StateLike, reference: ReferenceLike) -> Horizon:
+        """Schedule, initial state, references, chart bases, foot forces and wheel bounds of one update."""
+        n = self.n
+        sched = build_schedule(state, self.robot, self.config.schedule, n)
+        q0, v0 = self.initial_state(state)
+        pos_ref, vel_ref, quat_ref = reference.sample(sched.times)
+        quat_ref = _continuous(np.asarray(quat_ref, dtype=float))
+        wheel_bound = np.maximum(float(self.robot.limits.wheel_speed_max), np.abs(v0[self.rm.wheel_v]))
+        return Horizon(
+            sched=sched,
+            q0=q0,
+            v0=v0,
+            pos_ref=np.asarray(pos_ref, dtype=float),
+            vel_ref=np.asarray(vel_ref, dtype=float),
+            quat_ref=quat_ref,
+            omega_ref=_body_rates(quat_ref, sched.dts),
+            bases=self.bases(quat_xyzw_to_wxyz(q0[3:7]), quat_ref),
+            forces=self.foot_forces(state, sched),
+            wheel_hi=np.tile(wheel_bound, (n, 1)),
+        )
+
+    def affine_model(
+        self, h: Horizon, roll: Rollout, inputs: np.ndarray, stages: dict[str, float] | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, LinearizationPoint]:
+        """The QP's dynamics about a rollout: ``z_{k+1} = Ad_k z_k + Bd_k u_k + cd_k`` with z_k in
+        chart k, impacts and chart changes folded in; also z0 and R(q) of the rollout's knots."""
+        tic = time.perf_counter()
+        A, B, f, z0s, rots, point = self._linearize(roll, inputs, h.forces, h.sched, h.bases)
+        toc = time.perf_counter()
+        Ad, Bd, cd = discretize(A, B, f, z0s[: self.n], inputs, h.sched.dts, method=self.config.discretization)
+        self._compose_impacts_and_charts(Ad, Bd, cd, roll, point, z0s, h.bases)
+        if stages is not None:
+            stages["linearize"] += (toc - tic) * 1e3
+            stages["discretize"] += (time.perf_counter() - toc) * 1e3
+        return Ad, Bd, cd, z0s, rots, point
+
     def update(self, state: StateLike, reference: ReferenceLike) -> MpcResult:
         """One MPC update (see the module docstring); never raises on a failed solve."""
         t_start = time.perf_counter()
         stages = dict.fromkeys(STAGES, 0.0)
         cfg = self.config
-        n, nz = self.n, self.rm.nz
         t0 = float(state.t)
 
         tic = time.perf_counter()
-        sched = build_schedule(state, self.robot, cfg.schedule, n)
-        q0, v0 = self.initial_state(state)
-        pos_ref, vel_ref, quat_ref = reference.sample(sched.times)
-        quat_ref = _continuous(np.asarray(quat_ref, dtype=float))
-        bases = self.bases(quat_xyzw_to_wxyz(q0[3:7]), quat_ref)
-        omega_ref = _body_rates(quat_ref, sched.dts)
-        forces = self.foot_forces(state, sched)
+        h = self.prepare(state, reference)
+        sched = h.sched
         inputs = self.guess_inputs(sched)
-        wheel_bound = np.maximum(float(self.robot.limits.wheel_speed_max), np.abs(v0[self.rm.wheel_v]))
-        wheel_hi = np.tile(wheel_bound, (n, 1))
         stages["schedule"] += (time.perf_counter() - tic) * 1e3
 
         tic = time.perf_counter()
-        roll = self.rollout(q0, v0, inputs, forces, sched)
+        roll = self.rollout(h.q0, h.v0, inputs, h.forces, sched)
         stages["rollout"] += (time.perf_counter() - tic) * 1e3
 
         status = "solved"
@@ -311,27 +412,22 @@ class Mpc:
         good_passes = 0
         self.last_points = []
         self.last_qp_solutions = []
+        self.last_qp_problems = []
         for _ in range(cfg.sqp_iterations):
             if not roll.finite():
                 qp_status = "rollout non-finite"
                 break
-            tic = time.perf_counter()
-            A, B, f, z0s, rots, point = self._linearize(roll, inputs, forces, sched, bases)
+            Ad, Bd, cd, z0s, rots, point = self.affine_model(h, roll, inputs, stages)
             self.last_points.append(point)
-            stages["linearize"] += (time.perf_counter() - tic) * 1e3
 
             tic = time.perf_counter()
-            Ad, Bd, cd = discretize(A, B, f, z0s[:n], inputs, sched.dts, method=cfg.discretization)
-            self._compose_impacts_and_charts(Ad, Bd, cd, roll, point, z0s, bases)
-            stages["discretize"] += (time.perf_counter() - tic) * 1e3
-
-            tic = time.perf_counter()
-            Q, z_ref = self._cost(rots, pos_ref, vel_ref, quat_ref, omega_ref, bases)
-            prob = self.builder.build(z0s[0], Ad, Bd, cd, Q, z_ref, self._r, self.u_max, -wheel_hi, wheel_hi)
+            Q, z_ref = self._cost(rots, h)
+            prob = self.builder.build(z0s[0], Ad, Bd, cd, Q, z_ref, self._r, self.u_max, -h.wheel_hi, h.wheel_hi)
             x0 = self.builder.primal_guess(inputs, z0s[1:])
             stages["qp_build"] += (time.perf_counter() - tic) * 1e3
 
             tic = time.perf_counter()
+            self.last_qp_problems.append(prob)
             sol = self.solver.solve(prob, x0=x0)
             stages["qp_solve"] += (time.perf_counter() - tic) * 1e3
             self.last_qp_solutions.append(sol)
@@ -343,7 +439,7 @@ class Mpc:
             candidate = np.clip(self.builder.inputs(sol.x), -self.u_max, self.u_max)
 
             tic = time.perf_counter()
-            new_roll = self.rollout(q0, v0, candidate, forces, sched)
+            new_roll = self.rollout(h.q0, h.v0, candidate, h.forces, sched)
             stages["rollout"] += (time.perf_counter() - tic) * 1e3
             if not new_roll.finite():
                 qp_status = "rollout non-finite"
@@ -352,7 +448,7 @@ class Mpc:
             good_passes += 1
 
         if good_passes == 0:
-            result = self._fallback(state, sched, q0, v0, forces, qp_status, iterations, residuals, stages)
+            result = self._fallback(state, h, qp_status, iterations, residuals, stages)
         else:
             if good_passes < cfg.sqp_iterations:
                 status = "partial"
@@ -366,96 +462,26 @@ class Mpc:
     def charts(self, qs: np.ndarray, vs: np.ndarray, bases: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Chart states z (n, 20) of stacked Pinocchio states about stacked bases, and R(q) (n, 3, 3)."""
         rm = self.rm
-        quat = qs[:, [6, 3, 4, 5]]
         z = np.empty((len(qs), rm.nz))
         z[:, 0:3] = qs[:, 0:3]
-        z[:, 3:6] = _quat_log_b(_quat_mul_b(_conj_b(bases), quat))
+        z[:, 3:6] = chart.chart_xi_batch(qs[:, 3:7], bases)
         z[:, 6:9] = np.arctan2(qs[:, rm.wheel_q + 1], qs[:, rm.wheel_q])
         z[:, 9] = qs[:, rm.foot_q]
         z[:, 10:20] = vs[:, rm.perm]
-        return z, _rotation_b(quat)
-
-    def linearize_nodes(
-        self,
-        modes: tuple[str, ...],
-        qs: np.ndarray,
-        vs: np.ndarray,
-        inputs: np.ndarray,
-        forces: np.ndarray,
-        bases: np.ndarray,
-        charts: tuple[np.ndarray, np.ndarray] | None = None,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``linearize_mode`` for n nodes at once: (A (n,20,20), B (n,20,3), f (n,20), z0 (n,20), τ (n,nv)).
-
-        Same math as :func:`service.linearize.linearize_mode` (tests check equality):
-        the Pinocchio derivative calls per node, the chart and kinematic rows stacked.
-        """
-        rm = self.rm
-        n = len(modes)
-        nv = rm.nv
-        taus = np.zeros((n, nv))
-        taus[:, rm.wheel_v] = inputs
-        taus[:, rm.foot_v] = -rm.spring_stiffness * qs[:, rm.foot_q] - rm.spring_damping * vs[:, rm.foot_v] + forces
-        acc = np.empty((n, nv))
-        dq = np.empty((n, nv, nv))
-        dv = np.empty((n, nv, nv))
-        dtau = np.empty((n, nv, nv))
-        model, data = rm.model, rm.data
-        for k in range(n):
-            if modes[k] == FLIGHT:
-                dq[k], dv[k], dtau[k] = pin.computeABADerivatives(model, data, qs[k], vs[k], taus[k])
-                acc[k] = data.ddq
-            else:
-                acc[k] = pin.constraintDynamics(
-                    model, data, qs[k], vs[k], taus[k], rm.contact_models, rm.contact_datas, rm.prox_settings
-                )
-                dq[k], dv[k], dtau[k] = pin.computeConstraintDynamicsDerivatives(
-                    model, data, rm.contact_models, rm.contact_datas, rm.prox_settings
-                )[:3]
-        perm = rm.perm
-        dq = dq[:, perm][:, :, perm]
-        dv = dv[:, perm][:, :, perm]
-        dtau = dtau[:, perm][:, :, perm]
-        dtau_foot = dtau[:, :, 9]
-        dq[:, :, 9] -= rm.spring_stiffness * dtau_foot
-        dv[:, :, 9] -= rm.spring_damping * dtau_foot
-
-        if charts is None:
-            charts = self.charts(qs, vs, bases)
-        z0, rot = charts
-        xi = z0[:, 3:6]
-        v_lin = vs[:, 0:3]
-        omega = vs[:, 3:6]
-        jr = _jr_b(xi)
-        jinv, djinv = _dexp_inv_b(xi, omega)
-        assert djinv is not None
-        A = np.zeros((n, 20, 20))
-        A[:, 0:3, 3:6] = -rot @ _skew_b(v_lin) @ jr
-        A[:, 0:3, 10:13] = rot
-        A[:, 3:6, 3:6] = djinv
-        A[:, 3:6, 13:16] = jinv
-        A[:, 6:10, 16:20] = np.eye(4)
-        A[:, 10:20, 0:3] = dq[:, :, 0:3] @ rot.transpose(0, 2, 1)
-        A[:, 10:20, 3:6] = dq[:, :, 3:6] @ jr
-        A[:, 10:20, 6:10] = dq[:, :, 6:10]
-        A[:, 10:20, 10:20] = dv
-        B = np.zeros((n, 20, 3))
-        B[:, 10:20] = dtau[:, :, 6:9]
-        f = np.empty((n, 20))
-        f[:, 0:3] = np.einsum("nij,nj->ni", rot, v_lin)
-        f[:, 3:6] = np.einsum("nij,nj->ni", jinv, omega)
-        f[:, 6:10] = z0[:, 16:20]
-        f[:, 10:20] = acc[:, perm]
-        return A, B, f, z0, taus
+        return z, chart.rotation_batch(qs[:, 3:7])
 
     def _linearize(
         self, roll: Rollout, inputs: np.ndarray, forces: np.ndarray, sched: Schedule, bases: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, LinearizationPoint]:
-        """Linearize the N steps about the rollout; z0 and R(q) returned for all N+1 knots."""
-        n = self.n
+        """Linearize the N steps about the rollout (model layer, batched); z0 and R(q) for all N+1 knots."""
+        rm, n = self.rm, self.n
+        modes = sched.modes[:n]
+        A, B, f = linearize.linearize_modes(rm, modes, roll.qs[:n], roll.vs[:n], inputs, forces, bases[:n])
         z0s, rots = self.charts(roll.qs, roll.vs, bases)
-        A, B, f, _, taus = self.linearize_nodes(
-            sched.modes[:n], roll.qs[:n], roll.vs[:n], inputs, forces, bases[:n], (z0s[:n], rots[:n])
+        taus = np.zeros((n, rm.nv))
+        taus[:, rm.wheel_v] = inputs
+        taus[:, rm.foot_v] = (
+            -rm.spring_stiffness * roll.qs[:n, rm.foot_q] - rm.spring_damping * roll.vs[:n, rm.foot_v] + forces
         )
         impacts = {k: (str(sched.impacts[k]), qv[0], qv[1]) for k, qv in roll.pre.items()}
         point = LinearizationPoint(sched.modes, roll.qs.copy(), roll.vs.copy(), taus, impacts)
@@ -481,24 +507,21 @@ class Mpc:
             cd[k] = J @ cd[k] + z_plus - J @ z_pre
         if self.config.chart == "single":
             return
-        quat_next = roll.qs[1:, [6, 3, 4, 5]]
-        xi_a = _quat_log_b(_quat_mul_b(_conj_b(bases[:-1]), quat_next))  # knot k+1 in chart k
-        xi_b = z0s[1:, 3:6]  # knot k+1 in its own chart
-        jinv_b, _ = _dexp_inv_b(xi_b)
-        T = jinv_b @ _jr_b(xi_a)
-        Ad[:, 3:6] = T @ Ad[:, 3:6]
-        Bd[:, 3:6] = T @ Bd[:, 3:6]
-        cd[:, 3:6] = np.einsum("nij,nj->ni", T, cd[:, 3:6] - xi_a) + xi_b
+        # steps whose two charts differ (none while the reference orientation is constant: T = I there)
+        sel = np.flatnonzero(np.any(bases[:-1] != bases[1:], axis=1))
+        if sel.size == 0:
+            return
+        # knot k+1 in chart k, on the branch continuous with knot k's coordinate z0s[k] (the
+        # linear model's prediction is continuous; log alone wraps at |ξ| = π)
+        xi_a = _nearest_branch(chart.chart_xi_batch(roll.qs[sel + 1, 3:7], bases[sel]), z0s[sel, 3:6])
+        xi_b = z0s[sel + 1, 3:6]  # knot k+1 in its own chart
+        jinv_b, _ = chart.dexp_inv_and_derivative(xi_b, np.zeros_like(xi_b))
+        T = jinv_b @ np.array([pin.Jexp3(x) for x in xi_a])
+        Ad[sel, 3:6] = T @ Ad[sel, 3:6]
+        Bd[sel, 3:6] = T @ Bd[sel, 3:6]
+        cd[sel, 3:6] = np.einsum("nij,nj->ni", T, cd[sel, 3:6] - xi_a) + xi_b
 
-    def _cost(
-        self,
-        rots: np.ndarray,
-        pos_ref: np.ndarray,
-        vel_ref: np.ndarray,
-        quat_ref: np.ndarray,
-        omega_ref: np.ndarray,
-        bases: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def _cost(self, rots: np.ndarray, h: Horizon) -> tuple[np.ndarray, np.ndarray]:
         """Stage weights Q (N, 20, 20) and targets (N, 20) for knots 1..N (``rots``: R(q̄_k) of the rollout)."""
         n, nz = self.n, self.rm.nz
         w = self.config.weights
@@ -511,11 +534,11 @@ class Mpc:
         r = rots[1:]
         rt = r.transpose(0, 2, 1)
         Q[:, 10:13, 10:13] = rt @ self._w_vel @ r
-        z_ref[:, 10:13] = np.einsum("nij,nj->ni", rt, vel_ref[1:])
+        z_ref[:, 10:13] = np.einsum("nij,nj->ni", rt, h.vel_ref[1:])
         if self.config.chart == "single":
-            z_ref[:, 3:6] = _quat_log_b(_quat_mul_b(_conj_b(bases[1:]), quat_ref[1:]))
-        z_ref[:, 0:3] = pos_ref[1:]
-        z_ref[:, 13:16] = omega_ref[1:]
+            z_ref[:, 3:6] = chart.chart_xi_batch(h.quat_ref[1:, [1, 2, 3, 0]], h.bases[1:])
+        z_ref[:, 0:3] = h.pos_ref[1:]
+        z_ref[:, 13:16] = h.omega_ref[1:]
         return Q, z_ref
 
     # ------------------------------------------------------------------ results
@@ -534,7 +557,7 @@ class Mpc:
         stages: dict[str, float],
     ) -> MpcResult:
         quats = roll.qs[:, [6, 3, 4, 5]].copy()
-        velocities = np.einsum("nij,nj->ni", _rotation_b(quats), roll.vs[:, 0:3])
+        velocities = np.einsum("nij,nj->ni", chart.rotation_batch(roll.qs[:, 3:7]), roll.vs[:, 0:3])
         return MpcResult(
             t=t0,
             times=sched.times.copy(),
@@ -559,10 +582,7 @@ class Mpc:
     def _fallback(
         self,
         state: StateLike,
-        sched: Schedule,
-        q0: np.ndarray,
-        v0: np.ndarray,
-        forces: np.ndarray,
+        h: Horizon,
         qp_status: str,
         iterations: int,
         residuals: tuple[float, float],
@@ -580,10 +600,10 @@ class Mpc:
             shifted.deadline = t0 + self.config.deadline_s
             return shifted
         zeros = np.zeros((self.n, 3))
-        roll = self.rollout(q0, v0, zeros, forces, sched)
+        roll = self.rollout(h.q0, h.v0, zeros, h.forces, h.sched)
         if not roll.finite():
-            roll = Rollout(np.tile(q0, (self.n + 1, 1)), np.zeros((self.n + 1, self.rm.nv)))
-        return self._result(t0, sched, roll, zeros, "fallback", True, qp_status, iterations, residuals, stages)
+            roll = Rollout(np.tile(h.q0, (self.n + 1, 1)), np.zeros((self.n + 1, self.rm.nv)))
+        return self._result(t0, h.sched, roll, zeros, "fallback", True, qp_status, iterations, residuals, stages)
 
 
 def shift_plan(prev: MpcResult, t: float) -> MpcResult:
@@ -624,130 +644,25 @@ def shift_plan(prev: MpcResult, t: float) -> MpcResult:
 
 
 def _continuous(quats: np.ndarray) -> np.ndarray:
-    """Flip signs so consecutive quaternions lie in the same hemisphere (q ≡ −q)."""
+    """Unit quaternions with signs flipped so consecutive ones lie in the same hemisphere (q ≡ −q)."""
     out = quats / np.linalg.norm(quats, axis=1, keepdims=True)
-    for k in range(1, len(out)):
-        if float(out[k] @ out[k - 1]) < 0.0:
-            out[k] = -out[k]
-    return out
+    flips = np.einsum("ij,ij->i", out[1:], out[:-1]) < 0.0
+    sign = np.concatenate(([1.0], np.cumprod(np.where(flips, -1.0, 1.0))))
+    return out * sign[:, None]
+
+
+def _nearest_branch(xi: np.ndarray, near: np.ndarray) -> np.ndarray:
+    """Per row, the rotation vector of the same rotation as ``xi`` (|ξ| ≤ π) closest to ``near``:
+    ``ξ`` itself or ``ξ (1 − 2π/|ξ|)`` (the other way round, angle 2π − |ξ|)."""
+    angle = np.linalg.norm(xi, axis=1, keepdims=True)
+    alt = xi * (1.0 - 2.0 * np.pi / np.where(angle > 0.0, angle, 1.0))
+    use_alt = np.linalg.norm(alt - near, axis=1) < np.linalg.norm(xi - near, axis=1)
+    return np.where(use_alt[:, None] & (angle > 0.0), alt, xi)
 
 
 def _body_rates(quats: np.ndarray, dts: np.ndarray) -> np.ndarray:
     """Body angular velocity per knot (N+1, 3): ``log(q_k⁻¹ ⊗ q_{k+1}) / Δt_k``; the last repeats."""
-    n = len(dts)
-    out = np.zeros((n + 1, 3))
-    for k in range(n):
-        out[k] = chart.quat_log_wxyz(chart.quat_mul_wxyz(chart.quat_conj_wxyz(quats[k]), quats[k + 1])) / dts[k]
-    out[n] = out[n - 1]
+    out = np.empty((len(quats), 3))
+    out[:-1] = chart.chart_xi_batch(quats[1:, [1, 2, 3, 0]], quats[:-1]) / dts[:, None]
+    out[-1] = out[-2]
     return out
-
-
-# ----------------------------------------------------------------------------- batched SO(3)
-# Stacked versions of the chart/kinematics formulas of service.chart and
-# service.linearize (same conventions; tests check them against the per-node
-# model layer): one numpy pass over all nodes instead of N Python calls.
-
-_SMALL = 1e-2
-
-
-def _skew_b(w: np.ndarray) -> np.ndarray:
-    """[w]× for a stack (n, 3) → (n, 3, 3)."""
-    out = np.zeros((len(w), 3, 3))
-    out[:, 0, 1], out[:, 0, 2] = -w[:, 2], w[:, 1]
-    out[:, 1, 0], out[:, 1, 2] = w[:, 2], -w[:, 0]
-    out[:, 2, 0], out[:, 2, 1] = -w[:, 1], w[:, 0]
-    return out
-
-
-def _quat_mul_b(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton products of stacks (n, 4) (w, x, y, z)."""
-    aw, ax, ay, az = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
-    bw, bx, by, bz = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=1,
-    )
-
-
-def _conj_b(a: np.ndarray) -> np.ndarray:
-    return a * np.array([1.0, -1.0, -1.0, -1.0])
-
-
-def _quat_log_b(a: np.ndarray) -> np.ndarray:
-    """log of unit quaternions (n, 4) → rotation vectors (n, 3), |φ| ≤ π (w ≥ 0 hemisphere)."""
-    a = np.where(a[:, :1] < 0.0, -a, a)
-    w = a[:, 0]
-    vec = a[:, 1:]
-    nrm = np.linalg.norm(vec, axis=1)
-    small = nrm < 1e-6
-    safe = np.where(small, 1.0, nrm)
-    k = np.where(small, 2.0 / w * (1.0 - nrm * nrm / (3.0 * w * w)), 2.0 * np.arctan2(nrm, w) / safe)
-    return vec * k[:, None]
-
-
-def _rotation_b(quat_wxyz: np.ndarray) -> np.ndarray:
-    """R(q) (n, 3, 3) of unit quaternions (n, 4) (w, x, y, z)."""
-    w, x, y, z = quat_wxyz[:, 0], quat_wxyz[:, 1], quat_wxyz[:, 2], quat_wxyz[:, 3]
-    out = np.empty((len(w), 3, 3))
-    out[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    out[:, 0, 1] = 2 * (x * y - w * z)
-    out[:, 0, 2] = 2 * (x * z + w * y)
-    out[:, 1, 0] = 2 * (x * y + w * z)
-    out[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    out[:, 1, 2] = 2 * (y * z - w * x)
-    out[:, 2, 0] = 2 * (x * z - w * y)
-    out[:, 2, 1] = 2 * (y * z + w * x)
-    out[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return out
-
-
-def _jr_b(xi: np.ndarray) -> np.ndarray:
-    """Right Jacobian Jr(ξ) = I − ((1 − cos θ)/θ²) K + ((θ − sin θ)/θ³) K² (Pinocchio's Jexp3), stacked."""
-    th = np.linalg.norm(xi, axis=1)
-    small = th < _SMALL
-    t = np.where(small, 1.0, th)
-    t2 = th * th
-    a = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, 2.0 * np.sin(0.5 * t) ** 2 / (t * t))
-    b = np.where(small, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0, (t - np.sin(t)) / (t * t * t))
-    K = _skew_b(xi)
-    return np.eye(3) - a[:, None, None] * K + b[:, None, None] * (K @ K)
-
-
-def _c_dc_b(th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """c(θ) = 1/θ² − cot(θ/2)/(2θ) and c'(θ)/θ, stacked (series below 0.1 rad, as service.chart)."""
-    small = th < 0.1
-    t = np.where(small, 1.0, th)
-    t2 = th * th
-    half = 0.5 * t
-    cot = np.cos(half) / np.sin(half)
-    s2 = np.sin(half) ** 2
-    c = np.where(small, 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0, 1.0 / t**2 - cot / (2.0 * t))
-    dc = np.where(
-        small,
-        1.0 / 360.0 + t2 / 7560.0 + t2 * t2 / 201600.0,
-        (-2.0 / t**3 + 1.0 / (4.0 * t * s2) + cot / (2.0 * t**2)) / t,
-    )
-    return c, dc
-
-
-def _dexp_inv_b(xi: np.ndarray, omega: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-    """Jr(ξ)⁻¹ (n, 3, 3) and, with ω, D = ∂(Jr(ξ)⁻¹ ω)/∂ξ (formula of service.chart.dexp_inv_and_derivative)."""
-    th = np.linalg.norm(xi, axis=1)
-    c, dc = _c_dc_b(th)
-    K = _skew_b(xi)
-    jinv = np.eye(3) + 0.5 * K + c[:, None, None] * (K @ K)
-    if omega is None:
-        return jinv, None
-    kw = np.einsum("nij,nj->ni", K, omega)
-    kkw = np.einsum("nij,nj->ni", K, kw)
-    xw = np.einsum("ni,ni->n", xi, omega)
-    d = -0.5 * _skew_b(omega) + c[:, None, None] * (
-        xw[:, None, None] * np.eye(3) + np.einsum("ni,nj->nij", xi, omega) - 2.0 * np.einsum("ni,nj->nij", omega, xi)
-    )
-    d += dc[:, None, None] * np.einsum("ni,nj->nij", kkw, xi)
-    return jinv, d

@@ -22,6 +22,22 @@ sparse P the entries allowed by ``q_mask``. Values that happen to be zero stay
 explicit, so the executor can ``update(Px=, Ax=)`` without a new setup.
 
 Outcomes are data: :class:`QpSolution` (never an exception for a failed solve).
+
+Choice of formulation — condensed, by measurement (this 2-vCPU machine, N = 20,
+OSQP 1.1.3, matrix values changing every solve as in the SQP):
+
+- QP alone, random stable systems, warm-started: condensed build 0.66–0.88 ms +
+  solve 0.74 ms (p50); sparse build 0.26–0.50 ms + solve 2.2–3.7 ms (the sparse
+  KKT carries 19 dense 20×20 Ad blocks and is refactored on every value change).
+- Whole MPC update (``archer bench mpc``, 200 closed-loop hopping updates, same
+  session): condensed p50 7.5 ms with 1.1 ms in the two QP solves; sparse p50
+  13.2 ms with 7.2 ms in the solves.
+
+Tolerances (``configs/mpc.toml``): eps_abs = eps_rel = 1e-6, check_termination 10.
+On 240 QPs of a hopping run the warm-started u₀ differed from a 1e-10 solve by a
+median 1e-8 and at most 3.7e-4 N·m (1e-5: max 8e-5; 1e-4: max 1.4e-3 N·m, the
+platform note's effect); the median QP stops at the first termination check (10
+iterations) either way, so the tighter setting costs nothing here.
 """
 
 from __future__ import annotations
@@ -88,7 +104,8 @@ class QpSolution:
     """One OSQP outcome. ``ok`` iff status is ``"solved"`` and x is finite.
 
     ``x`` primal, ``y`` dual; residuals are OSQP's (unscaled, ∞-norm);
-    ``solve_ms`` the wall time of data update plus solve (ms).
+    ``solve_ms`` the wall time of data update plus solve (ms); ``osqp_ms`` OSQP's own
+    timing of the same work (setup or update, solve, polish; ms), i.e. without Python.
     """
 
     x: np.ndarray
@@ -99,6 +116,7 @@ class QpSolution:
     dual_residual: float
     solve_ms: float
     ok: bool
+    osqp_ms: float = 0.0
 
 
 class _Pattern:
@@ -137,6 +155,9 @@ class QpBuilder:
         wheel_speed_constraints: bool = True,
         q_mask: np.ndarray | None = None,
     ):
+        """``q_mask`` (nz, nz) bool: where Q may be nonzero (default everywhere); entries of Q
+        outside it are ignored. Rows/columns of z without any weight are left out of the
+        condensed Hessian products."""
         if formulation not in ("condensed", "sparse"):
             raise QpError(f"QpBuilder: unknown formulation {formulation!r} (expected 'condensed' or 'sparse')")
         self.formulation: Formulation = formulation
@@ -149,6 +170,8 @@ class QpBuilder:
         if mask.shape != (nz, nz):
             raise QpError(f"QpBuilder: q_mask shape {mask.shape}, expected {(nz, nz)}")
         self.q_mask = mask | mask.T
+        #: the weighted rows of z (support of the mask)
+        self.cost_rows = np.flatnonzero(self.q_mask.any(axis=1))
         n, nw = horizon, self.nw
         self.n_var = nu * n if formulation == "condensed" else (nz + nu) * n
         self.n_con = (nu + nw) * n if formulation == "condensed" else (nz + nu + nw) * n
@@ -176,6 +199,8 @@ class QpBuilder:
             src.append((1 + ((k - 1) * nw + rr) * nv + cc).ravel())
         self.A_pattern = _Pattern((self.n_con, nv), np.concatenate(rows), np.concatenate(cols), np.concatenate(src))
         self._a_source = np.ones(1 + n * nw * nv)
+        # prediction buffer: only G[k, :, :nu (k+1)] is ever written, the rest stays 0
+        self._G = np.zeros((n, self.nz, nv))
 
     def _layout_sparse(self) -> None:
         n, nz, nu, nw = self.n, self.nz, self.nu, self.nw
@@ -254,7 +279,7 @@ class QpBuilder:
         the layout has wheel rows.
         """
         self._check(z0, Ad, Bd, cd, Q, z_ref)
-        n, nu = self.n, self.nu
+        n = self.n
         u_lo = np.tile(-np.asarray(u_max, dtype=float), n)
         u_hi = -u_lo
         if self.nw and (wheel_lo is None or wheel_hi is None):
@@ -265,9 +290,15 @@ class QpBuilder:
 
     def predict(self, z0: np.ndarray, Ad: np.ndarray, Bd: np.ndarray, cd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Condensed prediction: G (N, nz, nu N) and g (N, nz) with z_k = G_{k−1} u + g_{k−1}, k = 1..N."""
-        n, nz, nu = self.n, self.nz, self.nu
-        G = np.zeros((n, nz, nu * n))
-        g = np.empty((n, nz))
+        G, g = self._predict(z0, Ad, Bd, cd, np.zeros((self.n, self.nz, self.nu * self.n)))
+        return G, g
+
+    def _predict(
+        self, z0: np.ndarray, Ad: np.ndarray, Bd: np.ndarray, cd: np.ndarray, G: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict` into ``G`` (entries right of the block lower triangle must be 0)."""
+        n, nu = self.n, self.nu
+        g = np.empty((n, self.nz))
         G[0, :, :nu] = Bd[0]
         g[0] = Ad[0] @ z0 + cd[0]
         for k in range(1, n):
@@ -291,14 +322,17 @@ class QpBuilder:
         wheel_lo: np.ndarray | None,
         wheel_hi: np.ndarray | None,
     ) -> QpProblem:
-        n, nz, nu = self.n, self.nz, self.nu
+        n, nu = self.n, self.nu
         nv = nu * n
-        G, g = self.predict(z0, Ad, Bd, cd)
-        QG = np.matmul(Q, G)  # (N, nz, nv)
-        H = G.reshape(n * nz, nv).T @ QG.reshape(n * nz, nv)
+        G, g = self._predict(z0, Ad, Bd, cd, self._G)
+        rows = self.cost_rows
+        nc = len(rows)
+        Gc = G[:, rows, :]  # (N, nc, nv): the weighted rows only
+        QG = np.matmul(Q[:, rows][:, :, rows], Gc)
+        H = Gc.reshape(n * nc, nv).T @ QG.reshape(n * nc, nv)
         H.flat[:: nv + 1] += np.tile(rdiag, n)
         H *= 2.0
-        qvec = 2.0 * np.einsum("kzv,kz->v", QG, g - r)
+        qvec = 2.0 * (QG.reshape(n * nc, nv).T @ (g - r)[:, rows].ravel())
         P = self.P_pattern.matrix(H.ravel())  # OSQP reads the upper triangle only
         if self.nw:
             assert wheel_lo is not None and wheel_hi is not None
@@ -420,7 +454,8 @@ class QpSolver:
     def solve(self, problem: QpProblem, x0: np.ndarray | None = None, y0: np.ndarray | None = None) -> QpSolution:
         """Solve ``problem``; ``x0``/``y0`` warm start (None keeps OSQP's previous iterate)."""
         start = time.perf_counter()
-        if self._solver is None or not self._same_pattern(problem):
+        fresh = self._solver is None or not self._same_pattern(problem)
+        if fresh:
             self._solver = osqp.OSQP()
             self._solver.setup(problem.P, problem.q, problem.A, problem.l, problem.u, **self.settings)
             self._p_pattern = (problem.P.indices.copy(), problem.P.indptr.copy())
@@ -434,8 +469,11 @@ class QpSolver:
         solve_ms = (time.perf_counter() - start) * 1e3
         x = np.array(res.x, dtype=float)
         y = np.array(res.y, dtype=float)
-        status = str(res.info.status)
-        ok = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED and bool(np.all(np.isfinite(x)))
+        info = res.info
+        status = str(info.status)
+        ok = info.status_val == osqp.SolverStatus.OSQP_SOLVED and bool(np.all(np.isfinite(x)))
+        prepare_s = info.setup_time if fresh else info.update_time
+        osqp_ms = (prepare_s + info.solve_time + info.polish_time) * 1e3
         if not ok:
             # a failed solve leaves OSQP's iterate unusable as a warm start
             self.reset()
@@ -443,11 +481,12 @@ class QpSolver:
             x=x,
             y=y,
             status=status,
-            iterations=int(res.info.iter),
-            primal_residual=float(res.info.prim_res),
-            dual_residual=float(res.info.dual_res),
+            iterations=int(info.iter),
+            primal_residual=float(info.prim_res),
+            dual_residual=float(info.dual_res),
             solve_ms=solve_ms,
             ok=ok,
+            osqp_ms=osqp_ms,
         )
 
 

@@ -19,7 +19,7 @@ from typing import Protocol
 
 import numpy as np
 
-from core import so3
+from core import messages, so3, trajectory
 
 
 class ReferenceLike(Protocol):
@@ -88,3 +88,26 @@ class FlipReference:
             previous = q
         positions = np.tile(np.array([self.xy[0], self.xy[1], self.z]), (n, 1))
         return positions, np.zeros((n, 3)), quats
+
+
+@dataclass(frozen=True)
+class SetpointReference:
+    """The reference of a wire :class:`core.messages.Setpoint` (held position or its trajectory).
+
+    Positions and velocities in xy come from :mod:`core.trajectory`; ``z`` (m) is the
+    nominal height (weighted zero by default) with zero vertical velocity;
+    orientations are upright except during a flip (:func:`core.trajectory.reference_quats_wxyz`,
+    continuous on S³).
+    """
+
+    setpoint: messages.Setpoint
+    z: float = 0.5
+
+    def sample(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n = len(times)
+        positions = np.empty((n, 3))
+        positions[:, :2] = trajectory.reference_positions(self.setpoint, times)
+        positions[:, 2] = self.z
+        velocities = np.zeros((n, 3))
+        velocities[:, :2] = trajectory.reference_velocities_xy(self.setpoint, times)
+        return positions, velocities, trajectory.reference_quats_wxyz(self.setpoint, times)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -10,7 +12,7 @@ from service.qp import WHEEL_RATE_SLICE, QpBuilder, QpError, QpProblem, QpSolver
 
 N, NZ, NU = 20, 20, 3
 WHEEL = 2.0
-TIGHT = {**OsqpConfig(eps_abs=1e-10, eps_rel=1e-10, max_iter=200_000, polishing=True).settings()}
+TIGHT = OsqpConfig(eps_abs=1e-10, eps_rel=1e-10, max_iter=200_000).settings()
 
 
 def random_system(seed: int, n: int = N) -> dict[str, np.ndarray]:
@@ -105,7 +107,7 @@ def test_pattern_is_structural_and_update_reuses_setup(formulation: str) -> None
     np.testing.assert_allclose(sol_b.x, cold.x, atol=1e-6)
 
 
-def test_saved_qp_round_trip_reproduces_the_solve(tmp_path) -> None:  # type: ignore[no-untyped-def]
+def test_saved_qp_round_trip_reproduces_the_solve(tmp_path: Path) -> None:
     prob = build_qp("condensed", **random_system(5))
     path = tmp_path / "qp.npz"
     prob.save(path)

@@ -79,7 +79,7 @@ def test_tilted_height_uses_the_actual_geometry_and_solves_the_ballistic_equatio
     quat = so3.quat_from_rpy_wxyz(0.3, -0.2, 0.5)
     s = State(
         position=(0.1, -0.2, 0.5),
-        quat_wxyz=tuple(quat),  # type: ignore[arg-type]
+        quat_wxyz=(float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])),
         velocity=(0.3, 0.1, 1.2),
         angular_velocity_body=(1.0, -2.0, 0.5),
         foot_deflection=0.02,
@@ -116,6 +116,7 @@ def test_near_liftoff_gives_ground_then_flight() -> None:
     sched = build_schedule(s, ROBOT, CFG, 20)
     k = sched.impacts.index(LIFTOFF)
     assert sched.modes[0] == GROUND and sched.modes[k + 1] == "flight"
+    assert sched.t_liftoff is not None
     assert sched.times[k + 1] == pytest.approx(sched.t_liftoff)
     assert sched.t_liftoff - s.t < 0.003
     assert np.allclose(sched.dts[k + 1 :], CFG.dt_flight)

@@ -35,14 +35,16 @@ def _frames() -> list[can.Message]:
     frames = []
     for n in range(9):
         frames.append(can.Message(arbitration_id=0x100 + n, data=bytes(range(n)), is_extended_id=False))
-        frames.append(can.Message(arbitration_id=0x1ABC_DE00 + n, data=bytes(range(255, 255 - n, -1)), is_extended_id=True))
+        frames.append(
+            can.Message(arbitration_id=0x1ABC_DE00 + n, data=bytes(range(255, 255 - n, -1)), is_extended_id=True)
+        )
     frames.append(can.Message(arbitration_id=0x7FF, data=b"\x00" * 8, is_extended_id=False))
     frames.append(can.Message(arbitration_id=0x000, data=b"", is_extended_id=False))
     return frames
 
 
 def _recv_all(bus: can.BusABC, n: int) -> list[can.Message]:
-    out = []
+    out: list[can.Message] = []
     while len(out) < n:
         msg = bus.recv(timeout=5.0)
         assert msg is not None, f"received {len(out)} of {n} frames"
@@ -165,6 +167,7 @@ def test_two_clients_exchange_frames_in_order(server: SocketcandServer) -> None:
 
 def test_garbage_from_a_client_is_ignored_and_counted(server: SocketcandServer) -> None:
     b = _client(server)
+    assert server.wait_for_clients(1)
     raw = socket.create_connection(("127.0.0.1", server.port))
     try:
         assert raw.recv(64) == b"< hi >"

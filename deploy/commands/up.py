@@ -43,6 +43,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import itertools
 import os
 import string
 import sys
@@ -61,8 +62,6 @@ from deploy.procman import ProcessManager, ProcessSpec, ReadyProbe, StopPolicy
 
 #: Profiles shipped in ``configs/profiles/``.
 PROFILES = ("sim", "hil", "hardware")
-#: Default Zenoh config, relative to the configs directory.
-DEFAULT_ZENOH_CONFIG = "zenoh/local.json5"
 #: Default directory of recorded sessions.
 DEFAULT_SESSIONS_DIR = "sessions"
 #: Process names that --no-dashboard / --no-record leave out.
@@ -128,16 +127,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help=f"a profile in configs/profiles ({', '.join(PROFILES)}) or a profile TOML file (default: sim)",
     )
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop everything after S seconds")
-    p.add_argument(
-        "--no-autostart", action="store_true", help="do not arm by itself; wait for an operator's command"
-    )
+    p.add_argument("--no-autostart", action="store_true", help="do not arm by itself; wait for an operator's command")
     p.add_argument("--no-record", action="store_true", help=f"leave out the {RECORDER} process")
     p.add_argument("--no-dashboard", action="store_true", help=f"leave out the {DASHBOARD} process")
     p.add_argument(
         "--zenoh-config",
         default=None,
         metavar="FILE",
-        help=f"Zenoh config for every process (default: ${ZENOH_CONFIG_ENV} or configs/{DEFAULT_ZENOH_CONFIG})",
+        help=f"Zenoh config for every process (default: ${ZENOH_CONFIG_ENV} or configs/zenoh/local.json5)",
     )
     p.add_argument("--robot", default=DEFAULT_ROBOT_ID, metavar="ID", help=f"robot id (default: {DEFAULT_ROBOT_ID})")
     p.add_argument(
@@ -173,19 +170,19 @@ def run(args: argparse.Namespace) -> int:
         overrides=tuple(args.overrides),
     )
     check_commands(specs, profile_path.stem)
-    url = dashboard_url()
+    url = dashboard_url(next((command for spec, command in specs if spec.name == DASHBOARD), ()))
     children = [_with_dashboard_probe(spec, url) if spec.name == DASHBOARD else spec for spec, _ in specs]
     stop = StopPolicy(profile.stop.grace, profile.stop.term_timeout, profile.stop.kill_timeout)
+    manager: ProcessManager
 
     def on_ready(name: str, detail: str) -> None:
         if name == DASHBOARD:
-            shown = detail if detail.startswith(("http://", "https://")) else url
-            print(f"[archer] dashboard: {shown}", flush=True)
+            manager.say(f"dashboard: {detail if detail.startswith(('http://', 'https://')) else url}")
 
     manager = ProcessManager(children, stop=stop, on_ready=on_ready)
     summary = manager.run(duration=args.duration)
     print(summary.format(), flush=True)
-    print(f"[archer] {summary.reason}", flush=True)
+    manager.say(summary.reason)
     return summary.exit_code
 
 
@@ -215,28 +212,30 @@ def load_profile(path: Path) -> Profile:
 
 def resolve_zenoh_config(option: str | None) -> Path:
     """``--zenoh-config``, else ``$ARCHER_ZENOH_CONFIG``, else ``configs/zenoh/local.json5``; it must exist."""
-    if option:
-        path, source = Path(option), "--zenoh-config"
-    elif os.environ.get(ZENOH_CONFIG_ENV):
-        path, source = Path(os.environ[ZENOH_CONFIG_ENV]), f"${ZENOH_CONFIG_ENV}"
-    else:
-        path, source = core_config.config_path(DEFAULT_ZENOH_CONFIG), "the default"
-    if not path.is_file():
-        raise DeployError(f"Zenoh config {path} ({source}) does not exist")
-    return path.resolve()
+    from deploy.zenoh_session import resolve_config_path  # imports zenoh: only when `archer up` runs
+
+    return resolve_config_path(option)
 
 
-def dashboard_url() -> str:
-    """``http://host:port`` from ``configs/dashboard.toml`` when it exists, else the default."""
-    path = core_config.config_path("dashboard.toml")
+def dashboard_url(command: Sequence[str] = ()) -> str:
+    """Where the dashboard serves: ``--host`` / ``--port`` in its ``command``, else ``configs/dashboard.toml``'s
+    ``host`` and ``port`` when the file exists, else :data:`core.topics.DEFAULT_DASHBOARD_URL`."""
     default = urlsplit(DEFAULT_DASHBOARD_URL)
-    if not path.is_file():
-        return DEFAULT_DASHBOARD_URL
-    table = core_config.read_toml(path)
-    host = table.get("host", default.hostname)
-    port = table.get("port", default.port)
-    if not isinstance(host, str) or not isinstance(port, int) or isinstance(port, bool):
-        raise ConfigError(f"{path}: host must be a string and port an integer, got {host!r}, {port!r}")
+    host: object = default.hostname
+    port: object = default.port
+    path = core_config.config_path("dashboard.toml")
+    if path.is_file():
+        table = core_config.read_toml(path)
+        host, port = table.get("host", host), table.get("port", port)
+        if not isinstance(host, str) or not isinstance(port, int) or isinstance(port, bool):
+            raise ConfigError(f"{path}: host must be a string and port an integer, got {host!r}, {port!r}")
+    options = dict(itertools.pairwise(command))
+    host = options.get("--host", host)
+    if "--port" in options:
+        try:
+            port = int(options["--port"])
+        except ValueError:
+            raise DeployError(f"dashboard --port {options['--port']!r}: not an integer") from None
     return f"http://{host}:{port}"
 
 
@@ -306,9 +305,8 @@ def _substitute(name: str, args: Sequence[str], values: Mapping[str, str]) -> tu
     try:
         return tuple(string.Template(a).substitute(values) for a in args)
     except (KeyError, ValueError) as exc:
-        raise DeployError(
-            f"process {name}: bad placeholder {exc} in {list(args)} (known: {', '.join('${' + k + '}' for k in values)})"
-        ) from None
+        known = ", ".join("${" + k + "}" for k in values)
+        raise DeployError(f"process {name}: bad placeholder {exc} in {list(args)} (known: {known})") from None
 
 
 # --------------------------------------------------------------------------- checks
@@ -323,10 +321,13 @@ def check_commands(specs: Sequence[tuple[ProcessSpec, tuple[str, ...]]], profile
     missing = [(spec.name, command[0]) for spec, command in specs if command and command[0] not in commands]
     if missing:
         listed = ", ".join(f"`archer {cmd}` (process {name})" for name, cmd in missing)
+        flags = {DASHBOARD: "--no-dashboard", RECORDER: "--no-record"}
+        hints = [flags[name] for name, _ in missing if name in flags]
+        hint = f"; leave out with {' '.join(hints)}" if hints and len(hints) == len(missing) else ""
         raise DeployError(
-            f"profile {profile_name!r} needs {listed}, not available in this build; registered commands: "
-            f"{', '.join(sorted(commands))} (deploy/cli.py COMMAND_MODULES = {list(COMMAND_MODULES)}). "
-            "Leave processes out with --no-dashboard / --no-record or disable them in the profile."
+            f"profile {profile_name!r} needs {listed}: not available in this build (registered commands: "
+            f"{', '.join(sorted(commands))}; each is a module in deploy/commands listed in deploy/cli.py "
+            f"COMMAND_MODULES = {list(COMMAND_MODULES)}){hint}"
         )
     for spec, command in specs:
         if not command:

@@ -1,0 +1,100 @@
+"""``archer bench <target> [--json]``: performance benchmarks, one JSON object each.
+
+Targets are listed in :data:`TARGETS` as ``name → "module:function"``; the function
+takes the parsed namespace and returns a JSON-ready dict. Adding a target is one
+entry (and the function). ``archer bench all`` runs every target whose module
+imports here and prints ``{target: result}`` (targets that cannot run are reported
+under ``"unavailable"`` with the reason).
+
+Benchmarks pin OpenBLAS to one thread (``OPENBLAS_NUM_THREADS=1``, the service's
+production setting): on two shared cores its thread pool makes the small matrix
+products of the MPC several times slower. The variable must be set before numpy
+loads, so without it the command re-runs itself in a child process that has it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import subprocess
+import sys
+from collections.abc import Callable
+from typing import Any
+
+#: Benchmark targets: name → "module:function(args) -> dict".
+TARGETS: dict[str, str] = {
+    "mpc": "deploy.commands.bench:run_mpc",
+}
+
+_THREADS_ENV = "OPENBLAS_NUM_THREADS"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="run a benchmark and print its JSON summary")
+    p.add_argument("target", choices=(*TARGETS, "all"), help="what to measure ('all' runs every available target)")
+    p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+    p.add_argument("--updates", type=int, default=300, help="mpc: measured updates (default 300)")
+    p.add_argument("--limits", choices=("sim", "hardware"), default="sim", help="robot limits profile (default sim)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override an mpc.toml value, e.g. --set formulation=sparse",
+    )
+    p.set_defaults(func=run)
+
+
+def run_mpc(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``mpc`` target: :func:`service.bench.bench_mpc`."""
+    from core.params import load_robot
+    from service.bench import bench_mpc
+    from service.config import load_mpc_config
+
+    robot = load_robot(args.limits)
+    config = load_mpc_config(overrides=tuple(args.overrides))
+    return bench_mpc(updates=args.updates, robot=robot, config=config)
+
+
+def _resolve(spec: str) -> Callable[[argparse.Namespace], dict[str, Any]]:
+    module, _, func = spec.partition(":")
+    target: Callable[[argparse.Namespace], dict[str, Any]] = getattr(importlib.import_module(module), func)
+    return target
+
+
+def _child_argv(args: argparse.Namespace) -> list[str]:
+    argv = [sys.executable, "-m", "deploy.cli", "bench", args.target, "--updates", str(args.updates)]
+    argv += ["--limits", args.limits]
+    for o in args.overrides:
+        argv += ["--set", o]
+    if args.json:
+        argv.append("--json")
+    return argv
+
+
+def run(args: argparse.Namespace) -> int:
+    if os.environ.get(_THREADS_ENV) != "1":
+        env = {**os.environ, _THREADS_ENV: "1"}
+        return subprocess.run(_child_argv(args), env=env, check=False).returncode
+    if args.target == "all":
+        out: dict[str, Any] = {}
+        unavailable: dict[str, str] = {}
+        for name, spec in TARGETS.items():
+            try:
+                func = _resolve(spec)
+            except ImportError as exc:
+                unavailable[name] = str(exc)
+                continue
+            out[name] = func(args)
+        if unavailable:
+            out["unavailable"] = unavailable
+    else:
+        out = _resolve(TARGETS[args.target])(args)
+    if args.json:
+        sys.stdout.write(json.dumps(out) + "\n")
+    else:
+        sys.stdout.write(json.dumps(out, indent=2) + "\n")
+    return 0

@@ -1,0 +1,74 @@
+"""``archer dashboard``: serve the Viser web dashboard for one robot (see :mod:`dashboard.app`).
+
+Binds 127.0.0.1:8080 unless told otherwise and refuses to start when that port
+is taken. The operator token is read from ``$ARCHER_OPERATOR_TOKEN`` (or
+``operator_token`` in ``configs/dashboard.toml``); without one every browser
+is a viewer (E-STOP still works).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+from types import FrameType
+
+from core.params import load_robot
+from dashboard.app import DashboardApp
+from dashboard.config import OPERATOR_TOKEN_ENV, load_dashboard_config, resolve_operator_token, tuning_defaults
+from dashboard.server import check_port_free
+from deploy.zenoh_session import add_arguments, open_session
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("dashboard", help="serve the web dashboard (Viser) for a robot")
+    p.add_argument("--host", default=None, help="address to bind (default: 127.0.0.1 from configs/dashboard.toml)")
+    p.add_argument("--port", type=int, default=None, help="port to bind (default: 8080); a taken port is an error")
+    p.add_argument("--robot", default=None, help="robot id: keys under archer/<robot>/ (default: archer)")
+    p.add_argument("--config", default=None, help="dashboard TOML (default: configs/dashboard.toml)")
+    p.add_argument("--robot-config", default=None, help="robot TOML (default: configs/robot.toml)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a dashboard.toml value, e.g. --set rates.scene_hz=20",
+    )
+    p.add_argument("--endpoint", default=None, help="strict loopback Zenoh endpoint instead of the config (tests)")
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    cfg = load_dashboard_config(
+        args.config, overrides=tuple(args.overrides), host=args.host, port=args.port, robot_id=args.robot
+    )
+    token = resolve_operator_token(cfg)
+    robot = load_robot(cfg.limits, args.robot_config)
+    if token is None:
+        log.warning("no operator token (set $%s): every browser is a read-only viewer", OPERATOR_TOKEN_ENV)
+    if cfg.host not in ("127.0.0.1", "localhost", "::1"):
+        log.warning("dashboard bound to %s: reachable from other machines; there is no TLS", cfg.host)
+    check_port_free(cfg.host, cfg.port)  # fail before touching Zenoh; start() checks again
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    with open_session(args.zenoh_config, endpoint=args.endpoint) as session:
+        app = DashboardApp(session, cfg, robot, operator_token=token, tuning_values=tuning_defaults(cfg.tuning))
+        app.start()
+        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            print(f"archer dashboard: serving {app.url} (robot {cfg.robot_id})", flush=True)
+            stop.wait()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            app.stop()
+    return 0

@@ -1,0 +1,107 @@
+"""``archer sim run SCENARIO.toml``: the closed loop in-process (twin + lowlevel + MPC) in simulated time.
+
+Options:
+
+- ``--json``: print ONE JSON object of metrics on stdout (the keys of
+  ``DESIGN.md``, :data:`sim.metrics.METRIC_KEYS`); without it a short summary
+  is printed instead.
+- ``--out DIR``: also write ``DIR/metrics.json``, the PNG figures of
+  :mod:`sim.plots` and ``DIR/run.mcap`` (:mod:`sim.mcaplog`).
+- ``--controller mpc|lowlevel_only``: the MPC plus the paper's low-level law
+  (default), or the low level alone (attitude hold + foot; comparison only).
+- ``--delay measured|fixed:MS``: a plan reaches the lowlevel after the MPC's
+  measured update time (default: what real time would do; timing-dependent) or
+  after a fixed MS ms (deterministic: two runs with the same ``--seed`` give the
+  same metrics apart from the timing keys ``mpc_solve_ms_*`` and
+  ``realtime_factor``). Both are rounded up to the 1 ms physics step.
+- ``--duration S`` / ``--seed N``: override the scenario's.
+- ``--quiet``: no progress on stderr (otherwise: sim time and realtime factor
+  about once per simulated second).
+- ``--mpc-config`` / ``--lowlevel-config`` FILE and ``--mpc-set`` /
+  ``--lowlevel-set`` KEY=VALUE: other configs, e.g. ``--mpc-set weights.position=20``.
+
+Exit codes: 0 the run completed (also when the robot fell: that is a result,
+see ``fell``), 2 a bad scenario, config or option (the message names the key).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from lowlevel.config import load_lowlevel_config
+from service.config import load_mpc_config
+from sim.harness import CONTROLLERS, DelayModel, Progress, RunOptions, RunResult, flip_spec, run_scenario
+from sim.mcaplog import write_run_log
+from sim.plots import write_figures
+from sim.scenario import load_scenario
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sim", help="run simulated scenarios in-process")
+    sim_sub = p.add_subparsers(dest="sim_command", metavar="SIM_COMMAND", required=True)
+    run = sim_sub.add_parser("run", help="run a scenario file (configs/scenarios/*.toml)")
+    run.add_argument("scenario", type=Path, help="scenario TOML file")
+    run.add_argument("--json", action="store_true", help="print one JSON object of metrics on stdout")
+    run.add_argument("--out", type=Path, default=None, metavar="DIR", help="write metrics.json, PNGs, run.mcap")
+    run.add_argument("--controller", choices=CONTROLLERS, default="mpc", help="default: mpc")
+    run.add_argument(
+        "--delay",
+        default="measured",
+        metavar="measured|fixed:MS",
+        help="plan delivery delay: the measured MPC time (default) or a fixed MS ms (deterministic)",
+    )
+    run.add_argument("--duration", type=float, default=None, metavar="S", help="simulated seconds (override)")
+    run.add_argument("--seed", type=int, default=None, metavar="N", help="sensor-noise seed (override)")
+    run.add_argument("--quiet", action="store_true", help="no progress output on stderr")
+    run.add_argument("--mpc-config", type=Path, default=None, metavar="FILE", help="default: configs/mpc.toml")
+    run.add_argument("--lowlevel-config", type=Path, default=None, metavar="FILE", help="default: lowlevel.toml")
+    for name in ("mpc", "lowlevel"):
+        run.add_argument(
+            f"--{name}-set",
+            dest=f"{name}_overrides",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help=f"override a {name} config value",
+        )
+    run.set_defaults(func=run_command)
+
+
+def _progress(p: Progress) -> None:
+    print(f"sim t = {p.t:7.2f} / {p.duration:g} s   realtime x{p.realtime_factor:5.2f}", file=sys.stderr, flush=True)
+
+
+def _summary(result: RunResult) -> str:
+    m = result.metrics
+    lines = [f"scenario {result.scenario.name}: {result.options.controller}, delay {result.options.delay}"]
+    lines += [f"  {k:28s} {json.dumps(v)}" for k, v in m.items()]
+    return "\n".join(lines)
+
+
+def run_command(args: argparse.Namespace) -> int:
+    delay = DelayModel.parse(args.delay)
+    scenario = load_scenario(args.scenario).with_overrides(duration=args.duration, seed=args.seed)
+    mpc_config = load_mpc_config(args.mpc_config, overrides=tuple(args.mpc_overrides))
+    lowlevel_config = load_lowlevel_config(args.lowlevel_config, overrides=tuple(args.lowlevel_overrides))
+    options = RunOptions(
+        controller=args.controller,
+        delay=delay,
+        progress=None if args.quiet else _progress,
+    )
+    result = run_scenario(scenario, options, mpc_config=mpc_config, lowlevel_config=lowlevel_config)
+    if args.out is not None:
+        out: Path = args.out
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
+        flip = flip_spec(scenario)
+        window = None if flip is None else (flip.t_start - 0.3, flip.t_start + 1.2)
+        write_figures(result.series, result.plans, out, title=scenario.name, plan_window=window)
+        write_run_log(result, out / "run.mcap")
+    if args.json:
+        sys.stdout.write(json.dumps(result.metrics) + "\n")
+    else:
+        print(_summary(result))
+    return 0

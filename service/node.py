@@ -1,0 +1,251 @@
+"""The MPC service on Zenoh: latest state + active setpoint in, plan + stats out.
+
+- subscribes ``state`` (latest wins) and ``setpoint`` (validated: the wire's
+  checks, then the workspace box and a rate limit of ``configs/service.toml``;
+  refusals are counted, logged and reported in ``MpcStats.setpoint_status``);
+- replans at ``mpc.toml``'s ``rate_hz`` from the newest state, publishing
+  ``plan`` (BLOCK) and ``mpc/stats`` (DROP) every update; with no state, or a
+  state older than ``state.timeout_s`` on the state's own clock, it publishes no
+  plan (the lowlevel falls back to SAFE) and says so once per episode;
+- answers ``cmd/set_params`` for bounded live tuning of the MPC weights (each
+  change logged with old and new value);
+- declares ``alive/service``.
+
+Zenoh callbacks only store data; one thread runs the MPC.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+import msgspec
+import zenoh
+
+from core import messages, topics
+from core.errors import WireError
+from core.params import Robot
+from service.config import MpcConfig
+from service.mpc import Mpc
+from service.reference import SetpointReference
+from service.settings import ServiceSettings
+
+_LOG = logging.getLogger("archer.service")
+
+
+def check_setpoint(setpoint: messages.Setpoint, settings: ServiceSettings) -> str | None:
+    """Why ``setpoint`` is refused (outside the workspace box), or None when acceptable."""
+    box = settings.setpoints
+    x, y = setpoint.position
+    centre = setpoint.trajectory.center if setpoint.trajectory is not None else (x, y)
+    reach = (
+        setpoint.trajectory.size
+        if setpoint.trajectory is not None
+        and setpoint.trajectory.kind
+        in (
+            "square",
+            "lissajous",
+        )
+        else 0.0
+    )
+    for name, value, (lo, hi) in (
+        ("x", x, box.workspace_x),
+        ("y", y, box.workspace_y),
+        ("trajectory x", centre[0] - reach, box.workspace_x),
+        ("trajectory x", centre[0] + reach, box.workspace_x),
+        ("trajectory y", centre[1] - reach, box.workspace_y),
+        ("trajectory y", centre[1] + reach, box.workspace_y),
+    ):
+        if not lo <= value <= hi:
+            return f"{name} = {value:.3f} m outside the workspace [{lo}, {hi}] m"
+    return None
+
+
+def apply_params(
+    config: MpcConfig, params: dict[str, float], settings: ServiceSettings
+) -> tuple[MpcConfig, list[tuple[str, float, float]]]:
+    """The config with live ``params`` (``weights.*``) applied, and the (key, old, new) changes.
+
+    Raises ValueError naming the key when it is not tunable or out of its bounds.
+    """
+    weights = config.weights
+    changes: list[tuple[str, float, float]] = []
+    for key, value in params.items():
+        if key not in settings.tuning:
+            raise ValueError(f"{key!r} is not live-tunable; tunable: {sorted(settings.tuning)}")
+        lo, hi = settings.tuning[key]
+        if not lo <= value <= hi:
+            raise ValueError(f"{key} = {value} outside its bounds [{lo}, {hi}]")
+        field = key.split(".", 1)[1]
+        old = float(getattr(weights, field))
+        weights = msgspec.structs.replace(weights, **{field: float(value)})
+        changes.append((key, old, float(value)))
+    return msgspec.structs.replace(config, weights=weights), changes
+
+
+class ServiceNode:
+    """Run an :class:`service.mpc.Mpc` for robot ``robot_id`` over a Zenoh session."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        config: MpcConfig,
+        settings: ServiceSettings,
+        session: zenoh.Session,
+        *,
+        robot_id: str = topics.DEFAULT_ROBOT_ID,
+    ) -> None:
+        self.robot = robot
+        self.settings = settings
+        self.session = session
+        self.robot_id = topics.validate_robot_id(robot_id)
+        self.mpc = Mpc(robot, config)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._state: messages.State | None = None
+        self._state_wall = 0.0
+        self._setpoint = messages.Setpoint(position=(0.0, 0.0), source="default")
+        self._setpoint_status = "default hold at (0.00, 0.00)"
+        self._last_setpoint_wall = -1e9
+        self.counts = {"plans": 0, "stats": 0, "decode_errors": 0, "setpoints_refused": 0, "qp_failures": 0}
+        key = lambda name: topics.key(self.robot_id, name)  # noqa: E731
+        self._pub_plan = session.declare_publisher(key("plan"), congestion_control=zenoh.CongestionControl.BLOCK)
+        self._pub_stats = session.declare_publisher(key("mpc_stats"), congestion_control=zenoh.CongestionControl.DROP)
+        self._entities: list[Any] = [
+            session.declare_subscriber(key("state"), self._on_state),
+            session.declare_subscriber(key("setpoint"), self._on_setpoint),
+            session.declare_queryable(topics.cmd_key(self.robot_id, "set_params"), self._on_set_params),
+            session.liveliness().declare_token(topics.alive_key(self.robot_id, "service")),
+        ]
+
+    # Callbacks ---------------------------------------------------------------------------
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        try:
+            state = messages.decode(sample.payload.to_bytes(), messages.State, key=str(sample.key_expr))
+        except WireError as exc:
+            self.counts["decode_errors"] += 1
+            _LOG.warning("rejected state: %s", exc)
+            return
+        with self._lock:
+            self._state = state
+            self._state_wall = time.monotonic()
+
+    def _on_setpoint(self, sample: zenoh.Sample) -> None:
+        now = time.monotonic()
+        try:
+            setpoint = messages.decode(sample.payload.to_bytes(), messages.Setpoint, key=str(sample.key_expr))
+        except WireError as exc:
+            self._refuse(f"invalid setpoint: {exc}")
+            return
+        if now - self._last_setpoint_wall < 1.0 / self.settings.setpoints.max_rate_hz:
+            self._refuse(f"rate limit: more than {self.settings.setpoints.max_rate_hz:g} setpoints/s")
+            return
+        reason = check_setpoint(setpoint, self.settings)
+        if reason is not None:
+            self._refuse(reason)
+            return
+        with self._lock:
+            state_t = self._state.t if self._state is not None else 0.0
+            if setpoint.trajectory is not None and setpoint.trajectory.t0 == 0.0:
+                # A trajectory starts when it arrives (robot time), unless the sender said when.
+                setpoint = msgspec.structs.replace(
+                    setpoint, trajectory=msgspec.structs.replace(setpoint.trajectory, t0=state_t)
+                )
+            self._setpoint = setpoint
+            kind = setpoint.trajectory.kind if setpoint.trajectory is not None else "hold"
+            self._setpoint_status = f"accepted {kind} at ({setpoint.position[0]:.2f}, {setpoint.position[1]:.2f})"
+        self._last_setpoint_wall = now
+        _LOG.info("setpoint %s", self._setpoint_status)
+
+    def _refuse(self, reason: str) -> None:
+        self.counts["setpoints_refused"] += 1
+        with self._lock:
+            self._setpoint_status = f"refused: {reason}"
+        _LOG.warning("setpoint refused: %s", reason)
+
+    def _on_set_params(self, query: zenoh.Query) -> None:
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b"{}"
+            request = messages.decode(payload or b"{}", messages.CommandRequest)
+            with self._lock:
+                new_config, changes = apply_params(self.mpc.config, dict(request.params), self.settings)
+                self.mpc.config = new_config
+            for key, old, new in changes:
+                _LOG.info("set_params %s: %g → %g (by %s)", key, old, new, request.operator or "unknown")
+            reply = messages.CommandReply(ok=True, detail={k: new for k, _, new in changes})
+        except (WireError, ValueError) as exc:
+            reply = messages.CommandReply(ok=False, error=str(exc))
+        query.reply(query.key_expr, messages.encode(reply))
+
+    # The loop ---------------------------------------------------------------------------------
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self, duration: float | None = None) -> None:
+        """Replan at the configured rate until :meth:`stop` (or ``duration`` s of wall time)."""
+        period = 1.0 / self.mpc.config.rate_hz
+        start = time.monotonic()
+        next_t = start
+        waiting_since: float | None = start
+        last_state_seq = -1
+        seq = 0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if duration is not None and now - start >= duration:
+                break
+            if now < next_t:
+                time.sleep(min(next_t - now, 0.05))
+                continue
+            next_t = max(next_t + period, now)
+            with self._lock:
+                state, state_wall = self._state, self._state_wall
+                setpoint, setpoint_status = self._setpoint, self._setpoint_status
+            if state is None or now - state_wall > self.settings.state.timeout_s:
+                if waiting_since is None:
+                    waiting_since = now
+                    _LOG.warning("state stream stale; not planning until it resumes")
+                elif now - waiting_since > 2.0:
+                    _LOG.info("waiting for state on %s", topics.key(self.robot_id, "state"))
+                    waiting_since = now - 1e-9
+                continue
+            if waiting_since is not None:
+                _LOG.info("state received (t = %.3f s): planning", state.t)
+                waiting_since = None
+            if state.seq == last_state_seq:
+                continue  # nothing new to plan from
+            last_state_seq = state.seq
+            seq += 1
+            self._update(state, setpoint, setpoint_status, seq)
+
+    def _update(self, state: messages.State, setpoint: messages.Setpoint, setpoint_status: str, seq: int) -> None:
+        reference = SetpointReference(setpoint, z=self.settings.state.initial_height)
+        with self._lock:
+            result = self.mpc.update(state, reference)
+        if "interrupted" in result.qp_status:
+            # OSQP swallows a SIGINT that lands inside a solve: honour it here.
+            _LOG.info("solver interrupted: stopping")
+            self.stop()
+        if result.flagged:
+            self.counts["qp_failures"] += 1
+        try:
+            plan = messages.Plan(seq=seq, state_seq=state.seq, **result.plan_fields())
+            self._pub_plan.put(messages.encode(plan))
+            self.counts["plans"] += 1
+        except WireError as exc:
+            _LOG.error("plan not published (seq %d): %s", seq, exc)
+        stats = messages.MpcStats(
+            t=state.t,
+            seq=seq,
+            state_seq=state.seq,
+            qp_failures=self.counts["qp_failures"],
+            setpoint_status=setpoint_status,
+            **result.stats_fields(),
+        )
+        self._pub_stats.put(messages.encode(stats))
+        self.counts["stats"] += 1
+
+    def close(self) -> None:
+        for entity in (*self._entities, self._pub_plan, self._pub_stats):
+            entity.undeclare()

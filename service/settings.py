@@ -1,0 +1,59 @@
+"""Settings of the MPC service process (``configs/service.toml``), validated on load."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Annotated
+
+import msgspec
+
+from core import config
+
+Positive = Annotated[float, msgspec.Meta(gt=0.0)]
+
+
+class _Frozen(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Base: immutable, unknown keys rejected."""
+
+
+class SetpointSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
+    """Which setpoints are accepted: inside the workspace box (m, world), not faster than ``max_rate_hz``."""
+
+    workspace_x: tuple[float, float] = (-5.0, 5.0)
+    workspace_y: tuple[float, float] = (-5.0, 5.0)
+    max_rate_hz: Positive = 20.0
+
+    def __post_init__(self) -> None:
+        for name in ("workspace_x", "workspace_y"):
+            lo, hi = getattr(self, name)
+            if not lo < hi:
+                raise ValueError(f"{name} = [{lo}, {hi}] must have lower < upper")
+
+
+class StateSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
+    """``timeout_s``: a state older than this stops planning; ``initial_height`` m: reference z."""
+
+    timeout_s: Positive = 0.1
+    initial_height: Positive = 0.5
+
+
+class ServiceSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
+    """The whole file; ``tuning`` maps a live-tunable MPC key (``weights.*``) to its [min, max]."""
+
+    setpoints: SetpointSettings = msgspec.field(default_factory=SetpointSettings)
+    state: StateSettings = msgspec.field(default_factory=StateSettings)
+    tuning: dict[str, tuple[float, float]] = msgspec.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for key, (lo, hi) in self.tuning.items():
+            if not key.startswith("weights."):
+                raise ValueError(f"tuning key {key!r}: only MPC weights (weights.*) are live-tunable")
+            if not lo <= hi:
+                raise ValueError(f"tuning {key!r} = [{lo}, {hi}] must have min <= max")
+
+
+def load_service_settings(path: Path | str | None = None, *, overrides: Iterable[str] = ()) -> ServiceSettings:
+    """Load ``configs/service.toml`` (or ``path``) with ``KEY=VALUE`` overrides."""
+    path = Path(path) if path is not None else config.config_path("service.toml")
+    return config.load(ServiceSettings, path, overrides=overrides)

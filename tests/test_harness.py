@@ -1,0 +1,243 @@
+"""The closed loop (twin + lowlevel + MPC) on the CI scenarios, the metrics contract, the CLI outputs.
+
+Every run uses the fixed MPC delay (``--delay fixed:10``), so results do not
+depend on this machine's speed; the timing keys are not asserted on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from core import messages
+from core.config import config_dir
+from core.topics import TOPICS
+from deploy.cli import main
+from sim.harness import DelayModel, RunOptions, RunResult, run_scenario
+from sim.metrics import METRIC_KEYS, PlanTrace, RunSeries, compute_metrics, flight_runs, hop_apexes
+from sim.scenario import load_scenario, parse_scenario
+
+SCENARIOS = config_dir() / "scenarios"
+FIXED = RunOptions(controller="mpc", delay=DelayModel.parse("fixed:10"))
+TIMING_KEYS = {"mpc_solve_ms_p50", "mpc_solve_ms_p99", "realtime_factor"}
+FIGURES = (
+    "overview.png",
+    "positions.png",
+    "xy.png",
+    "velocities.png",
+    "orientation.png",
+    "torques.png",
+    "plan_vs_executed.png",
+)
+
+
+@pytest.fixture(scope="module")
+def hop_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, object], Path, str]:
+    """``archer sim run ci_hop.toml --json --out DIR --delay fixed:10`` in-process: (metrics, DIR, stdout)."""
+    out = tmp_path_factory.mktemp("ci_hop")
+    buffer = io.StringIO()
+    with contextlib.redirect_stdout(buffer):
+        code = main(
+            [
+                "sim",
+                "run",
+                str(SCENARIOS / "ci_hop.toml"),
+                "--json",
+                "--out",
+                str(out),
+                "--delay",
+                "fixed:10",
+                "--quiet",
+            ]
+        )
+    assert code == 0
+    return json.loads(buffer.getvalue()), out, buffer.getvalue()
+
+
+@pytest.fixture(scope="module")
+def push_run() -> RunResult:
+    return run_scenario(load_scenario(SCENARIOS / "ci_push.toml"), FIXED)
+
+
+def test_ci_hop_with_the_mpc_hops_in_place(hop_run: tuple[dict[str, object], Path, str]) -> None:
+    metrics, _, _ = hop_run
+    assert metrics["fell"] is False and metrics["t_fell"] is None
+    assert metrics["duration"] == pytest.approx(8.0, abs=2e-3)
+    assert isinstance(metrics["hops"], int) and metrics["hops"] >= 15  # ≈ 0.42 s per hop
+    assert metrics["apex_height_std"] is not None and float(metrics["apex_height_std"]) < 0.01  # type: ignore[arg-type]
+    assert float(metrics["xy_rmse"]) < 0.05  # type: ignore[arg-type]
+    assert float(metrics["max_tilt_deg"]) < 10.0  # type: ignore[arg-type]
+    assert metrics["flip_completed"] is None
+    assert metrics["qp_failures"] == 0
+    assert metrics["mpc_solve_ms_p50"] is not None
+
+
+def test_metrics_json_has_exactly_the_contract_keys(hop_run: tuple[dict[str, object], Path, str]) -> None:
+    metrics, out, stdout = hop_run
+    assert stdout.count("\n") == 1  # one JSON object on one line
+    assert tuple(metrics) == METRIC_KEYS
+    assert set(metrics) == {
+        "fell",
+        "t_fell",
+        "duration",
+        "hops",
+        "apex_height_mean",
+        "apex_height_std",
+        "xy_rmse",
+        "xy_final_error",
+        "max_tilt_deg",
+        "flip_completed",
+        "mpc_solve_ms_p50",
+        "mpc_solve_ms_p99",
+        "qp_failures",
+        "torque_saturation_fraction",
+        "realtime_factor",
+    }
+    assert json.loads((out / "metrics.json").read_text()) == metrics
+
+
+def test_out_writes_the_figures_and_a_valid_mcap(hop_run: tuple[dict[str, object], Path, str]) -> None:
+    _, out, _ = hop_run
+    for name in FIGURES:
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, name
+    counts: dict[str, int] = {}
+    with (out / "run.mcap").open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        schemas = {s.name for s in summary.schemas.values()}
+        assert {"archer.State", "archer.Truth", "archer.Plan", "archer.MpcStats"} <= schemas
+        by_topic = {t.key(): t for t in TOPICS.values()}
+        last_state_t = -1.0
+        for _, channel, message in reader.iter_messages():
+            topic = by_topic[channel.topic]
+            decoded = messages.decode(message.data, topic.message_type)
+            counts[topic.name] = counts.get(topic.name, 0) + 1
+            if topic.name == "state":
+                assert decoded.t > last_state_t
+                last_state_t = decoded.t
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert counts["state"] == counts["truth"] == pytest.approx(8.0 * 200, abs=2)
+    assert counts["plan"] == counts["mpc_stats"] == pytest.approx(8.0 * 100, abs=2)
+    assert counts["setpoint"] == 1
+    assert json.loads(metadata["archer.sim"]["metrics"])["hops"] > 0
+
+
+def test_ci_push_survives_and_returns(push_run: RunResult) -> None:
+    m = push_run.metrics
+    assert m["fell"] is False, m
+    assert m["hops"] >= 15  # type: ignore[operator]
+    assert float(m["xy_final_error"]) < 0.25  # type: ignore[arg-type]
+    disturbed = np.flatnonzero(np.linalg.norm(push_run.log.disturbance, axis=1) > 0.0)
+    assert push_run.log.t[disturbed[0]] == pytest.approx(2.88) and len(disturbed) == 100  # 100 N for 0.1 s
+
+
+def test_state_fed_to_the_mpc_is_the_estimate(push_run: RunResult) -> None:
+    record = push_run.log.mpc[300]
+    k = round(record.state.t / 1e-3)
+    np.testing.assert_allclose(record.state.position, push_run.log.est_position[k])
+    assert record.t_delivered == pytest.approx(record.state.t + 0.010)
+
+
+def test_fixed_delay_runs_are_deterministic() -> None:
+    sc = load_scenario(SCENARIOS / "ci_hop.toml").with_overrides(duration=1.5, seed=7)
+    first = run_scenario(sc, FIXED).metrics
+    second = run_scenario(sc, FIXED).metrics
+    assert {k: v for k, v in first.items() if k not in TIMING_KEYS} == {
+        k: v for k, v in second.items() if k not in TIMING_KEYS
+    }
+
+
+def test_lowlevel_only_runs_without_an_mpc() -> None:
+    sc = load_scenario(SCENARIOS / "ci_hop.toml").with_overrides(duration=1.5)
+    result = run_scenario(sc, RunOptions(controller="lowlevel_only"))
+    assert result.log.mpc == [] and result.plans == []
+    assert result.metrics["mpc_solve_ms_p50"] is None and result.metrics["qp_failures"] == 0
+    assert result.metrics["fell"] is False
+
+
+def test_bad_scenario_exits_2_naming_the_key(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[scenario]\nname = "x"\nduration = 1.0\nspeed = 3\n')
+    assert main(["sim", "run", str(bad), "--json"]) == 2
+    captured = capsys.readouterr()
+    assert "speed" in captured.err and captured.out == ""
+    assert main(["sim", "run", str(tmp_path / "missing.toml"), "--json"]) == 2
+    assert main(["sim", "run", str(SCENARIOS / "ci_hop.toml"), "--delay", "soon"]) == 2
+    assert "delay" in capsys.readouterr().err
+
+
+def test_delay_model_rounds_up_to_the_physics_step() -> None:
+    assert DelayModel.parse("fixed:10").steps(3.0, 1e-3) == 10
+    assert DelayModel.parse("fixed:2.5").steps(0.0, 1e-3) == 3
+    assert DelayModel.parse("measured").steps(7.2, 1e-3) == 8
+    assert DelayModel.parse("measured").steps(0.0, 1e-3) == 0
+
+
+def _series(t: np.ndarray, z: np.ndarray, contact: np.ndarray, quat: np.ndarray) -> RunSeries:
+    n = t.size
+    position = np.column_stack((np.zeros(n), np.zeros(n), z))
+    return RunSeries(
+        t=t,
+        position=position,
+        quat_wxyz=quat,
+        velocity=np.zeros((n, 3)),
+        angular_velocity_body=np.zeros((n, 3)),
+        contact=contact,
+        ref_position=np.zeros((n, 2)),
+        ref_quat_wxyz=np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)),
+        wheel_torques=np.zeros((n, 3)),
+        saturated=np.zeros(n, dtype=bool),
+        wheel_speeds=np.zeros((n, 3)),
+        foot_deflection=np.zeros(n),
+        torque_limit=15.0,
+        wheel_speed_limit=600.0,
+    )
+
+
+def test_hops_ignore_the_initial_drop_and_touchdown_chatter() -> None:
+    t = np.arange(0.0, 3.0, 1e-3)
+    phase = np.mod(t, 0.5)
+    contact = (phase >= 0.2) & (phase < 0.27)
+    contact[(phase >= 0.2) & (phase < 0.202)] = True
+    contact[(phase >= 0.202) & (phase < 0.205)] = False  # a 3 ms bounce: not a flight
+    z = 0.5 - 2.0 * (phase - 0.1) ** 2
+    assert len(flight_runs(t, contact)) == 7
+    _, apex, _ = hop_apexes(t, z, contact)
+    assert len(apex) == 5  # seven flights: the first is the drop, the last is cut by the end
+    upright = np.tile([1.0, 0.0, 0.0, 0.0], (t.size, 1))
+    m = compute_metrics(_series(t, z, contact, upright), wall_s=1.0)
+    assert m["hops"] == 5 and m["fell"] is False and m["flip_completed"] is None
+    assert m["mpc_solve_ms_p50"] is None
+
+
+def test_fall_by_tilt_or_height() -> None:
+    t = np.arange(0.0, 1.0, 1e-3)
+    angle = np.radians(np.linspace(0.0, 90.0, t.size))
+    tilted = np.column_stack((np.cos(angle / 2), np.zeros(t.size), np.sin(angle / 2), np.zeros(t.size)))
+    m = compute_metrics(_series(t, np.full(t.size, 0.5), np.zeros(t.size, dtype=bool), tilted), wall_s=1.0)
+    assert m["fell"] is True and m["t_fell"] == pytest.approx(60.0 / 90.0 * t[-1], abs=2e-3)
+    upright = np.tile([1.0, 0.0, 0.0, 0.0], (t.size, 1))
+    low = np.where(t > 0.5, 0.1, 0.5)
+    m = compute_metrics(_series(t, low, np.zeros(t.size, dtype=bool), upright), wall_s=1.0)
+    assert m["fell"] is True and m["t_fell"] == pytest.approx(0.501, abs=2e-3)
+
+
+def test_setpoint_step_is_tracked() -> None:
+    sc = parse_scenario(
+        {
+            "scenario": {"name": "step", "duration": 4.0},
+            "setpoints": [{"t": 0.0, "position": [0.0, 0.0]}, {"t": 0.5, "position": [0.2, 0.0]}],
+        }
+    )
+    result = run_scenario(sc, FIXED)
+    assert result.metrics["fell"] is False
+    assert float(result.metrics["xy_final_error"]) < 0.1  # type: ignore[arg-type]
+    assert isinstance(result.plans[0], PlanTrace)

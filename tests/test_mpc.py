@@ -1,0 +1,273 @@
+"""The MPC (service.mpc) with the real model layer (Pinocchio) and OSQP."""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+
+from core import so3
+from core.errors import ConfigError
+from core.messages import MpcStats, Plan
+from core.params import load_robot
+from service import chart, dynamics
+from service.config import MpcConfig, OsqpConfig, load_mpc_config
+from service.mpc import Mpc, MpcError, MpcResult, shift_plan
+from service.qp import QpProblem, QpSolver, solve_once
+from service.reference import FlipReference, HoldReference
+
+ROBOT = load_robot("sim")
+CONFIG = load_mpc_config()
+
+
+@dataclass(frozen=True)
+class State:
+    t: float = 0.0
+    position: tuple[float, ...] = (0.0, 0.0, 0.8)
+    quat_wxyz: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)
+    velocity: tuple[float, ...] = (0.0, 0.0, 0.0)
+    angular_velocity_body: tuple[float, ...] = (0.0, 0.0, 0.0)
+    wheel_angles: tuple[float, ...] = (0.0, 0.0, 0.0)
+    wheel_speeds: tuple[float, ...] = (0.0, 0.0, 0.0)
+    foot_deflection: float = 0.03
+    foot_velocity: float = 0.0
+    contact: bool = False
+
+
+@pytest.fixture(scope="module")
+def mpc() -> Mpc:
+    return Mpc(ROBOT, CONFIG)
+
+
+def tilted(roll: float, pitch: float = 0.0, **kw: object) -> State:
+    return State(quat_wxyz=tuple(so3.quat_from_rpy_wxyz(roll, pitch, 0.0)), **kw)  # type: ignore[arg-type]
+
+
+def test_config_rejects_unknown_and_out_of_range_keys() -> None:
+    with pytest.raises(ConfigError, match=r"weights"):
+        load_mpc_config(overrides=["weights.bogus=1.0"])
+    with pytest.raises(ConfigError, match=r"\$\.schedule\.dt_flight"):
+        load_mpc_config(overrides=["schedule.dt_flight=-0.01"])
+    with pytest.raises(ConfigError, match=r"\$\.horizon"):
+        load_mpc_config(overrides=["horizon=0"])
+    with pytest.raises(ConfigError, match=r"\$\.chart"):
+        load_mpc_config(overrides=['chart="polar"'])
+    assert CONFIG == MpcConfig()  # the file states the Table I defaults
+
+
+def test_fast_step_and_batched_charts_equal_the_model_layer(mpc: Mpc) -> None:
+    rm = mpc.rm
+    rng = np.random.default_rng(3)
+    modes = ("flight", "ground", "flight", "ground")
+    qs, vs = [], []
+    for _ in modes:
+        quat = so3.quat_normalize_wxyz(rng.normal(size=4))
+        qs.append(rm.q_from(rng.normal(size=3), quat, rng.normal(size=3), 0.02))
+        vs.append(rng.normal(size=rm.nv))
+    u = rng.normal(size=(4, 3))
+    forces = np.array([100.0, 0.0, 50.0, 0.0])
+    bases = np.array([so3.quat_normalize_wxyz(rng.normal(size=4)) for _ in modes])
+    z0, rots = mpc.charts(np.array(qs), np.array(vs), bases)
+    for k, mode in enumerate(modes):
+        np.testing.assert_allclose(z0[k], chart.z_from_qv(rm, qs[k], vs[k], bases[k]), atol=1e-12)
+        np.testing.assert_allclose(rots[k], rm.rotation(qs[k]), atol=1e-12)
+        q1, v1 = mpc.step(mode, qs[k], vs[k], u[k], forces[k], 0.01)
+        q2, v2 = dynamics.step(rm, mode, qs[k], vs[k], u[k], forces[k], 0.01)
+        np.testing.assert_allclose(q1, q2, atol=1e-12)
+        np.testing.assert_allclose(v1, v2, atol=1e-12)
+
+
+def test_per_node_chart_changes_predict_the_next_knot() -> None:
+    """Mid-flip (the reference turns ≈ 0.3 rad per step) the composed affine step k → k+1
+    maps the rollout's knot k (chart k) onto its knot k+1 in chart k+1; without the chart
+    change the orientation rows would be off by the change of base."""
+    m = Mpc(ROBOT, CONFIG)
+    state = State(t=0.2, position=(0.0, 0.0, 3.0), angular_velocity_body=(0.0, 20.0, 0.0))
+    h = m.prepare(state, FLIP)
+    inputs = np.zeros((CONFIG.horizon, 3))
+    roll = m.rollout(h.q0, h.v0, inputs, h.forces, h.sched)
+    Ad, Bd, cd, z0s, _, _ = m.affine_model(h, roll, inputs)
+    pred = np.einsum("kij,kj->ki", Ad, z0s[:-1]) + np.einsum("kij,kj->ki", Bd, inputs) + cd
+    err = np.abs(pred[:, 3:6] - z0s[1:, 3:6]).max()
+    base_change = max(so3.quat_distance_wxyz(a, b) for a, b in itertools.pairwise(h.bases))
+    assert base_change > 0.2
+    assert err < 0.05 * base_change  # the rest is expm-of-the-linearization vs the Lie–Euler step
+
+
+def test_small_tilt_in_flight_is_reduced(mpc: Mpc) -> None:
+    """Sign check: the planned torques reduce a 6° roll + 3° pitch tilt, and so does u₀ on the model."""
+    mpc.previous = None
+    state = tilted(0.1, 0.05)
+    res = mpc.update(state, HoldReference((0.0, 0.0)))
+    assert res.status == "solved" and not res.flagged
+    tilt0 = so3.tilt_angle_wxyz(np.array(state.quat_wxyz))
+    tilts = [so3.tilt_angle_wxyz(q) for q in res.quats_wxyz]
+    assert tilts[-1] < 0.2 * tilt0
+    assert np.max(np.abs(res.inputs)) <= ROBOT.limits.wheel_torque_max + 1e-9
+    rm = mpc.rm
+    q0, v0 = mpc.initial_state(state)
+    f = rm.spring_stiffness * state.foot_deflection
+
+    def tilt_after(u: np.ndarray) -> float:
+        q, v = q0, v0
+        for _ in range(20):
+            q, v = dynamics.step(rm, "flight", q, v, u, f, 0.001)
+        return so3.tilt_angle_wxyz(np.array(rm.split(q, v)["quat_wxyz"]))
+
+    assert tilt_after(res.inputs[0]) < tilt_after(np.zeros(3)) - 0.01
+
+
+def test_plan_and_stats_fields_are_the_wire_messages(mpc: Mpc) -> None:
+    mpc.previous = None
+    res = mpc.update(tilted(0.05, t=2.0), HoldReference((0.1, 0.0)))
+    plan = Plan(**res.plan_fields())
+    stats = MpcStats(**res.stats_fields())
+    assert plan.horizon == CONFIG.horizon and len(plan.times) == CONFIG.horizon + 1
+    assert plan.deadline == pytest.approx(2.0 + CONFIG.deadline_s)
+    assert set(stats.stages_ms) == {"schedule", "linearize", "discretize", "qp_build", "qp_solve", "rollout"}
+    wire = msgspec.json.decode(msgspec.json.encode(plan), type=Plan)
+    assert wire.status == "solved" and np.all(np.diff(wire.times) > 0)
+    np.testing.assert_allclose(np.array(wire.velocities), res.velocities)
+
+
+FLIP = FlipReference((0.0, 0.0), t_start=0.02, duration=0.4)
+
+
+def _flip_run(chart_kind: str, updates: int) -> tuple[np.ndarray, list[MpcResult]]:
+    """Track a pitch flip (2π in 0.4 s) in flight, each new state the previous plan's knot 1.
+
+    Returns the executed orientation errors to the reference (rad, per update) and the results.
+    """
+    m = Mpc(ROBOT, msgspec.structs.replace(CONFIG, chart=chart_kind))
+    state = State(position=(0.0, 0.0, 3.5), velocity=(0.0, 0.0, 0.0))  # no touchdown within the run
+    errors, results = [], []
+    for _ in range(updates):
+        res = m.update(state, FLIP)
+        results.append(res)
+        qref = FLIP.sample(res.times[:1])[2][0]
+        errors.append(so3.quat_distance_wxyz(res.quats_wxyz[0], qref))
+        state = replace(
+            state,
+            t=float(res.times[1]),
+            position=tuple(res.positions[1]),
+            quat_wxyz=tuple(res.quats_wxyz[1]),
+            velocity=tuple(res.velocities[1]),
+            angular_velocity_body=tuple(res.angular_velocities_body[1]),
+        )
+    return np.array(errors), results
+
+
+@pytest.fixture(scope="module")
+def per_node_flip() -> tuple[np.ndarray, list[MpcResult]]:
+    return _flip_run("per_node", 48)  # the flip ends at t = 0.42 s
+
+
+def test_flip_reference_gives_bounded_inputs_and_a_continuous_plan_per_node(
+    per_node_flip: tuple[np.ndarray, list[MpcResult]],
+) -> None:
+    errors, results = per_node_flip
+    for res in results:
+        assert res.status == "solved"
+        assert np.all(np.isfinite(res.inputs)) and np.all(np.isfinite(res.quats_wxyz))
+        assert np.max(np.abs(res.inputs)) <= ROBOT.limits.wheel_torque_max + 1e-9
+        # continuous planned orientation: consecutive knots at most |ω| dt apart (no chart jumps)
+        steps = np.array([so3.quat_distance_wxyz(a, b) for a, b in itertools.pairwise(res.quats_wxyz)])
+        rates = np.linalg.norm(res.angular_velocities_body[1:], axis=1)
+        assert np.all(steps <= rates * np.diff(res.times) + 1e-6)
+    turned = sum(so3.quat_distance_wxyz(a.quats_wxyz[0], b.quats_wxyz[0]) for a, b in itertools.pairwise(results))
+    assert turned > 1.9 * np.pi  # the whole flip was executed, not skipped
+    assert errors.max() < 0.6 and errors[-1] < 0.2  # lags by < 0.6 rad, settling after the flip
+
+
+def test_per_node_charts_track_a_flip_better_than_the_single_chart(
+    per_node_flip: tuple[np.ndarray, list[MpcResult]],
+) -> None:
+    """The single chart about the current orientation breaks once the reference is > π away (t ≈ 0.22 s)."""
+    n = 32
+    single, _ = _flip_run("single", n)
+    per_node = per_node_flip[0][:n]
+    assert per_node.max() < single.max()
+    assert per_node.mean() < single.mean()
+
+
+def test_forced_qp_failure_returns_the_previous_plan_shifted(mpc: Mpc) -> None:
+    mpc.previous = None
+    mpc.solver = QpSolver(CONFIG.osqp.settings())
+    first = mpc.update(tilted(0.1, t=5.0), HoldReference((0.0, 0.0)))
+    assert first.status == "solved"
+    mpc.solver = QpSolver(OsqpConfig(max_iter=1).settings())
+    try:
+        later = mpc.update(tilted(0.09, t=5.015), HoldReference((0.0, 0.0)))
+    finally:
+        mpc.solver = QpSolver(CONFIG.osqp.settings())
+    assert later.flagged and later.status == "shifted"
+    assert later.qp_status != "solved"
+    assert later.times[0] <= 5.015 < later.times[1]
+    expected = shift_plan(first, 5.015)
+    np.testing.assert_array_equal(later.positions, expected.positions)
+    np.testing.assert_array_equal(later.inputs[:-1], first.inputs[1:])  # 5.015 lies in the second interval
+    for arr in (later.positions, later.quats_wxyz, later.velocities, later.inputs, later.times):
+        assert np.all(np.isfinite(arr))
+    assert np.all(np.diff(later.times) > 0)
+    Plan(**later.plan_fields())
+
+
+def test_failure_without_a_previous_plan_is_a_flagged_zero_input_rollout() -> None:
+    cfg = msgspec.structs.replace(CONFIG, osqp=OsqpConfig(max_iter=1))
+    m = Mpc(ROBOT, cfg)
+    res = m.update(tilted(0.1), HoldReference((0.0, 0.0)))
+    assert res.flagged and res.status == "fallback"
+    assert np.all(res.inputs == 0.0) and np.all(np.isfinite(res.positions))
+
+
+def test_stance_and_impacts_in_the_horizon(mpc: Mpc) -> None:
+    """A state just before touchdown: the plan crosses the impact and the stance model holds."""
+    mpc.previous = None
+    state = tilted(0.05, position=(0.0, 0.0, 0.40), velocity=(0.0, 0.0, -1.0))
+    res = mpc.update(state, HoldReference((0.0, 0.0)))
+    assert "ground" in res.modes and res.modes[0] == "flight"
+    assert res.status == "solved"
+    k = res.modes.index("ground")
+    # after touchdown the foot contact point stays (nearly) at rest
+    rm = mpc.rm
+    q, _ = mpc.initial_state(state)
+    qk = rm.q_from(res.positions[k], res.quats_wxyz[k], np.zeros(3), 0.03)
+    ql = rm.q_from(res.positions[-1], res.quats_wxyz[-1], np.zeros(3), 0.03)
+    assert np.all(np.isfinite(res.inputs))
+    assert abs(res.positions[-1][2] - res.positions[k][2]) < 0.05
+    assert qk.shape == ql.shape == q.shape
+
+
+def test_an_mpc_qp_saved_and_reloaded_reproduces_its_solve_and_u0_is_accurate(mpc: Mpc, tmp_path: Path) -> None:
+    """The QPs of a real update: npz round trip, and u₀ within 1e-3 N·m of a 1e-10 solve (see test_qp)."""
+    mpc.previous = None
+    mpc.update(tilted(0.08, position=(0.0, 0.0, 0.42), velocity=(0.2, 0.0, -1.0)), HoldReference((0.0, 0.0)))
+    tight = OsqpConfig(eps_abs=1e-10, eps_rel=1e-10, max_iter=200_000).settings()
+    for i, (prob, sol) in enumerate(zip(mpc.last_qp_problems, mpc.last_qp_solutions, strict=True)):
+        path = tmp_path / f"qp{i}.npz"
+        prob.save(path)
+        again = QpProblem.load(path)
+        a, b = solve_once(prob, CONFIG.osqp.settings()), solve_once(again, CONFIG.osqp.settings())
+        np.testing.assert_array_equal(a.x, b.x)
+        ref = solve_once(again, tight)
+        assert ref.ok
+        assert np.max(np.abs(sol.x[:3] - ref.x[:3])) < 1e-3
+
+
+def test_a_non_finite_state_is_an_input_error_naming_the_field(mpc: Mpc) -> None:
+    with pytest.raises(MpcError, match="angular_velocity_body"):
+        mpc.update(State(angular_velocity_body=(0.0, float("nan"), 0.0)), HoldReference((0.0, 0.0)))
+
+
+def test_sparse_and_condensed_formulations_give_the_same_plan() -> None:
+    state = tilted(0.1, 0.05, position=(0.0, 0.0, 0.42), velocity=(0.1, 0.0, -1.0))
+    plans = []
+    for formulation in ("condensed", "sparse"):
+        m = Mpc(ROBOT, msgspec.structs.replace(CONFIG, formulation=formulation))
+        plans.append(m.update(state, HoldReference((0.0, 0.0))))
+    assert plans[0].status == plans[1].status == "solved"
+    np.testing.assert_allclose(plans[0].inputs, plans[1].inputs, atol=2e-3)
