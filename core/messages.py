@@ -571,11 +571,66 @@ class CommandReply(Message, kw_only=True, frozen=True, forbid_unknown_fields=Tru
 
 # --------------------------------------------------------------------------- codec
 
+
+class RecorderStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """The recorder's health (key ``archer/<robot>/recorder/status``, ~1 Hz and on change).
+
+    ``recording`` a file is open and being written; ``path`` that file (or the
+    last one); ``error`` why not recording ("" when recording); ``received``
+    samples received; ``written`` messages written (wire and derived);
+    ``decode_errors`` received payloads that failed to decode (still written);
+    ``unrecorded`` samples received while not recording; ``dropped`` samples
+    lost because the writer queue was full; ``counts`` / ``errors`` per wire key
+    received and failed-to-decode; ``started_utc`` ISO time the recorder started.
+    ``t`` is the robot time of the last message seen (0 before any).
+    """
+
+    recording: bool
+    path: str = ""
+    error: str = ""
+    received: int = 0
+    written: int = 0
+    decode_errors: int = 0
+    unrecorded: int = 0
+    dropped: int = 0
+    counts: dict[str, int] = {}
+    errors: dict[str, int] = {}
+    started_utc: str = ""
+
+
+class ReplayStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """A replay's position (key ``archer/<replay id>/replay/status``, ~10 Hz and on change).
+
+    ``source`` the MCAP file; ``robot_id`` the id it was recorded under;
+    ``position`` s into the session, of ``duration`` s; ``playing``; ``speed``
+    the playback rate (1 = real time); ``t`` the robot time at ``position``.
+    """
+
+    source: str
+    robot_id: str
+    position: NonNeg
+    duration: NonNeg
+    playing: bool
+    speed: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 1.0
+
+
 #: Every top-level message type, by class name.
 MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
     {
         cls.__name__: cls
-        for cls in (State, Truth, Plan, Setpoint, MpcStats, LowlevelStatus, Mocap, CommandRequest, CommandReply)
+        for cls in (
+            State,
+            Truth,
+            Plan,
+            Setpoint,
+            MpcStats,
+            LowlevelStatus,
+            Mocap,
+            CommandRequest,
+            CommandReply,
+            RecorderStatus,
+            ReplayStatus,
+        )
     }
 )
 #: Nested (envelope-less) wire structs, by class name.

@@ -24,6 +24,8 @@ from core.messages import (
     Mocap,
     MpcStats,
     Plan,
+    RecorderStatus,
+    ReplayStatus,
     Setpoint,
     State,
     Truth,
@@ -46,7 +48,7 @@ DEFAULT_SOCKETCAND_PORT = 29536
 Congestion = Literal["drop", "block"]
 
 #: Command verbs (queryables at ``archer/<robot_id>/cmd/<verb>``).
-COMMAND_VERBS = ("arm", "disarm", "estop", "reset", "set_params", "inject_fault")
+COMMAND_VERBS = ("arm", "disarm", "estop", "reset", "set_params", "inject_fault", "replay")
 #: Payload type of a command query and of its reply.
 COMMAND_REQUEST_TYPE = CommandRequest
 COMMAND_REPLY_TYPE = CommandReply
@@ -89,6 +91,8 @@ TOPICS: Mapping[str, Topic] = MappingProxyType(
             Topic("lowlevel_status", "lowlevel/status", LowlevelStatus, "block", 20.0),
             Topic("truth", "truth", Truth, "drop", 200.0),
             Topic("mocap", "mocap", Mocap, "drop", 120.0),
+            Topic("recorder_status", "recorder/status", RecorderStatus, "block", None),
+            Topic("replay_status", "replay/status", ReplayStatus, "drop", None),
         )
     }
 )

@@ -69,7 +69,7 @@ import zenoh
 from mcap.writer import CompressionType, Writer
 
 from core import config as core_config
-from core.messages import LowlevelStatus, Message, State, WireStruct, decode, encode, json_schema
+from core.messages import LowlevelStatus, Message, RecorderStatus, State, WireStruct, decode, encode, json_schema
 from core.topics import TOPICS, Topic, alive_keyexpr, robot_prefix
 from deploy.errors import RecorderError
 
@@ -128,32 +128,6 @@ class LivelinessEvent(WireStruct, kw_only=True, frozen=True, forbid_unknown_fiel
     key: str
     process: str
     alive: bool
-
-
-class RecorderStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
-    """The recorder's health (key ``archer/<robot>/recorder/status``, ~1 Hz and on change).
-
-    ``recording`` a file is open and being written; ``path`` that file (or the
-    last one); ``error`` why not recording ("" when recording); ``received``
-    samples received; ``written`` messages written (wire and derived);
-    ``decode_errors`` received payloads that failed to decode (still written);
-    ``unrecorded`` samples received while not recording; ``dropped`` samples
-    lost because the writer queue was full; ``counts`` / ``errors`` per wire key
-    received and failed-to-decode; ``started_utc`` ISO time the recorder started.
-    ``t`` is the robot time of the last message seen (0 before any).
-    """
-
-    recording: bool
-    path: str = ""
-    error: str = ""
-    received: int = 0
-    written: int = 0
-    decode_errors: int = 0
-    unrecorded: int = 0
-    dropped: int = 0
-    counts: dict[str, int] = msgspec.field(default_factory=dict)
-    errors: dict[str, int] = msgspec.field(default_factory=dict)
-    started_utc: str = ""
 
 
 def status_key(robot_id: str) -> str:
@@ -272,9 +246,14 @@ class ChannelSpec:
 
 
 def wire_channels(robot_id: str) -> list[ChannelSpec]:
-    """A channel per topic of :data:`core.topics.TOPICS` for ``robot_id`` (topic = the Zenoh key)."""
+    """A channel per topic of :data:`core.topics.TOPICS` for ``robot_id`` (topic = the Zenoh key).
+
+    The recorder's own status is not recorded (its counters would count themselves).
+    """
     out = []
     for topic in TOPICS.values():
+        if topic.name == "recorder_status":
+            continue
         meta = {
             "source": "zenoh",
             "topic_name": topic.name,

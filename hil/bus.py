@@ -11,6 +11,11 @@ wire: drop, delay (released by the bus thread when due) and payload corruption (
 bit flipped: a fault CAN's CRC would catch, modeled to exercise the master's validation),
 each with its probability; :meth:`DriveBus.bus_off` silences the drives for a duration, with
 a SocketCAN bus-off error frame to the clients and the drives' connection-lost reaction.
+
+Lockstep plants (``hil.plant``) pass ``sync_hook``: called in the bus thread, under the lock,
+with the bus time when a SYNC (COB 0x080, after the frame faults) reaches the drives and
+*before* they handle it; the frames it returns go on the bus. The plant advances its physics
+there, so the TPDOs the SYNC triggers sample the state at the end of the simulated period.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import can
 from hil.drive import Drive
 from hil.errors import HilError
 from hil.socketcand import CAN_ERR_BUSOFF, SocketcandServer, TapBus
+from lowlevel.drivers import cia301
 
 
 @dataclass(frozen=True)
@@ -78,6 +84,7 @@ class DriveBus:
         thread catches up in one longer tick (counted in ``counters.late_ticks``).
     :param clock: monotonic time source (s).
     :param seed: seed of the fault random generator.
+    :param sync_hook: ``hook(now) -> frames`` run before the drives handle each SYNC (lockstep).
     """
 
     def __init__(
@@ -88,6 +95,7 @@ class DriveBus:
         tick_hz: float = 1000.0,
         clock: Callable[[], float] = time.monotonic,
         seed: int = 0,
+        sync_hook: Callable[[float], list[can.Message]] | None = None,
     ):
         if tick_hz <= 0:
             raise HilError(f"tick_hz {tick_hz} must be > 0")
@@ -108,6 +116,7 @@ class DriveBus:
         self._tap: TapBus | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._sync_hook = sync_hook
 
     # lifecycle
 
@@ -232,6 +241,8 @@ class DriveBus:
 
     def _deliver(self, msg: can.Message, now: float) -> None:
         out: list[can.Message] = []
+        if self._sync_hook is not None and msg.arbitration_id == cia301.SYNC_COB_ID and not msg.is_error_frame:
+            out += self._sync_hook(now)
         for drive in self.drives.values():
             if msg.arbitration_id in drive.rx_cob_ids():
                 out += drive.handle(msg)

@@ -63,7 +63,7 @@ class OsqpConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     polishing: bool = False
     warm_starting: bool = True
     adaptive_rho: bool = True
-    check_termination: Annotated[int, msgspec.Meta(ge=1)] = 10
+    check_termination: Annotated[int, msgspec.Meta(ge=1)] = 5
 
     def settings(self) -> dict[str, Any]:
         """The keyword arguments for ``osqp.OSQP().setup`` (verbose off)."""

@@ -1,6 +1,6 @@
 r"""Linearizations of the hybrid dynamics in the exponential chart (paper eqs. (8), (10), (11)).
 
-Continuous modes. About ``(q, v, u)`` with chart state ``z₀ = z_from_qv(q, v, q̄)``::
+Continuous modes. About ``(q, v, u)`` with chart state ``z₀ = z_from_qv(rm, q, v, q̄)``::
 
     ż ≈ f + A (z − z₀) + B (u − u₀),   f = ż(z₀, u₀)
 

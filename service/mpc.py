@@ -8,7 +8,7 @@ One :meth:`Mpc.update` from a measured state and a reference:
    node times (zeros past its end, or everywhere on the first update);
 3. **SQP** (``sqp_iterations`` passes): nonlinear rollout of the hybrid model with the
    current inputs (one Lie–Euler step per node, the scheduled impact maps at node
-   boundaries) → linearize every node (``linearize_mode``) and impact
+   boundaries) → linearize every node (``linearize_modes``, batched) and impact
    (``linearize_impact``) in the node's chart → batched discretization → QP → the
    QP's inputs (a full step) become the current inputs;
 4. **final rollout** of the last inputs: the planned states.
@@ -19,8 +19,9 @@ into chart k+1 with the linearized chart change
 
     ξ' = log(q̄_{k+1}⁻¹ ⊗ q̄_k ⊗ exp(ξ)) ≈ ξ'₀ + Jr(ξ'₀)⁻¹ Jr(ξ₀) (ξ − ξ₀)
 
-(about the rollout's state at k+1; all other entries, including the body-frame
-velocities, are chart-independent). Orientation errors are then always small
+(about the rollout's state at k+1, ξ₀ taken on the branch continuous with knot k's
+coordinate, since ``log`` alone wraps at |ξ| = π; all other entries, including the
+body-frame velocities, are chart-independent). Orientation errors are then always small
 chart coordinates, so the formulation survives references rotating by more than π
 over the horizon (flips). ``chart = "single"`` is the paper's choice: one chart
 about the current orientation for every node (breaks past |ξ| = π).
@@ -224,27 +225,54 @@ class Horizon:
 
 
 class Mpc:
-    """The MPC of one robot. ``update(state, reference)`` → :class:`MpcResult`."""
+    """The MPC of one robot. ``update(state, reference)`` → :class:`MpcResult`.
+
+    ``config`` may be reassigned between updates (live tuning): weights take effect on
+    the next update; a change of horizon, formulation or wheel-speed constraints rebuilds
+    the QP layout (and drops the previous plan if the horizon changed); a change of the
+    OSQP settings starts a fresh solver.
+    """
 
     def __init__(self, robot: Robot, config: MpcConfig):
         self.robot = robot
-        self.config = config
         self.rm = RobotModel(robot)
-        self.n = config.horizon
-        self.builder = QpBuilder(
-            config.formulation,
-            self.n,
-            self.rm.nz,
-            self.rm.nu,
-            wheel_speed_constraints=config.wheel_speed_constraints,
-            q_mask=Q_MASK,
-        )
-        self.solver = QpSolver(config.osqp.settings())
         self.u_max = np.full(3, float(robot.limits.wheel_torque_max))
         self.previous: MpcResult | None = None
         self.last_points: list[LinearizationPoint] = []
         self.last_qp_solutions: list[QpSolution] = []
         self.last_qp_problems: list[QpProblem] = []
+        self._config: MpcConfig | None = None
+        self.config = config
+
+    @property
+    def config(self) -> MpcConfig:
+        """The configuration in use (assignable; see the class docstring)."""
+        assert self._config is not None
+        return self._config
+
+    @config.setter
+    def config(self, config: MpcConfig) -> None:
+        old = self._config
+        self._config = config
+        self.n = config.horizon
+        layout = (config.horizon, config.formulation, config.wheel_speed_constraints)
+        if old is None or layout != (old.horizon, old.formulation, old.wheel_speed_constraints):
+            self.builder = QpBuilder(
+                config.formulation,
+                self.n,
+                self.rm.nz,
+                self.rm.nu,
+                wheel_speed_constraints=config.wheel_speed_constraints,
+                q_mask=Q_MASK,
+            )
+            if old is not None and old.horizon != config.horizon:
+                self.previous = None
+        if (
+            old is None
+            or old.osqp != config.osqp
+            or layout != (old.horizon, old.formulation, old.wheel_speed_constraints)
+        ):
+            self.solver = QpSolver(config.osqp.settings())
         w = config.weights
         self._r = np.eye(3) * w.input
         self._w_pos = np.array([w.position, w.position, w.position_z])

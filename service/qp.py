@@ -33,11 +33,12 @@ OSQP 1.1.3, matrix values changing every solve as in the SQP):
   session): condensed p50 7.5 ms with 1.1 ms in the two QP solves; sparse p50
   13.2 ms with 7.2 ms in the solves.
 
-Tolerances (``configs/mpc.toml``): eps_abs = eps_rel = 1e-6, check_termination 10.
-On 240 QPs of a hopping run the warm-started u₀ differed from a 1e-10 solve by a
-median 1e-8 and at most 3.7e-4 N·m (1e-5: max 8e-5; 1e-4: max 1.4e-3 N·m, the
-platform note's effect); the median QP stops at the first termination check (10
-iterations) either way, so the tighter setting costs nothing here.
+Tolerances (``configs/mpc.toml``): eps_abs = eps_rel = 1e-6, check_termination 5.
+On 300 QPs of a 150-update hopping run the warm-started u₀ differed from a 1e-10
+solve by a median 4e-7 and at most 3.7e-4 N·m (at 1e-5: max 8e-5; at 1e-4: max
+1.4e-3 N·m, the platform note's effect). The median QP stops at the first
+termination check (5 iterations, p90 10), so the tight setting is nearly free;
+checking every 5 instead of 10 iterations cut the solve stage by ≈ 0.1 ms.
 """
 
 from __future__ import annotations
@@ -201,6 +202,7 @@ class QpBuilder:
         self._a_source = np.ones(1 + n * nw * nv)
         # prediction buffer: only G[k, :, :nu (k+1)] is ever written, the rest stays 0
         self._G = np.zeros((n, self.nz, nv))
+        self._diag = np.arange(nv)
 
     def _layout_sparse(self) -> None:
         n, nz, nu, nw = self.n, self.nz, self.nu, self.nw
@@ -330,7 +332,8 @@ class QpBuilder:
         Gc = G[:, rows, :]  # (N, nc, nv): the weighted rows only
         QG = np.matmul(Q[:, rows][:, :, rows], Gc)
         H = Gc.reshape(n * nc, nv).T @ QG.reshape(n * nc, nv)
-        H.flat[:: nv + 1] += np.tile(rdiag, n)
+        diag = self._diag
+        H[diag, diag] += np.tile(rdiag, n)
         H *= 2.0
         qvec = 2.0 * (QG.reshape(n * nc, nv).T @ (g - r)[:, rows].ravel())
         P = self.P_pattern.matrix(H.ravel())  # OSQP reads the upper triangle only
@@ -454,18 +457,20 @@ class QpSolver:
     def solve(self, problem: QpProblem, x0: np.ndarray | None = None, y0: np.ndarray | None = None) -> QpSolution:
         """Solve ``problem``; ``x0``/``y0`` warm start (None keeps OSQP's previous iterate)."""
         start = time.perf_counter()
-        fresh = self._solver is None or not self._same_pattern(problem)
-        if fresh:
-            self._solver = osqp.OSQP()
-            self._solver.setup(problem.P, problem.q, problem.A, problem.l, problem.u, **self.settings)
+        solver = self._solver
+        fresh = solver is None or not self._same_pattern(problem)
+        if solver is None or fresh:
+            solver = osqp.OSQP()
+            solver.setup(problem.P, problem.q, problem.A, problem.l, problem.u, **self.settings)
+            self._solver = solver
             self._p_pattern = (problem.P.indices.copy(), problem.P.indptr.copy())
             self._a_pattern = (problem.A.indices.copy(), problem.A.indptr.copy())
             self.setups += 1
         else:
-            self._solver.update(q=problem.q, l=problem.l, u=problem.u, Px=problem.P.data, Ax=problem.A.data)
+            solver.update(q=problem.q, l=problem.l, u=problem.u, Px=problem.P.data, Ax=problem.A.data)
         if x0 is not None or y0 is not None:
-            self._solver.warm_start(x=x0, y=y0)
-        res = self._solver.solve(raise_error=False)
+            solver.warm_start(x=x0, y=y0)
+        res = solver.solve(raise_error=False)
         solve_ms = (time.perf_counter() - start) * 1e3
         x = np.array(res.x, dtype=float)
         y = np.array(res.y, dtype=float)

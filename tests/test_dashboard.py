@@ -102,14 +102,30 @@ def app(sessions: tuple[zenoh.Session, zenoh.Session], robot: Robot) -> Iterator
         dash.stop()
 
 
-def routed(app: DashboardApp, key: str, *, queryable: bool) -> None:
-    """Wait until the dashboard's session sees a subscriber (or queryable) on ``key`` (declarations propagate
-    asynchronously: a put or get sent before that reaches nobody)."""
-    probe = app.session.declare_querier(key) if queryable else app.session.declare_publisher(key)
+def routed(app: DashboardApp, key: str) -> None:
+    """Wait until the dashboard's session sees a queryable on ``key`` (declarations propagate asynchronously:
+    a get sent before that reaches nobody)."""
+    probe = app.session.declare_querier(key)
     try:
         assert wait_until(lambda: probe.matching_status.matching), f"{key}: never routed to the dashboard"
     finally:
         probe.undeclare()
+
+
+def subscribed(app: DashboardApp, session: zenoh.Session) -> None:
+    """Wait until subscribers ``session`` declared so far are known to the dashboard's session.
+
+    (A publisher's matching status is no use here: the dashboard itself subscribes to ``setpoint``.)
+    Declarations travel in order over the one link, so once a probe subscriber declared last receives
+    a put from the dashboard's session, the earlier declarations have arrived too.
+    """
+    got = threading.Event()
+    key = f"{topics.robot_prefix(ROBOT_ID)}/test_probe"
+    sub = session.declare_subscriber(key, lambda _: got.set())
+    try:
+        assert wait_until(lambda: got.is_set(), step=lambda: app.session.put(key, b"probe"))
+    finally:
+        sub.undeclare()
 
 
 class Queryable:
@@ -120,7 +136,7 @@ class Queryable:
         self._reply = reply
         key = topics.cmd_key(ROBOT_ID, verb)
         self._q = session.declare_queryable(key, self._on_query)
-        routed(app, key, queryable=True)
+        routed(app, key)
 
     def _on_query(self, query: zenoh.Query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b"{}"
@@ -139,7 +155,7 @@ class Setpoints:
         self._lock = threading.Lock()
         key = topics.key(ROBOT_ID, "setpoint")
         self._sub = session.declare_subscriber(key, self._on)
-        routed(app, key, queryable=False)
+        subscribed(app, session)
 
     def _on(self, sample: zenoh.Sample) -> None:
         with self._lock:

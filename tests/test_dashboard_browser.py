@@ -94,12 +94,18 @@ def stack(robot: Robot) -> Iterator[dict[str, Any]]:
     sub = test_session.declare_subscriber(topics.key(ROBOT_ID, "setpoint"), on_setpoint)
     arm = Queryable(test_session, "arm", CommandReply(ok=True, state="ARMED"))
     estop = Queryable(test_session, "estop", CommandReply(ok=True, state="FAULT"))
-    # Declarations propagate asynchronously: wait until the dashboard's session routes to them.
+    # Declarations propagate asynchronously: wait until the dashboard's session routes to them. The queryables
+    # by the queriers' matching status; the subscriber (the dashboard subscribes to setpoint itself, so matching
+    # says nothing) by a probe subscriber declared after it: declarations travel in order over the one link.
     probes = [dash_session.declare_querier(q.key) for q in (arm, estop)]
-    probes.append(dash_session.declare_publisher(topics.key(ROBOT_ID, "setpoint")))
+    probe_key = f"{topics.robot_prefix(ROBOT_ID)}/test_probe"
+    probed = threading.Event()
+    probe_sub = test_session.declare_subscriber(probe_key, lambda _: probed.set())
     deadline = time.monotonic() + WAIT_MS / 1000
-    while not all(p.matching_status.matching for p in probes) and time.monotonic() < deadline:
+    while time.monotonic() < deadline and not (probed.is_set() and all(p.matching_status.matching for p in probes)):
+        dash_session.put(probe_key, b"probe")
         time.sleep(0.01)
+    probe_sub.undeclare()
     for probe in probes:
         probe.undeclare()
     try:

@@ -100,6 +100,8 @@ def _samples() -> list[m.Message]:
             fault=m.FaultSpec(kind="emcy", node=2, code=0x8311, probability=0.5, duration=0.1),
         ),
         m.CommandReply(ok=False, error="not armed", state="IDLE", detail={"a": 1, "b": 1.5, "c": True, "d": "x"}),
+        m.RecorderStatus(recording=True, path="sessions/a.mcap", received=10, written=12, counts={"state": 10}),
+        m.ReplayStatus(source="a.mcap", robot_id="archer", position=1.5, duration=10.0, playing=True, speed=2.0),
     ]
 
 

@@ -271,3 +271,17 @@ def test_sparse_and_condensed_formulations_give_the_same_plan() -> None:
         plans.append(m.update(state, HoldReference((0.0, 0.0))))
     assert plans[0].status == plans[1].status == "solved"
     np.testing.assert_allclose(plans[0].inputs, plans[1].inputs, atol=2e-3)
+
+
+def test_reassigned_config_takes_effect_on_the_next_update() -> None:
+    """Live tuning (the service assigns ``mpc.config``): weights and the horizon apply at once."""
+    m = Mpc(ROBOT, CONFIG)
+    state = tilted(0.1)
+    before = m.update(state, HoldReference((0.0, 0.0)))
+    weights = msgspec.structs.replace(CONFIG.weights, orientation=0.0, angular_velocity=0.0, position=0.0, velocity=0.0)
+    m.config = msgspec.structs.replace(CONFIG, weights=weights)
+    after = m.update(state, HoldReference((0.0, 0.0)))
+    assert np.max(np.abs(after.inputs)) < 1e-3 < np.max(np.abs(before.inputs))  # only the input cost is left
+    m.config = msgspec.structs.replace(CONFIG, horizon=10)
+    short = m.update(state, HoldReference((0.0, 0.0)))
+    assert short.status == "solved" and len(short.inputs) == 10 and len(short.times) == 11

@@ -159,8 +159,9 @@ class Publishers:
         self.pubs = {
             name: session.declare_publisher(t.key(robot), congestion_control=zenoh.CongestionControl.BLOCK)
             for name, t in TOPICS.items()
+            if name != "recorder_status"
         }
-        self.counts = {name: 0 for name in TOPICS}
+        self.counts = {name: 0 for name in self.pubs}
 
     def wait_matched(self) -> None:
         wait_for(lambda: all(matched(p) for p in self.pubs.values()), "the recorder's subscribers")
@@ -254,7 +255,7 @@ def test_session_recorded_completely_and_valid(tmp_path: Path, capsys: pytest.Ca
             elif channel.topic == TOPICS["state"].key(robot):
                 assert msg.publish_time == round(doc["t"] * 1e9) and msg.sequence == doc["seq"]
         meta = {md.name: md.metadata for md in reader.iter_metadata()}
-    assert {TOPICS[n].key(robot): c for n, c in pubs.counts.items()}.items() <= per_topic.items()
+    assert {TOPICS[n].key(robot): c for n, c in pubs.counts.items() if c}.items() <= per_topic.items()
     assert invalid == {TOPICS["state"].key(robot): len(GARBAGE)}
 
     # derived channels
@@ -290,7 +291,7 @@ def test_session_recorded_completely_and_valid(tmp_path: Path, capsys: pytest.Ca
     assert cli.main(["log", "info", str(path), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["finished"]
-    assert {k: v["count"] for k, v in info["topics"].items()} == per_topic
+    assert {k: v["count"] for k, v in info["topics"].items() if v["count"]} == per_topic
     assert [e["state"] for e in info["supervisor"]["transitions"]] == ["IDLE", "ARMED", "RUNNING", "FAULT"]
     assert info["mpc_solve_ms"]["p50"] == pytest.approx(np.percentile(SOLVE_MS, 50), abs=1e-4)
     assert info["recorder"]["decode_errors"] == len(GARBAGE)
