@@ -10,13 +10,19 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
 from core.errors import CoreError
 
 #: Command modules under ``deploy.commands``, in help order.
-COMMAND_MODULES = ("model", "up", "service", "lowlevel", "bench", "dashboard", "record", "log", "sim")
+COMMAND_MODULES = ("model", "up", "service", "lowlevel", "bench", "dashboard", "record", "log", "sim", "status")
+
+
+#: Small matrices on 2 cores: OpenBLAS's thread pool only adds contention (measured:
+#: MPC updates ~5x slower under load with it). Set before any command imports numpy.
+SINGLE_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,6 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    for var in SINGLE_THREAD_ENV:
+        os.environ.setdefault(var, "1")
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

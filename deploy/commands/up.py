@@ -171,7 +171,7 @@ def run(args: argparse.Namespace) -> int:
     )
     check_commands(specs, profile_path.stem)
     url = dashboard_url(next((command for spec, command in specs if spec.name == DASHBOARD), ()))
-    children = [_with_dashboard_probe(spec, url) if spec.name == DASHBOARD else spec for spec, _ in specs]
+    children = [_with_dashboard_probe(spec) if spec.name == DASHBOARD else spec for spec, _ in specs]
     stop = StopPolicy(profile.stop.grace, profile.stop.term_timeout, profile.stop.kill_timeout)
     manager: ProcessManager
 
@@ -351,9 +351,11 @@ def _subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.Argument
     return {}
 
 
-def _with_dashboard_probe(spec: ProcessSpec, url: str) -> ProcessSpec:
-    """``spec`` with a readiness probe: a URL in its output, or the configured port accepting connections."""
-    parts = urlsplit(url)
-    tcp = (parts.hostname, parts.port) if parts.hostname and parts.port else None
-    probe = ReadyProbe(pattern=DASHBOARD_URL_PATTERN, tcp=tcp)
+def _with_dashboard_probe(spec: ProcessSpec) -> ProcessSpec:
+    """``spec`` with a readiness probe: the dashboard's URL in its output.
+
+    (Not a TCP connect to its port: viser's websocket server logs every probe
+    connection that sends no request as a failed handshake, with a traceback.)
+    """
+    probe = ReadyProbe(pattern=DASHBOARD_URL_PATTERN)
     return ProcessSpec(spec.name, spec.argv, env=spec.env, optional=spec.optional, cwd=spec.cwd, ready=probe)
