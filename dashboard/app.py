@@ -30,6 +30,16 @@ latest ``mpc/stats`` status and its age. The reference drawn (and plotted) is
 the latest setpoint seen on the wire, from any client: what the service
 follows.
 
+Replays (``archer replay``, :mod:`deploy.replay`): when ``replay/status``
+messages arrive, a "REPLAY of <file>" badge appears under E-STOP (so nobody
+takes the picture for the live robot; it says when the replay stopped
+answering) and a timeline: play / pause, speed, a position slider (dragging it
+seeks) and position / duration. They send ``cmd/replay`` queries, and viewers
+may use them as well as the operator: a replay moves a timeline, never a robot
+(the replayer refuses a robot id that has a lowlevel or a service). While a
+client drags the slider, the status does not move it back for
+:data:`SCRUB_HOLD_S`.
+
 Commands: ``cmd/<verb>`` is a Zenoh ``get`` with a
 :class:`~core.messages.CommandRequest` payload; the first
 :class:`~core.messages.CommandReply` is shown (ok or its error), a Zenoh error
@@ -61,6 +71,7 @@ from core.messages import (
     LowlevelStatus,
     MpcStats,
     Plan,
+    ReplayStatus,
     Setpoint,
     State,
     Trajectory,
@@ -91,6 +102,14 @@ log = logging.getLogger(__name__)
 
 #: Verbs only the operator may send (E-STOP is for everyone).
 OPERATOR_VERBS = ("arm", "disarm", "reset", "set_params", "inject_fault")
+#: Verbs every client may send: E-STOP, and the replay timeline (it cannot move a robot).
+VIEWER_VERBS = ("estop", "replay")
+#: Playback speeds offered by the replay timeline.
+REPLAY_SPEEDS = ("0.25", "0.5", "1", "2", "4", "8", "16")
+#: Resolution of the replay position slider, s.
+REPLAY_STEP_S = 0.01
+#: After a client moves the replay slider, s during which the status does not move it.
+SCRUB_HOLD_S = 1.0
 #: Telemetry older than this is shown as stale, s.
 STALE_AFTER_S = 1.0
 #: Samples in the reference path drawn on the floor.
@@ -195,6 +214,8 @@ class DashboardApp:
         self._cpu_share = 0.0
         self._cpu_mark = (time.monotonic(), process_cpu_seconds())
         self.last_poses: LinkPoses | None = None
+        self._replay_shown = False
+        self._scrubbed_at = -math.inf
         self._seen: dict[str, object] = {}
         capacity = math.ceil(cfg.rates.window_s * cfg.rates.scene_hz) + 8
         window = cfg.rates.window_s
@@ -285,7 +306,17 @@ class DashboardApp:
         gui = server.gui
         self.estop_button = gui.add_button("E-STOP", color="red", icon=viser.Icon.HAND_STOP, order=0.0)
         self.estop_button.on_click(self._on_estop)
+        self.replay_md = gui.add_markdown("", order=0.5, visible=False)
         self.status_md = gui.add_markdown("waiting for telemetry…", order=1.0)
+        self.replay_folder = gui.add_folder("Replay timeline", order=1.5, visible=False)
+        with self.replay_folder:
+            self.replay_play = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
+            self.replay_speed = gui.add_dropdown("speed", REPLAY_SPEEDS, initial_value="1")
+            self.replay_slider = gui.add_slider("position (s)", 0.0, 1.0, REPLAY_STEP_S, 0.0)
+            self.replay_text = gui.add_markdown("")
+        self.replay_play.on_click(self._on_replay_play)
+        self.replay_speed.on_update(self._on_replay_speed)
+        self.replay_slider.on_update(self._on_replay_seek)
         tabs = gui.add_tab_group(order=2.0)
         self.operator_tab = tabs.add_tab("Operator", viser.Icon.STEERING_WHEEL)
         health_tab = tabs.add_tab("Health", viser.Icon.HEART_RATE_MONITOR)
@@ -589,7 +620,7 @@ class DashboardApp:
         """Query ``cmd/<verb>`` and wait for the reply (``rates.command_timeout_s``); E-STOP for everyone."""
         if verb not in topics.COMMAND_VERBS:
             return ActionResult(False, f"unknown command {verb!r}")
-        if verb != "estop":
+        if verb not in VIEWER_VERBS:
             refused = self._refused(client_id)
             if refused is not None:
                 self._record_command(verb, refused)
@@ -620,11 +651,37 @@ class DashboardApp:
             elif reply.err is not None:
                 result = ActionResult(False, f"{verb}: error reply: {reply.err.payload.to_string()}")
         if result is None:
-            result = ActionResult(
-                False, f"{verb}: nobody answered on {key} within {timeout:g} s (is lowlevel running?)"
-            )
+            who = "archer replay" if verb == "replay" else "lowlevel"
+            result = ActionResult(False, f"{verb}: nobody answered on {key} within {timeout:g} s (is {who} running?)")
         self._record_command(verb, result)
         return result
+
+    def send_replay(self, client_id: int | None, **params: float) -> ActionResult:
+        """``cmd/replay`` with ``playing`` (0 | 1), ``speed`` and / or ``seek`` (s): for every client."""
+        return self.send_command(client_id, "replay", params=params)
+
+    def _on_replay_play(self, event: viser.GuiEvent[viser.GuiButtonHandle]) -> None:
+        status: ReplayStatus | None = self.telemetry.message("replay_status")
+        playing = 0.0 if status is not None and status.playing else 1.0
+        self._client_feedback(event.client_id, self.send_replay(event.client_id, playing=playing))
+
+    def _on_replay_speed(self, event: viser.GuiEvent[Any]) -> None:
+        if event.client_id is None:  # the status setting it
+            return
+        self._client_feedback(event.client_id, self.send_replay(event.client_id, speed=float(self.replay_speed.value)))
+
+    def _on_replay_seek(self, event: viser.GuiEvent[Any]) -> None:
+        if event.client_id is None:  # the status moving it
+            return
+        with self._lock:
+            self._scrubbed_at = time.monotonic()
+        self._client_feedback(event.client_id, self.send_replay(event.client_id, seek=float(self.replay_slider.value)))
+
+    def _client_feedback(self, client_id: int | None, result: ActionResult) -> None:
+        with self._lock:
+            controls = self._clients.get(client_id) if client_id is not None else None
+        if controls is not None:
+            self._feedback(controls, result)
 
     def _record_command(self, verb: str, result: ActionResult) -> None:
         stamp = time.strftime("%H:%M:%S")
@@ -776,6 +833,7 @@ class DashboardApp:
             if len(window):
                 handle.data = window.columns()
         self._draw_reference()
+        self._update_replay()
         self._set_text(self.status_md, self._status_text())
         self._set_text(self.mpc_md, self._mpc_text())
         self._set_text(self.alive_md, self._alive_text())
@@ -804,6 +862,38 @@ class DashboardApp:
             now_xy = path[0]
         target = sp.trajectory.center if sp.trajectory is not None else sp.position
         self.reference_visual.update(target, path, now_xy)
+
+    def _update_replay(self) -> None:
+        """The replay badge and timeline, once a ``replay/status`` has arrived."""
+        received = self.telemetry.latest("replay_status")
+        if received is None:
+            return
+        status: ReplayStatus = received.message
+        if not self._replay_shown:
+            self.replay_md.visible = True
+            self.replay_folder.visible = True
+            self._replay_shown = True
+        age = time.monotonic() - received.arrived
+        self._set_text(self.replay_md, replay_badge(status, age))
+        label, icon = ("Pause", viser.Icon.PLAYER_PAUSE) if status.playing else ("Play", viser.Icon.PLAYER_PLAY)
+        if self.replay_play.label != label:
+            self.replay_play.label = label
+            self.replay_play.icon = icon
+        top = max(math.floor(status.duration / REPLAY_STEP_S) * REPLAY_STEP_S, REPLAY_STEP_S)
+        if self.replay_slider.max != top:
+            self.replay_slider.max = top
+        with self._lock:
+            scrubbing = time.monotonic() - self._scrubbed_at < SCRUB_HOLD_S
+        if not scrubbing:
+            self.replay_slider.value = min(round(status.position / REPLAY_STEP_S) * REPLAY_STEP_S, top)  # type: ignore[misc]  # has a setter
+        speed = f"{status.speed:g}"
+        if speed in REPLAY_SPEEDS and self.replay_speed.value != speed:
+            self.replay_speed.value = speed  # type: ignore[misc]  # has a setter
+        state = "playing" if status.playing else "paused"
+        self._set_text(
+            self.replay_text,
+            f"**{status.position:.2f} / {status.duration:.2f} s** · {state} · x{status.speed:g}",
+        )
 
     # ------------------------------------------------------------------ text panels
 
@@ -902,3 +992,10 @@ class DashboardApp:
             return "**Decode errors**: 0"
         counts = ", ".join(f"{k} {v}" for k, v in errors.items() if v)
         return f"**Decode errors**: {total} ({counts})  \nlast: `{self.telemetry.last_decode_error[:200]}`"
+
+
+def replay_badge(status: ReplayStatus, age_s: float) -> str:
+    """The "REPLAY of <file>" badge for a replay status received ``age_s`` s ago."""
+    name = os.path.basename(status.source) or status.source
+    stopped = f" · **replay stopped** (no status for {age_s:.0f} s)" if age_s > STALE_AFTER_S else ""
+    return f"### REPLAY of `{name}`\nrecorded as robot `{status.robot_id}` · not live{stopped}"

@@ -13,8 +13,8 @@ never raised):
   600 messages/s here before doing anything. Decode errors on these topics
   are therefore counted among the samples the dashboard looks at;
 - low-rate streams where every message matters (:data:`EVERY_TOPICS`:
-  ``lowlevel/status``, ``setpoint``) use a callback that decodes and stores
-  each one.
+  ``lowlevel/status``, ``setpoint``, ``replay/status`` of ``archer replay``) use
+  a callback that decodes and stores each one.
 
 Liveliness tokens under ``archer/<robot>/alive/*`` (subscribed with history,
 so processes that were up before the dashboard are seen) are kept as a table
@@ -38,7 +38,7 @@ from core.messages import decode
 #: Latest-wins topics, sampled by :meth:`Telemetry.poll` (names of :data:`core.topics.TOPICS`).
 SAMPLED_TOPICS = ("state", "truth", "plan", "mpc_stats")
 #: Topics of which every message is decoded in a callback.
-EVERY_TOPICS = ("lowlevel_status", "setpoint")
+EVERY_TOPICS = ("lowlevel_status", "setpoint", "replay_status")
 SUBSCRIBED_TOPICS = SAMPLED_TOPICS + EVERY_TOPICS
 
 

@@ -45,6 +45,8 @@ from deploy.errors import DeployError
 
 #: Roles that connect to the robot (ACL subjects of ``configs/zenoh/acl/policy.json5``).
 ROLES = ("service", "operator", "monitor", "mocap")
+#: The robot's own user name (it authenticates to the desktop peers that dial it).
+ROBOT_USER = "robot"
 #: The robot's Zenoh port.
 DEFAULT_PORT = 7447
 #: Certificate lifetime, days.
@@ -87,7 +89,7 @@ class Bundle:
 
     def role_config(self, role: str, *, password: str | None = None) -> dict[str, Any]:
         """The Zenoh config table of ``role`` (``password`` overrides the generated one)."""
-        if role not in self.passwords or role == "robot":
+        if role not in self.passwords or role == ROBOT_USER:
             raise DeployError(f"role {role!r}: not in this bundle (have {sorted(r for r in self.passwords)})")
         desktop = self.root / "desktop"
         where = self.install_dir if self.install_dir is not None else desktop
@@ -96,6 +98,7 @@ class Bundle:
             "listen/endpoints": [f"tcp/127.0.0.1:{self.local_port}"],
             "transport/auth/usrpwd/user": role,
             "transport/auth/usrpwd/password": self.passwords[role] if password is None else password,
+            "transport/auth/usrpwd/dictionary_file": str(where / "users.txt"),
             "transport/link/tls/root_ca_certificate": str(where / "ca.pem"),
             "transport/link/tls/connect_certificate": str(where / f"{role}.pem"),
             "transport/link/tls/connect_private_key": str(where / f"{role}.key"),
@@ -217,12 +220,18 @@ def make_bundle(
         issue(ca, desktop_dir, role, f"{CN_PREFIX}{role}", dns_names=[f"{CN_PREFIX}{role}"], days=days)
     for directory in (robot_dir, desktop_dir):
         shutil.copyfile(ca.cert, directory / "ca.pem")
-    passwords = {role: secrets.token_urlsafe(18) for role in roles}
-    _write_secret(robot_dir / "users.txt", "".join(f"{user}:{pw}\n" for user, pw in passwords.items()))
+    passwords = {role: secrets.token_urlsafe(18) for role in (*roles, ROBOT_USER)}
+    # Both sides check the other: the robot knows the roles, the desktop peers know each
+    # other (their loopback links authenticate too) and the robot.
+    dictionary = "".join(f"{user}:{pw}\n" for user, pw in passwords.items())
+    _write_secret(robot_dir / "users.txt", dictionary)
+    _write_secret(desktop_dir / "users.txt", dictionary)
     where = install_dir if install_dir is not None else robot_dir
     robot_values: dict[str, Any] = {
         "listen/endpoints": [tls_endpoint(robot_address, port)],
         "transport/auth/usrpwd/dictionary_file": str(where / "users.txt"),
+        "transport/auth/usrpwd/user": ROBOT_USER,
+        "transport/auth/usrpwd/password": passwords[ROBOT_USER],
         "transport/link/tls/root_ca_certificate": str(where / "ca.pem"),
         "transport/link/tls/listen_certificate": str(where / "robot.pem"),
         "transport/link/tls/listen_private_key": str(where / "robot.key"),

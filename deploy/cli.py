@@ -17,7 +17,20 @@ from collections.abc import Sequence
 from core.errors import CoreError
 
 #: Command modules under ``deploy.commands``, in help order.
-COMMAND_MODULES = ("model", "up", "service", "lowlevel", "bench", "dashboard", "record", "log", "sim", "status")
+COMMAND_MODULES = (
+    "model",
+    "up",
+    "service",
+    "lowlevel",
+    "hil",
+    "bench",
+    "dashboard",
+    "record",
+    "log",
+    "replay",
+    "sim",
+    "status",
+)
 
 
 #: Small matrices on 2 cores: OpenBLAS's thread pool only adds contention (measured:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import msgspec
 
@@ -46,7 +46,7 @@ class BusConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     port: Annotated[int, msgspec.Meta(ge=1, le=65535)] = 29536
     bitrate: Annotated[int, msgspec.Meta(ge=10_000, le=1_000_000)] = 1_000_000
 
-    def bus_kwargs(self) -> dict[str, object]:
+    def bus_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``can.Bus`` for this link."""
         if self.interface == "socketcand":
             return {"interface": "socketcand", "channel": self.channel, "host": self.host, "port": self.port}
@@ -106,7 +106,7 @@ class CanopenConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     consumer_timeout_ms: Millis = 100
     drive_heartbeat_timeout_ms: Millis = 150
     abort_connection_option: Annotated[int, msgspec.Meta(ge=1, le=3)] = 1
-    tpdo_timeout_ms: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 1.0
+    tpdo_timeout_ms: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 1.5
     missed_cycles_fault: Annotated[int, msgspec.Meta(ge=1)] = 25
     enable_timeout: Positive = 0.5
     sdo_timeout: Positive = 0.3
@@ -124,7 +124,9 @@ class CanopenConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     def __post_init__(self) -> None:
         nodes = [d.node for d in self.drives]
         if len(set(nodes)) != len(nodes) or self.master_node_id in nodes:
-            raise ValueError(f"drive node ids {nodes} must be distinct and differ from the master {self.master_node_id}")
+            raise ValueError(
+                f"drive node ids {nodes} must be distinct and differ from the master {self.master_node_id}"
+            )
         wheels = sorted(d.wheel for d in self.drives if d.kind == "wheel")
         feet = [d for d in self.drives if d.kind == "foot"]
         if wheels != [0, 1, 2] or len(feet) != 1:

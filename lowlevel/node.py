@@ -21,6 +21,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+import msgspec
 import numpy as np
 import zenoh
 
@@ -65,6 +66,8 @@ class LowlevelNode:
         self.status_period = 1.0 / status_rate_hz
         self.publish_truth = publish_truth
         self.decode_errors = 0
+        #: Command payloads rejected (reported in ``LowlevelStatus.decode_errors`` with the plans).
+        self.command_errors = 0
         self.counts = {"state": 0, "truth": 0, "lowlevel_status": 0}
         self._stop = threading.Event()
         self._service_seen = False
@@ -102,6 +105,7 @@ class LowlevelNode:
                     request = messages.decode(query.payload.to_bytes(), messages.CommandRequest)
                 except WireError as exc:
                     self.decode_errors += 1
+                    self.command_errors += 1
                     reply = messages.CommandReply(
                         ok=False, error=f"bad request: {exc}", state=self.loop.supervisor.state
                     )
@@ -164,6 +168,8 @@ class LowlevelNode:
 
     def _publish_status(self) -> None:
         status = self.loop.status()
+        if self.command_errors:
+            status = msgspec.structs.replace(status, decode_errors=status.decode_errors + self.command_errors)
         self._pub_status.put(messages.encode(status))
         self.counts["lowlevel_status"] += 1
 

@@ -43,6 +43,10 @@ class Weights(_Frozen, frozen=True, forbid_unknown_fields=True):
 
     Position and linear-velocity errors are weighted in the world frame with a
     separate vertical weight (the hop height is not controlled by the wheels).
+    ``wheel_speed`` weighs the wheel rates θ̇ (target 0: it keeps the wheels'
+    momentum from winding up), ``foot_velocity`` the foot rate ℓ̇ (target 0),
+    ``angular_momentum`` the robot's angular momentum about its centre of mass
+    (N·m·s; target: the reference body rate with the wheels at rest).
     """
 
     position: NonNegative = 10.0
@@ -51,6 +55,9 @@ class Weights(_Frozen, frozen=True, forbid_unknown_fields=True):
     velocity: NonNegative = 1.0
     velocity_z: NonNegative = 0.0
     angular_velocity: NonNegative = 0.01
+    wheel_speed: NonNegative = 0.0
+    foot_velocity: NonNegative = 0.0
+    angular_momentum: NonNegative = 0.0
     input: Positive = 0.001
 
 

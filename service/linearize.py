@@ -90,12 +90,44 @@ def linearize_modes(
     tau = np.zeros((n, rm.nv))
     tau[:, rm.wheel_v] = u
     tau[:, rm.foot_v] = -rm.spring_stiffness * q[:, rm.foot_q] - rm.spring_damping * v[:, rm.foot_v] + ff
+    return linearize_nodes(rm, modes, q, v, tau, chart_xi_batch(q[:, 3:7], qb), rotation_batch(q[:, 3:7]))
+
+
+def right_jacobian_batch(xi: FloatArray) -> FloatArray:
+    """Jr(ξ) (n, 3, 3) for a stack of rotation vectors (n, 3):
+    ``Jr = I − a(θ) [ξ]× + b(θ) [ξ]×²`` with ``a = (1 − cos θ)/θ²``, ``b = (θ − sin θ)/θ³``
+    (Taylor series below 1e-3 rad); equals Pinocchio's ``Jexp3``."""
+    t2 = np.einsum("ni,ni->n", xi, xi)
+    theta = np.sqrt(t2)
+    small = theta < 1e-3
+    t = np.where(small, 1.0, theta)
+    a = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(t)) / (t * t))
+    b = np.where(small, 1.0 / 6.0 - t2 / 120.0, (t - np.sin(t)) / (t * t * t))
+    sk = skew_batch(xi)
+    out = b[:, None, None] * (xi[:, :, None] * xi[:, None, :]) - a[:, None, None] * sk
+    diag = np.arange(3)
+    out[:, diag, diag] += (1.0 - b * t2)[:, None]
+    return out
+
+
+def linearize_nodes(
+    rm: RobotModel,
+    modes: Sequence[str],
+    q: FloatArray,
+    v: FloatArray,
+    tau: FloatArray,
+    xi: FloatArray,
+    rot: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The core of :func:`linearize_modes` without argument checks (the MPC's hot path):
+    ``tau`` (n, nv) the generalized forces (spring, damper and cable in the foot entry),
+    ``xi`` (n, 3) the chart coordinates of the nodes' orientations and ``rot`` (n, 3, 3)
+    their rotation matrices, as the caller already has them."""
+    n = len(modes)
     da_dq = np.empty((n, 10, 10))
     da_dv = np.empty((n, 10, 10))
     da_dtau = np.empty((n, 10, 10))
     acc = np.empty((n, 10))
-    xi = chart_xi_batch(q[:, 3:7], qb)
-    jr = np.empty((n, 3, 3))
     model, data = rm.model, rm.data
     for i, mode in enumerate(modes):
         if mode == FLIGHT:
@@ -108,12 +140,11 @@ def linearize_modes(
             da_dq[i], da_dv[i], da_dtau[i] = pin.computeConstraintDynamicsDerivatives(
                 model, data, rm.contact_models, rm.contact_datas, rm.prox_settings
             )[:3]
-        jr[i] = pin.Jexp3(xi[i])
+    jr = right_jacobian_batch(xi)
 
     perm = rm.perm
     v_lin = v[:, 0:3]
     omega = v[:, 3:6]
-    rot = rotation_batch(q[:, 3:7])
     jinv, djinv = dexp_inv_and_derivative(xi, omega)
     tau_foot_column = da_dtau[:, :, rm.foot_v]
 
@@ -135,8 +166,8 @@ def linearize_modes(
     B[:, 10:20] = da_dtau[:, perm][:, :, rm.wheel_v]
 
     f = np.empty((n, 20))
-    f[:, 0:3] = (rot @ v_lin[:, :, None])[:, :, 0]
-    f[:, 3:6] = (jinv @ omega[:, :, None])[:, :, 0]
+    f[:, 0:3] = np.einsum("nij,nj->ni", rot, v_lin)
+    f[:, 3:6] = np.einsum("nij,nj->ni", jinv, omega)
     f[:, 6:10] = v[:, perm[6:10]]
     f[:, 10:20] = acc[:, perm]
     return A, B, f

@@ -102,11 +102,11 @@ class MpcError(ServiceError, ValueError):
     """An invalid input to the MPC (a non-finite state); the message names the field."""
 
 
-#: Structural nonzeros of a stage weight Q: the diagonal of p, ξ, ω and the body-frame
-#: velocity block (θ, ℓ, θ̇, ℓ̇ carry no weight).
+#: Structural nonzeros of a stage weight Q: the diagonal of p, ξ, ω, θ̇, ℓ̇ and the body-frame
+#: velocity block (θ and ℓ carry no weight).
 Q_MASK = np.zeros((20, 20), dtype=bool)
 Q_MASK[np.arange(6), np.arange(6)] = True
-Q_MASK[np.arange(13, 16), np.arange(13, 16)] = True
+Q_MASK[13:20, 13:20] = True
 Q_MASK[10:13, 10:13] = True
 
 
@@ -222,6 +222,7 @@ class Horizon:
     bases: np.ndarray
     forces: np.ndarray
     wheel_hi: np.ndarray
+    momentum_map: np.ndarray
 
 
 class Mpc:
@@ -317,6 +318,14 @@ class Mpc:
                 hold = 0.0  # the next flight starts from a lift-off at the hard stop
         return forces
 
+    def momentum_map(self, q: np.ndarray) -> np.ndarray:
+        """K (3, 10): the angular momentum about the centre of mass in the body frame (N·m·s) is
+        ``K @ z[10:20]`` (Pinocchio's centroidal map at ``q``, rotated into the body frame;
+        its linear-velocity columns are zero)."""
+        rm = self.rm
+        ag = pin.computeCentroidalMap(rm.model, rm.data, q)
+        return (rm.rotation(q).T @ ag[3:6])[:, rm.perm]
+
     def guess_inputs(self, sched: Schedule) -> np.ndarray:
         """The previous plan's inputs, zero-order hold at the new node times (0 past its end)."""
         u = np.zeros((self.n, 3))
@@ -399,6 +408,7 @@ class Mpc:
             bases=self.bases(quat_xyzw_to_wxyz(q0[3:7]), quat_ref),
             forces=self.foot_forces(state, sched),
             wheel_hi=np.tile(wheel_bound, (n, 1)),
+            momentum_map=self.momentum_map(q0),
         )
 
     def affine_model(
@@ -504,13 +514,13 @@ class Mpc:
         """Linearize the N steps about the rollout (model layer, batched); z0 and R(q) for all N+1 knots."""
         rm, n = self.rm, self.n
         modes = sched.modes[:n]
-        A, B, f = linearize.linearize_modes(rm, modes, roll.qs[:n], roll.vs[:n], inputs, forces, bases[:n])
         z0s, rots = self.charts(roll.qs, roll.vs, bases)
         taus = np.zeros((n, rm.nv))
         taus[:, rm.wheel_v] = inputs
         taus[:, rm.foot_v] = (
             -rm.spring_stiffness * roll.qs[:n, rm.foot_q] - rm.spring_damping * roll.vs[:n, rm.foot_v] + forces
         )
+        A, B, f = linearize.linearize_nodes(rm, modes, roll.qs[:n], roll.vs[:n], taus, z0s[:n, 3:6], rots[:n])
         impacts = {k: (str(sched.impacts[k]), qv[0], qv[1]) for k, qv in roll.pre.items()}
         point = LinearizationPoint(sched.modes, roll.qs.copy(), roll.vs.copy(), taus, impacts)
         return A, B, f, z0s, rots, point
@@ -559,6 +569,11 @@ class Mpc:
         Q[:, idx, idx] = self._w_pos
         Q[:, 3 + idx, 3 + idx] = w.orientation
         Q[:, 13 + idx, 13 + idx] = w.angular_velocity
+        Q[:, 16 + idx, 16 + idx] = w.wheel_speed
+        Q[:, 19, 19] = w.foot_velocity
+        if w.angular_momentum > 0.0:
+            k = h.momentum_map[:, 3:]
+            Q[:, 13:20, 13:20] += w.angular_momentum * (k.T @ k)
         r = rots[1:]
         rt = r.transpose(0, 2, 1)
         Q[:, 10:13, 10:13] = rt @ self._w_vel @ r

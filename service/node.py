@@ -175,7 +175,10 @@ class ServiceNode:
             for key, old, new in changes:
                 _LOG.info("set_params %s: %g → %g (by %s)", key, old, new, request.operator or "unknown")
             reply = messages.CommandReply(ok=True, detail={k: new for k, _, new in changes})
-        except (WireError, ValueError) as exc:
+        except WireError as exc:
+            self.counts["decode_errors"] += 1
+            reply = messages.CommandReply(ok=False, error=f"bad request: {exc}")
+        except ValueError as exc:
             reply = messages.CommandReply(ok=False, error=str(exc))
         query.reply(query.key_expr, messages.encode(reply))
 

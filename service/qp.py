@@ -65,27 +65,72 @@ class QpError(ServiceError, ValueError):
 
 
 @dataclass(frozen=True)
-class QpProblem:
-    """``min ½ xᵀ P x + qᵀ x  s.t.  l ≤ A x ≤ u`` with P (upper triangle) and A in CSC."""
+class CscArrays:
+    """A CSC matrix as its raw arrays (``data``, ``indices``, ``indptr``, ``shape``).
 
-    P: sp.csc_matrix
+    Building a ``scipy.sparse.csc_matrix`` validates its arrays (≈ 0.1–0.3 ms here); the
+    builder's patterns are valid by construction, so problems carry the arrays and the
+    executor hands the values to OSQP directly. Problems of one layout share the
+    ``indices``/``indptr`` objects. :meth:`matrix` gives the scipy matrix.
+    """
+
+    data: np.ndarray
+    indices: np.ndarray
+    indptr: np.ndarray
+    shape: tuple[int, int]
+
+    def matrix(self) -> sp.csc_matrix:
+        """The scipy CSC matrix (the arrays copied: independent of this object)."""
+        return sp.csc_matrix((self.data.copy(), self.indices.copy(), self.indptr.copy()), shape=self.shape)
+
+    @classmethod
+    def of(cls, m: sp.spmatrix | sp.sparray) -> CscArrays:
+        """The arrays of any scipy sparse matrix (converted to canonical CSC)."""
+        c = sp.csc_matrix(m)
+        c.sum_duplicates()
+        c.sort_indices()
+        return cls(c.data.astype(float), c.indices.astype(np.int64), c.indptr.astype(np.int64), c.shape)
+
+
+@dataclass(frozen=True)
+class QpProblem:
+    """``min ½ xᵀ P x + qᵀ x  s.t.  l ≤ A x ≤ u`` with P (upper triangle) and A in CSC
+    (:class:`CscArrays` ``P_csc``/``A_csc``; ``P``/``A`` the scipy matrices)."""
+
+    P_csc: CscArrays
     q: np.ndarray
-    A: sp.csc_matrix
+    A_csc: CscArrays
     l: np.ndarray
     u: np.ndarray
 
+    @property
+    def P(self) -> sp.csc_matrix:
+        return self.P_csc.matrix()
+
+    @property
+    def A(self) -> sp.csc_matrix:
+        return self.A_csc.matrix()
+
+    @classmethod
+    def from_matrices(
+        cls, P: sp.spmatrix | sp.sparray, q: np.ndarray, A: sp.spmatrix | sp.sparray, l: np.ndarray, u: np.ndarray
+    ) -> QpProblem:
+        """A problem from scipy sparse P (upper triangle) and A."""
+        return cls(CscArrays.of(P), np.asarray(q, dtype=float), CscArrays.of(A), np.asarray(l, dtype=float), np.asarray(u, dtype=float))
+
     def save(self, path: Path | str) -> None:
         """Write the problem to an ``.npz`` file (pattern and values, loss-free)."""
+        P, A = self.P_csc, self.A_csc
         np.savez(
             Path(path),
-            P_data=self.P.data,
-            P_indices=self.P.indices,
-            P_indptr=self.P.indptr,
-            P_shape=np.asarray(self.P.shape),
-            A_data=self.A.data,
-            A_indices=self.A.indices,
-            A_indptr=self.A.indptr,
-            A_shape=np.asarray(self.A.shape),
+            P_data=P.data,
+            P_indices=P.indices,
+            P_indptr=P.indptr,
+            P_shape=np.asarray(P.shape),
+            A_data=A.data,
+            A_indices=A.indices,
+            A_indptr=A.indptr,
+            A_shape=np.asarray(A.shape),
             q=self.q,
             l=self.l,
             u=self.u,
@@ -95,9 +140,9 @@ class QpProblem:
     def load(cls, path: Path | str) -> QpProblem:
         """Read a problem written by :meth:`save`."""
         with np.load(Path(path)) as f:
-            P = sp.csc_matrix((f["P_data"], f["P_indices"], f["P_indptr"]), shape=tuple(f["P_shape"]))
-            A = sp.csc_matrix((f["A_data"], f["A_indices"], f["A_indptr"]), shape=tuple(f["A_shape"]))
-            return cls(P=P, q=f["q"].copy(), A=A, l=f["l"].copy(), u=f["u"].copy())
+            P = CscArrays(f["P_data"].copy(), f["P_indices"].copy(), f["P_indptr"].copy(), tuple(f["P_shape"].tolist()))
+            A = CscArrays(f["A_data"].copy(), f["A_indices"].copy(), f["A_indptr"].copy(), tuple(f["A_shape"].tolist()))
+            return cls(P_csc=P, q=f["q"].copy(), A_csc=A, l=f["l"].copy(), u=f["u"].copy())
 
 
 @dataclass(frozen=True)
@@ -134,9 +179,10 @@ class _Pattern:
         self.indices = rows[order].astype(np.int64)
         self.indptr = np.searchsorted(cols[order], np.arange(shape[1] + 1)).astype(np.int64)
 
-    def matrix(self, source: np.ndarray) -> sp.csc_matrix:
-        """The CSC matrix with every structural entry taken from the flat ``source``."""
-        return sp.csc_matrix((np.take(source, self.src), self.indices, self.indptr), shape=self.shape)
+    def matrix(self, source: np.ndarray) -> CscArrays:
+        """The CSC arrays with every structural entry taken from the flat ``source`` (new data,
+        the pattern's shared ``indices``/``indptr``)."""
+        return CscArrays(np.take(source, self.src), self.indices, self.indptr, self.shape)
 
 
 class QpBuilder:
@@ -347,7 +393,7 @@ class QpBuilder:
         else:
             lo, hi = u_lo, u_hi
         A = self.A_pattern.matrix(self._a_source)
-        return QpProblem(P=P, q=qvec, A=A, l=lo, u=hi)
+        return QpProblem(P_csc=P, q=qvec, A_csc=A, l=lo, u=hi)
 
     def _build_sparse(
         self,
@@ -383,7 +429,7 @@ class QpBuilder:
             assert wheel_lo is not None and wheel_hi is not None
             lo.append(np.asarray(wheel_lo, dtype=float).ravel())
             hi.append(np.asarray(wheel_hi, dtype=float).ravel())
-        return QpProblem(P=P, q=qvec, A=A, l=np.concatenate(lo), u=np.concatenate(hi))
+        return QpProblem(P_csc=P, q=qvec, A_csc=A, l=np.concatenate(lo), u=np.concatenate(hi))
 
     # ------------------------------------------------------------------ helpers
 
@@ -445,14 +491,7 @@ class QpSolver:
     def _same_pattern(self, problem: QpProblem) -> bool:
         if self._p_pattern is None or self._a_pattern is None:
             return False
-        pi, pp = self._p_pattern
-        ai, ap = self._a_pattern
-        return (
-            np.array_equal(pp, problem.P.indptr)
-            and np.array_equal(pi, problem.P.indices)
-            and np.array_equal(ap, problem.A.indptr)
-            and np.array_equal(ai, problem.A.indices)
-        )
+        return _same(self._p_pattern, problem.P_csc) and _same(self._a_pattern, problem.A_csc)
 
     def solve(self, problem: QpProblem, x0: np.ndarray | None = None, y0: np.ndarray | None = None) -> QpSolution:
         """Solve ``problem``; ``x0``/``y0`` warm start (None keeps OSQP's previous iterate)."""
@@ -463,11 +502,11 @@ class QpSolver:
             solver = osqp.OSQP()
             solver.setup(problem.P, problem.q, problem.A, problem.l, problem.u, **self.settings)
             self._solver = solver
-            self._p_pattern = (problem.P.indices.copy(), problem.P.indptr.copy())
-            self._a_pattern = (problem.A.indices.copy(), problem.A.indptr.copy())
+            self._p_pattern = (problem.P_csc.indices, problem.P_csc.indptr)
+            self._a_pattern = (problem.A_csc.indices, problem.A_csc.indptr)
             self.setups += 1
         else:
-            solver.update(q=problem.q, l=problem.l, u=problem.u, Px=problem.P.data, Ax=problem.A.data)
+            solver.update(q=problem.q, l=problem.l, u=problem.u, Px=problem.P_csc.data, Ax=problem.A_csc.data)
         if x0 is not None or y0 is not None:
             solver.warm_start(x=x0, y=y0)
         res = solver.solve(raise_error=False)
@@ -493,6 +532,14 @@ class QpSolver:
             ok=ok,
             osqp_ms=osqp_ms,
         )
+
+
+def _same(pattern: tuple[np.ndarray, np.ndarray], m: CscArrays) -> bool:
+    """``m`` has the pattern ``(indices, indptr)`` (the same objects, or equal arrays)."""
+    indices, indptr = pattern
+    if m.indices is indices and m.indptr is indptr:
+        return True
+    return np.array_equal(indptr, m.indptr) and np.array_equal(indices, m.indices)
 
 
 def solve_once(problem: QpProblem, settings: dict[str, Any]) -> QpSolution:

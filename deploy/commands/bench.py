@@ -26,6 +26,7 @@ from typing import Any
 #: Benchmark targets: name → "module:function(args) -> dict".
 TARGETS: dict[str, str] = {
     "mpc": "deploy.commands.bench:run_mpc",
+    "e2e": "deploy.e2e_bench:run_e2e",
 }
 
 _THREADS_ENV = "OPENBLAS_NUM_THREADS"

@@ -1,9 +1,16 @@
-"""``archer log info FILE [--json]`` and ``archer log recover FILE [-o OUT] [--json]``: session MCAP tools.
+"""``archer log info|recover|plot``: session MCAP tools.
 
-``info`` summarizes a session (duration, topics, counts, rates, gaps, supervisor
-transitions and faults, MPC solve-time percentiles); it reads unfinished files
-too and says so. ``recover`` rebuilds a finished, indexed MCAP from a file whose
-writer was killed. See :mod:`deploy.mcap_tools`.
+``info FILE [--json]`` summarizes a session (duration, topics, counts, rates,
+gaps, supervisor transitions and faults, MPC solve-time percentiles); it reads
+unfinished files too and says so. ``recover FILE [-o OUT] [--json]`` rebuilds a
+finished, indexed MCAP from a file whose writer was killed. See
+:mod:`deploy.mcap_tools`.
+
+``plot FILE --out DIR [--robot ID] [--limits sim|hardware] [--plan-window T0 T1]``
+writes the Fig-6-style PNGs of ``archer sim run --out`` (:mod:`sim.plots`, the
+same code) from a recorded session or a sim ``run.mcap``, finished or not; the
+series are built by :mod:`deploy.session_series`. It prints one line per figure
+and what the series were made of.
 """
 
 from __future__ import annotations
@@ -13,7 +20,9 @@ import json
 import sys
 from pathlib import Path
 
+from core.params import LIMITS_PROFILES
 from deploy import mcap_tools
+from deploy.errors import McapToolError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,6 +39,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     pr.add_argument("-o", "--output", type=Path, default=None, help="output file (default: FILE.recovered.mcap)")
     pr.add_argument("--json", action="store_true", help="print the report as one JSON object")
     pr.set_defaults(func=run_recover)
+
+    pp = log_sub.add_parser("plot", help="write the Fig-6-style PNG plots of a session (finished or not)")
+    pp.add_argument("file", type=Path, help="the .mcap file (a recorded session or a sim run.mcap)")
+    pp.add_argument("--out", type=Path, required=True, metavar="DIR", help="directory for the PNGs (created)")
+    pp.add_argument("--robot", default=None, help="robot id when the file holds several (default: the only one)")
+    pp.add_argument(
+        "--limits", choices=LIMITS_PROFILES, default=None, help="limits profile (default: from the session)"
+    )
+    pp.add_argument(
+        "--plan-window",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("T0", "T1"),
+        help="robot times (s) of the plans drawn in plan_vs_executed.png (default: the last 1.5 s)",
+    )
+    pp.set_defaults(func=run_plot)
 
 
 def run_info(args: argparse.Namespace) -> int:
@@ -63,4 +89,33 @@ def run_recover(args: argparse.Namespace) -> int:
         print(f"  reading stopped at: {report.tail_error}")
     for topic, count in sorted(report.topics.items()):
         print(f"  {topic}: {count}")
+    return 0
+
+
+def run_plot(args: argparse.Namespace) -> int:
+    from deploy.session_series import load_session_series
+    from sim.plots import write_figures
+
+    window = None
+    if args.plan_window is not None:
+        t0, t1 = args.plan_window
+        if not t0 < t1:
+            raise McapToolError(f"--plan-window: T0 must be < T1, got {t0:g} {t1:g}")
+        window = (t0, t1)
+    session = load_session_series(args.file, robot_id=args.robot, limits=args.limits, plan_window=window)
+    try:
+        paths = write_figures(session.series, session.plans, args.out, title=session.title, plan_window=window)
+    except OSError as exc:
+        raise McapToolError(f"{args.out}: cannot write the figures: {exc.strerror or exc}") from None
+    t = session.series.t
+    state = "finished" if session.finished else f"UNFINISHED, read up to the cut ({session.tail_error or 'no footer'})"
+    print(f"{args.file}: robot {session.robot_id}, {state}")
+    used = ", ".join(f"{k} {v}" for k, v in session.counts.items() if v)
+    print(f"  {t.size} rows from {session.rows_from}, t {t[0]:.3f} .. {t[-1]:.3f} s; used: {used}")
+    if session.decode_errors:
+        skipped = ", ".join(f"{k} {v}" for k, v in session.decode_errors.items())
+        print(f"  skipped (failed to decode): {skipped}")
+    print(f"  limits profile {session.limits}; {len(session.plans)} plans in the plan window")
+    for path in paths:
+        print(f"wrote {path}")
     return 0

@@ -17,6 +17,7 @@ from lowlevel.errors import LowlevelError
 #: Backend name → ``module:factory``; the factory takes (robot, **options).
 BACKENDS = {
     "twin": "lowlevel.backends.twin:TwinBackend",
+    "canopen": "lowlevel.backends.canopen:open_canopen_backend",
 }
 
 

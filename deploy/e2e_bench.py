@@ -1,0 +1,161 @@
+"""``archer bench e2e``: state → plan latency over Zenoh between real processes.
+
+Starts ``archer lowlevel --backend twin`` (real time, autostart, auto-resume) and
+``archer service`` as child processes on a private loopback Zenoh config (a free
+port on 127.0.0.1, multicast off, gossip over the loopback links so the three
+processes form a mesh), waits until plans flow, then measures for
+:data:`MEASURE_S` seconds from this process with :class:`deploy.status.StatusMonitor`:
+for each plan, its receive time minus the receive time of the state it was computed
+from (matched by ``Plan.state_seq``), both on this process's monotonic clock. That
+is lowlevel → service (decode, MPC update, encode) → here, i.e. the service's whole
+reaction time as the lowlevel sees it, plus one extra loopback hop for the state.
+
+Prints ``{"state_to_plan_ms": {"p50", "p99"}}`` plus context (sample count, max,
+rates, the MPC's own solve times, the supervisor state at the end).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import IO, Any
+
+from deploy.errors import DeployError
+
+#: Seconds of measurement.
+MEASURE_S = 10.0
+#: Longest wait for the first plans (process start-up, model build, first solves), s.
+STARTUP_TIMEOUT_S = 90.0
+#: Seconds a child gets to exit after SIGINT, then after SIGTERM, before SIGKILL.
+STOP_GRACE_S = 5.0
+ROBOT_ID = "e2e"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def loopback_mesh_config(port: int) -> dict[str, Any]:
+    """A Zenoh config table: rendezvous on ``tcp/127.0.0.1:port``, gossip over loopback, no multicast."""
+    endpoint = f"tcp/127.0.0.1:{port}"
+    return {
+        "mode": "peer",
+        "listen": {"endpoints": [endpoint]},
+        "connect": {"endpoints": [endpoint]},
+        "scouting": {
+            "multicast": {"enabled": False},
+            "gossip": {"enabled": True, "multihop": False, "autoconnect": {"peer": ["router", "peer"]}},
+        },
+    }
+
+
+class Child:
+    """An ``archer`` subcommand as a child process in its own process group, output to a log file."""
+
+    def __init__(self, name: str, argv: Sequence[str], log_dir: Path) -> None:
+        self.name = name
+        self.log_path = log_dir / f"{name}.log"
+        self._log: IO[bytes] = self.log_path.open("wb")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "deploy.cli", *argv],
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+
+    def tail(self, lines: int = 15) -> str:
+        text = self.log_path.read_text(errors="replace").splitlines()
+        return "\n".join(text[-lines:])
+
+    def stop(self) -> None:
+        """SIGINT, then SIGTERM, then SIGKILL, each waited for at most :data:`STOP_GRACE_S`."""
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+            if self.proc.poll() is not None:
+                break
+            try:
+                os.killpg(self.proc.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                self.proc.wait(timeout=STOP_GRACE_S)
+            except subprocess.TimeoutExpired:
+                continue
+        self._log.close()
+
+
+def bench_e2e(*, limits: str = "sim", measure_s: float = MEASURE_S) -> dict[str, Any]:
+    """Run the two processes, measure, stop them; the JSON-ready result."""
+    from deploy.status import StatusMonitor
+    from deploy.zenoh_session import open_session
+
+    with tempfile.TemporaryDirectory(prefix="archer-e2e-") as tmp:
+        tmp_dir = Path(tmp)
+        port = free_port()
+        config = tmp_dir / "zenoh.json5"
+        config.write_text(json.dumps(loopback_mesh_config(port)))
+        common = ["--zenoh-config", str(config), "--robot", ROBOT_ID, "--limits", limits]
+        children: list[Child] = []
+        try:
+            with open_session(config) as session:
+                monitor = StatusMonitor(session, ROBOT_ID, f"tcp/127.0.0.1:{port}")
+                try:
+                    children.append(
+                        Child(
+                            "lowlevel",
+                            ["lowlevel", "--backend", "twin", "--autostart", "--auto-resume", *common],
+                            tmp_dir,
+                        )
+                    )
+                    children.append(Child("service", ["service", *common], tmp_dir))
+                    _wait_for_plans(monitor, children)
+                    report = monitor.measure(measure_s)
+                finally:
+                    monitor.close()
+        finally:
+            for child in reversed(children):
+                child.stop()
+    latency = report.state_to_plan_ms
+    if latency.n == 0 or latency.p50 is None:
+        raise DeployError("bench e2e: no plan could be matched to its state during the measurement")
+    supervisor = report.supervisor
+    return {
+        "state_to_plan_ms": {"p50": latency.p50, "p99": latency.p99},
+        "samples": latency.n,
+        "max_ms": latency.max,
+        "duration_s": measure_s,
+        "rates_hz": report.rates_hz,
+        "mpc_solve_ms": {"p50": report.mpc_solve_ms.p50, "p99": report.mpc_solve_ms.p99},
+        "supervisor_state": supervisor.state if supervisor is not None else None,
+    }
+
+
+def _wait_for_plans(monitor: Any, children: Sequence[Child]) -> None:
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    while time.monotonic() < deadline:
+        for child in children:
+            if child.proc.poll() is not None:
+                raise DeployError(
+                    f"bench e2e: {child.name} exited ({child.proc.returncode}) during start-up:\n{child.tail()}"
+                )
+        report = monitor.measure(0.5)
+        if report.state_to_plan_ms.n >= 5:
+            return
+    tails = "\n".join(f"--- {c.name}:\n{c.tail()}" for c in children)
+    raise DeployError(f"bench e2e: no plans within {STARTUP_TIMEOUT_S:g} s of start-up\n{tails}")
+
+
+def run_e2e(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``e2e`` target of ``archer bench``."""
+    return bench_e2e(limits=getattr(args, "limits", "sim"))

@@ -1,0 +1,92 @@
+"""Configuration of the simulated motor bus (``configs/hil.toml``), frozen and validated.
+
+Load with :func:`load_hil_config` (``core.config.load`` with ``KEY=VALUE`` overrides). The
+sensor models are :class:`sim.sensors.SensorConfig` (IMU noise, mocap rate / latency / noise,
+encoder quantization of the twin's own readings; the drives quantize their encoders
+themselves). Units SI.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+
+from core import config as core_config
+from core.params import LIMITS_PROFILES
+from sim.sensors import SensorConfig
+
+Positive = Annotated[float, msgspec.Meta(gt=0.0)]
+
+
+class _Frozen(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Base: immutable, unknown keys rejected."""
+
+
+class BusSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
+    """The socketcand server and the drives' thread: ``host``, ``port`` (0 = ephemeral),
+    ``channel``, ``bitrate`` bit/s (bus-load statistics), ``tick_hz`` drive tick rate,
+    ``log`` a python-can log of every frame (suffix picks the format; "" = none)."""
+
+    host: str = "127.0.0.1"
+    port: Annotated[int, msgspec.Meta(ge=0, le=65535)] = 29536
+    channel: str = "can0"
+    bitrate: Annotated[int, msgspec.Meta(ge=10_000, le=1_000_000)] = 1_000_000
+    tick_hz: Annotated[float, msgspec.Meta(gt=0.0, le=10_000.0)] = 1000.0
+    log: str = ""
+
+
+class ImuSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
+    """The VN-100 on a pty: packets at ``rate_hz``; ``link`` a symlink to the pty slave that the
+    lowlevel opens (``configs/canopen.toml`` imu.path), "" for none."""
+
+    rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=800.0)] = 800.0
+    link: str = "/tmp/archer-imu"
+
+
+class PlantSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
+    """The twin: ``initial_position`` world m (upright, at rest); ``stand`` "until_torque" holds the
+    torso (the robot on its stand) until a drive produces torque with every drive enabled,
+    "always" never lets go (bus tests), "none" drops it at once; ``max_catchup`` physics steps
+    run at once after a stall (beyond, the plant loses time: realtime factor < 1);
+    ``truth_rate_hz`` of the ``truth`` topic; ``lockstep_steps_per_sync`` physics steps per SYNC in
+    lockstep (2 for a 500 Hz master)."""
+
+    initial_position: tuple[float, float, float] = (0.0, 0.0, 0.55)
+    stand: Literal["until_torque", "always", "none"] = "until_torque"
+    max_catchup: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 50
+    truth_rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 200.0
+    lockstep_steps_per_sync: Annotated[int, msgspec.Meta(ge=1, le=100)] = 2
+
+
+class HilConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
+    """``archer hil``: the robot ``limits`` profile, the noise ``seed``, bus, IMU, plant, sensors."""
+
+    limits: str = "sim"
+    seed: int = 0
+    bus: BusSettings = BusSettings()
+    imu: ImuSettings = ImuSettings()
+    plant: PlantSettings = PlantSettings()
+    sensors: SensorConfig = SensorConfig(mocap_latency=0.005)
+
+    def __post_init__(self) -> None:
+        if self.limits not in LIMITS_PROFILES:
+            raise ValueError(f"limits {self.limits!r} must be one of {LIMITS_PROFILES}")
+
+
+class HilFile(_Frozen, frozen=True, forbid_unknown_fields=True):
+    """``configs/hil.toml`` as written: one ``[hil]`` table."""
+
+    hil: HilConfig
+
+
+def load_hil_config(path: Path | str | None = None, *, overrides: Iterable[str] = ()) -> HilConfig:
+    """Load ``configs/hil.toml`` (or ``path``) with ``KEY=VALUE`` overrides (e.g. ``hil.bus.port=0``).
+
+    Raises:
+        ConfigError: missing file, unknown key, wrong type or range (naming the key path).
+    """
+    path = Path(path) if path is not None else core_config.config_path("hil.toml")
+    return core_config.load(HilFile, path, overrides=overrides).hil

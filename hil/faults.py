@@ -1,0 +1,303 @@
+"""Fault injection into the HIL plant: ``cmd/inject_fault`` requests and scenario-style schedules.
+
+A fault is a :class:`core.messages.FaultSpec` (``kind``, ``node``, ``code``, ``probability``,
+``duration`` s; 0 = until ``clear``, or one shot). :func:`validate_fault` checks one against the
+plant's drives (pure); :class:`FaultInjector` applies it and undoes it after ``duration``;
+:func:`load_fault_schedule` reads ``[[faults]]`` tables (``at`` = s after the robot left its
+stand) that :class:`ScheduleRunner` injects on time.
+
+Kinds, what the plant does, and the lowlevel supervisor's expected reaction with the canopen
+backend (its defaults: 500 Hz, TPDO wait 1.5 ms, ``missed_cycles_fault`` 25, drive heartbeat
+timeout 150 ms, IMU timeout 20 ms, mocap timeout 250 ms; drives' consumer 100 ms):
+
+==================  ====================================================  ==========================================
+kind                plant effect                                          supervisor
+==================  ====================================================  ==========================================
+``frame_drop``      every frame to / from the drives dropped with         p ≲ 0.05: tolerated (missing TPDOs counted);
+                    ``probability`` for ``duration``                      p = 1: FAULT ``tpdo_timeout`` (the drives
+                                                                          also fault on the master heartbeat, 0x8130)
+``frame_delay``     frames delayed by ``code`` ms (default 5) with        TPDOs carry no SYNC counter: a late one is
+                    ``probability``                                       taken as current (feedback latency), so
+                                                                          delays below the drives' consumer timeout
+                                                                          are tolerated; p = 1 beyond it (150 ms):
+                                                                          the drives lose the master heartbeat →
+                                                                          FAULT ``emcy_0x8130`` or ``drive_state``
+                                                                          (``tpdo_timeout`` first with 25 missed
+                                                                          cycles)
+``frame_corrupt``   one payload bit flipped with ``probability`` (a       rare: mostly tolerated; p = 1: FAULT
+                    fault CAN's CRC would catch; exercises validation)    ``drive_state`` (a corrupted controlword
+                                                                          leaves OPERATION ENABLED), ``emcy_*``,
+                                                                          ``nmt_state`` or ``tpdo_timeout``
+``heartbeat_stop``  drive ``node`` stops its heartbeat producer           FAULT ``heartbeat_lost`` after 150 ms
+``drive_fault``     drive ``node`` faults with EMCY ``code`` (0x8311      FAULT ``emcy_0x8311`` ("node 2
+                    over-current, 0x3120 under-voltage, 0x7300            over-current"), ``emcy_0x3120``,
+                    feedback, …); persistent for ``duration`` if > 0      ``emcy_0x7300``
+``imu_dropout``     no VN-100 packet for ``duration``                     > 20 ms: FAULT ``imu_lost``; else tolerated
+``imu_garbage``     ``code`` random bytes (default 64) before the next    tolerated (the parser resynchronises)
+                    packet
+``mocap_dropout``   no mocap sample for ``duration``                      > 250 ms: FAULT ``mocap_lost``; shorter:
+                                                                          tolerated (position extrapolated)
+``bus_off``         error frame (bus-off) to every client, no frame for   FAULT ``bus_off`` at once; the drives take
+                    ``duration``, the drives' connection-lost reaction    their 0x6007 reaction (fault)
+``clear``           every active fault undone                             —
+==================  ====================================================  ==========================================
+
+After any FAULT the backend quick-stops the drives; none is left in OPERATION ENABLED with torque.
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Annotated
+
+import msgspec
+
+from core import config as core_config
+from core.messages import FaultSpec
+from hil.bus import BusFaults
+from hil.errors import HilError
+from hil.plant import Plant
+
+#: Every fault kind :class:`FaultInjector` understands.
+KINDS = (
+    "frame_drop",
+    "frame_delay",
+    "frame_corrupt",
+    "heartbeat_stop",
+    "drive_fault",
+    "imu_dropout",
+    "imu_garbage",
+    "mocap_dropout",
+    "bus_off",
+    "clear",
+)
+_NODE_KINDS = ("heartbeat_stop", "drive_fault")
+_TIMED_KINDS = ("imu_dropout", "mocap_dropout", "bus_off")
+#: ELMO EMCY codes with their names (any other non-zero 16-bit code is accepted too).
+EMCY_CODES = {0x8311: "over-current", 0x3120: "under-voltage", 0x7300: "feedback error", 0xFF20: "STO"}
+DEFAULT_DELAY_MS = 5
+DEFAULT_GARBAGE_BYTES = 64
+
+
+class FaultError(HilError, ValueError):
+    """A fault request that cannot be applied (unknown kind, missing node, bad code or duration)."""
+
+
+def validate_fault(spec: FaultSpec, nodes: set[int]) -> FaultSpec:
+    """``spec`` if it can be applied to a plant with drive ``nodes``; else :class:`FaultError` saying why."""
+    if spec.kind not in KINDS:
+        raise FaultError(f"fault kind {spec.kind!r} unknown; have {', '.join(KINDS)}")
+    if spec.kind in _NODE_KINDS and spec.node not in nodes:
+        raise FaultError(f"fault {spec.kind} needs node = one of {sorted(nodes)}, got {spec.node}")
+    if spec.kind == "drive_fault" and not 0 < spec.code <= 0xFFFF:
+        raise FaultError(f"drive_fault needs an EMCY code 0x0001..0xFFFF (e.g. 0x8311), got 0x{spec.code:X}")
+    if spec.kind in _TIMED_KINDS and spec.duration <= 0.0:
+        raise FaultError(f"fault {spec.kind} needs a duration > 0 s")
+    if spec.kind == "frame_delay" and spec.code > 1000:
+        raise FaultError(f"frame_delay code is the delay in ms (≤ 1000), got {spec.code}")
+    if spec.kind == "imu_garbage" and spec.code > 4096:
+        raise FaultError(f"imu_garbage code is a byte count (≤ 4096), got {spec.code}")
+    return spec
+
+
+def describe(spec: FaultSpec) -> str:
+    """One line saying what ``spec`` does."""
+    until = f" for {spec.duration:g} s" if spec.duration > 0.0 else ""
+    if spec.kind == "drive_fault":
+        name = EMCY_CODES.get(spec.code, "fault")
+        return f"drive {spec.node} {name} (EMCY 0x{spec.code:04X}){until}"
+    if spec.kind == "heartbeat_stop":
+        return f"drive {spec.node} heartbeat stopped{until}"
+    if spec.kind.startswith("frame_"):
+        return f"{spec.kind} p={spec.probability:g}{until}"
+    return f"{spec.kind}{until}"
+
+
+@dataclass
+class _Active:
+    spec: FaultSpec
+    undo: Callable[[], None]
+    timer: threading.Timer | None = None
+
+
+@dataclass
+class FaultInjector:
+    """Applies :class:`~core.messages.FaultSpec` s to a running :class:`~hil.plant.Plant`."""
+
+    plant: Plant
+    seed: int = 0
+    applied: list[tuple[float, FaultSpec]] = field(default_factory=list)
+    _active: list[_Active] = field(default_factory=list)
+    _frame: BusFaults = field(default_factory=BusFaults)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+    _rng: random.Random = field(init=False)
+
+    def __post_init__(self) -> None:
+        self._rng = random.Random(self.seed)
+
+    def apply(self, spec: FaultSpec) -> str:
+        """Inject ``spec`` (validated); returns its description. Raises :class:`FaultError`."""
+        validate_fault(spec, {d.node_id for d in self.plant.drives})
+        if spec.kind == "clear":
+            self.clear()
+            return "cleared every active fault"
+        one_shot = spec.kind in _NODE_KINDS or spec.kind == "imu_garbage"
+        if one_shot and spec.probability < 1.0 and self._rng.random() >= spec.probability:
+            return f"not injected (probability {spec.probability:g}): {describe(spec)}"
+        undo = self._inject(spec)
+        with self._lock:
+            self.applied.append((time.monotonic(), spec))
+            if undo is not None:
+                active = _Active(spec, undo)
+                self._active.append(active)
+                if spec.duration > 0.0:
+                    active.timer = threading.Timer(spec.duration, self._expire, args=(active,))
+                    active.timer.daemon = True
+                    active.timer.start()
+        return describe(spec)
+
+    def _inject(self, spec: FaultSpec) -> Callable[[], None] | None:
+        plant, bus = self.plant, self.plant.bus
+        kind = spec.kind
+        if kind in ("frame_drop", "frame_delay", "frame_corrupt"):
+            return self._frame_fault(spec)
+        if kind == "heartbeat_stop":
+            bus.stop_heartbeat(spec.node)
+            return lambda: self._resume_heartbeat(spec.node)
+        if kind == "drive_fault":
+            persistent = spec.duration > 0.0
+            bus.inject_fault(spec.node, spec.code, persistent=persistent)
+            return (lambda: self._clear_drive(spec.node)) if persistent else None
+        if kind == "imu_dropout":
+            plant.imu.dropout(spec.duration)
+            return None
+        if kind == "imu_garbage":
+            plant.imu.inject_garbage(spec.code or DEFAULT_GARBAGE_BYTES)
+            return None
+        if kind == "mocap_dropout":
+            plant.mocap_dropout(spec.duration)
+            return None
+        bus.bus_off(spec.duration)
+        return None
+
+    def _frame_fault(self, spec: FaultSpec) -> Callable[[], None]:
+        field_name = {
+            "frame_drop": "drop_probability",
+            "frame_delay": "delay_probability",
+            "frame_corrupt": "corrupt_probability",
+        }[spec.kind]
+        with self._lock:
+            changes: dict[str, float] = {field_name: spec.probability}
+            if spec.kind == "frame_delay":
+                changes["delay"] = (spec.code or DEFAULT_DELAY_MS) / 1000.0
+            self._frame = replace(self._frame, **changes)
+            self.plant.bus.set_faults(self._frame)
+
+        def undo() -> None:
+            with self._lock:
+                self._frame = replace(self._frame, **{field_name: 0.0})
+                self.plant.bus.set_faults(self._frame)
+
+        return undo
+
+    def _resume_heartbeat(self, node: int) -> None:
+        with self.plant.bus.lock:
+            self.plant.bus.drive(node).resume_heartbeat()
+
+    def _clear_drive(self, node: int) -> None:
+        with self.plant.bus.lock:
+            self.plant.bus.drive(node).clear_fault_condition()
+
+    def _expire(self, active: _Active) -> None:
+        with self._lock:
+            if active not in self._active:
+                return
+            self._active.remove(active)
+        active.undo()
+
+    def clear(self) -> None:
+        """Undo every active fault now."""
+        with self._lock:
+            active, self._active = self._active, []
+        for item in active:
+            if item.timer is not None:
+                item.timer.cancel()
+            item.undo()
+
+    @property
+    def active(self) -> tuple[FaultSpec, ...]:
+        """The faults in effect (with an undo pending)."""
+        with self._lock:
+            return tuple(a.spec for a in self._active)
+
+
+# --------------------------------------------------------------------------- schedules
+
+
+class ScheduledFault(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """One ``[[faults]]`` table: ``at`` s after the robot left its stand, and the fault."""
+
+    at: Annotated[float, msgspec.Meta(ge=0.0)]
+    kind: str
+    node: Annotated[int, msgspec.Meta(ge=0, le=127)] = 0
+    code: Annotated[int, msgspec.Meta(ge=0, le=0xFFFFFFFF)] = 0
+    probability: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 1.0
+    duration: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
+
+    def spec(self) -> FaultSpec:
+        return FaultSpec(
+            kind=self.kind, node=self.node, code=self.code, probability=self.probability, duration=self.duration
+        )
+
+
+class FaultScheduleFile(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """A fault schedule file: ``[[faults]]`` tables (other top-level tables of a scenario are ignored
+    only if listed here; this file holds faults alone)."""
+
+    faults: tuple[ScheduledFault, ...] = ()
+
+
+def load_fault_schedule(path: Path | str, nodes: set[int] | None = None) -> tuple[ScheduledFault, ...]:
+    """The ``[[faults]]`` of a TOML file, sorted by ``at``; each validated (``nodes``: the drives)."""
+    table = core_config.read_toml(path)
+    schedule = core_config.convert(table, FaultScheduleFile, source=str(path)).faults
+    for item in schedule:
+        validate_fault(item.spec(), nodes if nodes is not None else {1, 2, 3, 4})
+    return tuple(sorted(schedule, key=lambda f: f.at))
+
+
+class ScheduleRunner:
+    """Injects a schedule through an injector, timed from the moment the plant released the robot."""
+
+    def __init__(self, injector: FaultInjector, schedule: tuple[ScheduledFault, ...], poll: float = 0.005) -> None:
+        self.injector = injector
+        self.schedule = schedule
+        self.poll = poll
+        self.done: list[tuple[ScheduledFault, str]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="hil-faults", daemon=True)
+
+    def start(self) -> ScheduleRunner:
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        pending = list(self.schedule)
+        plant = self.injector.plant
+        while pending and not self._stop.wait(self.poll):
+            if plant.released_at is None:
+                continue
+            elapsed = time.monotonic() - plant.released_at
+            while pending and pending[0].at <= elapsed:
+                item = pending.pop(0)
+                self.done.append((item, self.injector.apply(item.spec())))
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=1.0)

@@ -1,0 +1,308 @@
+"""The HIL plant: the MuJoCo twin coupled to the simulated drives, the VN-100 pty and mocap.
+
+Per 1 ms physics step (:meth:`Plant._step`, under the drive bus's lock):
+
+1. each wheel drive's :meth:`~hil.drive.Drive.torque_command` (N·m, zero unless OPERATION
+   ENABLED) is the wheel torque; the foot drive's motor-shaft torque τ becomes the cable pull
+   ``f = max(τ, 0) · gear / pulley_radius`` (the cable only pulls);
+2. :meth:`sim.twin.Twin.step`;
+3. the twin's wheel angles / speeds and foot deflection / rate are the drives' encoder
+   feedback (:meth:`~hil.drive.Drive.set_feedback`; the drives quantize to counts);
+4. the IMU sample (the twin's sensor model: VN-100 noise) is what the pty writes next, a fresh
+   mocap sample (the sensor model's rate and latency) goes to ``on_mocap(position, latency,
+   t)``, and ``on_truth(TruthSample)`` runs at ``truth_rate_hz``.
+
+**Real time** (default): a thread steps the physics at 1 kHz of wall-clock time whether or not
+the master keeps up — late commands have physical consequences. After a stall it runs the
+missed steps at once (at most ``max_catchup``; beyond that the plant loses time, counted in
+:attr:`PlantStats.lost_s`); the VN-100 thread writes at ``imu.rate_hz``.
+
+**Lockstep** (``lockstep=True``): no physics thread. On every SYNC from the master, before the
+drives see it (:class:`hil.bus.DriveBus` ``sync_hook``), the plant runs
+``lockstep_steps_per_sync`` physics steps — each preceded by a drive tick of one step (the
+current loop during the simulated period) — and writes one VN-100 packet; the TPDOs the SYNC
+triggers then sample the state at the end of that period. Nothing depends on scheduling.
+
+**Stand**: with ``stand = "until_torque"`` the torso is held in place (:meth:`sim.twin.Twin.hold`)
+until every drive is OPERATION ENABLED and one of them produces torque — the operator lets go
+when the controller starts; "always" never lets go; "none" drops the robot at once.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import numpy as np
+import numpy.typing as npt
+
+from core.params import Robot
+from hil.bus import DriveBus
+from hil.config import HilConfig
+from hil.drive import Drive, DriveConfig, drive_configs
+from hil.errors import HilError
+from hil.imu import ImuSimulator
+from hil.socketcand import BusStatsSnapshot, SocketcandServer
+from lowlevel.drivers.cia402 import State402
+from sim.twin import TruthSample, Twin
+
+FloatArray = npt.NDArray[np.float64]
+MocapSink = Callable[[FloatArray, float, float], None]
+TruthSink = Callable[[TruthSample], None]
+#: |torque| (N·m) above which a drive counts as producing torque (stand release).
+TORQUE_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class PlantStats:
+    """Simulated time ``sim_s``, wall time ``wall_s`` since start, their ratio, late and lost time."""
+
+    sim_s: float
+    wall_s: float
+    realtime_factor: float
+    steps: int
+    late_steps: int
+    lost_s: float
+    released: bool
+    bus: BusStatsSnapshot
+
+
+class Plant:
+    """Twin + drives + VN-100 + mocap of one robot; see the module docstring.
+
+    :param drives: the drives' factory setups (default :func:`hil.drive.drive_configs`): tests
+        pass a mis-configured one. Three ``"wheel"`` drives (wheel 1..3 in order) and one ``"foot"``.
+    :param port: overrides ``config.bus.port`` (0 = ephemeral; read :attr:`port`).
+    :param imu_link: overrides ``config.imu.link`` ("" = no symlink).
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        config: HilConfig,
+        *,
+        lockstep: bool = False,
+        drives: Sequence[DriveConfig] | None = None,
+        port: int | None = None,
+        imu_link: str | None = None,
+        seed: int | None = None,
+        on_mocap: MocapSink | None = None,
+        on_truth: TruthSink | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.robot = robot
+        self.config = config
+        self.lockstep = lockstep
+        self.on_mocap = on_mocap
+        self.on_truth = on_truth
+        self._clock = clock
+        seed = config.seed if seed is None else seed
+        configs = list(drives) if drives is not None else list(drive_configs(robot))
+        wheels = [c for c in configs if c.kind == "wheel"]
+        feet = [c for c in configs if c.kind == "foot"]
+        if len(wheels) != 3 or len(feet) != 1:
+            raise HilError(f"the plant needs 3 wheel drives and 1 foot drive, got {[c.kind for c in configs]}")
+        self.twin = Twin(robot, seed=seed, sensors=config.sensors)
+        self.dt = self.twin.dt
+        reading = self.twin.reset(position=np.asarray(config.plant.initial_position, dtype=np.float64))
+        self._imu_sample = (reading.imu_quat_wxyz, reading.imu_gyro_body)
+        self.released = config.plant.stand == "none"
+        self.released_at: float | None = clock() if self.released else None
+        self.twin.hold(not self.released)
+        bus_cfg = config.bus
+        self.server = SocketcandServer(
+            bus_cfg.host,
+            bus_cfg.port if port is None else port,
+            bus_cfg.channel,
+            log_path=bus_cfg.log or None,
+            bitrate=bus_cfg.bitrate,
+        )
+        self.drives = [Drive(c) for c in configs]
+        self._wheel_drives = [d for d in self.drives if d.config.kind == "wheel"]
+        self._foot_drive = next(d for d in self.drives if d.config.kind == "foot")
+        self.bus = DriveBus(
+            self.server,
+            self.drives,
+            tick_hz=bus_cfg.tick_hz,
+            clock=clock,
+            seed=seed,
+            sync_hook=self._on_sync if lockstep else None,
+        )
+        self._set_feedback(self.twin.truth())
+        self.imu = ImuSimulator(lambda: self._imu_sample, rate_hz=config.imu.rate_hz, seed=seed)
+        self.imu_link = config.imu.link if imu_link is None else imu_link
+        self._mocap_off_until = 0.0
+        self._next_truth = 0.0
+        self._truth_period = 1.0 / config.plant.truth_rate_hz
+        self._mocap_seq = 0
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._wall0 = 0.0
+        self._steps = 0
+        self.late_steps = 0
+        self.lost_s = 0.0
+
+    # ------------------------------------------------------------------ lifecycle
+
+    @property
+    def port(self) -> int:
+        """The socketcand server's TCP port (after :meth:`start`)."""
+        return self.server.port
+
+    @property
+    def imu_path(self) -> str:
+        """The pty slave the VN-100 writes to."""
+        return self.imu.path
+
+    def start(self) -> Plant:
+        """Serve the bus, power the drives, publish the IMU path, start the physics (real time)."""
+        self.server.start()
+        self.bus.start()
+        if self.imu_link:
+            self._link_imu(Path(self.imu_link))
+        self._wall0 = self._clock()
+        if self.lockstep:
+            self.imu.write_packet(*self._imu_sample, t=0.0)
+        else:
+            self.imu.start()
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="hil-plant", daemon=True)
+            self._thread.start()
+        return self
+
+    def _link_imu(self, link: Path) -> None:
+        if link.is_symlink() or link.exists():
+            if not link.is_symlink():
+                raise HilError(f"IMU link {link} exists and is not a symlink: refusing to replace it")
+            link.unlink()
+        try:
+            os.symlink(self.imu.path, link)
+        except OSError as exc:
+            raise HilError(f"cannot create the IMU link {link} → {self.imu.path}: {exc}") from exc
+
+    def stop(self) -> None:
+        """Stop the physics, the IMU, the drives and the server; remove the IMU link."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        self.bus.stop()
+        self.imu.close()
+        self.server.close()
+        link = Path(self.imu_link) if self.imu_link else None
+        if link is not None and link.is_symlink() and os.readlink(link) == self.imu.path:
+            link.unlink()
+
+    def __enter__(self) -> Plant:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ queries and fault hooks
+
+    def stats(self) -> PlantStats:
+        """Times, realtime factor and the bus counters now."""
+        with self.bus.lock:
+            sim_s, steps, released = self.twin.t, self._steps, self.released
+        wall = max(self._clock() - self._wall0, 1e-9)
+        return PlantStats(
+            sim_s=sim_s,
+            wall_s=wall,
+            realtime_factor=sim_s / wall,
+            steps=steps,
+            late_steps=self.late_steps,
+            lost_s=self.lost_s,
+            released=released,
+            bus=self.server.stats(),
+        )
+
+    def drive_states(self) -> dict[int, State402]:
+        """The CiA 402 state of every drive, by node id."""
+        with self.bus.lock:
+            return {d.node_id: d.state for d in self.drives}
+
+    def truth(self) -> TruthSample:
+        """The twin's exact state now."""
+        with self.bus.lock:
+            return self.twin.truth()
+
+    def mocap_dropout(self, duration: float) -> None:
+        """Publish no mocap sample for ``duration`` s."""
+        self._mocap_off_until = self._clock() + duration
+
+    # ------------------------------------------------------------------ physics
+
+    def _set_feedback(self, truth: TruthSample) -> None:
+        for i, drive in enumerate(self._wheel_drives):
+            drive.set_feedback(float(truth.wheel_angles[i]), float(truth.wheel_speeds[i]))
+        self._foot_drive.set_feedback(truth.foot_deflection, truth.foot_velocity)
+
+    def _step(self) -> tuple[tuple[FloatArray, float, float] | None, TruthSample | None]:
+        """One physics step; the caller holds the bus lock. Returns (mocap sample, truth) to publish."""
+        tau = np.array([d.torque_command() for d in self._wheel_drives])
+        foot = self.robot.foot
+        cable = max(self._foot_drive.torque_command(), 0.0) * foot.gear_ratio / foot.pulley_radius
+        if not self.released and self.config.plant.stand == "until_torque":
+            enabled = all(d.state is State402.OPERATION_ENABLED for d in self.drives)
+            if enabled and (np.any(np.abs(tau) > TORQUE_EPS) or cable > TORQUE_EPS):
+                self.twin.hold(False)
+                self.released = True
+                self.released_at = self._clock()
+        reading = self.twin.step(tau, cable)
+        self._steps += 1
+        truth = self.twin.truth()
+        self._set_feedback(truth)
+        self._imu_sample = (reading.imu_quat_wxyz, reading.imu_gyro_body)
+        mocap = None
+        if reading.mocap_position is not None and reading.mocap_t is not None:
+            if self._clock() >= self._mocap_off_until:
+                mocap = (reading.mocap_position, reading.t - reading.mocap_t, reading.t)
+        due_truth = None
+        if truth.t >= self._next_truth - 1e-9:
+            self._next_truth = truth.t + self._truth_period
+            due_truth = truth
+        return mocap, due_truth
+
+    def _publish(self, mocap: tuple[FloatArray, float, float] | None, truth: TruthSample | None) -> None:
+        if mocap is not None and self.on_mocap is not None:
+            self.on_mocap(*mocap)
+        if truth is not None and self.on_truth is not None:
+            self.on_truth(truth)
+
+    def _run(self) -> None:
+        max_catchup = self.config.plant.max_catchup
+        done = 0
+        while not self._stop.is_set():
+            target = self._wall0 + self.lost_s + (done + 1) * self.dt
+            delay = target - self._clock()
+            if delay > 0.0:
+                time.sleep(delay)
+            due = int((self._clock() - self._wall0 - self.lost_s) / self.dt)
+            n = max(due - done, 1)
+            if n > max_catchup:
+                self.lost_s += (n - max_catchup) * self.dt
+                n = max_catchup
+            self.late_steps += n - 1
+            for _ in range(n):
+                with self.bus.lock:
+                    mocap, truth = self._step()
+                self._publish(mocap, truth)
+            done += n
+
+    def _on_sync(self, now: float) -> list[can.Message]:
+        """Lockstep: advance one SYNC period (runs in the bus thread, under its lock)."""
+        out: list[can.Message] = []
+        for _ in range(self.config.plant.lockstep_steps_per_sync):
+            for drive in self.drives:
+                out += drive.tick(self.dt, now)
+            mocap, truth = self._step()
+            self._publish(mocap, truth)
+        quat, gyro = self._imu_sample
+        self.imu.write_packet(quat, gyro, t=self.twin.t)
+        return out

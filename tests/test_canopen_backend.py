@@ -1,0 +1,270 @@
+"""The canopen lowlevel backend against the simulated bus over real socketcand TCP.
+
+The plant (``hil.plant.Plant``: server, drives, VN-100 pty, twin) runs in-process on an
+ephemeral port; the backend connects with python-can's socketcand client and commissions the
+drives with the ``canopen`` package. The kill test runs ``archer lowlevel --backend canopen``
+as a real subprocess and SIGKILLs it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.params import Robot
+from hil.config import load_hil_config
+from hil.drive import DriveConfig, drive_configs
+from hil.od import EDS_PATH
+from hil.plant import Plant
+from lowlevel.backends import BACKENDS
+from lowlevel.backends.canopen import (
+    CanopenBackend,
+    bring_up_controlword,
+    bus_load,
+    foot_motor_torque,
+    parse_tpdo1,
+    torque_permille,
+)
+from lowlevel.canopen_config import CanopenConfig, load_canopen_config
+from lowlevel.drivers.cia402 import State402
+from lowlevel.drivers.errors import FrameError
+from lowlevel.errors import LowlevelError
+
+DEADLINE = 10.0  # s: generous bound for waiting on an asynchronous event (never asserted)
+REPO = Path(__file__).resolve().parent.parent
+
+
+def canopen_config(plant: Plant, **extra: object) -> CanopenConfig:
+    overrides = [f"canopen.bus.port={plant.port}", f"canopen.imu.path={plant.imu_link}", 'canopen.mocap.source="none"']
+    overrides += [f"canopen.{k}={v}" for k, v in extra.items()]
+    return load_canopen_config(overrides=overrides)
+
+
+def make_plant(robot: Robot, tmp_path: Path, drives: list[DriveConfig] | None = None, **kwargs: object) -> Plant:
+    config = load_hil_config(overrides=['hil.plant.stand="always"'])
+    return Plant(robot, config, port=0, imu_link=str(tmp_path / "imu"), drives=drives, **kwargs)  # type: ignore[arg-type]
+
+
+@pytest.fixture
+def plant(robot: Robot, tmp_path: Path) -> Iterator[Plant]:
+    p = make_plant(robot, tmp_path).start()
+    try:
+        yield p
+    finally:
+        p.stop()
+
+
+def run_cycles(backend: CanopenBackend, n: int, torques: np.ndarray | None = None, foot: float = 0.0) -> None:
+    for _ in range(n):
+        backend.wait_next()
+        backend.write(np.zeros(3) if torques is None else torques, foot)
+
+
+def cycle_until(
+    backend: CanopenBackend, done: Callable[[], bool], torques: np.ndarray | None = None, foot: float = 0.0
+) -> bool:
+    """Run cycles until ``done()`` or :data:`DEADLINE` s (the machine may be loaded: never count on a cycle)."""
+    end = time.monotonic() + DEADLINE
+    while not done():
+        if time.monotonic() > end:
+            return False
+        run_cycles(backend, 1, torques, foot)
+    return True
+
+
+# --------------------------------------------------------------------------- pure parts
+
+
+def test_bus_load_of_the_compact_mapping() -> None:
+    lo500, hi500 = bus_load(500.0)
+    lo1k, hi1k = bus_load(1000.0)
+    assert 0.38 <= lo500 < hi500 <= 0.47
+    assert 0.76 <= lo1k < hi1k <= 0.93
+
+
+def test_torque_scaling_and_pull_only_cable() -> None:
+    assert torque_permille(0.498, 996) == 500
+    assert torque_permille(1e6, 996) == 32767 and torque_permille(-1e6, 996) == -32767
+    assert torque_permille(float("nan"), 996) == 0
+    assert foot_motor_torque(100.0, 0.0375, 3.0) == pytest.approx(1.25)
+    assert foot_motor_torque(-50.0, 0.0375, 3.0) == 0.0
+    with pytest.raises(FrameError):
+        parse_tpdo1(b"\x00\x01")
+
+
+def test_bring_up_sequence_from_every_state() -> None:
+    assert bring_up_controlword(State402.SWITCH_ON_DISABLED, 0) == 0x06
+    assert bring_up_controlword(State402.READY_TO_SWITCH_ON, 0x06) == 0x07
+    assert bring_up_controlword(State402.SWITCHED_ON, 0x07) == 0x0F
+    assert bring_up_controlword(State402.FAULT, 0x00) == 0x80  # rising edge of fault reset
+    assert bring_up_controlword(State402.FAULT, 0x80) == 0x00
+    assert bring_up_controlword(State402.QUICK_STOP_ACTIVE, 0x02) == 0x00
+
+
+def test_config_matches_the_simulated_drives(robot: Robot) -> None:
+    config = load_canopen_config()
+    expected = {c.node_id: (c.kind, c.rated_current_ma, c.rated_torque_mnm) for c in drive_configs(robot)}
+    assert {d.node: (d.kind, d.rated_current_ma, d.rated_torque_mnm) for d in config.drives} == expected
+    assert "canopen" in BACKENDS
+
+
+# --------------------------------------------------------------------------- over the bus
+
+
+def test_commissioning_bring_up_torque_and_quick_stop(robot: Robot, plant: Plant) -> None:
+    backend = CanopenBackend(robot, config=canopen_config(plant))
+    try:
+        backend.start()
+        with plant.bus.lock:
+            for drive in plant.drives:
+                store = drive.store
+                assert drive.nmt_state is not None and drive.nmt_state.name == "OPERATIONAL"
+                assert store.get(0x6060) == 10 and store.get(0x1017) == 50
+                assert store.get(0x1016, 1) == (127 << 16) | 100
+                assert store.get(0x6072) == drive.config.max_torque_permille
+        assert cycle_until(backend, lambda: set(backend.drive_states().values()) == {State402.SWITCH_ON_DISABLED})
+        backend.set_enabled(True)
+        assert set(plant.drive_states().values()) == {State402.OPERATION_ENABLED}
+        with plant.bus.lock:
+            reasons = [t.reason for t in plant.drives[0].transitions[-3:]]
+        assert reasons == ["controlword 0x0006", "controlword 0x0007", "controlword 0x000F"]
+        expected = {1: 0.5, 2: -0.25, 3: 0.0, 4: 1.25}  # 100 N of cable = 1.25 N·m at the motor
+
+        def commanded() -> bool:
+            torques = plant.bus.torque_commands()
+            return all(abs(torques[n] - v) < 3e-3 for n, v in expected.items())
+
+        assert cycle_until(backend, commanded, np.array([0.5, -0.25, 0.0]), foot=100.0)
+        assert backend.poll_faults() == []
+        backend.quick_stop()
+        assert cycle_until(
+            backend, lambda: State402.OPERATION_ENABLED not in plant.drive_states().values(), np.full(3, 0.5), 100.0
+        )
+        assert set(plant.bus.torque_commands().values()) == {0.0}
+        backend.set_enabled(True)  # re-enable after a quick stop
+        assert set(plant.drive_states().values()) == {State402.OPERATION_ENABLED}
+        backend.set_enabled(False)
+        assert cycle_until(backend, lambda: set(plant.drive_states().values()) == {State402.SWITCH_ON_DISABLED})
+    finally:
+        backend.close()
+
+
+def test_drive_with_a_different_rated_torque_is_rejected(robot: Robot, tmp_path: Path) -> None:
+    configs = list(drive_configs(robot))
+    configs[1] = dataclasses.replace(configs[1], rated_torque_mnm=1200)
+    with make_plant(robot, tmp_path, drives=configs) as plant:
+        backend = CanopenBackend(robot, config=canopen_config(plant))
+        with pytest.raises(LowlevelError, match=r"drive node 2: object 0x6076:00 \(rated torque \(mN·m\)\) is 1200"):
+            backend.start()
+        backend.close()
+
+
+def test_drive_refusing_the_torque_mode_is_rejected(robot: Robot, tmp_path: Path) -> None:
+    eds = tmp_path / "no_mode.eds"
+    text = EDS_PATH.read_text()
+    section = text.index("[6060]")
+    end = text.index("\n\n", section)
+    eds.write_text(text[:section] + text[section:end].replace("AccessType=rw", "AccessType=ro") + text[end:])
+    configs = list(drive_configs(robot))
+    configs[2] = dataclasses.replace(configs[2], eds_path=eds)
+    with make_plant(robot, tmp_path, drives=configs) as plant:
+        backend = CanopenBackend(robot, config=canopen_config(plant))
+        with pytest.raises(
+            LowlevelError, match=r"drive node 3: writing 10 to 0x6060:00 \(modes of operation\) refused"
+        ):
+            backend.start()
+        backend.close()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_killed_lowlevel_stops_every_drive_through_the_heartbeat_consumer(plant: Plant, tmp_path: Path) -> None:
+    canopen_toml = tmp_path / "canopen.toml"
+    text = (REPO / "configs" / "canopen.toml").read_text()
+    text = re.sub(r"^port = \d+", f"port = {plant.port}", text, flags=re.M)
+    text = re.sub(r'^path = ".*"', f'path = "{plant.imu_link}"', text, flags=re.M)
+    text = text.replace('source = "zenoh"', 'source = "none"')
+    canopen_toml.write_text(text)
+    zenoh_cfg = tmp_path / "zenoh.json5"
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    zenoh_cfg.write_text(
+        json.dumps(
+            {
+                "mode": "peer",
+                "listen": {"endpoints": [endpoint]},
+                "connect": {"endpoints": []},
+                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            }
+        )
+    )
+    env = {**os.environ, "ARCHER_CANOPEN_CONFIG": str(canopen_toml), "OPENBLAS_NUM_THREADS": "1"}
+    argv = [sys.executable, "-m", "deploy.cli", "lowlevel", "--backend", "canopen", "--autostart"]
+    argv += ["--zenoh-config", str(zenoh_cfg), "--set", "lowlevel.rate_hz=500"]
+    heartbeats: list[float] = []
+    tap = plant.server.open_tap("test")
+    stop = threading.Event()
+
+    def watch() -> None:
+        while not stop.is_set():
+            msg = tap.recv(timeout=0.05)
+            if msg is not None and msg.arbitration_id == 0x77F:
+                heartbeats.append(time.monotonic())
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        end = time.monotonic() + 30.0
+        while set(plant.drive_states().values()) != {State402.OPERATION_ENABLED}:
+            assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
+            assert time.monotonic() < end, "the lowlevel never enabled the drives"
+            time.sleep(0.01)
+        t_kill = time.monotonic()
+        os.kill(proc.pid, signal.SIGKILL)
+        with plant.bus.lock:
+            enabled_at_kill = [
+                d.state is State402.OPERATION_ENABLED or d.transitions[-1].t >= t_kill for d in plant.drives
+            ]
+        proc.wait(timeout=DEADLINE)
+        end = time.monotonic() + DEADLINE
+        while State402.OPERATION_ENABLED in plant.drive_states().values() and time.monotonic() < end:
+            time.sleep(0.005)
+    finally:
+        stop.set()
+        watcher.join()
+        tap.shutdown()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert all(enabled_at_kill)
+    assert State402.OPERATION_ENABLED not in plant.drive_states().values()
+    last_beat = max(t for t in heartbeats if t <= t_kill)
+    with plant.bus.lock:
+        left = [next(t.t for t in reversed(d.transitions) if t.old is State402.OPERATION_ENABLED) for d in plant.drives]
+        reasons = {
+            next(t.reason for t in reversed(d.transitions) if t.old is State402.OPERATION_ENABLED) for d in plant.drives
+        }
+    assert reasons == {"heartbeat of node 127 lost"}
+    delays_ms = [1e3 * (t - last_beat) for t in left]
+    print(
+        f"drives left OPERATION ENABLED {[round(1e3 * (t - t_kill)) for t in left]} ms after SIGKILL, "
+        f"{[round(d) for d in delays_ms]} ms after the last master heartbeat"
+    )
+    assert max(delays_ms) <= 150.0  # the requirement itself: ≤ 150 ms after the master went silent

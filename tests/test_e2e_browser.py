@@ -1,0 +1,284 @@
+"""End to end in a browser: `archer up --profile sim` (service, lowlevel on the twin, dashboard, recorder as
+processes over real Zenoh) driven from Debian's headless Chromium through the dashboard's own page.
+
+What it proves, every step waiting for an outcome (a message on the wire, a text in the page), never for a
+duration:
+
+- the page of the live stack loads with its 3D canvas and panels, and shows the lowlevel's state;
+- a browser context without the token is a viewer: its arm / disarm buttons are disabled and clicking them
+  sends no command to the lowlevel; its click on the floor is refused by the server and puts no setpoint on
+  Zenoh;
+- another context, the operator (token typed into the GUI), clicks on the floor about 0.3 m from the robot:
+  that setpoint, and only that one, appears on Zenoh, and the twin's ground truth closes most of the distance;
+- a screenshot of the live dashboard goes to ``docs/dashboard-live.png``;
+- the E-STOP button puts the lowlevel in FAULT (``lowlevel/status`` over Zenoh); Ctrl-C stops the stack cleanly.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from core import messages, topics
+from core.so3 import tilt_angle_wxyz
+from deploy.zenoh_session import open_session
+
+ROOT = Path(__file__).resolve().parent.parent
+SCREENSHOT = ROOT / "docs" / "dashboard-live.png"
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+TOKEN = "e2e-browser-operator-token"
+OPERATOR = "e2e operator"
+WAIT_MS = 60_000
+#: Wide enough that the floor in front of the camera lies between the docked panels.
+VIEWPORT = {"width": 1600, "height": 950}
+#: The dashboard's initial camera (dashboard.app.CAMERA_POSITION / CAMERA_LOOK_AT) and Viser's default
+#: vertical field of view: used to aim a click at a floor point.
+CAMERA_POSITION = np.array([1.3, -1.6, 1.0])
+CAMERA_LOOK_AT = np.array([0.0, 0.0, 0.3])
+CAMERA_FOV = math.radians(75.0)
+#: Where the operator clicks, relative to the robot (m).
+CLICK_OFFSET = np.array([0.3, 0.0])
+
+pytestmark = pytest.mark.skipif(
+    not CHROMIUM.exists(), reason="Debian chromium not installed (apt-get install chromium); CI installs it"
+)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _config_on_port(tmp_path: Path, port: int) -> Path:
+    """The shipped loopback config, moved to a private port."""
+    text = (ROOT / "configs" / "zenoh" / "local.json5").read_text()
+    path = tmp_path / "zenoh.json5"
+    path.write_text(re.sub(r"127\.0\.0\.1:7447", f"127.0.0.1:{port}", text))
+    return path
+
+
+class Wire:
+    """What the test sees on Zenoh: ground truth, supervisor status, setpoints."""
+
+    def __init__(self, proc: subprocess.Popen[str], log_path: Path) -> None:
+        self.lock = threading.Lock()
+        self.truth: list[messages.Truth] = []
+        self.status: list[messages.LowlevelStatus] = []
+        self.setpoints: list[messages.Setpoint] = []
+        self._proc = proc
+        self._log = log_path
+
+    def subscribe(self, session: Any) -> None:
+        for name, kind, out in (
+            ("truth", messages.Truth, self.truth),
+            ("lowlevel_status", messages.LowlevelStatus, self.status),
+            ("setpoint", messages.Setpoint, self.setpoints),
+        ):
+            session.declare_subscriber(topics.key("archer", name), self._append(kind, out))
+
+    def _append(self, kind: type, out: list[Any]) -> Callable[[Any], None]:
+        def on_sample(sample: Any) -> None:
+            msg = messages.decode(sample.payload.to_bytes(), kind)
+            with self.lock:
+                out.append(msg)
+
+        return on_sample
+
+    def wait(self, predicate: Callable[[], bool], timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                if predicate():
+                    return
+            if self._proc.poll() is not None:
+                pytest.fail(f"archer up exited ({self._proc.returncode}) waiting for {what}:\n{self.tail()}")
+            time.sleep(0.05)
+        pytest.fail(f"timed out after {timeout} s waiting for {what}:\n{self.tail()}")
+
+    def xy(self) -> np.ndarray:
+        with self.lock:
+            return np.array(self.truth[-1].position[:2])
+
+    def tail(self) -> str:
+        return self._log.read_text()[-3000:]
+
+
+def _floor_to_screen(point_xy: Sequence[float], box: dict[str, float]) -> tuple[float, float]:
+    """Page coordinates of the floor point ``point_xy`` seen by the dashboard's initial camera (pinhole,
+    +z up) in the canvas ``box``."""
+    forward = CAMERA_LOOK_AT - CAMERA_POSITION
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    d = np.array([point_xy[0], point_xy[1], 0.0]) - CAMERA_POSITION
+    depth = float(d @ forward)
+    half_h = math.tan(CAMERA_FOV / 2.0) * depth
+    half_w = half_h * box["width"] / box["height"]
+    ndc_x, ndc_y = float(d @ right) / half_w, float(d @ up) / half_h
+    return box["x"] + (1.0 + ndc_x) * box["width"] / 2.0, box["y"] + (1.0 - ndc_y) * box["height"] / 2.0
+
+
+def _click(page: Any, locator: Any) -> None:
+    """A real mouse click at the centre of ``locator`` (software WebGL starves the animation frames that
+    Playwright's "stable" check waits for)."""
+    locator.wait_for()
+    box = locator.bounding_box()
+    page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+
+
+def _field(page: Any, label: str) -> Any:
+    """The input next to a GUI label (Viser's labels do not point at their inputs)."""
+    return page.locator(
+        f"xpath=//label[normalize-space()='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
+    )
+
+
+def _open(browser: Any, url: str, viewport: dict[str, int]) -> tuple[Any, Any]:
+    """A new browser context (its own client) on the dashboard, loaded and showing live data."""
+    context = browser.new_context(viewport=viewport)
+    page = context.new_page()
+    page.set_default_timeout(WAIT_MS)
+    page.goto(url)
+    page.wait_for_selector("canvas")
+    page.get_by_role("button", name="E-STOP").wait_for()
+    page.get_by_role("button", name="Take control").wait_for()
+    page.get_by_text("Tracking", exact=True).wait_for()
+    # Panel data arrive over the websocket after load: the live supervisor state shows.
+    page.get_by_text("RUNNING").first.wait_for()
+    return context, page
+
+
+def _stop(proc: subprocess.Popen[str]) -> None:
+    """Ctrl-C, then SIGTERM: `archer up` stops its children (each in its own session, so a SIGKILL of
+    `archer up` alone would leave them running); SIGKILL only as the last resort."""
+    for sig, timeout in ((signal.SIGINT, 30.0), (signal.SIGTERM, 15.0), (signal.SIGKILL, 10.0)):
+        if proc.poll() is not None:
+            return
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            continue
+
+
+@pytest.mark.slow
+def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
+    from playwright.sync_api import expect, sync_playwright
+
+    expect.set_options(timeout=WAIT_MS)
+    config = _config_on_port(tmp_path, _free_port())
+    dashboard_port = _free_port()
+    log_path = tmp_path / "up.log"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "ARCHER_OPERATOR_TOKEN": TOKEN}
+    with log_path.open("w") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "deploy.cli", "up", "--profile", "sim", "--duration", "240",
+             "--zenoh-config", str(config), "--sessions-dir", str(tmp_path / "sessions"),
+             "--set", f"dashboard.port={dashboard_port}"],
+            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+    wire = Wire(proc, log_path)
+    url = f"http://127.0.0.1:{dashboard_port}"
+    try:
+        with open_session(config) as session, sync_playwright() as pw:
+            wire.subscribe(session)
+            wire.wait(lambda: any(s.state == "RUNNING" for s in wire.status), 90.0, "the lowlevel to reach RUNNING")
+            wire.wait(lambda: f"serving {url}" in log_path.read_text(), 60.0, f"the dashboard serving {url}")
+            wire.wait(lambda: len(wire.truth) > 200, 30.0, "1 s of hopping")
+            browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+            try:
+                # A viewer (no token), on its own: controls disabled, its click on the floor refused by the server.
+                # (One page at a time: software WebGL is costly on 2 cores shared with the stack.)
+                viewer_context, viewer = _open(browser, url, VIEWPORT)
+                for verb in ("arm", "disarm"):
+                    button = viewer.get_by_role("button", name=verb, exact=True)
+                    expect(button).to_be_disabled()
+                    _click(viewer, button)  # a click on a disabled control sends nothing
+                box = viewer.locator("canvas").first.bounding_box()
+                viewer.mouse.click(*_floor_to_screen(wire.xy() + CLICK_OFFSET, box))
+                viewer.get_by_text("is a viewer (no operator token)").first.wait_for()
+                viewer_context.close()
+
+                # The operator: token in the GUI, then a click on the floor ~0.3 m from the robot.
+                _, operator = _open(browser, url, VIEWPORT)
+                _field(operator, "Your name").fill(OPERATOR)
+                _field(operator, "Operator token").fill(TOKEN)
+                _click(operator, operator.get_by_role("button", name="Take control"))
+                operator.get_by_text("you hold control").wait_for()
+                expect(operator.get_by_role("button", name="arm", exact=True)).to_be_enabled()
+                start = wire.xy()
+                box = operator.locator("canvas").first.bounding_box()
+                operator.mouse.click(*_floor_to_screen(start + CLICK_OFFSET, box))
+                wire.wait(lambda: len(wire.setpoints) >= 1, 60.0, "the operator's setpoint on Zenoh")
+                with wire.lock:
+                    sent = list(wire.setpoints)
+                # One publisher, in order: had the viewer's earlier click gone out, it would have come first.
+                assert [(sp.seq, sp.source) for sp in sent] == [(1, f"dashboard:{OPERATOR}")], sent
+                goal = np.array(sent[0].position)
+                assert np.linalg.norm(goal - (start + CLICK_OFFSET)) < 0.15, (goal, start)  # it went where clicked
+                d0 = float(np.linalg.norm(goal - start))
+                operator.get_by_text(f"setpoint #{sent[0].seq} sent").first.wait_for()
+
+                def closer() -> bool:
+                    return float(np.linalg.norm(np.array(wire.truth[-1].position[:2]) - goal)) < 0.4 * d0
+
+                wire.wait(closer, 120.0, f"the twin to close 60 % of the {d0:.2f} m to {goal.round(3)}")
+
+                # The live dashboard, scene data in: the robot's state in the panel, robot, plan and target drawn.
+                operator.get_by_text("ground contact").or_(operator.get_by_text("flight")).first.wait_for()
+                close_notice = operator.locator(".mantine-Notification-closeButton")
+                if close_notice.count():
+                    _click(operator, close_notice.first)
+                operator.wait_for_timeout(1000)  # the scene's fade-in; nothing is asserted on time
+                SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
+                operator.screenshot(path=str(SCREENSHOT), timeout=2 * WAIT_MS)
+                assert SCREENSHOT.stat().st_size > 20_000
+                with wire.lock:
+                    hopped = list(wire.truth)
+
+                # E-STOP in the browser: the lowlevel goes to FAULT.
+                with wire.lock:
+                    seen = len(wire.status)
+
+                def estopped() -> bool:
+                    return any(s.state == "FAULT" and "estop" in s.reason for s in wire.status[seen:])
+
+                _click(operator, operator.get_by_role("button", name="E-STOP"))
+                wire.wait(estopped, 60.0, "lowlevel/status FAULT (estop) after the E-STOP click")
+                operator.get_by_text("estop: ok").first.wait_for()
+            finally:
+                browser.close()
+        with wire.lock:
+            reasons = [s.reason for s in wire.status]
+        # Nothing the viewer did reached the lowlevel: no arm / disarm request (the lowlevel names each one's
+        # reason and sender in its transition), and the robot never fell before the E-STOP.
+        assert not [r for r in reasons if "dashboard arm" in r or "dashboard disarm" in r or "viewer" in r], reasons
+        max_tilt = max(tilt_angle_wxyz(list(m.quat_wxyz)) for m in hopped)
+        assert math.degrees(max_tilt) < 60.0
+    finally:
+        _stop(proc)
+    assert proc.returncode == 0, wire.tail()

@@ -1,0 +1,187 @@
+"""Each injected fault gives its documented supervisor reaction, and no torque is left on.
+
+The plant (real time, robot held on its stand) and the lowlevel loop over the canopen backend
+run in-process on 127.0.0.1. The machine may be loaded: every detector not under test is
+relaxed, so the first fault is the one the injection causes; waits are bounded by a deadline.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from core.messages import CommandRequest, FaultSpec
+from core.params import Robot
+from deploy.zenoh_session import open_session
+from hil.config import load_hil_config
+from hil.faults import FaultError, FaultInjector, load_fault_schedule, validate_fault
+from hil.plant import Plant
+from hil.process import HilProcess
+from lowlevel.backends.canopen import CanopenBackend, MocapBuffer
+from lowlevel.canopen_config import load_canopen_config
+from lowlevel.config import load_lowlevel_config
+from lowlevel.drivers.cia402 import State402
+from lowlevel.loop import LowlevelLoop
+from lowlevel.supervisor import ARMED, FAULT, SupervisorConfig
+
+DEADLINE = 10.0  # s: bound on waiting for an asynchronous reaction (never asserted as a time)
+RELAXED = {
+    "missed_cycles_fault": 5000,
+    "drive_heartbeat_timeout_ms": 5000,
+    "imu.timeout": 5.0,
+    "mocap.fault_timeout": 0.0,
+    "consumer_timeout_ms": 2000,
+}
+
+CASES = [
+    # (fault, detector settings under test, expected first fault code or None = tolerated)
+    (FaultSpec(kind="drive_fault", node=2, code=0x8311), {}, "emcy_0x8311"),
+    (FaultSpec(kind="drive_fault", node=1, code=0x3120), {}, "emcy_0x3120"),
+    (FaultSpec(kind="drive_fault", node=4, code=0x7300), {}, "emcy_0x7300"),
+    (FaultSpec(kind="heartbeat_stop", node=3), {"drive_heartbeat_timeout_ms": 150}, "heartbeat_lost"),
+    (FaultSpec(kind="frame_drop", probability=1.0, duration=2.0), {"missed_cycles_fault": 25}, "tpdo_timeout"),
+    (
+        FaultSpec(kind="frame_delay", probability=1.0, code=150, duration=2.0),
+        {"consumer_timeout_ms": 100},
+        "emcy_0x8130|drive_state",
+    ),
+    (FaultSpec(kind="frame_delay", probability=1.0, code=5, duration=0.5), {"missed_cycles_fault": 25}, None),
+    (FaultSpec(kind="bus_off", duration=0.3), {}, "bus_off"),
+    (FaultSpec(kind="imu_dropout", duration=1.0), {"imu.timeout": 0.1}, "imu_lost"),
+    (FaultSpec(kind="mocap_dropout", duration=2.0), {"mocap.fault_timeout": 0.25}, "mocap_lost"),
+    (FaultSpec(kind="imu_garbage", code=200), {"imu.timeout": 0.1}, None),
+    (FaultSpec(kind="mocap_dropout", duration=0.05), {"mocap.fault_timeout": 0.25}, None),
+    (FaultSpec(kind="frame_drop", probability=0.02, duration=0.5), {"missed_cycles_fault": 25}, None),
+]
+
+
+class Rig:
+    def __init__(self, robot: Robot, tmp_path: Path, settings: dict[str, object]) -> None:
+        self.mocap = MocapBuffer()
+        config = load_hil_config(overrides=['hil.plant.stand="always"'])
+        self.plant = Plant(
+            robot, config, port=0, imu_link=str(tmp_path / "imu"), on_mocap=lambda p, lat, t: self.mocap.push(p, lat)
+        ).start()
+        options = {**RELAXED, **settings}
+        overrides = [f"canopen.bus.port={self.plant.port}", f"canopen.imu.path={self.plant.imu_link}"]
+        overrides += [f"canopen.{k}={v}" for k, v in options.items()]
+        self.backend = CanopenBackend(robot, config=load_canopen_config(overrides=overrides), mocap=self.mocap)
+        lowlevel = load_lowlevel_config(overrides=["lowlevel.rate_hz=500"])
+        self.loop = LowlevelLoop(
+            robot, lowlevel, self.backend, supervisor_config=SupervisorConfig(safe_timeout=60.0), autostart=True
+        )
+        self.injector = FaultInjector(self.plant)
+
+    def run_until(self, done: object, timeout: float = DEADLINE) -> bool:
+        end = time.monotonic() + timeout
+        while not done():  # type: ignore[operator]
+            if time.monotonic() > end:
+                return False
+            self.loop.cycle()
+        return True
+
+    def close(self) -> None:
+        self.backend.close()
+        self.plant.stop()
+
+
+@pytest.fixture
+def make_rig(robot: Robot, tmp_path: Path) -> Iterator[object]:
+    rigs: list[Rig] = []
+
+    def make(settings: dict[str, object]) -> Rig:
+        rigs.append(Rig(robot, tmp_path, settings))
+        return rigs[-1]
+
+    yield make
+    for rig in rigs:
+        rig.close()
+
+
+def _armed(rig: Rig) -> bool:
+    return rig.loop.supervisor.state == ARMED and set(rig.plant.drive_states().values()) == {State402.OPERATION_ENABLED}
+
+
+@pytest.mark.parametrize(("spec", "settings", "code"), CASES, ids=lambda v: getattr(v, "kind", None))
+def test_injected_fault_gives_the_documented_reaction(
+    make_rig: object, spec: FaultSpec, settings: dict[str, object], code: str | None
+) -> None:
+    rig: Rig = make_rig(settings)  # type: ignore[operator]
+    rig.loop.start()
+    assert rig.run_until(lambda: _armed(rig) and rig.mocap.received > 3)
+    assert rig.injector.apply(spec)
+    if code is None:
+        end = time.monotonic() + max(spec.duration, 0.2) + 0.5
+        rig.run_until(lambda: time.monotonic() > end)
+        assert rig.loop.supervisor.state == ARMED, rig.loop.supervisor.faults
+        assert set(rig.plant.drive_states().values()) == {State402.OPERATION_ENABLED}
+        return
+    assert rig.run_until(lambda: rig.loop.supervisor.state == FAULT), "no FAULT"
+    first = rig.loop.supervisor.faults[0]
+    assert first.code in code.split("|"), rig.loop.supervisor.faults
+    if spec.kind == "drive_fault" and spec.code == 0x8311:
+        assert first.message.startswith("node 2 over-current")
+    rig.injector.clear()
+
+    def stopped() -> bool:
+        return State402.OPERATION_ENABLED not in rig.plant.drive_states().values()
+
+    assert rig.run_until(stopped)
+    assert set(rig.plant.bus.torque_commands().values()) == {0.0}
+
+
+def test_fault_requests_are_validated() -> None:
+    nodes = {1, 2, 3, 4}
+    with pytest.raises(FaultError, match="unknown"):
+        validate_fault(FaultSpec(kind="meteor"), nodes)
+    with pytest.raises(FaultError, match="node"):
+        validate_fault(FaultSpec(kind="drive_fault", node=9, code=0x8311), nodes)
+    with pytest.raises(FaultError, match="EMCY code"):
+        validate_fault(FaultSpec(kind="drive_fault", node=2), nodes)
+    with pytest.raises(FaultError, match="duration"):
+        validate_fault(FaultSpec(kind="bus_off"), nodes)
+    assert validate_fault(FaultSpec(kind="heartbeat_stop", node=1), nodes).node == 1
+
+
+def test_fault_schedule_file(tmp_path: Path) -> None:
+    path = tmp_path / "faults.toml"
+    path.write_text(
+        '[[faults]]\nat = 2.0\nkind = "drive_fault"\nnode = 2\ncode = 0x8311\n\n'
+        '[[faults]]\nat = 0.5\nkind = "imu_dropout"\nduration = 0.1\n'
+    )
+    schedule = load_fault_schedule(path)
+    assert [(f.at, f.kind) for f in schedule] == [(0.5, "imu_dropout"), (2.0, "drive_fault")]
+    path.write_text('[[faults]]\nat = 1.0\nkind = "bus_off"\n')
+    with pytest.raises(FaultError, match="duration"):
+        load_fault_schedule(path)
+
+
+def test_inject_fault_over_zenoh(robot: Robot, tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    config = load_hil_config(overrides=['hil.plant.stand="always"'])
+    from core import messages, topics
+
+    with open_session(endpoint=endpoint) as session:
+        process = HilProcess(robot, config, session, port=0, imu_link=str(tmp_path / "imu")).start()
+        try:
+            key = topics.cmd_key("archer", "inject_fault")
+            request = CommandRequest(fault=FaultSpec(kind="drive_fault", node=2, code=0x8311))
+            replies = list(session.get(key, payload=messages.encode(request), timeout=5.0))
+            sample = replies[0].ok
+            assert sample is not None
+            reply = messages.decode(sample.payload.to_bytes(), messages.CommandReply)
+            assert reply.ok and "over-current" in str(reply.detail["fault"])
+            assert process.plant.drive_states()[2] in (State402.FAULT, State402.FAULT_REACTION_ACTIVE)
+            bad = list(session.get(key, payload=messages.encode(CommandRequest()), timeout=5.0))
+            bad_sample = bad[0].ok
+            assert bad_sample is not None
+            assert not messages.decode(bad_sample.payload.to_bytes(), messages.CommandReply).ok
+        finally:
+            process.close()
