@@ -18,7 +18,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--autostart", action="store_true", help="arm at start (sim/hil profiles)")
     p.add_argument("--auto-resume", action="store_true", help="a fresh plan takes SAFE back to RUNNING")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of robot time")
-    p.add_argument("--lockstep", action="store_true", help="twin: one physics step per cycle, no real-time pacing")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="no real-time pacing (twin: one physics step per cycle; canopen: the plant's lockstep)",
+    )
     p.add_argument("--seed", type=int, default=0, help="twin sensor-noise seed")
     p.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override lowlevel.toml"
@@ -42,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
     options: dict[str, object] = {}
     if args.backend == "twin":
         options = {"seed": args.seed, "realtime": not args.lockstep}
+    elif args.backend == "canopen":
+        options = {"lockstep": args.lockstep, "zenoh_config": args.zenoh_config, "robot_id": args.robot}
     backend = open_backend(args.backend, robot, **options)
     loop = LowlevelLoop(
         robot,
