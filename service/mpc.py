@@ -237,6 +237,7 @@ class Mpc:
     def __init__(self, robot: Robot, config: MpcConfig):
         self.robot = robot
         self.rm = RobotModel(robot)
+        self._tau = np.zeros(self.rm.nv)  # the rollout's generalized-force buffer (only wheel and foot entries set)
         self.u_max = np.full(3, float(robot.limits.wheel_torque_max))
         self.previous: MpcResult | None = None
         self.last_points: list[LinearizationPoint] = []
@@ -347,7 +348,7 @@ class Mpc:
         equality with the model layer's step).
         """
         rm = self.rm
-        tau = np.zeros(rm.nv)
+        tau = self._tau
         tau[rm.wheel_v] = u
         tau[rm.foot_v] = -rm.spring_stiffness * q[rm.foot_q] - rm.spring_damping * v[rm.foot_v] + foot_force_n
         if mode == FLIGHT:
@@ -358,7 +359,7 @@ class Mpc:
             )
         v_next = v + a * dt
         q_next = pin.integrate(rm.model, q, v_next * dt)
-        q_next[0:3] = q[0:3] + rm.rotation(q) @ v_next[0:3] * dt
+        q_next[0:3] = q[0:3] + rm.rotation(q) @ (v_next[0:3] * dt)
         return q_next, v_next
 
     def rollout(
@@ -371,9 +372,8 @@ class Mpc:
         qs[0], vs[0] = q0, v0
         out = Rollout(qs, vs)
         q, v = q0, v0
-        for k in range(self.n):
-            q, v = self.step(sched.modes[k], q, v, inputs[k], float(forces[k]), float(sched.dts[k]))
-            impact = sched.impacts[k]
+        for k, (mode, force, dt, impact) in enumerate(zip(sched.modes, forces.tolist(), sched.dts.tolist(), sched.impacts)):
+            q, v = self.step(mode, q, v, inputs[k], force, dt)
             if impact is not None:
                 q[rm.foot_q] = max(q[rm.foot_q], 0.0)
                 out.pre[k] = (q.copy(), v.copy())

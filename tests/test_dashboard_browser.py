@@ -129,6 +129,7 @@ def page(stack: dict[str, Any]) -> Iterator[Any]:
         try:
             pg = browser.new_page(viewport={"width": 1600, "height": 950})
             pg.set_default_timeout(WAIT_MS)
+            expect.set_options(timeout=WAIT_MS)
             pg.goto(stack["app"].url)
             yield pg
         finally:
@@ -150,9 +151,16 @@ def click(page: Any, locator: Any) -> None:
     page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
 
 
+def scene_canvas_box(page: Any) -> dict[str, float]:
+    """The bounding box of the 3D view: the largest canvas (viser pages also hold a 0×0 one)."""
+    page.wait_for_function("() => [...document.querySelectorAll('canvas')].some(c => c.width > 0)")
+    boxes = [b for b in (c.bounding_box() for c in page.locator("canvas").all()) if b is not None]
+    return max(boxes, key=lambda b: b["width"] * b["height"])
+
+
 def test_page_loads_with_canvas_panels_and_live_data(page: Any) -> None:
-    expect.set_options(timeout=WAIT_MS)
-    page.wait_for_selector("canvas")
+    box = scene_canvas_box(page)
+    assert box["width"] > 100 and box["height"] > 100
     page.get_by_role("button", name="E-STOP").wait_for()
     page.get_by_text("Tracking", exact=True).wait_for()
     page.get_by_role("button", name="Take control").wait_for()
@@ -178,7 +186,7 @@ def test_operator_click_on_the_floor_sends_a_setpoint(page: Any, stack: dict[str
     click(page, page.get_by_role("button", name="Take control"))
     page.get_by_text("you hold control").wait_for()
     expect(page.get_by_role("button", name="arm", exact=True)).to_be_enabled()
-    box = page.locator("canvas").first.bounding_box()
+    box = scene_canvas_box(page)
     # Low in the viewport, between the docked panels: the camera looks down, so the ray meets the floor.
     page.mouse.click(box["x"] + 0.5 * box["width"], box["y"] + 0.85 * box["height"])
     assert stack["got_setpoint"].wait(WAIT_MS / 1000)

@@ -140,7 +140,7 @@ def page(stack: dict[str, Any]) -> Iterator[Any]:
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
         try:
-            pg = browser.new_page(viewport={"width": 1600, "height": 950})
+            pg = browser.new_page(viewport={"width": 1200, "height": 800})
             pg.set_default_timeout(WAIT_MS)
             pg.goto(stack["app"].url)
             yield pg

@@ -50,7 +50,7 @@ CHROMIUM_ARGS = [
 ]
 TOKEN = "e2e-browser-operator-token"
 OPERATOR = "e2e operator"
-WAIT_MS = 60_000
+WAIT_MS = 120_000
 #: Wide enough that the floor in front of the camera lies between the docked panels.
 VIEWPORT = {"width": 1600, "height": 950}
 #: The dashboard's initial camera (dashboard.app.CAMERA_POSITION / CAMERA_LOOK_AT) and Viser's default
@@ -114,13 +114,22 @@ class Wire:
                 if predicate():
                     return
             if self._proc.poll() is not None:
-                pytest.fail(f"archer up exited ({self._proc.returncode}) waiting for {what}:\n{self.tail()}")
+                pytest.fail(f"archer up exited ({self._proc.returncode}) waiting for {what}: {self.summary()}")
             time.sleep(0.05)
-        pytest.fail(f"timed out after {timeout} s waiting for {what}:\n{self.tail()}")
+        pytest.fail(f"timed out after {timeout} s waiting for {what}: {self.summary()}")
 
     def xy(self) -> np.ndarray:
         with self.lock:
             return np.array(self.truth[-1].position[:2])
+
+    def summary(self) -> str:
+        """The supervisor's transitions, the latest truth and the end of the stack's log (for a failure)."""
+        with self.lock:
+            changes = [s for i, s in enumerate(self.status) if i == 0 or s.state != self.status[i - 1].state]
+            last = self.truth[-1] if self.truth else None
+        moves = " → ".join(f"{s.state} ({s.reason})" for s in changes[-8:])
+        where = "none" if last is None else f"t = {last.t:.2f} s at {np.round(last.position, 3).tolist()}"
+        return f"supervisor: {moves or 'no status'}; truth: {where}\n{self.tail()}"
 
     def tail(self) -> str:
         return self._log.read_text()[-3000:]
@@ -172,6 +181,15 @@ def _open(browser: Any, url: str, viewport: dict[str, int]) -> tuple[Any, Any]:
     return context, page
 
 
+def _niced_chromium(tmp_path: Path) -> Path:
+    """A launcher running Chromium at a lower CPU priority: software WebGL takes whatever CPU it gets, and the
+    2 cores are the stack's first (the twin must keep hopping while the page renders)."""
+    path = tmp_path / "chromium-niced"
+    path.write_text(f'#!/bin/sh\nexec nice -n 10 {CHROMIUM} "$@"\n')
+    path.chmod(0o755)
+    return path
+
+
 def _stop(proc: subprocess.Popen[str]) -> None:
     """Ctrl-C, then SIGTERM: `archer up` stops its children (each in its own session, so a SIGKILL of
     `archer up` alone would leave them running); SIGKILL only as the last resort."""
@@ -209,7 +227,7 @@ def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
             wire.wait(lambda: any(s.state == "RUNNING" for s in wire.status), 90.0, "the lowlevel to reach RUNNING")
             wire.wait(lambda: f"serving {url}" in log_path.read_text(), 60.0, f"the dashboard serving {url}")
             wire.wait(lambda: len(wire.truth) > 200, 30.0, "1 s of hopping")
-            browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+            browser = pw.chromium.launch(executable_path=str(_niced_chromium(tmp_path)), args=CHROMIUM_ARGS)
             try:
                 # A viewer (no token), on its own: controls disabled, its click on the floor refused by the server.
                 # (One page at a time: software WebGL is costly on 2 cores shared with the stack.)

@@ -26,6 +26,7 @@ from typing import Any
 #: Benchmark targets: name → "module:function(args) -> dict".
 TARGETS: dict[str, str] = {
     "mpc": "deploy.commands.bench:run_mpc",
+    "hil": "deploy.commands.bench:run_hil",
     "e2e": "deploy.e2e_bench:run_e2e",
 }
 
@@ -37,6 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("target", choices=(*TARGETS, "all"), help="what to measure ('all' runs every available target)")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     p.add_argument("--updates", type=int, default=300, help="mpc: measured updates (default 300)")
+    p.add_argument("--seconds", type=float, default=5.0, help="hil: measured seconds (default 5)")
     p.add_argument("--limits", choices=("sim", "hardware"), default="sim", help="robot limits profile (default sim)")
     p.add_argument(
         "--set",
@@ -60,6 +62,71 @@ def run_mpc(args: argparse.Namespace) -> dict[str, Any]:
     return bench_mpc(updates=args.updates, robot=robot, config=config)
 
 
+def run_hil(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``hil`` target: the plant (real time, robot on its stand) and the canopen lowlevel loop
+    (armed, drives enabled, 500 Hz) in this process over the socketcand bus for ``--seconds``.
+
+    ``realtime_factor`` simulated / wall time of the plant; ``sync_to_tpdo_ms`` SYNC sent → last
+    TPDO1 received (complete cycles); ``cycles_completed_fraction`` cycles with every TPDO1 in
+    time over the nominal cycles of the run (skipped periods count as not completed);
+    ``bus_load_fraction`` bits on the wire / (bitrate × duration). Both ends share one
+    interpreter here, so the figures are a lower bound for two processes.
+    """
+    import tempfile
+    import time
+
+    import numpy as np
+
+    from core.params import load_robot
+    from hil.config import load_hil_config
+    from hil.plant import Plant
+    from lowlevel.backends.canopen import CanopenBackend
+    from lowlevel.canopen_config import load_canopen_config
+    from lowlevel.config import load_lowlevel_config
+    from lowlevel.loop import LowlevelLoop
+
+    robot = load_robot(args.limits)
+    with tempfile.TemporaryDirectory() as tmp:
+        plant = Plant(robot, load_hil_config(overrides=['hil.plant.stand="always"']), port=0, imu_link=f"{tmp}/imu")
+        plant.start()
+        overrides = [
+            f"canopen.bus.port={plant.port}",
+            f"canopen.imu.path={plant.imu_link}",
+            'canopen.mocap.source="none"',
+        ]
+        backend = CanopenBackend(robot, config=load_canopen_config(overrides=overrides))
+        loop = LowlevelLoop(robot, load_lowlevel_config(overrides=["lowlevel.rate_hz=500"]), backend, autostart=True)
+        try:
+            loop.start()
+            while not backend.drive_states() or loop.supervisor.state != "ARMED" or not loop.last:
+                loop.cycle()
+            for _ in range(50):
+                loop.cycle()
+            stats0, cycles0 = plant.stats(), (backend.stats.cycles, backend.stats.complete)
+            n_lat = len(backend.stats.sync_to_tpdo)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < args.seconds:
+                loop.cycle()
+            wall = time.monotonic() - t0
+            stats1 = plant.stats()
+        finally:
+            backend.close()
+            plant.stop()
+    latencies = np.array(list(backend.stats.sync_to_tpdo)[n_lat:]) * 1e3
+    nominal = wall * backend.config.rate_hz
+    return {
+        "realtime_factor": (stats1.sim_s - stats0.sim_s) / (stats1.wall_s - stats0.wall_s),
+        "sync_to_tpdo_ms": {
+            "p50": float(np.percentile(latencies, 50)) if latencies.size else None,
+            "p99": float(np.percentile(latencies, 99)) if latencies.size else None,
+        },
+        "cycles_completed_fraction": (backend.stats.complete - cycles0[1]) / nominal,
+        "bus_load_fraction": (stats1.bus.bits - stats0.bus.bits) / (plant.server.bitrate * wall),
+        "rate_hz": backend.config.rate_hz,
+        "seconds": wall,
+    }
+
+
 def _resolve(spec: str) -> Callable[[argparse.Namespace], dict[str, Any]]:
     module, _, func = spec.partition(":")
     target: Callable[[argparse.Namespace], dict[str, Any]] = getattr(importlib.import_module(module), func)
@@ -68,7 +135,7 @@ def _resolve(spec: str) -> Callable[[argparse.Namespace], dict[str, Any]]:
 
 def _child_argv(args: argparse.Namespace) -> list[str]:
     argv = [sys.executable, "-m", "deploy.cli", "bench", args.target, "--updates", str(args.updates)]
-    argv += ["--limits", args.limits]
+    argv += ["--limits", args.limits, "--seconds", str(args.seconds)]
     for o in args.overrides:
         argv += ["--set", o]
     if args.json:
