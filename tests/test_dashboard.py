@@ -21,6 +21,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import zenoh
+from support import free_port
 
 from core import topics
 from core.messages import (
@@ -55,15 +56,10 @@ from dashboard.synthetic import Hopper
 from deploy.cli import COMMAND_MODULES
 from deploy.commands import dashboard as dashboard_command
 from deploy.zenoh_session import open_session
+from service.config import load_mpc_config
 
 TOKEN = "test-operator-token"
 ROBOT_ID = "dashtest"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_until(predicate: Callable[[], Any], timeout: float = 10.0, step: Callable[[], None] | None = None) -> Any:
@@ -490,7 +486,8 @@ def test_config_defaults_token_and_tuning(monkeypatch: pytest.MonkeyPatch) -> No
     with pytest.raises(DashboardError, match="at least"):
         resolve_operator_token(cfg, {OPERATOR_TOKEN_ENV: "short"})
     defaults = tuning_defaults(cfg.tuning)
-    assert defaults["position"] == 10.0 and set(defaults) == set(cfg.tuning)
+    mpc_position = load_mpc_config().weights.position
+    assert defaults["position"] == cfg.tuning["position"].clamp(mpc_position) and set(defaults) == set(cfg.tuning)
     assert TuningBound(min=0.0, max=1.0, step=0.1).clamp(math.nan) == 0.0
     with pytest.raises(ValueError):
         DashboardConfig(limits="moon")

@@ -9,7 +9,6 @@ telemetry, to ``docs/dashboard.png``.
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -19,6 +18,7 @@ from typing import Any
 import pytest
 import zenoh
 from playwright.sync_api import expect
+from support import CHROMIUM, CHROMIUM_ARGS, free_port, niced_chromium
 
 from core import topics
 from core.messages import CommandReply, CommandRequest, Setpoint, decode, encode
@@ -28,16 +28,6 @@ from dashboard.config import load_dashboard_config, tuning_defaults
 from dashboard.synthetic import Feeder
 from deploy.zenoh_session import open_session
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 TOKEN = "browser-operator-token"
 ROBOT_ID = "browsertest"
 SCREENSHOT = Path(__file__).resolve().parent.parent / "docs" / "dashboard.png"
@@ -46,12 +36,6 @@ WAIT_MS = 20_000
 pytestmark = pytest.mark.skipif(
     not CHROMIUM.exists(), reason="Debian chromium not installed (apt-get install chromium); CI installs it"
 )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Queryable:
@@ -121,11 +105,12 @@ def stack(robot: Robot) -> Iterator[dict[str, Any]]:
 
 
 @pytest.fixture(scope="module")
-def page(stack: dict[str, Any]) -> Iterator[Any]:
+def page(stack: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
     from playwright.sync_api import sync_playwright
 
+    launcher = niced_chromium(tmp_path_factory.mktemp("chromium"))
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        browser = p.chromium.launch(executable_path=str(launcher), args=CHROMIUM_ARGS)
         try:
             pg = browser.new_page(viewport={"width": 1600, "height": 950})
             pg.set_default_timeout(WAIT_MS)

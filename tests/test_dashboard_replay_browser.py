@@ -12,7 +12,6 @@ outcome (a status, a text, a changed pose), never asserted as a duration.
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -22,6 +21,7 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
+from support import CHROMIUM, CHROMIUM_ARGS, free_port, niced_chromium
 
 from core import topics
 from core.messages import ReplayStatus, decode
@@ -33,16 +33,6 @@ from deploy.recorder import Recorder, RecorderOptions
 from deploy.replay import Replayer, ReplayOptions, SessionFile
 from deploy.zenoh_session import open_session
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 RECORDED_ID = "hopper"
 REPLAY_ID = "replay"
 #: The machine is shared and can be very loaded: a generous bound on every wait (never asserted).
@@ -54,12 +44,6 @@ STATES = 120
 pytestmark = pytest.mark.skipif(
     not CHROMIUM.exists(), reason="Debian chromium not installed (apt-get install chromium); CI installs it"
 )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(condition: Callable[[], bool], what: str) -> None:
@@ -134,11 +118,12 @@ def stack(tmp_path_factory: pytest.TempPathFactory, robot: Robot) -> Iterator[di
 
 
 @pytest.fixture(scope="module")
-def page(stack: dict[str, Any]) -> Iterator[Any]:
+def page(stack: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
     from playwright.sync_api import sync_playwright
 
+    launcher = niced_chromium(tmp_path_factory.mktemp("chromium"))
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        browser = p.chromium.launch(executable_path=str(launcher), args=CHROMIUM_ARGS)
         try:
             pg = browser.new_page(viewport={"width": 1200, "height": 800})
             pg.set_default_timeout(WAIT_MS)

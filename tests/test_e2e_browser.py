@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import math
 import os
-import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -31,6 +29,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from support import CHROMIUM, CHROMIUM_ARGS, free_port, niced_chromium, zenoh_config_on_port
 
 from core import messages, topics
 from core.so3 import tilt_angle_wxyz
@@ -38,16 +37,6 @@ from deploy.zenoh_session import open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 SCREENSHOT = ROOT / "docs" / "dashboard-live.png"
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 TOKEN = "e2e-browser-operator-token"
 OPERATOR = "e2e operator"
 WAIT_MS = 120_000
@@ -64,20 +53,6 @@ CLICK_OFFSET = np.array([0.3, 0.0])
 pytestmark = pytest.mark.skipif(
     not CHROMIUM.exists(), reason="Debian chromium not installed (apt-get install chromium); CI installs it"
 )
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _config_on_port(tmp_path: Path, port: int) -> Path:
-    """The shipped loopback config, moved to a private port."""
-    text = (ROOT / "configs" / "zenoh" / "local.json5").read_text()
-    path = tmp_path / "zenoh.json5"
-    path.write_text(re.sub(r"127\.0\.0\.1:7447", f"127.0.0.1:{port}", text))
-    return path
 
 
 class Wire:
@@ -101,7 +76,7 @@ class Wire:
 
     def _append(self, kind: type, out: list[Any]) -> Callable[[Any], None]:
         def on_sample(sample: Any) -> None:
-            msg = messages.decode(sample.payload.to_bytes(), kind)
+            msg: Any = messages.decode(sample.payload.to_bytes(), kind)
             with self.lock:
                 out.append(msg)
 
@@ -166,28 +141,28 @@ def _field(page: Any, label: str) -> Any:
     )
 
 
+def _scene_canvas_box(page: Any) -> dict[str, float]:
+    """The bounding box of the 3D view: the largest canvas, once WebGL sized it (viser pages also hold a 0×0
+    one)."""
+    page.wait_for_function("() => [...document.querySelectorAll('canvas')].some(c => c.width > 0)")
+    boxes = [b for b in (c.bounding_box() for c in page.locator("canvas").all()) if b is not None]
+    return max(boxes, key=lambda b: b["width"] * b["height"])
+
+
 def _open(browser: Any, url: str, viewport: dict[str, int]) -> tuple[Any, Any]:
     """A new browser context (its own client) on the dashboard, loaded and showing live data."""
     context = browser.new_context(viewport=viewport)
     page = context.new_page()
     page.set_default_timeout(WAIT_MS)
     page.goto(url)
-    page.wait_for_selector("canvas")
+    box = _scene_canvas_box(page)
+    assert box["width"] > 100 and box["height"] > 100
     page.get_by_role("button", name="E-STOP").wait_for()
     page.get_by_role("button", name="Take control").wait_for()
     page.get_by_text("Tracking", exact=True).wait_for()
     # Panel data arrive over the websocket after load: the live supervisor state shows.
     page.get_by_text("RUNNING").first.wait_for()
     return context, page
-
-
-def _niced_chromium(tmp_path: Path) -> Path:
-    """A launcher running Chromium at a lower CPU priority: software WebGL takes whatever CPU it gets, and the
-    2 cores are the stack's first (the twin must keep hopping while the page renders)."""
-    path = tmp_path / "chromium-niced"
-    path.write_text(f'#!/bin/sh\nexec nice -n 10 {CHROMIUM} "$@"\n')
-    path.chmod(0o755)
-    return path
 
 
 def _stop(proc: subprocess.Popen[str]) -> None:
@@ -208,8 +183,8 @@ def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
     from playwright.sync_api import expect, sync_playwright
 
     expect.set_options(timeout=WAIT_MS)
-    config = _config_on_port(tmp_path, _free_port())
-    dashboard_port = _free_port()
+    config = zenoh_config_on_port(tmp_path, free_port())
+    dashboard_port = free_port()
     log_path = tmp_path / "up.log"
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "ARCHER_OPERATOR_TOKEN": TOKEN}
     with log_path.open("w") as log:
@@ -227,7 +202,7 @@ def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
             wire.wait(lambda: any(s.state == "RUNNING" for s in wire.status), 90.0, "the lowlevel to reach RUNNING")
             wire.wait(lambda: f"serving {url}" in log_path.read_text(), 60.0, f"the dashboard serving {url}")
             wire.wait(lambda: len(wire.truth) > 200, 30.0, "1 s of hopping")
-            browser = pw.chromium.launch(executable_path=str(_niced_chromium(tmp_path)), args=CHROMIUM_ARGS)
+            browser = pw.chromium.launch(executable_path=str(niced_chromium(tmp_path)), args=CHROMIUM_ARGS)
             try:
                 # A viewer (no token), on its own: controls disabled, its click on the floor refused by the server.
                 # (One page at a time: software WebGL is costly on 2 cores shared with the stack.)
@@ -236,7 +211,7 @@ def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
                     button = viewer.get_by_role("button", name=verb, exact=True)
                     expect(button).to_be_disabled()
                     _click(viewer, button)  # a click on a disabled control sends nothing
-                box = viewer.locator("canvas").first.bounding_box()
+                box = _scene_canvas_box(viewer)
                 viewer.mouse.click(*_floor_to_screen(wire.xy() + CLICK_OFFSET, box))
                 viewer.get_by_text("is a viewer (no operator token)").first.wait_for()
                 viewer_context.close()
@@ -248,8 +223,14 @@ def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
                 _click(operator, operator.get_by_role("button", name="Take control"))
                 operator.get_by_text("you hold control").wait_for()
                 expect(operator.get_by_role("button", name="arm", exact=True)).to_be_enabled()
+
+                def hopping() -> bool:  # upright and in the air lately (a starved machine can make it fall)
+                    recent = wire.truth[-200:]
+                    return wire.status[-1].state == "RUNNING" and max(m.position[2] for m in recent) > 0.3
+
+                wire.wait(hopping, 30.0, "the twin hopping (RUNNING, torso above 0.3 m) before the click")
                 start = wire.xy()
-                box = operator.locator("canvas").first.bounding_box()
+                box = _scene_canvas_box(operator)
                 operator.mouse.click(*_floor_to_screen(start + CLICK_OFFSET, box))
                 wire.wait(lambda: len(wire.setpoints) >= 1, 60.0, "the operator's setpoint on Zenoh")
                 with wire.lock:
@@ -295,7 +276,7 @@ def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
         # Nothing the viewer did reached the lowlevel: no arm / disarm request (the lowlevel names each one's
         # reason and sender in its transition), and the robot never fell before the E-STOP.
         assert not [r for r in reasons if "dashboard arm" in r or "dashboard disarm" in r or "viewer" in r], reasons
-        max_tilt = max(tilt_angle_wxyz(list(m.quat_wxyz)) for m in hopped)
+        max_tilt = max(tilt_angle_wxyz(np.asarray(m.quat_wxyz)) for m in hopped)
         assert math.degrees(max_tilt) < 60.0
     finally:
         _stop(proc)

@@ -10,9 +10,7 @@ from __future__ import annotations
 import itertools
 import math
 import os
-import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -20,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+from support import free_port, zenoh_config_on_port
 
 from core import messages, topics
 from core.so3 import tilt_angle_wxyz
@@ -27,20 +26,6 @@ from deploy.zenoh_session import open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 TARGET_XY = (0.25, 0.0)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _config_on_port(tmp_path: Path, port: int) -> Path:
-    """The shipped loopback config, moved to a private port."""
-    text = (ROOT / "configs" / "zenoh" / "local.json5").read_text()
-    path = tmp_path / "zenoh.json5"
-    path.write_text(re.sub(r"127\.0\.0\.1:7447", f"127.0.0.1:{port}", text))
-    return path
 
 
 class Watch:
@@ -75,7 +60,7 @@ class Watch:
 
 @pytest.mark.slow
 def test_archer_up_hops_and_goes_to_a_setpoint(tmp_path: Path) -> None:
-    config = _config_on_port(tmp_path, _free_port())
+    config = zenoh_config_on_port(tmp_path, free_port())
     log_path = tmp_path / "up.log"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     with log_path.open("w") as log:

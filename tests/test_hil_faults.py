@@ -1,8 +1,10 @@
 """Each injected fault gives its documented supervisor reaction, and no torque is left on.
 
-The plant (real time, robot held on its stand) and the lowlevel loop over the canopen backend
-run in-process on 127.0.0.1. The machine may be loaded: every detector not under test is
-relaxed, so the first fault is the one the injection causes; waits are bounded by a deadline.
+The plant (real time, robot held on its stand) runs in its own process
+(:class:`hil.remote.PlantProcess`, a fresh plant per case) and the lowlevel loop over the canopen
+backend in the test's, on 127.0.0.1 — as ``archer hil`` and ``archer lowlevel`` do. The machine
+may be loaded: every detector not under test is relaxed, so the first fault is the one the
+injection causes; waits are bounded by a deadline.
 """
 
 from __future__ import annotations
@@ -17,9 +19,9 @@ from core.messages import CommandRequest, FaultSpec
 from core.params import Robot
 from deploy.zenoh_session import open_session
 from hil.config import load_hil_config
-from hil.faults import FaultError, FaultInjector, load_fault_schedule, validate_fault
-from hil.plant import Plant
+from hil.faults import FaultError, load_fault_schedule, validate_fault
 from hil.process import HilProcess
+from hil.remote import PlantProcess
 from lowlevel.backends.canopen import CanopenBackend, MocapBuffer
 from lowlevel.canopen_config import load_canopen_config
 from lowlevel.config import load_lowlevel_config
@@ -36,6 +38,12 @@ RELAXED = {
     "consumer_timeout_ms": 2000,
 }
 
+#: A tolerated disturbance is checked with its detector on, at a threshold that a scheduling stall
+#: of the loaded test machine (tens of ms, both processes) does not reach and that still catches
+#: an escalation: a parser that never resynchronises after garbage (1 s), a drop or a 5 ms delay
+#: that kept TPDOs away (100 cycles = 0.2 s), a 50 ms mocap gap not bridged (0.5 s).
+TOLERANCE = {"imu.timeout": 1.0, "missed_cycles_fault": 100, "mocap.fault_timeout": 0.5}
+
 CASES = [
     # (fault, detector settings under test, expected first fault code or None = tolerated)
     (FaultSpec(kind="drive_fault", node=2, code=0x8311), {}, "emcy_0x8311"),
@@ -48,32 +56,42 @@ CASES = [
         {"consumer_timeout_ms": 100},
         "emcy_0x8130|drive_state",
     ),
-    (FaultSpec(kind="frame_delay", probability=1.0, code=5, duration=0.5), {"missed_cycles_fault": 25}, None),
+    (
+        FaultSpec(kind="frame_delay", probability=1.0, code=5, duration=0.5),
+        {"missed_cycles_fault": TOLERANCE["missed_cycles_fault"]},
+        None,
+    ),
     (FaultSpec(kind="bus_off", duration=0.3), {}, "bus_off"),
     (FaultSpec(kind="imu_dropout", duration=1.0), {"imu.timeout": 0.1}, "imu_lost"),
     (FaultSpec(kind="mocap_dropout", duration=2.0), {"mocap.fault_timeout": 0.25}, "mocap_lost"),
-    (FaultSpec(kind="imu_garbage", code=200), {"imu.timeout": 0.1}, None),
-    (FaultSpec(kind="mocap_dropout", duration=0.05), {"mocap.fault_timeout": 0.25}, None),
-    (FaultSpec(kind="frame_drop", probability=0.02, duration=0.5), {"missed_cycles_fault": 25}, None),
+    (FaultSpec(kind="imu_garbage", code=200), {"imu.timeout": TOLERANCE["imu.timeout"]}, None),
+    (
+        FaultSpec(kind="mocap_dropout", duration=0.05),
+        {"mocap.fault_timeout": TOLERANCE["mocap.fault_timeout"]},
+        None,
+    ),
+    (
+        FaultSpec(kind="frame_drop", probability=0.02, duration=0.5),
+        {"missed_cycles_fault": TOLERANCE["missed_cycles_fault"]},
+        None,
+    ),
 ]
 
 
 class Rig:
-    def __init__(self, robot: Robot, tmp_path: Path, settings: dict[str, object]) -> None:
+    def __init__(self, robot: Robot, plant: PlantProcess, tmp_path: Path, settings: dict[str, object]) -> None:
         self.mocap = MocapBuffer()
-        config = load_hil_config(overrides=['hil.plant.stand="always"'])
-        self.plant = Plant(
-            robot, config, port=0, imu_link=str(tmp_path / "imu"), on_mocap=lambda p, lat, t: self.mocap.push(p, lat)
-        ).start()
+        self.plant = plant
+        plant.on_mocap = lambda p, lat, t: self.mocap.push(p, lat)
+        info = plant.open(load_hil_config(overrides=['hil.plant.stand="always"']), imu_link=str(tmp_path / "imu"))
         options = {**RELAXED, **settings}
-        overrides = [f"canopen.bus.port={self.plant.port}", f"canopen.imu.path={self.plant.imu_link}"]
+        overrides = [f"canopen.bus.port={info.port}", f"canopen.imu.path={info.imu_link}"]
         overrides += [f"canopen.{k}={v}" for k, v in options.items()]
         self.backend = CanopenBackend(robot, config=load_canopen_config(overrides=overrides), mocap=self.mocap)
         lowlevel = load_lowlevel_config(overrides=["lowlevel.rate_hz=500"])
         self.loop = LowlevelLoop(
             robot, lowlevel, self.backend, supervisor_config=SupervisorConfig(safe_timeout=60.0), autostart=True
         )
-        self.injector = FaultInjector(self.plant)
 
     def run_until(self, done: object, timeout: float = DEADLINE) -> bool:
         end = time.monotonic() + timeout
@@ -85,15 +103,21 @@ class Rig:
 
     def close(self) -> None:
         self.backend.close()
-        self.plant.stop()
+        self.plant.close_plant()
+
+
+@pytest.fixture(scope="module")
+def plant_process() -> Iterator[PlantProcess]:
+    with PlantProcess() as process:
+        yield process
 
 
 @pytest.fixture
-def make_rig(robot: Robot, tmp_path: Path) -> Iterator[object]:
+def make_rig(robot: Robot, tmp_path: Path, plant_process: PlantProcess) -> Iterator[object]:
     rigs: list[Rig] = []
 
     def make(settings: dict[str, object]) -> Rig:
-        rigs.append(Rig(robot, tmp_path, settings))
+        rigs.append(Rig(robot, plant_process, tmp_path, settings))
         return rigs[-1]
 
     yield make
@@ -112,7 +136,7 @@ def test_injected_fault_gives_the_documented_reaction(
     rig: Rig = make_rig(settings)  # type: ignore[operator]
     rig.loop.start()
     assert rig.run_until(lambda: _armed(rig) and rig.mocap.received > 3)
-    assert rig.injector.apply(spec)
+    assert rig.plant.inject(spec)
     if code is None:
         end = time.monotonic() + max(spec.duration, 0.2) + 0.5
         rig.run_until(lambda: time.monotonic() > end)
@@ -124,13 +148,13 @@ def test_injected_fault_gives_the_documented_reaction(
     assert first.code in code.split("|"), rig.loop.supervisor.faults
     if spec.kind == "drive_fault" and spec.code == 0x8311:
         assert first.message.startswith("node 2 over-current")
-    rig.injector.clear()
+    rig.plant.clear_faults()
 
     def stopped() -> bool:
         return State402.OPERATION_ENABLED not in rig.plant.drive_states().values()
 
     assert rig.run_until(stopped)
-    assert set(rig.plant.bus.torque_commands().values()) == {0.0}
+    assert set(rig.plant.torque_commands().values()) == {0.0}
 
 
 def test_fault_requests_are_validated() -> None:

@@ -13,7 +13,6 @@
 
 from __future__ import annotations
 
-import socket
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -22,6 +21,7 @@ import numpy as np
 import pytest
 import zenoh
 from mcap.reader import make_reader
+from support import free_port
 
 from core import topics
 from core.messages import Setpoint, Trajectory, Truth, encode
@@ -46,12 +46,6 @@ FIGURES = (
     "torques.png",
     "plan_vs_executed.png",
 )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(condition: Callable[[], bool], what: str) -> None:

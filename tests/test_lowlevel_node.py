@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 
 import numpy as np
 import pytest
+from support import free_port
 
 from core import messages, topics
 from core.params import Robot
@@ -19,12 +19,6 @@ from lowlevel.loop import LowlevelLoop
 from lowlevel.node import LowlevelNode
 
 ROBOT_ID = "llnode"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _loop(robot: Robot, *, autostart: bool = False) -> LowlevelLoop:
@@ -113,7 +107,7 @@ def test_estop_latches_fault_until_reset(robot: Robot) -> None:
 
 
 def test_node_over_zenoh_publishes_state_and_answers_commands(robot: Robot) -> None:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     with open_session(endpoint=endpoint) as client, open_session(endpoint=endpoint) as node_session:
         states: list[messages.State] = []
         statuses: list[messages.LowlevelStatus] = []

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import msgspec
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from core import so3
@@ -56,7 +57,13 @@ def test_config_rejects_unknown_and_out_of_range_keys() -> None:
         load_mpc_config(overrides=["horizon=0"])
     with pytest.raises(ConfigError, match=r"\$\.chart"):
         load_mpc_config(overrides=['chart="polar"'])
-    assert CONFIG == MpcConfig()  # the file states the Table I defaults
+    # the file states the Table I defaults but for its three measured deviations
+    paper = MpcConfig()
+    assert CONFIG == msgspec.structs.replace(
+        paper,
+        schedule=msgspec.structs.replace(paper.schedule, dt_ground=0.005),
+        weights=msgspec.structs.replace(paper.weights, position=100.0, angular_momentum=30.0),
+    )
 
 
 def test_fast_step_and_batched_charts_equal_the_model_layer(mpc: Mpc) -> None:
@@ -141,8 +148,11 @@ def _flip_run(chart_kind: str, updates: int) -> tuple[np.ndarray, list[MpcResult
     """Track a pitch flip (2π in 0.4 s) in flight, each new state the previous plan's knot 1.
 
     Returns the executed orientation errors to the reference (rad, per update) and the results.
+    The next state carries only the torso's pose and rates (wheel speeds stay 0), so its angular
+    momentum is not the robot's: the momentum weight is off here (it is tested separately).
     """
-    m = Mpc(ROBOT, msgspec.structs.replace(CONFIG, chart=chart_kind))
+    weights = msgspec.structs.replace(CONFIG.weights, angular_momentum=0.0)
+    m = Mpc(ROBOT, msgspec.structs.replace(CONFIG, chart=chart_kind, weights=weights))
     state = State(position=(0.0, 0.0, 3.5), velocity=(0.0, 0.0, 0.0))  # no touchdown within the run
     errors, results = [], []
     for _ in range(updates):
@@ -232,14 +242,13 @@ def test_stance_and_impacts_in_the_horizon(mpc: Mpc) -> None:
     assert "ground" in res.modes and res.modes[0] == "flight"
     assert res.status == "solved"
     k = res.modes.index("ground")
-    # after touchdown the foot contact point stays (nearly) at rest
+    # after touchdown the foot contact point stays (nearly) at rest in the final SQP pass's rollout
     rm = mpc.rm
-    q, _ = mpc.initial_state(state)
-    qk = rm.q_from(res.positions[k], res.quats_wxyz[k], np.zeros(3), 0.03)
-    ql = rm.q_from(res.positions[-1], res.quats_wxyz[-1], np.zeros(3), 0.03)
+    qs = mpc.last_points[-1].qs
+    ground = [i for i in range(k, len(res.modes)) if res.modes[i] == "ground"]
+    feet = np.array([rm.foot_contact_position(qs[i]) for i in ground])
     assert np.all(np.isfinite(res.inputs))
-    assert abs(res.positions[-1][2] - res.positions[k][2]) < 0.05
-    assert qk.shape == ql.shape == q.shape
+    assert len(ground) >= 2 and np.max(np.linalg.norm(feet - feet[0], axis=1)) < 0.01
 
 
 def test_an_mpc_qp_saved_and_reloaded_reproduces_its_solve_and_u0_is_accurate(mpc: Mpc, tmp_path: Path) -> None:
@@ -266,8 +275,9 @@ def test_a_non_finite_state_is_an_input_error_naming_the_field(mpc: Mpc) -> None
 def test_sparse_and_condensed_formulations_give_the_same_plan() -> None:
     state = tilted(0.1, 0.05, position=(0.0, 0.0, 0.42), velocity=(0.1, 0.0, -1.0))
     plans = []
+    osqp = msgspec.structs.replace(CONFIG.osqp, max_iter=40_000)  # the sparse KKT converges slowly
     for formulation in ("condensed", "sparse"):
-        m = Mpc(ROBOT, msgspec.structs.replace(CONFIG, formulation=formulation))
+        m = Mpc(ROBOT, msgspec.structs.replace(CONFIG, formulation=formulation, osqp=osqp))
         plans.append(m.update(state, HoldReference((0.0, 0.0))))
     assert plans[0].status == plans[1].status == "solved"
     np.testing.assert_allclose(plans[0].inputs, plans[1].inputs, atol=2e-3)
@@ -278,10 +288,54 @@ def test_reassigned_config_takes_effect_on_the_next_update() -> None:
     m = Mpc(ROBOT, CONFIG)
     state = tilted(0.1)
     before = m.update(state, HoldReference((0.0, 0.0)))
-    weights = msgspec.structs.replace(CONFIG.weights, orientation=0.0, angular_velocity=0.0, position=0.0, velocity=0.0)
+    weights = msgspec.structs.replace(
+        CONFIG.weights,
+        orientation=0.0,
+        angular_velocity=0.0,
+        position=0.0,
+        velocity=0.0,
+        wheel_speed=0.0,
+        foot_velocity=0.0,
+        angular_momentum=0.0,
+    )
     m.config = msgspec.structs.replace(CONFIG, weights=weights)
     after = m.update(state, HoldReference((0.0, 0.0)))
     assert np.max(np.abs(after.inputs)) < 1e-3 < np.max(np.abs(before.inputs))  # only the input cost is left
     m.config = msgspec.structs.replace(CONFIG, horizon=10)
     short = m.update(state, HoldReference((0.0, 0.0)))
     assert short.status == "solved" and len(short.inputs) == 10 and len(short.times) == 11
+
+
+def test_momentum_map_gives_the_angular_momentum_about_the_com_conserved_in_flight(mpc: Mpc) -> None:
+    """``K z[10:20]`` is the angular momentum about the CoM (body frame): equal to Pinocchio's
+    centroidal momentum rotated into the body, and constant in flight under wheel torques."""
+    rm = mpc.rm
+    rng = np.random.default_rng(11)
+    q = rm.q_from(np.array([0.0, 0.0, 0.6]), so3.quat_normalize_wxyz(rng.normal(size=4)), rng.normal(size=3), 0.02)
+    v = rm.v_from(rng.normal(size=3), rng.normal(size=3), 50.0 * rng.normal(size=3), 0.0)
+
+    def h_world(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        z = chart.z_from_qv(rm, q, v, np.array([1.0, 0.0, 0.0, 0.0]))
+        return rm.rotation(q) @ (mpc.momentum_map(q) @ z[10:20])
+
+    hg = pin.computeCentroidalMomentum(rm.model, rm.data, q, v)
+    np.testing.assert_allclose(h_world(q, v), hg.angular, rtol=1e-10, atol=1e-12)
+    start = h_world(q, v)
+    u = np.array([2.0, -1.0, 0.5])
+    for _ in range(500):  # 50 ms of flight, the cable holding the foot (Lie–Euler error ∝ dt)
+        q, v = dynamics.step(rm, "flight", q, v, u, rm.spring_stiffness * q[rm.foot_q], 1e-4)
+    assert np.linalg.norm(h_world(q, v) - start) < 1e-3 * np.linalg.norm(start)
+    assert np.linalg.norm(v[rm.wheel_v]) > 0.0
+
+
+def test_momentum_wheel_and_foot_weights_enter_the_stage_cost() -> None:
+    weights = msgspec.structs.replace(CONFIG.weights, wheel_speed=0.3, foot_velocity=0.2, angular_momentum=7.0)
+    m = Mpc(ROBOT, msgspec.structs.replace(CONFIG, weights=weights))
+    h = m.prepare(tilted(0.1, wheel_speeds=(10.0, -20.0, 5.0)), HoldReference((0.0, 0.0)))
+    _, rots = m.charts(np.tile(h.q0, (m.n + 1, 1)), np.tile(h.v0, (m.n + 1, 1)), h.bases)
+    Q, _ = m._cost(rots, h)
+    k = h.momentum_map[:, 3:]
+    expected = np.diag([weights.angular_velocity] * 3 + [0.3] * 3 + [0.2]) + 7.0 * k.T @ k
+    for node in range(m.n):
+        np.testing.assert_allclose(Q[node, 13:20, 13:20], expected, atol=1e-12)
+    np.testing.assert_allclose(Q[:, 6:10, :], 0.0, atol=0.0)  # θ and ℓ carry no weight

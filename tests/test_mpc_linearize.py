@@ -21,7 +21,7 @@ import pytest
 
 from core.params import Robot
 from service import chart, dynamics
-from service.linearize import linearize_impact, linearize_mode, linearize_modes
+from service.linearize import linearize_impact, linearize_mode, linearize_modes, right_jacobian_batch
 from service.model import FLIGHT, GROUND, LIFTOFF, TOUCHDOWN, RobotModel
 
 N_STATES = 20
@@ -144,3 +144,14 @@ def test_batched_linearization_equals_single_calls(rm: RobotModel) -> None:
         np.testing.assert_allclose(A[i], Ai, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(B[i], Bi, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(f[i], fi, rtol=1e-12, atol=1e-12)
+
+
+def test_batched_right_jacobian_equals_pinocchio() -> None:
+    """Jr(ξ) used by the batched linearization vs ``pin.Jexp3``, across the small-angle switch."""
+    rng = np.random.default_rng(5)
+    scales = np.array([0.0, 1e-9, 1e-5, 9e-4, 1.1e-3, 0.1, 1.0, 2.5, 3.1])
+    xi = rng.normal(size=(scales.size, 3))
+    xi = xi / np.linalg.norm(xi, axis=1, keepdims=True) * scales[:, None]
+    jr = right_jacobian_batch(xi)
+    for i in range(scales.size):
+        np.testing.assert_allclose(jr[i], pin.Jexp3(xi[i]), rtol=0.0, atol=1e-13)

@@ -24,7 +24,6 @@ import json
 import os
 import resource
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -40,6 +39,7 @@ import pytest
 import zenoh
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from support import free_port
 
 from core import messages as m
 from core.topics import TOPICS, alive_key
@@ -58,12 +58,6 @@ ROOT = Path(__file__).resolve().parent.parent
 #: Upper bound on any wait for a condition (never asserted as a duration).
 DEADLINE = 30.0
 GARBAGE = (b"not json", b'{"seq": -1}', b"\xff\xfe")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(condition: Callable[[], bool], what: str, deadline: float = DEADLINE) -> None:

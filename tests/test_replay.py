@@ -21,7 +21,6 @@ Waits are for outcomes (a message, a status), bounded by :data:`DEADLINE`, never
 from __future__ import annotations
 
 import shutil
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -31,6 +30,7 @@ from pathlib import Path
 import pytest
 import zenoh
 from mcap.reader import make_reader
+from support import free_port
 
 from core import topics
 from core.messages import CommandReply, CommandRequest, ReplayStatus, Setpoint, decode, encode
@@ -44,12 +44,6 @@ from deploy.zenoh_session import open_session
 DEADLINE = 30.0
 RECORDED_ID = "rec"
 STATE_MESSAGES = 120
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(condition: Callable[[], bool], what: str, deadline: float = DEADLINE) -> None:

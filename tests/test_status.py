@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from support import free_port
 
 from core import messages, topics
 from core.params import Robot
@@ -45,12 +45,6 @@ SAFE_LATENESS_S = 0.050
 MPC_OVERRIDES = ("deadline_s=0.1",)
 LOWLEVEL_OVERRIDES = ("lowlevel.plan_deadline=0.1",)
 SERVICE_OVERRIDES = ("state.timeout_s=0.5",)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _connect_config(tmp_path: Path, endpoint: str) -> Path:
@@ -92,7 +86,7 @@ def _lowlevel(robot: Robot, session: zenoh.Session) -> LowlevelNode:
 
 
 def test_status_with_nothing_running_says_so(tmp_path: Path) -> None:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     config = _connect_config(tmp_path, endpoint)
     done = _archer("status", "--zenoh-config", str(config), "--robot", ROBOT_ID, "--discover", "1")
     assert done.returncode == 1
@@ -102,7 +96,7 @@ def test_status_with_nothing_running_says_so(tmp_path: Path) -> None:
 
 @pytest.fixture
 def running_stack(robot: Robot, tmp_path: Path) -> Iterator[tuple[Path, LowlevelNode, ServiceNode]]:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     with open_session(endpoint=endpoint) as session:
         lowlevel = _lowlevel(robot, session)
         service = ServiceNode(
@@ -158,7 +152,7 @@ def test_status_reports_a_running_stack(running_stack: tuple[Path, LowlevelNode,
 
 
 def test_service_killed_while_running_goes_safe_then_idle(robot: Robot, tmp_path: Path) -> None:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     config = _connect_config(tmp_path, endpoint)
     plans: list[messages.Plan] = []
     statuses: list[messages.LowlevelStatus] = []

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import re
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -31,6 +30,7 @@ from typing import Any
 
 import pytest
 import zenoh
+from support import free_port
 
 from core import messages, topics
 from core.params import Robot
@@ -46,12 +46,6 @@ from service.settings import load_service_settings
 
 ROBOT_ID = "wire"
 WAIT_S = 10.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _wait(condition: Callable[[], bool], what: str, timeout: float = WAIT_S) -> None:
@@ -86,7 +80,7 @@ class Stack:
 
 @pytest.fixture(scope="module")
 def stack(robot: Robot) -> Iterator[Stack]:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     with open_session(endpoint=endpoint) as nodes_session, open_session(endpoint=endpoint) as client:
         config = load_lowlevel_config()
         loop = LowlevelLoop(

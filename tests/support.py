@@ -1,0 +1,53 @@
+"""Helpers shared by the tests (not fixtures): free loopback ports, Zenoh configs, the browser."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import socket
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+#: Debian's chromium (installed by .ci/run); browser tests skip without it.
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def zenoh_config_on_port(tmp_path: Path, port: int) -> Path:
+    """The shipped loopback config (configs/zenoh/local.json5) moved to a private port."""
+    text = (ROOT / "configs" / "zenoh" / "local.json5").read_text()
+    path = tmp_path / "zenoh.json5"
+    path.write_text(re.sub(r"127\.0\.0\.1:7447", f"127.0.0.1:{port}", text))
+    return path
+
+
+def niced_chromium(tmp_path: Path) -> Path:
+    """A launcher running Chromium below the stack's CPU priority.
+
+    Software WebGL takes whatever CPU it gets, and the robot must keep hopping on
+    2 cores while a page renders. Run as root, Chromium raises its browser, GPU and
+    compositor threads to nice −8 by itself (CAP_SYS_NICE), above every process of
+    the stack: the launcher drops that capability (``setpriv``, util-linux) so all of
+    Chromium stays at nice 10.
+    """
+    setpriv = shutil.which("setpriv")
+    drop = f"{setpriv} --bounding-set -sys_nice --inh-caps -sys_nice " if setpriv else ""
+    path = tmp_path / "chromium-niced"
+    path.write_text(f'#!/bin/sh\nexec {drop}nice -n 10 {CHROMIUM} "$@"\n')
+    path.chmod(0o755)
+    return path
