@@ -109,7 +109,14 @@ class ServiceNode:
         self._setpoint = messages.Setpoint(position=(0.0, 0.0), source="default")
         self._setpoint_status = "default hold at (0.00, 0.00)"
         self._last_setpoint_wall = -1e9
-        self.counts = {"plans": 0, "stats": 0, "decode_errors": 0, "setpoints_refused": 0, "qp_failures": 0}
+        self.counts = {
+            "plans": 0,
+            "stats": 0,
+            "decode_errors": 0,
+            "setpoints_refused": 0,
+            "qp_failures": 0,
+            "update_errors": 0,
+        }
         key = lambda name: topics.key(self.robot_id, name)  # noqa: E731
         self._pub_plan = session.declare_publisher(key("plan"), congestion_control=zenoh.CongestionControl.BLOCK)
         self._pub_stats = session.declare_publisher(key("mpc_stats"), congestion_control=zenoh.CongestionControl.DROP)
@@ -224,8 +231,24 @@ class ServiceNode:
 
     def _update(self, state: messages.State, setpoint: messages.Setpoint, setpoint_status: str, seq: int) -> None:
         reference = SetpointReference(setpoint, z=self.settings.state.initial_height)
-        with self._lock:
-            result = self.mpc.update(state, reference)
+        try:
+            with self._lock:
+                result = self.mpc.update(state, reference)
+        except Exception as exc:  # a failed update must never take the service down
+            self.counts["update_errors"] += 1
+            _LOG.exception("MPC update failed (state seq %d); no plan published", state.seq)
+            stats = messages.MpcStats(
+                t=state.t,
+                seq=seq,
+                state_seq=state.seq,
+                solve_ms=0.0,
+                status=f"error: {type(exc).__name__}: {exc}"[:200],
+                qp_failures=self.counts["qp_failures"],
+                flagged=True,
+                setpoint_status=setpoint_status,
+            )
+            self._pub_stats.put(messages.encode(stats))
+            return
         if "interrupted" in result.qp_status:
             # OSQP swallows a SIGINT that lands inside a solve: honour it here.
             _LOG.info("solver interrupted: stopping")

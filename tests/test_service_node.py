@@ -1,0 +1,100 @@
+"""The service process logic: it survives a failing MPC update and keeps planning."""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import pytest
+from support import free_port
+
+from core import messages, topics
+from core.params import Robot
+from deploy.zenoh_session import open_session
+from service.config import load_mpc_config
+from service.node import ServiceNode, apply_params, check_setpoint
+from service.settings import load_service_settings
+
+ROBOT_ID = "svcnode"
+
+
+def _state(seq: int, t: float) -> messages.State:
+    return messages.State(
+        seq=seq,
+        t=t,
+        position=(0.0, 0.0, 0.55),
+        quat_wxyz=(1.0, 0.0, 0.0, 0.0),
+        velocity=(0.0, 0.0, 0.0),
+        angular_velocity_body=(0.0, 0.0, 0.0),
+        contact=False,
+        wheel_angles=(0.0, 0.0, 0.0),
+        wheel_speeds=(0.0, 0.0, 0.0),
+        foot_deflection=0.03,
+        foot_velocity=0.0,
+    )
+
+
+def test_setpoint_checks_and_param_bounds() -> None:
+    settings = load_service_settings()
+    assert check_setpoint(messages.Setpoint(position=(0.5, 0.0)), settings) is None
+    reason = check_setpoint(messages.Setpoint(position=(9.0, 0.0)), settings)
+    assert reason is not None and "workspace" in reason
+    square = messages.Setpoint(
+        position=(4.5, 0.0), trajectory=messages.Trajectory(kind="square", size=1.0, center=(4.5, 0.0))
+    )
+    assert "trajectory x" in (check_setpoint(square, settings) or "")
+    config = load_mpc_config()
+    new, changes = apply_params(config, {"weights.position": 12.0}, settings)
+    assert new.weights.position == 12.0 and changes == [("weights.position", config.weights.position, 12.0)]
+    with pytest.raises(ValueError, match="outside its bounds"):
+        apply_params(config, {"weights.position": 1e6}, settings)
+    with pytest.raises(ValueError, match="not live-tunable"):
+        apply_params(config, {"horizon": 5.0}, settings)
+
+
+def test_a_failing_update_is_reported_and_the_service_keeps_planning(
+    robot: Robot, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(endpoint=endpoint) as client, open_session(endpoint=endpoint) as service_session:
+        plans: list[messages.Plan] = []
+        stats: list[messages.MpcStats] = []
+        client.declare_subscriber(
+            topics.key(ROBOT_ID, "plan"), lambda s: plans.append(messages.decode(s.payload.to_bytes(), messages.Plan))
+        )
+        client.declare_subscriber(
+            topics.key(ROBOT_ID, "mpc_stats"),
+            lambda s: stats.append(messages.decode(s.payload.to_bytes(), messages.MpcStats)),
+        )
+        node = ServiceNode(robot, load_mpc_config(), load_service_settings(), service_session, robot_id=ROBOT_ID)
+        real_update = node.mpc.update
+        calls = {"n": 0}
+
+        def failing_once(state: Any, reference: Any) -> Any:
+            calls["n"] += 1
+            if calls["n"] == 1:
+                raise ArithmeticError("injected solver failure")
+            return real_update(state, reference)
+
+        monkeypatch.setattr(node.mpc, "update", failing_once)
+        thread = threading.Thread(target=node.run, kwargs={"duration": 60.0}, daemon=True)
+        thread.start()
+        try:
+            pub = client.declare_publisher(topics.key(ROBOT_ID, "state"))
+            deadline = time.monotonic() + 30.0
+            seq = 0
+            while time.monotonic() < deadline and not plans:
+                seq += 1
+                pub.put(messages.encode(_state(seq, 0.005 * seq)))
+                time.sleep(0.005)
+            assert plans, "no plan after the failed update"
+            assert thread.is_alive()
+        finally:
+            node.stop()
+            thread.join(timeout=10.0)
+            node.close()
+        errors = [s for s in stats if s.status.startswith("error")]
+        assert errors and "injected solver failure" in errors[0].status and errors[0].flagged
+        assert node.counts["update_errors"] == 1
+        assert plans[0].state_seq > errors[0].state_seq
