@@ -84,6 +84,24 @@ class DashboardConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
             raise ValueError("host must not be empty")
 
 
+#: Slider resolution when the bounds come from configs/service.toml: (max − min) / SLIDER_STEPS.
+SLIDER_STEPS = 200
+
+
+def service_tuning_bounds() -> dict[str, dict[str, float]]:
+    """Slider bounds from the service's live-tuning table (``configs/service.toml`` ``[tuning]``).
+
+    The service is the authority on what may be tuned and within which bounds; the
+    dashboard shows the same bounds (weight ``weights.position`` → slider ``position``).
+    """
+    from service.settings import load_service_settings
+
+    return {
+        key.removeprefix("weights."): {"min": lo, "max": hi, "step": (hi - lo) / SLIDER_STEPS}
+        for key, (lo, hi) in load_service_settings().tuning.items()
+    }
+
+
 def load_dashboard_config(
     path: Path | str | None = None,
     *,
@@ -95,6 +113,8 @@ def load_dashboard_config(
     """Load ``configs/dashboard.toml`` (or ``path``), apply overrides, then the explicit options."""
     path = Path(path) if path is not None else config.config_path("dashboard.toml")
     table = config.apply_overrides(config.read_toml(path), overrides)
+    if "tuning" not in table:
+        table["tuning"] = service_tuning_bounds()
     explicit: dict[str, Any] = {"host": host, "port": port, "robot_id": robot_id}
     table.update({k: v for k, v in explicit.items() if v is not None})
     return config.convert(table, DashboardConfig, source=str(path))
