@@ -29,20 +29,8 @@ def mocap_message(position: FloatArray, latency: float, t: float, seq: int) -> m
 
 
 def truth_message(sample: TruthSample, seq: int) -> messages.Truth:
-    """The wire ``Truth`` of a twin state (quaternion renormalized, deflection clipped to the wire's range)."""
-    return messages.Truth(
-        t=float(sample.t),
-        seq=seq,
-        position=messages.as_vec3(sample.position),
-        quat_wxyz=messages.as_quat_wxyz(sample.quat_wxyz / np.linalg.norm(sample.quat_wxyz)),
-        velocity=messages.as_vec3(sample.velocity),
-        angular_velocity_body=messages.as_vec3(sample.angular_velocity_body),
-        contact=bool(sample.contact),
-        wheel_angles=messages.as_vec3(sample.wheel_angles),
-        wheel_speeds=messages.as_vec3(sample.wheel_speeds),
-        foot_deflection=float(np.clip(sample.foot_deflection, -0.01, 0.15)),
-        foot_velocity=float(sample.foot_velocity),
-    )
+    """The wire ``Truth`` of a twin state (see :meth:`sim.twin.TruthSample.to_message`)."""
+    return sample.to_message(seq)
 
 
 class MocapPublisher:

@@ -22,7 +22,6 @@ from collections.abc import Callable
 from typing import Any
 
 import msgspec
-import numpy as np
 import zenoh
 
 from core import messages, topics
@@ -30,22 +29,6 @@ from core.errors import WireError
 from lowlevel.loop import LOOP_VERBS, LowlevelLoop
 
 _LOG = logging.getLogger("archer.lowlevel")
-
-
-def _truth_message(sample: Any, seq: int) -> messages.Truth:
-    return messages.Truth(
-        t=float(sample.t),
-        seq=seq,
-        position=messages.as_vec3(sample.position),
-        quat_wxyz=messages.as_quat_wxyz(sample.quat_wxyz / np.linalg.norm(sample.quat_wxyz)),
-        velocity=messages.as_vec3(sample.velocity),
-        angular_velocity_body=messages.as_vec3(sample.angular_velocity_body),
-        contact=bool(sample.contact),
-        wheel_angles=messages.as_vec3(sample.wheel_angles),
-        wheel_speeds=messages.as_vec3(sample.wheel_speeds),
-        foot_deflection=float(np.clip(sample.foot_deflection, -0.01, 0.15)),
-        foot_velocity=float(sample.foot_velocity),
-    )
 
 
 class LowlevelNode:
@@ -161,7 +144,7 @@ class LowlevelNode:
             if self.publish_truth:
                 truth = self.loop.backend.truth()
                 if truth is not None:
-                    self._pub_truth.put(messages.encode(_truth_message(truth, seq)))
+                    self._pub_truth.put(messages.encode(truth.to_message(seq)))
                     self.counts["truth"] += 1
         except WireError as exc:  # an estimate outside the wire's bounds: report, keep running
             _LOG.warning("state not published at t=%.3f: %s", t, exc)

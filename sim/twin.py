@@ -34,7 +34,7 @@ import mujoco
 import numpy as np
 import numpy.typing as npt
 
-from core import modelgen
+from core import messages, modelgen
 from core.params import Robot
 from sim.errors import TwinError
 from sim.sensors import SensorConfig, SensorModel, SensorReading
@@ -88,6 +88,22 @@ class TruthSample:
     wheel_torques_applied: FloatArray
     foot_force_applied: float
     disturbance_force_world: FloatArray
+
+    def to_message(self, seq: int = 0) -> messages.Truth:
+        """The wire ``Truth`` (quaternion renormalized, deflection clipped to the wire's range)."""
+        return messages.Truth(
+            t=float(self.t),
+            seq=seq,
+            position=messages.as_vec3(self.position),
+            quat_wxyz=messages.as_quat_wxyz(self.quat_wxyz / np.linalg.norm(self.quat_wxyz)),
+            velocity=messages.as_vec3(self.velocity),
+            angular_velocity_body=messages.as_vec3(self.angular_velocity_body),
+            contact=bool(self.contact),
+            wheel_angles=messages.as_vec3(self.wheel_angles),
+            wheel_speeds=messages.as_vec3(self.wheel_speeds),
+            foot_deflection=float(np.clip(self.foot_deflection, *messages.FOOT_DEFLECTION_RANGE_M)),
+            foot_velocity=float(self.foot_velocity),
+        )
 
 
 def robot_with_model_error(robot: Robot, model_error: ModelError) -> Robot:
