@@ -1,10 +1,13 @@
 """Runs simulated drives on a socketcand server's in-process tap, with bus-level faults.
 
-A :class:`DriveBus` thread consumes the tap's frames, hands each to the drives whose
-:meth:`~hil.drive.Drive.rx_cob_ids` contain its COB-ID, and calls every drive's
-:meth:`~hil.drive.Drive.tick` at ``tick_hz`` (1 kHz default) with the elapsed time; the frames
-drives return go back on the bus. The twin couples through :meth:`DriveBus.set_feedback` and
-:meth:`DriveBus.torque_commands` (both take the bus lock, like every drive access).
+The drives' tap is a *listener* (:class:`hil.socketcand.TapBus`): each frame on the bus is handed,
+in the thread that carried it (the server's I/O thread for a TCP client), to the drives whose
+:meth:`~hil.drive.Drive.rx_cob_ids` contain its COB-ID, and their answers go straight back on the
+bus — a SYNC's TPDOs leave without a thread hand-over. A :class:`DriveBus` thread calls every
+drive's :meth:`~hil.drive.Drive.tick` at ``tick_hz`` (1 kHz default) with the elapsed time and
+releases delayed frames; the frames drives return go back on the bus. The twin couples through
+:meth:`DriveBus.set_feedback` and :meth:`DriveBus.torque_commands` (both take the bus lock, like
+every drive access).
 
 Faults (:class:`BusFaults`) apply to frames in both directions between the drives and the
 wire: drop, delay (released by the bus thread when due) and payload corruption (one random
@@ -15,7 +18,9 @@ a SocketCAN bus-off error frame to the clients and the drives' connection-lost r
 Lockstep plants (``hil.plant``) pass ``sync_hook``: called in the bus thread, under the lock,
 with the bus time when a SYNC (COB 0x080, after the frame faults) reaches the drives and
 *before* they handle it; the frames it returns go on the bus. The plant advances its physics
-there, so the TPDOs the SYNC triggers sample the state at the end of the simulated period.
+there, so the TPDOs the SYNC triggers sample the state at the end of the simulated period,
+and with ``tick_on_clock=False`` it also ticks the drives (on simulated time): nothing in the
+drives then depends on how the threads are scheduled.
 """
 
 from __future__ import annotations
@@ -85,6 +90,8 @@ class DriveBus:
     :param clock: monotonic time source (s).
     :param seed: seed of the fault random generator.
     :param sync_hook: ``hook(now) -> frames`` run before the drives handle each SYNC (lockstep).
+    :param tick_on_clock: tick the drives at ``tick_hz`` of ``clock`` time; False (lockstep) leaves
+        every tick to ``sync_hook`` (the drives then run on the plant's simulated time).
     """
 
     def __init__(
@@ -96,6 +103,7 @@ class DriveBus:
         clock: Callable[[], float] = time.monotonic,
         seed: int = 0,
         sync_hook: Callable[[float], list[can.Message]] | None = None,
+        tick_on_clock: bool = True,
     ):
         if tick_hz <= 0:
             raise HilError(f"tick_hz {tick_hz} must be > 0")
@@ -117,6 +125,7 @@ class DriveBus:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._sync_hook = sync_hook
+        self._tick_on_clock = tick_on_clock
 
     # lifecycle
 
@@ -124,12 +133,13 @@ class DriveBus:
         """Open the tap, power the drives on (boot-ups go on the bus) and start the thread."""
         if self._thread is not None:
             return self
-        self._tap = self.server.open_tap("drives")
+        self._tap = self.server.open_tap("drives", listener=self._on_frame)
         with self.lock:
             now = self.clock()
+            t_drive = now if self._tick_on_clock else 0.0
             out = []
             for drive in self.drives.values():
-                drive.tick(0.0, now)
+                drive.tick(0.0, t_drive)
                 out += drive.power_on()
             self._send(out, now)
         self._stop.clear()
@@ -143,9 +153,10 @@ class DriveBus:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
-        if self._tap is not None:
-            self._tap.shutdown()
-            self._tap = None
+        with self.lock:
+            tap, self._tap = self._tap, None
+        if tap is not None:
+            tap.shutdown()
 
     def __enter__(self) -> DriveBus:
         return self.start()
@@ -204,23 +215,26 @@ class DriveBus:
 
     # thread
 
+    def _on_frame(self, msg: can.Message) -> None:
+        with self.lock:
+            if self._tap is not None:
+                self._receive(msg)
+
     def _run(self) -> None:
-        assert self._tap is not None
-        tap = self._tap
         last_tick = next_tick = self.clock()
         while not self._stop.is_set():
-            msg = tap.recv(timeout=max(0.0, next_tick - self.clock()))
-            if msg is not None:
-                with self.lock:
-                    self._receive(msg)
+            delay = next_tick - self.clock()
+            if delay > 0.0:
+                self._stop.wait(delay)
             now = self.clock()
             if now < next_tick:
                 continue
             with self.lock:
-                out: list[can.Message] = []
-                for drive in self.drives.values():
-                    out += drive.tick(now - last_tick, now)
-                self._send(out, now)
+                if self._tick_on_clock:
+                    out: list[can.Message] = []
+                    for drive in self.drives.values():
+                        out += drive.tick(now - last_tick, now)
+                    self._send(out, now)
                 self._release_delayed(now)
             self.counters.ticks += 1
             last_tick = now

@@ -179,6 +179,19 @@ class _Pdo:
         return sum(n for _, _, n in self.entries)
 
 
+class ConsumerExpiry(NamedTuple):
+    """A heartbeat-consumer timeout seen by a drive, all in drive time (s): the monitored ``node``,
+    its ``timeout``, the ``last`` heartbeat consumed, the ``previous_tick`` (still within the
+    timeout) and the tick that detected the expiry (``detected``). The detection is on time when
+    ``previous_tick - last <= timeout < detected - last``: the first tick past the timeout."""
+
+    node: int
+    timeout: float
+    last: float
+    previous_tick: float
+    detected: float
+
+
 @dataclass
 class _Consumer:
     """A monitored heartbeat: timeout (s), drive time of the last one (None: not armed yet)."""
@@ -226,9 +239,11 @@ class Drive:
         self.nmt_state: NmtState | None = None
         self.state = State402.NOT_READY_TO_SWITCH_ON
         self.transitions: list[Transition] = []
+        self.consumer_expiries: list[ConsumerExpiry] = []
         self.emcy_sent: list[int] = []
         self.rpdo_errors = 0
         self._t = 0.0
+        self._t_prev = 0.0
         self._out: list[can.Message] = []
         self._cw_prev = 0
         self._torque = 0.0
@@ -323,7 +338,7 @@ class Drive:
 
     def tick(self, dt: float, t: float) -> list[can.Message]:
         """Advance drive time to ``t`` (s) by ``dt`` (s): current loop, heartbeats, timeouts."""
-        self._t = t
+        self._t_prev, self._t = self._t, t
         if not self.powered:
             return []
         self._update_torque(dt)
@@ -451,6 +466,7 @@ class Drive:
                 continue
             if t - consumer.last > consumer.timeout:
                 consumer.expired = True
+                self.consumer_expiries.append(ConsumerExpiry(node, consumer.timeout, consumer.last, self._t_prev, t))
                 self._abort_connection(f"heartbeat of node {node} lost", EMCY_HEARTBEAT)
 
     def _abort_connection(self, reason: str, code: int) -> None:

@@ -23,9 +23,19 @@ drives see it (:class:`hil.bus.DriveBus` ``sync_hook``), the plant runs
 current loop during the simulated period) — and writes one VN-100 packet; the TPDOs the SYNC
 triggers then sample the state at the end of that period. Nothing depends on scheduling.
 
-**Stand**: with ``stand = "until_torque"`` the torso is held in place (:meth:`sim.twin.Twin.hold`)
-until every drive is OPERATION ENABLED and one of them produces torque — the operator lets go
-when the controller starts; "always" never lets go; "none" drops the robot at once.
+**Stand** (``stand``): the torso is held in place (:meth:`sim.twin.Twin.hold`), the robot on its
+stand, until the simulated operator lets go. ``"until_commanded"`` (default) releases it — once,
+for good — when every drive is OPERATION ENABLED and either (a) a drive produces torque (the
+controller is commanding: tracking or correcting an attitude error), or (b) every drive has
+been enabled without interruption for ``release_after`` s of simulated time (an attitude hold
+of an exactly upright robot commands exactly zero and would otherwise never be released;
+0 disables (b)). A drive leaving OPERATION ENABLED restarts the (b) count. ``"always"`` never
+lets go (bus tests), ``"none"`` drops the robot at once. :attr:`Plant.release_reason` says which.
+
+**Drive time**: in real time the drives tick on the wall clock (the :class:`~hil.bus.DriveBus`
+thread); in lockstep they tick only on SYNC, on simulated time, so their heartbeat producers and
+consumers count SYNC periods, not scheduling delays (the canopen backend's lockstep master sends
+its heartbeat every ``master_heartbeat_ms`` of robot time to match).
 """
 
 from __future__ import annotations
@@ -56,6 +66,10 @@ MocapSink = Callable[[FloatArray, float, float], None]
 TruthSink = Callable[[TruthSample], None]
 #: |torque| (N·m) above which a drive counts as producing torque (stand release).
 TORQUE_EPS = 1e-9
+#: Release reasons (:attr:`Plant.release_reason`).
+RELEASE_NONE = "stand none"
+RELEASE_TORQUE = "drive torque"
+RELEASE_TIME = "drives enabled for release_after"
 
 
 @dataclass(frozen=True)
@@ -69,6 +83,7 @@ class PlantStats:
     late_steps: int
     lost_s: float
     released: bool
+    release_reason: str
     bus: BusStatsSnapshot
 
 
@@ -113,6 +128,8 @@ class Plant:
         self._imu_sample = (reading.imu_quat_wxyz, reading.imu_gyro_body)
         self.released = config.plant.stand == "none"
         self.released_at: float | None = clock() if self.released else None
+        self.release_reason = RELEASE_NONE if self.released else ""
+        self._enabled_since: float | None = None
         self.twin.hold(not self.released)
         bus_cfg = config.bus
         self.server = SocketcandServer(
@@ -132,6 +149,7 @@ class Plant:
             clock=clock,
             seed=seed,
             sync_hook=self._on_sync if lockstep else None,
+            tick_on_clock=not lockstep,
         )
         self._set_feedback(self.twin.truth())
         self.imu = ImuSimulator(lambda: self._imu_sample, rate_hz=config.imu.rate_hz, seed=seed)
@@ -209,7 +227,7 @@ class Plant:
     def stats(self) -> PlantStats:
         """Times, realtime factor and the bus counters now."""
         with self.bus.lock:
-            sim_s, steps, released = self.twin.t, self._steps, self.released
+            sim_s, steps, released, reason = self.twin.t, self._steps, self.released, self.release_reason
         wall = max(self._clock() - self._wall0, 1e-9)
         return PlantStats(
             sim_s=sim_s,
@@ -219,6 +237,7 @@ class Plant:
             late_steps=self.late_steps,
             lost_s=self.lost_s,
             released=released,
+            release_reason=reason,
             bus=self.server.stats(),
         )
 
@@ -248,12 +267,8 @@ class Plant:
         tau = np.array([d.torque_command() for d in self._wheel_drives])
         foot = self.robot.foot
         cable = max(self._foot_drive.torque_command(), 0.0) * foot.gear_ratio / foot.pulley_radius
-        if not self.released and self.config.plant.stand == "until_torque":
-            enabled = all(d.state is State402.OPERATION_ENABLED for d in self.drives)
-            if enabled and (np.any(np.abs(tau) > TORQUE_EPS) or cable > TORQUE_EPS):
-                self.twin.hold(False)
-                self.released = True
-                self.released_at = self._clock()
+        if not self.released and self.config.plant.stand == "until_commanded":
+            self._check_release(bool(np.any(np.abs(tau) > TORQUE_EPS) or cable > TORQUE_EPS))
         reading = self.twin.step(tau, cable)
         self._steps += 1
         truth = self.twin.truth()
@@ -268,6 +283,25 @@ class Plant:
             self._next_truth = truth.t + self._truth_period
             due_truth = truth
         return mocap, due_truth
+
+    def _check_release(self, torque: bool) -> None:
+        """The stand policy (module docstring); the caller holds the bus lock."""
+        if not all(d.state is State402.OPERATION_ENABLED for d in self.drives):
+            self._enabled_since = None
+            return
+        if self._enabled_since is None:
+            self._enabled_since = self.twin.t
+        after = self.config.plant.release_after
+        if torque:
+            self._release(RELEASE_TORQUE)
+        elif after > 0.0 and self.twin.t - self._enabled_since >= after - 1e-9:
+            self._release(RELEASE_TIME)
+
+    def _release(self, reason: str) -> None:
+        self.twin.hold(False)
+        self.released = True
+        self.released_at = self._clock()
+        self.release_reason = reason
 
     def _publish(self, mocap: tuple[FloatArray, float, float] | None, truth: TruthSample | None) -> None:
         if mocap is not None and self.on_mocap is not None:
@@ -296,11 +330,12 @@ class Plant:
             done += n
 
     def _on_sync(self, now: float) -> list[can.Message]:
-        """Lockstep: advance one SYNC period (runs in the bus thread, under its lock)."""
+        """Lockstep: advance one SYNC period, drives on simulated time (bus thread, under its lock)."""
         out: list[can.Message] = []
         for _ in range(self.config.plant.lockstep_steps_per_sync):
+            t_drive = self.twin.t + self.dt
             for drive in self.drives:
-                out += drive.tick(self.dt, now)
+                out += drive.tick(self.dt, t_drive)
             mocap, truth = self._step()
             self._publish(mocap, truth)
         quat, gyro = self._imu_sample

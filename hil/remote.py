@@ -29,7 +29,7 @@ from typing import Any
 
 from core.messages import FaultSpec
 from hil.config import HilConfig
-from hil.drive import DriveConfig, Transition
+from hil.drive import ConsumerExpiry, DriveConfig, Transition
 from hil.errors import HilError
 from hil.plant import MocapSink, PlantStats, TruthSink
 from lowlevel.drivers.cia402 import State402
@@ -179,9 +179,9 @@ class PlantProcess:
         """The CiA 402 transitions of drive ``node`` so far (drive time, old, new, reason)."""
         return list(self._call("transitions", node))
 
-    def heartbeat_log(self, node: int) -> list[tuple[float, float]]:
-        """(drive time s, consumer timeout s) of every master heartbeat drive ``node`` consumed, in order."""
-        return list(self._call("heartbeat_log", node))
+    def consumer_expiries(self, node: int) -> list[ConsumerExpiry]:
+        """Every heartbeat-consumer timeout drive ``node`` detected (drive times; see :class:`ConsumerExpiry`)."""
+        return list(self._call("consumer_expiries", node))
 
     def stats(self) -> PlantStats:
         """Times, realtime factor and the bus counters now."""
@@ -313,10 +313,10 @@ class _Host:
         with bus.lock:
             return list(bus.drive(node).transitions)
 
-    def heartbeat_log(self, node: int) -> list[tuple[float, float]]:
+    def consumer_expiries(self, node: int) -> list[ConsumerExpiry]:
         bus = self.plant().bus
         with bus.lock:
-            return list(bus.drive(node).heartbeats_consumed)
+            return list(bus.drive(node).consumer_expiries)
 
     def stats(self) -> PlantStats:
         result: PlantStats = self.plant().stats()
@@ -356,7 +356,7 @@ def _child_main(requests: Connection, events: Connection) -> None:
                 return
             try:
                 result = getattr(host, method)(*args)
-            except Exception as exc:  # noqa: BLE001 — every failure goes back to the parent, named
+            except Exception as exc:  # every failure goes back to the parent, named
                 requests.send((False, f"{type(exc).__name__}: {exc}"))
             else:
                 requests.send((True, result))

@@ -24,12 +24,14 @@ Pure functions: :func:`parse_line`, :func:`format_frame`, :func:`frame_bits`, :c
 from __future__ import annotations
 
 import collections
+import functools
 import logging
 import queue
 import selectors
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -251,15 +253,22 @@ def frame_bits(msg: can.Message) -> int:
     """
     if msg.is_error_frame:
         return 25
-    rtr = int(msg.is_remote_frame)
-    if msg.is_extended_id:
-        ident = msg.arbitration_id & 0x1FFF_FFFF
+    return _data_frame_bits(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.dlc, bytes(msg.data))
+
+
+@functools.lru_cache(maxsize=4096)
+def _data_frame_bits(arbitration_id: int, extended: bool, remote: bool, dlc: int, data: bytes) -> int:
+    """:func:`frame_bits` of a data or remote frame, memoized: the cyclic traffic repeats (≈ 24 µs
+    per uncached frame from Python, on the server's hot path)."""
+    rtr = int(remote)
+    if extended:
+        ident = arbitration_id & 0x1FFF_FFFF
         head = [0, *_bits(ident >> 18, 11), 1, 1, *_bits(ident & 0x3FFFF, 18), rtr, 0, 0]
     else:
-        head = [0, *_bits(msg.arbitration_id & 0x7FF, 11), rtr, 0, 0]
-    bits = head + _bits(msg.dlc, 4)
+        head = [0, *_bits(arbitration_id & 0x7FF, 11), rtr, 0, 0]
+    bits = head + _bits(dlc, 4)
     if not rtr:
-        for byte in msg.data[: msg.dlc]:
+        for byte in data[:dlc]:
             bits += _bits(byte, 8)
     bits += _bits(_crc15(bits), 15)
     return len(bits) + _stuff_bits(bits) + 1 + 2 + 7 + 3
@@ -335,11 +344,19 @@ class TapBus(can.BusABC):
     ``send`` puts a frame on the server's bus (every other endpoint receives it); ``recv``
     returns frames sent by the other endpoints. The server stamps ``timestamp`` and
     ``channel`` of each frame; received messages are shared between taps — do not modify them.
+
+    With ``listener`` the tap has no inbox: the server calls ``listener(msg)`` in the thread that
+    put the frame on the bus (a TCP client's: the server's I/O thread), after every other endpoint
+    got it and outside the server's lock, so the listener may send. The drives use that to answer
+    a SYNC without a thread hand-over.
     """
 
-    def __init__(self, server: SocketcandServer, name: str, **kwargs: Any):
+    def __init__(
+        self, server: SocketcandServer, name: str, listener: Callable[[can.Message], None] | None = None, **kwargs: Any
+    ):
         self._server = server
         self.name = name
+        self.listener = listener
         self._inbox: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
         self.channel_info = f"tap {name} on {server.channel}"
         super().__init__(channel=server.channel, **kwargs)
@@ -500,9 +517,9 @@ class SocketcandServer:
 
     # in-process endpoints
 
-    def open_tap(self, name: str = "tap") -> TapBus:
-        """A new in-process endpoint on this bus."""
-        tap = TapBus(self, name)
+    def open_tap(self, name: str = "tap", listener: Callable[[can.Message], None] | None = None) -> TapBus:
+        """A new in-process endpoint on this bus (``listener``: called with each frame, see :class:`TapBus`)."""
+        tap = TapBus(self, name, listener)
         with self._bus_lock:
             self._taps.append(tap)
         return tap
@@ -514,6 +531,7 @@ class SocketcandServer:
 
     def dispatch(self, msg: can.Message, source: object = None) -> None:
         """Put ``msg`` on the bus: stamp, count, log, deliver to every endpoint but ``source``."""
+        listeners: list[Callable[[can.Message], None]] = []
         with self._bus_lock:
             now = time.monotonic()
             msg.timestamp = time.time()
@@ -527,7 +545,12 @@ class SocketcandServer:
                     client.write(line)
             for tap in self._taps:
                 if tap is not source:
-                    tap._deliver(msg)
+                    if tap.listener is not None:
+                        listeners.append(tap.listener)
+                    else:
+                        tap._deliver(msg)
+        for listener in listeners:
+            listener(msg)
 
     def send_error(self, error_class: int = CAN_ERR_BUSOFF) -> None:
         """Broadcast an error frame of SocketCAN ``error_class`` (e.g. 0x040 bus-off)."""

@@ -38,18 +38,27 @@ class _Frozen(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 
 class BusConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
-    """The python-can bus: ``interface`` and its arguments; ``bitrate`` bit/s for the load figures."""
+    """The python-can bus: ``interface`` and its arguments; ``bitrate`` bit/s for the load figures;
+    ``tcp_tune`` (socketcand) sets TCP_NODELAY / TCP_QUICKACK on the client socket — without it
+    Nagle's algorithm holds a SYNC behind the RPDOs until the server's delayed ACK (up to 40 ms)."""
 
     interface: Literal["socketcand", "socketcan", "virtual"] = "socketcand"
     channel: str = "can0"
     host: str = "127.0.0.1"
     port: Annotated[int, msgspec.Meta(ge=1, le=65535)] = 29536
     bitrate: Annotated[int, msgspec.Meta(ge=10_000, le=1_000_000)] = 1_000_000
+    tcp_tune: bool = True
 
     def bus_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``can.Bus`` for this link."""
         if self.interface == "socketcand":
-            return {"interface": "socketcand", "channel": self.channel, "host": self.host, "port": self.port}
+            return {
+                "interface": "socketcand",
+                "channel": self.channel,
+                "host": self.host,
+                "port": self.port,
+                "tcp_tune": self.tcp_tune,
+            }
         return {"interface": self.interface, "channel": self.channel}
 
 

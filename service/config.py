@@ -2,7 +2,9 @@
 
 :class:`MpcConfig` is a frozen :class:`msgspec.Struct`; unknown keys, wrong
 types and out-of-range values raise :class:`core.errors.ConfigError` naming the
-key path (e.g. ``$.weights.position``). Defaults are the paper's Table I.
+key path (e.g. ``$.weights.position``). The struct defaults are the paper's Table I
+(and 0 for the weights the paper does not have); ``configs/mpc.toml`` ships the
+measured deviations (documented there with their numbers).
 """
 
 from __future__ import annotations

@@ -30,7 +30,15 @@ Cost (Table I, terminal V = Q): position (x, y) and z weighed separately (z defa
 0: the hop height is not the wheels' to control); ξ; the linear-velocity error
 weighed in the world frame, ``(v − v_ref)ᵀ W_v (v − v_ref)`` with ``v = R v_body``,
 i.e. the body-frame block ``R̄ᵀ W_v R̄`` about the rollout's orientation R̄, with a
-separate vertical weight (default 0); ω; wheel torques.
+separate vertical weight (default 0); ω; wheel torques. Beyond Table I: the wheel rates θ̇
+and ℓ̇ (target 0), and the robot's angular momentum about its centre of mass,
+``w_H ‖K z[10:20]‖²`` (target 0) with K the centroidal map in the body frame at the measured
+state (:meth:`Mpc.momentum_map`). In flight that momentum is conserved, so the term never
+competes with attitude control; only the ground changes it, at touchdown and in stance, so
+the MPC chooses landing attitudes and rates (and stance torques) that do not pump momentum
+into the wheels. Without it, translating at 0.4 m/s wound the wheels up by ≈ 70 rad/s per
+hop (the body lands with ω ≈ 0, the stance pivots it at ≈ v/L, and re-uprighting it in flight
+stores that in the wheels) until they saturated at 600 rad/s and the robot fell.
 
 Foot. The cable force is not optimized (as in the paper). The low level regulates the
 foot between impacts; the model sees it as a known force per node: in flight the
@@ -372,7 +380,8 @@ class Mpc:
         qs[0], vs[0] = q0, v0
         out = Rollout(qs, vs)
         q, v = q0, v0
-        for k, (mode, force, dt, impact) in enumerate(zip(sched.modes, forces.tolist(), sched.dts.tolist(), sched.impacts)):
+        steps = zip(sched.modes[: self.n], forces.tolist(), sched.dts.tolist(), sched.impacts, strict=True)
+        for k, (mode, force, dt, impact) in enumerate(steps):
             q, v = self.step(mode, q, v, inputs[k], force, dt)
             if impact is not None:
                 q[rm.foot_q] = max(q[rm.foot_q], 0.0)
@@ -571,9 +580,6 @@ class Mpc:
         Q[:, 13 + idx, 13 + idx] = w.angular_velocity
         Q[:, 16 + idx, 16 + idx] = w.wheel_speed
         Q[:, 19, 19] = w.foot_velocity
-        if w.angular_momentum > 0.0:
-            k = h.momentum_map[:, 3:]
-            Q[:, 13:20, 13:20] += w.angular_momentum * (k.T @ k)
         r = rots[1:]
         rt = r.transpose(0, 2, 1)
         Q[:, 10:13, 10:13] = rt @ self._w_vel @ r
@@ -582,7 +588,26 @@ class Mpc:
             z_ref[:, 3:6] = chart.chart_xi_batch(h.quat_ref[1:, [1, 2, 3, 0]], h.bases[1:])
         z_ref[:, 0:3] = h.pos_ref[1:]
         z_ref[:, 13:16] = h.omega_ref[1:]
+        if w.angular_momentum > 0.0:
+            self._add_momentum_cost(Q, z_ref, h.momentum_map[:, 3:], w.angular_momentum)
         return Q, z_ref
+
+    @staticmethod
+    def _add_momentum_cost(Q: np.ndarray, z_ref: np.ndarray, k: np.ndarray, weight: float) -> None:
+        """Add ``weight ‖K z[13:20]‖²`` (angular momentum about the CoM, target 0) to the stage
+        costs, in place. The QP takes one target per knot, so the velocity block's target
+        becomes r' with ``(Q_b + Q_H) r' = Q_b r`` (Q_b the block without the momentum term,
+        Q_H = weight KᵀK): ``(z − r')ᵀ(Q_b + Q_H)(z − r') = (z − r)ᵀ Q_b (z − r) + weight ‖K z‖²
+        + const`` (exact: the range of Q_b lies in that of Q_b + Q_H). Only knots with a
+        nonzero target (flips: ω_ref ≠ 0) need the solve."""
+        qh = weight * (k.T @ k)
+        qb = Q[:, 13:20, 13:20].copy()
+        Q[:, 13:20, 13:20] += qh
+        rv = z_ref[:, 13:20]
+        moving = np.flatnonzero(np.any(rv != 0.0, axis=1))
+        if moving.size:
+            rhs = np.einsum("nij,nj->ni", qb[moving], rv[moving])
+            z_ref[moving, 13:20] = np.einsum("nij,nj->ni", np.linalg.pinv(Q[moving, 13:20, 13:20]), rhs)
 
     # ------------------------------------------------------------------ results
 

@@ -116,7 +116,13 @@ class QpProblem:
         cls, P: sp.spmatrix | sp.sparray, q: np.ndarray, A: sp.spmatrix | sp.sparray, l: np.ndarray, u: np.ndarray
     ) -> QpProblem:
         """A problem from scipy sparse P (upper triangle) and A."""
-        return cls(CscArrays.of(P), np.asarray(q, dtype=float), CscArrays.of(A), np.asarray(l, dtype=float), np.asarray(u, dtype=float))
+        return cls(
+            CscArrays.of(P),
+            np.asarray(q, dtype=float),
+            CscArrays.of(A),
+            np.asarray(l, dtype=float),
+            np.asarray(u, dtype=float),
+        )
 
     def save(self, path: Path | str) -> None:
         """Write the problem to an ``.npz`` file (pattern and values, loss-free)."""

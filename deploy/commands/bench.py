@@ -63,14 +63,14 @@ def run_mpc(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run_hil(args: argparse.Namespace) -> dict[str, Any]:
-    """The ``hil`` target: the plant (real time, robot on its stand) and the canopen lowlevel loop
-    (armed, drives enabled, 500 Hz) in this process over the socketcand bus for ``--seconds``.
+    """The ``hil`` target: the plant (real time, robot on its stand) in its own process
+    (:class:`hil.remote.PlantProcess`, as ``archer hil``) and the canopen lowlevel loop (armed,
+    drives enabled, 500 Hz) in this one, over the socketcand bus, for ``--seconds``.
 
     ``realtime_factor`` simulated / wall time of the plant; ``sync_to_tpdo_ms`` SYNC sent → last
     TPDO1 received (complete cycles); ``cycles_completed_fraction`` cycles with every TPDO1 in
     time over the nominal cycles of the run (skipped periods count as not completed);
-    ``bus_load_fraction`` bits on the wire / (bitrate × duration). Both ends share one
-    interpreter here, so the figures are a lower bound for two processes.
+    ``bus_load_fraction`` bits on the wire / (bitrate × duration).
     """
     import tempfile
     import time
@@ -79,19 +79,19 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
 
     from core.params import load_robot
     from hil.config import load_hil_config
-    from hil.plant import Plant
+    from hil.remote import PlantProcess
     from lowlevel.backends.canopen import CanopenBackend
     from lowlevel.canopen_config import load_canopen_config
     from lowlevel.config import load_lowlevel_config
     from lowlevel.loop import LowlevelLoop
 
     robot = load_robot(args.limits)
-    with tempfile.TemporaryDirectory() as tmp:
-        plant = Plant(robot, load_hil_config(overrides=['hil.plant.stand="always"']), port=0, imu_link=f"{tmp}/imu")
-        plant.start()
+    hil_config = load_hil_config(overrides=['hil.plant.stand="always"', f'hil.limits="{args.limits}"'])
+    with tempfile.TemporaryDirectory() as tmp, PlantProcess() as plant:
+        info = plant.open(hil_config, imu_link=f"{tmp}/imu")
         overrides = [
-            f"canopen.bus.port={plant.port}",
-            f"canopen.imu.path={plant.imu_link}",
+            f"canopen.bus.port={info.port}",
+            f"canopen.imu.path={info.imu_link}",
             'canopen.mocap.source="none"',
         ]
         backend = CanopenBackend(robot, config=load_canopen_config(overrides=overrides))
@@ -111,7 +111,7 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
             stats1 = plant.stats()
         finally:
             backend.close()
-            plant.stop()
+            plant.close_plant()
     latencies = np.array(list(backend.stats.sync_to_tpdo)[n_lat:]) * 1e3
     nominal = wall * backend.config.rate_hz
     return {
@@ -121,9 +121,10 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
             "p99": float(np.percentile(latencies, 99)) if latencies.size else None,
         },
         "cycles_completed_fraction": (backend.stats.complete - cycles0[1]) / nominal,
-        "bus_load_fraction": (stats1.bus.bits - stats0.bus.bits) / (plant.server.bitrate * wall),
+        "bus_load_fraction": (stats1.bus.bits - stats0.bus.bits) / (hil_config.bus.bitrate * wall),
         "rate_hz": backend.config.rate_hz,
         "seconds": wall,
+        "supervisor": loop.supervisor.state,
     }
 
 

@@ -38,12 +38,16 @@ for ``drive_heartbeat_timeout_ms`` → ``heartbeat_lost``; a heartbeat not OPERA
 **Enable / disable**: :meth:`set_enabled` (True) runs the CiA 402 bring-up on the PDO channel
 (fault reset 0x00 → 0x80 if needed, then 0x06 → 0x07 → 0x0F, one SYNC per step, each drive
 advanced from the state its statusword reports) until every drive is OPERATION ENABLED or
-``enable_timeout`` s (then fault ``enable_failed``); False sends controlword 0x00 (disable
+``enable_timeout`` s (of SYNC time in lockstep; then fault ``enable_failed``); False sends controlword 0x00 (disable
 voltage); :meth:`quick_stop` 0x02. Torque is zero in every RPDO unless enabled.
 
 **Robot time** is the backend's monotonic clock from :meth:`start` (the SYNC instant of each
 cycle); with ``lockstep=True`` (tests against ``archer hil --lockstep``) it is cycles × period
-and nothing sleeps: the plant advances one period per SYNC. Mocap samples come from an
+and nothing sleeps: the plant advances one period per SYNC. Lockstep also puts the heartbeats on
+SYNC time: the master heartbeat goes out every ``master_heartbeat_ms`` worth of SYNCs (instead
+of ``send_periodic`` on the wall clock), the drives' heartbeats are timed by SYNCs sent, and
+while commissioning waits for heartbeats it sends SYNCs — the lockstep plant's drives tick only
+on SYNC, so no detector on either side depends on how the processes are scheduled. Mocap samples come from an
 injected :class:`MocapSource` (:class:`MocapBuffer`; :func:`open_canopen_backend` subscribes
 the ``mocap`` topic when configured): a sample published with ``latency`` L was taken L s
 before it arrived.
@@ -104,8 +108,9 @@ EMCY_NAMES = {
     0x8220: "PDO length exceeded",
     0xFF20: "STO",
 }
-#: s a lockstep master waits for the TPDOs of a SYNC (the plant runs its physics first).
-LOCKSTEP_TPDO_WAIT = 1.0
+#: s a lockstep master waits for the TPDOs of a SYNC (the plant runs its physics first): a bound
+#: for a stalled plant process, not a timing requirement.
+LOCKSTEP_TPDO_WAIT = 5.0
 #: SocketCAN error class bit of a bus-off.
 CAN_ERR_BUSOFF = 0x040
 
@@ -354,6 +359,8 @@ class CanopenBackend:
         self._mocap_reading: tuple[FloatArray, float] | None = None
         self._bus_error = False
         self._closed = False
+        self._syncs = 0
+        self._next_heartbeat = 0.0
 
     # ------------------------------------------------------------------ commissioning
 
@@ -365,6 +372,7 @@ class CanopenBackend:
             raise LowlevelError("canopen: the backend was closed; open a new one")
         cfg = self.config
         logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
+        logging.getLogger("canopen").setLevel(logging.WARNING)
         try:
             self._bus = can.Bus(**cfg.bus.bus_kwargs())
         except (can.CanError, OSError, TimeoutError) as exc:
@@ -387,8 +395,11 @@ class CanopenBackend:
                 time.sleep(0.005)
         for drive in self.drives:
             self._commission(network, drive)
-        master = cia301.heartbeat_frame(cfg.master_node_id, NmtState.OPERATIONAL)
-        self._heartbeat = self._bus.send_periodic(master, cfg.master_heartbeat_ms / 1000.0)
+        if self.lockstep:
+            self._next_heartbeat = self._bus_time()
+        else:
+            master = cia301.heartbeat_frame(cfg.master_node_id, NmtState.OPERATIONAL)
+            self._heartbeat = self._bus.send_periodic(master, cfg.master_heartbeat_ms / 1000.0)
         states: dict[int, int] = {}
         for drive in self.drives:
             network.subscribe(cia301.HEARTBEAT_BASE + drive.node, self._state_listener(states))
@@ -406,7 +417,7 @@ class CanopenBackend:
         self._open_imu()
         self._t0 = self._clock()
         self._cycle = 0
-        now = self._clock()
+        now = self._bus_time()
         for drive in self.drives:
             drive.hb_t = now
             drive.t_position = 0.0
@@ -430,11 +441,14 @@ class CanopenBackend:
         return f"canopen: no {what} from drive node(s) {missing} within {self.config.boot_timeout:g} s"
 
     def _wait(self, done: Callable[[], bool], timeout: float, message: Callable[[], str]) -> None:
+        """Until ``done()`` (frames handled by the canopen notifier); lockstep: SYNCs meanwhile."""
         deadline = time.monotonic() + timeout
         while not done():
             if time.monotonic() > deadline:
                 self.close()
                 raise LowlevelError(message())
+            if self.lockstep:
+                self._send_sync()
             time.sleep(0.005)
 
     def _commission(self, network: canopen.Network, drive: DriveView) -> None:
@@ -575,6 +589,20 @@ class CanopenBackend:
     def _robot_time(self) -> float:
         return self._cycle * self.period_s if self.lockstep else self._clock() - self._t0
 
+    def _bus_time(self) -> float:
+        """Heartbeat time base (s): SYNCs sent × period in lockstep, else the monotonic clock."""
+        return self._syncs * self.period_s if self.lockstep else self._clock()
+
+    def _send_sync(self) -> None:
+        """SYNC; in lockstep preceded by the master heartbeat when it is due on SYNC time."""
+        assert self._bus is not None
+        if self.lockstep and self._heartbeat is None and self._bus_time() >= self._next_heartbeat - 1e-9:
+            cfg = self.config
+            self._bus.send(cia301.heartbeat_frame(cfg.master_node_id, NmtState.OPERATIONAL))
+            self._next_heartbeat = self._bus_time() + cfg.master_heartbeat_ms / 1000.0
+        self._bus.send(cia301.sync_frame())
+        self._syncs += 1
+
     def _sync_once(self, *, record: bool) -> None:
         assert self._bus is not None
         bus = self._bus
@@ -586,7 +614,7 @@ class CanopenBackend:
             self._cycle += 1
         if record:
             self._t = self._robot_time()
-        bus.send(cia301.sync_frame())
+        self._send_sync()
         wait = self.config.tpdo_timeout_ms * 1e-3
         deadline = t_sync + (max(wait, LOCKSTEP_TPDO_WAIT) if self.lockstep else wait)
         pending = {d.node for d in self.drives}
@@ -675,7 +703,7 @@ class CanopenBackend:
         self._fault(f"emcy_0x{emcy.code:04X}", f"node {emcy.node} {name} (error register 0x{emcy.register:02X})")
 
     def _on_heartbeat(self, drive: DriveView, state: NmtState) -> None:
-        drive.hb_t = self._clock()
+        drive.hb_t = self._bus_time()
         drive.hb_fault = False
         if state is not NmtState.OPERATIONAL and drive.hb_state is NmtState.OPERATIONAL:
             self._fault("nmt_state", f"node {drive.node} heartbeat reports {state.name} (expected OPERATIONAL)")
@@ -725,7 +753,7 @@ class CanopenBackend:
                 self._fault("mocap_lost", f"no mocap sample for {1e3 * (self._t - self._mocap_t_last):.0f} ms")
 
     def _check_health(self) -> None:
-        now = self._clock()
+        now = self._bus_time()
         timeout = self.config.drive_heartbeat_timeout_ms / 1000.0
         for drive in self.drives:
             if drive.hb_t is not None and now - drive.hb_t > timeout and not drive.hb_fault:
@@ -791,7 +819,7 @@ class CanopenBackend:
                 drive.controlword = CW_DISABLE_VOLTAGE
             self._send_controlwords()
             return
-        deadline = time.monotonic() + self.config.enable_timeout
+        deadline = self._bus_time() + self.config.enable_timeout
         while True:
             self._sync_once(record=False)
             if all(d.state is State402.OPERATION_ENABLED for d in self.drives) and all(
@@ -799,7 +827,7 @@ class CanopenBackend:
             ):
                 self._enabled = True
                 return
-            if time.monotonic() > deadline:
+            if self._bus_time() > deadline:
                 stuck = ", ".join(
                     f"node {d.node} {d.state.name}" for d in self.drives if d.state is not State402.OPERATION_ENABLED
                 )
