@@ -218,7 +218,9 @@ class LinearizationPoint:
 class Horizon:
     """What one update fixes before the SQP: schedule, initial state (Pinocchio q, v), references
     per knot (positions, world velocities, orientations, body rates), chart bases (N+1, 4),
-    cable forces per step (N), wheel-rate bounds (N, 3)."""
+    cable forces per step (N), wheel-rate bounds (N, 3), the momentum map K (3, 10) at the
+    measured state, and the rollout-independent parts of the stage cost (``cost_q`` (N, 20, 20),
+    ``cost_ref`` (N, 20); see :meth:`Mpc.stage_cost_static`)."""
 
     sched: Schedule
     q0: np.ndarray
@@ -231,6 +233,8 @@ class Horizon:
     forces: np.ndarray
     wheel_hi: np.ndarray
     momentum_map: np.ndarray
+    cost_q: np.ndarray
+    cost_ref: np.ndarray
 
 
 class Mpc:
@@ -406,18 +410,25 @@ class Mpc:
         pos_ref, vel_ref, quat_ref = reference.sample(sched.times)
         quat_ref = _continuous(np.asarray(quat_ref, dtype=float))
         wheel_bound = np.maximum(float(self.robot.limits.wheel_speed_max), np.abs(v0[self.rm.wheel_v]))
+        pos_ref = np.asarray(pos_ref, dtype=float)
+        omega_ref = _body_rates(quat_ref, sched.dts)
+        bases = self.bases(quat_xyzw_to_wxyz(q0[3:7]), quat_ref)
+        momentum_map = self.momentum_map(q0)
+        cost_q, cost_ref = self.stage_cost_static(pos_ref, quat_ref, omega_ref, bases, momentum_map)
         return Horizon(
             sched=sched,
             q0=q0,
             v0=v0,
-            pos_ref=np.asarray(pos_ref, dtype=float),
+            pos_ref=pos_ref,
             vel_ref=np.asarray(vel_ref, dtype=float),
             quat_ref=quat_ref,
-            omega_ref=_body_rates(quat_ref, sched.dts),
-            bases=self.bases(quat_xyzw_to_wxyz(q0[3:7]), quat_ref),
+            omega_ref=omega_ref,
+            bases=bases,
             forces=self.foot_forces(state, sched),
             wheel_hi=np.tile(wheel_bound, (n, 1)),
-            momentum_map=self.momentum_map(q0),
+            momentum_map=momentum_map,
+            cost_q=cost_q,
+            cost_ref=cost_ref,
         )
 
     def affine_model(
@@ -568,8 +579,11 @@ class Mpc:
         Bd[sel, 3:6] = T @ Bd[sel, 3:6]
         cd[sel, 3:6] = np.einsum("nij,nj->ni", T, cd[sel, 3:6] - xi_a) + xi_b
 
-    def _cost(self, rots: np.ndarray, h: Horizon) -> tuple[np.ndarray, np.ndarray]:
-        """Stage weights Q (N, 20, 20) and targets (N, 20) for knots 1..N (``rots``: R(q̄_k) of the rollout)."""
+    def stage_cost_static(
+        self, pos_ref: np.ndarray, quat_ref: np.ndarray, omega_ref: np.ndarray, bases: np.ndarray, k: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The parts of the stage weights Q (N, 20, 20) and targets (N, 20) of knots 1..N that
+        do not depend on the rollout (all but the linear-velocity block), once per update."""
         n, nz = self.n, self.rm.nz
         w = self.config.weights
         Q = np.zeros((n, nz, nz))
@@ -580,16 +594,23 @@ class Mpc:
         Q[:, 13 + idx, 13 + idx] = w.angular_velocity
         Q[:, 16 + idx, 16 + idx] = w.wheel_speed
         Q[:, 19, 19] = w.foot_velocity
+        if self.config.chart == "single":
+            z_ref[:, 3:6] = chart.chart_xi_batch(quat_ref[1:, [1, 2, 3, 0]], bases[1:])
+        z_ref[:, 0:3] = pos_ref[1:]
+        z_ref[:, 13:16] = omega_ref[1:]
+        if w.angular_momentum > 0.0:
+            self._add_momentum_cost(Q, z_ref, k[:, 3:], w.angular_momentum)
+        return Q, z_ref
+
+    def _cost(self, rots: np.ndarray, h: Horizon) -> tuple[np.ndarray, np.ndarray]:
+        """Stage weights Q (N, 20, 20) and targets (N, 20) for knots 1..N (``rots``: R(q̄_k) of the
+        rollout): the update's static parts plus the world-frame velocity block about the rollout."""
+        Q = h.cost_q.copy()
+        z_ref = h.cost_ref.copy()
         r = rots[1:]
         rt = r.transpose(0, 2, 1)
         Q[:, 10:13, 10:13] = rt @ self._w_vel @ r
         z_ref[:, 10:13] = np.einsum("nij,nj->ni", rt, h.vel_ref[1:])
-        if self.config.chart == "single":
-            z_ref[:, 3:6] = chart.chart_xi_batch(h.quat_ref[1:, [1, 2, 3, 0]], h.bases[1:])
-        z_ref[:, 0:3] = h.pos_ref[1:]
-        z_ref[:, 13:16] = h.omega_ref[1:]
-        if w.angular_momentum > 0.0:
-            self._add_momentum_cost(Q, z_ref, h.momentum_map[:, 3:], w.angular_momentum)
         return Q, z_ref
 
     @staticmethod

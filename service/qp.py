@@ -382,7 +382,7 @@ class QpBuilder:
         rows = self.cost_rows
         nc = len(rows)
         Gc = G[:, rows, :]  # (N, nc, nv): the weighted rows only
-        QG = np.matmul(Q[:, rows][:, :, rows], Gc)
+        QG = np.matmul(Q[:, rows[:, None], rows], Gc)
         H = Gc.reshape(n * nc, nv).T @ QG.reshape(n * nc, nv)
         diag = self._diag
         H[diag, diag] += np.tile(rdiag, n)

@@ -25,7 +25,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="twin sensor-noise seed")
     p.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override lowlevel.toml"
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override lowlevel.toml (canopen.* keys: configs/canopen.toml)",
     )
     zenoh_session.add_arguments(p)
     p.set_defaults(func=run)
@@ -42,12 +47,18 @@ def run(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         raise SystemExit("archer lowlevel: --duration must be > 0 s")
     robot = load_robot(args.limits)
-    config = load_lowlevel_config(overrides=tuple(args.overrides))
+    canopen_overrides = tuple(o for o in args.overrides if o.startswith("canopen."))
+    config = load_lowlevel_config(overrides=tuple(o for o in args.overrides if not o.startswith("canopen.")))
     options: dict[str, object] = {}
     if args.backend == "twin":
         options = {"seed": args.seed, "realtime": not args.lockstep}
     elif args.backend == "canopen":
-        options = {"lockstep": args.lockstep, "zenoh_config": args.zenoh_config, "robot_id": args.robot}
+        options = {
+            "lockstep": args.lockstep,
+            "zenoh_config": args.zenoh_config,
+            "robot_id": args.robot,
+            "overrides": canopen_overrides,
+        }
     backend = open_backend(args.backend, robot, **options)
     loop = LowlevelLoop(
         robot,
