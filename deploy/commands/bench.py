@@ -28,6 +28,7 @@ TARGETS: dict[str, str] = {
     "mpc": "deploy.commands.bench:run_mpc",
     "hil": "deploy.commands.bench:run_hil",
     "e2e": "deploy.e2e_bench:run_e2e",
+    "loop": "deploy.loop_bench:run_loop",
 }
 
 _THREADS_ENV = "OPENBLAS_NUM_THREADS"
@@ -38,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("target", choices=(*TARGETS, "all"), help="what to measure ('all' runs every available target)")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     p.add_argument("--updates", type=int, default=300, help="mpc: measured updates (default 300)")
-    p.add_argument("--seconds", type=float, default=5.0, help="hil: measured seconds (default 5)")
+    p.add_argument("--seconds", type=float, default=5.0, help="hil, loop: measured seconds (default 5)")
     p.add_argument("--limits", choices=("sim", "hardware"), default="sim", help="robot limits profile (default sim)")
     p.add_argument(
         "--set",

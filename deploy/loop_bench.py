@@ -1,0 +1,69 @@
+"""``archer bench loop``: the lowlevel loop's real period at 1 kHz over the twin, with its Zenoh node.
+
+The loop runs exactly as ``archer lowlevel --backend twin --autostart`` does
+(:class:`lowlevel.node.LowlevelNode` publishing ``state``, ``truth`` and
+``lowlevel/status`` on a private loopback Zenoh endpoint), ARMED with the robot on
+its stand (no MPC: this measures the loop, not the plan). Each cycle's wall-clock
+start is recorded; an overrun is a period longer than 1.5 nominal periods.
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from core.params import load_robot
+from deploy.zenoh_session import open_session
+from lowlevel.backends import open_backend
+from lowlevel.config import load_lowlevel_config
+from lowlevel.loop import LowlevelLoop
+from lowlevel.node import LowlevelNode
+
+#: A period above this many nominal periods is an overrun.
+OVERRUN_FACTOR = 1.5
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def run_loop(args: argparse.Namespace) -> dict[str, Any]:
+    """Run the loop for ``args.seconds`` s of robot time; period percentiles (ms) and overrun fraction."""
+    robot = load_robot(args.limits)
+    config = load_lowlevel_config()
+    backend = open_backend("twin", robot, realtime=True)
+    loop = LowlevelLoop(robot, config, backend, autostart=True)
+    starts: list[float] = []
+    cycle = loop.cycle
+
+    def timed_cycle() -> Any:
+        starts.append(time.monotonic())
+        return cycle()
+
+    loop.cycle = timed_cycle  # type: ignore[method-assign]
+    with open_session(endpoint=f"tcp/127.0.0.1:{_free_port()}") as session:
+        node = LowlevelNode(loop, session, robot_id="bench")
+        thread = threading.Thread(target=node.run, kwargs={"duration": float(args.seconds)})
+        thread.start()
+        thread.join()
+        node.close()
+    periods_ms = 1e3 * np.diff(np.asarray(starts))
+    nominal_ms = 1e3 * config.dt
+    return {
+        "period_ms": {
+            "p50": round(float(np.percentile(periods_ms, 50)), 4),
+            "p99": round(float(np.percentile(periods_ms, 99)), 4),
+            "max": round(float(np.max(periods_ms)), 4),
+        },
+        "overrun_fraction": round(float(np.mean(periods_ms > OVERRUN_FACTOR * nominal_ms)), 5),
+        "nominal_ms": nominal_ms,
+        "cycles": int(periods_ms.size + 1),
+        "late_physics_steps": int(getattr(backend, "late_steps", 0)),
+    }

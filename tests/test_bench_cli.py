@@ -1,0 +1,37 @@
+"""`archer bench` prints one JSON object with the DESIGN's keys (numbers are measured, not asserted)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from support import ROOT
+
+
+def _bench(*args: str) -> dict:
+    out = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "bench", *args, "--json"],
+        cwd=ROOT, capture_output=True, text=True, timeout=600, check=True,
+    )  # fmt: skip
+    lines = [line for line in out.stdout.splitlines() if line.strip()]
+    assert len(lines) == 1, out.stdout
+    result: dict = json.loads(lines[0])
+    return result
+
+
+def test_bench_mpc_reports_update_stages_and_kernel_floor() -> None:
+    result = _bench("mpc", "--updates", "20")
+    assert {"update_ms", "stages_ms", "kernel_floor_ms", "ratio_to_floor", "N", "sqp_iterations"} <= set(result)
+    assert result["N"] == 20 and result["sqp_iterations"] == 2
+    assert 0.0 < result["update_ms"]["p50"] <= result["update_ms"]["p99"]
+    assert result["ratio_to_floor"] > 1.0  # the floor is part of the update
+    assert {"linearize", "discretize", "qp_solve"} <= set(result["stages_ms"])
+
+
+def test_bench_loop_reports_periods_and_overruns() -> None:
+    result = _bench("loop", "--seconds", "1")
+    assert set(result["period_ms"]) == {"p50", "p99", "max"}
+    assert 0.0 < result["period_ms"]["p50"] <= result["period_ms"]["p99"] <= result["period_ms"]["max"]
+    assert 0.0 <= result["overrun_fraction"] <= 1.0
+    assert result["cycles"] > 100
