@@ -147,9 +147,12 @@ class LowlevelController:
         """The latest state estimate (wire ``State`` field names)."""
         return self.estimator.estimate
 
-    def set_plan(self, plan: PlanLike) -> None:
-        """Hand over a new plan; a malformed one raises :class:`~lowlevel.errors.PlanError` and is not kept."""
-        self.tracker.set_plan(plan)
+    def set_plan(self, plan: PlanLike, received_t: float | None = None) -> None:
+        """Hand over a new plan taken at robot time ``received_t`` (default ``plan.t``).
+
+        A malformed one raises :class:`~lowlevel.errors.PlanError` and is not kept.
+        """
+        self.tracker.set_plan(plan, received_t)
 
     def loop_stats(self) -> LoopStats:
         """Period p50/p99/max (ms) over the window, overruns and cycles since reset."""

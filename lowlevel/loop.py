@@ -137,8 +137,16 @@ class LowlevelLoop:
         return self.last
 
     def _take_plan(self, plan: messages.Plan, t: float) -> None:
+        """Hand a plan to the controller and the supervisor.
+
+        The age limit (``plan_deadline``) counts from the robot time ``t`` the plan was
+        taken: a 100 Hz service whose plans take ~10–20 ms to arrive would otherwise
+        leave a 30 ms limit counted from the state's time no margin at all. How stale
+        the plan's source state may be is the service's ``deadline`` (its publish time
+        plus ``deadline_s``), which the plan carries and both checks honour.
+        """
         try:
-            self.controller.set_plan(plan)
+            self.controller.set_plan(plan, received_t=t)
         except PlanError as exc:
             self.plan_errors += 1
             self.supervisor.plan_invalid(t, f"invalid plan: {exc}")
@@ -146,7 +154,7 @@ class LowlevelLoop:
         if plan.flagged:
             self.supervisor.plan_invalid(t, f"plan flagged by the service ({plan.status})")
             return
-        self.supervisor.plan_received(t, plan_t=plan.t, deadline=plan.deadline)
+        self.supervisor.plan_received(t, plan_t=t, deadline=plan.deadline)
         if self.supervisor.state == RUNNING and not self._released:
             release = getattr(self.backend, "release", None)
             if release is not None:

@@ -11,7 +11,7 @@ torque inputs ``u_k`` (N·m) over the intervals. At τ in ``[t_k, t_{k+1})``,
 (zero-order hold of the inputs, as the MPC's discretization assumes). Before
 ``t_0`` the first knot is held. The plan is **not used** (``sample`` returns
 ``None``, the caller falls back to attitude hold) when it is stale — ``τ`` past
-its ``deadline``, past its last knot, or older than ``max_age`` s (``τ − plan.t``)
+its ``deadline``, past its last knot, or held longer than ``max_age`` s since it was taken
 — or when the MPC ``flagged`` it (a shifted plan after a failed solve).
 """
 
@@ -77,9 +77,10 @@ class _Arrays:
     inputs: FloatArray
     deadline: float
     flagged: bool
+    received: float
 
 
-def _arrays(plan: PlanLike) -> _Arrays:
+def _arrays(plan: PlanLike, received: float | None) -> _Arrays:
     """The plan as checked numpy arrays; :class:`PlanError` on shapes, order or non-finite values."""
     times = np.asarray(plan.times, dtype=np.float64)
     n = times.shape[0] - 1 if times.ndim == 1 else -1
@@ -108,14 +109,15 @@ def _arrays(plan: PlanLike) -> _Arrays:
     t, deadline = float(plan.t), float(plan.deadline)
     if not (math.isfinite(t) and math.isfinite(deadline)):
         raise PlanError(f"plan.t ({plan.t!r}) and plan.deadline ({plan.deadline!r}) must be finite")
-    return _Arrays(t, times, modes, quats / norms[:, None], rates, inputs, deadline, bool(plan.flagged))
+    arrived = t if received is None else float(received)
+    return _Arrays(t, times, modes, quats / norms[:, None], rates, inputs, deadline, bool(plan.flagged), arrived)
 
 
 class PlanTracker:
     """Holds the latest plan; :meth:`sample` interpolates it at robot time τ (s).
 
-    ``max_age`` s: the oldest plan (τ − plan.t) still tracked, on top of the
-    plan's own deadline.
+    ``max_age`` s: the longest a plan is tracked after it was taken (τ − received,
+    received defaulting to plan.t), on top of the plan's own deadline.
     """
 
     def __init__(self, max_age: float) -> None:
@@ -138,11 +140,14 @@ class PlanTracker:
         """Drop the held plan."""
         self._plan = None
 
-    def set_plan(self, plan: PlanLike) -> None:
-        """Replace the held plan. Raises :class:`PlanError` (and keeps the old one) when malformed."""
+    def set_plan(self, plan: PlanLike, received_t: float | None = None) -> None:
+        """Replace the held plan, taken at robot time ``received_t`` (default: ``plan.t``).
+
+        Raises :class:`PlanError` (and keeps the old one) when malformed.
+        """
         self.plans_received += 1
         try:
-            self._plan = _arrays(plan)
+            self._plan = _arrays(plan, received_t)
         except PlanError:
             self.plans_rejected += 1
             raise
@@ -154,7 +159,7 @@ class PlanTracker:
     def is_stale(self, tau: float) -> bool:
         """True without a usable plan at τ: none, flagged, past its deadline, its end or ``max_age``."""
         p = self._plan
-        return p is None or p.flagged or tau > p.deadline or tau > float(p.times[-1]) or tau - p.t > self.max_age
+        return p is None or p.flagged or tau > p.deadline or tau > float(p.times[-1]) or tau - p.received > self.max_age
 
     def sample(self, tau: float) -> PlanSample | None:
         """``(q_d, ω_d, u_ff)`` at τ (s), or ``None`` when the plan is stale (see module doc)."""

@@ -227,9 +227,12 @@ class ServiceNode:
                 continue  # nothing new to plan from
             last_state_seq = state.seq
             seq += 1
-            self._update(state, setpoint, setpoint_status, seq)
+            self._update(state, state_wall, setpoint, setpoint_status, seq)
 
-    def _update(self, state: messages.State, setpoint: messages.Setpoint, setpoint_status: str, seq: int) -> None:
+    def _update(
+        self, state: messages.State, state_wall: float, setpoint: messages.Setpoint, setpoint_status: str, seq: int
+    ) -> None:
+        """Plan from ``state`` (received at monotonic ``state_wall``) and publish plan and stats."""
         reference = SetpointReference(setpoint, z=self.settings.state.initial_height)
         try:
             with self._lock:
@@ -256,7 +259,12 @@ class ServiceNode:
         if result.flagged:
             self.counts["qp_failures"] += 1
         try:
-            plan = messages.Plan(seq=seq, state_seq=state.seq, **result.plan_fields())
+            fields = result.plan_fields()
+            # Usable until deadline_s after it is published (robot time ≈ the state's t plus
+            # the time since that state arrived), not after the state it started from.
+            since_state = max(0.0, time.monotonic() - state_wall)
+            fields["deadline"] = state.t + since_state + self.mpc.config.deadline_s
+            plan = messages.Plan(seq=seq, state_seq=state.seq, **fields)
             self._pub_plan.put(messages.encode(plan))
             self.counts["plans"] += 1
         except WireError as exc:

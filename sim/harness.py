@@ -287,7 +287,10 @@ class Harness:
         steps = self.options.delay.steps(result.solve_ms, self.dt)
         failed = result.status in ("shifted", "fallback", "partial")
         qp_failures += int(failed)
-        plan = messages.Plan(seq=seq, state_seq=seq, **result.plan_fields())
+        fields = result.plan_fields()
+        # As the service process does: usable until deadline_s after it is published.
+        fields["deadline"] = state.t + steps * self.dt + self.mpc_config.deadline_s
+        plan = messages.Plan(seq=seq, state_seq=seq, **fields)
         stats = messages.MpcStats(
             seq=seq,
             t=t,
@@ -326,7 +329,7 @@ class Harness:
             while pending and pending[0][0] <= k:
                 record = pending.pop(0)[1]
                 try:
-                    self.lowlevel.set_plan(record.plan)
+                    self.lowlevel.set_plan(record.plan, received_t=t)
                 except CoreError:
                     record.accepted = False
                     plans_rejected += 1

@@ -87,7 +87,9 @@ class ProcessEntry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
     ``optional`` may exit with a warning; ``enabled`` false leaves it out;
     ``autostart_args`` appended when autostart is on; ``set`` KEY=VALUE strings
-    passed as ``--set`` (``cmd`` only); ``env`` extra environment.
+    passed as ``--set`` (``cmd`` only); ``env`` extra environment; ``nice`` the
+    scheduling niceness (0–19, via ``nice -n``): on a small machine the dashboard
+    and the recorder yield the CPU to the lowlevel and the MPC.
     """
 
     cmd: tuple[str, ...] = ()
@@ -97,6 +99,7 @@ class ProcessEntry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     autostart_args: tuple[str, ...] = ()
     set: tuple[str, ...] = ()
     env: dict[str, str] = {}
+    nice: Annotated[int, msgspec.Meta(ge=0, le=19)] = 0
 
     def __post_init__(self) -> None:
         if bool(self.cmd) == bool(self.argv):
@@ -264,8 +267,9 @@ def build_specs(
         if not entry.enabled or name in without:
             continue
         env = {ZENOH_CONFIG_ENV: str(zenoh_config), **entry.env}
+        niced = ("nice", "-n", str(entry.nice)) if entry.nice else ()
         if entry.argv:
-            spec = ProcessSpec(name, _substitute(name, entry.argv, values), env=env, optional=entry.optional)
+            spec = ProcessSpec(name, (*niced, *_substitute(name, entry.argv, values)), env=env, optional=entry.optional)
             out.append((spec, ()))
             continue
         sets = [*entry.set, *routed.get(name, ())]
@@ -278,7 +282,7 @@ def build_specs(
             *(arg for kv in sets for arg in ("--set", kv)),
             *(_substitute(name, entry.autostart_args, values) if autostart else ()),
         )
-        argv = (sys.executable, "-m", "deploy.cli", *command)
+        argv = (*niced, sys.executable, "-m", "deploy.cli", *command)
         out.append((ProcessSpec(name, argv, env=env, optional=entry.optional), command))
     if not out:
         raise DeployError(f"profile {profile_name!r}: every process is disabled or left out")
