@@ -20,6 +20,7 @@ import pytest
 
 from core import modelgen
 from core.params import Robot, load_robot
+from service.model import RobotModel
 
 
 class PinModel(NamedTuple):
@@ -58,3 +59,9 @@ def pin_model(robot: Robot) -> PinModel:
 @pytest.fixture(scope="session")
 def mj_model(robot: Robot) -> mujoco.MjModel:
     return build_mj_model(robot)
+
+
+@pytest.fixture(scope="module")
+def rm(robot: Robot) -> RobotModel:
+    """The MPC's Pinocchio robot model (one per test module: its data is scratch space)."""
+    return RobotModel(robot)

@@ -7,6 +7,8 @@ import shutil
 import socket
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 #: Debian's chromium (installed by .ci/run); browser tests skip without it.
 CHROMIUM = Path("/usr/bin/chromium")
@@ -51,3 +53,23 @@ def niced_chromium(tmp_path: Path) -> Path:
     path.write_text(f'#!/bin/sh\nexec {drop}nice -n 10 {CHROMIUM} "$@"\n')
     path.chmod(0o755)
     return path
+
+
+def random_unit_quat(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    return q / np.linalg.norm(q)
+
+
+def random_z(rng: np.random.Generator, xi_max: float = 2.5) -> np.ndarray:
+    """A random MPC chart state z ∈ R²⁰ with |ξ| ≤ xi_max, wheel angles in (−π, π), ℓ ∈ (0, 0.08)."""
+    z = np.zeros(20)
+    z[0:3] = rng.normal(size=3) + np.array([0.0, 0.0, 0.5])
+    xi = rng.normal(size=3)
+    z[3:6] = xi / np.linalg.norm(xi) * rng.uniform(0.0, xi_max)
+    z[6:9] = rng.uniform(-3.0, 3.0, size=3)
+    z[9] = rng.uniform(0.005, 0.08)
+    z[10:13] = rng.normal(size=3)
+    z[13:16] = rng.normal(size=3) * 2.0
+    z[16:19] = rng.normal(size=3) * 30.0
+    z[19] = rng.normal() * 0.5
+    return z

@@ -18,38 +18,13 @@ import math
 import numpy as np
 import pytest
 import scipy.linalg
+from support import random_unit_quat, random_z
 
-from core.params import Robot
 from service import chart, dynamics
 from service.discretize import THETA_16, discretize, expm_batch
 from service.errors import ModelError
 from service.linearize import linearize_mode
 from service.model import FLIGHT, GROUND, RobotModel
-
-
-def random_unit_quat(rng: np.random.Generator) -> np.ndarray:
-    q = rng.normal(size=4)
-    return q / np.linalg.norm(q)
-
-
-def random_z(rng: np.random.Generator, xi_max: float = 2.5) -> np.ndarray:
-    """A chart state with |ξ| ≤ xi_max, wheel angles in (−π, π), ℓ ∈ (0, 0.08) (as in test_mpc_model)."""
-    z = np.zeros(20)
-    z[0:3] = rng.normal(size=3) + np.array([0.0, 0.0, 0.5])
-    xi = rng.normal(size=3)
-    z[3:6] = xi / np.linalg.norm(xi) * rng.uniform(0.0, xi_max)
-    z[6:9] = rng.uniform(-3.0, 3.0, size=3)
-    z[9] = rng.uniform(0.005, 0.08)
-    z[10:13] = rng.normal(size=3)
-    z[13:16] = rng.normal(size=3) * 2.0
-    z[16:19] = rng.normal(size=3) * 30.0
-    z[19] = rng.normal() * 0.5
-    return z
-
-
-@pytest.fixture(scope="module")
-def rm(robot: Robot) -> RobotModel:
-    return RobotModel(robot)
 
 
 def horizon_models(rm: RobotModel, rng: np.random.Generator, n: int = 20):

@@ -10,36 +10,12 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 import pytest
+from support import random_unit_quat, random_z
 
 from core.params import Robot
 from service import chart, dynamics
 from service.errors import ModelError, ServiceError
 from service.model import FLIGHT, GROUND, LIFTOFF, TOUCHDOWN, RobotModel
-
-
-@pytest.fixture(scope="module")
-def rm(robot: Robot) -> RobotModel:
-    return RobotModel(robot)
-
-
-def random_unit_quat(rng: np.random.Generator) -> np.ndarray:
-    q = rng.normal(size=4)
-    return q / np.linalg.norm(q)
-
-
-def random_z(rng: np.random.Generator, xi_max: float = 2.5) -> np.ndarray:
-    """A chart state with |ξ| ≤ xi_max, wheel angles in (−π, π), ℓ ∈ (0, 0.08)."""
-    z = np.zeros(20)
-    z[0:3] = rng.normal(size=3) + np.array([0.0, 0.0, 0.5])
-    xi = rng.normal(size=3)
-    z[3:6] = xi / np.linalg.norm(xi) * rng.uniform(0.0, xi_max)
-    z[6:9] = rng.uniform(-3.0, 3.0, size=3)
-    z[9] = rng.uniform(0.005, 0.08)
-    z[10:13] = rng.normal(size=3)
-    z[13:16] = rng.normal(size=3) * 2.0
-    z[16:19] = rng.normal(size=3) * 30.0
-    z[19] = rng.normal() * 0.5
-    return z
 
 
 def test_model_indices_follow_pinocchio(rm: RobotModel) -> None:
