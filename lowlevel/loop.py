@@ -203,4 +203,10 @@ class LowlevelLoop:
                 foot_force=float(last.foot_force_n) if last else 0.0,
                 faults=self.supervisor.faults,
                 decode_errors=self.plan_errors,
+                drives=self._drive_statuses(),
             )
+
+    def _drive_statuses(self) -> tuple[messages.DriveStatus, ...]:
+        """The drives' CiA 402 states when the backend has drives (``canopen``), else none."""
+        statuses = getattr(self.backend, "drive_statuses", None)
+        return tuple(statuses()) if statuses is not None else ()

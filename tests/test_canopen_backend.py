@@ -161,6 +161,10 @@ def test_commissioning_bring_up_torque_and_quick_stop(robot: Robot, plant: Plant
 
         assert cycle_until(backend, commanded, np.array([0.5, -0.25, 0.0]), foot=100.0)
         assert backend.poll_faults() == []
+        statuses = backend.drive_statuses()  # what LowlevelStatus.drives carries to the dashboard
+        assert [d.node for d in statuses] == sorted(max_torque)
+        assert {d.state for d in statuses} == {"OPERATION_ENABLED"}
+        assert all(d.statusword & 0x6F == 0x27 for d in statuses)
         backend.quick_stop()
         assert cycle_until(
             backend, lambda: State402.OPERATION_ENABLED not in plant.drive_states().values(), np.full(3, 0.5), 100.0

@@ -72,6 +72,7 @@ import numpy as np
 import numpy.typing as npt
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
+from core import messages
 from core.params import Robot
 from lowlevel.canopen_config import CanopenConfig, DriveEntry, load_canopen_config
 from lowlevel.drivers import cia301
@@ -858,6 +859,19 @@ class CanopenBackend:
     def truth(self) -> None:
         """No ground truth on a bus."""
         return None
+
+    def drive_statuses(self) -> tuple[messages.DriveStatus, ...]:
+        """Each drive's CiA 402 state, statusword and last EMCY, for ``LowlevelStatus.drives``."""
+        return tuple(
+            messages.DriveStatus(
+                node=d.node,
+                state=d.state.name,
+                statusword=d.statusword & 0xFFFF,
+                last_emcy=d.last_emcy,
+                last_emcy_t=d.last_emcy_t,
+            )
+            for d in self.drives
+        )
 
     def drive_states(self) -> dict[int, State402]:
         """The CiA 402 state each drive last reported, by node."""
