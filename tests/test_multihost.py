@@ -69,12 +69,15 @@ def probe(argv: Sequence[str]) -> dict[str, Any]:
     p.add_argument("--until", default=None, help="stop early once lowlevel/status has shown this state")
     p.add_argument("--min-plans", type=int, default=0, help="with --until: also wait for this many plans")
     args = p.parse_args(argv)
-    seen: dict[str, Any] = {"states": 0, "plans": 0, "statuses": [], "alive": [], "arm_replies": []}
+    seen: dict[str, Any] = {"states": 0, "plans": 0, "statuses": [], "alive": [], "arm_replies": [], "touchdowns": 0}
     last_state: list[messages.State] = []
 
     def on_state(sample: zenoh.Sample) -> None:
         seen["states"] += 1
-        last_state[:] = [messages.decode(sample.payload.to_bytes(), messages.State)]
+        state = messages.decode(sample.payload.to_bytes(), messages.State)
+        if state.contact and last_state and not last_state[0].contact:
+            seen["touchdowns"] += 1
+        last_state[:] = [state]
 
     def on_plan(sample: zenoh.Sample) -> None:
         seen["plans"] += 1
@@ -296,6 +299,10 @@ def test_robot_and_desktop_over_tls_with_auth_and_acl(hosts: Hosts) -> None:
     assert "RUNNING" in {s[0] for s in running["statuses"]}, (running["statuses"], hosts.log("service")[-2000:])
     assert running["states"] > 0 and running["plans"] >= 5, running
     assert {"service", "lowlevel"} <= set(running["alive"])
+    # ... and the robot hops under them: touchdowns in the robot's state, seen on the desktop, no fault.
+    hopping = hosts.probe(configs["monitor"], seconds=4.0)
+    assert hopping["touchdowns"] >= 3, hopping
+    assert "FAULT" not in {s[0] for s in hopping["statuses"]}, hopping["statuses"]
 
     # 6. archer status on the desktop (monitor role) sees the whole stack across the hosts.
     status_cmd = ["-m", "deploy.cli", "status", "--json", *common, "--zenoh-config", str(configs["monitor"])]
