@@ -168,9 +168,9 @@ def dexp_inv_and_derivative(xi: FloatArray, omega: FloatArray) -> tuple[FloatArr
     skews = (np.concatenate([0.5 * xi, -0.5 * omega]).reshape(2 * n, 3) @ _SKEW_BASIS).reshape(2, n, 3, 3)
     jinv += skews[0]
     d += skews[1]
-    diag = np.arange(3)
-    jinv[:, diag, diag] += (1.0 - c * t2)[:, None]
-    d[:, diag, diag] += (c * xw)[:, None]
+    # diagonals through strided views (both stacks are fresh, contiguous arrays)
+    jinv.reshape(n, 9)[:, ::4] += (1.0 - c * t2)[:, None]
+    d.reshape(n, 9)[:, ::4] += (c * xw)[:, None]
     return jinv, d
 
 
@@ -213,8 +213,7 @@ def rotation_batch(quat_xyzw: FloatArray) -> FloatArray:
     w = quat_xyzw[:, 3]
     out = 2.0 * vec[:, :, None] * vec[:, None, :]
     out += ((2.0 * w)[:, None] * vec @ _SKEW_BASIS).reshape(-1, 3, 3)
-    diag = np.arange(3)
-    out[:, diag, diag] += (w * w - np.einsum("ni,ni->n", vec, vec))[:, None]
+    out.reshape(-1, 9)[:, ::4] += (w * w - np.einsum("ni,ni->n", vec, vec))[:, None]  # the diagonal (a view)
     return out
 
 

@@ -48,48 +48,58 @@ def expm_batch(x: FloatArray) -> FloatArray:
     if x.ndim != 3 or x.shape[1] != x.shape[2]:
         raise ModelError(f"expm_batch: expected a stack of square matrices (n, m, m), got {x.shape}")
     n, m, _ = x.shape
-    # p[:, i] = X^(i+1), i = 0..3 (unscaled: the norms of the powers choose the scaling).
-    p = np.empty((n, 4, m, m))
-    p[:, 0] = x
-    np.matmul(x, x, out=p[:, 1])
-    np.matmul(p[:, 1], x, out=p[:, 2])
-    np.matmul(p[:, 1], p[:, 1], out=p[:, 3])
-    norms = np.sqrt(np.einsum("npij,npij->np", p[:, 1:], p[:, 1:]))  # ‖X²‖_F, ‖X³‖_F, ‖X⁴‖_F
-    d2, d3, d4 = np.sqrt(norms[:, 0]), np.cbrt(norms[:, 1]), np.sqrt(np.sqrt(norms[:, 2]))
+    # p[i] = X^(i+1), i = 0..3 (unscaled: the norms of the powers choose the scaling).
+    p = np.empty((4, n, m, m))
+    p[0] = x
+    np.matmul(x, x, out=p[1])
+    np.matmul(p[1], x, out=p[2])
+    np.matmul(p[1], p[1], out=p[3])
+    flat = p.reshape(4, n, m * m)
+    norms = np.sqrt(np.einsum("pnk,pnk->pn", flat[1:], flat[1:]))  # ‖X²‖_F, ‖X³‖_F, ‖X⁴‖_F
+    d2, d3, d4 = np.sqrt(norms[0]), np.cbrt(norms[1]), np.sqrt(np.sqrt(norms[2]))
     alpha = np.minimum(np.maximum(d2, d3), np.maximum(d3, d4))
     with np.errstate(divide="ignore"):
         s = np.ceil(np.log2(alpha / THETA_16))
     s = np.where(np.isfinite(s) & (s > 0.0), s, 0.0).astype(np.int64)
     f = np.ldexp(1.0, -s)
-    # Blocks of the scaled X/2ˢ: B_j = c_{4j} I + Σ_{i=1..3} c_{4j+i} 2^(−s i) Xⁱ, as one
-    # batched (4 × 3) · (3 × m²) product per matrix.
-    w = _PS_COEFFS[None, :, 1:] * (f[:, None] ** np.arange(1, 4))[:, None, :]
-    blocks = np.matmul(w, p[:, :3].reshape(n, 3, m * m)).reshape(n, 4, m, m)
-    diag = np.arange(m)
-    blocks[:, :, diag, diag] += _PS_COEFFS[:, :1]
-    x4 = p[:, 3]
-    x4 *= (f**4)[:, None, None]
+    # Powers of the scaled X/2ˢ (exact: 2^(−s i) is a power of two), then the blocks
+    # B_j = c_{4j} I + Σ_{i=1..3} c_{4j+i} (X/2ˢ)ⁱ of all matrices as one (4 × 3) · (3 × n m²) product.
+    fi = f[None, :] ** np.arange(1, 5)[:, None]  # (4, n)
+    flat *= fi[:, :, None]
+    blocks = (_PS_COEFFS[:, 1:] @ flat[:3].reshape(3, n * m * m)).reshape(4, n, m, m)
+    blocks.reshape(4, n, m * m)[:, :, :: m + 1] += _PS_COEFFS[:, :1, None]
+    x4 = p[3]
     # Horner in X⁴: e = B₀ + X⁴(B₁ + X⁴(B₂ + X⁴(B₃ + c₁₆ X⁴))).
-    e = blocks[:, 3]
+    e = blocks[3]
     e += _C16 * x4
     tmp = np.empty((n, m, m))
     for j in (2, 1, 0):
         np.matmul(x4, e, out=tmp)
-        tmp += blocks[:, j]
+        tmp += blocks[j]
         e, tmp = tmp, e
     s_max = int(s.max(initial=0))
     if s_max == 0:
         return e
-    # Squaring: sorted by decreasing s, the matrices still to square are a prefix.
+    s_min = int(s.min())
+    for _ in range(s_min):  # squarings every matrix needs
+        np.matmul(e, e, out=tmp)
+        e, tmp = tmp, e
+    if s_max == s_min:
+        return e
+    # The remaining squarings: sorted by decreasing s, the matrices still to square are a prefix.
+    # A matrix leaves the prefix once squared enough (stored in place), the prefix ping-pongs.
     order = np.argsort(-s, kind="stable")
-    s = s[order]
+    counts = np.count_nonzero(s[None, :] > np.arange(s_min, s_max)[:, None], axis=1).tolist()
     e = e[order]
-    for j in range(s_max):
-        k = int(np.count_nonzero(s > j))
-        np.matmul(e[:k], e[:k], out=tmp[:k])
-        e[:k] = tmp[:k]
     out = np.empty_like(e)
-    out[order] = e
+    done = n
+    for k in counts:
+        if k < done:
+            out[order[k:done]] = e[k:done]
+            done = k
+        np.matmul(e[:k], e[:k], out=tmp[:k])
+        e, tmp = tmp, e
+    out[order[:done]] = e[:done]
     return out
 
 
@@ -128,13 +138,26 @@ def discretize(
         )
     if not np.all(dt > 0.0):
         raise ModelError(f"discretize: every dt must be > 0 s, got {dt}")
+    if method == "euler":
+        c = f - np.einsum("nij,nj->ni", A, z0) - np.einsum("nij,nj->ni", B, u0)
+        h = dt[:, None, None]
+        return np.eye(nz) + A * h, B * h, c * dt[:, None]
+    Ad, Bd, cd = discretize_expm(A, B, f, z0, u0, dt)
+    return Ad.copy(), Bd.copy(), cd.copy()
+
+
+def discretize_expm(
+    A: FloatArray, B: FloatArray, f: FloatArray, z0: FloatArray, u0: FloatArray, dt: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The ``"expm"`` core of :func:`discretize` without argument checks (the MPC's hot path):
+    float arrays of the documented shapes; ``(A_d, B_d, c_d)`` are views into one exponential."""
+    n, nz, _ = A.shape
+    nu = B.shape[2]
     c = f - np.einsum("nij,nj->ni", A, z0) - np.einsum("nij,nj->ni", B, u0)
     h = dt[:, None, None]
-    if method == "euler":
-        return np.eye(nz) + A * h, B * h, c * dt[:, None]
     m = np.zeros((n, nz + nu + 1, nz + nu + 1))
-    m[:, :nz, :nz] = A * h
-    m[:, :nz, nz : nz + nu] = B * h
-    m[:, :nz, nz + nu] = c * dt[:, None]
+    np.multiply(A, h, out=m[:, :nz, :nz])
+    np.multiply(B, h, out=m[:, :nz, nz : nz + nu])
+    np.multiply(c, dt[:, None], out=m[:, :nz, nz + nu])
     e = expm_batch(m)
-    return e[:, :nz, :nz].copy(), e[:, :nz, nz : nz + nu].copy(), e[:, :nz, nz + nu].copy()
+    return e[:, :nz, :nz], e[:, :nz, nz : nz + nu], e[:, :nz, nz + nu]

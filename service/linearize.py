@@ -105,8 +105,7 @@ def right_jacobian_batch(xi: FloatArray) -> FloatArray:
     b = np.where(small, 1.0 / 6.0 - t2 / 120.0, (t - np.sin(t)) / (t * t * t))
     sk = skew_batch(xi)
     out = b[:, None, None] * (xi[:, :, None] * xi[:, None, :]) - a[:, None, None] * sk
-    diag = np.arange(3)
-    out[:, diag, diag] += (1.0 - b * t2)[:, None]
+    out.reshape(-1, 9)[:, ::4] += (1.0 - b * t2)[:, None]  # the diagonal (a view)
     return out
 
 
@@ -205,6 +204,15 @@ def linearize_impact(
     """Impact map ``z⁺ ≈ z_plus + J (z − z₀)`` (eq. (10)) for ``kind`` ``"touchdown"``
     (Δ_{f→g}) or ``"liftoff"`` (Δ_{g→f}) at ``(q, v)`` in the chart about ``quat_base_wxyz``;
     ``J`` (20, 20), ``z_plus`` (20,)."""
+    J, z_plus, _ = linearize_impact_at(rm, kind, q, v, quat_base_wxyz)
+    return J, z_plus
+
+
+def linearize_impact_at(
+    rm: RobotModel, kind: str, q: FloatArray, v: FloatArray, quat_base_wxyz: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:func:`linearize_impact` and its linearization point: ``(J, z_plus, z₀)`` with
+    ``z₀ = z_from_qv(rm, q, v, quat_base_wxyz)``."""
     if kind not in IMPACTS:
         raise ModelError(f"linearize_impact: unknown impact kind {kind!r}; expected one of {IMPACTS}")
     z0 = z_from_qv(rm, q, v, quat_base_wxyz)
@@ -236,4 +244,4 @@ def linearize_impact(
     J[10:20, 10:20] = dvp_dv[perm][:, perm]
     z_plus = z0.copy()
     z_plus[10:20] = v_plus[perm]
-    return J, z_plus
+    return J, z_plus, z0

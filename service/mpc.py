@@ -84,7 +84,7 @@ import pinocchio as pin
 from core.params import Robot
 from service import chart, dynamics, linearize
 from service.config import MpcConfig
-from service.discretize import discretize
+from service.discretize import discretize, discretize_expm
 from service.errors import ServiceError
 from service.model import FLIGHT, TOUCHDOWN, RobotModel, quat_xyzw_to_wxyz
 from service.qp import QpBuilder, QpProblem, QpSolution, QpSolver
@@ -300,10 +300,11 @@ class Mpc:
         Raises :class:`MpcError` for a non-finite field or a zero quaternion (an invalid
         input, unlike a failed solve).
         """
-        for name in _STATE_FIELDS:
-            value = np.asarray(getattr(state, name), dtype=float)
-            if not np.all(np.isfinite(value)):
-                raise MpcError(f"Mpc.update: state.{name} = {value.tolist()} is not finite")
+        values = [np.asarray(getattr(state, name), dtype=float) for name in _STATE_FIELDS]
+        if not np.isfinite(np.concatenate([value.ravel() for value in values])).all():
+            for name, value in zip(_STATE_FIELDS, values, strict=True):  # name the first bad field
+                if not np.all(np.isfinite(value)):
+                    raise MpcError(f"Mpc.update: state.{name} = {value.tolist()} is not finite")
         quat = np.asarray(state.quat_wxyz, dtype=float)
         norm = float(np.linalg.norm(quat))
         if norm < 1e-6:
@@ -383,10 +384,36 @@ class Mpc:
         vs = np.empty((self.n + 1, rm.nv))
         qs[0], vs[0] = q0, v0
         out = Rollout(qs, vs)
+        # :meth:`step` inlined (same operations, no per-step lookups or temporaries beyond numpy's)
+        model, data = rm.model, rm.data
+        cmodels, cdatas, prox = rm.contact_models, rm.contact_datas, rm.prox_settings
+        tau = self._tau
+        wheel_v = rm.wheel_v
+        foot_q, foot_v = int(rm.foot_q), int(rm.foot_v)
+        stiffness, damping = rm.spring_stiffness, rm.spring_damping
+        aba, constraint_dynamics, integrate = pin.aba, pin.constraintDynamics, pin.integrate
         q, v = q0, v0
         steps = zip(sched.modes[: self.n], forces.tolist(), sched.dts.tolist(), sched.impacts, strict=True)
         for k, (mode, force, dt, impact) in enumerate(steps):
-            q, v = self.step(mode, q, v, inputs[k], force, dt)
+            tau[wheel_v] = inputs[k]
+            tau[foot_v] = -stiffness * q[foot_q] - damping * v[foot_v] + force
+            if mode == FLIGHT:
+                a = aba(model, data, q, v, tau)
+            else:
+                a = constraint_dynamics(model, data, q, v, tau, cmodels, cdatas, prox)
+            v_next = v + a * dt
+            dv = v_next * dt
+            q_next = integrate(model, q, dv)
+            # p⁺ = p + R(q) dv_lin with R(q) w = w + 2 s (u × w) + 2 u × (u × w), q = (u, s)
+            px, py, pz, x, y, z, w = q[0:7].tolist()
+            a, b, c = dv[0:3].tolist()
+            tx, ty, tz = 2.0 * (y * c - z * b), 2.0 * (z * a - x * c), 2.0 * (x * b - y * a)
+            q_next[0:3] = (
+                px + (a + w * tx + (y * tz - z * ty)),
+                py + (b + w * ty + (z * tx - x * tz)),
+                pz + (c + w * tz + (x * ty - y * tx)),
+            )
+            q, v = q_next, v_next
             if impact is not None:
                 q[rm.foot_q] = max(q[rm.foot_q], 0.0)
                 out.pre[k] = (q.copy(), v.copy())
@@ -439,7 +466,10 @@ class Mpc:
         tic = time.perf_counter()
         A, B, f, z0s, rots, point = self._linearize(roll, inputs, h.forces, h.sched, h.bases)
         toc = time.perf_counter()
-        Ad, Bd, cd = discretize(A, B, f, z0s[: self.n], inputs, h.sched.dts, method=self.config.discretization)
+        if self.config.discretization == "expm":
+            Ad, Bd, cd = discretize_expm(A, B, f, z0s[: self.n], inputs, h.sched.dts)
+        else:
+            Ad, Bd, cd = discretize(A, B, f, z0s[: self.n], inputs, h.sched.dts, method=self.config.discretization)
         self._compose_impacts_and_charts(Ad, Bd, cd, roll, point, z0s, h.bases)
         if stages is not None:
             stages["linearize"] += (toc - tic) * 1e3
@@ -558,8 +588,7 @@ class Mpc:
         """Fold the impact maps and the chart changes k → k+1 into (Ad, Bd, cd), in place."""
         rm = self.rm
         for k, (kind, q_pre, v_pre) in point.impacts.items():
-            J, z_plus = linearize.linearize_impact(rm, kind, q_pre, v_pre, bases[k])
-            z_pre = chart.z_from_qv(rm, q_pre, v_pre, bases[k])
+            J, z_plus, z_pre = linearize.linearize_impact_at(rm, kind, q_pre, v_pre, bases[k])
             Ad[k] = J @ Ad[k]
             Bd[k] = J @ Bd[k]
             cd[k] = J @ cd[k] + z_plus - J @ z_pre

@@ -56,6 +56,9 @@ from service.errors import ServiceError
 
 Formulation = Literal["condensed", "sparse"]
 
+#: OSQP's infinity (bounds beyond it are clipped to it, as ``osqp.OSQP.update`` does).
+_OSQP_INFTY = float(osqp.constant("OSQP_INFTY"))
+
 #: Index of the wheel rates θ̇ in the MPC state z (docs/mpc-interface.md).
 WHEEL_RATE_SLICE = slice(16, 19)
 
@@ -252,9 +255,9 @@ class QpBuilder:
             src.append((1 + ((k - 1) * nw + rr) * nv + cc).ravel())
         self.A_pattern = _Pattern((self.n_con, nv), np.concatenate(rows), np.concatenate(cols), np.concatenate(src))
         self._a_source = np.ones(1 + n * nw * nv)
-        # prediction buffer: only G[k, :, :nu (k+1)] is ever written, the rest stays 0
-        self._G = np.zeros((n, self.nz, nv))
-        self._diag = np.arange(nv)
+        # prediction buffer [G | g] (N, nz, nv + 1): g_k in the last column; of G only
+        # G[k, :, :nu (k+1)] is ever nonzero (the zeros right of it propagate as zeros)
+        self._Gg = np.zeros((n, self.nz, nv + 1))
 
     def _layout_sparse(self) -> None:
         n, nz, nu, nw = self.n, self.nz, self.nu, self.nw
@@ -362,6 +365,22 @@ class QpBuilder:
             g[k] = Ad[k] @ g[k - 1] + cd[k]
         return G, g
 
+    def _predict_stacked(
+        self, z0: np.ndarray, Ad: np.ndarray, Bd: np.ndarray, cd: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict` as views into the buffer ``[G | g]``: one full-width product per step
+        (the zeros right of the block lower triangle stay zero; g rides along as a column)."""
+        n, nu, nv = self.n, self.nu, self.n_var
+        Gg = self._Gg
+        Gg[0, :, :nu] = Bd[0]
+        Gg[0, :, nv] = Ad[0] @ z0 + cd[0]
+        for k in range(1, n):
+            m = nu * k
+            np.matmul(Ad[k], Gg[k - 1], out=Gg[k])
+            Gg[k, :, m : m + nu] = Bd[k]
+            Gg[k, :, nv] += cd[k]
+        return Gg[:, :, :nv], Gg[:, :, nv]
+
     def _build_condensed(
         self,
         z0: np.ndarray,
@@ -378,14 +397,13 @@ class QpBuilder:
     ) -> QpProblem:
         n, nu = self.n, self.nu
         nv = nu * n
-        G, g = self._predict(z0, Ad, Bd, cd, self._G)
+        G, g = self._predict_stacked(z0, Ad, Bd, cd)
         rows = self.cost_rows
         nc = len(rows)
         Gc = G[:, rows, :]  # (N, nc, nv): the weighted rows only
         QG = np.matmul(Q[:, rows[:, None], rows], Gc)
         H = Gc.reshape(n * nc, nv).T @ QG.reshape(n * nc, nv)
-        diag = self._diag
-        H[diag, diag] += np.tile(rdiag, n)
+        H.reshape(-1)[:: nv + 1] += np.tile(rdiag, n)  # the diagonal (a view)
         H *= 2.0
         qvec = 2.0 * (QG.reshape(n * nc, nv).T @ (g - r)[:, rows].ravel())
         P = self.P_pattern.matrix(H.ravel())  # OSQP reads the upper triangle only
@@ -511,15 +529,30 @@ class QpSolver:
             self._p_pattern = (problem.P_csc.indices, problem.P_csc.indptr)
             self._a_pattern = (problem.A_csc.indices, problem.A_csc.indptr)
             self.setups += 1
+        ext = getattr(solver, "_solver", None)  # the compiled solver behind osqp.OSQP's Python wrapper
+        if ext is None:
+            if not fresh:
+                solver.update(q=problem.q, l=problem.l, u=problem.u, Px=problem.P_csc.data, Ax=problem.A_csc.data)
+            if x0 is not None or y0 is not None:
+                solver.warm_start(x=x0, y=y0)
+            res = solver.solve(raise_error=False)
+            x_raw, y_raw, info = res.x, res.y, res.info
         else:
-            solver.update(q=problem.q, l=problem.l, u=problem.u, Px=problem.P_csc.data, Ax=problem.A_csc.data)
-        if x0 is not None or y0 is not None:
-            solver.warm_start(x=x0, y=y0)
-        res = solver.solve(raise_error=False)
+            # The wrapper's update/solve minus its per-call bookkeeping (constant look-ups, the
+            # derivative cache, an info namespace): the same calls into the solver.
+            if not fresh:
+                ext.update_data_vec(
+                    q=problem.q, l=np.maximum(problem.l, -_OSQP_INFTY), u=np.minimum(problem.u, _OSQP_INFTY)
+                )
+                ext.update_data_mat(P_x=problem.P_csc.data, P_i=None, A_x=problem.A_csc.data, A_i=None)
+            if x0 is not None or y0 is not None:
+                ext.warm_start(x0, y0)
+            ext.solve()
+            info = ext.info
+            x_raw, y_raw = ext.solution.x, ext.solution.y
         solve_ms = (time.perf_counter() - start) * 1e3
-        x = np.array(res.x, dtype=float)
-        y = np.array(res.y, dtype=float)
-        info = res.info
+        x = np.array(x_raw, dtype=float)
+        y = np.array(y_raw, dtype=float)
         status = str(info.status)
         ok = info.status_val == osqp.SolverStatus.OSQP_SOLVED and bool(np.all(np.isfinite(x)))
         prepare_s = info.setup_time if fresh else info.update_time
