@@ -20,7 +20,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -30,6 +29,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from deploy.errors import DeployError
+from deploy.zenoh_session import free_loopback_port
 
 #: Seconds of measurement.
 MEASURE_S = 10.0
@@ -38,13 +38,6 @@ STARTUP_TIMEOUT_S = 90.0
 #: Seconds a child gets to exit after SIGINT, then after SIGTERM, before SIGKILL.
 STOP_GRACE_S = 5.0
 ROBOT_ID = "e2e"
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def loopback_mesh_config(port: int) -> dict[str, Any]:
@@ -102,7 +95,7 @@ def bench_e2e(*, limits: str = "sim", measure_s: float = MEASURE_S) -> dict[str,
 
     with tempfile.TemporaryDirectory(prefix="archer-e2e-") as tmp:
         tmp_dir = Path(tmp)
-        port = free_port()
+        port = free_loopback_port()
         config = tmp_dir / "zenoh.json5"
         config.write_text(json.dumps(loopback_mesh_config(port)))
         common = ["--zenoh-config", str(config), "--robot", ROBOT_ID, "--limits", limits]

@@ -10,7 +10,6 @@ start is recorded; an overrun is a period longer than 1.5 nominal periods.
 from __future__ import annotations
 
 import argparse
-import socket
 import threading
 import time
 from typing import Any
@@ -18,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from core.params import load_robot
-from deploy.zenoh_session import open_session
+from deploy.zenoh_session import free_loopback_port, open_session
 from lowlevel.backends import open_backend
 from lowlevel.config import load_lowlevel_config
 from lowlevel.loop import LowlevelLoop
@@ -26,12 +25,6 @@ from lowlevel.node import LowlevelNode
 
 #: A period above this many nominal periods is an overrun.
 OVERRUN_FACTOR = 1.5
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def run_loop(args: argparse.Namespace) -> dict[str, Any]:
@@ -48,7 +41,7 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
         return cycle()
 
     loop.cycle = timed_cycle  # type: ignore[method-assign]
-    with open_session(endpoint=f"tcp/127.0.0.1:{_free_port()}") as session:
+    with open_session(endpoint=f"tcp/127.0.0.1:{free_loopback_port()}") as session:
         node = LowlevelNode(loop, session, robot_id="bench")
         thread = threading.Thread(target=node.run, kwargs={"duration": float(args.seconds)})
         thread.start()

@@ -40,6 +40,7 @@ import json
 import logging
 import os
 import re
+import socket
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -57,6 +58,13 @@ _LOG = logging.getLogger(__name__)
 _ENDPOINT = re.compile(r"^(?P<proto>[a-z0-9]+)/(?P<host>.+):(?P<port>\d+)(?P<rest>[#?].*)?$")
 #: Substrings of the error Zenoh raises when a listener cannot be created.
 _LISTEN_FAILURES = ("Can not create a new", "Address already in use", "os error 98")
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now (for private endpoints of tests and benchmarks)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 def resolve_config_path(option: str | Path | None = None) -> Path:

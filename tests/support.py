@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import re
 import shutil
-import socket
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from deploy.zenoh_session import free_loopback_port
 
 ROOT = Path(__file__).resolve().parent.parent
 #: Debian's chromium (installed by .ci/run); browser tests skip without it.
@@ -24,10 +28,8 @@ CHROMIUM_ARGS = [
 
 
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A TCP port on 127.0.0.1 that is free now (see :func:`deploy.zenoh_session.free_loopback_port`)."""
+    return free_loopback_port()
 
 
 def zenoh_config_on_port(tmp_path: Path, port: int) -> Path:
@@ -73,3 +75,21 @@ def random_z(rng: np.random.Generator, xi_max: float = 2.5) -> np.ndarray:
     z[16:19] = rng.normal(size=3) * 30.0
     z[19] = rng.normal() * 0.5
     return z
+
+
+@contextmanager
+def browser_page(tmp_dir: Path, url: str, viewport: dict[str, int], timeout_ms: float) -> Iterator[Any]:
+    """A headless Chromium page (niced, see :func:`niced_chromium`) open at ``url``."""
+    from playwright.sync_api import expect, sync_playwright
+
+    launcher = niced_chromium(tmp_dir)
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(launcher), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport=viewport)
+            page.set_default_timeout(timeout_ms)
+            expect.set_options(timeout=timeout_ms)
+            page.goto(url)
+            yield page
+        finally:
+            browser.close()

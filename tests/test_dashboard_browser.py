@@ -18,7 +18,7 @@ from typing import Any
 import pytest
 import zenoh
 from playwright.sync_api import expect
-from support import CHROMIUM, CHROMIUM_ARGS, free_port, niced_chromium
+from support import CHROMIUM, browser_page, free_port
 
 from core import topics
 from core.messages import CommandReply, CommandRequest, Setpoint, decode, encode
@@ -106,19 +106,10 @@ def stack(robot: Robot) -> Iterator[dict[str, Any]]:
 
 @pytest.fixture(scope="module")
 def page(stack: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
-    from playwright.sync_api import sync_playwright
-
-    launcher = niced_chromium(tmp_path_factory.mktemp("chromium"))
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(launcher), args=CHROMIUM_ARGS)
-        try:
-            pg = browser.new_page(viewport={"width": 1600, "height": 950})
-            pg.set_default_timeout(WAIT_MS)
-            expect.set_options(timeout=WAIT_MS)
-            pg.goto(stack["app"].url)
-            yield pg
-        finally:
-            browser.close()
+    with browser_page(
+        tmp_path_factory.mktemp("chromium"), stack["app"].url, {"width": 1600, "height": 950}, WAIT_MS
+    ) as pg:
+        yield pg
 
 
 def field(page: Any, label: str) -> Any:

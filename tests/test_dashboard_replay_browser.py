@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
-from support import CHROMIUM, CHROMIUM_ARGS, free_port, niced_chromium
+from support import CHROMIUM, browser_page, free_port
 
 from core import topics
 from core.messages import ReplayStatus, decode
@@ -119,18 +119,10 @@ def stack(tmp_path_factory: pytest.TempPathFactory, robot: Robot) -> Iterator[di
 
 @pytest.fixture(scope="module")
 def page(stack: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
-    from playwright.sync_api import sync_playwright
-
-    launcher = niced_chromium(tmp_path_factory.mktemp("chromium"))
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(launcher), args=CHROMIUM_ARGS)
-        try:
-            pg = browser.new_page(viewport={"width": 1200, "height": 800})
-            pg.set_default_timeout(WAIT_MS)
-            pg.goto(stack["app"].url)
-            yield pg
-        finally:
-            browser.close()
+    with browser_page(
+        tmp_path_factory.mktemp("chromium"), stack["app"].url, {"width": 1200, "height": 800}, WAIT_MS
+    ) as pg:
+        yield pg
 
 
 def click(page: Any, locator: Any, fraction: float = 0.5) -> None:
