@@ -5,34 +5,27 @@ from __future__ import annotations
 import argparse
 import logging
 
-from core import topics
-from core.params import LIMITS_PROFILES, load_robot
+from core.params import load_robot
 from deploy import zenoh_session
+from deploy.commands.common import add_process_arguments
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("lowlevel", help="run the lowlevel loop (estimator, PD + feed-forward, safety)")
     p.add_argument("--backend", default="twin", help="twin (in-process MuJoCo) or canopen (default: twin)")
-    p.add_argument("--limits", choices=LIMITS_PROFILES, default="sim", help="robot.toml limits profile")
-    p.add_argument("--robot", default=topics.DEFAULT_ROBOT_ID, help="robot id (key prefix archer/<id>/)")
     p.add_argument("--autostart", action="store_true", help="arm at start (sim/hil profiles)")
     p.add_argument("--auto-resume", action="store_true", help="a fresh plan takes SAFE back to RUNNING")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds of robot time")
     p.add_argument(
         "--lockstep",
         action="store_true",
         help="no real-time pacing (twin: one physics step per cycle; canopen: the plant's lockstep)",
     )
     p.add_argument("--seed", type=int, default=0, help="twin sensor-noise seed")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override lowlevel.toml (canopen.* keys: configs/canopen.toml)",
+    add_process_arguments(
+        p,
+        set_help="override lowlevel.toml (canopen.* keys: configs/canopen.toml)",
+        duration_help="stop after this many seconds of robot time",
     )
-    zenoh_session.add_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -44,8 +37,6 @@ def run(args: argparse.Namespace) -> int:
     from lowlevel.supervisor import SupervisorConfig
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    if args.duration is not None and not args.duration > 0:
-        raise SystemExit("archer lowlevel: --duration must be > 0 s")
     robot = load_robot(args.limits)
     canopen_overrides = tuple(o for o in args.overrides if o.startswith("canopen."))
     config = load_lowlevel_config(overrides=tuple(o for o in args.overrides if not o.startswith("canopen.")))

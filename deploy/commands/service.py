@@ -7,25 +7,17 @@ import logging
 import signal
 from typing import Any
 
-from core import topics
-from core.params import LIMITS_PROFILES
 from deploy import zenoh_session
+from deploy.commands.common import add_process_arguments
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("service", help="run the MPC service (state + setpoint in, plan + stats out)")
-    p.add_argument("--limits", choices=LIMITS_PROFILES, default="sim", help="robot.toml limits profile")
-    p.add_argument("--robot", default=topics.DEFAULT_ROBOT_ID, help="robot id (key prefix archer/<id>/)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override mpc.toml (e.g. weights.position=12); service.toml keys with a service. prefix",
+    add_process_arguments(
+        p,
+        set_help="override mpc.toml (e.g. weights.position=12); service.toml keys with a service. prefix",
+        duration_help="stop after this many seconds",
     )
-    zenoh_session.add_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -36,8 +28,6 @@ def run(args: argparse.Namespace) -> int:
     from service.settings import load_service_settings
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    if args.duration is not None and not args.duration > 0:
-        raise SystemExit("archer service: --duration must be > 0 s")
     service_overrides = tuple(o.removeprefix("service.") for o in args.overrides if o.startswith("service."))
     mpc_overrides = tuple(o for o in args.overrides if not o.startswith("service."))
     robot = load_robot(args.limits)
