@@ -21,6 +21,7 @@ Measured per update, in the same run:
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 from dataclasses import dataclass
@@ -174,6 +175,8 @@ def bench_mpc(
     hops = 0
     max_tilt = 0.0
     was_ground = False
+    gc.collect()
+    gc.freeze()  # as the service does before its loop (service/node.py)
     for i in range(updates + warmup):
         state = plant.state()
         tic = time.perf_counter()

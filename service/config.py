@@ -73,10 +73,13 @@ class OsqpConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     warm_starting: bool = True
     adaptive_rho: bool = True
     check_termination: Annotated[int, msgspec.Meta(ge=1)] = 5
+    #: Ruiz equilibration passes; None: the formulation's default (``QP_SCALING``).
+    scaling: Annotated[int, msgspec.Meta(ge=0, le=100)] | None = None
 
     def settings(self) -> dict[str, Any]:
-        """The keyword arguments for ``osqp.OSQP().setup`` (verbose off)."""
-        return {
+        """The keyword arguments for ``osqp.OSQP().setup`` (verbose off; no ``scaling`` key
+        when it is None)."""
+        settings: dict[str, Any] = {
             "eps_abs": self.eps_abs,
             "eps_rel": self.eps_rel,
             "max_iter": self.max_iter,
@@ -86,6 +89,9 @@ class OsqpConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
             "check_termination": self.check_termination,
             "verbose": False,
         }
+        if self.scaling is not None:
+            settings["scaling"] = self.scaling
+        return settings
 
 
 class MpcConfig(_Frozen, frozen=True, forbid_unknown_fields=True):

@@ -215,33 +215,57 @@ def linearize_impact_at(
     ``z₀ = z_from_qv(rm, q, v, quat_base_wxyz)``."""
     if kind not in IMPACTS:
         raise ModelError(f"linearize_impact: unknown impact kind {kind!r}; expected one of {IMPACTS}")
-    z0 = z_from_qv(rm, q, v, quat_base_wxyz)
+    z0 = z_from_qv(rm, q, v, quat_base_wxyz)  # validates q, v and the base
     q, v = rm.check_qv(q, v, "linearize_impact")
-    if kind == TOUCHDOWN:
-        v_plus = pin.impulseDynamics(
-            rm.model, rm.data, q, v, rm.contact_models, rm.contact_datas, 0.0, rm.prox_settings
-        ).copy()
-        pin.computeImpulseDynamicsDerivatives(
-            rm.model, rm.data, rm.contact_models, rm.contact_datas, 0.0, rm.prox_settings
-        )
-        dvp_dq = rm.data.ddq_dq
-        dvp_dv = rm.data.ddq_dv + _EYE10
-    else:  # LIFTOFF
-        e = np.zeros(rm.nv)
-        e[rm.foot_v] = 1.0
-        dy_dq = pin.computeABADerivatives(rm.model_zero_gravity, rm.data_zero_gravity, q, np.zeros(rm.nv), e)[0]
-        y = rm.data_zero_gravity.ddq.copy()
-        s = y[rm.foot_v]
-        alpha = v[rm.foot_v]
-        v_plus = v - y * (alpha / s)
-        dvp_dq = -(alpha / s) * dy_dq + (alpha / (s * s)) * np.outer(y, dy_dq[rm.foot_v])
-        dvp_dv = _EYE10 - np.outer(y, e) / s
+    base = np.asarray(quat_base_wxyz, dtype=float)
+    J, z_plus, _ = linearize_impacts(rm, (kind,), q[None], v[None], (base / np.linalg.norm(base))[None])
+    return J[0], z_plus[0], z0
+
+
+def linearize_impacts(
+    rm: RobotModel, kinds: Sequence[str], q: FloatArray, v: FloatArray, quat_base_wxyz: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:func:`linearize_impact_at` for n impacts at once without argument checks (the MPC's
+    hot path): ``kinds`` (n,), pre-impact ``q`` (n, nq), ``v`` (n, nv), unit chart bases
+    (n, 4); returns ``J`` (n, 20, 20), ``z_plus`` (n, 20), ``z₀`` (n, 20). The Pinocchio
+    calls run per impact, the chart algebra is batched."""
+    n = len(kinds)
     perm = rm.perm
-    rot = rotation_batch(q[None, 3:7])
-    jr = pin.Jexp3(z0[3:6])[None]
-    J = np.eye(20)
-    J[10:20, 0:10] = _tangent_to_chart(rm, dvp_dq[None], rot, jr)[0][perm]
-    J[10:20, 10:20] = dvp_dv[perm][:, perm]
+    xi = chart_xi_batch(q[:, 3:7], quat_base_wxyz)
+    rot = rotation_batch(q[:, 3:7])
+    z0 = np.empty((n, 20))
+    z0[:, 0:3] = q[:, 0:3]
+    z0[:, 3:6] = xi
+    z0[:, 6:9] = np.arctan2(q[:, rm.wheel_q + 1], q[:, rm.wheel_q])
+    z0[:, 9] = q[:, rm.foot_q]
+    z0[:, 10:20] = v[:, perm]
+    dvp_dq = np.empty((n, 10, 10))
+    dvp_dv = np.empty((n, 10, 10))
+    v_plus = np.empty((n, 10))
+    e = np.zeros(rm.nv)
+    e[rm.foot_v] = 1.0
+    for i, kind in enumerate(kinds):
+        if kind == TOUCHDOWN:
+            v_plus[i] = pin.impulseDynamics(
+                rm.model, rm.data, q[i], v[i], rm.contact_models, rm.contact_datas, 0.0, rm.prox_settings
+            )
+            pin.computeImpulseDynamicsDerivatives(
+                rm.model, rm.data, rm.contact_models, rm.contact_datas, 0.0, rm.prox_settings
+            )
+            dvp_dq[i] = rm.data.ddq_dq
+            dvp_dv[i] = rm.data.ddq_dv + _EYE10
+        else:  # LIFTOFF
+            dy_dq = pin.computeABADerivatives(rm.model_zero_gravity, rm.data_zero_gravity, q[i], np.zeros(rm.nv), e)[0]
+            y = rm.data_zero_gravity.ddq
+            s = y[rm.foot_v]
+            alpha = v[i, rm.foot_v]
+            v_plus[i] = v[i] - y * (alpha / s)
+            dvp_dq[i] = -(alpha / s) * dy_dq + (alpha / (s * s)) * np.outer(y, dy_dq[rm.foot_v])
+            dvp_dv[i] = _EYE10 - np.outer(y, e) / s
+    J = np.zeros((n, 20, 20))
+    J.reshape(n, 400)[:, :200:21] = 1.0  # the configuration rows: identity
+    J[:, 10:20, 0:10] = _tangent_to_chart(rm, dvp_dq, rot, right_jacobian_batch(xi))[:, perm]
+    J[:, 10:20, 10:20] = dvp_dv[:, perm][:, :, perm]
     z_plus = z0.copy()
-    z_plus[10:20] = v_plus[perm]
+    z_plus[:, 10:20] = v_plus[:, perm]
     return J, z_plus, z0

@@ -87,7 +87,7 @@ from service.config import MpcConfig
 from service.discretize import discretize, discretize_expm
 from service.errors import ServiceError
 from service.model import FLIGHT, TOUCHDOWN, RobotModel, quat_xyzw_to_wxyz
-from service.qp import QpBuilder, QpProblem, QpSolution, QpSolver
+from service.qp import QpBuilder, QpProblem, QpSolution, QpSolver, solver_settings
 from service.reference import ReferenceLike
 from service.schedule import Schedule, StateLike, build_schedule
 
@@ -219,8 +219,9 @@ class Horizon:
     """What one update fixes before the SQP: schedule, initial state (Pinocchio q, v), references
     per knot (positions, world velocities, orientations, body rates), chart bases (N+1, 4),
     cable forces per step (N), wheel-rate bounds (N, 3), the momentum map K (3, 10) at the
-    measured state, and the rollout-independent parts of the stage cost (``cost_q`` (N, 20, 20),
-    ``cost_ref`` (N, 20); see :meth:`Mpc.stage_cost_static`)."""
+    measured state, the rollout-independent parts of the stage cost (``cost_q`` (N, 20, 20),
+    ``cost_ref`` (N, 20); see :meth:`Mpc.stage_cost_static`), and the steps k whose charts k
+    and k+1 differ (``chart_steps``, empty while the reference orientation is constant)."""
 
     sched: Schedule
     q0: np.ndarray
@@ -235,6 +236,7 @@ class Horizon:
     momentum_map: np.ndarray
     cost_q: np.ndarray
     cost_ref: np.ndarray
+    chart_steps: np.ndarray
 
 
 class Mpc:
@@ -286,7 +288,7 @@ class Mpc:
             or old.osqp != config.osqp
             or layout != (old.horizon, old.formulation, old.wheel_speed_constraints)
         ):
-            self.solver = QpSolver(config.osqp.settings())
+            self.solver = QpSolver(solver_settings(config.formulation, config.osqp.settings()))
         w = config.weights
         self._r = np.eye(3) * w.input
         self._w_pos = np.array([w.position, w.position, w.position_z])
@@ -435,10 +437,15 @@ class Mpc:
         sched = build_schedule(state, self.robot, self.config.schedule, n)
         q0, v0 = self.initial_state(state)
         pos_ref, vel_ref, quat_ref = reference.sample(sched.times)
-        quat_ref = _continuous(np.asarray(quat_ref, dtype=float))
+        quat_ref = np.asarray(quat_ref, dtype=float)
         wheel_bound = np.maximum(float(self.robot.limits.wheel_speed_max), np.abs(v0[self.rm.wheel_v]))
         pos_ref = np.asarray(pos_ref, dtype=float)
-        omega_ref = _body_rates(quat_ref, sched.dts)
+        if np.all(quat_ref == quat_ref[0]):  # a constant orientation (hold, setpoints): ω_ref = 0
+            quat_ref = np.tile(quat_ref[0] / np.linalg.norm(quat_ref[0]), (n + 1, 1))
+            omega_ref = np.zeros((n + 1, 3))
+        else:
+            quat_ref = _continuous(quat_ref)
+            omega_ref = _body_rates(quat_ref, sched.dts)
         bases = self.bases(quat_xyzw_to_wxyz(q0[3:7]), quat_ref)
         momentum_map = self.momentum_map(q0)
         cost_q, cost_ref = self.stage_cost_static(pos_ref, quat_ref, omega_ref, bases, momentum_map)
@@ -456,6 +463,7 @@ class Mpc:
             momentum_map=momentum_map,
             cost_q=cost_q,
             cost_ref=cost_ref,
+            chart_steps=np.flatnonzero(np.any(bases[:-1] != bases[1:], axis=1)),
         )
 
     def affine_model(
@@ -470,7 +478,7 @@ class Mpc:
             Ad, Bd, cd = discretize_expm(A, B, f, z0s[: self.n], inputs, h.sched.dts)
         else:
             Ad, Bd, cd = discretize(A, B, f, z0s[: self.n], inputs, h.sched.dts, method=self.config.discretization)
-        self._compose_impacts_and_charts(Ad, Bd, cd, roll, point, z0s, h.bases)
+        self._compose_impacts_and_charts(Ad, Bd, cd, roll, point, z0s, h.bases, h.chart_steps)
         if stages is not None:
             stages["linearize"] += (toc - tic) * 1e3
             stages["discretize"] += (time.perf_counter() - toc) * 1e3
@@ -584,19 +592,21 @@ class Mpc:
         point: LinearizationPoint,
         z0s: np.ndarray,
         bases: np.ndarray,
+        sel: np.ndarray,
     ) -> None:
-        """Fold the impact maps and the chart changes k → k+1 into (Ad, Bd, cd), in place."""
+        """Fold the impact maps and the chart changes k → k+1 (at the steps ``sel`` whose two
+        charts differ) into (Ad, Bd, cd), in place."""
         rm = self.rm
-        for k, (kind, q_pre, v_pre) in point.impacts.items():
-            J, z_plus, z_pre = linearize.linearize_impact_at(rm, kind, q_pre, v_pre, bases[k])
-            Ad[k] = J @ Ad[k]
-            Bd[k] = J @ Bd[k]
-            cd[k] = J @ cd[k] + z_plus - J @ z_pre
-        if self.config.chart == "single":
-            return
-        # steps whose two charts differ (none while the reference orientation is constant: T = I there)
-        sel = np.flatnonzero(np.any(bases[:-1] != bases[1:], axis=1))
-        if sel.size == 0:
+        if point.impacts:
+            steps = list(point.impacts)
+            kinds = [point.impacts[k][0] for k in steps]
+            q_pre = np.array([point.impacts[k][1] for k in steps])
+            v_pre = np.array([point.impacts[k][2] for k in steps])
+            J, z_plus, z_pre = linearize.linearize_impacts(rm, kinds, q_pre, v_pre, bases[steps])
+            Ad[steps] = J @ Ad[steps]
+            Bd[steps] = J @ Bd[steps]
+            cd[steps] = np.einsum("nij,nj->ni", J, cd[steps] - z_pre) + z_plus
+        if self.config.chart == "single" or sel.size == 0:
             return
         # knot k+1 in chart k, on the branch continuous with knot k's coordinate z0s[k] (the
         # linear model's prediction is continuous; log alone wraps at |ξ| = π)

@@ -11,11 +11,15 @@
   change logged with old and new value);
 - declares ``alive/service``.
 
-Zenoh callbacks only store data; one thread runs the MPC.
+Zenoh callbacks only store data; one thread runs the MPC. Before the loop starts, every
+object alive after setup (Pinocchio, Zenoh, the modules: ~47k objects) is moved out of the
+cyclic garbage collector's reach (``gc.freeze``): a full collection of them took 15–34 ms
+here, an unbounded stall in a 100 Hz loop; after the freeze it takes microseconds.
 """
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
@@ -196,6 +200,8 @@ class ServiceNode:
     def run(self, duration: float | None = None) -> None:
         """Replan at the configured rate until :meth:`stop` (or ``duration`` s of wall time)."""
         period = 1.0 / self.mpc.config.rate_hz
+        gc.collect()
+        gc.freeze()  # see the module docstring
         start = time.monotonic()
         next_t = start
         waiting_since: float | None = start

@@ -39,6 +39,10 @@ solve by a median 4e-7 and at most 3.7e-4 N·m (at 1e-5: max 8e-5; at 1e-4: max
 1.4e-3 N·m, the platform note's effect). The median QP stops at the first
 termination check (5 iterations, p90 10), so the tight setting is nearly free;
 checking every 5 instead of 10 iterations cut the solve stage by ≈ 0.1 ms.
+One Ruiz scaling pass (``scaling = 1``) instead of OSQP's 10: a value update re-runs the
+equilibration before refactoring, 0.22 → 0.13 ms per update on 200 of these QPs, with the
+same warm-started iterations (9.9 vs 10.1) and u₀ closer to the tight solve (max 4e-5 vs
+2e-4 N·m on 20 cold solves).
 """
 
 from __future__ import annotations
@@ -489,6 +493,15 @@ def build_qp(
     n, nz, nu = Bd.shape
     builder = QpBuilder(formulation, n, nz, nu, wheel_speed_constraints=wheel_lo is not None)
     return builder.build(z0, Ad, Bd, cd, Q, z_ref, R, u_max, wheel_lo, wheel_hi)
+
+
+#: OSQP ``scaling`` (Ruiz passes) per formulation when the config leaves it unset (module docstring).
+QP_SCALING: dict[str, int] = {"condensed": 1, "sparse": 10}
+
+
+def solver_settings(formulation: Formulation, settings: dict[str, Any]) -> dict[str, Any]:
+    """``settings`` with the formulation's default ``scaling`` unless it sets one."""
+    return {"scaling": QP_SCALING[formulation], **settings}
 
 
 class QpSolver:
