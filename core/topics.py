@@ -17,6 +17,7 @@ from typing import Literal
 
 from core.errors import ConfigError
 from core.messages import (
+    CanFrames,
     CommandReply,
     CommandRequest,
     LowlevelStatus,
@@ -93,6 +94,7 @@ TOPICS: Mapping[str, Topic] = MappingProxyType(
             Topic("mocap", "mocap", Mocap, "drop", 120.0),
             Topic("recorder_status", "recorder/status", RecorderStatus, "block", None),
             Topic("replay_status", "replay/status", ReplayStatus, "drop", None),
+            Topic("lowlevel_can", "lowlevel/can", CanFrames, "drop", 20.0),
         )
     }
 )

@@ -28,7 +28,16 @@ Setpoints and the service's answer: a setpoint is ``put`` on ``setpoint``
 acknowledgement, so the panel shows the service's own view next to it: the
 latest ``mpc/stats`` status and its age. The reference drawn (and plotted) is
 the latest setpoint seen on the wire, from any client: what the service
-follows.
+follows. Trajectories carry ``t0`` = the robot time of the newest state the
+dashboard has, so the service and the lowlevel start them at the same time.
+
+Flips: the "Flip" button (operator only) sends a flip setpoint at the target
+(axis, "flip at" s from now and the boost "flip height" m from the Trajectory
+folder; the flip kind of the trajectory selector sends the same). A flip turns
+at a lift-off, not at a clock time (:class:`core.trajectory.FlipTimer`), so the
+attitude plot's reference runs its own timer on the states it plots: the turn
+shows where the robot's lift-off was (to the plot's sampling, ``scene_hz``), and
+the status panel shows the flip's phase (waiting, prepare, boost, turn, done).
 
 Replays (``archer replay``, :mod:`deploy.replay`): when ``replay/status``
 messages arrive, a "REPLAY of <file>" badge appears under E-STOP (so nobody
@@ -58,6 +67,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgspec
 import numpy as np
 import viser
 import viser.uplot as uplot
@@ -66,6 +76,7 @@ import zenoh
 from core import topics
 from core.errors import WireError
 from core.messages import (
+    TRAJECTORY_HEIGHT_MAX_M,
     CommandReply,
     CommandRequest,
     LowlevelStatus,
@@ -81,7 +92,7 @@ from core.messages import (
 )
 from core.params import Robot
 from core.so3 import quat_to_rpy_wxyz
-from core.trajectory import reference_positions, reference_quats_wxyz
+from core.trajectory import FlipTimer, reference_positions, reference_quats_wxyz
 from dashboard.config import DashboardConfig, TuningBound
 from dashboard.errors import DashboardError
 from dashboard.gate import OperatorGate, Unlock
@@ -117,6 +128,10 @@ REFERENCE_SAMPLES = 200
 #: How often the CPU share is re-measured, s.
 CPU_MEASURE_PERIOD_S = 2.0
 PRESET_KINDS = ("hold", "square", "lissajous", "flip")
+#: Defaults of the flip controls: armed this long (s) after it is sent, this much boost (m) on the hop before
+#: the turn (``Trajectory.height``; without it the turn does not fit in one flight, docs/decisions.md).
+FLIP_AT_S = 1.0
+FLIP_HEIGHT_M = 0.3
 #: Where a new browser's camera starts (world m): behind-right of the origin, looking at hop height.
 CAMERA_POSITION = (1.3, -1.6, 1.0)
 CAMERA_LOOK_AT = (0.0, 0.0, 0.3)
@@ -172,6 +187,7 @@ class _ClientControls:
     period: Any = None
     axis: Any = None
     at: Any = None
+    height: Any = None
     tuning: dict[str, Any] = field(default_factory=dict)
 
 
@@ -217,6 +233,7 @@ class DashboardApp:
         self._replay_shown = False
         self._scrubbed_at = -math.inf
         self._seen: dict[str, object] = {}
+        self._flip: tuple[Setpoint, FlipTimer] | None = None  # the plotted flip's timer, for its setpoint
         capacity = math.ceil(cfg.rates.window_s * cfg.rates.scene_hz) + 8
         window = cfg.rates.window_s
         self.windows = {
@@ -417,8 +434,12 @@ class DashboardApp:
                 controls.size = g.add_number("size (m)", 0.5, min=0.05, max=10.0, step=0.05, disabled=True)
                 controls.period = g.add_number("period (s)", 20.0, min=0.5, max=600.0, step=0.5, disabled=True)
                 controls.axis = g.add_dropdown("flip axis", ("pitch", "roll"), initial_value="pitch", disabled=True)
-                controls.at = g.add_number("flip at (s)", 3.0, min=0.0, max=600.0, step=0.1, disabled=True)
+                controls.at = g.add_number("flip at (s)", FLIP_AT_S, min=0.0, max=600.0, step=0.1, disabled=True)
+                controls.height = g.add_number(
+                    "flip height (m)", FLIP_HEIGHT_M, min=0.0, max=TRAJECTORY_HEIGHT_MAX_M, step=0.05, disabled=True
+                )
                 send_traj = g.add_button("Send trajectory", disabled=True)
+                send_flip = g.add_button("Flip", icon=viser.Icon.ROTATE_360, disabled=True)
             with g.add_folder("MPC tuning", order=9.0, expand_by_default=False):
                 for wname, bound in self._tuning_bounds.items():
                     controls.tuning[wname] = g.add_slider(
@@ -426,7 +447,8 @@ class DashboardApp:
                     )
                 apply = g.add_button("Apply tuning", disabled=True)
         controls.gated += [controls.target_x, controls.target_y, send_target, controls.preset, controls.size]
-        controls.gated += [controls.period, controls.axis, controls.at, send_traj, apply, *controls.tuning.values()]
+        controls.gated += [controls.period, controls.axis, controls.at, controls.height, send_traj, send_flip, apply]
+        controls.gated += list(controls.tuning.values())
         with self._lock:
             self._clients[cid] = controls
 
@@ -440,6 +462,18 @@ class DashboardApp:
             )
         )
         send_traj.on_click(lambda _: self._feedback(controls, self._send_preset(cid, controls)))
+        send_flip.on_click(
+            lambda _: self._feedback(
+                controls,
+                self.send_flip(
+                    cid,
+                    (float(controls.target_x.value), float(controls.target_y.value)),
+                    axis=str(controls.axis.value),
+                    at=float(controls.at.value),
+                    height=float(controls.height.value),
+                ),
+            )
+        )
         apply.on_click(
             lambda _: self._feedback(
                 controls, self.send_tuning(cid, {n: float(h.value) for n, h in controls.tuning.items()})
@@ -597,10 +631,38 @@ class DashboardApp:
                 axis=str(controls.axis.value),  # type: ignore[arg-type]
                 at=float(controls.at.value),
                 center=(float(controls.target_x.value), float(controls.target_y.value)),
+                height=float(controls.height.value),
                 t0=self._robot_time(),
             )
         except WireError as exc:
             return ActionResult(False, f"invalid trajectory: {exc}")
+        return self.send_setpoint(client_id, traj.center, traj)
+
+    def send_flip(
+        self,
+        client_id: int | None,
+        center: Sequence[float],
+        *,
+        axis: str = "pitch",
+        at: float = FLIP_AT_S,
+        height: float = FLIP_HEIGHT_M,
+    ) -> ActionResult:
+        """A flip about ``axis`` at ``center`` (world m), armed ``at`` s from the newest state's robot time
+        (its ``t0``), the hop before the turn boosted by ``height`` m; operator only, like every setpoint."""
+        refused = self._refused(client_id)
+        if refused is not None:
+            return refused
+        try:
+            traj = Trajectory(
+                kind="flip",
+                axis=axis,  # type: ignore[arg-type]
+                at=float(at),
+                height=float(height),
+                center=(float(center[0]), float(center[1])),
+                t0=self._robot_time(),
+            )
+        except WireError as exc:
+            return ActionResult(False, f"invalid flip: {exc}")
         return self.send_setpoint(client_id, traj.center, traj)
 
     def send_tuning(self, client_id: int | None, values: Mapping[str, float]) -> ActionResult:
@@ -800,7 +862,12 @@ class DashboardApp:
         sp = self._active_setpoint()
         if sp is not None:
             ref_x, ref_y = (float(v) for v in reference_positions(sp, t)[0])
-            ref_rpy = quat_to_rpy_wxyz(reference_quats_wxyz(sp, t)[0])
+            timer = self._flip_timer(sp, t)
+            if timer is None:
+                ref_rpy = quat_to_rpy_wxyz(reference_quats_wxyz(sp, t)[0])
+            else:
+                timer.observe(t, state.contact)
+                ref_rpy = quat_to_rpy_wxyz(timer.quats_wxyz(t)[0])
         else:
             ref_x, ref_y, ref_rpy = x, y, actual_rpy
         plan: Plan | None = self.telemetry.message("plan")
@@ -812,6 +879,31 @@ class DashboardApp:
         self.windows["attitude"].append(t, (roll, rr, pitch, rp, yaw, ry))
         w_max = self.geometry.wheel_speed_max
         self.windows["wheel_speeds"].append(t, (*state.wheel_speeds, w_max, -w_max))
+
+    def _flip_timer(self, sp: Setpoint, t: float) -> FlipTimer | None:
+        """The flip timer of setpoint ``sp`` (None unless it is a flip), started at its first state ``t`` (s);
+        a flip sent with ``t0 = 0`` starts there, as the service and the lowlevel start it on arrival."""
+        flip = self._flip
+        if flip is not None and flip[0] is sp:
+            return flip[1]
+        traj = sp.trajectory
+        if traj is None or traj.kind != "flip":
+            self._flip = None
+            return None
+        if traj.t0 == 0.0:
+            traj = msgspec.structs.replace(traj, t0=float(t))
+        timer = FlipTimer(traj)
+        self._flip = (sp, timer)
+        return timer
+
+    def flip_phase(self, t: float | None = None) -> str | None:
+        """The plotted flip's phase at robot time ``t`` (the newest state's by default), None without a flip."""
+        flip = self._flip
+        if flip is None:
+            return None
+        if t is None:
+            t = self._robot_time()
+        return flip[1].phase(t)
 
     def _sample_status(self, status: LowlevelStatus) -> None:
         tau = self.geometry.wheel_torque_max
@@ -933,6 +1025,9 @@ class DashboardApp:
             what = sp.trajectory.kind if sp.trajectory is not None else f"({sp.position[0]:.2f}, {sp.position[1]:.2f})"
             sent_at = time.strftime("%H:%M:%S", time.localtime(wall))
             lines.append(f"**Setpoint**: #{sp.seq} {what} sent {sent_at} · service: {service}")
+        phase = self.flip_phase()
+        if phase is not None:
+            lines.append(f"**Flip**: {phase}")
         lines.append(f"{self._control_text()} · dashboard CPU {100.0 * self._cpu_share:.0f} %")
         return "  \n".join(lines)
 

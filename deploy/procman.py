@@ -5,6 +5,14 @@ line, extra environment, whether it is optional, an optional readiness probe):
 
 - each child runs in its own session (so its own process group): a Ctrl-C in the
   terminal reaches only the supervisor, which then stops the children itself;
+- a child's ``nice`` is given to its session's *autogroup* (``/proc/PID/autogroup``): with
+  Linux's autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled``, on by default)
+  the CPU is shared between sessions first, and a process's own nice value only ranks it
+  within its session — a child alone in its session would get a full share whatever its
+  ``nice -n``. Raising an autogroup's nice needs no privilege, lowering it below 0 (a
+  real-time part of the stack) needs ``CAP_SYS_NICE`` or an ``RLIMIT_NICE`` (``ulimit -e``):
+  without it the child runs at 0 and a warning says so. Where there is no autogroup (no
+  ``/proc``, or scheduling without it) nothing is done;
 - each child's stdout and stderr (merged, so their order is kept) are streamed
   line by line to ``out`` behind an aligned ``[name]`` prefix, colored when
   ``out`` is a terminal (and ``NO_COLOR`` is not set); the supervisor's own lines
@@ -16,7 +24,9 @@ line, extra environment, whether it is optional, an optional readiness probe):
   name, exit code / signal, runtime and the last lines of its output;
 - stopping is an escalation, every step bounded: SIGINT to every child's process
   group, wait ``grace`` s; SIGTERM, wait ``term_timeout`` s; SIGKILL, wait
-  ``kill_timeout`` s. Another Ctrl-C while stopping skips to the next step.
+  ``kill_timeout`` s. Children marked ``stop_last`` (a simulated bus that the others
+  still use while they shut down) get their SIGINT once the others have exited, or
+  after ``grace``. Another Ctrl-C while stopping skips to the next step.
   Once a child has exited, whatever is left in its process group is killed, so
   no grandchild outlives it;
 - :meth:`ProcessManager.run` returns a :class:`RunSummary`: the exit code (0 when
@@ -43,6 +53,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from types import FrameType
 from typing import IO, Literal, TextIO
 
@@ -83,7 +94,10 @@ class ReadyProbe:
 @dataclass(frozen=True, slots=True)
 class ProcessSpec:
     """A child: ``name`` (``[A-Za-z0-9_.-]``), ``argv``, ``env`` added to the supervisor's environment,
-    ``optional`` (may exit with a warning), ``cwd``, ``ready`` probe."""
+    ``optional`` (may exit with a warning), ``cwd``, ``ready`` probe, ``nice`` (−20–19) of its
+    session's autogroup (see the module docstring; the process's own nice is the ``argv``'s
+    business, e.g. ``nice -n``), ``stop_last``: stopped once the others have exited (see the
+    module docstring)."""
 
     name: str
     argv: tuple[str, ...]
@@ -91,12 +105,16 @@ class ProcessSpec:
     optional: bool = False
     cwd: str | None = None
     ready: ReadyProbe | None = None
+    nice: int = 0
+    stop_last: bool = False
 
     def __post_init__(self) -> None:
         if not _NAME.match(self.name):
             raise DeployError(f"process name {self.name!r}: must be 1+ characters of [A-Za-z0-9_.-]")
         if not self.argv:
             raise DeployError(f"process {self.name}: empty command line")
+        if not -20 <= self.nice <= 19:
+            raise DeployError(f"process {self.name}: nice {self.nice} outside -20..19")
 
 
 @dataclass(frozen=True, slots=True)
@@ -289,6 +307,11 @@ class ProcessManager:
                 return 1, f"could not start {spec.name}: {exc}"
             child.started_at = self._clock()
             child.next_tcp_probe = child.started_at
+            if spec.nice:
+                problem = set_autogroup_nice(child.popen.pid, spec.nice)
+                if problem:
+                    hint = " (a negative nice needs CAP_SYS_NICE or `ulimit -e`)" if spec.nice < 0 else ""
+                    self._say(f"warning: {spec.name}: its session's nice stays 0, not {spec.nice}: {problem}{hint}")
             assert child.popen.stdout is not None
             child.reader = threading.Thread(
                 target=_read_lines,
@@ -323,18 +346,29 @@ class ProcessManager:
     def _stop_all(self, baseline: int) -> None:
         """Escalate SIGINT → SIGTERM → SIGKILL; each signal received beyond ``baseline`` cuts one wait short."""
         skipped = 0
-        steps = (
-            (signal.SIGINT, self._stop.grace),
-            (signal.SIGTERM, self._stop.term_timeout),
-            (signal.SIGKILL, self._stop.kill_timeout),
-        )
-        for sig, timeout in steps:
+        running = [c for c in self._children if c.running]
+        staged = any(c.spec.stop_last for c in running) and not all(c.spec.stop_last for c in running)
+        # (signal, wait, whether the stop_last children wait for the next step)
+        steps = [(signal.SIGINT, self._stop.grace, True)] if staged else []
+        steps += [
+            (signal.SIGINT, self._stop.grace, False),
+            (signal.SIGTERM, self._stop.term_timeout, False),
+            (signal.SIGKILL, self._stop.kill_timeout, False),
+        ]
+        interrupted: set[int] = set()
+        for sig, timeout, hold_last in steps:
             alive = [c for c in self._children if c.running and not self._reap(c)]
             if not alive:
                 break
+            targets = [c for c in alive if not (hold_last and c.spec.stop_last)]
+            if sig == signal.SIGINT:
+                targets = [c for c in targets if id(c) not in interrupted]
+                interrupted.update(id(c) for c in targets)
+            if not targets:
+                continue
             if sig != signal.SIGINT:
                 self._say(f"{', '.join(c.spec.name for c in alive)} still running: sending {sig.name}")
-            for child in alive:
+            for child in targets:
                 child.stop_signal = _ENDINGS[sig]
                 self._signal_group(child, sig)
             deadline = self._clock() + timeout
@@ -343,7 +377,7 @@ class ProcessManager:
                     skipped += 1
                     break
                 self._pump(min(POLL_S, max(0.0, deadline - self._clock())))
-                if not [c for c in alive if c.running and not self._reap(c)]:
+                if not [c for c in targets if c.running and not self._reap(c)]:
                     break
         for child in self._children:
             if child.running and not self._reap(child):
@@ -506,6 +540,46 @@ class ProcessManager:
 
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
         self._signals.append(signum)
+
+
+def autogroup_nice(pid: int) -> int | None:
+    """The nice value of ``pid``'s autogroup, or None without autogroup scheduling."""
+    try:
+        text = Path(f"/proc/{pid}/autogroup").read_text()
+    except OSError:
+        return None
+    match = re.search(r"nice\s+(-?\d+)", text)
+    return int(match.group(1)) if match else None
+
+
+def set_autogroup_nice(pid: int, nice: int, *, attempts: int = 6) -> str:
+    """Give ``pid``'s autogroup (its session's) the nice value ``nice``; "" when done or when there is
+    no autogroup to set (no ``/proc``, autogroup scheduling off), else what went wrong.
+
+    Without ``CAP_SYS_ADMIN`` the kernel takes one autogroup change per 100 ms (``EAGAIN``
+    otherwise): retried ``attempts`` times, 0.11 s apart."""
+    path = Path(f"/proc/{pid}/autogroup")
+    if not path.exists() or not _autogroup_enabled():
+        return ""
+    for attempt in range(attempts):
+        try:
+            path.write_text(f"{nice}\n")
+        except BlockingIOError as exc:  # EAGAIN: the rate limit
+            if attempt == attempts - 1:
+                return str(exc)
+            time.sleep(0.11)
+        except OSError as exc:
+            return str(exc)
+        else:
+            return ""
+    return ""
+
+
+def _autogroup_enabled() -> bool:
+    try:
+        return Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1"
+    except OSError:
+        return False
 
 
 def _read_lines(index: int, pipe: IO[bytes], lines: queue.Queue[tuple[int, str | None]]) -> None:

@@ -16,6 +16,9 @@ What it writes (``<sessions_dir>/<robot>-<UTC YYYYmmddTHHMMSSZ>.mcap``):
   ``archer/<robot>/derived/supervisor`` (:class:`SupervisorEvent`: supervisor
   transitions and new faults, from ``lowlevel/status``) and
   ``archer/<robot>/derived/alive`` (:class:`LivelinessEvent`);
+- the lowlevel's CAN frames when it runs on CAN: ``lowlevel/can`` is a topic like the
+  others (:class:`core.messages.CanFrames` batches at 20 Hz of packed records; ``archer
+  log info`` summarizes them, ``archer log can`` exports a candump log);
 - a metadata record ``archer.session`` (:func:`session_metadata`): profile, robot
   id, software version, git revision, host, start time (UTC), and the full text of
   every config file used.

@@ -81,6 +81,7 @@ class SupervisorView:
     overruns: int
     decode_errors: int
     faults: list[str]
+    recording: bool = False  # the lowlevel saw a recorder writing in the last few seconds
 
 
 @dataclass
@@ -203,6 +204,7 @@ class _Listener:
                 overruns=status.overruns,
                 decode_errors=status.decode_errors,
                 faults=[f"{f.code}: {f.message}" if f.message else f.code for f in status.faults],
+                recording=status.recording,
             )
             loop_period = {
                 "p50": status.loop_period_ms_p50,
@@ -316,6 +318,7 @@ def format_report(report: StatusReport) -> str:
         age = "none" if sup.plan_age_ms is None else f"{sup.plan_age_ms:.1f} ms"
         lines.append(f"supervisor:     {sup.state} ({sup.reason or 'no reason given'})")
         lines.append(f"                backend {sup.backend}, robot t = {sup.t:.3f} s, plan age {age}")
+        lines.append(f"recording:      {'yes' if sup.recording else 'no (no recorder writing)'}")
         lines.append(f"faults:         {'; '.join(sup.faults[-3:]) if sup.faults else 'none'}")
     rates = "  ".join(f"{k} {'—' if v is None else f'{v:.1f}'}" for k, v in report.rates_hz.items())
     lines.append(f"rates (Hz):     {rates}")

@@ -3,9 +3,13 @@
 The drives' tap is a *listener* (:class:`hil.socketcand.TapBus`): each frame on the bus is handed,
 in the thread that carried it (the server's I/O thread for a TCP client), to the drives whose
 :meth:`~hil.drive.Drive.rx_cob_ids` contain its COB-ID, and their answers go straight back on the
-bus — a SYNC's TPDOs leave without a thread hand-over. A :class:`DriveBus` thread calls every
+bus — a SYNC's TPDOs leave without a thread hand-over. :meth:`DriveBus.tick_due` calls every
 drive's :meth:`~hil.drive.Drive.tick` at ``tick_hz`` (1 kHz default) with the elapsed time and
-releases delayed frames; the frames drives return go back on the bus. The twin couples through
+releases delayed frames; the frames drives return go back on the bus. A :class:`DriveBus` thread
+runs it (``start()``), or the owner's loop does (``start(thread=False)``: the real-time HIL plant,
+which also runs the server's I/O, so frames already received are handled before a tick). With
+``tick_on_clock`` a monitored heartbeat is stamped with its arrival time (the clock when the
+frame reached the drives), not the last tick's: a late tick does not age it. The twin couples through
 :meth:`DriveBus.set_feedback` and :meth:`DriveBus.torque_commands` (both take the bus lock, like
 every drive access).
 
@@ -126,12 +130,15 @@ class DriveBus:
         self._stop = threading.Event()
         self._sync_hook = sync_hook
         self._tick_on_clock = tick_on_clock
+        self._last_tick = 0.0
+        self._next_tick = 0.0
 
     # lifecycle
 
-    def start(self) -> DriveBus:
-        """Open the tap, power the drives on (boot-ups go on the bus) and start the thread."""
-        if self._thread is not None:
+    def start(self, *, thread: bool = True) -> DriveBus:
+        """Open the tap, power the drives on (boot-ups go on the bus) and start the thread;
+        ``thread=False``: the caller runs :meth:`tick_due` (the HIL plant's one real-time thread)."""
+        if self._thread is not None or self._tap is not None:
             return self
         self._tap = self.server.open_tap("drives", listener=self._on_frame)
         with self.lock:
@@ -142,9 +149,11 @@ class DriveBus:
                 drive.tick(0.0, t_drive)
                 out += drive.power_on()
             self._send(out, now)
+            self._last_tick = self._next_tick = now
         self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="hil-drive-bus", daemon=True)
-        self._thread.start()
+        if thread:
+            self._thread = threading.Thread(target=self._run, name="hil-drive-bus", daemon=True)
+            self._thread.start()
         return self
 
     def stop(self) -> None:
@@ -221,27 +230,34 @@ class DriveBus:
                 self._receive(msg)
 
     def _run(self) -> None:
-        last_tick = next_tick = self.clock()
         while not self._stop.is_set():
-            delay = next_tick - self.clock()
+            delay = self._next_tick - self.clock()
             if delay > 0.0:
                 self._stop.wait(delay)
-            now = self.clock()
-            if now < next_tick:
-                continue
-            with self.lock:
-                if self._tick_on_clock:
-                    out: list[can.Message] = []
-                    for drive in self.drives.values():
-                        out += drive.tick(now - last_tick, now)
-                    self._send(out, now)
-                self._release_delayed(now)
-            self.counters.ticks += 1
-            last_tick = now
-            next_tick += self.period
-            if now - next_tick > self.period:
-                self.counters.late_ticks += 1
-                next_tick = now + self.period
+            self.tick_due(self.clock())
+
+    def tick_due(self, now: float) -> bool:
+        """Tick the drives if a tick is due at ``now`` (clock s): every drive's :meth:`~hil.drive.Drive.tick`
+        with the time elapsed since the last one (``tick_on_clock``), delayed frames released. False
+        if none was due. A tick more than a period late restarts the schedule (``late_ticks``)."""
+        if now < self._next_tick:
+            return False
+        with self.lock:
+            if self._tap is None:
+                return False
+            if self._tick_on_clock:
+                out: list[can.Message] = []
+                for drive in self.drives.values():
+                    out += drive.tick(now - self._last_tick, now)
+                self._send(out, now)
+            self._release_delayed(now)
+        self.counters.ticks += 1
+        self._last_tick = now
+        self._next_tick += self.period
+        if now - self._next_tick > self.period:
+            self.counters.late_ticks += 1
+            self._next_tick = now + self.period
+        return True
 
     def _receive(self, msg: can.Message) -> None:
         now = self.clock()
@@ -257,9 +273,10 @@ class DriveBus:
         out: list[can.Message] = []
         if self._sync_hook is not None and msg.arbitration_id == cia301.SYNC_COB_ID and not msg.is_error_frame:
             out += self._sync_hook(now)
+        arrival = now if self._tick_on_clock else None  # drive time is this clock's time only then
         for drive in self.drives.values():
             if msg.arbitration_id in drive.rx_cob_ids():
-                out += drive.handle(msg)
+                out += drive.handle(msg, arrival)
         self._send(out, now)
 
     def _send(self, frames: Iterable[can.Message], now: float) -> None:

@@ -51,7 +51,7 @@ class PlantSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
     the torso (the robot on its stand) until every drive is enabled and a drive produces torque or
     they have all been enabled for ``release_after`` s of simulated time (0: only torque releases;
     see :mod:`hil.plant`), "always" never lets go (bus tests), "none" drops it at once; ``max_catchup`` physics steps
-    run at once after a stall (beyond, the plant loses time: realtime factor < 1);
+    run per wake-up of the real-time loop after a stall (beyond, the plant loses time: realtime factor < 1);
     ``truth_rate_hz`` of the ``truth`` topic; ``lockstep_steps_per_sync`` physics steps per SYNC in
     lockstep (2 for a 500 Hz master)."""
 

@@ -259,6 +259,7 @@ class Drive:
         self._tpdos: list[_Pdo] = []
         self._latched: dict[int, bytes] = {}
         self._pdo_length_reported = False
+        self._rx_cobs: frozenset[int] | None = None
         self.store.providers.update(
             {
                 (0x6041, 0): self._statusword,
@@ -284,8 +285,13 @@ class Drive:
         self._reset_application("power on")
         return self._drain()
 
-    def handle(self, msg: can.Message) -> list[can.Message]:
-        """Process one received frame; return the frames to send in response."""
+    def handle(self, msg: can.Message, t: float | None = None) -> list[can.Message]:
+        """Process one received frame; return the frames to send in response.
+
+        ``t``: when the frame arrived, in drive time (default: the last :meth:`tick`). A monitored
+        heartbeat is consumed at that instant, as a drive's CAN controller timestamps it: a tick
+        that runs late does not age the heartbeats that arrived before it.
+        """
         if not self.powered or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             return []
         cob = msg.arbitration_id
@@ -299,7 +305,7 @@ class Drive:
                 self._nmt(command)
             return self._drain()
         if cob - cia301.HEARTBEAT_BASE in self._consumers:
-            self._heartbeat_received(cob - cia301.HEARTBEAT_BASE)
+            self._heartbeat_received(cob - cia301.HEARTBEAT_BASE, self._t if t is None else t)
             return []
         if self.nmt_state is NmtState.STOPPED:
             return []
@@ -393,11 +399,16 @@ class Drive:
         self._abort_connection(reason, code)
         return self._drain()
 
-    def rx_cob_ids(self) -> set[int]:
-        """COB-IDs this drive consumes (NMT, SYNC, its SDO, valid RPDOs, monitored heartbeats)."""
-        cobs = {cia301.NMT_COB_ID, self._sync_cob(), SDO_RX_BASE + self.node_id}
-        cobs.update(p.cob_id for p in self._rpdos if p.valid)
-        cobs.update(cia301.HEARTBEAT_BASE + n for n in self._consumers)
+    def rx_cob_ids(self) -> frozenset[int]:
+        """COB-IDs this drive consumes (NMT, SYNC, its SDO, valid RPDOs, monitored heartbeats).
+
+        Computed when the PDOs, consumers or SYNC COB-ID change (it is asked for every frame)."""
+        cobs = self._rx_cobs
+        if cobs is None:
+            ids = {cia301.NMT_COB_ID, self._sync_cob(), SDO_RX_BASE + self.node_id}
+            ids.update(p.cob_id for p in self._rpdos if p.valid)
+            ids.update(cia301.HEARTBEAT_BASE + n for n in self._consumers)
+            cobs = self._rx_cobs = frozenset(ids)
         return cobs
 
     # --- NMT ---------------------------------------------------------------------------------
@@ -454,10 +465,11 @@ class Drive:
             if node and ms:
                 consumers[node] = _Consumer(ms / 1000.0)
         self._consumers = consumers
+        self._rx_cobs = None
 
-    def _heartbeat_received(self, node: int) -> None:
+    def _heartbeat_received(self, node: int, t: float) -> None:
         consumer = self._consumers[node]
-        consumer.last = self._t
+        consumer.last = max(t, consumer.last) if consumer.last is not None else t
         consumer.expired = False
 
     def _heartbeat_consumer(self, t: float) -> None:
@@ -719,10 +731,13 @@ class Drive:
             self._load_consumers()
         elif index == 0x1017:
             self._hb_next = self._t
+        elif index == 0x1005:
+            self._rx_cobs = None
 
     # --- PDOs --------------------------------------------------------------------------------
 
     def _load_pdos(self) -> None:
+        self._rx_cobs = None
         self._rpdos = [self._read_pdo(0x1400, 0x1600, n) for n in range(4)]
         self._tpdos = [self._read_pdo(0x1800, 0x1A00, n) for n in range(4)]
 

@@ -26,6 +26,8 @@ from hil.errors import HilError
 from lowlevel.drivers.vn100 import encode_vn100
 
 ImuSource = Callable[[], tuple[np.ndarray, np.ndarray]]
+#: Most packets :meth:`ImuSimulator.write_due` writes at once; further behind, the schedule restarts.
+MAX_BURST = 4
 
 
 class ImuSimulator:
@@ -51,27 +53,33 @@ class ImuSimulator:
         self._t0 = time.monotonic()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._next_t = self._t0
         self.packets_written = 0
         self.packets_dropped = 0
         self.garbage_written = 0
 
     def write_packet(self, quat_wxyz: np.ndarray, gyro: np.ndarray, t: float | None = None) -> bool:
         """Write one packet now (with any pending garbage first); False if dropped."""
+        return self.write_packets(quat_wxyz, gyro, (time.monotonic() - self._t0 if t is None else t,)) == 1
+
+    def write_packets(self, quat_wxyz: np.ndarray, gyro: np.ndarray, times: tuple[float, ...]) -> int:
+        """Write one packet per sensor time in ``times`` (s), in one write (after any pending
+        garbage); how many were written (0: dropped, a dropout or a full pty)."""
         now = time.monotonic()
         with self._lock:
             if now < self._dropout_until:
-                self.packets_dropped += 1
-                return False
+                self.packets_dropped += len(times)
+                return 0
             garbage = bytes(self._rng.randrange(256) for _ in range(self._pending_garbage))
             self._pending_garbage = 0
-        packet = encode_vn100(quat_wxyz, gyro, now - self._t0 if t is None else t)
+        data = b"".join(encode_vn100(quat_wxyz, gyro, t) for t in times)
         if garbage and self._write(garbage):
             self.garbage_written += len(garbage)
-        if self._write(packet):
-            self.packets_written += 1
-            return True
-        self.packets_dropped += 1
-        return False
+        if self._write(data):
+            self.packets_written += len(times)
+            return len(times)
+        self.packets_dropped += len(times)
+        return 0
 
     def _write(self, data: bytes) -> bool:
         try:
@@ -100,17 +108,31 @@ class ImuSimulator:
             self._thread.start()
         return self
 
+    def write_due(self, now: float) -> int:
+        """Write the packets from ``source()`` due by ``now`` (``time.monotonic()`` s) on the ``rate_hz``
+        schedule, in one write, each stamped with its due time; a schedule more than
+        :data:`MAX_BURST` periods behind restarts at ``now``. How many were due. The HIL plant
+        calls it from its real-time loop (about once per SYNC: 1–2 packets at 800 Hz, one pty
+        write and one kernel hand-over instead of two); :meth:`start` runs it in a thread."""
+        if now < self._next_t:
+            return 0
+        times: list[float] = []
+        while self._next_t <= now and len(times) < MAX_BURST:
+            times.append(self._next_t - self._t0)
+            self._next_t += self.period
+        if now - self._next_t > self.period:
+            self._next_t = now
+        quat, gyro = self.source()
+        self.write_packets(quat, gyro, tuple(times))
+        return len(times)
+
     def _run(self) -> None:
-        next_t = time.monotonic()
+        self._next_t = time.monotonic()
         while not self._stop.is_set():
-            quat, gyro = self.source()
-            self.write_packet(quat, gyro)
-            next_t += self.period
-            delay = next_t - time.monotonic()
+            self.write_due(time.monotonic())
+            delay = self._next_t - time.monotonic()
             if delay > 0:
                 self._stop.wait(delay)
-            elif delay < -self.period:
-                next_t = time.monotonic()
 
     def close(self) -> None:
         """Stop the thread and close both pty ends."""

@@ -12,10 +12,17 @@ Per 1 ms physics step (:meth:`Plant._step`, under the drive bus's lock):
    mocap sample (the sensor model's rate and latency) goes to ``on_mocap(position, latency,
    t)``, and ``on_truth(TruthSample)`` runs at ``truth_rate_hz``.
 
-**Real time** (default): a thread steps the physics at 1 kHz of wall-clock time whether or not
-the master keeps up — late commands have physical consequences. After a stall it runs the
-missed steps at once (at most ``max_catchup``; beyond that the plant loses time, counted in
-:attr:`PlantStats.lost_s`); the VN-100 thread writes at ``imu.rate_hz``.
+**Real time** (default): one thread (:meth:`Plant._run`) serves the socketcand clients (the
+server's :meth:`~hil.socketcand.SocketcandServer.poll`), ticks the drives
+(:meth:`~hil.bus.DriveBus.tick_due`), steps the physics at 1 kHz of wall-clock time whether or not
+the master keeps up — late commands have physical consequences — and writes the VN-100 packets
+at ``imu.rate_hz`` (:meth:`~hil.imu.ImuSimulator.write_due`, the packets due since the last wake-up in
+one write). A SYNC first brings the physics up to the wall clock, so its TPDOs sample the state
+at the SYNC; otherwise the steps run when the loop wakes (a frame, or the clock
+:data:`STEP_SLACK` after a step is due). After a stall it runs
+the missed steps at once (at most ``max_catchup`` per wake-up; beyond that the plant loses time,
+counted in :attr:`PlantStats.lost_s`). Everything alive when it starts is frozen out of the
+cyclic garbage collector (``gc.freeze``: a full collection stopped the loop for 85–115 ms).
 
 **Lockstep** (``lockstep=True``): no physics thread. On every SYNC from the master, before the
 drives see it (:class:`hil.bus.DriveBus` ``sync_hook``), the plant runs
@@ -32,14 +39,16 @@ of an exactly upright robot commands exactly zero and would otherwise never be r
 0 disables (b)). A drive leaving OPERATION ENABLED restarts the (b) count. ``"always"`` never
 lets go (bus tests), ``"none"`` drops the robot at once. :attr:`Plant.release_reason` says which.
 
-**Drive time**: in real time the drives tick on the wall clock (the :class:`~hil.bus.DriveBus`
-thread); in lockstep they tick only on SYNC, on simulated time, so their heartbeat producers and
-consumers count SYNC periods, not scheduling delays (the canopen backend's lockstep master sends
-its heartbeat every ``master_heartbeat_ms`` of robot time to match).
+**Drive time**: in real time the drives tick on the wall clock (``tick_hz``, from the loop) and
+stamp a monitored heartbeat with its arrival time; in lockstep they tick only on SYNC, on
+simulated time, so their heartbeat producers and consumers count SYNC periods, not scheduling
+delays (the canopen backend's lockstep master sends its heartbeat every ``master_heartbeat_ms``
+of robot time to match).
 """
 
 from __future__ import annotations
 
+import gc
 import os
 import threading
 import time
@@ -66,6 +75,9 @@ MocapSink = Callable[[FloatArray, float, float], None]
 TruthSink = Callable[[TruthSample], None]
 #: |torque| (N·m) above which a drive counts as producing torque (stand release).
 TORQUE_EPS = 1e-9
+#: s a due physics step may wait for a bus frame to wake the real-time loop (then the clock does):
+#: more than the 500 Hz master's SYNC period minus a step, so its SYNCs wake the loop, not the clock.
+STEP_SLACK = 1.5e-3
 #: Release reasons (:attr:`Plant.release_reason`).
 RELEASE_NONE = "stand none"
 RELEASE_TORQUE = "drive torque"
@@ -148,7 +160,7 @@ class Plant:
             tick_hz=bus_cfg.tick_hz,
             clock=clock,
             seed=seed,
-            sync_hook=self._on_sync if lockstep else None,
+            sync_hook=self._on_sync if lockstep else self._on_sync_realtime,
             tick_on_clock=not lockstep,
         )
         self._set_feedback(self.twin.truth())
@@ -162,6 +174,9 @@ class Plant:
         self._stop = threading.Event()
         self._wall0 = 0.0
         self._steps = 0
+        self._done = 0
+        self._budget = config.plant.max_catchup
+        self._published: list[tuple[tuple[FloatArray, float, float] | None, TruthSample | None]] = []
         self.late_steps = 0
         self.lost_s = 0.0
 
@@ -178,16 +193,27 @@ class Plant:
         return self.imu.path
 
     def start(self) -> Plant:
-        """Serve the bus, power the drives, publish the IMU path, start the physics (real time)."""
-        self.server.start()
-        self.bus.start()
+        """Serve the bus, power the drives, publish the IMU path, start the physics (real time).
+
+        Real time: one thread (:meth:`_run`) serves the socketcand clients, ticks the drives, steps
+        the physics and writes the VN-100 packets. Lockstep: the server's I/O thread (the SYNC hook
+        steps the physics) and the drive bus's thread (delayed frames)."""
+        threads = self.lockstep
+        self.server.start(io_thread=threads)
+        self.bus.start(thread=threads)
         if self.imu_link:
             self._link_imu(Path(self.imu_link))
         self._wall0 = self._clock()
         if self.lockstep:
             self.imu.write_packet(*self._imu_sample, t=0.0)
         else:
-            self.imu.start()
+            # Everything alive now (MuJoCo, the drives' object dictionaries, python-can, Zenoh, the
+            # modules) leaves the cyclic collector's reach: a full collection of it stopped this
+            # process for 85-115 ms on 2 loaded cores (docs/decisions.md, HIL), past the drives'
+            # 100 ms heartbeat consumer. After the freeze a full collection scans only what the
+            # loop allocated since.
+            gc.collect()
+            gc.freeze()
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name="hil-plant", daemon=True)
             self._thread.start()
@@ -310,24 +336,70 @@ class Plant:
             self.on_truth(truth)
 
     def _run(self) -> None:
-        max_catchup = self.config.plant.max_catchup
-        done = 0
+        """The real-time loop: serve the bus; on every wake-up run the physics steps due, tick the
+        drives, write the VN-100 packet due; publish.
+
+        Frames are handled the moment they arrive, and a SYNC first brings the physics up to the
+        wall clock (:meth:`_on_sync_realtime`): its TPDOs sample the state at the SYNC instant, as
+        a drive samples its encoder, and the latched torques act from then on. A step waits at
+        most :data:`STEP_SLACK` for a frame to wake the loop (the 500 Hz master's SYNC, with its
+        RPDOs and heartbeat in the same TCP segment, wakes it every 2 ms); an idle bus wakes it on
+        the clock. Every frame already received is handled before the drives tick, so a late tick
+        never ages a heartbeat waiting in the socket (the drives stamp heartbeats on arrival).
+
+        One thread instead of four (physics, drive ticks, socket I/O, VN-100), and about one
+        wake-up per SYNC instead of one per step and per frame as well: on 2 loaded cores the
+        socket thread starved for the GIL up to 146 ms while the others ran, and each wake-up
+        costs ~90 µs of CPU (docs/decisions.md, HIL).
+        """
+        server, bus, imu = self.server, self.bus, self.imu
         while not self._stop.is_set():
-            target = self._wall0 + self.lost_s + (done + 1) * self.dt
-            delay = target - self._clock()
-            if delay > 0.0:
-                time.sleep(delay)
-            due = int((self._clock() - self._wall0 - self.lost_s) / self.dt)
-            n = max(due - done, 1)
-            if n > max_catchup:
-                self.lost_s += (n - max_catchup) * self.dt
-                n = max_catchup
-            self.late_steps += n - 1
-            for _ in range(n):
-                with self.bus.lock:
-                    mocap, truth = self._step()
+            wake_at = self._wall0 + self.lost_s + (self._done + 1) * self.dt + STEP_SLACK
+            self._budget = self.config.plant.max_catchup
+            server.poll(max(0.0, wake_at - self._clock()))
+            server.poll(0.0)
+            now = self._clock()
+            with bus.lock:
+                self._catch_up(now, final=True)
+                bus.tick_due(now)
+            server.flush()
+            imu.write_due(now)
+            published, self._published = self._published, []
+            for mocap, truth in published:
                 self._publish(mocap, truth)
-            done += n
+
+    def _catch_up(self, now: float, *, final: bool) -> None:
+        """Run the physics steps due by ``now`` (wall clock); the caller holds the bus lock. Their
+        mocap / truth go out after the bus is served.
+
+        At most ``max_catchup`` steps per wake-up of the loop (:attr:`_budget`, shared by the SYNCs
+        handled in it): a backlog of SYNCs read at once after a stall must not each run the steps
+        that came due while the previous ones ran (measured: 1.3 s in one read). The ``final``
+        call of a wake-up drops what exceeds the budget as lost time (realtime factor < 1).
+        """
+        due = int((now - self._wall0 - self.lost_s) / self.dt)
+        n = due - self._done
+        if n <= 0:
+            return
+        if n > self._budget:
+            if final:
+                self.lost_s += (n - self._budget) * self.dt
+            n = self._budget
+            if n <= 0:
+                return
+        self._budget -= n
+        self.late_steps += n - 1
+        for _ in range(n):
+            self._published.append(self._step())
+        self._done += n
+
+    def _on_sync_realtime(self, now: float) -> list[can.Message]:
+        """Real time: before the drives handle a SYNC, the physics catches up to it and the VN-100
+        packets due go out (bus lock held): the master polls the IMU right after the TPDOs, and
+        the pty hands bytes to the reader from a kernel worker, so they get a head start."""
+        self._catch_up(now, final=False)
+        self.imu.write_due(now)
+        return []
 
     def _on_sync(self, now: float) -> list[can.Message]:
         """Lockstep: advance one SYNC period, drives on simulated time (bus thread, under its lock)."""

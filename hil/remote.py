@@ -1,6 +1,6 @@
 """A :class:`hil.plant.Plant` in its own process, driven over pipes (tests and ``archer bench hil``).
 
-The plant's real-time threads (1 kHz physics, drive bus, socketcand I/O, VN-100) and a canopen
+The plant's real-time loop (1 kHz physics, drive ticks, socketcand I/O, VN-100) and a canopen
 master in one interpreter compete for one GIL: on a loaded 2-core machine the master's SYNCs,
 the plant's TPDOs and the master heartbeat then arrive tens of milliseconds late and detectors
 fire that have nothing to do with the test. :class:`PlantProcess` keeps the plant in a child

@@ -15,7 +15,11 @@ Protocol (socketcand, rawmode subset), one ``< … >`` element per command:
   and ``< error CLASS SEC.USEC >`` for error frames.
 
 Malformed elements are ignored and counted; a client that disconnects or cannot keep up
-(send timeout) is dropped without affecting the others. Statistics count frames and bits on
+(send timeout) is dropped without affecting the others. Frames for a client are queued and
+written once per I/O round (:meth:`SocketcandServer.poll`): the TPDOs the drives send in answer
+to a SYNC leave in one TCP segment. The server runs its own I/O thread, or (``start(io_thread=False)``)
+the caller's loop calls :meth:`~SocketcandServer.poll` — the HIL plant does, in its one real-time
+thread. Statistics count frames and bits on
 the wire (exact bit stuffing, 1 Mbit/s by default) to give the bus load.
 
 Pure functions: :func:`parse_line`, :func:`format_frame`, :func:`frame_bits`, :class:`LineSplitter`.
@@ -27,6 +31,7 @@ import collections
 import functools
 import logging
 import queue
+import re
 import selectors
 import socket
 import threading
@@ -256,10 +261,61 @@ def frame_bits(msg: can.Message) -> int:
     return _data_frame_bits(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.dlc, bytes(msg.data))
 
 
+def _crc15_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte << 7
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x4599) if crc & 0x4000 else crc << 1
+        table.append(crc & 0x7FFF)
+    return tuple(table)
+
+
+_CRC15_TABLE = _crc15_table()
+#: Runs of ≥ 4 equal bits: the only ones that can hold a stuff bit (4 with a carried stuff bit).
+_LONG_RUNS = re.compile(r"0{4,}|1{4,}")
+
+
 @functools.lru_cache(maxsize=4096)
 def _data_frame_bits(arbitration_id: int, extended: bool, remote: bool, dlc: int, data: bytes) -> int:
-    """:func:`frame_bits` of a data or remote frame, memoized: the cyclic traffic repeats (≈ 24 µs
-    per uncached frame from Python, on the server's hot path)."""
+    """:func:`frame_bits` of a data or remote frame: the stuffed part as one integer, its CRC-15
+    a byte at a time from a table and the stuff bits counted per run of equal bits (a run of
+    ``L`` bits right after a stuff bit of its value, ``c`` = 1, holds ``(L + c) // 5`` stuff bits
+    and passes one on when that divides exactly; runs shorter than 4 hold none). ~5 µs a frame
+    instead of ~20 µs bit by bit (:func:`_reference_frame_bits`, the definition); memoized, as
+    SYNCs and heartbeats repeat (TPDO and RPDO payloads mostly do not)."""
+    rtr = int(remote)
+    if extended:
+        ident = arbitration_id & 0x1FFF_FFFF
+        value = ((((ident >> 18) << 2 | 0b11) << 18 | (ident & 0x3FFFF)) << 3) | rtr << 2
+        nbits = 35
+    else:
+        value = ((arbitration_id & 0x7FF) << 3) | rtr << 2
+        nbits = 15
+    value = value << 4 | (dlc & 0xF)
+    nbits += 4
+    if not rtr:
+        payload = data[:dlc]
+        value = value << (8 * len(payload)) | int.from_bytes(payload, "big")
+        nbits += 8 * len(payload)
+    crc = 0
+    lead = nbits % 8
+    for i in range(lead):
+        feedback = ((value >> (nbits - 1 - i)) & 1) ^ ((crc >> 14) & 1)
+        crc = ((crc << 1) & 0x7FFF) ^ (0x4599 if feedback else 0)
+    for byte in (value & ((1 << (nbits - lead)) - 1)).to_bytes((nbits - lead) // 8, "big"):
+        crc = ((crc << 8) & 0x7FFF) ^ _CRC15_TABLE[((crc >> 7) ^ byte) & 0xFF]
+    count = carry = end = 0
+    for run in _LONG_RUNS.finditer(f"{value:0{nbits}b}{crc:015b}"):
+        length = run.end() - run.start() + (carry if run.start() == end else 0)
+        count += length // 5
+        carry = 1 if length % 5 == 0 else 0
+        end = run.end()
+    return nbits + 15 + count + 1 + 2 + 7 + 3
+
+
+def _reference_frame_bits(arbitration_id: int, extended: bool, remote: bool, dlc: int, data: bytes) -> int:
+    """:func:`frame_bits` bit by bit, as the standard defines it (tests compare the fast one)."""
     rtr = int(remote)
     if extended:
         ident = arbitration_id & 0x1FFF_FFFF
@@ -379,7 +435,12 @@ class TapBus(can.BusABC):
 
 
 class _Client:
-    """One TCP connection: its handshake state and a write lock."""
+    """One TCP connection: its handshake state, the frames queued for it and a write lock.
+
+    Frames are queued (:meth:`queue`, under the server's bus lock, in bus order) and written by
+    :meth:`flush` (under :attr:`lock`: take everything queued, one ``sendall``) — a SYNC's four
+    TPDOs leave in one TCP segment instead of four.
+    """
 
     def __init__(self, sock: socket.socket, address: tuple[str, int]):
         self.sock = sock
@@ -389,14 +450,21 @@ class _Client:
         self.raw_since: float | None = None
         self.dead = False
         self.lock = threading.Lock()
+        self.pending: list[bytes] = []
 
-    def write(self, data: bytes) -> bool:
-        """Send ``data``; False (and the client marked dead) if the socket fails or times out."""
+    def write(self, data: bytes, bus_lock: threading.Lock | None = None) -> bool:
+        """Send what is queued, then ``data``; False (and the client marked dead) if the socket fails
+        or times out. ``bus_lock``: the lock the queue is filled under."""
         if self.dead:
             return False
         with self.lock:
+            if bus_lock is not None:
+                with bus_lock:
+                    queued, self.pending = self.pending, []
+            else:
+                queued, self.pending = self.pending, []
             try:
-                self.sock.sendall(data)
+                self.sock.sendall(b"".join(queued) + data if queued else data)
             except OSError:
                 self.kill()
                 return False
@@ -405,6 +473,7 @@ class _Client:
     def kill(self) -> None:
         """Mark dead and shut the socket down, which wakes the I/O thread to reap it."""
         self.dead = True
+        self.pending = []
         try:
             self.sock.shutdown(socket.SHUT_RDWR)
         except OSError:
@@ -451,6 +520,8 @@ class SocketcandServer:
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
         self._thread: threading.Thread | None = None
+        self._selector: selectors.BaseSelector | None = None
+        self._io_ident: int | None = None
         self._running = False
         self.garbage_elements = 0
         self.clients_accepted = 0
@@ -465,8 +536,9 @@ class SocketcandServer:
             raise HilError("socketcand server not started")
         return int(self._listener.getsockname()[1])
 
-    def start(self) -> SocketcandServer:
-        """Bind, listen and start the I/O thread."""
+    def start(self, *, io_thread: bool = True) -> SocketcandServer:
+        """Bind, listen and start the I/O thread; ``io_thread=False``: the caller runs :meth:`poll`
+        (the HIL plant does, in its one real-time thread)."""
         if self._running:
             return self
         listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -482,9 +554,14 @@ class SocketcandServer:
         self._wake_r, self._wake_w = socket.socketpair()
         if self._log_path is not None:
             self._logger = can.Logger(str(self._log_path))
+        selector = selectors.DefaultSelector()
+        selector.register(listener, selectors.EVENT_READ, None)
+        selector.register(self._wake_r, selectors.EVENT_READ, None)
+        self._selector = selector
         self._running = True
-        self._thread = threading.Thread(target=self._run, name=f"socketcand-{self.port}", daemon=True)
-        self._thread.start()
+        if io_thread:
+            self._thread = threading.Thread(target=self._run, name=f"socketcand-{self.port}", daemon=True)
+            self._thread.start()
         log.info("socketcand server on %s:%d channel %s", self.host, self.port, self.channel)
         return self
 
@@ -497,6 +574,10 @@ class SocketcandServer:
         self._wake_w.send(b"x")
         if self._thread is not None:
             self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._selector is not None:
+            self._selector.close()
+            self._selector = None
         with self._bus_lock:
             for client in self._clients:
                 client.kill()
@@ -530,7 +611,12 @@ class SocketcandServer:
                 self._taps.remove(tap)
 
     def dispatch(self, msg: can.Message, source: object = None) -> None:
-        """Put ``msg`` on the bus: stamp, count, log, deliver to every endpoint but ``source``."""
+        """Put ``msg`` on the bus: stamp, count, log, deliver to every endpoint but ``source``.
+
+        TCP clients get the frame queued; the I/O thread (the one running :meth:`poll`) writes its
+        queues once per poll (every frame the drives answer to one read leaves in one segment),
+        any other thread at once (:meth:`flush`), keeping the one bus order either way.
+        """
         listeners: list[Callable[[can.Message], None]] = []
         with self._bus_lock:
             now = time.monotonic()
@@ -542,7 +628,7 @@ class SocketcandServer:
             line = format_frame(msg)
             for client in self._clients:
                 if client is not source and client.raw_since is not None and now >= client.raw_since:
-                    client.write(line)
+                    client.pending.append(line)
             for tap in self._taps:
                 if tap is not source:
                     if tap.listener is not None:
@@ -551,6 +637,15 @@ class SocketcandServer:
                         tap._deliver(msg)
         for listener in listeners:
             listener(msg)
+        if threading.get_ident() != self._io_ident:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write every client's queued frames (one ``sendall`` each)."""
+        with self._bus_lock:
+            clients = [c for c in self._clients if c.pending]
+        for client in clients:
+            client.write(b"", self._bus_lock)
 
     def send_error(self, error_class: int = CAN_ERR_BUSOFF) -> None:
         """Broadcast an error frame of SocketCAN ``error_class`` (e.g. 0x040 bus-off)."""
@@ -578,24 +673,39 @@ class SocketcandServer:
         with self._bus_lock:
             return self._stats.snapshot(time.monotonic(), garbage=self.garbage_elements, clients=len(self._clients))
 
-    # I/O thread
+    # I/O
+
+    def poll(self, timeout: float | None) -> int:
+        """One I/O round: wait up to ``timeout`` s (None: forever) for sockets, handle everything that
+        is ready (accepts, every element read), then write the clients' queued frames.
+
+        The thread that calls it is the server's I/O thread (only one may); :meth:`start` runs it in
+        a loop unless ``io_thread=False``. Returns how many sockets were ready (0 on timeout).
+        """
+        selector = self._selector
+        if selector is None or not self._running:
+            return 0
+        self._io_ident = threading.get_ident()
+        try:
+            events = selector.select(timeout)
+        except (OSError, ValueError):  # closed under us
+            return 0
+        for key, _ in events:
+            if key.fileobj is self._listener:
+                self._accept(selector)
+            elif key.fileobj is self._wake_r:
+                try:
+                    self._wake_r.recv(64)
+                except OSError:
+                    pass
+            else:
+                self._read(selector, key.data)
+        self.flush()
+        return len(events)
 
     def _run(self) -> None:
-        assert self._listener is not None and self._wake_r is not None
-        selector = selectors.DefaultSelector()
-        selector.register(self._listener, selectors.EVENT_READ, None)
-        selector.register(self._wake_r, selectors.EVENT_READ, None)
-        try:
-            while self._running:
-                for key, _ in selector.select(timeout=0.5):
-                    if key.fileobj is self._listener:
-                        self._accept(selector)
-                    elif key.fileobj is self._wake_r:
-                        self._wake_r.recv(64)
-                    else:
-                        self._read(selector, key.data)
-        finally:
-            selector.close()
+        while self._running:
+            self.poll(0.5)
 
     def _accept(self, selector: selectors.BaseSelector) -> None:
         assert self._listener is not None
@@ -608,7 +718,7 @@ class SocketcandServer:
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         client = _Client(sock, address)
         self.clients_accepted += 1
-        if client.write(b"< hi >"):
+        if client.write(b"< hi >", self._bus_lock):
             with self._bus_lock:
                 self._clients.append(client)
             selector.register(sock, selectors.EVENT_READ, client)
@@ -638,18 +748,18 @@ class SocketcandServer:
     def _handle(self, client: _Client, command: Command) -> None:
         if isinstance(command, Open):
             if client.opened or command.channel != self.channel:
-                client.write(b"< error could not open bus >")
+                client.write(b"< error could not open bus >", self._bus_lock)
                 raise ProtocolError(f"cannot open {command.channel!r} (serving {self.channel!r})")
             client.opened = True
-            client.write(b"< ok >")
+            client.write(b"< ok >", self._bus_lock)
         elif isinstance(command, Mode):
             if not client.opened or command.name != "rawmode":
                 raise ProtocolError(f"{command.name} unsupported or channel not open")
             if client.raw_since is None:
-                client.write(b"< ok >")
+                client.write(b"< ok >", self._bus_lock)
                 client.raw_since = time.monotonic() + self.join_grace
         elif isinstance(command, Echo):
-            client.write(b"< echo >")
+            client.write(b"< echo >", self._bus_lock)
         elif isinstance(command, Send):
             if not client.opened:
                 raise ProtocolError("send before open")

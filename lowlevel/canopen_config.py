@@ -105,7 +105,9 @@ class CanopenConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     for the CiA 402 bring-up; ``sdo_timeout`` s per SDO; ``boot_timeout`` s for boot-ups and
     NMT state changes; ``wheel_position_every`` SYNCs between wheel position TPDOs (TPDO3);
     ``wheel_counts_per_rev`` and ``foot_counts_per_mm`` encoder scaling; ``vendor_id``
-    expected in 0x1018:1 (ELMO 0x9A); ``eds`` the drives' EDS (relative to the repository).
+    expected in 0x1018:1 (ELMO 0x9A); ``eds`` the drives' EDS (relative to the repository);
+    ``record_can`` every frame the master sends and receives is kept for the ``lowlevel/can``
+    topic (:mod:`lowlevel.can_tap`; the session recorder writes it).
     """
 
     rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=2000.0)] = 500.0
@@ -125,6 +127,7 @@ class CanopenConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     foot_counts_per_mm: Positive = 512.0
     vendor_id: Annotated[int, msgspec.Meta(ge=0, le=0xFFFFFFFF)] = 0x9A
     eds: str = "hil/eds/elmo_gold_twitter.eds"
+    record_can: bool = True
     bus: BusConfig = BusConfig()
     imu: ImuConfig = ImuConfig()
     mocap: MocapConfig = MocapConfig()

@@ -15,6 +15,11 @@ r"""The lowlevel control step: estimate, track the plan (or hold), regulate the 
 4. ``τ = sat(−Aᵀ u_body + u_ff)`` with the wheel-speed limit
    (:mod:`lowlevel.attitude`), and the foot cable force (:mod:`lowlevel.foot`).
 
+The active trajectory (:meth:`LowlevelController.set_trajectory`, the setpoint's) matters
+only for a flip: a :class:`~core.trajectory.FlipTimer` on the estimated contact tells the
+foot when to boost the hop before the turn, and gives the reference orientation the
+tilt limit is measured from (:meth:`LowlevelController.reference_quat_wxyz`).
+
 Loop statistics: the periods between the measured times ``t`` passed to
 :meth:`step` (s), their p50/p99/max over the last ``stats_window`` periods (ms),
 and the count of overruns (a period above ``overrun_factor`` nominal periods).
@@ -31,8 +36,10 @@ import numpy as np
 import numpy.typing as npt
 
 from core.errors import CoreError
+from core.messages import Trajectory
 from core.params import Robot
 from core.so3 import quat_from_rpy_wxyz, quat_to_rpy_wxyz
+from core.trajectory import FlipTimer
 from lowlevel.attitude import AttitudeController
 from lowlevel.config import LowlevelConfig
 from lowlevel.estimator import Estimate, Estimator, SensorReadingLike
@@ -126,7 +133,22 @@ class LowlevelController:
         )
         self.foot = FootController(robot, config.foot)
         self._periods_s: deque[float] = deque(maxlen=config.stats_window)
+        self.trajectory: Trajectory | None = None
+        self.flip: FlipTimer | None = None
         self.reset()
+
+    def set_trajectory(self, trajectory: Trajectory | None) -> None:
+        """The active setpoint's trajectory (``None``: a held position). A flip starts a new
+        :class:`~core.trajectory.FlipTimer`; any other kind (or ``None``) drops it."""
+        self.trajectory = trajectory
+        self.flip = FlipTimer(trajectory) if trajectory is not None and trajectory.kind == "flip" else None
+
+    def reference_quat_wxyz(self, t: float) -> FloatArray:
+        """The reference orientation (w, x, y, z) at robot time ``t`` (s): upright, or the flip's
+        turn at the lift-off the timer saw."""
+        if self.flip is None:
+            return np.array([1.0, 0.0, 0.0, 0.0])
+        return self.flip.quats_wxyz(np.array([float(t)]))[0]
 
     def reset(self) -> None:
         """Forget the estimate, the plan, the foot phase and the statistics."""
@@ -141,6 +163,8 @@ class LowlevelController:
         self._last_foot_force = 0.0
         self._hold_quat_wxyz: FloatArray | None = None
         self.last_command: Command | None = None
+        if self.trajectory is not None:
+            self.set_trajectory(self.trajectory)
 
     @property
     def estimate(self) -> Estimate:
@@ -218,7 +242,19 @@ class LowlevelController:
             wheels = self.attitude.command(
                 quat_d, rate_d, est.quat_wxyz, est.angular_velocity_body, est.wheel_speeds, u_ff
             )
-            foot = self.foot.update(float(t), est.contact, est.foot_deflection, est.foot_velocity)
+            flip = self.flip
+            if flip is None:
+                foot = self.foot.update(float(t), est.contact, est.foot_deflection, est.foot_velocity)
+            else:
+                flip.observe(float(t), est.contact)
+                foot = self.foot.update(
+                    float(t),
+                    est.contact,
+                    est.foot_deflection,
+                    est.foot_velocity,
+                    boost=flip.phase(float(t)),
+                    boost_height_m=flip.traj.height,
+                )
         except (ValueError, ArithmeticError, CoreError) as exc:
             return self._zero(f"control step failed: {exc}")
         if not (np.all(np.isfinite(wheels.wheel_torques_nm)) and math.isfinite(foot.force_n)):

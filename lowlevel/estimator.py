@@ -7,18 +7,40 @@ r"""State estimation from the robot's sensors (IMU, mocap, encoders); never from
 - **Contact** from the foot deflection, with hysteresis. The cable may hold the
   spring compressed in flight, so the test is on the *excess* deflection, the
   part that the spring, its damper and the known cable force ``f`` (the last
-  command) do not explain — the ground force over k:
+  command) do not explain — the ground force over the leg stiffness k̂ (below):
 
-      ε = ℓ + (b ℓ̇ − f) / k,    contact ← ε > contact_on,    no contact ← ε < contact_off.
+      ε = ℓ + (b ℓ̇ − f) / k̂,    contact ← ε > contact_on,    no contact ← ε < contact_off.
 
-  With the cable slack (``f = 0``) this is ``ℓ + b ℓ̇/k > threshold``. A new
+  With the cable slack (``f = 0``) this is ``ℓ + b ℓ̇/k̂ > threshold``. A new
   contact is not declared within ``contact_min_flight`` s of the last lift-off:
   the foot rebounding off its hard stop right after lift-off makes ε ring by up
   to ≈ 2.6 mm (measured in the twin), close to ``contact_on``.
+- **Leg stiffness k̂**, learned in flight. ε needs the ratio of the cable force to the
+  deflection it holds, and the model's ``k`` is not that ratio on a real leg (the data
+  sheet lists four stiffnesses; the cable force is a motor current through a pulley and a
+  stretch factor). With the spring 10 % softer than the model, a pre-load of 30 mm held
+  by ``f = k ℓ*`` leaves ε ≈ ℓ* (k/k_true − 1) ≈ 3.3 mm in *flight*, above
+  ``contact_on``: the detector fired ≈ 5 times per real touchdown, the foot let go of its
+  pre-load in mid-air and the MPC planned stance in flight (``model_error.toml`` fell at
+  20–25 s, drifting in a growing xy spiral). So in flight, while the foot is off its hard
+  stop (ℓ ≥ ``STIFFNESS_MIN_DEFLECTION_M``), past the lift-off rebound
+  (``contact_min_flight``), not turning fast (``STIFFNESS_MAX_TILT_RATE``: a flip's
+  centrifugal pull on the foot) and clear of the ground by mocap (foot contact point at least
+  ``STIFFNESS_GROUND_CLEARANCE_M`` above z = 0, the ground the MPC's schedule assumes), the
+  leg's relative dynamics ``μ ℓ̈ = f − k ℓ − b ℓ̇`` give one sample ``y = f − b ℓ̇ − μ ℓ̈``
+  of ``k ℓ``, and k̂ is their recursive least-squares fit with exponential forgetting:
+
+      S_ℓℓ ← λ S_ℓℓ + ℓ²,   S_yℓ ← λ S_yℓ + y ℓ,   k̂ = S_yℓ / S_ℓℓ,   λ = exp(−dt / STIFFNESS_MEMORY_S),
+
+  started from the model's k with the weight of ``STIFFNESS_PRIOR_S`` s of samples at
+  ``STIFFNESS_PRIOR_DEFLECTION_M`` and kept within ``STIFFNESS_BOUNDS`` × k. The clearance
+  gate keeps a ground contact the detector missed from teaching a softer k̂ (which would
+  hide the contact further). Without mocap there are no samples: k̂ stays the model's k.
+  k̂ replaces k in ε and in the stance leg force (``Estimate.spring_stiffness``).
 - **Position, velocity** of the torso origin (world m, m/s): an α-β filter on
   mocap with latency compensation. Between samples the estimate is propagated
   each loop: in flight ballistically (``a = −g e_z``); in stance with the leg
-  force along the leg, ``a = −g e_z + R e_z k ε / m``, and the velocity pulled
+  force along the leg, ``a = −g e_z + R e_z k̂ ε / m``, and the velocity pulled
   (time constant ``stance_velocity_tau``) towards the leg kinematics of a pinned
   foot, ``v_kin = −R (ω × d + ℓ̇ e_z)``, ``d = (0, 0, z_foot + ℓ − r_foot)``.
   A mocap sample of the marker taken at ``t_s`` (``mocap_t``, or ``t −
@@ -47,6 +69,23 @@ from core.so3 import quat_normalize_wxyz, quat_rotate_wxyz
 from lowlevel.config import EstimatorConfig
 
 FloatArray = npt.NDArray[np.float64]
+
+#: Forgetting time of the leg-stiffness fit, s of flight samples (≈ 3 hops of samples).
+STIFFNESS_MEMORY_S = 1.0
+#: Weight of the model's stiffness at the start, as this many s of samples at the prior deflection.
+#: Small, so a first flight (≈ 50 ms of samples before the pre-load is in) already corrects it.
+STIFFNESS_PRIOR_S = 0.005
+#: Deflection (m) the prior's weight is counted at (a typical pre-load).
+STIFFNESS_PRIOR_DEFLECTION_M = 0.03
+#: Samples only with the foot this far (m) off its hard stop (the stop's force is not in the model).
+STIFFNESS_MIN_DEFLECTION_M = 0.01
+#: Samples only with the foot contact point this high (m) above the ground, by the mocap estimate.
+STIFFNESS_GROUND_CLEARANCE_M = 0.02
+#: Samples only below this body rate about the torso's x and y axes (rad/s): turning at ω the foot
+#: feels a centrifugal pull μ ω² |z_foot| along the leg (≈ 90 N at a flip's 26 rad/s, 0.5 N here).
+STIFFNESS_MAX_TILT_RATE = 2.0
+#: k̂ stays within these multiples of the model's stiffness.
+STIFFNESS_BOUNDS = (0.5, 2.0)
 
 
 class SensorReadingLike(Protocol):
@@ -77,7 +116,7 @@ class Estimate:
     ``wheel_angles`` rad, ``wheel_speeds`` rad/s, ``foot_deflection`` m,
     ``foot_velocity`` m/s; ``position_valid`` False before the first mocap sample
     or after ``mocap_timeout`` s without one; ``excess_deflection`` ε m (the
-    contact statistic).
+    contact statistic); ``spring_stiffness`` k̂ N/m, the leg stiffness learned in flight.
     """
 
     t: float
@@ -92,6 +131,7 @@ class Estimate:
     foot_velocity: float
     position_valid: bool
     excess_deflection: float
+    spring_stiffness: float = math.nan
 
     def to_message(self, seq: int = 0) -> messages.State:
         """The wire ``State`` message of this estimate."""
@@ -117,11 +157,19 @@ class Estimator:
         self.config = config
         self.gravity = float(robot.gravity)
         self.mass = float(robot.total_mass)
-        self.stiffness = float(robot.limits.spring_stiffness)
+        self.model_stiffness = float(robot.limits.spring_stiffness)
         self.damping = float(robot.foot.spring_damping)
+        foot_mass = float(robot.foot.mass)
+        self.reduced_mass = foot_mass * (self.mass - foot_mass) / self.mass
+        self._stiffness_decay = math.exp(-dt / STIFFNESS_MEMORY_S)
+        self._stiffness_bounds = (
+            STIFFNESS_BOUNDS[0] * self.model_stiffness,
+            STIFFNESS_BOUNDS[1] * self.model_stiffness,
+        )
         self.foot_offset_z = float(robot.foot.rest_offset_z - robot.foot.contact_radius)
         self.marker_offset_body = np.asarray(robot.sensors.mocap_marker_offset, dtype=np.float64)
         self.gyro_bias_body = np.asarray(config.gyro_bias_body, dtype=np.float64)
+        self.dt = float(dt)
         self._n_history = max(2, math.ceil(config.history / dt) + 2)
         self._hist_t = np.full(self._n_history, -math.inf)
         self._hist_p = np.zeros((self._n_history, 3))
@@ -139,7 +187,13 @@ class Estimator:
         self._omega = np.zeros(3)
         self._deflection = 0.0
         self._deflection_rate = 0.0
+        self._deflection_acc = 0.0
         self._excess = 0.0
+        prior = (STIFFNESS_PRIOR_S / self.dt) * STIFFNESS_PRIOR_DEFLECTION_M**2
+        self._s_ll = prior
+        self._s_yl = prior * self.model_stiffness
+        self.stiffness = self.model_stiffness
+        self.stiffness_samples = 0
         self._contact = False
         self._t_liftoff = -math.inf
         self._wheel_angles = np.zeros(3)
@@ -164,9 +218,13 @@ class Estimator:
             wheel_speeds=self._wheel_speeds.copy(),
             foot_deflection=self._deflection,
             foot_velocity=self._deflection_rate,
-            position_valid=self._position_init and (t - self._t_last_mocap) <= self.config.mocap_timeout,
+            position_valid=self._position_valid(t),
             excess_deflection=self._excess,
+            spring_stiffness=self.stiffness,
         )
+
+    def _position_valid(self, t: float) -> bool:
+        return self._position_init and (t - self._t_last_mocap) <= self.config.mocap_timeout
 
     def update(self, reading: SensorReadingLike, t: float, foot_force_n: float) -> Estimate:
         """Fold in one reading at robot time ``t`` (s); ``foot_force_n`` the cable force in effect (N).
@@ -184,8 +242,13 @@ class Estimator:
         if dt > 0.0:
             raw_rate = (deflection - self._deflection) / dt
             gain = dt / (cfg.foot_velocity_tau + dt)
+            previous_rate = self._deflection_rate
             self._deflection_rate += gain * (raw_rate - self._deflection_rate)
+            raw_acc = (self._deflection_rate - previous_rate) / dt
+            self._deflection_acc += gain * (raw_acc - self._deflection_acc)
         self._deflection = deflection
+        if not self._contact and t - self._t_liftoff >= cfg.contact_min_flight:
+            self._learn_stiffness(t, foot_force_n)
         self._excess = deflection + (self.damping * self._deflection_rate - foot_force_n) / self.stiffness
         if self._contact and self._excess < cfg.contact_off:
             self._contact = False
@@ -201,6 +264,24 @@ class Estimator:
             t_sample = reading.mocap_t if reading.mocap_t is not None else t - cfg.mocap_latency
             self._fuse_mocap(np.asarray(reading.mocap_position, dtype=np.float64), float(t_sample), t)
         return self.estimate
+
+    def _learn_stiffness(self, t: float, foot_force_n: float) -> None:
+        """One flight sample of the leg stiffness fit (module doc), if the foot is free and clear."""
+        ell = self._deflection
+        if ell < STIFFNESS_MIN_DEFLECTION_M or not self._position_valid(t):
+            return
+        if math.hypot(self._omega[0], self._omega[1]) > STIFFNESS_MAX_TILT_RATE:
+            return
+        r33 = 1.0 - 2.0 * (self._q[1] ** 2 + self._q[2] ** 2)
+        if self._p[2] + r33 * (self.foot_offset_z + ell) < STIFFNESS_GROUND_CLEARANCE_M:
+            return
+        y = foot_force_n - self.damping * self._deflection_rate - self.reduced_mass * self._deflection_acc
+        decay = self._stiffness_decay
+        self._s_ll = decay * self._s_ll + ell * ell
+        self._s_yl = decay * self._s_yl + y * ell
+        lo, hi = self._stiffness_bounds
+        self.stiffness = min(max(self._s_yl / self._s_ll, lo), hi)
+        self.stiffness_samples += 1
 
     def _propagate(self, dt: float) -> None:
         """Advance p̂, v̂ by ``dt`` s: ballistic in flight, leg force and leg kinematics in stance."""

@@ -21,6 +21,18 @@ along +ℓ) compresses it. One hop:
   then returns its pre-load energy ``½ k ℓ*²`` plus what the landing stored: the
   energy that keeps hopping going.
 
+Boosted hop (the hop before a flip, :class:`core.trajectory.FlipTimer`; the caller
+passes the timer's phase and the trajectory's ``height`` h):
+
+- ``"prepare"`` flight: as above with ``ℓ*`` raised to what the cable can hold,
+  ``ℓ_b = min(BOOST_CABLE_FRACTION f_max / k, BOOST_COMPRESSION_MAX_M)`` (3.9 cm with the
+  sim spring: 455 of 480 N, the rest for the PD);
+- ``"boost"`` stance: the cable keeps its touchdown force ``f₀`` while the landing
+  compresses the spring, and lets go (at once) when its work ``f₀ (ℓ − ℓ₀)`` reaches
+  ``m g h`` (m the robot's mass), when the compression stops (ℓ̇ ≤ 0), or near the end of
+  the travel. The spring then returns what the cable added on top of the landing: about
+  ``h`` m more apex (``BOOST_COMPRESSION_MAX_M``, ``f_max`` and the landing speed bound it).
+
 Phases follow the estimated contact flag. Every output is clamped to
 ``[0, f_max]``.
 """
@@ -32,9 +44,20 @@ from dataclasses import dataclass
 from typing import Literal
 
 from core.params import Robot
+from core.trajectory import FlipPhase
 from lowlevel.config import FootConfig
 
 FootPhase = Literal["flight", "stance"]
+#: What a flip asks of the foot is the :class:`core.trajectory.FlipTimer` phase: ``"prepare"``
+#: flight, ``"boost"`` stance; anything else is a normal hop.
+BoostPhase = FlipPhase
+
+#: Fraction of the cable's pull used for the boost pre-load (the rest is the PD's margin).
+BOOST_CABLE_FRACTION = 0.95
+#: Upper bound of the boost pre-load ℓ_b, m (a soft spring would otherwise use most of the travel).
+BOOST_COMPRESSION_MAX_M = 0.05
+#: The boost stance lets go this far (m) before the end of the foot's travel.
+BOOST_TRAVEL_MARGIN_M = 0.01
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,11 +88,15 @@ class FootController:
         self.force_max = float(robot.foot.cable_force_max)
         m, mf = robot.total_mass, robot.foot.mass
         self.reduced_mass = mf * (m - mf) / m
+        self.weight_n = m * float(robot.gravity)
+        self.travel_max = float(robot.foot.travel[1])
+        self.boost_compression = min(BOOST_CABLE_FRACTION * self.force_max / self.stiffness, BOOST_COMPRESSION_MAX_M)
         self.phase: FootPhase = "flight"
         self._t_phase: float | None = None
         self._compression_start = 0.0
         self._force_at_touchdown = 0.0
         self._last_force = 0.0
+        self._boost_holding = False
 
     def reset(self) -> None:
         """Back to the flight phase, restarting at the next update."""
@@ -78,18 +105,33 @@ class FootController:
         self._compression_start = 0.0
         self._force_at_touchdown = 0.0
         self._last_force = 0.0
+        self._boost_holding = False
 
     def _clamp(self, force: float) -> float:
         return min(max(force, 0.0), self.force_max)
 
-    def update(self, t: float, contact: bool, deflection_m: float, deflection_rate_m_s: float) -> FootCommand:
-        """The cable force at time ``t`` (s) from the contact flag, ℓ (m) and ℓ̇ (m/s)."""
+    def update(
+        self,
+        t: float,
+        contact: bool,
+        deflection_m: float,
+        deflection_rate_m_s: float,
+        *,
+        boost: BoostPhase = "idle",
+        boost_height_m: float = 0.0,
+    ) -> FootCommand:
+        """The cable force at time ``t`` (s) from the contact flag, ℓ (m) and ℓ̇ (m/s).
+
+        ``boost`` the flip's phase and ``boost_height_m`` its apex boost h (m): a
+        ``"prepare"`` flight pre-loads ℓ_b, a ``"boost"`` stance holds the cable (module doc).
+        """
         phase: FootPhase = "stance" if contact else "flight"
         if phase != self.phase or self._t_phase is None:
             self.phase = phase
             self._t_phase = t
             self._compression_start = deflection_m
             self._force_at_touchdown = self._last_force
+            self._boost_holding = phase == "stance" and boost == "boost" and boost_height_m > 0.0
         cfg = self.config
         elapsed = t - self._t_phase
         if self.phase == "flight":
@@ -98,7 +140,8 @@ class FootController:
                 self._last_force = 0.0
                 return FootCommand(0.0, "flight", self._compression_start)
             h, dh, ddh = smoothstep(s)
-            span = cfg.target_compression - self._compression_start
+            target = self.boost_compression if boost == "prepare" else cfg.target_compression
+            span = target - self._compression_start
             ref = self._compression_start + span * h
             ref_rate = span * dh / cfg.compress_time
             ref_acc = span * ddh / cfg.compress_time**2
@@ -111,6 +154,17 @@ class FootController:
             )
             self._last_force = self._clamp(force)
             return FootCommand(self._last_force, "flight", ref)
+        if self._boost_holding:
+            work = self._force_at_touchdown * (deflection_m - self._compression_start)
+            self._boost_holding = (
+                work < self.weight_n * boost_height_m
+                and deflection_rate_m_s > 0.0
+                and deflection_m < self.travel_max - BOOST_TRAVEL_MARGIN_M
+            )
+            if self._boost_holding:
+                self._last_force = self._clamp(self._force_at_touchdown)
+                return FootCommand(self._last_force, "stance", 0.0)
+            self._force_at_touchdown = 0.0  # let go at once, for the rest of the stance
         hold = elapsed - cfg.release_delay
         if hold < 0.0:
             force = self._force_at_touchdown

@@ -5,7 +5,9 @@ Per cycle (robot time ``t`` from the backend's clock):
 1. take the newest plan and the queued operator commands (handed over from
    other threads through :meth:`LowlevelLoop.submit_plan` / :meth:`command`);
 2. tick the supervisor (plan deadline, SAFE timeout) and feed it backend faults,
-   repeated sensor faults and limit violations (tilt beyond ``fault_tilt``);
+   repeated sensor faults and limit violations (tilt beyond ``fault_tilt`` from the
+   controller's reference orientation: upright, or a flip's turn, see
+   :meth:`lowlevel.supervisor.Supervisor.check_tilt`);
 3. read the sensors, run :class:`lowlevel.controller.LowlevelController` — tracking
    the plan in RUNNING, attitude hold without feed-forward in SAFE;
 4. write the command, or zero torque whenever the supervisor does not allow
@@ -17,6 +19,7 @@ No Zenoh here (see :mod:`lowlevel.node`); the same object runs in-process.
 
 from __future__ import annotations
 
+import gc
 import math
 import threading
 from dataclasses import dataclass
@@ -25,7 +28,6 @@ import numpy as np
 
 from core import messages
 from core.params import Robot
-from core.so3 import tilt_angle_wxyz
 from lowlevel.backends.base import Backend
 from lowlevel.config import LowlevelConfig
 from lowlevel.controller import Command, LowlevelController
@@ -80,8 +82,18 @@ class LowlevelLoop:
         self.last: CycleResult | None = None
 
     def start(self) -> None:
-        """Start the backend's clock (and arm when ``autostart``)."""
+        """Start the backend's clock (and arm when ``autostart``).
+
+        Every object alive after the backend's start (the modules, numpy, python-can, canopen's
+        object dictionaries, Zenoh) is then moved out of the cyclic garbage collector's reach
+        (``gc.freeze``), as the service does: a full collection of them stopped the canopen
+        lowlevel for 19–38 ms on 2 loaded cores — a stall of the loop that sends SYNC and the
+        master heartbeat. After the freeze a full collection scans only what the loop allocates.
+        No ``gc.collect()`` first: the backend is live by now (the master heartbeat is due every
+        20 ms) and that collection is the very stall (up to 138 ms measured) the freeze avoids.
+        """
         self.backend.start()
+        gc.freeze()
         if self.autostart:
             self.supervisor.arm(0.0, "autostart")
 
@@ -176,11 +188,9 @@ class LowlevelLoop:
                 self.supervisor.fault(t, "sensor", f"{self.sensor_fault_cycles} faulted cycles: {command.info.fault}")
             return
         self._sensor_fault_run = 0
-        tilt = tilt_angle_wxyz(self.controller.estimate.quat_wxyz)
-        if self._released and tilt > self.fault_tilt_rad:
-            self.supervisor.fault(
-                t, "tilt_limit", f"tilt {math.degrees(tilt):.0f}° beyond {math.degrees(self.fault_tilt_rad):.0f}°"
-            )
+        if self._released:
+            reference = self.controller.reference_quat_wxyz(t)
+            self.supervisor.check_tilt(t, self.controller.estimate.quat_wxyz, reference, self.fault_tilt_rad)
 
     # Status ----------------------------------------------------------------------
     def status(self) -> messages.LowlevelStatus:

@@ -32,6 +32,12 @@ time ``t`` (s, the loop's monotonic clock). Commands (:meth:`arm`,
 (refused ones say why, e.g. ``"cannot arm from FAULT: reset first"``); events
 (:meth:`plan_received`, :meth:`plan_invalid`, :meth:`tick`, :meth:`fault`,
 :meth:`service_lost`) return the :class:`Transition` they caused, or ``None``.
+The tilt limit (:meth:`check_tilt`, a "limit exceeded" FAULT with code ``tilt_limit``) is
+measured from the *reference* orientation, not from upright: the angle between the
+torso's z axis and the reference's (:func:`tilt_from_reference_rad`). Upright without a
+flip, so nothing changes there; during a planned flip the reference turns over and the
+robot may follow it, while a robot that falls away from it still faults.
+
 Every transition is kept in a bounded history and queued for publishing
 (:meth:`take_transitions`); faults are kept in a bounded list of
 :class:`core.messages.Fault`. :attr:`output` tells the loop what to command.
@@ -43,6 +49,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Final
 
@@ -60,6 +67,32 @@ FAULT: Final[SupervisorState] = "FAULT"
 
 #: Fault code recorded by :meth:`Supervisor.estop`.
 ESTOP_CODE: Final = "estop"
+#: Fault code recorded by :meth:`Supervisor.check_tilt`.
+TILT_CODE: Final = "tilt_limit"
+#: The default tilt limit, rad (60°).
+TILT_LIMIT_RAD: Final = math.radians(60.0)
+
+
+def _body_z(q: Iterable[float]) -> tuple[float, float, float]:
+    w, x, y, z = (float(c) for c in q)
+    n2 = w * w + x * x + y * y + z * z
+    if not (math.isfinite(n2) and n2 > 0.0):
+        raise ValueError(f"not a rotation quaternion: {q!r}")
+    s = 2.0 / n2
+    return s * (x * z + w * y), s * (y * z - w * x), 1.0 - s * (x * x + y * y)
+
+
+def tilt_from_reference_rad(
+    quat_actual_wxyz: Iterable[float], quat_reference_wxyz: Iterable[float] = (1.0, 0.0, 0.0, 0.0)
+) -> float:
+    """The angle (rad, [0, π]) between the torso's z axis and the reference orientation's z axis
+    (both w, x, y, z, body → world); with the upright reference it is the tilt from vertical."""
+    a, b = _body_z(quat_actual_wxyz), _body_z(quat_reference_wxyz)
+    dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    cross = math.sqrt(
+        (a[1] * b[2] - a[2] * b[1]) ** 2 + (a[2] * b[0] - a[0] * b[2]) ** 2 + (a[0] * b[1] - a[1] * b[0]) ** 2
+    )
+    return math.atan2(cross, dot)
 
 
 @dataclass(frozen=True, slots=True)
@@ -286,6 +319,27 @@ class Supervisor:
         if self._state == FAULT:
             return None
         return self._go(t, FAULT, f"{code}: {message}" if message else code)
+
+    def check_tilt(
+        self,
+        t: float,
+        quat_actual_wxyz: Iterable[float],
+        quat_reference_wxyz: Iterable[float] = (1.0, 0.0, 0.0, 0.0),
+        limit_rad: float = TILT_LIMIT_RAD,
+    ) -> Transition | None:
+        """The tilt limit at robot time ``t``: the torso (``quat_actual_wxyz``) more than ``limit_rad``
+        from the reference orientation (upright by default; the flip's turn while one is
+        planned, see :func:`tilt_from_reference_rad`) → FAULT ``tilt_limit``. A quaternion that
+        is not a rotation counts as beyond the limit."""
+        try:
+            tilt = tilt_from_reference_rad(quat_actual_wxyz, quat_reference_wxyz)
+        except (TypeError, ValueError) as exc:
+            return self.fault(t, TILT_CODE, f"tilt unknown: {exc}")
+        if tilt <= limit_rad:
+            return None
+        return self.fault(
+            t, TILT_CODE, f"tilt {math.degrees(tilt):.0f}° from the reference beyond {math.degrees(limit_rad):.0f}°"
+        )
 
     def tick(self, t: float) -> Transition | None:
         """Check the deadlines at robot time ``t``: RUNNING past the plan's deadline → SAFE;

@@ -111,6 +111,7 @@ class ServiceNode:
         self._state: messages.State | None = None
         self._state_wall = 0.0
         self._setpoint = messages.Setpoint(position=(0.0, 0.0), source="default")
+        self._reference: SetpointReference | None = None
         self._setpoint_status = "default hold at (0.00, 0.00)"
         self._last_setpoint_wall = -1e9
         self.counts = {
@@ -239,7 +240,11 @@ class ServiceNode:
         self, state: messages.State, state_wall: float, setpoint: messages.Setpoint, setpoint_status: str, seq: int
     ) -> None:
         """Plan from ``state`` (received at monotonic ``state_wall``) and publish plan and stats."""
-        reference = SetpointReference(setpoint, z=self.settings.state.initial_height)
+        # One reference per setpoint, fed every state: a flip turns at the lift-off it sees.
+        if self._reference is None or self._reference.setpoint is not setpoint:
+            self._reference = SetpointReference(setpoint, z=self.settings.state.initial_height)
+        reference = self._reference
+        reference.observe(state)
         try:
             with self._lock:
                 result = self.mpc.update(state, reference)

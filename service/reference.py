@@ -9,6 +9,10 @@ control.
 
 Target body angular velocities are not sampled: the MPC derives them from
 consecutive orientations (``ω_k = log(q_k⁻¹ ⊗ q_{k+1}) / Δt``).
+
+A reference may also watch the measured states (:meth:`SetpointReference.observe`): a
+flip setpoint turns at the robot's lift-off (:class:`core.trajectory.FlipTimer`), not at a
+clock time, so its reference must see every state it is planned from.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from typing import Protocol
 import numpy as np
 
 from core import messages, so3, trajectory
+from service.schedule import StateLike
 
 
 class ReferenceLike(Protocol):
@@ -51,57 +56,58 @@ class HoldReference:
 
 @dataclass(frozen=True)
 class FlipReference:
-    """Hold at ``xy`` and turn once (2π) about a world ``axis`` between ``t_start`` and ``t_start + duration``.
+    """Hold at ``xy`` and turn once (2π) about a body ``axis`` between ``t_start`` and ``t_start + duration``.
 
-    The angle follows the smooth profile ``θ(s) = 2π (s − sin(2π s)/(2π))`` with
-    ``s = (t − t_start)/duration`` ∈ [0, 1] (zero rate at both ends);
-    ``q(t) = exp(θ(t) axis) ⊗ q_yaw``.
+    The angle follows the one flip profile of :func:`core.trajectory.flip_profile`
+    (minimum jerk, zero rate and acceleration at both ends); ``q(t) = q_yaw ⊗ exp(θ(t) axis)``
+    (for ``yaw = 0`` the axis is also the world axis), continuous on S³ (it ends at −q_yaw).
     """
 
     xy: tuple[float, float]
     t_start: float
-    duration: float
+    duration: float = trajectory.FLIP_DURATION_S
     axis: tuple[float, float, float] = (0.0, 1.0, 0.0)
     yaw: float = 0.0
     z: float = 0.5
 
     def angle(self, times: np.ndarray) -> np.ndarray:
         """Flip angle θ(t) (rad), 0 before the flip and 2π after it."""
-        s = np.clip((np.asarray(times, dtype=float) - self.t_start) / self.duration, 0.0, 1.0)
-        return 2.0 * np.pi * (s - np.sin(2.0 * np.pi * s) / (2.0 * np.pi))
+        return trajectory.flip_profile(times, self.t_start, self.duration)[0]
 
     def sample(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = len(times)
         axis = np.asarray(self.axis, dtype=float)
         axis = axis / np.linalg.norm(axis)
-        q_yaw = _yaw_quat_wxyz(self.yaw)
-        quats = np.empty((n, 4))
-        previous: np.ndarray | None = None
-        for i, theta in enumerate(self.angle(times)):
-            q = so3.quat_mul_wxyz(
-                np.concatenate(([math.cos(0.5 * theta)], math.sin(0.5 * theta) * axis)),
-                q_yaw,
-            )
-            if previous is not None and float(q @ previous) < 0.0:
-                q = -q  # keep the sampled path continuous on S³
-            quats[i] = q
-            previous = q
+        half = 0.5 * self.angle(times)
+        turn = np.column_stack((np.cos(half), np.sin(half)[:, None] * axis))
+        quats = np.array([so3.quat_mul_wxyz(_yaw_quat_wxyz(self.yaw), q) for q in turn]).reshape(n, 4)
         positions = np.tile(np.array([self.xy[0], self.xy[1], self.z]), (n, 1))
         return positions, np.zeros((n, 3)), quats
 
 
-@dataclass(frozen=True)
 class SetpointReference:
     """The reference of a wire :class:`core.messages.Setpoint` (held position or its trajectory).
 
     Positions and velocities in xy come from :mod:`core.trajectory`; ``z`` (m) is the
     nominal height (weighted zero by default) with zero vertical velocity;
     orientations are upright except during a flip (:func:`core.trajectory.reference_quats_wxyz`,
-    continuous on S³).
+    continuous on S³). A flip turns at the lift-off its :class:`core.trajectory.FlipTimer`
+    sees, so keep one reference per setpoint and :meth:`observe` every state before
+    sampling; without observations the flip never starts (upright).
     """
 
-    setpoint: messages.Setpoint
-    z: float = 0.5
+    def __init__(self, setpoint: messages.Setpoint, z: float = 0.5) -> None:
+        self.setpoint = setpoint
+        self.z = z
+        traj = setpoint.trajectory
+        self.flip: trajectory.FlipTimer | None = (
+            trajectory.FlipTimer(traj) if traj is not None and traj.kind == "flip" else None
+        )
+
+    def observe(self, state: StateLike) -> None:
+        """Fold in a measured state (its time and contact flag) for the flip timing."""
+        if self.flip is not None:
+            self.flip.observe(float(state.t), bool(state.contact))
 
     def sample(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = len(times)
@@ -110,4 +116,5 @@ class SetpointReference:
         positions[:, 2] = self.z
         velocities = np.zeros((n, 3))
         velocities[:, :2] = trajectory.reference_velocities_xy(self.setpoint, times)
-        return positions, velocities, trajectory.reference_quats_wxyz(self.setpoint, times)
+        start = None if self.flip is None else self.flip.start
+        return positions, velocities, trajectory.reference_quats_wxyz(self.setpoint, times, start)

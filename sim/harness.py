@@ -201,7 +201,8 @@ class RunLog:
 @dataclass
 class RunResult:
     """A finished run: the scenario, options, robot and reference, the log and its series, the plans,
-    the metrics (contract keys), the wall-clock time (s) and the count of plans the lowlevel rejected."""
+    the metrics (contract keys), the wall-clock time (s), the count of plans the lowlevel rejected,
+    and the flip as it happened (its observed start; ``t_start = inf`` if it never turned)."""
 
     scenario: Scenario
     options: RunOptions
@@ -213,14 +214,19 @@ class RunResult:
     metrics: dict[str, object]
     wall_s: float
     plans_rejected: int
+    flip: FlipSpec | None = None
 
 
-def flip_spec(scenario: Scenario) -> FlipSpec | None:
-    """The scenario's flip (axis, absolute start time) or ``None``."""
+def flip_spec(scenario: Scenario, t_start: float | None = None) -> FlipSpec | None:
+    """The scenario's flip (axis, absolute start time of the turn) or ``None``.
+
+    ``t_start`` the observed start (the lift-off :class:`~core.trajectory.FlipTimer` found);
+    without it the earliest possible one, the clock time ``t0 + at``.
+    """
     traj = scenario.trajectory
     if traj is None or traj.kind != "flip":
         return None
-    return FlipSpec(axis=traj.axis, t_start=traj.t0 + traj.at)
+    return FlipSpec(axis=traj.axis, t_start=traj.t0 + traj.at if t_start is None else t_start)
 
 
 def _divisor(rate_hz: float, dt: float, what: str) -> int:
@@ -264,6 +270,7 @@ class Harness:
             self.twin.add_disturbance(d.t_start, d.t_end, d.force)
         self.dt = self.twin.dt
         self.lowlevel = LowlevelController(self.robot, self.lowlevel_config)
+        self.lowlevel.set_trajectory(scenario.trajectory)
         self.ll_every = _divisor(self.lowlevel_config.rate_hz, self.dt, "lowlevel")
         self.mpc: Mpc | None = None
         self.mpc_every = 0
@@ -274,8 +281,9 @@ class Harness:
     def _fallen(self, t: float, z: float, quat_wxyz: FloatArray) -> bool:
         if z < FALL_HEIGHT_M:
             return True
-        if self.flip is not None:
-            lo, hi = self.flip.tilt_window
+        start = self.reference.flip_start
+        if self.flip is not None and start is not None:
+            lo, hi = FlipSpec(self.flip.axis, start).tilt_window
             if lo <= t < hi:
                 return False
         return _tilt_deg(quat_wxyz) > FALL_TILT_DEG
@@ -283,6 +291,7 @@ class Harness:
     def _mpc_update(self, k: int, t: float, seq: int, qp_failures: int) -> tuple[MpcRecord, int]:
         assert self.mpc is not None
         state = self.lowlevel.estimate.to_message(seq=seq)
+        self.reference.observe(state.t, state.contact)  # as the service does with every state
         result = self.mpc.update(state, self.reference)
         steps = self.options.delay.steps(result.solve_ms, self.dt)
         failed = result.status in ("shifted", "fallback", "partial")
@@ -390,6 +399,9 @@ class Harness:
                 next_progress = t + self.options.progress_every_s
         wall_s = time.perf_counter() - wall0
         log.truncate(rows)
+        if self.flip is not None:  # the turn as it happened (never: no tilt is excused)
+            start = self.reference.flip_start
+            self.flip = flip_spec(sc, math.inf if start is None else start)
         series = self.series(log)
         plans = [
             PlanTrace(
@@ -410,7 +422,7 @@ class Harness:
             flip=self.flip,
         )
         return RunResult(
-            sc, self.options, self.robot, self.reference, log, series, plans, metrics, wall_s, plans_rejected
+            sc, self.options, self.robot, self.reference, log, series, plans, metrics, wall_s, plans_rejected, self.flip
         )
 
     def series(self, log: RunLog) -> RunSeries:

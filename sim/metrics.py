@@ -25,9 +25,21 @@ s, positions m, angles deg):
   projected on the plane normal to the flip axis (body y for pitch, x for roll,
   taken at the flip's start heading), turned (unwrapped angle) through at least
   :data:`FLIP_MIN_ANGLE_DEG` (330°) from its value at the flip start; after that
-  a touchdown followed; the run did not fall; and it kept hopping: at least
-  :data:`FLIP_AFTER_HOPS` hops started after that touchdown and the series
-  extends at least :data:`FLIP_AFTER_S` (5 s) past it.
+  a touchdown followed, tilted at most :data:`FLIP_LANDING_TILT_DEG` (20°); the run
+  did not fall; and it kept hopping: at least :data:`FLIP_AFTER_HOPS` hops started
+  after that touchdown and the series extends at least :data:`FLIP_AFTER_S` (5 s) past it.
+  The flip's start is the turn's observed start (the lift-off the flip timer chose,
+  :class:`core.trajectory.FlipTimer`), which is also where the tilt test's suspension
+  begins.
+
+Flip scenarios get more keys after the contract ones (:data:`FLIP_KEYS`, from
+:func:`flip_details`): ``flip_t_start`` (s, ``null`` if the turn never started),
+``flip_turned_deg`` (the unwrapped angle turned from the start to the landing, or to the
+end of the series without one), ``flip_t_landing`` (s, the first touchdown after 330°,
+``null`` without one), ``flip_landing_tilt_deg`` (tilt at that touchdown),
+``flip_landed_upright`` (that tilt ≤ 20°), ``flip_hops_after`` (hops started after the
+landing), ``flip_wheel_speed_max`` (rad/s, the largest wheel speed from the start to the
+landing).
 - ``mpc_solve_ms_p50`` / ``_p99``: percentiles of the measured MPC update times
   (``null`` without an MPC); ``qp_failures``: MPC updates whose QP failed
   (status ``shifted``, ``fallback`` or ``partial``);
@@ -78,6 +90,17 @@ FLIP_GRACE_S = 1.0
 FLIP_MIN_ANGLE_DEG = 330.0
 FLIP_AFTER_S = 5.0
 FLIP_AFTER_HOPS = 3
+FLIP_LANDING_TILT_DEG = 20.0
+#: The extra metrics keys of flip scenarios, printed after :data:`METRIC_KEYS`.
+FLIP_KEYS = (
+    "flip_t_start",
+    "flip_turned_deg",
+    "flip_t_landing",
+    "flip_landing_tilt_deg",
+    "flip_landed_upright",
+    "flip_hops_after",
+    "flip_wheel_speed_max",
+)
 #: Plan statuses that mean a QP of the update failed.
 FAILED_STATUSES = frozenset({"shifted", "fallback", "partial"})
 
@@ -247,26 +270,55 @@ def fall_time(series: RunSeries, flip: FlipSpec | None = None) -> float | None:
     return float(t[idx[0]]) if idx.size else None
 
 
-def flip_completed(series: RunSeries, flip: FlipSpec, t_fell: float | None) -> bool:
-    """Whether the flip was done, landed and followed by hopping (see the module docstring)."""
+def flip_details(series: RunSeries, flip: FlipSpec) -> dict[str, Any]:
+    """The flip's :data:`FLIP_KEYS` (see the module docstring)."""
     t = series.t
-    after = t >= flip.t_start
-    if t_fell is not None or not np.any(after):
-        return False
-    i0 = int(np.flatnonzero(after)[0])
+    out: dict[str, Any] = dict.fromkeys(FLIP_KEYS)
+    after = np.flatnonzero(t >= flip.t_start)
+    if not math.isfinite(flip.t_start) or after.size == 0:
+        out.update(flip_turned_deg=0.0, flip_landed_upright=False, flip_hops_after=0)
+        return out
+    i0 = int(after[0])
+    out["flip_t_start"] = float(flip.t_start)
     heading = float(yaw_rad(series.quat_wxyz[i0 : i0 + 1])[0])
     angle = flip_angle_deg(series.quat_wxyz[i0:], flip.axis, heading)
-    turned = np.abs(angle - angle[0]) >= FLIP_MIN_ANGLE_DEG
-    if not np.any(turned):
+    angle = angle - angle[0]
+    turned = np.flatnonzero(np.abs(angle) >= FLIP_MIN_ANGLE_DEG)
+    i_end = t.size
+    if turned.size:
+        i_turned = i0 + int(turned[0])
+        landing = np.flatnonzero(series.contact[i_turned:])
+        if landing.size:
+            i_land = i_turned + int(landing[0])
+            i_end = i_land + 1
+            _, _, liftoffs = hop_apexes(t, series.position[:, 2], series.contact)
+            tilt = float(tilt_deg(series.quat_wxyz[i_land])[0])
+            out.update(
+                flip_t_landing=float(t[i_land]),
+                flip_landing_tilt_deg=tilt,
+                flip_hops_after=sum(1 for s in liftoffs if s > i_land),
+            )
+    out["flip_turned_deg"] = float(angle[i_end - 1 - i0])
+    out["flip_landed_upright"] = (
+        out["flip_landing_tilt_deg"] is not None and out["flip_landing_tilt_deg"] <= FLIP_LANDING_TILT_DEG
+    )
+    out["flip_hops_after"] = out["flip_hops_after"] or 0
+    out["flip_wheel_speed_max"] = float(np.max(np.abs(series.wheel_speeds[i0:i_end]))) if i_end > i0 else 0.0
+    return out
+
+
+def flip_completed(
+    series: RunSeries, flip: FlipSpec, t_fell: float | None, details: dict[str, Any] | None = None
+) -> bool:
+    """Whether the flip was done, landed upright and followed by hopping (see the module docstring)."""
+    d = flip_details(series, flip) if details is None else details
+    if t_fell is not None or d["flip_t_landing"] is None:
         return False
-    i_turned = i0 + int(np.flatnonzero(turned)[0])
-    landing = np.flatnonzero(series.contact[i_turned:])
-    if landing.size == 0:
-        return False
-    i_land = i_turned + int(landing[0])
-    _, _, liftoffs = hop_apexes(t, series.position[:, 2], series.contact)
-    hops_after = sum(1 for s in liftoffs if s > i_land)
-    return bool(hops_after >= FLIP_AFTER_HOPS and t[-1] - t[i_land] >= FLIP_AFTER_S)
+    return bool(
+        d["flip_landed_upright"]
+        and d["flip_hops_after"] >= FLIP_AFTER_HOPS
+        and series.t[-1] - d["flip_t_landing"] >= FLIP_AFTER_S
+    )
 
 
 def compute_metrics(
@@ -277,7 +329,7 @@ def compute_metrics(
     wall_s: float,
     flip: FlipSpec | None = None,
 ) -> dict[str, Any]:
-    """The metrics dict (exactly :data:`METRIC_KEYS`) of a run.
+    """The metrics dict of a run: exactly :data:`METRIC_KEYS`, then :data:`FLIP_KEYS` with a flip.
 
     ``solve_ms`` the measured MPC update times (empty without an MPC),
     ``statuses`` their plan statuses, ``wall_s`` the wall-clock time of the run
@@ -309,11 +361,15 @@ def compute_metrics(
         "xy_rmse": float(np.sqrt(np.mean(err_used**2))),
         "xy_final_error": float(err[-1]),
         "max_tilt_deg": float(np.max(tilts)) if tilts.size else None,
-        "flip_completed": flip_completed(series, flip, t_fell) if flip is not None else None,
+        "flip_completed": None,
         "mpc_solve_ms_p50": _percentile(solve_ms, 50.0),
         "mpc_solve_ms_p99": _percentile(solve_ms, 99.0),
         "qp_failures": sum(1 for s in statuses if s in FAILED_STATUSES),
         "torque_saturation_fraction": float(np.mean(series.saturated)) if series.saturated.size else 0.0,
         "realtime_factor": _finite_or_none(duration / wall_s) if wall_s > 0.0 else None,
     }
+    if flip is not None:
+        details = flip_details(series, flip)
+        metrics["flip_completed"] = flip_completed(series, flip, t_fell, details)
+        metrics.update(details)
     return metrics

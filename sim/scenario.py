@@ -45,6 +45,7 @@ from core import so3
 from core.errors import ConfigError
 from core.messages import Setpoint, Trajectory
 from core.trajectory import (
+    FlipTimer,
     reference_angular_velocities_body,
     reference_positions,
     reference_quats_wxyz,
@@ -193,12 +194,29 @@ class ScenarioReference:
     :meth:`sample` gives, per absolute time (s), the world position (m; z the
     nominal :data:`REFERENCE_HEIGHT_M`), world velocity (m/s; z 0) and torso
     orientation (w, x, y, z) of the piecewise-constant setpoint active at that
-    time, through :mod:`core.trajectory`.
+    time, through :mod:`core.trajectory`. A flip turns at the lift-off its
+    :class:`~core.trajectory.FlipTimer` (:attr:`flip`) sees: :meth:`observe` every
+    state the MPC plans from, as the service does (without observations it never turns).
     """
 
     def __init__(self, scenario: Scenario) -> None:
         self.segments = scenario.setpoint_segments()
         self._starts = np.array([t for t, _ in self.segments])
+        traj = scenario.trajectory
+        self.flip: FlipTimer | None = FlipTimer(traj) if traj is not None and traj.kind == "flip" else None
+
+    def observe(self, t: float, contact: bool) -> None:
+        """Fold in the estimated contact flag at robot time ``t`` (s) for the flip timing."""
+        if self.flip is not None:
+            self.flip.observe(t, contact)
+
+    @property
+    def flip_start(self) -> float | None:
+        """The observed start (s) of the flip's turn, ``None`` before it (or without a flip)."""
+        return None if self.flip is None else self.flip.t_start
+
+    def _start(self) -> float | None:
+        return None if self.flip is None else self.flip.start
 
     def _pieces(self, times: FloatArray) -> npt.NDArray[np.intp]:
         return np.maximum(np.searchsorted(self._starts, times, side="right") - 1, 0)
@@ -217,7 +235,7 @@ class ScenarioReference:
             setpoint = self.segments[int(i)][1]
             positions[mask, :2] = reference_positions(setpoint, t[mask])
             velocities[mask, :2] = reference_velocities_xy(setpoint, t[mask])
-            quats[mask] = reference_quats_wxyz(setpoint, t[mask])
+            quats[mask] = reference_quats_wxyz(setpoint, t[mask], self._start())
         return positions, velocities, quats
 
     def angular_velocities_body(self, times: npt.ArrayLike) -> FloatArray:
@@ -227,5 +245,5 @@ class ScenarioReference:
         which = self._pieces(t)
         for i in np.unique(which):
             mask = which == i
-            out[mask] = reference_angular_velocities_body(self.segments[int(i)][1], t[mask])
+            out[mask] = reference_angular_velocities_body(self.segments[int(i)][1], t[mask], self._start())
         return out

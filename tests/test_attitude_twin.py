@@ -48,8 +48,9 @@ def test_minus_a_transpose_brings_the_robot_upright(profile: str, robot: Robot, 
 
 def test_plus_a_transpose_does_not_converge(robot: Robot) -> None:
     tilts = run_pd(robot, +1.0)
-    assert tilts[-1] > 0.3
     assert max(tilts) > 1.0
+    # it tumbles (or stalls tilted at the wheel-speed limit): still beyond the initial tilt at the end
+    assert max(tilts[-500:]) > 0.3
 
 
 def test_mapping_functions_realize_the_body_torque(robot: Robot) -> None:

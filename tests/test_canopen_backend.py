@@ -178,6 +178,47 @@ def test_commissioning_bring_up_torque_and_quick_stop(robot: Robot, plant: Plant
         backend.close()
 
 
+def test_a_stalled_loop_stops_every_drive_through_the_heartbeat_consumer(robot: Robot, plant: PlantProcess) -> None:
+    """The master heartbeat goes out with the cycle's SYNC, not from a thread of its own: a loop that
+    stops cycling (hung, not dead) is seen by every drive's consumer (100 ms) like a dead master."""
+    backend = CanopenBackend(robot, config=canopen_config(plant, consumer_timeout_ms=100))
+    try:
+        backend.start()
+        backend.set_enabled(True)
+        assert set(plant.drive_states().values()) == {State402.OPERATION_ENABLED}
+        run_cycles(backend, 50, np.full(3, 0.1))
+        end = time.monotonic() + DEADLINE
+        while State402.OPERATION_ENABLED in plant.drive_states().values() and time.monotonic() < end:
+            time.sleep(0.01)  # the loop is "hung": no cycle, no SYNC, no heartbeat
+        for node in (1, 2, 3, 4):
+            left = next(t for t in reversed(plant.transitions(node)) if t.old is State402.OPERATION_ENABLED)
+            assert left.reason == "heartbeat of node 127 lost"
+        assert set(plant.torque_commands().values()) == {0.0}
+        assert cycle_until(backend, lambda: any(code.startswith("emcy_0x8130") for code, _ in backend.poll_faults()))
+    finally:
+        backend.close()
+
+
+def test_a_vanished_bus_is_a_fault_not_a_crash(robot: Robot, plant_process: PlantProcess, tmp_path: Path) -> None:
+    plant = open_plant(plant_process, tmp_path)
+    backend = CanopenBackend(robot, config=canopen_config(plant))
+    try:
+        backend.start()
+        run_cycles(backend, 5)
+        plant.close_plant()  # the server goes away under the running loop
+        codes: set[str] = set()
+
+        def both_seen() -> bool:
+            codes.update(code for code, _ in backend.poll_faults())
+            return {"can_error", "imu_lost"} <= codes  # the bus and the VN-100 pty went away
+
+        assert cycle_until(backend, both_seen)
+        backend.set_enabled(False)  # never raises
+        backend.quick_stop()
+    finally:
+        backend.close()
+
+
 def test_drive_with_a_different_rated_torque_is_rejected(
     robot: Robot, tmp_path: Path, plant_process: PlantProcess
 ) -> None:

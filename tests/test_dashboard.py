@@ -412,6 +412,53 @@ def test_viewer_cannot_publish_setpoints_or_arm(
         sub.close()
 
 
+def test_flip_button_sends_a_flip_and_the_preview_turns_at_the_lift_off(
+    app: DashboardApp, sessions: tuple[zenoh.Session, zenoh.Session], operator: int, robot: Robot
+) -> None:
+    """``send_flip`` (the Flip button) puts a flip at the target with ``t0`` = the newest state's time (viewers
+    are refused); the attitude plot's reference turns at the lift-off after the boosted hop, not at t0 + at."""
+    feed = sessions[1]
+    hopper = Hopper(robot)
+    t0 = 50.0
+
+    def show(t: float, contact: bool) -> None:
+        state = msgspec.structs.replace(hopper.state(t), quat_wxyz=(1.0, 0.0, 0.0, 0.0), contact=contact)
+        feed.put(topics.key(ROBOT_ID, "state"), encode(state))
+        assert wait_until(lambda: app._seen.get("state") == state, step=app.render_frame), f"state at {t} s"
+
+    sub = Setpoints(app, feed)
+    try:
+        show(t0, True)
+        assert not app.send_flip(777, (0.0, 0.0)).ok  # a viewer
+        result = app.send_flip(operator, (0.1, -0.2), axis="pitch", at=0.2, height=0.3)
+        assert result.ok and result.setpoint is not None and "sent: flip" in result.message
+        sp = result.setpoint
+        assert wait_until(lambda: sp.seq in sub.seqs())
+        traj = next(s for s in sub.received if s.seq == sp.seq).trajectory
+        assert traj == Trajectory(kind="flip", axis="pitch", at=0.2, height=0.3, center=(0.1, -0.2), t0=t0)
+        assert wait_until(lambda: app.telemetry.message("setpoint") == sp)
+        # Stance until 50.3 s (armed at 50.2), the prepare flight, the boosted stance from 50.6 s, the lift-off
+        # ending it at 50.8 s starts the turn (0.45 s); in the clock-time preview it would have run 50.2–50.65 s.
+        phases = {}
+        for t, contact in [(50.1, True), (50.25, True), (50.3, False), (50.45, False), (50.6, True), (50.7, True),
+                           (50.8, False), (50.9, False), (51.0, False), (51.3, False)]:  # fmt: skip
+            show(t, contact)
+            phases[t] = app.flip_phase(t)
+        assert phases == {
+            50.1: "idle", 50.25: "waiting", 50.3: "prepare", 50.45: "prepare", 50.6: "boost", 50.7: "boost",
+            50.8: "turn", 50.9: "turn", 51.0: "turn", 51.3: "done",
+        }  # fmt: skip
+        times, *series = app.windows["attitude"].columns()
+        pitch_ref = dict(zip(times.round(3).tolist(), series[3].tolist(), strict=True))
+        assert all(pitch_ref[t] == pytest.approx(0.0, abs=1e-9) for t in (50.25, 50.3, 50.45, 50.6, 50.7, 50.8))
+        assert abs(pitch_ref[50.9]) > 5.0 and abs(pitch_ref[51.0]) > abs(pitch_ref[50.9])
+        for _ in range(4):
+            app.render_frame()
+        assert "**Flip**: done" in app.status_md.content
+    finally:
+        sub.close()
+
+
 def test_gate_hands_control_to_one_operator_at_a_time() -> None:
     gate = OperatorGate("right-token")
     assert gate.unlock(1, "wrong-token") is Unlock.BAD_TOKEN

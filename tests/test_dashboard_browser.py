@@ -9,6 +9,7 @@ telemetry, to ``docs/dashboard.png``.
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from collections.abc import Iterator
@@ -174,6 +175,25 @@ def test_operator_click_on_the_floor_sends_a_setpoint(page: Any, stack: dict[str
     assert stack["arm"].got.wait(WAIT_MS / 1000)
     assert stack["arm"].requests[0].token == TOKEN
     page.get_by_text("arm: ok (state ARMED)").first.wait_for()
+
+
+def test_operator_flip_button_puts_a_flip_setpoint_on_zenoh(page: Any, stack: dict[str, Any]) -> None:
+    """After the operator test took control: the Flip button sends a boosted pitch flip at the target."""
+    expect(page.get_by_role("button", name="arm", exact=True)).to_be_enabled()  # still the operator
+    stack["got_setpoint"].clear()
+    before = len(stack["setpoints"])
+    flip = page.get_by_role("button", name="Flip", exact=True)
+    flip.scroll_into_view_if_needed()
+    click(page, flip)
+    assert stack["got_setpoint"].wait(WAIT_MS / 1000)
+    sp = stack["setpoints"][before]
+    traj = sp.trajectory
+    assert traj is not None and (traj.kind, traj.axis, traj.at, traj.height) == ("flip", "pitch", 1.0, 0.3)
+    assert sp.source.startswith("dashboard:") and traj.center == sp.position
+    assert traj.t0 > 0.0  # the robot time of the feed's newest state: both processes start it there
+    page.get_by_text(f"setpoint #{sp.seq} sent: flip").first.wait_for()
+    # The status panel follows the flip's phase (its own timer on the feed's contact flag).
+    page.get_by_text(re.compile(r"Flip: (idle|waiting|prepare|boost|turn|done)")).first.wait_for()
 
 
 def test_screenshot_of_the_running_dashboard(page: Any, stack: dict[str, Any]) -> None:

@@ -291,6 +291,53 @@ def test_heartbeat_consumer_timeout_leaves_operation_enabled_within_150_ms(bench
     assert bench.drive.state in (State402.FAULT_REACTION_ACTIVE, State402.FAULT)  # 0x6007 = 1
 
 
+def test_heartbeat_consumer_counts_from_the_frame_arrival_not_the_last_tick(bench: Bench) -> None:
+    """A heartbeat that arrived while the drive's tick was late is consumed at its arrival: the late
+    tick must not age it (a drive's CAN controller timestamps frames in hardware)."""
+    assert bench.write(0x1016, 1, _u32((0x7F << 16) | 100)) is None
+    bench.enable()
+    beat = can.Message(arbitration_id=0x77F, data=b"\x05", is_extended_id=False)
+    bench.drive.handle(beat, bench.t)
+    bench.tick(10)
+    arrival = bench.t + 0.060  # the next heartbeat arrives 60 ms later, while no tick ran ...
+    bench.drive.handle(beat, arrival)
+    bench.t = arrival + 0.030  # ... and the next tick comes 90 ms after the previous one
+    bench.drive.tick(0.090, bench.t)
+    assert bench.drive.state is State402.OPERATION_ENABLED  # 30 ms since the heartbeat, not 90
+    while True:
+        bench.tick()
+        if bench.t - arrival > 0.100:  # the drive's own test, on its own time
+            break
+        assert bench.drive.state is State402.OPERATION_ENABLED
+    assert bench.drive.state in (State402.FAULT_REACTION_ACTIVE, State402.FAULT)
+    expiry = bench.drive.consumer_expiries[-1]
+    assert expiry.last == arrival
+    assert expiry.previous_tick - expiry.last <= expiry.timeout < expiry.detected - expiry.last
+
+
+def test_heartbeat_without_an_arrival_time_is_consumed_at_the_last_tick(bench: Bench) -> None:
+    assert bench.write(0x1016, 1, _u32((0x7F << 16) | 100)) is None
+    bench.enable()
+    bench.tick(5)
+    bench.rx(0x77F, b"\x05")
+    assert bench.drive.consumer_expiries == []
+    bench.tick(101)
+    assert bench.drive.consumer_expiries[-1].last == pytest.approx(5 * DT)
+
+
+def test_rx_cob_ids_follow_pdo_and_consumer_changes(bench: Bench) -> None:
+    ids = bench.drive.rx_cob_ids()
+    assert {0x000, 0x080, 0x601} <= ids and 0x77F not in ids
+    assert bench.write(0x1016, 1, _u32((0x7F << 16) | 100)) is None
+    assert 0x77F in bench.drive.rx_cob_ids()
+    assert bench.write(0x1005, 0, _u32(0x081)) is None
+    assert 0x081 in bench.drive.rx_cob_ids() and 0x080 not in bench.drive.rx_cob_ids()
+    assert bench.write(0x1400, 1, _u32(0x8000_0201)) is None  # RPDO1 disabled
+    assert 0x201 not in bench.drive.rx_cob_ids()
+    bench.nmt(0x81)  # reset node: the factory mapping again
+    assert bench.drive.rx_cob_ids() == ids
+
+
 @pytest.mark.parametrize(("option", "state"), [(2, State402.SWITCH_ON_DISABLED), (3, State402.QUICK_STOP_ACTIVE)])
 def test_abort_connection_options(bench: Bench, option: int, state: State402) -> None:
     assert bench.write(0x6007, 0, struct.pack("<h", option)) is None

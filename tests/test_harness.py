@@ -18,9 +18,20 @@ from mcap.reader import make_reader
 from core import messages
 from core.config import config_dir
 from core.topics import TOPICS
+from core.trajectory import FLIP_DURATION_S
 from deploy.cli import main
-from sim.harness import DelayModel, RunOptions, RunResult, run_scenario
-from sim.metrics import METRIC_KEYS, PlanTrace, RunSeries, compute_metrics, flight_runs, hop_apexes
+from lowlevel.supervisor import RUNNING, Supervisor, tilt_from_reference_rad
+from sim.harness import DelayModel, Harness, RunOptions, RunResult, run_scenario
+from sim.metrics import (
+    FLIP_KEYS,
+    METRIC_KEYS,
+    PlanTrace,
+    RunSeries,
+    compute_metrics,
+    flight_runs,
+    hop_apexes,
+    tilt_deg,
+)
 from sim.scenario import load_scenario, parse_scenario
 
 SCENARIOS = config_dir() / "scenarios"
@@ -138,6 +149,81 @@ def test_ci_push_survives_and_returns(push_run: RunResult) -> None:
     disturbed = np.flatnonzero(np.linalg.norm(push_run.log.disturbance, axis=1) > 0.0)
     assert push_run.log.t[disturbed[0]] == pytest.approx(2.88, abs=1.5e-3)
     assert abs(len(disturbed) - 100) <= 1  # 100 N for 0.1 s
+
+
+@pytest.fixture(scope="module")
+def flip_run() -> tuple[RunResult, Harness]:
+    harness = Harness(load_scenario(SCENARIOS / "ci_flip.toml"), FIXED)
+    return harness.run(), harness
+
+
+def test_ci_flip_turns_once_lands_upright_and_keeps_hopping(flip_run: tuple[RunResult, Harness]) -> None:
+    result, _ = flip_run
+    m = result.metrics
+    assert m["fell"] is False and m["flip_completed"] is True, m
+    assert tuple(m) == METRIC_KEYS + FLIP_KEYS
+    assert 350.0 <= abs(m["flip_turned_deg"]) <= 370.0
+    assert m["flip_landed_upright"] is True and m["flip_landing_tilt_deg"] < 10.0
+    assert m["flip_hops_after"] >= 3 and result.series.t[-1] - m["flip_t_landing"] >= 5.0
+    assert m["qp_failures"] == 0
+    # it needs wheels faster than the hardware's 600 rad/s, and stays within the sim profile's limit
+    assert 600.0 < m["flip_wheel_speed_max"] < result.robot.limits.wheel_speed_max
+    # outside the turn the robot stays upright
+    assert m["max_tilt_deg"] < 10.0
+
+
+def test_ci_flip_turns_in_one_boosted_flight_started_at_a_liftoff(flip_run: tuple[RunResult, Harness]) -> None:
+    result, _ = flip_run
+    log, t_start = result.log, float(result.metrics["flip_t_start"])  # type: ignore[arg-type]
+    flights = [(log.t[s], log.t[e]) for s, e in flight_runs(log.t, log.contact)[1:] if e < log.n]
+    lift_off, touchdown = next((a, b) for a, b in flights if a <= t_start < b)
+    assert 0.0 <= t_start - lift_off <= 0.012  # seen at the first MPC update after the twin's lift-off
+    assert touchdown - t_start >= FLIP_DURATION_S + 0.1  # the turn fits in the flight, with room to land
+    normal = [b - a for a, b in flights if b < lift_off - 0.5]
+    assert touchdown - lift_off > max(normal) + 0.2  # the boosted hop flew longer than the others
+
+
+def test_the_supervisor_tilt_limit_lets_the_planned_flip_through(flip_run: tuple[RunResult, Harness]) -> None:
+    """Measured from the lowlevel's reference the tilt stays far inside the limit during the flip;
+    the absolute 60° test (the reference held upright) would have stopped it."""
+    result, harness = flip_run
+    assert harness.lowlevel.flip is not None and harness.lowlevel.flip.t_start is not None
+    log = result.log
+    reference = harness.lowlevel.flip.quats_wxyz(log.t)
+    relative = [tilt_from_reference_rad(q, r) for q, r in zip(log.est_quat_wxyz, reference, strict=True)]
+    assert max(relative) < np.radians(45.0)
+    assert float(np.max(tilt_deg(log.est_quat_wxyz))) > 170.0
+    sup = Supervisor()
+    sup.arm(0.0)
+    sup.plan_received(0.0, plan_t=0.0, deadline=1e9)
+    for t, q, r in zip(log.t, log.est_quat_wxyz, reference, strict=True):
+        sup.check_tilt(float(t), q, r)
+    assert sup.state == RUNNING and sup.faults == ()
+
+
+def test_model_error_hops_with_a_contact_estimate_that_matches_the_twin() -> None:
+    """``model_error.toml`` (torso +10 %, spring −10 %, IMU and mocap noise, 5 ms latency) for 5 s at
+    ``fixed:5``. With the model's k in the contact test the 30 mm pre-load read as ≈ 3.3 mm of
+    ground in mid-flight: ≈ 5 estimated touchdowns per real one, the pre-load dropped in the air
+    (flight deflection ≈ 8 mm), and the 30 s run fell at 20–25 s. Now one estimated touchdown per
+    real one, within a few ms of it, and the foot holds its pre-load in flight."""
+    sc = load_scenario(SCENARIOS / "model_error.toml").with_overrides(duration=5.0)
+    harness = Harness(sc, RunOptions(controller="mpc", delay=DelayModel.parse("fixed:5")))
+    result = harness.run()
+    m, log = result.metrics, result.log
+    assert m["fell"] is False, m
+    true_td = np.flatnonzero(~log.contact[:-1] & log.contact[1:]) + 1
+    est_td = np.flatnonzero(~log.est_contact[:-1] & log.est_contact[1:]) + 1
+    assert len(est_td) == len(true_td) >= 10
+    lag = log.t[est_td] - log.t[true_td]
+    assert np.all((lag >= 0.0) & (lag <= 0.008))  # measured 4–5 ms
+    flight = ~log.contact & (log.t > 1.0)
+    assert float(np.median(log.foot_deflection[flight])) > 0.025  # measured 33 mm (8 mm before)
+    assert float(m["apex_height_std"]) < 0.01  # type: ignore[arg-type]
+    assert float(m["xy_rmse"]) < 0.03  # type: ignore[arg-type]
+    # the estimator learned the twin's spring (the controller's model has 1/0.9 of it)
+    k_twin = harness.twin.robot.limits.spring_stiffness
+    assert harness.lowlevel.estimate.spring_stiffness == pytest.approx(k_twin, rel=0.01)
 
 
 def test_state_fed_to_the_mpc_is_the_estimate(push_run: RunResult) -> None:

@@ -16,12 +16,13 @@ import pytest
 from core import messages, so3
 from core.errors import ConfigError
 from core.params import Robot
+from core.trajectory import FLIP_DURATION_S
 from lowlevel.attitude import limit_wheel_speed, saturate_keep_direction, wheel_torques_to_body_torque
 from lowlevel.config import EstimatorConfig, FootConfig, LowlevelConfig, load_lowlevel_config
 from lowlevel.controller import LowlevelController
 from lowlevel.errors import LowlevelError, PlanError
 from lowlevel.estimator import Estimator
-from lowlevel.foot import FootController
+from lowlevel.foot import FootController, smoothstep
 from lowlevel.plan_tracker import PlanTracker
 from sim.sensors import SensorConfig, SensorReading
 from sim.twin import Twin
@@ -313,6 +314,58 @@ def test_cable_preload_is_not_mistaken_for_contact(robot: Robot) -> None:
     assert slack.contact
 
 
+def _held_preload(
+    robot: Robot, *, stiffness_scale: float, torso_z: float, steps: int = 200, mocap: bool = True
+) -> tuple[Estimator, list[bool]]:
+    """An upright robot at ``torso_z`` (m) whose cable pulls in the model's 30 mm pre-load force
+    ``k ℓ*`` (the foot controller's 80 ms smooth ramp from a slack cable) on a spring
+    ``stiffness_scale`` × k, the foot following quasi-statically (ℓ = f / k_true). Mocap at 1 kHz."""
+    k = robot.limits.spring_stiffness
+    marker = np.array([0.0, 0.0, torso_z]) + np.asarray(robot.sensors.mocap_marker_offset)
+    estimator = Estimator(robot, EstimatorConfig(), dt=0.001)
+    flags = []
+    for i in range(steps):
+        t = 0.001 * i
+        force = k * 0.03 * smoothstep(i / 80.0)[0]
+        reading = reading_at(
+            t, foot_deflection=force / (stiffness_scale * k), mocap_position=marker if mocap else None, mocap_t=t
+        )
+        flags.append(estimator.update(reading, t, force).contact)
+    return estimator, flags
+
+
+def test_a_softer_spring_than_the_model_is_learned_in_flight_not_taken_for_contact(robot: Robot) -> None:
+    """k −10 %: the model's 30 mm pre-load force holds 33.3 mm, ε = 3.3 mm > ``contact_on`` with the
+    model's k (the detector fired ≈ 5× per hop in ``model_error.toml``). Learned in flight while the
+    cable pulls the pre-load in, k̂ → 0.9 k before ε gets there; contact is never declared; a slack
+    cable at that deflection is stance."""
+    k = robot.limits.spring_stiffness
+    estimator, flags = _held_preload(robot, stiffness_scale=0.9, torso_z=0.5)
+    assert not any(flags)
+    assert estimator.estimate.spring_stiffness == pytest.approx(0.9 * k, rel=0.01)
+    assert estimator.stiffness_samples > 100
+    assert abs(estimator.estimate.excess_deflection) < 0.0005
+    t = 0.2
+    slack = estimator.update(reading_at(t, foot_deflection=0.0333), t, 0.0)
+    assert slack.contact
+    # the same force on a spring 10 % stiffer than the model: learned too (ε would read −3 mm)
+    stiffer, flags = _held_preload(robot, stiffness_scale=1.1, torso_z=0.5)
+    assert not any(flags) and stiffer.estimate.spring_stiffness == pytest.approx(1.1 * k, rel=0.01)
+
+
+def test_leg_stiffness_is_not_learned_on_the_ground_or_without_mocap(robot: Robot) -> None:
+    """The foot on the floor by mocap (a contact the detector must see, not learn away), or no mocap:
+    k̂ stays the model's k, so the excess deflection of a softer spring is reported as contact."""
+    k = robot.limits.spring_stiffness
+    on_ground = -(robot.foot.rest_offset_z + 0.0333 - robot.foot.contact_radius)  # foot contact point at z = 0
+    for estimator, flags in (
+        _held_preload(robot, stiffness_scale=0.9, torso_z=on_ground),
+        _held_preload(robot, stiffness_scale=0.9, torso_z=0.5, mocap=False),
+    ):
+        assert estimator.stiffness_samples == 0 and estimator.estimate.spring_stiffness == k
+        assert flags[-1]
+
+
 def test_foot_controller_preloads_in_flight_and_releases_in_stance(robot: Robot) -> None:
     cfg = FootConfig()
     foot = FootController(robot, cfg)
@@ -328,6 +381,55 @@ def test_foot_controller_preloads_in_flight_and_releases_in_stance(robot: Robot)
     greedy.update(0.0, False, 0.0, 0.0)
     assert greedy.update(1.0, False, 0.0, 0.0).force_n == pytest.approx(robot.foot.cable_force_max)
     assert greedy.update(1.001, False, 0.09, 0.0).force_n == 0.0
+
+
+def test_foot_boost_preloads_harder_and_holds_the_cable_until_the_height_is_paid(robot: Robot) -> None:
+    """The hop before a flip: the prepare flight pre-loads ℓ_b, the boost stance keeps the cable's
+    touchdown force while the landing compresses the spring, until its work is m g h."""
+    cfg = FootConfig()
+    k, f_max = robot.limits.spring_stiffness, robot.foot.cable_force_max
+    foot = FootController(robot, cfg)
+    assert cfg.target_compression < foot.boost_compression and k * foot.boost_compression < f_max
+    foot.update(0.0, False, 0.0, 0.0, boost="prepare", boost_height_m=0.3)
+    ell_b = foot.boost_compression
+    held = foot.update(cfg.compress_time + 0.05, False, ell_b, 0.0, boost="prepare", boost_height_m=0.3)
+    assert held.force_n == pytest.approx(k * ell_b)
+    # the boost stance: landing at 2 m/s of compression rate
+    f0 = held.force_n
+    release_at = ell_b + robot.total_mass * robot.gravity * 0.3 / f0
+    t, ell, forces = 0.2, ell_b, []
+    while ell < release_at + 0.005:
+        forces.append((ell, foot.update(t, True, ell, 2.0, boost="boost", boost_height_m=0.3).force_n))
+        t, ell = t + 0.001, ell + 0.002
+    assert all(f == pytest.approx(f0) for e, f in forces if e < release_at - 1e-9)
+    assert all(f == 0.0 for e, f in forces if e >= release_at + 0.002)
+    assert foot.update(t, True, ell, 2.0, boost="boost", boost_height_m=0.3).force_n == 0.0  # gone for the stance
+    # a landing that stops compressing before the work is done lets go at once, and so does h = 0
+    early = FootController(robot, cfg)
+    early.update(0.0, False, ell_b, 0.0, boost="prepare", boost_height_m=0.3)
+    early.update(0.2, False, ell_b, 0.0, boost="prepare", boost_height_m=0.3)
+    assert early.update(0.3, True, ell_b + 0.001, 0.5, boost="boost", boost_height_m=0.3).force_n > 0.0
+    assert early.update(0.301, True, ell_b + 0.001, -0.01, boost="boost", boost_height_m=0.3).force_n == 0.0
+    plain = FootController(robot, cfg)
+    plain.update(0.0, False, 0.03, 0.0)
+    plain.update(0.2, False, 0.03, 0.0)
+    assert plain.update(0.3, True, 0.031, 1.0, boost="boost", boost_height_m=0.0).force_n == 0.0
+
+
+def test_controller_reference_is_upright_unless_a_flip_turns(robot: Robot, config: LowlevelConfig) -> None:
+    controller = LowlevelController(robot, config)
+    np.testing.assert_array_equal(controller.reference_quat_wxyz(5.0), [1.0, 0.0, 0.0, 0.0])
+    controller.set_trajectory(messages.Trajectory(kind="flip", at=0.0))
+    assert controller.flip is not None
+    controller.flip.observe(1.0, True)
+    controller.flip.observe(1.001, False)  # a lift-off: the turn starts
+    half = 1.001 + FLIP_DURATION_S / 2
+    np.testing.assert_allclose(controller.reference_quat_wxyz(half), [0.0, 0.0, 1.0, 0.0], atol=1e-12)
+    controller.reset()  # a new timer: the turn is forgotten
+    assert controller.flip is not None and controller.flip.t_start is None
+    controller.set_trajectory(messages.Trajectory(kind="square"))
+    assert controller.flip is None
+    np.testing.assert_array_equal(controller.reference_quat_wxyz(half), [1.0, 0.0, 0.0, 0.0])
 
 
 def replace_foot(cfg: FootConfig, **changes: float) -> FootConfig:

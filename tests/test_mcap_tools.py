@@ -4,6 +4,9 @@ The files are written with mcap's own writer, the recorder's channel specs
 (:func:`deploy.recorder.wire_channels`) and chosen log times, so counts, rates,
 gaps, transitions and percentiles have exact expected values. Damaged files
 are made by cutting a finished file's bytes, as a killed writer leaves them.
+The CAN frames (``lowlevel/can`` batches) are summarized by ``log info`` and
+exported by ``log can`` to a candump log that python-can's ``can.LogReader``
+reads back as the same frames.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 from mcap.exceptions import McapError
@@ -219,3 +223,160 @@ def test_recover_cli_report_and_refusals(
         mcap_tools.info(junk)
     assert cli.main(["log", "info", str(tmp_path / "missing.mcap")]) == 2
     assert "cannot open" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- CAN frames
+
+CAN_KEY = TOPICS["lowlevel_can"].key(ROBOT)
+CAN_BATCH_NS = 50_000_000  # 20 Hz
+
+
+def can_batch(seq: int, t: float, *, dropped: int = 0, total: int, first: bool = False) -> m.CanFrames:
+    """SYNC, RPDO1 and TPDO1 of one cycle at robot time ``t`` (plus odd frames in the ``first`` batch)."""
+    records = m.CAN_RECORD.pack(t, 0x080, 0, 0, b"")
+    records += m.CAN_RECORD.pack(t + 1e-4, 0x201, 0, 4, bytes([0x0F, 0, seq, 0]))
+    records += m.CAN_RECORD.pack(t + 3e-4, 0x181, m.CAN_FLAG_RX, 6, bytes([0x27, 0x06, seq, 0, 0, 0]))
+    if first:
+        records = m.CAN_RECORD.pack(t - 1.0, 0x601, 0, 8, bytes([0x40, 0x18, 0x10, 1, 0, 0, 0, 0])) + records
+        records += m.CAN_RECORD.pack(t + 4e-4, 0x1ABCDEF, m.CAN_FLAG_RX | m.CAN_FLAG_EXTENDED, 2, b"\xaa\xbb")
+        records += m.CAN_RECORD.pack(t + 5e-4, 0x701, m.CAN_FLAG_RX | m.CAN_FLAG_REMOTE, 1, b"")
+        records += m.CAN_RECORD.pack(t + 6e-4, 0x040, m.CAN_FLAG_RX | m.CAN_FLAG_ERROR, 8, bytes(8))
+    return m.CanFrames.pack(records, seq=seq, t=t, dropped=dropped, total=total)
+
+
+def can_batches() -> list[m.CanFrames | None]:
+    """Two lowlevel runs: seq 1..6 without 4 (lost on the wire), 3 frames dropped in 2; then a
+    restart (seq 1, 2). ``None`` is a payload that does not decode."""
+    out: list[m.CanFrames | None] = []
+    total = 0
+    for seq in range(1, 7):
+        first = seq == 1
+        dropped = 3 if seq == 2 else 0
+        total += (7 if first else 3) + dropped
+        batch = can_batch(seq, 0.05 * seq, dropped=dropped, total=total, first=first)
+        if seq != 4:
+            out.append(batch)
+    out.append(None)
+    out += [can_batch(1, 0.05, total=3), can_batch(2, 0.1, total=6)]
+    return out
+
+
+def write_can_session(path: Path, *, with_can: bool = True) -> list[int]:
+    """A finished file with the batches of :func:`can_batches` at 20 Hz (log times returned)."""
+    times = []
+    with path.open("wb") as f:
+        w = Writer(f, chunk_size=256, compression=CompressionType.ZSTD)
+        w.start(profile="", library="test")
+        ids = {}
+        for spec in wire_channels(ROBOT):
+            if spec.wire and (spec.wire.name == "lowlevel_can" and not with_can):
+                continue
+            sid = w.register_schema(spec.schema_name, "jsonschema", json.dumps(spec.schema).encode())
+            ids[spec.wire.name if spec.wire else spec.topic] = w.register_channel(spec.topic, "json", sid)
+        w.add_message(ids["state"], log_time=T0_NS, data=m.encode(state_msg(0)), publish_time=0)
+        if with_can:
+            for i, batch in enumerate(can_batches()):
+                log_time = T0_NS + (i + 1) * CAN_BATCH_NS
+                data = b"{not json" if batch is None else m.encode(batch)
+                w.add_message(ids["lowlevel_can"], log_time=log_time, data=data, publish_time=0)
+                times.append(log_time)
+        w.finish()
+    return times
+
+
+def expected_frames() -> list[m.CanFrame]:
+    return [f for b in can_batches() if b is not None for f in b.frames()]
+
+
+def test_info_summarizes_the_can_frames(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "can.mcap"
+    write_can_session(path)
+    s = mcap_tools.info(path)
+    frames = expected_frames()
+    assert s["topics"][CAN_KEY]["count"] == 8 and s["topics"][CAN_KEY]["nominal_rate_hz"] == 20.0
+    assert s["topics"][CAN_KEY]["decode_errors"] == 1
+    span = max(f.t for f in frames) - min(f.t for f in frames)
+    assert s["can"] == {
+        CAN_KEY: {
+            "channels": ["can0"],
+            "batches": 7,
+            "frames": len(frames),
+            "frames_per_s": round((len(frames) - 1) / span, 1),
+            "rx": sum(f.rx for f in frames),
+            "tx": sum(not f.rx for f in frames),
+            "error_frames": 1,
+            "first_t": -0.95,
+            "last_t": 0.3003,
+            "dropped": 3,
+            "lost_batches": 1,
+            "lost_frames": 3,
+            "runs": 2,
+            "ids": {"0x040": 1, "0x080": 7, "0x181": 7, "0x201": 7, "0x601": 1, "0x701": 1, "0x1ABCDEF": 1},
+        }
+    }
+    assert cli.main(["log", "info", str(path)]) == 0
+    text = capsys.readouterr().out
+    assert f"can:       {CAN_KEY} (can0): {len(frames)} frames in 7 batches" in text
+    assert "3 dropped by the master's tap, 1 batches / 3 frames lost on the wire" in text
+    assert "ids: 0x080 7, 0x181 7, 0x201 7" in text
+
+
+def test_export_can_to_a_candump_log_python_can_reads_back(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "can.mcap"
+    log_times = write_can_session(path)
+    frames = expected_frames()
+    report = mcap_tools.export_can(path, tmp_path / "robot.log", time_base="robot")
+    assert (report.frames, report.batches, report.decode_errors, report.offset_s) == (len(frames), 7, 1, 0.0)
+    assert (report.dropped, report.lost_batches, report.lost_frames) == (3, 1, 3)
+    read = list(can.LogReader(str(tmp_path / "robot.log")))
+    assert len(read) == len(frames)
+    for got, want in zip(read, frames, strict=True):
+        assert got.timestamp == pytest.approx(want.t, abs=1e-6)
+        assert got.is_error_frame == want.error
+        if want.error:
+            continue  # candump keeps only "an error frame"
+        assert (got.arbitration_id, got.is_extended_id, got.is_remote_frame) == (
+            want.arbitration_id,
+            want.extended,
+            want.remote,
+        )
+        # python-can's writer marks a remote frame "R" without the length requested
+        assert (bytes(got.data), got.dlc, got.is_rx) == (want.data, 0 if want.remote else want.dlc, want.rx)
+        assert got.channel == "can0"
+    # epoch time: shifted by the first batch's receive time
+    assert cli.main(["log", "can", str(path)]) == 0
+    out = capsys.readouterr().out
+    default = mcap_tools.default_can_output(path)
+    assert out.startswith(f"wrote {default}: {len(frames)} frames from {CAN_KEY} (finished source)")
+    assert "3 frames dropped by the master's tap, 1 batches (3 frames) lost on the wire, 1 batches failed" in out
+    offset = log_times[0] / 1e9 - 0.05
+    stamps = [msg.timestamp for msg in can.LogReader(str(default))]
+    assert stamps == pytest.approx([f.t + offset for f in frames], abs=2e-6)
+    # an unfinished file gives the frames up to the cut
+    cut = _cut(path, tmp_path / "cut.mcap", _mid_chunk(path, -2))
+    partial = mcap_tools.export_can(cut, tmp_path / "cut.log", time_base="robot")
+    assert not partial.source_finished and 0 < partial.frames < len(frames)
+    got = [(msg.arbitration_id, bytes(msg.data)) for msg in can.LogReader(str(tmp_path / "cut.log"))]
+    assert got == [(f.arbitration_id if not f.error else 0, f.data if not f.error else b"") for f in frames][: len(got)]
+
+
+def test_export_can_refusals(tmp_path: Path, session_file: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "can.mcap"
+    write_can_session(path)
+    (tmp_path / "exists.log").write_text("")
+    with pytest.raises(McapToolError, match=r"exists\.log: already exists"):
+        mcap_tools.export_can(path, tmp_path / "exists.log")
+    with pytest.raises(McapToolError, match=r"no channel archer/other/lowlevel/can \(CAN channels: \['archer/"):
+        mcap_tools.export_can(path, tmp_path / "x.log", robot_id="other")
+    with pytest.raises(McapToolError, match=r"time base 'gps': choose one of \['epoch', 'robot'\]"):
+        mcap_tools.export_can(path, tmp_path / "x.log", time_base="gps")
+    twin = tmp_path / "twin.mcap"
+    write_can_session(twin, with_can=False)
+    assert cli.main(["log", "can", str(twin)]) == 2
+    assert "no lowlevel/can channel (the lowlevel ran on the twin, or canopen.record_can was off)" in (
+        capsys.readouterr().err
+    )
+    assert not mcap_tools.default_can_output(twin).exists()
+    # a channel without a single batch: an empty log, and the report says so
+    empty = mcap_tools.export_can(session_file, tmp_path / "empty.log")
+    assert empty.frames == 0 and (tmp_path / "empty.log").read_text() == ""

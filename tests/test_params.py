@@ -100,7 +100,8 @@ def test_both_limits_profiles(robot: Robot, robot_hw: Robot) -> None:
     assert robot.profile == "sim" and robot_hw.profile == "hardware"
     assert (robot.limits.wheel_torque_max, robot.limits.spring_stiffness) == (15.0, 11732.0)
     assert (robot_hw.limits.wheel_torque_max, robot_hw.limits.spring_stiffness) == (1.5, 6213.0)
-    assert robot.limits.wheel_speed_max == robot_hw.limits.wheel_speed_max == 600.0
+    # the sim profile's wheels spin fast enough for a flip (docs/decisions.md); the hardware's do not
+    assert (robot.limits.wheel_speed_max, robot_hw.limits.wheel_speed_max) == (2500.0, 600.0)
     assert robot.torso == robot_hw.torso and robot.foot == robot_hw.foot
 
 

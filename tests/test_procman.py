@@ -7,6 +7,7 @@ children's handlers, so a slow machine changes durations, never outcomes.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import os
 import re
@@ -26,7 +27,7 @@ from core.topics import DEFAULT_DASHBOARD_URL
 from deploy.cli import main
 from deploy.commands import up
 from deploy.errors import DeployError
-from deploy.procman import ProcessManager, ProcessSpec, ReadyProbe, RunSummary, StopPolicy
+from deploy.procman import ProcessManager, ProcessSpec, ReadyProbe, RunSummary, StopPolicy, autogroup_nice
 
 FAST_STOP = StopPolicy(grace=5.0, term_timeout=5.0, kill_timeout=5.0)
 
@@ -256,6 +257,64 @@ def test_spec_and_manager_validation() -> None:
     manager = ProcessManager([ProcessSpec("a", py("pass"), optional=True)], out=io.StringIO())
     with pytest.raises(DeployError, match="duration"):
         manager.run(duration=-1.0)
+    with pytest.raises(DeployError, match=r"nice 20 outside -20\.\.19"):
+        ProcessSpec("x", ("true",), nice=20)
+
+
+def test_stop_last_children_get_their_sigint_once_the_others_have_exited(tmp_path: Path) -> None:
+    """The HIL bus is marked ``stop_last``: the lowlevel still disables the drives on it while it stops."""
+    marker = tmp_path / "bus-stopping"
+    bus = f"""
+import pathlib, signal, sys, time
+def bye(*_):
+    pathlib.Path({str(marker)!r}).write_text("x")
+    print("bye", flush=True)
+    sys.exit(0)
+signal.signal(signal.SIGINT, bye)
+print("ready", flush=True)
+while True:
+    time.sleep(0.02)
+"""
+    user = f"""
+import pathlib, signal, sys, time
+def bye(*_):
+    time.sleep(0.3)  # shutting down, still using the bus
+    print("bus gone" if pathlib.Path({str(marker)!r}).exists() else "bus still up", flush=True)
+    sys.exit(0)
+signal.signal(signal.SIGINT, bye)
+print("ready", flush=True)
+while True:
+    time.sleep(0.02)
+"""
+    specs = [dataclasses.replace(ready("bus", bus), stop_last=True), ready("user", user), ready("other")]
+    summary, output = run_until_ready(specs)
+    assert summary.exit_code == 0
+    assert lines_of(output, "user")[-1] == "bus still up"
+    assert lines_of(output, "bus")[-1] == "bye"
+    assert {c.name: c.ended for c in summary.children} == {"bus": "SIGINT", "user": "SIGINT", "other": "SIGINT"}
+
+
+#: A child that reports its session's autogroup nice (``/proc/self/autogroup``) once it is set.
+AUTOGROUP = """
+import re, time
+for _ in range(500):
+    nice = int(re.search(r"nice\\s+(-?\\d+)", open("/proc/self/autogroup").read()).group(1))
+    if nice:
+        break
+    time.sleep(0.01)
+print("autogroup nice", nice, flush=True)
+"""
+
+
+@pytest.mark.skipif(autogroup_nice(os.getpid()) is None, reason="no autogroup scheduling here")
+def test_nice_is_given_to_the_childs_session_autogroup() -> None:
+    """Each child leads its own session, so its autogroup is its own: the nice lands there, where
+    it ranks the child against the other sessions (a process's own nice would not)."""
+    out = io.StringIO()
+    spec = ProcessSpec("niced", py(AUTOGROUP), optional=True, nice=7)
+    summary = ProcessManager([spec], out=out, color=False, stop=FAST_STOP).run()
+    assert summary.reason == "every process exited"
+    assert "autogroup nice 7" in lines_of(out.getvalue(), "niced")
 
 
 @pytest.mark.timeout(60)

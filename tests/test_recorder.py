@@ -10,7 +10,11 @@
   a full disk) and an unwritable sessions directory leave the process alive
   reporting ``recording=false``; it retries into a new file, and SIGTERM
   finishes that file validly;
-- ``deploy.zenoh_session``: listen-or-connect from a config file, config resolution.
+- ``deploy.zenoh_session``: listen-or-connect from a config file, config resolution;
+- the lowlevel's CAN frames: ``archer lowlevel``'s node on the ``canopen`` backend against
+  the simulated bus (``hil.remote.PlantProcess``) publishes ``lowlevel/can``; every batch
+  lands in the MCAP, and ``archer log can`` exports a candump log that python-can's
+  ``can.LogReader`` reads back as the same frames.
 
 Sessions: :func:`deploy.zenoh_session.open_session` with ``endpoint=`` (peer,
 one loopback endpoint, multicast and gossip off). The recorder's session is
@@ -32,6 +36,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
+import can
 import jsonschema
 import msgspec
 import numpy as np
@@ -42,6 +47,7 @@ from mcap.reader import make_reader
 from support import free_port
 
 from core import messages as m
+from core.params import Robot
 from core.topics import TOPICS, alive_key
 from deploy import cli, mcap_tools
 from deploy.errors import ZenohSessionError
@@ -53,6 +59,13 @@ from deploy.recorder import (
     status_key,
 )
 from deploy.zenoh_session import ephemeral_endpoint, open_session, resolve_config_path
+from hil.config import load_hil_config
+from hil.remote import PlantProcess
+from lowlevel.backends.canopen import CanopenBackend
+from lowlevel.canopen_config import load_canopen_config
+from lowlevel.config import load_lowlevel_config
+from lowlevel.loop import LowlevelLoop
+from lowlevel.node import LowlevelNode
 
 ROOT = Path(__file__).resolve().parent.parent
 #: Upper bound on any wait for a condition (never asserted as a duration).
@@ -143,7 +156,19 @@ def session_messages() -> dict[str, list[bytes]]:
         "mocap": [m.encode(m.Mocap(seq=i, t=0.008 * i, position=(0.0, 0.0, 0.5))) for i in range(120)],
         "setpoint": [b'{"position": [0.5, 0.0]}', m.encode(m.Setpoint(seq=1, position=(1.0, -1.0)))],
         "plan": [m.encode(plan(i)) for i in range(10)],
+        "lowlevel_can": [m.encode(can_batch(i)) for i in range(1, 21)],
     }
+
+
+def can_batch(i: int) -> m.CanFrames:
+    """Batch ``i`` of a 500 Hz cycle: SYNC, an RPDO1 and a TPDO1 per 2 ms, 0.05 s of them."""
+    records = b""
+    for k in range(25):
+        t = 0.05 * (i - 1) + 0.002 * k
+        records += m.CAN_RECORD.pack(t, 0x080, 0, 0, b"")
+        records += m.CAN_RECORD.pack(t + 1e-5, 0x201, 0, 4, bytes([0x0F, 0, k, 0]))
+        records += m.CAN_RECORD.pack(t + 3e-4, 0x181, m.CAN_FLAG_RX, 6, bytes([0x27, 0x06, k, 0, 0, 0]))
+    return m.CanFrames.pack(records, seq=i, t=0.05 * i, total=75 * i)
 
 
 class Publishers:
@@ -541,3 +566,146 @@ def test_zenoh_session_listen_or_connect_from_a_config_file(tmp_path: Path, monk
         resolve_config_path()
     with pytest.raises(ZenohSessionError, match="loopback"):
         open_session(endpoint="tcp/0.0.0.0:7447")
+
+
+# --------------------------------------------------------------------------- CAN frames from the canopen lowlevel
+
+
+def test_canopen_lowlevel_can_frames_recorded_and_exported_to_candump(
+    robot: Robot, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    robot_id = "rcan"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    published: list[m.CanFrames] = []
+    with PlantProcess() as plant:
+        plant.open(load_hil_config(overrides=['hil.plant.stand="always"']), imu_link=str(tmp_path / "imu"))
+        overrides = [f"canopen.bus.port={plant.port}", f"canopen.imu.path={plant.imu_link}"]
+        overrides += ['canopen.mocap.source="none"', "canopen.consumer_timeout_ms=2000"]
+        overrides += ["canopen.drive_heartbeat_timeout_ms=5000", "canopen.missed_cycles_fault=5000"]
+        backend = CanopenBackend(robot, config=load_canopen_config(overrides=overrides))
+        with open_session(endpoint=endpoint) as rec_session, open_session(endpoint=endpoint) as node_session:
+            rec = Recorder(rec_session, RecorderOptions(robot_id=robot_id, sessions_dir=tmp_path, publish_status=False))
+            rec.start()
+            rec_session.declare_subscriber(
+                TOPICS["lowlevel_can"].key(robot_id),
+                lambda s: published.append(m.decode(s.payload.to_bytes(), m.CanFrames)),
+            )
+            loop = LowlevelLoop(robot, load_lowlevel_config(), backend)
+            node = LowlevelNode(loop, node_session, robot_id=robot_id)
+            thread = threading.Thread(target=node.run, daemon=True)
+            thread.start()
+            key = TOPICS["lowlevel_can"].key(robot_id)
+            try:
+                wait_for(lambda: rec.counters()[key].received >= 20, "20 CAN batches at the recorder")
+            finally:
+                node.stop()
+                thread.join(timeout=DEADLINE)
+                node.close()
+            assert not thread.is_alive()
+            sent = node.counts["lowlevel_can"]
+            own = {
+                TOPICS[name].key(robot_id): node.counts[name] for name in ("state", "lowlevel_status", "lowlevel_can")
+            }
+            wait_for(
+                lambda: all(rec.counters()[k].received == n for k, n in own.items()), "everything the node published"
+            )
+            summary = rec.finish()
+        plant.close_plant()
+
+    # the recorder's counts equal the publishing node's own counters; every CAN batch is in the
+    # file, in order, with every frame the tap took
+    assert {k: summary.topics[k].written for k in own} == own and summary.decode_errors == 0
+    assert sent == len(published) and own[TOPICS["state"].key(robot_id)] > 0
+    (path,) = summary.files
+    with path.open("rb") as f:
+        batches = [m.decode(msg.data, m.CanFrames) for _, _, msg in make_reader(f).iter_messages(topics=[key])]
+    assert batches == published
+    assert [b.seq for b in batches] == list(range(1, sent + 1))
+    assert sum(b.dropped for b in batches) == 0 and sum(b.count for b in batches) == batches[-1].total
+    frames = [f for b in batches for f in b.frames()]
+    assert len(frames) == node.can_frames
+    ids = {f.arbitration_id for f in frames if f.t >= 0.0 and not f.rx}
+    assert {0x080, 0x201, 0x202, 0x203, 0x204} <= ids
+    assert {0x181, 0x182, 0x183, 0x184} <= {f.arbitration_id for f in frames if f.rx}
+    assert any(f.t < 0.0 and f.arbitration_id == 0x601 for f in frames)  # commissioning SDOs, before t = 0
+
+    # archer log info: the CAN channel like the other topics, and its frames
+    info = mcap_tools.info(path)
+    assert info["topics"][key]["count"] == sent and info["topics"][key]["nominal_rate_hz"] == 20.0
+    can_info = info["can"][key]
+    assert (can_info["frames"], can_info["batches"], can_info["lost_frames"]) == (len(frames), sent, 0)
+    assert can_info["ids"]["0x080"] == sum(1 for f in frames if f.arbitration_id == 0x080)
+
+    # archer log can: a candump log python-can reads back as the same frames
+    out = tmp_path / "session.log"
+    assert cli.main(["log", "can", str(path), "--out", str(out), "--time", "robot", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["frames"] == len(frames) and report["offset_s"] == 0.0
+    read = list(can.LogReader(str(out)))
+    assert len(read) == len(frames)
+    for got, want in zip(read, frames, strict=True):
+        assert (got.arbitration_id, bytes(got.data), got.is_rx) == (want.arbitration_id, want.data, want.rx)
+        assert (got.is_extended_id, got.is_remote_frame, got.is_error_frame) == (want.extended, want.remote, False)
+        assert got.timestamp == pytest.approx(want.t, abs=1e-6)
+    epoch = mcap_tools.export_can(path, tmp_path / "epoch.log")
+    assert epoch.time_base == "epoch" and epoch.offset_s > 1e9
+    stamps = [msg.timestamp for msg in can.LogReader(str(tmp_path / "epoch.log"))]
+    assert stamps == pytest.approx([f.t + epoch.offset_s for f in frames], abs=2e-6)
+
+
+def test_service_plans_and_stats_recorded_as_many_as_the_service_published(robot: Robot, tmp_path: Path) -> None:
+    """A real ServiceNode plans from a state stream; the recorder's ``plan`` and ``mpc/stats``
+    counts equal the service's own publish counters (``ServiceNode.counts``)."""
+    from service.config import load_mpc_config
+    from service.node import ServiceNode
+    from service.settings import load_service_settings
+
+    robot_id = "svcrec"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    # two peers (peers do not route between other peers): the states are put from the
+    # service's own session, which delivers them locally to the service and over TCP to the recorder
+    with open_session(endpoint=endpoint) as rec_session, open_session(endpoint=endpoint) as svc_session:
+        rec = Recorder(
+            rec_session, RecorderOptions(robot_id=robot_id, sessions_dir=tmp_path, profile="sim", status_period=0.2)
+        )
+        rec.start()
+        node = ServiceNode(robot, load_mpc_config(), load_service_settings(), svc_session, robot_id=robot_id)
+        thread = threading.Thread(target=node.run, kwargs={"duration": 60.0}, daemon=True)
+        thread.start()
+        pub = svc_session.declare_publisher(TOPICS["state"].key(robot_id))
+        plan_key, stats_key = TOPICS["plan"].key(robot_id), TOPICS["mpc_stats"].key(robot_id)
+        try:
+            wait_for(lambda: matched(pub), "the service's and the recorder's state subscribers")
+            for seq in range(1, 301):  # 1.5 s of state at 200 Hz: ~150 updates
+                state = m.State(
+                    seq=seq,
+                    t=0.005 * seq,
+                    position=(0.0, 0.0, 0.55),
+                    quat_wxyz=(1.0, 0.0, 0.0, 0.0),
+                    velocity=(0.0, 0.0, -0.1),
+                    angular_velocity_body=(0.0, 0.0, 0.0),
+                    contact=False,
+                    wheel_angles=(0.0, 0.0, 0.0),
+                    wheel_speeds=(0.0, 0.0, 0.0),
+                    foot_deflection=0.03,
+                    foot_velocity=0.0,
+                )
+                pub.put(m.encode(state))
+                time.sleep(0.005)
+        finally:
+            node.stop()
+            thread.join(timeout=10.0)
+        published = dict(node.counts)
+        assert published["plans"] > 20 and published["stats"] >= published["plans"], str(published)
+        wait_for(
+            lambda: (
+                rec.counters()[plan_key].received == published["plans"]
+                and rec.counters()[stats_key].received == published["stats"]
+            ),
+            "every plan and stats message at the recorder",
+        )
+        node.close()
+        summary = rec.finish()
+    assert summary.dropped == 0 and summary.unrecorded == 0
+    assert (summary.topics[plan_key].received, summary.topics[plan_key].written) == (published["plans"],) * 2
+    assert (summary.topics[stats_key].received, summary.topics[stats_key].written) == (published["stats"],) * 2

@@ -11,6 +11,7 @@ import pytest
 
 from core.config import config_dir
 from core.errors import ConfigError
+from core.trajectory import FLIP_DURATION_S
 from sim.scenario import REFERENCE_HEIGHT_M, Scenario, ScenarioReference, load_scenario, parse_scenario
 
 SCENARIOS = sorted((config_dir() / "scenarios").glob("*.toml"))
@@ -144,15 +145,31 @@ def test_square_reference_visits_the_four_corners() -> None:
     np.testing.assert_allclose(vel[4], [-8.0 / 20.0, 0.0, 0.0])
 
 
-def test_flip_reference_turns_once_about_pitch() -> None:
+def test_flip_reference_turns_once_about_pitch_from_the_observed_liftoff() -> None:
     sc = load_scenario(config_dir() / "scenarios" / "flip.toml")
-    assert sc.is_flip
+    assert sc.is_flip and sc.trajectory is not None and sc.trajectory.height > 0.0
     ref = ScenarioReference(sc)
-    _, _, quat = ref.sample(np.array([2.9, 3.2, 5.0]))
+    # Hopping with a lift-off at 3.2 s (after `at` = 3 s: the prepare flight), a touchdown at 3.5 s
+    # (the boost stance) and a lift-off at 3.6 s: the turn starts there, not at 3 s.
+    t = 2.0
+    for t_end, contact in ((2.9, False), (3.2, True), (3.5, False), (3.6, True), (3.7, False)):
+        while t < t_end - 1e-9:
+            ref.observe(t, contact)
+            t += 0.01
+    assert ref.flip_start == pytest.approx(3.6)
+    half = ref.flip_start + FLIP_DURATION_S / 2
+    _, _, quat = ref.sample(np.array([3.2, half, 5.0]))
     np.testing.assert_allclose(quat[0], [1.0, 0.0, 0.0, 0.0])
     np.testing.assert_allclose(quat[1], [0.0, 0.0, 1.0, 0.0], atol=1e-12)  # half way: π about y
     np.testing.assert_allclose(quat[2], [-1.0, 0.0, 0.0, 0.0], atol=1e-12)  # continuous on S³
-    assert ref.angular_velocities_body(np.array([3.2]))[0, 1] > 0.0
+    assert ref.angular_velocities_body(np.array([half]))[0, 1] > 0.0
+
+
+def test_flip_reference_stays_upright_without_observations() -> None:
+    ref = ScenarioReference(load_scenario(config_dir() / "scenarios" / "flip.toml"))
+    _, _, quat = ref.sample(np.array([2.9, 3.2, 5.0]))
+    np.testing.assert_allclose(quat, np.tile([1.0, 0.0, 0.0, 0.0], (3, 1)))
+    assert ref.flip_start is None
 
 
 def test_scenario_file_round_trip_matches_the_design_example(tmp_path: Path) -> None:

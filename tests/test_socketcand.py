@@ -1,8 +1,11 @@
-"""The socketcand server: protocol functions, real python-can clients over TCP on 127.0.0.1."""
+"""The socketcand server: protocol functions, real python-can clients over TCP on 127.0.0.1; and the
+lowlevel's own client (:mod:`lowlevel.drivers.socketcand`) against it."""
 
 from __future__ import annotations
 
+import random
 import socket
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -21,10 +24,13 @@ from hil.socketcand import (
     Open,
     Send,
     SocketcandServer,
+    _data_frame_bits,
+    _reference_frame_bits,
     format_frame,
     frame_bits,
     parse_line,
 )
+from lowlevel.drivers.socketcand import SocketcandBus, format_send, parse_element
 
 
 def _client(server: SocketcandServer) -> can.BusABC:
@@ -140,6 +146,18 @@ def test_frame_bits_bounds_and_stuffing() -> None:
     assert zeros > alternating  # long runs of equal bits cost stuff bits
     ext = frame_bits(can.Message(arbitration_id=0x1234567, data=bytes(8), is_extended_id=True))
     assert ext > zeros - 24 + 20  # 20 more header bits
+
+
+def test_fast_frame_bits_equal_the_bitwise_definition() -> None:
+    rng = random.Random(7)
+    for _ in range(5000):
+        extended = rng.random() < 0.3
+        ident = rng.choice([0, (1 << (29 if extended else 11)) - 1, rng.randrange(1 << (29 if extended else 11))])
+        remote = rng.random() < 0.05
+        dlc = rng.randrange(9)
+        data = bytes(rng.choice([0x00, 0xFF, 0x0F, 0xF0, 0x1F, rng.randrange(256)]) for _ in range(dlc))
+        args = (ident, extended, remote, dlc, data)
+        assert _data_frame_bits.__wrapped__(*args) == _reference_frame_bits(*args), args
 
 
 # --- server over TCP --------------------------------------------------------------------------
@@ -269,3 +287,126 @@ def test_bus_load_statistics(server: SocketcandServer) -> None:
     finally:
         tap.shutdown()
         other.shutdown()
+
+
+def test_a_server_without_io_thread_is_served_by_poll() -> None:
+    """``start(io_thread=False)``: whoever calls ``poll`` is the I/O thread (the HIL plant's loop); a
+    frame put on the bus from another thread still reaches the clients in bus order."""
+    srv = SocketcandServer(port=0).start(io_thread=False)
+    stop = threading.Event()
+
+    def serve() -> None:
+        while not stop.is_set():
+            srv.poll(0.01)
+
+    io = threading.Thread(target=serve, daemon=True)
+    io.start()
+    tap = srv.open_tap("sim", listener=lambda msg: tap.send(_echo(msg)) if msg.arbitration_id == 0x080 else None)
+    a = _client(srv)
+    try:
+        assert srv.wait_for_clients(1)
+        a.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+        reply = a.recv(timeout=5.0)  # answered from the listener, in the poll thread
+        assert reply is not None and reply.arbitration_id == 0x181
+        sent = _frames()
+        for msg in sent:  # from this thread, not the poll thread
+            tap.send(msg)
+        got = _recv_all(a, len(sent))
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in sent]
+    finally:
+        a.shutdown()
+        tap.shutdown()
+        stop.set()
+        io.join()
+        srv.close()
+
+
+def _echo(msg: can.Message) -> can.Message:
+    return can.Message(arbitration_id=0x181, data=b"\x27\x06", is_extended_id=False)
+
+
+# --- the lowlevel's client (lowlevel.drivers.socketcand) ---------------------------------------
+
+
+def test_lowlevel_client_and_python_can_clients_share_the_bus(server: SocketcandServer) -> None:
+    ours, theirs = SocketcandBus("can0", "127.0.0.1", server.port), _client(server)
+    try:
+        assert server.wait_for_clients(2)
+        sent = _frames()
+        ours.send_batch(sent[:10])  # one TCP write, in order
+        for msg in sent[10:]:
+            ours.send(msg)
+        got = _recv_all(theirs, len(sent))
+        assert [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in got] == [
+            (m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in sent
+        ]
+        for msg in sent:
+            theirs.send(msg)
+        back = _recv_all(ours, len(sent))
+        assert [(m.arbitration_id, m.is_extended_id, bytes(m.data), m.channel) for m in back] == [
+            (m.arbitration_id, m.is_extended_id, bytes(m.data), "can0") for m in sent
+        ]
+        server.send_error(0x040)
+        error = ours.recv(timeout=5.0)
+        assert error is not None and error.is_error_frame and error.arbitration_id & 0x040
+        assert ours.recv(timeout=0.0) is None
+    finally:
+        ours.shutdown()
+        theirs.shutdown()
+
+
+def test_lowlevel_client_waits_for_a_server_that_is_still_starting() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    result: list[object] = []
+    thread = threading.Thread(target=lambda: result.append(SocketcandBus("can0", "127.0.0.1", port)), daemon=True)
+    thread.start()  # refused until the server below listens
+    with SocketcandServer(port=port) as srv:
+        thread.join(timeout=20.0)
+        assert result and isinstance(result[0], SocketcandBus)
+        bus = result[0]
+        try:
+            assert srv.wait_for_clients(1)
+            srv.open_tap("t").send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+            msg = bus.recv(timeout=5.0)
+            assert msg is not None and msg.arbitration_id == 0x123
+        finally:
+            bus.shutdown()
+
+
+def test_lowlevel_client_refuses_a_wrong_channel_and_reports_a_closed_server() -> None:
+    with SocketcandServer(port=0, channel="can1") as srv, pytest.raises(can.CanInitializationError):
+        SocketcandBus("can0", "127.0.0.1", srv.port)
+    srv = SocketcandServer(port=0).start()
+    bus = SocketcandBus("can0", "127.0.0.1", srv.port)
+    try:
+        srv.close()
+        assert bus.recv(timeout=5.0) is None  # the server's FIN: no frame, no spin
+        assert bus.connection_lost
+        with pytest.raises(OSError):
+            for _ in range(100):  # the first writes after the peer closed may still be accepted
+                bus.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+    finally:
+        bus.shutdown()
+
+
+def test_lowlevel_client_parses_server_elements() -> None:
+    msg = parse_element(b"< frame 181 12.000034 2706A0860100 >")
+    assert msg is not None and (msg.arbitration_id, msg.is_extended_id, bytes(msg.data), msg.dlc) == (
+        0x181,
+        False,
+        bytes.fromhex("2706A0860100"),
+        6,
+    )
+    assert msg.timestamp == pytest.approx(12.000034)
+    empty = parse_element(b"< frame 080 1.000000  >")
+    assert empty is not None and empty.arbitration_id == 0x080 and empty.dlc == 0
+    ext = parse_element(b"< frame 1ABCDE01 1.5 FF >")
+    assert ext is not None and ext.is_extended_id and ext.arbitration_id == 0x1ABCDE01
+    for junk in (b"< ok >", b"< echo >", b"< frame zz 1.0 00 >", b"< frame 123 >"):
+        assert parse_element(junk) is None
+    line = format_send(can.Message(arbitration_id=0x201, data=b"\x0f\x00\x10\x00", is_extended_id=False))
+    command = parse_line(line)
+    assert isinstance(command, Send)
+    assert (command.message.arbitration_id, bytes(command.message.data)) == (0x201, b"\x0f\x00\x10\x00")

@@ -132,6 +132,7 @@ def test_status_reports_a_running_stack(running_stack: tuple[Path, LowlevelNode,
     assert report.supervisor is not None
     assert report.supervisor.state in ("ARMED", "RUNNING", "SAFE", "IDLE", "FAULT")
     assert report.supervisor.backend == "twin"
+    assert report.supervisor.recording is False  # no recorder in this stack
     for key in ("state", "plan", "mpc/stats", "truth", "lowlevel/status"):
         assert report.counts[key] > 1, key
         rate = report.rates_hz[key]
@@ -149,6 +150,7 @@ def test_status_reports_a_running_stack(running_stack: tuple[Path, LowlevelNode,
     for heading in ("alive:", "supervisor:", "rates (Hz):", "state → plan:", "MPC solve:", "loop period:"):
         assert heading in text.stdout
     assert "lowlevel, service" in text.stdout
+    assert "recording:      no" in text.stdout
 
 
 def test_service_killed_while_running_goes_safe_then_idle(robot: Robot, tmp_path: Path) -> None:

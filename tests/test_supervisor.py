@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Callable
 
+import numpy as np
 import pytest
 
-from core.messages import SUPERVISOR_STATES, Fault, LowlevelStatus
+from core import trajectory
+from core.messages import SUPERVISOR_STATES, Fault, LowlevelStatus, Trajectory
 from lowlevel.config import load_lowlevel_config
 from lowlevel.errors import LowlevelConfigError
 from lowlevel.supervisor import (
@@ -17,9 +20,11 @@ from lowlevel.supervisor import (
     IDLE,
     RUNNING,
     SAFE,
+    TILT_CODE,
     Supervisor,
     SupervisorConfig,
     Transition,
+    tilt_from_reference_rad,
 )
 
 DEADLINE = 0.03
@@ -357,3 +362,50 @@ def test_config_validation_and_lowlevel_toml() -> None:
         lowlevel.safe_timeout,
         True,
     )
+
+
+# --------------------------------------------------------------------------- tilt limit
+
+
+def _pitch(angle: float) -> tuple[float, float, float, float]:
+    return (math.cos(angle / 2), 0.0, math.sin(angle / 2), 0.0)
+
+
+def test_tilt_from_reference_is_the_angle_between_the_z_axes() -> None:
+    assert tilt_from_reference_rad(_pitch(0.5)) == pytest.approx(0.5)
+    assert tilt_from_reference_rad(_pitch(0.5), _pitch(math.pi)) == pytest.approx(math.pi - 0.5)
+    # q and −q are the same attitude; a yaw does not tilt
+    assert tilt_from_reference_rad(tuple(-c for c in _pitch(2.0)), _pitch(2.0)) == pytest.approx(0.0, abs=1e-7)
+    assert tilt_from_reference_rad((math.cos(0.5), 0.0, 0.0, math.sin(0.5))) == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(ValueError, match="rotation"):
+        tilt_from_reference_rad((0.0, 0.0, 0.0, 0.0))
+
+
+def test_tilt_beyond_60_degrees_from_upright_is_a_fault() -> None:
+    sup = make(RUNNING)
+    assert sup.check_tilt(1.0, _pitch(math.radians(59.0))) is None and sup.state == RUNNING
+    transition = sup.check_tilt(1.001, _pitch(math.radians(61.0)))
+    assert transition is not None and transition.to_state == FAULT
+    assert sup.faults[-1].code == TILT_CODE and "61°" in sup.faults[-1].message
+    assert make(RUNNING).check_tilt(1.0, (float("nan"), 0.0, 0.0, 0.0)) is not None  # unknown tilt: stop
+
+
+def test_a_planned_flip_does_not_trip_the_tilt_limit_but_leaving_its_reference_does() -> None:
+    """Measured from the flip's reference, a robot following the turn (lagging by up to 45°) never
+    faults; one that stays upright while the reference turns over faults within the turn."""
+    timer = trajectory.FlipTimer(Trajectory(kind="flip", at=0.0))
+    timer.observe(0.0, True)
+    timer.observe(0.001, False)  # the lift-off: the turn starts here
+    times = np.arange(0.0, 1.0, 0.001)
+    ref = timer.quats_wxyz(times)
+    lag = trajectory.trajectory_quats_wxyz(timer.traj, times - 0.03, timer.start)  # 30 ms behind: up to 45°
+    follower, stayed = make(RUNNING), make(RUNNING)
+    upright_check = make(RUNNING)
+    for t, q_ref, q in zip(times, ref, lag, strict=True):
+        assert tilt_from_reference_rad(q, q_ref) < math.radians(45.0)
+        follower.check_tilt(float(t), q, q_ref)
+        stayed.check_tilt(float(t), (1.0, 0.0, 0.0, 0.0), q_ref)
+        upright_check.check_tilt(float(t), q)
+    assert follower.state == RUNNING and follower.faults == ()
+    assert stayed.state == FAULT and stayed.faults[0].t < timer.end
+    assert upright_check.state == FAULT  # the old absolute test would have stopped the flip

@@ -143,3 +143,91 @@ def test_scalar_time_and_bad_times() -> None:
         tr.reference_positions(sp, np.zeros((2, 2)))
     with pytest.raises(ValueError, match="times"):
         tr.reference_quats_wxyz(sp, [0.0, float("nan")])
+
+
+def test_flip_profile_takes_an_explicit_start_and_never_starts_at_infinity() -> None:
+    traj = Trajectory(kind="flip", at=1.0)
+    times = np.array([0.0, 5.0, 5.0 + tr.FLIP_DURATION_S / 2, 9.0])
+    theta = tr.flip_angle(traj, times, flip_start=5.0)
+    np.testing.assert_allclose(theta, [0.0, 0.0, math.pi, 2 * math.pi], atol=1e-12)
+    angle, rate = tr.flip_profile(times, math.inf)
+    np.testing.assert_array_equal(angle, 0.0)
+    np.testing.assert_array_equal(rate, 0.0)
+    q = tr.trajectory_quats_wxyz(traj, times, flip_start=5.0)
+    np.testing.assert_allclose(q[2], [0.0, 0.0, 1.0, 0.0], atol=1e-12)
+    with pytest.raises(ValueError, match="duration"):
+        tr.flip_profile(times, 0.0, duration=0.0)
+
+
+def _feed(timer: tr.FlipTimer, events: list[tuple[float, bool]], dt: float = 0.001) -> None:
+    """Observe a contact signal that switches to each (t, contact) at t, sampled every ``dt`` s."""
+    t, contact = 0.0, False
+    for t_next, c_next in events:
+        while t < t_next - 1e-12:
+            timer.observe(t, contact)
+            t += dt
+        contact = c_next
+    timer.observe(t, contact)
+
+
+HOPS = [(0.3, True), (0.37, False), (0.7, True), (0.77, False), (1.1, True), (1.17, False), (1.5, True)]
+
+
+def test_flip_timer_without_boost_turns_at_the_first_liftoff_after_at() -> None:
+    timer = tr.FlipTimer(Trajectory(kind="flip", at=0.5))
+    _feed(timer, HOPS)
+    assert timer.t_start == pytest.approx(0.77)  # not at 0.5 s (mid-flight) nor the lift-off at 0.37 s
+    assert timer.t_prepare is None and timer.t_boost is None
+    assert (
+        timer.phase(0.4) == "idle" and timer.phase(0.8) == "turn" and timer.phase(0.771 + tr.FLIP_DURATION_S) == "done"
+    )
+    # upright until the lift-off, the turn from there
+    q = timer.quats_wxyz([0.76, 0.77 + tr.FLIP_DURATION_S / 2])
+    np.testing.assert_allclose(q, [[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]], atol=1e-12)
+    assert timer.angular_velocities_body([0.9])[0, 1] > 0.0
+
+
+def test_flip_timer_with_boost_prepares_boosts_then_turns() -> None:
+    timer = tr.FlipTimer(Trajectory(kind="flip", at=0.5, height=0.3))
+    phases = []
+    t, contact = 0.0, False
+    for t_next, c_next in HOPS:
+        while t < t_next - 1e-12:
+            timer.observe(t, contact)
+            phases.append(timer.phase(t))
+            t += 0.001
+        contact = c_next
+    assert (timer.t_prepare, timer.t_boost, timer.t_start) == pytest.approx((0.77, 1.1, 1.17))
+    assert phases[400] == "idle"  # t = 0.4: before `at`
+    assert phases[600] == "waiting"  # armed, in stance/flight before a lift-off
+    assert phases[900] == "prepare"  # the flight after the lift-off at 0.77 s
+    assert phases[1150] == "boost"  # the stance after it
+    assert phases[1300] == "turn"
+    assert timer.start == pytest.approx(1.17) and timer.end == pytest.approx(1.17 + tr.FLIP_DURATION_S)
+    # observations out of time order are ignored; the latched start does not move
+    timer.observe(0.2, True)
+    timer.observe(2.0, False)
+    assert timer.t_start == pytest.approx(1.17)
+
+
+def test_flip_timer_ignores_a_contact_flicker_in_flight_but_not_a_persistent_edge() -> None:
+    """A starved estimator's false touchdown 40 ms into the prepare flight, for 15 ms, is not
+    the boost stance (the turn would start a hop early); a real (persistent) edge still counts."""
+    flicker = [(0.3, True), (0.37, False), (0.41, True), (0.425, False), (0.7, True), (0.77, False), (1.1, True)]
+    timer = tr.FlipTimer(Trajectory(kind="flip", at=0.2, height=0.3))
+    _feed(timer, flicker)
+    assert (timer.t_prepare, timer.t_boost, timer.t_start) == pytest.approx((0.37, 0.7, 0.77))
+    # the same short flight with a contact that stays: a touchdown, dated at its first sample
+    timer = tr.FlipTimer(Trajectory(kind="flip", at=0.2, height=0.3))
+    _feed(timer, [(0.3, True), (0.37, False), (0.41, True), (0.6, False), (0.9, True)])
+    assert (timer.t_prepare, timer.t_boost, timer.t_start) == pytest.approx((0.37, 0.41, 0.6))
+
+
+def test_flip_timer_never_starts_without_hopping_and_rejects_other_kinds() -> None:
+    timer = tr.FlipTimer(Trajectory(kind="flip", at=0.0))
+    for i in range(1000):
+        timer.observe(0.001 * i, True)  # standing on the ground: no lift-off
+    assert timer.t_start is None and timer.start == math.inf
+    np.testing.assert_array_equal(timer.quats_wxyz([0.5, 5.0]), [[1.0, 0.0, 0.0, 0.0]] * 2)
+    with pytest.raises(ValueError, match="flip"):
+        tr.FlipTimer(Trajectory(kind="square"))

@@ -52,8 +52,11 @@ def test_wheel_torque_and_foot_force_limits(robot: Robot) -> None:
 def test_wheel_speed_limit_stops_accelerating_torque(robot: Robot) -> None:
     twin = Twin(robot, gravity=False)
     twin.reset(position=(0.0, 0.0, 1.0))
-    for _ in range(200):
+    for _ in range(1000):
         twin.step(np.array([15.0, 0.0, 0.0]), 0.0)
+        if twin.truth().wheel_speeds[0] >= robot.limits.wheel_speed_max:
+            break
+    twin.step(np.array([15.0, 0.0, 0.0]), 0.0)
     truth = twin.truth()
     speed = truth.wheel_speeds[0]
     assert robot.limits.wheel_speed_max <= speed < robot.limits.wheel_speed_max + 20.0

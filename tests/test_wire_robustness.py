@@ -9,7 +9,8 @@ counted and reported where the wire contract says:
 
 - service ``state``: ``ServiceNode.counts["decode_errors"]``;
 - service ``setpoint``: ``counts["setpoints_refused"]`` and ``MpcStats.setpoint_status``
-  ``"refused: …"`` naming the problem;
+  ``"refused: …"`` naming the problem; the lowlevel refuses it too (``setpoints_refused``;
+  the undecodable ones also in ``LowlevelStatus.decode_errors``);
 - service ``cmd/set_params``: a ``CommandReply`` with ``ok`` false and the error;
 - lowlevel ``plan``: ``LowlevelStatus.decode_errors``;
 - lowlevel ``cmd/arm|disarm|estop|reset``: a ``CommandReply`` error and ``decode_errors``.
@@ -243,8 +244,14 @@ def test_bad_setpoint_is_refused_and_reported_in_mpc_stats(stack: Stack, case: s
     )
     time.sleep(0.1)  # past the rate limit, so the refusal is for the payload itself
     refused = stack.service.counts["setpoints_refused"]
+    lowlevel_refused = stack.lowlevel.setpoints_refused
     stack.client.put(stack.key("setpoint"), payload)
     _wait(lambda: stack.service.counts["setpoints_refused"] == refused + 1, f"the refusal of {case}")
+    # The lowlevel (which takes a setpoint's trajectory) refuses it too, and its status counts what it could
+    # not decode (waited for, so the next test's count starts from a settled status).
+    _wait(lambda: stack.lowlevel.setpoints_refused == lowlevel_refused + 1, f"the lowlevel's refusal of {case}")
+    node = stack.lowlevel
+    _wait(lambda: stack.lowlevel_errors() == node.loop.plan_errors + node.command_errors, "the lowlevel status")
     _wait(
         lambda: stack.stats[-1].setpoint_status.startswith("refused:"),
         f"mpc/stats to report the refusal of {case}",

@@ -1,4 +1,4 @@
-"""``archer log info|recover|plot``: session MCAP tools.
+"""``archer log info|recover|plot|can``: session MCAP tools.
 
 ``info FILE [--json]`` summarizes a session (duration, topics, counts, rates,
 gaps, supervisor transitions and faults, MPC solve-time percentiles); it reads
@@ -11,6 +11,10 @@ writes the Fig-6-style PNGs of ``archer sim run --out`` (:mod:`sim.plots`, the
 same code) from a recorded session or a sim ``run.mcap``, finished or not; the
 series are built by :mod:`deploy.session_series`. It prints one line per figure
 and what the series were made of.
+
+``can FILE [--out X.log] [--robot ID] [--time epoch|robot] [--json]`` exports the
+lowlevel's recorded CAN frames (``lowlevel/can``) to a candump ``.log`` (python-can's
+writer; ``can.LogReader``, ``canplayer`` and cantools read it), finished or not.
 """
 
 from __future__ import annotations
@@ -56,6 +60,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="robot times (s) of the plans drawn in plan_vs_executed.png (default: the last 1.5 s)",
     )
     pp.set_defaults(func=run_plot)
+
+    pc = log_sub.add_parser("can", help="export the recorded CAN frames to a candump .log (python-can)")
+    pc.add_argument("file", type=Path, help="the .mcap file (finished or not)")
+    pc.add_argument("--out", type=Path, default=None, metavar="X.log", help="output (default: FILE.can.log)")
+    pc.add_argument("--robot", default=None, help="robot id when the file holds several CAN channels")
+    pc.add_argument(
+        "--time",
+        choices=mcap_tools.CAN_TIME_BASES,
+        default="epoch",
+        help="timestamps: epoch (wall clock, as candump -L; default) or robot (the lowlevel's clock, s)",
+    )
+    pc.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    pc.set_defaults(func=run_can)
 
 
 def run_info(args: argparse.Namespace) -> int:
@@ -118,4 +135,24 @@ def run_plot(args: argparse.Namespace) -> int:
     print(f"  limits profile {session.limits}; {len(session.plans)} plans in the plan window")
     for path in paths:
         print(f"wrote {path}")
+    return 0
+
+
+def run_can(args: argparse.Namespace) -> int:
+    report = mcap_tools.export_can(args.file, args.out, robot_id=args.robot, time_base=args.time)
+    if args.json:
+        json.dump(report.to_json(), sys.stdout)
+        sys.stdout.write("\n")
+        return 0
+    state = "finished" if report.source_finished else "unfinished"
+    print(f"wrote {report.output}: {report.frames} frames from {report.topic} ({state} source)")
+    span = ""
+    if report.first_timestamp is not None and report.last_timestamp is not None:
+        span = f", {report.first_timestamp:.6f} .. {report.last_timestamp:.6f} s ({report.time_base} time)"
+    print(f"  {report.rx} received, {report.tx} sent, {report.batches} batches{span}")
+    if report.dropped or report.lost_batches or report.lost_frames or report.decode_errors:
+        print(
+            f"  not exported: {report.dropped} frames dropped by the master's tap, {report.lost_batches} batches "
+            f"({report.lost_frames} frames) lost on the wire, {report.decode_errors} batches failed to decode"
+        )
     return 0

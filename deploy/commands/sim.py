@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -96,7 +97,7 @@ def run_command(args: argparse.Namespace) -> int:
         out: Path = args.out
         out.mkdir(parents=True, exist_ok=True)
         (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
-        flip = flip_spec(scenario)
+        flip = result.flip if result.flip is not None and math.isfinite(result.flip.t_start) else flip_spec(scenario)
         window = None if flip is None else (flip.t_start - 0.3, flip.t_start + 1.2)
         write_figures(result.series, result.plans, out, title=scenario.name, plan_window=window)
         write_run_log(result, out / "run.mcap")

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import io
 import itertools
 import os
@@ -88,8 +89,13 @@ class ProcessEntry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     ``optional`` may exit with a warning; ``enabled`` false leaves it out;
     ``autostart_args`` appended when autostart is on; ``set`` KEY=VALUE strings
     passed as ``--set`` (``cmd`` only); ``env`` extra environment; ``nice`` the
-    scheduling niceness (0–19, via ``nice -n``): on a small machine the dashboard
-    and the recorder yield the CPU to the lowlevel and the MPC.
+    scheduling niceness (−20–19, via ``nice -n`` and given to the child's session
+    autogroup, see :mod:`deploy.procman`): on a small machine the dashboard
+    and the recorder yield the CPU to the lowlevel and the MPC; a negative value
+    (the real-time parts of the ``hil`` profile) needs ``CAP_SYS_NICE`` or
+    ``ulimit -e``, else the process runs at 0 with a warning. ``stop_last``: stopped
+    after the others have exited (the ``hil`` bus outlives the lowlevel, which
+    disables the drives on it as it stops).
     """
 
     cmd: tuple[str, ...] = ()
@@ -99,7 +105,8 @@ class ProcessEntry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     autostart_args: tuple[str, ...] = ()
     set: tuple[str, ...] = ()
     env: dict[str, str] = {}
-    nice: Annotated[int, msgspec.Meta(ge=0, le=19)] = 0
+    nice: Annotated[int, msgspec.Meta(ge=-20, le=19)] = 0
+    stop_last: bool = False
 
     def __post_init__(self) -> None:
         if bool(self.cmd) == bool(self.argv):
@@ -269,7 +276,8 @@ def build_specs(
         env = {ZENOH_CONFIG_ENV: str(zenoh_config), **entry.env}
         niced = ("nice", "-n", str(entry.nice)) if entry.nice else ()
         if entry.argv:
-            spec = ProcessSpec(name, (*niced, *_substitute(name, entry.argv, values)), env=env, optional=entry.optional)
+            argv = (*niced, *_substitute(name, entry.argv, values))
+            spec = ProcessSpec(name, argv, env=env, optional=entry.optional, nice=entry.nice, stop_last=entry.stop_last)
             out.append((spec, ()))
             continue
         sets = [*entry.set, *routed.get(name, ())]
@@ -283,7 +291,8 @@ def build_specs(
             *(_substitute(name, entry.autostart_args, values) if autostart else ()),
         )
         argv = (*niced, sys.executable, "-m", "deploy.cli", *command)
-        out.append((ProcessSpec(name, argv, env=env, optional=entry.optional), command))
+        spec = ProcessSpec(name, argv, env=env, optional=entry.optional, nice=entry.nice, stop_last=entry.stop_last)
+        out.append((spec, command))
     if not out:
         raise DeployError(f"profile {profile_name!r}: every process is disabled or left out")
     return out
@@ -362,4 +371,4 @@ def _with_dashboard_probe(spec: ProcessSpec) -> ProcessSpec:
     connection that sends no request as a failed handshake, with a traceback.)
     """
     probe = ReadyProbe(pattern=DASHBOARD_URL_PATTERN)
-    return ProcessSpec(spec.name, spec.argv, env=spec.env, optional=spec.optional, cwd=spec.cwd, ready=probe)
+    return dataclasses.replace(spec, ready=probe)

@@ -6,9 +6,10 @@ vendor id (0x1018:1), the rated current 0x6075 and rated torque 0x6076 read and 
 against ``configs/canopen.toml`` (never written), mode 0x6060 = 10 written and 0x6061 read
 back, max torque 0x6072 from the robot's limits profile written and read back, abort
 connection option 0x6007, heartbeat consumer 0x1016:1 = master id << 16 | ms, producer 0x1017,
-and the PDO mapping; then the master heartbeat starts (``bus.send_periodic`` on 0x700 + id),
-NMT start, and every drive must report OPERATIONAL in its heartbeat. Any mismatch or SDO
-error raises :class:`~lowlevel.errors.LowlevelError` naming the node and the object.
+and the PDO mapping; then the master heartbeat starts (0x700 + id, sent by the cycle's own
+thread when due: :meth:`~CanopenBackend._beat_if_due`), NMT start, and every drive must report
+OPERATIONAL in its heartbeat. Any mismatch or SDO error raises
+:class:`~lowlevel.errors.LowlevelError` naming the node and the object.
 
 **PDO mapping** (compact; PDO2 is ELMO's binary-interpreter channel and is left alone):
 
@@ -45,7 +46,7 @@ voltage); :meth:`quick_stop` 0x02. Torque is zero in every RPDO unless enabled.
 cycle); with ``lockstep=True`` (tests against ``archer hil --lockstep``) it is cycles × period
 and nothing sleeps: the plant advances one period per SYNC. Lockstep also puts the heartbeats on
 SYNC time: the master heartbeat goes out every ``master_heartbeat_ms`` worth of SYNCs (instead
-of ``send_periodic`` on the wall clock), the drives' heartbeats are timed by SYNCs sent, and
+of the wall clock), the drives' heartbeats are timed by SYNCs sent, and
 while commissioning waits for heartbeats it sends SYNCs — the lockstep plant's drives tick only
 on SYNC, so no detector on either side depends on how the processes are scheduled. Mocap samples come from an
 injected :class:`MocapSource` (:class:`MocapBuffer`; :func:`open_canopen_backend` subscribes
@@ -74,6 +75,7 @@ from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
 from core import messages
 from core.params import Robot
+from lowlevel.can_tap import CanTap
 from lowlevel.canopen_config import CanopenConfig, DriveEntry, load_canopen_config
 from lowlevel.drivers import cia301
 from lowlevel.drivers.cia301 import NmtCommand, NmtState
@@ -89,6 +91,7 @@ from lowlevel.drivers.cia402 import (
     decode_statusword,
 )
 from lowlevel.drivers.errors import FrameError
+from lowlevel.drivers.socketcand import SocketcandBus
 from lowlevel.drivers.vn100 import Vn100Reader
 from lowlevel.errors import LowlevelError
 
@@ -149,6 +152,27 @@ def torque_permille(torque_nm: float, rated_mnm: int) -> int:
 def foot_motor_torque(cable_force_n: float, pulley_radius: float, gear_ratio: float) -> float:
     """Foot motor-shaft torque (N·m) for a cable pull (N): ``f · r / gear``; the cable cannot push."""
     return max(0.0, cable_force_n) * pulley_radius / gear_ratio
+
+
+def open_can_bus(kwargs: dict[str, Any]) -> can.BusABC:
+    """The CAN bus of ``kwargs`` (``CanopenConfig.bus.bus_kwargs()``): python-can's ``can.Bus``, except
+    ``interface = "socketcand"``, which gets :class:`~lowlevel.drivers.socketcand.SocketcandBus`
+    (several frames per TCP write, no per-frame debug formatting; python-can's own client
+    cost the cyclic path ~5 ``sendall`` + 5 ``setsockopt`` calls per cycle)."""
+    if kwargs.get("interface") == "socketcand":
+        return SocketcandBus(
+            kwargs["channel"], kwargs["host"], int(kwargs["port"]), tcp_tune=bool(kwargs.get("tcp_tune", True))
+        )
+    return can.Bus(**kwargs)
+
+
+def send_frames(bus: can.BusABC, frames: list[can.Message]) -> None:
+    """Send ``frames`` in order: one write when the bus can batch (:class:`SocketcandBus`)."""
+    if isinstance(bus, SocketcandBus):
+        bus.send_batch(frames)
+    else:
+        for frame in frames:
+            bus.send(frame)
 
 
 def rpdo_frame(node: int, controlword: int, torque: int) -> can.Message:
@@ -362,6 +386,9 @@ class CanopenBackend:
         self._closed = False
         self._syncs = 0
         self._next_heartbeat = 0.0
+        self._deferred: list[can.Message] = []
+        #: Every frame sent and received, for the ``lowlevel/can`` topic (None when ``record_can`` is off).
+        self.can_tap: CanTap | None = CanTap(clock=clock, channel=config.bus.channel) if config.record_can else None
 
     # ------------------------------------------------------------------ commissioning
 
@@ -375,11 +402,14 @@ class CanopenBackend:
         logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
         logging.getLogger("canopen").setLevel(logging.WARNING)
         try:
-            self._bus = can.Bus(**cfg.bus.bus_kwargs())
+            self._bus = open_can_bus(cfg.bus.bus_kwargs())
         except (can.CanError, OSError, TimeoutError) as exc:
+            self.close()  # the mocap subscriber's session too
             raise LowlevelError(f"canopen: cannot open the CAN bus {cfg.bus.bus_kwargs()}: {exc}") from exc
         network = canopen.Network(self._bus)
         network.NOTIFIER_CYCLE = 0.05
+        if self.can_tap is not None:
+            self.can_tap.attach(network)
         network.connect()
         self._network = network
         booted: set[int] = set()
@@ -396,11 +426,8 @@ class CanopenBackend:
                 time.sleep(0.005)
         for drive in self.drives:
             self._commission(network, drive)
-        if self.lockstep:
-            self._next_heartbeat = self._bus_time()
-        else:
-            master = cia301.heartbeat_frame(cfg.master_node_id, NmtState.OPERATIONAL)
-            self._heartbeat = self._bus.send_periodic(master, cfg.master_heartbeat_ms / 1000.0)
+        self._next_heartbeat = self._bus_time()  # the master heartbeat: sent by _beat_if_due from here on
+        self._beat_if_due()
         states: dict[int, int] = {}
         for drive in self.drives:
             network.subscribe(cia301.HEARTBEAT_BASE + drive.node, self._state_listener(states))
@@ -417,6 +444,8 @@ class CanopenBackend:
         self._drain()
         self._open_imu()
         self._t0 = self._clock()
+        if self.can_tap is not None:
+            self.can_tap.origin = self._t0
         self._cycle = 0
         now = self._bus_time()
         for drive in self.drives:
@@ -450,6 +479,8 @@ class CanopenBackend:
                 raise LowlevelError(message())
             if self.lockstep:
                 self._send_sync()
+            else:
+                self._beat_if_due()
             time.sleep(0.005)
 
     def _commission(self, network: canopen.Network, drive: DriveView) -> None:
@@ -551,7 +582,8 @@ class CanopenBackend:
             if time.monotonic() > deadline:
                 self.close()
                 raise LowlevelError(f"canopen: IMU port {cfg.path} does not exist (waited {cfg.wait:g} s)")
-            time.sleep(0.02)
+            self._beat_if_due()
+            time.sleep(0.002)
         try:
             self._imu = Vn100Reader(cfg.path, cfg.baudrate, timeout=0.0)
         except OSError as exc:
@@ -563,6 +595,8 @@ class CanopenBackend:
                 raise LowlevelError(f"canopen: no VN-100 packet on {cfg.path} within {cfg.wait:g} s")
             if self.lockstep:
                 self._sync_once(record=False)
+            else:
+                self._beat_if_due()
             time.sleep(0.002)
         self._imu_t = None
 
@@ -594,14 +628,49 @@ class CanopenBackend:
         """Heartbeat time base (s): SYNCs sent × period in lockstep, else the monotonic clock."""
         return self._syncs * self.period_s if self.lockstep else self._clock()
 
-    def _send_sync(self) -> None:
-        """SYNC; in lockstep preceded by the master heartbeat when it is due on SYNC time."""
+    def _beat_if_due(self) -> None:
+        """Send the master heartbeat if it is due (:meth:`_due_heartbeat`); commissioning's waits call it."""
         assert self._bus is not None
-        if self.lockstep and self._heartbeat is None and self._bus_time() >= self._next_heartbeat - 1e-9:
-            cfg = self.config
-            self._bus.send(cia301.heartbeat_frame(cfg.master_node_id, NmtState.OPERATIONAL))
-            self._next_heartbeat = self._bus_time() + cfg.master_heartbeat_ms / 1000.0
-        self._bus.send(cia301.sync_frame())
+        beat = self._due_heartbeat()
+        if beat is not None:
+            self._bus.send(beat)
+            if self.can_tap is not None:
+                self.can_tap.tx(beat)
+
+    def _due_heartbeat(self) -> can.Message | None:
+        """The master heartbeat 0x700 + id when due (every ``master_heartbeat_ms`` of bus time), else None.
+
+        Sent from the thread that runs the cycle — with every SYNC that finds it due and in
+        commissioning's waits — not from a ``send_periodic`` thread: on 2 loaded cores that thread
+        waited up to 78 ms for the GIL while the loop kept its period (docs/decisions.md, HIL), and
+        a heartbeat that outlives a hung loop would keep the drives enabled on a stale torque. A
+        loop stalled for the consumer time (100 ms) now stops the motors, as a dead one does.
+        """
+        now = self._bus_time()
+        if now < self._next_heartbeat - 1e-9:
+            return None
+        period = self.config.master_heartbeat_ms / 1000.0
+        self._next_heartbeat += period
+        if now - self._next_heartbeat > period:  # far behind (a stall): restart the schedule
+            self._next_heartbeat = now + period
+        return cia301.heartbeat_frame(self.config.master_node_id, NmtState.OPERATIONAL)
+
+    def _send_sync(self) -> None:
+        """SYNC, preceded by the master heartbeat when it is due (on SYNC time in lockstep), in one write."""
+        assert self._bus is not None
+        beat = self._due_heartbeat()
+        frames, self._deferred = self._deferred, []  # the last cycle's RPDOs, on a batching bus
+        if beat is not None:
+            frames.append(beat)
+        frames.append(cia301.sync_frame())
+        try:
+            send_frames(self._bus, frames)
+        except (can.CanError, OSError) as exc:
+            self._send_failed(exc)
+            return
+        if self.can_tap is not None:
+            for frame in frames:
+                self.can_tap.tx(frame)
         self._syncs += 1
 
     def _sync_once(self, *, record: bool) -> None:
@@ -660,6 +729,8 @@ class CanopenBackend:
 
     def _handle(self, msg: can.Message) -> int | None:
         """Process one received frame; the node id if it is a TPDO1."""
+        if self.can_tap is not None:
+            self.can_tap.rx(msg)
         if msg.is_error_frame:
             self._on_error_frame(msg)
             return None
@@ -721,7 +792,13 @@ class CanopenBackend:
 
     def _poll_imu(self) -> None:
         assert self._imu is not None
-        samples = self._imu.poll()
+        try:
+            samples = self._imu.poll()
+        except OSError as exc:  # the port went away (USB unplugged, the HIL's pty closed): no packets
+            samples = []
+            if not self._imu_fault:
+                self._imu_fault = True
+                self._fault("imu_lost", f"VN-100 port error: {exc}")
         if samples:
             sample = samples[-1]
             self._imu_quat = sample.quat_wxyz
@@ -756,6 +833,11 @@ class CanopenBackend:
     def _check_health(self) -> None:
         now = self._bus_time()
         timeout = self.config.drive_heartbeat_timeout_ms / 1000.0
+        if any(d.hb_t is not None and now - d.hb_t > timeout and not d.hb_fault for d in self.drives):
+            # Read what has arrived before calling a heartbeat lost: a loop preempted after this
+            # cycle's drain has the drives' heartbeats waiting in the socket, not missing.
+            self._drain()
+            now = self._bus_time()
         for drive in self.drives:
             if drive.hb_t is not None and now - drive.hb_t > timeout and not drive.hb_fault:
                 drive.hb_fault = True
@@ -789,11 +871,16 @@ class CanopenBackend:
         )
 
     def write(self, wheel_torques_nm: FloatArray, foot_force_n: float) -> None:
-        """RPDOs for the next SYNC: torques (N·m) and cable force (N), zero unless enabled."""
+        """RPDOs for the next SYNC: torques (N·m) and cable force (N), zero unless enabled.
+
+        Sent at once on a CAN bus; on socketcand (:class:`SocketcandBus`) they go in the next SYNC's
+        TCP write, ahead of it — the drives latch them until that SYNC either way — so a cycle
+        costs one write and wakes the simulated bus once."""
         if self._bus is None:
             return
         tau = np.asarray(wheel_torques_nm, dtype=np.float64).reshape(-1)
         foot = self.robot.foot
+        frames = []
         for drive in self.drives:
             rated = drive.entry.rated_torque_mnm
             if not self._enabled:
@@ -803,12 +890,39 @@ class CanopenBackend:
             else:
                 motor = foot_motor_torque(float(foot_force_n), foot.pulley_radius, foot.gear_ratio)
                 torque = torque_permille(motor, rated)
-            self._bus.send(rpdo_frame(drive.node, drive.controlword, torque))
+            frames.append(rpdo_frame(drive.node, drive.controlword, torque))
+        if isinstance(self._bus, SocketcandBus):
+            # One TCP write per cycle: the RPDOs go with the next SYNC (applied at that SYNC either
+            # way, RPDO1 being synchronous); a controlword sent meanwhile supersedes them.
+            self._deferred = frames
+            return
+        try:
+            send_frames(self._bus, frames)
+        except (can.CanError, OSError) as exc:
+            self._send_failed(exc)
+            return
+        for frame in frames:
+            if self.can_tap is not None:
+                self.can_tap.tx(frame)
 
     def _send_controlwords(self) -> None:
         assert self._bus is not None
-        for drive in self.drives:
-            self._bus.send(rpdo_frame(drive.node, drive.controlword, 0))
+        self._deferred = []  # superseded: a quick stop or disable must not be followed by old RPDOs
+        frames = [rpdo_frame(drive.node, drive.controlword, 0) for drive in self.drives]
+        try:
+            send_frames(self._bus, frames)
+        except (can.CanError, OSError) as exc:
+            self._send_failed(exc)
+            return
+        for frame in frames:
+            if self.can_tap is not None:
+                self.can_tap.tx(frame)
+
+    def _send_failed(self, exc: BaseException) -> None:
+        """A frame could not be sent (the bus or its server is gone): fault ``can_error``, once."""
+        if not self._bus_error:
+            self._bus_error = True
+            self._fault("can_error", f"CAN send failed: {exc}")
 
     def set_enabled(self, enabled: bool) -> None:
         """Bring every drive to OPERATION ENABLED (True) or disable voltage (False); never raises."""
