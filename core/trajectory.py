@@ -258,7 +258,7 @@ class FlipTimer:
         self._t = t
         contact = bool(contact)
         if self._contact is None:
-            self._contact, self._t_edge = contact, t
+            self._contact = contact  # the phase's start is unknown: its first edge is not debounced
             return
         if contact == self._contact:
             self._raw_since = None
