@@ -217,6 +217,7 @@ class Vn100Reader:
 
     def __init__(self, path: str, baudrate: int = BAUDRATE, timeout: float = 0.01):
         self._port = serial.Serial(path, baudrate, timeout=timeout)
+        self._port.reset_input_buffer()  # what queued before the open is stale (the HIL's pty: up to ~1.5 s)
         self.parser = Vn100Parser()
         self._lock = threading.Lock()
         self._latest: tuple[Vn100Sample, float] | None = None
