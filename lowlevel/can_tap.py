@@ -142,25 +142,14 @@ class CanTap:
         self._frame(msg, CAN_FLAG_RX)
 
     def _frame(self, msg: FrameLike, flags: int) -> None:
-        # the hot path (~6000 frames/s): everything inline, no allocation for classic frames
+        # the hot path (~6000 frames/s): no allocation for classic frames
         if msg.is_error_frame:
             flags |= CAN_FLAG_ERROR
         if msg.is_remote_frame:
             flags |= CAN_FLAG_REMOTE
         if msg.is_extended_id:
             flags |= CAN_FLAG_EXTENDED
-        data = msg.data
-        if len(data) > 8:
-            flags |= CAN_FLAG_TRUNCATED
-            data = data[:8]
-        with self._lock:
-            self._total += 1
-            end = self._end
-            if end >= self._limit:
-                self._dropped += 1
-                return
-            _PACK_INTO(self._buf, end, self._clock(), msg.arbitration_id & CAN_ID_MAX, flags, msg.dlc & 0xFF, data)
-            self._end = end + _SIZE
+        self._add(msg.arbitration_id & CAN_ID_MAX, flags, msg.dlc & 0xFF, msg.data)
 
     def _add(self, can_id: int, flags: int, dlc: int, data: bytes | bytearray) -> None:
         if len(data) > 8:

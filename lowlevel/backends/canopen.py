@@ -663,15 +663,8 @@ class CanopenBackend:
         if beat is not None:
             frames.append(beat)
         frames.append(cia301.sync_frame())
-        try:
-            send_frames(self._bus, frames)
-        except (can.CanError, OSError) as exc:
-            self._send_failed(exc)
-            return
-        if self.can_tap is not None:
-            for frame in frames:
-                self.can_tap.tx(frame)
-        self._syncs += 1
+        if self._send(frames):
+            self._syncs += 1
 
     def _sync_once(self, *, record: bool) -> None:
         assert self._bus is not None
@@ -896,27 +889,28 @@ class CanopenBackend:
             # way, RPDO1 being synchronous); a controlword sent meanwhile supersedes them.
             self._deferred = frames
             return
-        try:
-            send_frames(self._bus, frames)
-        except (can.CanError, OSError) as exc:
-            self._send_failed(exc)
-            return
-        for frame in frames:
-            if self.can_tap is not None:
-                self.can_tap.tx(frame)
+        self._send(frames)
 
     def _send_controlwords(self) -> None:
         assert self._bus is not None
         self._deferred = []  # superseded: a quick stop or disable must not be followed by old RPDOs
         frames = [rpdo_frame(drive.node, drive.controlword, 0) for drive in self.drives]
+        self._send(frames)
+
+    def _send(self, frames: list[can.Message]) -> bool:
+        """Send ``frames`` (:func:`send_frames`) and record them in the CAN tap; a failed send is
+        the ``can_error`` fault (:meth:`_send_failed`). True when sent."""
+        assert self._bus is not None
         try:
             send_frames(self._bus, frames)
         except (can.CanError, OSError) as exc:
             self._send_failed(exc)
-            return
-        for frame in frames:
-            if self.can_tap is not None:
-                self.can_tap.tx(frame)
+            return False
+        tap = self.can_tap
+        if tap is not None:
+            for frame in frames:
+                tap.tx(frame)
+        return True
 
     def _send_failed(self, exc: BaseException) -> None:
         """A frame could not be sent (the bus or its server is gone): fault ``can_error``, once."""
