@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
 from collections.abc import Sequence
 
@@ -33,11 +32,6 @@ COMMAND_MODULES = (
 )
 
 
-#: Small matrices on 2 cores: OpenBLAS's thread pool only adds contention (measured:
-#: MPC updates ~5x slower under load with it). Set before any command imports numpy.
-SINGLE_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="archer",
@@ -50,9 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    for var in SINGLE_THREAD_ENV:
-        os.environ.setdefault(var, "1")
-    parser = build_parser()
+    parser = build_parser()  # core (imported above) pinned BLAS to one thread: core/__init__.py
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

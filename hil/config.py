@@ -39,11 +39,18 @@ class BusSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
 
 
 class ImuSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
-    """The VN-100 on a pty: packets at ``rate_hz``; ``link`` a symlink to the pty slave that the
-    lowlevel opens (``configs/canopen.toml`` imu.path), "" for none."""
+    """The VN-100: packets at ``rate_hz`` through ``transport`` (:mod:`hil.imu`).
+
+    ``"pty"``: a pseudo-terminal; ``link`` a symlink to its slave that the lowlevel opens
+    (``configs/canopen.toml`` imu.path), "" for none. ``"tcp"``: a serial-over-TCP server on
+    127.0.0.1:``port`` (one client at a time), which the lowlevel opens as
+    ``socket://127.0.0.1:PORT``; ``link`` is not used. ``port`` is fixed (1..65535), not
+    ephemeral: the lowlevel, another process, has to know it."""
 
     rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=800.0)] = 800.0
+    transport: Literal["pty", "tcp"] = "pty"
     link: str = "/tmp/archer-imu"
+    port: Annotated[int, msgspec.Meta(ge=1, le=65535)] = 29537
 
 
 class PlantSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
@@ -76,6 +83,8 @@ class HilConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     def __post_init__(self) -> None:
         if self.limits not in LIMITS_PROFILES:
             raise ValueError(f"limits {self.limits!r} must be one of {LIMITS_PROFILES}")
+        if self.imu.transport == "tcp" and self.imu.port == self.bus.port:
+            raise ValueError(f"imu.port {self.imu.port} is the socketcand bus's bus.port: choose another")
 
 
 class HilFile(_Frozen, frozen=True, forbid_unknown_fields=True):

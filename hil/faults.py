@@ -42,6 +42,9 @@ kind                plant effect                                          superv
 ``clear``           every active fault undone                             —
 ==================  ====================================================  ==========================================
 
+The IMU faults act above the VN-100's transport (:class:`hil.imu.ImuSimulator`), so they and their
+reactions are the same on the pty and over TCP (tests/test_hil_faults.py runs both).
+
 After any FAULT the backend quick-stops the drives; none is left in OPERATION ENABLED with torque.
 """
 

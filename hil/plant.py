@@ -1,4 +1,4 @@
-"""The HIL plant: the MuJoCo twin coupled to the simulated drives, the VN-100 pty and mocap.
+"""The HIL plant: the MuJoCo twin coupled to the simulated drives, the VN-100 (pty or TCP) and mocap.
 
 Per 1 ms physics step (:meth:`Plant._step`, under the drive bus's lock):
 
@@ -8,7 +8,7 @@ Per 1 ms physics step (:meth:`Plant._step`, under the drive bus's lock):
 2. :meth:`sim.twin.Twin.step`;
 3. the twin's wheel angles / speeds and foot deflection / rate are the drives' encoder
    feedback (:meth:`~hil.drive.Drive.set_feedback`; the drives quantize to counts);
-4. the IMU sample (the twin's sensor model: VN-100 noise) is what the pty writes next, a fresh
+4. the IMU sample (the twin's sensor model: VN-100 noise) is what the VN-100 writes next, a fresh
    mocap sample (the sensor model's rate and latency) goes to ``on_mocap(position, latency,
    t)``, and ``on_truth(TruthSample)`` runs at ``truth_rate_hz``.
 
@@ -48,7 +48,6 @@ of robot time to match).
 
 from __future__ import annotations
 
-import gc
 import os
 import threading
 import time
@@ -60,12 +59,13 @@ import can
 import numpy as np
 import numpy.typing as npt
 
+from core import heap
 from core.params import Robot
 from hil.bus import DriveBus
 from hil.config import HilConfig
 from hil.drive import Drive, DriveConfig, drive_configs
 from hil.errors import HilError
-from hil.imu import ImuSimulator
+from hil.imu import ImuSimulator, open_transport
 from hil.socketcand import BusStatsSnapshot, SocketcandServer
 from lowlevel.drivers.cia402 import State402
 from sim.twin import TruthSample, Twin
@@ -105,7 +105,9 @@ class Plant:
     :param drives: the drives' factory setups (default :func:`hil.drive.drive_configs`): tests
         pass a mis-configured one. Three ``"wheel"`` drives (wheel 1..3 in order) and one ``"foot"``.
     :param port: overrides ``config.bus.port`` (0 = ephemeral; read :attr:`port`).
-    :param imu_link: overrides ``config.imu.link`` ("" = no symlink).
+    :param imu_link: overrides ``config.imu.link`` ("" = no symlink; pty transport only).
+    :param imu_port: overrides ``config.imu.port`` (tcp transport; 0 = ephemeral, for tests: read
+        :attr:`imu_path`).
     """
 
     def __init__(
@@ -117,6 +119,7 @@ class Plant:
         drives: Sequence[DriveConfig] | None = None,
         port: int | None = None,
         imu_link: str | None = None,
+        imu_port: int | None = None,
         seed: int | None = None,
         on_mocap: MocapSink | None = None,
         on_truth: TruthSink | None = None,
@@ -164,8 +167,11 @@ class Plant:
             tick_on_clock=not lockstep,
         )
         self._set_feedback(self.twin.truth())
-        self.imu = ImuSimulator(lambda: self._imu_sample, rate_hz=config.imu.rate_hz, seed=seed)
-        self.imu_link = config.imu.link if imu_link is None else imu_link
+        imu_cfg = config.imu
+        transport = open_transport(imu_cfg.transport, imu_cfg.port if imu_port is None else imu_port)
+        self.imu = ImuSimulator(lambda: self._imu_sample, rate_hz=imu_cfg.rate_hz, seed=seed, transport=transport)
+        link = imu_cfg.link if imu_link is None else imu_link
+        self._symlink = link if imu_cfg.transport == "pty" else ""
         self._mocap_off_until = 0.0
         self._next_truth = 0.0
         self._truth_period = 1.0 / config.plant.truth_rate_hz
@@ -189,8 +195,14 @@ class Plant:
 
     @property
     def imu_path(self) -> str:
-        """The pty slave the VN-100 writes to."""
+        """What the lowlevel opens: the pty slave, or the TCP transport's ``socket://127.0.0.1:PORT``."""
         return self.imu.path
+
+    @property
+    def imu_link(self) -> str:
+        """What ``canopen.imu.path`` should name: the symlink to the pty slave ("" without one), or
+        with the TCP transport, which has no link, its ``socket://`` URL (:attr:`imu_path`)."""
+        return self._symlink if self.config.imu.transport == "pty" else self.imu.path
 
     def start(self) -> Plant:
         """Serve the bus, power the drives, publish the IMU path, start the physics (real time).
@@ -201,8 +213,8 @@ class Plant:
         threads = self.lockstep
         self.server.start(io_thread=threads)
         self.bus.start(thread=threads)
-        if self.imu_link:
-            self._link_imu(Path(self.imu_link))
+        if self._symlink:
+            self._link_imu(Path(self._symlink))
         self._wall0 = self._clock()
         if self.lockstep:
             self.imu.write_packet(*self._imu_sample, t=0.0)
@@ -211,9 +223,8 @@ class Plant:
             # modules) leaves the cyclic collector's reach: a full collection of it stopped this
             # process for 85-115 ms on 2 loaded cores (docs/decisions.md, HIL), past the drives'
             # 100 ms heartbeat consumer. After the freeze a full collection scans only what the
-            # loop allocated since.
-            gc.collect()
-            gc.freeze()
+            # loop allocated since. Freed heap blocks stay in the process (core.heap).
+            heap.settle()
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name="hil-plant", daemon=True)
             self._thread.start()
@@ -238,7 +249,7 @@ class Plant:
         self.bus.stop()
         self.imu.close()
         self.server.close()
-        link = Path(self.imu_link) if self.imu_link else None
+        link = Path(self._symlink) if self._symlink else None
         if link is not None and link.is_symlink() and os.readlink(link) == self.imu.path:
             link.unlink()
 

@@ -1,7 +1,8 @@
 """The ``archer hil`` process: the plant on the bus, its sensors on Zenoh, fault injection.
 
 - :class:`hil.plant.Plant` (socketcand server, four drives, VN-100 pty, twin in real time or
-  lockstep); the pty slave is announced on stdout and linked at ``imu.link``;
+  lockstep); the VN-100's port (the pty slave, linked at ``imu.link``, or the TCP transport's
+  ``socket://`` URL) is announced on stdout;
 - ``mocap`` (120 Hz, with latency) and ``truth`` (200 Hz) published (:mod:`hil.mocap`);
 - the ``cmd/inject_fault`` queryable: a :class:`core.messages.CommandRequest` whose ``fault``
   (:class:`core.messages.FaultSpec`) goes to :class:`hil.faults.FaultInjector`; the reply is a
@@ -85,10 +86,11 @@ class HilProcess:
     def announce(self) -> str:
         """The line printed on stdout once the bus is up."""
         plant = self.plant
-        link = f" (link {plant.imu_link})" if plant.imu_link else ""
+        link = f" (link {plant.imu_link})" if plant.imu_link and plant.imu_link != plant.imu_path else ""
         return (
             f"hil: socketcand on {plant.server.host}:{plant.port} channel {plant.server.channel}; "
-            f"imu {plant.imu_path}{link}; {'lockstep' if plant.lockstep else 'real time'}; robot {self.robot_id}"
+            f"imu {plant.config.imu.transport} {plant.imu_path}{link}; "
+            f"{'lockstep' if plant.lockstep else 'real time'}; robot {self.robot_id}"
         )
 
     def _on_inject(self, query: zenoh.Query) -> None:
@@ -136,6 +138,8 @@ class HilProcess:
             "frames": s.bus.frames,
             "error_frames": s.bus.error_frames,
             "clients": s.bus.clients,
+            "imu_packets_written": self.plant.imu.packets_written,
+            "imu_packets_dropped": self.plant.imu.packets_dropped,
             "faults_injected": len(self.injector.applied),
         }
 

@@ -44,7 +44,9 @@ CHILD_SWITCH_INTERVAL = 5e-4
 
 @dataclass(frozen=True)
 class PlantInfo:
-    """Where the plant in the child serves: socketcand ``port``, VN-100 ``imu_path`` and ``imu_link``."""
+    """Where the plant in the child serves: socketcand ``port``, VN-100 ``imu_path`` (the pty slave or
+    the ``socket://`` URL) and ``imu_link`` (what ``canopen.imu.path`` should name: see
+    :attr:`hil.plant.Plant.imu_link`)."""
 
     port: int
     imu_path: str
@@ -99,14 +101,23 @@ class PlantProcess:
         drives: Sequence[DriveConfig] | None = None,
         port: int = 0,
         imu_link: str = "",
+        imu_port: int = 0,
         seed: int | None = None,
     ) -> PlantInfo:
-        """Stop the current plant and start a fresh one (robot from ``config.limits``)."""
+        """Stop the current plant and start a fresh one (robot from ``config.limits``); the bus ``port``
+        and the TCP transport's ``imu_port`` are ephemeral by default (read them in the :class:`PlantInfo`)."""
         self.start()
         with self._lock:
             self._generation += 1
             generation = self._generation
-        options = {"lockstep": lockstep, "drives": drives, "port": port, "imu_link": imu_link, "seed": seed}
+        options = {
+            "lockstep": lockstep,
+            "drives": drives,
+            "port": port,
+            "imu_link": imu_link,
+            "imu_port": imu_port,
+            "seed": seed,
+        }
         port_, imu_path, link = self._call("open", config, generation, options)
         self.info = PlantInfo(port_, imu_path, link)
         return self.info
@@ -270,6 +281,7 @@ class _Host:
             drives=options["drives"],
             port=options["port"],
             imu_link=options["imu_link"],
+            imu_port=options["imu_port"],
             seed=options["seed"],
             on_mocap=self._emit(generation, "mocap"),
             on_truth=self._emit(generation, "truth"),

@@ -21,6 +21,7 @@ from typing import Annotated, Any, Literal
 import msgspec
 
 from core import config as core_config
+from lowlevel.drivers.vn100 import parse_socket_url
 from lowlevel.errors import LowlevelConfigError
 
 #: Environment variable naming another canopen config file.
@@ -74,14 +75,19 @@ class DriveEntry(_Frozen, frozen=True, forbid_unknown_fields=True):
 
 
 class ImuConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
-    """The VN-100 serial link: ``path`` (the HIL's pty symlink, or the robot's UART), ``baudrate``;
-    ``timeout`` s without a packet → fault ``imu_lost``; ``wait`` s allowed at start for the
-    port to exist and the first packet to arrive."""
+    """The VN-100 serial link: ``path`` a serial device (the robot's UART, the HIL's pty symlink) or
+    a serial-over-TCP server ``socket://HOST:PORT`` (the HIL's ``tcp`` transport, a ser2net);
+    ``baudrate`` (ignored over TCP); ``timeout`` s without a packet → fault ``imu_lost``; ``wait`` s
+    allowed at start for the port to exist (the server to accept) and the first packet to arrive."""
 
-    path: str = "/tmp/archer-imu"
+    path: Annotated[str, msgspec.Meta(min_length=1)] = "/tmp/archer-imu"
     baudrate: Annotated[int, msgspec.Meta(gt=0)] = 921600
     timeout: Positive = 0.02
     wait: Positive = 10.0
+
+    def __post_init__(self) -> None:
+        if "://" in self.path:
+            parse_socket_url(self.path)  # Vn100Error (a ValueError) naming the expected form
 
 
 class MocapConfig(_Frozen, frozen=True, forbid_unknown_fields=True):

@@ -19,14 +19,13 @@ No Zenoh here (see :mod:`lowlevel.node`); the same object runs in-process.
 
 from __future__ import annotations
 
-import gc
 import math
 import threading
 from dataclasses import dataclass
 
 import numpy as np
 
-from core import messages
+from core import heap, messages
 from core.params import Robot
 from lowlevel.backends.base import Backend
 from lowlevel.config import LowlevelConfig
@@ -93,7 +92,7 @@ class LowlevelLoop:
         20 ms) and that collection is the very stall (up to 138 ms measured) the freeze avoids.
         """
         self.backend.start()
-        gc.freeze()
+        heap.settle(collect=False)  # also keeps freed heap blocks in the process (core.heap)
         if self.autostart:
             self.supervisor.arm(0.0, "autostart")
 

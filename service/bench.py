@@ -16,12 +16,16 @@ Measured per update, in the same run:
   update (replayed on the same linearization points: the dynamics derivatives of
   every node and the impact derivatives, for every SQP pass) plus OSQP's own
   update and solve times of its QPs (``QpSolution.osqp_ms``); ``ratio_to_floor`` =
-  p50(update) / p50(floor) shows the Python overhead on top of the unavoidable kernels.
+  p50(update) / p50(floor) shows the Python overhead on top of the unavoidable kernels;
+- ``update_paced_ms`` (beyond the contract): the same closed loop, continued for another
+  ``updates`` at the service's cadence (``rate_hz``, sleeping between updates as the
+  service does). On this 2-vCPU VM a thread woken from a sleep runs its update slower than
+  one that just ran (measured: p50 4.6–5.1 vs 3.3–3.6 ms, p99 8.6–9.5 vs 4.3–5.2 ms, same
+  code and states): the service's ``mpc/stats`` see these numbers, not the stream's.
 """
 
 from __future__ import annotations
 
-import gc
 import math
 import time
 from dataclasses import dataclass
@@ -30,7 +34,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from core import so3
+from core import heap, so3
 from core.params import Robot, load_robot
 from service import dynamics
 from service.config import MpcConfig, load_mpc_config
@@ -158,7 +162,7 @@ def bench_mpc(
 ) -> dict[str, Any]:
     """Run ``updates`` closed-loop MPC updates on the hopping plant; the JSON-ready summary.
 
-    Extra keys beyond the contract: ``stance_fraction`` (of measured updates),
+    Extra keys beyond the contract: ``update_paced_ms`` (module docstring), ``stance_fraction`` (of measured updates),
     ``flagged`` (count), ``hops`` (touchdowns seen), ``max_tilt_deg``, ``formulation``, ``chart``.
     """
     robot = robot if robot is not None else load_robot("sim")
@@ -175,8 +179,7 @@ def bench_mpc(
     hops = 0
     max_tilt = 0.0
     was_ground = False
-    gc.collect()
-    gc.freeze()  # as the service does before its loop (service/node.py)
+    heap.settle()  # as the service does before its loop (service/node.py)
     for i in range(updates + warmup):
         state = plant.state()
         tic = time.perf_counter()
@@ -195,6 +198,18 @@ def bench_mpc(
             hops += 1
         was_ground = plant.mode == GROUND
         max_tilt = max(max_tilt, math.degrees(so3.tilt_angle_wxyz(plant.state().quat_wxyz)))
+    paced_ms: list[float] = []
+    next_t = time.perf_counter()
+    for _ in range(updates):
+        next_t += period
+        pause = next_t - time.perf_counter()
+        if pause > 0.0:
+            time.sleep(pause)
+        state = plant.state()
+        tic = time.perf_counter()
+        result = mpc.update(state, reference)
+        paced_ms.append((time.perf_counter() - tic) * 1e3)
+        plant.advance(result.inputs[0], period)
     p50_update = float(np.percentile(update_ms, 50))
     p50_floor = float(np.percentile(floor_ms, 50))
     return {
@@ -202,6 +217,7 @@ def bench_mpc(
         "stages_ms": {s: _pct(v) for s, v in stage_ms.items()},
         "kernel_floor_ms": _pct(floor_ms),
         "ratio_to_floor": round(p50_update / p50_floor, 3) if p50_floor > 0 else None,
+        "update_paced_ms": _pct(paced_ms),
         "N": config.horizon,
         "sqp_iterations": config.sqp_iterations,
         "updates": updates,

@@ -115,6 +115,9 @@ def _skew(w: FloatArray) -> FloatArray:
 def _c_and_dc_over_theta_batch(theta: FloatArray) -> tuple[FloatArray, FloatArray]:
     """:func:`_c_and_dc_over_theta` for an array of angles (same formulas and switch)."""
     small = theta < _SMALL_ANGLE
+    if small.all():  # the common case (orientations near their chart's base): the series only
+        t2 = theta * theta
+        return 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0, 1.0 / 360.0 + t2 / 7560.0 + t2 * t2 / 201600.0
     t = np.where(small, 1.0, theta)
     inv_t = 1.0 / t
     inv_t2 = inv_t * inv_t
@@ -172,6 +175,37 @@ def dexp_inv_and_derivative(xi: FloatArray, omega: FloatArray) -> tuple[FloatArr
     jinv.reshape(n, 9)[:, ::4] += (1.0 - c * t2)[:, None]
     d.reshape(n, 9)[:, ::4] += (c * xw)[:, None]
     return jinv, d
+
+
+def chart_jacobians(xi: FloatArray, omega: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""``(Jr(ξ), Jr(ξ)⁻¹, D)`` for stacks ξ, ω (n, 3): :func:`service.linearize.right_jacobian_batch`
+    and :func:`dexp_inv_and_derivative` in one pass over shared θ, ``[ξ]×`` and ``ξ ξᵀ`` (the
+    linearization's hot path; tests check equality with both)::
+
+        Jr = (1 − b θ²) I − a [ξ]× + b ξ ξᵀ,   a = (1 − cos θ)/θ²,  b = (θ − sin θ)/θ³
+
+    (Taylor series below 1e-3 rad), Jr⁻¹ and D as in :func:`dexp_inv_and_derivative`.
+    """
+    n = xi.shape[0]
+    t2 = np.einsum("ni,ni->n", xi, xi)
+    xw = np.einsum("ni,ni->n", xi, omega)
+    theta = np.sqrt(t2)
+    small = theta < 1e-3
+    t = np.where(small, 1.0, theta)
+    a = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(t)) / (t * t))
+    b = np.where(small, 1.0 / 6.0 - t2 / 120.0, (t - np.sin(t)) / (t * t * t))
+    c, dc = _c_and_dc_over_theta_batch(theta)
+    outer = xi[:, :, None] * xi[:, None, :]
+    skews = (np.concatenate([xi, omega]) @ _SKEW_BASIS).reshape(2, n, 3, 3)  # [ξ]×, [ω]×
+    jr = b[:, None, None] * outer - a[:, None, None] * skews[0]
+    jinv = c[:, None, None] * outer + 0.5 * skews[0]
+    h = dc[:, None] * (xi * xw[:, None] - omega * t2[:, None]) - 2.0 * c[:, None] * omega
+    d = (c[:, None] * xi)[:, :, None] * omega[:, None, :] + h[:, :, None] * xi[:, None, :] - 0.5 * skews[1]
+    # diagonals through strided views (fresh, contiguous stacks)
+    jr.reshape(n, 9)[:, ::4] += (1.0 - b * t2)[:, None]
+    jinv.reshape(n, 9)[:, ::4] += (1.0 - c * t2)[:, None]
+    d.reshape(n, 9)[:, ::4] += (c * xw)[:, None]
+    return jr, jinv, d
 
 
 def _conj_base_product_tensor() -> FloatArray:

@@ -12,7 +12,7 @@ the step), the exact discretization of the affine system over ``dt`` is
 The matrix exponentials of the whole horizon are computed together by
 :func:`expm_batch`: scaling and squaring with the degree-16 Taylor polynomial,
 evaluated Paterson–Stockmeyer style on the stacked ``(n, m, m)`` arrays (six
-batched matrix products), the scaling chosen per matrix from
+batched matrix products), one scaling 2ˢ for the stack, from the largest over its matrices of
 ``α = min(max(d₂, d₃), max(d₃, d₄))``, ``d_p = ‖Xᵖ‖_F^{1/p}`` (any consistent norm will do) (Al-Mohy & Higham,
 SIAM J. Matrix Anal. Appl. 31 (2009), Thm. 4.2): the truncation error
 ``‖Σ_{k≥17} Xᵏ/k!‖ ≤ Σ_{k≥17} αᵏ/k! ≤ 2⁻⁵³`` once ``α/2ˢ ≤ θ₁₆ = 0.8246``. No linear
@@ -35,6 +35,7 @@ THETA_16: Final = 0.8246031916386087
 
 #: c_k = 1/k!, arranged as the four Paterson–Stockmeyer blocks B_j = Σ_{i<4} c_{4j+i} Xⁱ.
 _PS_COEFFS: Final = np.array([[1.0 / math.factorial(4 * j + i) for i in range(4)] for j in range(4)])
+_PS_ORDERS: Final = np.array([[4.0 * j + i for i in range(4)] for j in range(4)])
 _C16: Final = 1.0 / math.factorial(16)
 
 METHODS: Final = ("expm", "euler")
@@ -43,12 +44,18 @@ METHODS: Final = ("expm", "euler")
 def expm_batch(x: FloatArray) -> FloatArray:
     """exp(X) for every matrix of a stack ``x`` of shape (n, m, m) (scaling and squaring,
     degree-16 Taylor; relative agreement with ``scipy.linalg.expm`` ~1e-15 on the MPC's
-    matrices)."""
+    matrices).
+
+    One scaling 2ˢ for the whole stack (the largest any matrix needs): squaring a matrix
+    more often than its own bound asks costs ~s·u of accuracy, and a common s keeps every
+    product batched. Since 2⁻ˢ is a power of two, the scaling is folded exactly into the
+    polynomial's coefficients, ``exp(X/2ˢ) ≈ Σₖ (cₖ 2⁻ˢᵏ) Xᵏ``, so no power is rescaled.
+    """
     x = np.asarray(x, dtype=float)
     if x.ndim != 3 or x.shape[1] != x.shape[2]:
         raise ModelError(f"expm_batch: expected a stack of square matrices (n, m, m), got {x.shape}")
     n, m, _ = x.shape
-    # p[i] = X^(i+1), i = 0..3 (unscaled: the norms of the powers choose the scaling).
+    # p[i] = X^(i+1), i = 0..3 (their norms choose the scaling).
     p = np.empty((4, n, m, m))
     p[0] = x
     np.matmul(x, x, out=p[1])
@@ -57,50 +64,25 @@ def expm_batch(x: FloatArray) -> FloatArray:
     flat = p.reshape(4, n, m * m)
     norms = np.sqrt(np.einsum("pnk,pnk->pn", flat[1:], flat[1:]))  # ‖X²‖_F, ‖X³‖_F, ‖X⁴‖_F
     d2, d3, d4 = np.sqrt(norms[0]), np.cbrt(norms[1]), np.sqrt(np.sqrt(norms[2]))
-    alpha = np.minimum(np.maximum(d2, d3), np.maximum(d3, d4))
-    with np.errstate(divide="ignore"):
-        s = np.ceil(np.log2(alpha / THETA_16))
-    s = np.where(np.isfinite(s) & (s > 0.0), s, 0.0).astype(np.int64)
-    f = np.ldexp(1.0, -s)
-    # Powers of the scaled X/2ˢ (exact: 2^(−s i) is a power of two), then the blocks
-    # B_j = c_{4j} I + Σ_{i=1..3} c_{4j+i} (X/2ˢ)ⁱ of all matrices as one (4 × 3) · (3 × n m²) product.
-    fi = f[None, :] ** np.arange(1, 5)[:, None]  # (4, n)
-    flat *= fi[:, :, None]
-    blocks = (_PS_COEFFS[:, 1:] @ flat[:3].reshape(3, n * m * m)).reshape(4, n, m, m)
-    blocks.reshape(4, n, m * m)[:, :, :: m + 1] += _PS_COEFFS[:, :1, None]
+    alpha = float(np.max(np.minimum(np.maximum(d2, d3), np.maximum(d3, d4)), initial=0.0))
+    s = max(0, math.ceil(math.log2(alpha / THETA_16))) if alpha > 0.0 else 0
+    coeffs = _PS_COEFFS * 2.0 ** (-s * _PS_ORDERS)  # c_k 2^(−s k)
+    # The blocks B_j = c'_{4j} I + Σ_{i=1..3} c'_{4j+i} Xⁱ of all matrices as one (4 × 3) · (3 × n m²) product.
+    blocks = (coeffs[:, 1:] @ flat[:3].reshape(3, n * m * m)).reshape(4, n, m, m)
+    blocks.reshape(4, n, m * m)[:, :, :: m + 1] += coeffs[:, :1, None]
     x4 = p[3]
-    # Horner in X⁴: e = B₀ + X⁴(B₁ + X⁴(B₂ + X⁴(B₃ + c₁₆ X⁴))).
+    # Horner in X⁴: e = B₀ + X⁴(B₁ + X⁴(B₂ + X⁴(B₃ + c'₁₆ X⁴))).
     e = blocks[3]
-    e += _C16 * x4
+    e += (_C16 * 2.0 ** (-16 * s)) * x4
     tmp = np.empty((n, m, m))
     for j in (2, 1, 0):
         np.matmul(x4, e, out=tmp)
         tmp += blocks[j]
         e, tmp = tmp, e
-    s_max = int(s.max(initial=0))
-    if s_max == 0:
-        return e
-    s_min = int(s.min())
-    for _ in range(s_min):  # squarings every matrix needs
+    for _ in range(s):
         np.matmul(e, e, out=tmp)
         e, tmp = tmp, e
-    if s_max == s_min:
-        return e
-    # The remaining squarings: sorted by decreasing s, the matrices still to square are a prefix.
-    # A matrix leaves the prefix once squared enough (stored in place), the prefix ping-pongs.
-    order = np.argsort(-s, kind="stable")
-    counts = np.count_nonzero(s[None, :] > np.arange(s_min, s_max)[:, None], axis=1).tolist()
-    e = e[order]
-    out = np.empty_like(e)
-    done = n
-    for k in counts:
-        if k < done:
-            out[order[k:done]] = e[k:done]
-            done = k
-        np.matmul(e[:k], e[:k], out=tmp[:k])
-        e, tmp = tmp, e
-    out[order[:done]] = e[:done]
-    return out
+    return e
 
 
 def discretize(

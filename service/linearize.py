@@ -33,11 +33,12 @@ identity and the velocity rows ``[∂v⁺/∂q · T, ∂v⁺/∂v]``:
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
 
-from service.chart import chart_xi_batch, dexp_inv_and_derivative, rotation_batch, skew_batch, z_from_qv
+from service.chart import chart_jacobians, chart_xi_batch, rotation_batch, skew_batch, z_from_qv
 from service.errors import ModelError
 from service.model import FLIGHT, IMPACTS, TOUCHDOWN, FloatArray, RobotModel, check_mode
 
@@ -109,6 +110,53 @@ def right_jacobian_batch(xi: FloatArray) -> FloatArray:
     return out
 
 
+@dataclass
+class NodeDerivatives:
+    """Pinocchio's acceleration and its analytic derivatives at n nodes (Pinocchio's tangent
+    and column order): ``acc`` (n, nv) v̇, ``da_dq``/``da_dv``/``da_dtau`` (n, nv, nv); in
+    stance those of the constrained dynamics."""
+
+    acc: FloatArray
+    da_dq: FloatArray
+    da_dv: FloatArray
+    da_dtau: FloatArray
+
+    @classmethod
+    def empty(cls, n: int, nv: int) -> NodeDerivatives:
+        return cls(np.empty((n, nv)), np.empty((n, nv, nv)), np.empty((n, nv, nv)), np.empty((n, nv, nv)))
+
+
+def node_derivatives(
+    rm: RobotModel, modes: Sequence[str], q: FloatArray, v: FloatArray, tau: FloatArray
+) -> NodeDerivatives:
+    """The Pinocchio calls of :func:`linearize_nodes`: per node ``computeABADerivatives``
+    (flight) or ``constraintDynamics`` + ``computeConstraintDynamicsDerivatives`` (ground)."""
+    out = NodeDerivatives.empty(len(modes), rm.nv)
+    for i, mode in enumerate(modes):
+        store_node_derivatives(rm, mode, q[i], v[i], tau[i], out, i)
+    return out
+
+
+def store_node_derivatives(
+    rm: RobotModel, mode: str, q: FloatArray, v: FloatArray, tau: FloatArray, out: NodeDerivatives, i: int
+) -> FloatArray:
+    """One node of :func:`node_derivatives`, written into row ``i`` of ``out``; returns v̇ (a
+    view). The MPC's rollout calls it for the nodes it steps, so a rollout's accelerations
+    and the next linearization's derivatives come from the same Pinocchio pass."""
+    model, data = rm.model, rm.data
+    if mode == FLIGHT:
+        out.da_dq[i], out.da_dv[i], out.da_dtau[i] = pin.computeABADerivatives(model, data, q, v, tau)
+        out.acc[i] = data.ddq
+    else:
+        out.acc[i] = pin.constraintDynamics(
+            model, data, q, v, tau, rm.contact_models, rm.contact_datas, rm.prox_settings
+        )
+        out.da_dq[i], out.da_dv[i], out.da_dtau[i] = pin.computeConstraintDynamicsDerivatives(
+            model, data, rm.contact_models, rm.contact_datas, rm.prox_settings
+        )[:3]
+    return out.acc[i]
+
+
 def linearize_nodes(
     rm: RobotModel,
     modes: Sequence[str],
@@ -122,29 +170,21 @@ def linearize_nodes(
     ``tau`` (n, nv) the generalized forces (spring, damper and cable in the foot entry),
     ``xi`` (n, 3) the chart coordinates of the nodes' orientations and ``rot`` (n, 3, 3)
     their rotation matrices, as the caller already has them."""
-    n = len(modes)
-    da_dq = np.empty((n, 10, 10))
-    da_dv = np.empty((n, 10, 10))
-    da_dtau = np.empty((n, 10, 10))
-    acc = np.empty((n, 10))
-    model, data = rm.model, rm.data
-    for i, mode in enumerate(modes):
-        if mode == FLIGHT:
-            da_dq[i], da_dv[i], da_dtau[i] = pin.computeABADerivatives(model, data, q[i], v[i], tau[i])
-            acc[i] = data.ddq
-        else:
-            acc[i] = pin.constraintDynamics(
-                model, data, q[i], v[i], tau[i], rm.contact_models, rm.contact_datas, rm.prox_settings
-            )
-            da_dq[i], da_dv[i], da_dtau[i] = pin.computeConstraintDynamicsDerivatives(
-                model, data, rm.contact_models, rm.contact_datas, rm.prox_settings
-            )[:3]
-    jr = right_jacobian_batch(xi)
+    return assemble_nodes(rm, v, xi, rot, node_derivatives(rm, modes, q, v, tau))
 
+
+def assemble_nodes(
+    rm: RobotModel, v: FloatArray, xi: FloatArray, rot: FloatArray, d: NodeDerivatives
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The chart model ``(A, B, f)`` of n nodes from their velocities ``v`` (n, nv), chart
+    coordinates ``xi`` (n, 3), rotations ``rot`` (n, 3, 3) and Pinocchio derivatives ``d``
+    (vectorized over the nodes; see the module docstring)."""
+    n = len(v)
+    acc, da_dq, da_dv, da_dtau = d.acc, d.da_dq, d.da_dv, d.da_dtau
     perm = rm.perm
     v_lin = v[:, 0:3]
     omega = v[:, 3:6]
-    jinv, djinv = dexp_inv_and_derivative(xi, omega)
+    jr, jinv, djinv = chart_jacobians(xi, omega)
     tau_foot_column = da_dtau[:, :, rm.foot_v]
 
     A = np.zeros((n, 20, 20))
@@ -229,21 +269,26 @@ def linearize_impacts(
     hot path): ``kinds`` (n,), pre-impact ``q`` (n, nq), ``v`` (n, nv), unit chart bases
     (n, 4); returns ``J`` (n, 20, 20), ``z_plus`` (n, 20), ``z₀`` (n, 20). The Pinocchio
     calls run per impact, the chart algebra is batched."""
-    n = len(kinds)
-    perm = rm.perm
     xi = chart_xi_batch(q[:, 3:7], quat_base_wxyz)
-    rot = rotation_batch(q[:, 3:7])
-    z0 = np.empty((n, 20))
-    z0[:, 0:3] = q[:, 0:3]
-    z0[:, 3:6] = xi
-    z0[:, 6:9] = np.arctan2(q[:, rm.wheel_q + 1], q[:, rm.wheel_q])
-    z0[:, 9] = q[:, rm.foot_q]
-    z0[:, 10:20] = v[:, perm]
+    z_config = np.empty((len(kinds), 10))
+    z_config[:, 0:3] = q[:, 0:3]
+    z_config[:, 3:6] = xi
+    z_config[:, 6:9] = np.arctan2(q[:, rm.wheel_q + 1], q[:, rm.wheel_q])
+    z_config[:, 9] = q[:, rm.foot_q]
+    return impact_maps(rm, kinds, q, v, z_config, rotation_batch(q[:, 3:7]))
+
+
+def impact_maps(
+    rm: RobotModel, kinds: Sequence[str], q: FloatArray, v: FloatArray, z_config: FloatArray, rot: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:func:`linearize_impacts` given the chart coordinates of the impacts' configurations
+    ``z_config`` (n, 10; z[0:10] of ``q`` in the chart) and their rotations ``rot`` (n, 3, 3),
+    which the MPC already has from the knots (an impact changes only the velocity)."""
+    n = len(kinds)
+    perm, foot_v = rm.perm, rm.foot_v
     dvp_dq = np.empty((n, 10, 10))
     dvp_dv = np.empty((n, 10, 10))
     v_plus = np.empty((n, 10))
-    e = np.zeros(rm.nv)
-    e[rm.foot_v] = 1.0
     for i, kind in enumerate(kinds):
         if kind == TOUCHDOWN:
             v_plus[i] = pin.impulseDynamics(
@@ -255,17 +300,30 @@ def linearize_impacts(
             dvp_dq[i] = rm.data.ddq_dq
             dvp_dv[i] = rm.data.ddq_dv + _EYE10
         else:  # LIFTOFF
-            dy_dq = pin.computeABADerivatives(rm.model_zero_gravity, rm.data_zero_gravity, q[i], np.zeros(rm.nv), e)[0]
+            dy_dq = pin.computeABADerivatives(
+                rm.model_zero_gravity, rm.data_zero_gravity, q[i], np.zeros(rm.nv), _foot_unit(rm)
+            )[0]
             y = rm.data_zero_gravity.ddq
-            s = y[rm.foot_v]
-            alpha = v[i, rm.foot_v]
-            v_plus[i] = v[i] - y * (alpha / s)
-            dvp_dq[i] = -(alpha / s) * dy_dq + (alpha / (s * s)) * np.outer(y, dy_dq[rm.foot_v])
-            dvp_dv[i] = _EYE10 - np.outer(y, e) / s
+            y_over_s = y / y[foot_v]
+            alpha = v[i, foot_v]
+            v_plus[i] = v[i] - alpha * y_over_s
+            dvp_dq[i] = alpha * (np.outer(y_over_s, dy_dq[foot_v]) - dy_dq) / y[foot_v]
+            dvp_dv[i] = _EYE10
+            dvp_dv[i, :, foot_v] -= y_over_s
     J = np.zeros((n, 20, 20))
     J.reshape(n, 400)[:, :200:21] = 1.0  # the configuration rows: identity
-    J[:, 10:20, 0:10] = _tangent_to_chart(rm, dvp_dq, rot, right_jacobian_batch(xi))[:, perm]
+    J[:, 10:20, 0:10] = _tangent_to_chart(rm, dvp_dq, rot, right_jacobian_batch(z_config[:, 3:6]))[:, perm]
     J[:, 10:20, 10:20] = dvp_dv[:, perm][:, :, perm]
+    z0 = np.empty((n, 20))
+    z0[:, 0:10] = z_config
+    z0[:, 10:20] = v[:, perm]
     z_plus = z0.copy()
     z_plus[:, 10:20] = v_plus[:, perm]
     return J, z_plus, z0
+
+
+def _foot_unit(rm: RobotModel) -> FloatArray:
+    """The unit generalized force on the foot joint (nv,)."""
+    e = np.zeros(rm.nv)
+    e[rm.foot_v] = 1.0
+    return e

@@ -60,10 +60,15 @@ previous plan's knot 1): ``per_node`` executed orientation error to the referenc
 0.43 rad, mean 0.20, final 0.03, all QPs solved; ``single`` max 2.99 rad, mean 0.56 (it
 loses the reference once that is > π from the current orientation). Default: ``per_node``.
 
-Speed: the nodes are linearized by the model layer's batched ``linearize_modes`` (one
-Pinocchio derivative call per node, the chart rows stacked), chart states and chart
-changes are evaluated for all knots at once, and the rollout uses the model layer's
-Lie–Euler step without its argument checks (:meth:`Mpc.step`, checked against it).
+Speed: a rollout that a linearization will follow calls Pinocchio's derivative functions
+instead of ``aba``/``constraintDynamics`` (they return v̇ too; ``Rollout.derivatives``), so
+each node costs one Pinocchio pass per SQP iteration; the model layer's batched assembly
+(``linearize.assemble_nodes``) then builds the chart rows for all nodes at once (their time
+is booked under "linearize"). Chart states and chart changes are evaluated for all knots at
+once; an impact's configuration is its next knot's, so its chart data are reused. The
+rollout uses the model layer's Lie–Euler step without its argument checks (:meth:`Mpc.step`,
+checked against it). The QP is solved without its wheel-rate rows first
+(:class:`service.qp.ScreenedQpSolver`), and again with them only if the solution violates one.
 
 Failures are data: a QP that is not ``"solved"`` in the first SQP pass (or a
 non-finite rollout) makes :meth:`Mpc.update` return the previous plan shifted in
@@ -87,7 +92,7 @@ from service.config import MpcConfig
 from service.discretize import discretize, discretize_expm
 from service.errors import ServiceError
 from service.model import FLIGHT, TOUCHDOWN, RobotModel, quat_xyzw_to_wxyz
-from service.qp import QpBuilder, QpProblem, QpSolution, QpSolver, solver_settings
+from service.qp import QpBuilder, QpProblem, QpSolution, QpSolver, ScreenedQpSolver, solver_settings
 from service.reference import ReferenceLike
 from service.schedule import Schedule, StateLike, build_schedule
 
@@ -116,6 +121,13 @@ Q_MASK = np.zeros((20, 20), dtype=bool)
 Q_MASK[np.arange(6), np.arange(6)] = True
 Q_MASK[13:20, 13:20] = True
 Q_MASK[10:13, 10:13] = True
+
+
+def _add_rollout_time(stages: dict[str, float], roll: Rollout, elapsed_s: float) -> None:
+    """Book a rollout's wall time (s) in ``stages`` (ms): its derivative calls under
+    "linearize" (they are the next linearization's Pinocchio pass), the rest under "rollout"."""
+    stages["linearize"] += roll.derivatives_s * 1e3
+    stages["rollout"] += (elapsed_s - roll.derivatives_s) * 1e3
 
 
 def _rows(a: np.ndarray) -> tuple[tuple[float, ...], ...]:
@@ -198,9 +210,11 @@ class Rollout:
     qs: np.ndarray  # (N+1, nq)
     vs: np.ndarray  # (N+1, nv)
     pre: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    derivatives: linearize.NodeDerivatives | None = None  # at knots 0..N−1, if the rollout computed them
+    derivatives_s: float = 0.0  # wall time of those derivative calls (s), a part of the linearization
 
     def finite(self) -> bool:
-        return bool(np.all(np.isfinite(self.qs)) and np.all(np.isfinite(self.vs)))
+        return bool(np.isfinite(self.qs).all() and np.isfinite(self.vs).all())
 
 
 @dataclass
@@ -288,11 +302,18 @@ class Mpc:
             or old.osqp != config.osqp
             or layout != (old.horizon, old.formulation, old.wheel_speed_constraints)
         ):
-            self.solver = QpSolver(solver_settings(config.formulation, config.osqp.settings()))
+            settings = solver_settings(config.formulation, config.osqp.settings())
+            self.solver: QpSolver | ScreenedQpSolver = ScreenedQpSolver(settings, self.builder.wheel_rows_start)
         w = config.weights
         self._r = np.eye(3) * w.input
-        self._w_pos = np.array([w.position, w.position, w.position_z])
         self._w_vel = np.diag([w.velocity, w.velocity, w.velocity_z])
+        # the diagonal stage weights of p, ξ, ω, θ̇, ℓ̇ (N, 20, 20), the same every update
+        diagonal = np.zeros(self.rm.nz)
+        diagonal[0:6] = [w.position, w.position, w.position_z, w.orientation, w.orientation, w.orientation]
+        diagonal[13:16] = w.angular_velocity
+        diagonal[16:19] = w.wheel_speed
+        diagonal[19] = w.foot_velocity
+        self._q_diagonal = np.tile(np.diag(diagonal), (self.n, 1, 1))
 
     # ------------------------------------------------------------------ pieces
 
@@ -378,14 +399,26 @@ class Mpc:
         return q_next, v_next
 
     def rollout(
-        self, q0: np.ndarray, v0: np.ndarray, inputs: np.ndarray, forces: np.ndarray, sched: Schedule
+        self,
+        q0: np.ndarray,
+        v0: np.ndarray,
+        inputs: np.ndarray,
+        forces: np.ndarray,
+        sched: Schedule,
+        derivatives: bool = False,
     ) -> Rollout:
-        """Hybrid rollout: one Lie–Euler step per node, the scheduled impact maps at boundaries."""
+        """Hybrid rollout: one Lie–Euler step per node, the scheduled impact maps at boundaries.
+
+        With ``derivatives`` the accelerations come from Pinocchio's derivative calls
+        (:func:`service.linearize.store_node_derivatives`, which also return v̇), kept in
+        ``Rollout.derivatives`` for the next linearization about this rollout."""
         rm = self.rm
         qs = np.empty((self.n + 1, rm.nq))
         vs = np.empty((self.n + 1, rm.nv))
         qs[0], vs[0] = q0, v0
-        out = Rollout(qs, vs)
+        derivs = linearize.NodeDerivatives.empty(self.n, rm.nv) if derivatives else None
+        out = Rollout(qs, vs, derivatives=derivs)
+        store, perf_counter = linearize.store_node_derivatives, time.perf_counter
         # :meth:`step` inlined (same operations, no per-step lookups or temporaries beyond numpy's)
         model, data = rm.model, rm.data
         cmodels, cdatas, prox = rm.contact_models, rm.contact_datas, rm.prox_settings
@@ -399,7 +432,11 @@ class Mpc:
         for k, (mode, force, dt, impact) in enumerate(steps):
             tau[wheel_v] = inputs[k]
             tau[foot_v] = -stiffness * q[foot_q] - damping * v[foot_v] + force
-            if mode == FLIGHT:
+            if derivs is not None:
+                tic = perf_counter()
+                a = store(rm, mode, q, v, tau, derivs, k)
+                out.derivatives_s += perf_counter() - tic
+            elif mode == FLIGHT:
                 a = aba(model, data, q, v, tau)
             else:
                 a = constraint_dynamics(model, data, q, v, tau, cmodels, cdatas, prox)
@@ -426,7 +463,7 @@ class Mpc:
     def bases(self, state_quat: np.ndarray, ref_quats: np.ndarray) -> np.ndarray:
         """Chart base per knot (N+1, 4): the reference orientations, or the current one for ``"single"``."""
         if self.config.chart == "single":
-            return np.tile(state_quat, (self.n + 1, 1))
+            return state_quat[None].repeat(self.n + 1, axis=0)
         return ref_quats
 
     # ------------------------------------------------------------------ update
@@ -440,8 +477,8 @@ class Mpc:
         quat_ref = np.asarray(quat_ref, dtype=float)
         wheel_bound = np.maximum(float(self.robot.limits.wheel_speed_max), np.abs(v0[self.rm.wheel_v]))
         pos_ref = np.asarray(pos_ref, dtype=float)
-        if np.all(quat_ref == quat_ref[0]):  # a constant orientation (hold, setpoints): ω_ref = 0
-            quat_ref = np.tile(quat_ref[0] / np.linalg.norm(quat_ref[0]), (n + 1, 1))
+        if (quat_ref == quat_ref[0]).all():  # a constant orientation (hold, setpoints): ω_ref = 0
+            quat_ref = (quat_ref[:1] / np.linalg.norm(quat_ref[0])).repeat(n + 1, axis=0)
             omega_ref = np.zeros((n + 1, 3))
         else:
             quat_ref = _continuous(quat_ref)
@@ -459,11 +496,11 @@ class Mpc:
             omega_ref=omega_ref,
             bases=bases,
             forces=self.foot_forces(state, sched),
-            wheel_hi=np.tile(wheel_bound, (n, 1)),
+            wheel_hi=wheel_bound[None].repeat(n, axis=0),
             momentum_map=momentum_map,
             cost_q=cost_q,
             cost_ref=cost_ref,
-            chart_steps=np.flatnonzero(np.any(bases[:-1] != bases[1:], axis=1)),
+            chart_steps=np.flatnonzero((bases[:-1] != bases[1:]).any(axis=1)),
         )
 
     def affine_model(
@@ -478,7 +515,7 @@ class Mpc:
             Ad, Bd, cd = discretize_expm(A, B, f, z0s[: self.n], inputs, h.sched.dts)
         else:
             Ad, Bd, cd = discretize(A, B, f, z0s[: self.n], inputs, h.sched.dts, method=self.config.discretization)
-        self._compose_impacts_and_charts(Ad, Bd, cd, roll, point, z0s, h.bases, h.chart_steps)
+        self._compose_impacts_and_charts(Ad, Bd, cd, roll, point, z0s, rots, h.bases, h.chart_steps)
         if stages is not None:
             stages["linearize"] += (toc - tic) * 1e3
             stages["discretize"] += (time.perf_counter() - toc) * 1e3
@@ -498,8 +535,8 @@ class Mpc:
         stages["schedule"] += (time.perf_counter() - tic) * 1e3
 
         tic = time.perf_counter()
-        roll = self.rollout(h.q0, h.v0, inputs, h.forces, sched)
-        stages["rollout"] += (time.perf_counter() - tic) * 1e3
+        roll = self.rollout(h.q0, h.v0, inputs, h.forces, sched, derivatives=cfg.sqp_iterations > 0)
+        _add_rollout_time(stages, roll, time.perf_counter() - tic)
 
         status = "solved"
         qp_status = ""
@@ -509,7 +546,7 @@ class Mpc:
         self.last_points = []
         self.last_qp_solutions = []
         self.last_qp_problems = []
-        for _ in range(cfg.sqp_iterations):
+        for sqp_pass in range(cfg.sqp_iterations):
             if not roll.finite():
                 qp_status = "rollout non-finite"
                 break
@@ -535,8 +572,9 @@ class Mpc:
             candidate = np.clip(self.builder.inputs(sol.x), -self.u_max, self.u_max)
 
             tic = time.perf_counter()
-            new_roll = self.rollout(h.q0, h.v0, candidate, h.forces, sched)
-            stages["rollout"] += (time.perf_counter() - tic) * 1e3
+            last_pass = sqp_pass == cfg.sqp_iterations - 1
+            new_roll = self.rollout(h.q0, h.v0, candidate, h.forces, sched, derivatives=not last_pass)
+            _add_rollout_time(stages, new_roll, time.perf_counter() - tic)
             if not new_roll.finite():
                 qp_status = "rollout non-finite"
                 break
@@ -578,7 +616,10 @@ class Mpc:
         taus[:, rm.foot_v] = (
             -rm.spring_stiffness * roll.qs[:n, rm.foot_q] - rm.spring_damping * roll.vs[:n, rm.foot_v] + forces
         )
-        A, B, f = linearize.linearize_nodes(rm, modes, roll.qs[:n], roll.vs[:n], taus, z0s[:n, 3:6], rots[:n])
+        if roll.derivatives is not None:
+            A, B, f = linearize.assemble_nodes(rm, roll.vs[:n], z0s[:n, 3:6], rots[:n], roll.derivatives)
+        else:
+            A, B, f = linearize.linearize_nodes(rm, modes, roll.qs[:n], roll.vs[:n], taus, z0s[:n, 3:6], rots[:n])
         impacts = {k: (str(sched.impacts[k]), qv[0], qv[1]) for k, qv in roll.pre.items()}
         point = LinearizationPoint(sched.modes, roll.qs.copy(), roll.vs.copy(), taus, impacts)
         return A, B, f, z0s, rots, point
@@ -591,18 +632,24 @@ class Mpc:
         roll: Rollout,
         point: LinearizationPoint,
         z0s: np.ndarray,
+        rots: np.ndarray,
         bases: np.ndarray,
         sel: np.ndarray,
     ) -> None:
         """Fold the impact maps and the chart changes k → k+1 (at the steps ``sel`` whose two
-        charts differ) into (Ad, Bd, cd), in place."""
+        charts differ) into (Ad, Bd, cd), in place (``z0s``, ``rots``: the knots' chart states
+        and rotations)."""
         rm = self.rm
         if point.impacts:
             steps = list(point.impacts)
             kinds = [point.impacts[k][0] for k in steps]
             q_pre = np.array([point.impacts[k][1] for k in steps])
             v_pre = np.array([point.impacts[k][2] for k in steps])
-            J, z_plus, z_pre = linearize.linearize_impacts(rm, kinds, q_pre, v_pre, bases[steps])
+            if sel.size == 0:  # one chart: an impact at step k has knot k+1's configuration
+                after = np.array(steps) + 1
+                J, z_plus, z_pre = linearize.impact_maps(rm, kinds, q_pre, v_pre, z0s[after, 0:10], rots[after])
+            else:
+                J, z_plus, z_pre = linearize.linearize_impacts(rm, kinds, q_pre, v_pre, bases[steps])
             Ad[steps] = J @ Ad[steps]
             Bd[steps] = J @ Bd[steps]
             cd[steps] = np.einsum("nij,nj->ni", J, cd[steps] - z_pre) + z_plus
@@ -625,14 +672,8 @@ class Mpc:
         do not depend on the rollout (all but the linear-velocity block), once per update."""
         n, nz = self.n, self.rm.nz
         w = self.config.weights
-        Q = np.zeros((n, nz, nz))
+        Q = self._q_diagonal.copy()
         z_ref = np.zeros((n, nz))
-        idx = np.arange(3)
-        Q[:, idx, idx] = self._w_pos
-        Q[:, 3 + idx, 3 + idx] = w.orientation
-        Q[:, 13 + idx, 13 + idx] = w.angular_velocity
-        Q[:, 16 + idx, 16 + idx] = w.wheel_speed
-        Q[:, 19, 19] = w.foot_velocity
         if self.config.chart == "single":
             z_ref[:, 3:6] = chart.chart_xi_batch(quat_ref[1:, [1, 2, 3, 0]], bases[1:])
         z_ref[:, 0:3] = pos_ref[1:]

@@ -11,15 +11,17 @@
   change logged with old and new value);
 - declares ``alive/service``.
 
-Zenoh callbacks only store data; one thread runs the MPC. Before the loop starts, every
+Zenoh callbacks only store data (a state, a setpoint, a staged ``set_params`` config the
+loop applies before its next update) and never wait for a solve; one thread runs the MPC. Before the loop starts, every
 object alive after setup (Pinocchio, Zenoh, the modules: ~47k objects) is moved out of the
 cyclic garbage collector's reach (``gc.freeze``): a full collection of them took 15–34 ms
-here, an unbounded stall in a 100 Hz loop; after the freeze it takes microseconds.
+here, an unbounded stall in a 100 Hz loop; after the freeze it takes microseconds. Freed
+heap blocks stay in the process (``core.heap``): without it, each update page-faulted its
+large numpy temporaries back in (240 faults, ≈ 1.2 ms of an update).
 """
 
 from __future__ import annotations
 
-import gc
 import logging
 import threading
 import time
@@ -28,7 +30,7 @@ from typing import Any
 import msgspec
 import zenoh
 
-from core import messages, topics
+from core import heap, messages, topics
 from core.errors import WireError
 from core.params import Robot
 from service.config import MpcConfig
@@ -106,7 +108,8 @@ class ServiceNode:
         self.session = session
         self.robot_id = topics.validate_robot_id(robot_id)
         self.mpc = Mpc(robot, config)
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # state, setpoint, staged config; never held during a solve
+        self._pending_config: MpcConfig | None = None
         self._stop = threading.Event()
         self._state: messages.State | None = None
         self._state_wall = 0.0
@@ -181,9 +184,10 @@ class ServiceNode:
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b"{}"
             request = messages.decode(payload or b"{}", messages.CommandRequest)
-            with self._lock:
-                new_config, changes = apply_params(self.mpc.config, dict(request.params), self.settings)
-                self.mpc.config = new_config
+            with self._lock:  # staged: the loop applies it before its next update (never mid-solve)
+                base = self._pending_config if self._pending_config is not None else self.mpc.config
+                new_config, changes = apply_params(base, dict(request.params), self.settings)
+                self._pending_config = new_config
             for key, old, new in changes:
                 _LOG.info("set_params %s: %g → %g (by %s)", key, old, new, request.operator or "unknown")
             reply = messages.CommandReply(ok=True, detail={k: new for k, _, new in changes})
@@ -201,8 +205,7 @@ class ServiceNode:
     def run(self, duration: float | None = None) -> None:
         """Replan at the configured rate until :meth:`stop` (or ``duration`` s of wall time)."""
         period = 1.0 / self.mpc.config.rate_hz
-        gc.collect()
-        gc.freeze()  # see the module docstring
+        heap.settle()  # see the module docstring
         start = time.monotonic()
         next_t = start
         waiting_since: float | None = start
@@ -245,9 +248,12 @@ class ServiceNode:
             self._reference = SetpointReference(setpoint, z=self.settings.state.initial_height)
         reference = self._reference
         reference.observe(state)
+        with self._lock:
+            pending, self._pending_config = self._pending_config, None
         try:
-            with self._lock:
-                result = self.mpc.update(state, reference)
+            if pending is not None:
+                self.mpc.config = pending
+            result = self.mpc.update(state, reference)
         except Exception as exc:  # a failed update must never take the service down
             self.counts["update_errors"] += 1
             _LOG.exception("MPC update failed (state seq %d); no plan published", state.seq)

@@ -48,7 +48,7 @@ same warm-started iterations (9.9 vs 10.1) and u₀ closer to the tight solve (m
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -165,6 +165,8 @@ class QpSolution:
     ``x`` primal, ``y`` dual; residuals are OSQP's (unscaled, ∞-norm);
     ``solve_ms`` the wall time of data update plus solve (ms); ``osqp_ms`` OSQP's own
     timing of the same work (setup or update, solve, polish; ms), i.e. without Python.
+    ``screened``: solved without the screened rows, which the solution satisfies
+    (:class:`ScreenedQpSolver`; their multipliers in ``y`` are 0).
     """
 
     x: np.ndarray
@@ -176,6 +178,7 @@ class QpSolution:
     solve_ms: float
     ok: bool
     osqp_ms: float = 0.0
+    screened: bool = False
 
 
 class _Pattern:
@@ -235,6 +238,10 @@ class QpBuilder:
         n, nw = horizon, self.nw
         self.n_var = nu * n if formulation == "condensed" else (nz + nu) * n
         self.n_con = (nu + nw) * n if formulation == "condensed" else (nz + nu + nw) * n
+        #: the wheel-rate rows are the last nw·N rows of A in both layouts
+        self.wheel_rows_start = self.n_con - nw * n
+        #: input j of every node: ``v[self._input_index]`` is ``v`` (nu,) repeated N times
+        self._input_index = np.tile(np.arange(nu), n)
         if formulation == "condensed":
             self._layout_condensed()
         else:
@@ -340,8 +347,7 @@ class QpBuilder:
         the layout has wheel rows.
         """
         self._check(z0, Ad, Bd, cd, Q, z_ref)
-        n = self.n
-        u_lo = np.tile(-np.asarray(u_max, dtype=float), n)
+        u_lo = -np.asarray(u_max, dtype=float)[self._input_index]
         u_hi = -u_lo
         if self.nw and (wheel_lo is None or wheel_hi is None):
             raise QpError("build: this layout has wheel-speed rows; pass wheel_lo and wheel_hi (N, 3)")
@@ -407,7 +413,7 @@ class QpBuilder:
         Gc = G[:, rows, :]  # (N, nc, nv): the weighted rows only
         QG = np.matmul(Q[:, rows[:, None], rows], Gc)
         H = Gc.reshape(n * nc, nv).T @ QG.reshape(n * nc, nv)
-        H.reshape(-1)[:: nv + 1] += np.tile(rdiag, n)  # the diagonal (a view)
+        H.reshape(-1)[:: nv + 1] += rdiag[self._input_index]  # the diagonal (a view)
         H *= 2.0
         qvec = 2.0 * (QG.reshape(n * nc, nv).T @ (g - r)[:, rows].ravel())
         P = self.P_pattern.matrix(H.ravel())  # OSQP reads the upper triangle only
@@ -567,7 +573,7 @@ class QpSolver:
         x = np.array(x_raw, dtype=float)
         y = np.array(y_raw, dtype=float)
         status = str(info.status)
-        ok = info.status_val == osqp.SolverStatus.OSQP_SOLVED and bool(np.all(np.isfinite(x)))
+        ok = info.status_val == osqp.SolverStatus.OSQP_SOLVED and bool(np.isfinite(x).all())
         prepare_s = info.setup_time if fresh else info.update_time
         osqp_ms = (prepare_s + info.solve_time + info.polish_time) * 1e3
         if not ok:
@@ -583,6 +589,96 @@ class QpSolver:
             solve_ms=solve_ms,
             ok=ok,
             osqp_ms=osqp_ms,
+        )
+
+
+class RowSplit:
+    """A fixed CSC pattern's rows split at ``m``: the rows above as a CSC pattern of their own,
+    and the entries below for the product ``A[m:] x`` (index maps computed once per pattern)."""
+
+    def __init__(self, a: CscArrays, m: int):
+        rows = a.indices
+        cols = np.repeat(np.arange(a.shape[1]), np.diff(a.indptr))
+        top = rows < m
+        self.m = m
+        self.n_bottom = a.shape[0] - m
+        self.pattern = (a.indices, a.indptr)
+        self._top_take = np.flatnonzero(top)
+        self._top_indices = rows[top]
+        self._top_indptr = np.concatenate([[0], np.cumsum(np.bincount(cols[top], minlength=a.shape[1]))]).astype(
+            np.int64
+        )
+        self._top_shape = (m, a.shape[1])
+        self._bottom_take = np.flatnonzero(~top)
+        self._bottom_rows = rows[~top] - m
+        self._bottom_cols = cols[~top]
+
+    def top(self, a: CscArrays) -> CscArrays:
+        """Rows ``0 … m−1`` of ``a`` (of this pattern); the pattern arrays are shared between calls."""
+        return CscArrays(np.take(a.data, self._top_take), self._top_indices, self._top_indptr, self._top_shape)
+
+    def bottom_product(self, a: CscArrays, x: np.ndarray) -> np.ndarray:
+        """``A[m:] @ x`` for ``a`` of this pattern."""
+        weights = np.take(a.data, self._bottom_take) * np.take(x, self._bottom_cols)
+        return np.bincount(self._bottom_rows, weights=weights, minlength=self.n_bottom)
+
+
+class ScreenedQpSolver:
+    """A :class:`QpSolver` for QPs whose rows from ``first_screened`` on are rarely active
+    (the MPC's wheel-rate bounds): it first solves the QP without them; a solution that
+    satisfies them is the full QP's solution too (the optimum of a relaxation that is
+    feasible for the original), returned with ``screened = True`` and zero multipliers
+    for those rows. Otherwise the full QP is solved (its own warm-started OSQP); the
+    outcome then reports both solves' time and iterations.
+
+    Measured (this machine, 300 MPC QPs of a hopping run, condensed, N = 20): 88 µs per
+    warm-started solve without the 60 wheel rows vs 168 µs with them, same iterations;
+    the bounds were never active.
+    """
+
+    def __init__(self, settings: dict[str, Any], first_screened: int):
+        self.settings = dict(settings)
+        self.first_screened = first_screened
+        self.relaxed = QpSolver(settings)
+        self.full = QpSolver(settings)
+        self._split: RowSplit | None = None
+        self.full_solves = 0
+
+    @property
+    def setups(self) -> int:
+        return self.relaxed.setups + self.full.setups
+
+    def reset(self) -> None:
+        """Forget both factorizations and warm starts."""
+        self.relaxed.reset()
+        self.full.reset()
+
+    def _row_split(self, a: CscArrays) -> RowSplit:
+        split = self._split
+        if split is None or not _same(split.pattern, a) or split.m != self.first_screened:
+            split = self._split = RowSplit(a, self.first_screened)
+        return split
+
+    def solve(self, problem: QpProblem, x0: np.ndarray | None = None) -> QpSolution:
+        """Solve ``problem`` (see the class docstring); ``x0`` warm-starts the primal."""
+        m = self.first_screened
+        if m >= problem.A_csc.shape[0]:
+            return self.full.solve(problem, x0=x0)
+        split = self._row_split(problem.A_csc)
+        relaxed = QpProblem(problem.P_csc, problem.q, split.top(problem.A_csc), problem.l[:m], problem.u[:m])
+        sol = self.relaxed.solve(relaxed, x0=x0)
+        if sol.ok:
+            ax = split.bottom_product(problem.A_csc, sol.x)
+            if bool((ax >= problem.l[m:]).all()) and bool((ax <= problem.u[m:]).all()):
+                y = np.concatenate([sol.y, np.zeros(split.n_bottom)])
+                return replace(sol, y=y, screened=True)
+        self.full_solves += 1
+        full = self.full.solve(problem, x0=x0)
+        return replace(
+            full,
+            iterations=full.iterations + sol.iterations,
+            solve_ms=full.solve_ms + sol.solve_ms,
+            osqp_ms=full.osqp_ms + sol.osqp_ms,
         )
 
 

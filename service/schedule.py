@@ -106,9 +106,17 @@ class Schedule:
         return len(self.dts)
 
 
-def foot_height(robot: Robot, position: npt.ArrayLike, quat_wxyz: npt.ArrayLike, foot_deflection: float) -> float:
-    """Height (m, world z) of the foot contact point: ``p_z + R₃₃ (z_rest + ℓ − r)``."""
-    r33 = so3.quat_to_matrix_wxyz(np.asarray(quat_wxyz, dtype=float))[2, 2]
+def foot_height(
+    robot: Robot,
+    position: npt.ArrayLike,
+    quat_wxyz: npt.ArrayLike,
+    foot_deflection: float,
+    *,
+    rot: npt.NDArray[np.float64] | None = None,
+) -> float:
+    """Height (m, world z) of the foot contact point: ``p_z + R₃₃ (z_rest + ℓ − r)`` (``rot``:
+    R(quat) if the caller has it)."""
+    r33 = (so3.quat_to_matrix_wxyz(np.asarray(quat_wxyz, dtype=float)) if rot is None else rot)[2, 2]
     lever = robot.foot.rest_offset_z + foot_deflection - robot.foot.contact_radius
     return float(np.asarray(position, dtype=float)[2] + r33 * lever)
 
@@ -120,9 +128,13 @@ def foot_height_rate(
     angular_velocity_body: npt.ArrayLike,
     foot_deflection: float,
     foot_velocity: float,
+    *,
+    rot: npt.NDArray[np.float64] | None = None,
 ) -> float:
-    """d/dt of :func:`foot_height` (m/s): ``v_z + (R (ω × e₃))_z (z_rest + ℓ − r) + R₃₃ ℓ̇``."""
-    rot = so3.quat_to_matrix_wxyz(np.asarray(quat_wxyz, dtype=float))
+    """d/dt of :func:`foot_height` (m/s): ``v_z + (R (ω × e₃))_z (z_rest + ℓ − r) + R₃₃ ℓ̇``
+    (``rot``: R(quat) if the caller has it)."""
+    if rot is None:
+        rot = so3.quat_to_matrix_wxyz(np.asarray(quat_wxyz, dtype=float))
     w = np.asarray(angular_velocity_body, dtype=float)
     w_cross_e3 = np.array([w[1], -w[0], 0.0])
     lever = robot.foot.rest_offset_z + foot_deflection - robot.foot.contact_radius
@@ -198,8 +210,8 @@ def build_schedule(state: StateLike, robot: Robot, cfg: ScheduleConfig, horizon:
     else:
         mode0 = FLIGHT
         vel = np.asarray(state.velocity, dtype=float)
-        h = foot_height(robot, state.position, quat, ell)
-        hdot = foot_height_rate(robot, quat, vel, state.angular_velocity_body, ell, ell_dot)
+        h = foot_height(robot, state.position, quat, ell, rot=rot)
+        hdot = foot_height_rate(robot, quat, vel, state.angular_velocity_body, ell, ell_dot, rot=rot)
         t_td = time_to_touchdown(h, hdot, g)
         v_td = vel - np.array([0.0, 0.0, g * t_td])
         approach = -float(v_td @ rot[:, 2])

@@ -35,7 +35,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from core import messages
+from core import heap, messages
 from core.errors import CoreError
 from core.params import Robot, load_robot
 from lowlevel.config import LowlevelConfig, load_lowlevel_config
@@ -312,6 +312,7 @@ class Harness:
 
     def run(self) -> RunResult:
         """Run the scenario to its duration or a fall; the log, the series and the metrics."""
+        heap.keep_freed_memory()  # the MPC's measured solve times as in the service (core.heap)
         sc = self.scenario
         init = sc.initial
         n = max(1, round(sc.scenario.duration / self.dt))

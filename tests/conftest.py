@@ -12,6 +12,10 @@ with ``pin_model.model.createData()`` when a test keeps results across calls.
 
 from __future__ import annotations
 
+import core  # noqa: F401  (first: one BLAS thread per process, core/__init__.py, before numpy loads OpenBLAS)
+
+# isort: split
+
 from typing import NamedTuple
 
 import mujoco

@@ -25,6 +25,7 @@ def test_bench_mpc_reports_update_stages_and_kernel_floor() -> None:
     assert {"update_ms", "stages_ms", "kernel_floor_ms", "ratio_to_floor", "N", "sqp_iterations"} <= set(result)
     assert result["N"] == 20 and result["sqp_iterations"] == 2
     assert 0.0 < result["update_ms"]["p50"] <= result["update_ms"]["p99"]
+    assert 0.0 < result["update_paced_ms"]["p50"] <= result["update_paced_ms"]["p99"]
     assert result["ratio_to_floor"] > 1.0  # the floor is part of the update
     assert {"linearize", "discretize", "qp_solve"} <= set(result["stages_ms"])
 

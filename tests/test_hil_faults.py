@@ -2,7 +2,8 @@
 
 The plant (real time, robot held on its stand) runs in its own process
 (:class:`hil.remote.PlantProcess`, a fresh plant per case) and the lowlevel loop over the canopen
-backend in the test's, on 127.0.0.1 — as ``archer hil`` and ``archer lowlevel`` do. The machine
+backend in the test's, on 127.0.0.1 — as ``archer hil`` and ``archer lowlevel`` do. The IMU faults
+run on both VN-100 transports (the pty and serial over TCP) and must give the same reactions. The machine
 may be loaded: every detector not under test is relaxed, so the first fault is the one the
 injection causes; waits are bounded by a deadline.
 """
@@ -78,12 +79,19 @@ CASES = [
 ]
 
 
+#: The IMU faults, checked on the TCP transport too (:func:`test_imu_faults_over_tcp_give_the_same_reaction`).
+IMU_CASES = [case for case in CASES if case[0].kind.startswith("imu_")]
+
+
 class Rig:
-    def __init__(self, robot: Robot, plant: PlantProcess, tmp_path: Path, settings: dict[str, object]) -> None:
+    def __init__(
+        self, robot: Robot, plant: PlantProcess, tmp_path: Path, settings: dict[str, object], transport: str = "pty"
+    ) -> None:
         self.mocap = MocapBuffer()
         self.plant = plant
         plant.on_mocap = lambda p, lat, t: self.mocap.push(p, lat)
-        info = plant.open(load_hil_config(overrides=['hil.plant.stand="always"']), imu_link=str(tmp_path / "imu"))
+        hil_config = load_hil_config(overrides=['hil.plant.stand="always"', f'hil.imu.transport="{transport}"'])
+        info = plant.open(hil_config, imu_link=str(tmp_path / "imu"))  # tcp: info.imu_link is the socket:// URL
         options = {**RELAXED, **settings}
         overrides = [f"canopen.bus.port={info.port}", f"canopen.imu.path={info.imu_link}"]
         overrides += [f"canopen.{k}={v}" for k, v in options.items()]
@@ -116,8 +124,8 @@ def plant_process() -> Iterator[PlantProcess]:
 def make_rig(robot: Robot, tmp_path: Path, plant_process: PlantProcess) -> Iterator[object]:
     rigs: list[Rig] = []
 
-    def make(settings: dict[str, object]) -> Rig:
-        rigs.append(Rig(robot, plant_process, tmp_path, settings))
+    def make(settings: dict[str, object], transport: str = "pty") -> Rig:
+        rigs.append(Rig(robot, plant_process, tmp_path, settings, transport))
         return rigs[-1]
 
     yield make
@@ -133,7 +141,21 @@ def _armed(rig: Rig) -> bool:
 def test_injected_fault_gives_the_documented_reaction(
     make_rig: object, spec: FaultSpec, settings: dict[str, object], code: str | None
 ) -> None:
-    rig: Rig = make_rig(settings)  # type: ignore[operator]
+    check_reaction(make_rig(settings), spec, code)  # type: ignore[operator]
+
+
+@pytest.mark.parametrize(("spec", "settings", "code"), IMU_CASES, ids=lambda v: getattr(v, "kind", None))
+def test_imu_faults_over_tcp_give_the_same_reaction(
+    make_rig: object, spec: FaultSpec, settings: dict[str, object], code: str | None
+) -> None:
+    rig: Rig = make_rig(settings, "tcp")  # type: ignore[operator]
+    assert rig.backend.config.imu.path.startswith("socket://127.0.0.1:")
+    check_reaction(rig, spec, code)
+
+
+def check_reaction(rig: Rig, spec: FaultSpec, code: str | None) -> None:
+    """Arm, inject ``spec``; ``code`` None: still ARMED with the drives enabled after it; else the first
+    FAULT is ``code`` (one of ``a|b``) and the drives leave OPERATION ENABLED with no torque."""
     rig.loop.start()
     assert rig.run_until(lambda: _armed(rig) and rig.mocap.received > 3)
     assert rig.plant.inject(spec)

@@ -15,7 +15,7 @@ from core import so3
 from core.errors import ConfigError
 from core.messages import MpcStats, Plan
 from core.params import load_robot
-from service import chart, dynamics
+from service import chart, dynamics, linearize
 from service.config import MpcConfig, OsqpConfig, load_mpc_config
 from service.mpc import Mpc, MpcError, MpcResult, shift_plan
 from service.qp import QpProblem, QpSolver, solve_once
@@ -339,3 +339,35 @@ def test_momentum_wheel_and_foot_weights_enter_the_stage_cost() -> None:
     for node in range(m.n):
         np.testing.assert_allclose(Q[node, 13:20, 13:20], expected, atol=1e-12)
     np.testing.assert_allclose(Q[:, 6:10, :], 0.0, atol=0.0)  # θ and ℓ carry no weight
+
+
+def test_rollout_derivatives_and_knot_impact_maps_equal_the_separate_calls() -> None:
+    """The rollout that also returns Pinocchio's derivatives steps exactly like the plain one, and
+    they equal linearize_nodes' own calls; an impact's configuration is its next knot's, so the
+    impact maps from the knots' chart data equal linearize_impacts at the pre-impact state."""
+    m = Mpc(ROBOT, CONFIG)
+    state = tilted(0.05, position=(0.0, 0.0, 0.40), velocity=(0.0, 0.0, -1.0))
+    h = m.prepare(state, HoldReference((0.0, 0.0)))
+    inputs = np.random.default_rng(4).normal(size=(CONFIG.horizon, 3))
+    plain = m.rollout(h.q0, h.v0, inputs, h.forces, h.sched)
+    roll = m.rollout(h.q0, h.v0, inputs, h.forces, h.sched, derivatives=True)
+    assert roll.derivatives is not None and plain.derivatives is None
+    np.testing.assert_allclose(roll.qs, plain.qs, rtol=0.0, atol=1e-12)
+    np.testing.assert_allclose(roll.vs, plain.vs, rtol=0.0, atol=1e-9)
+    n = CONFIG.horizon
+    point = m._linearize(roll, inputs, h.forces, h.sched, h.bases)[5]
+    expected = linearize.node_derivatives(m.rm, h.sched.modes[:n], roll.qs[:n], roll.vs[:n], point.taus)
+    for name in ("acc", "da_dq", "da_dv", "da_dtau"):
+        np.testing.assert_allclose(getattr(roll.derivatives, name), getattr(expected, name), rtol=1e-12, atol=1e-9)
+    assert len(roll.pre) == 2  # touchdown and lift-off inside the horizon
+    steps = sorted(roll.pre)
+    kinds = [str(h.sched.impacts[k]) for k in steps]
+    q_pre = np.array([roll.pre[k][0] for k in steps])
+    v_pre = np.array([roll.pre[k][1] for k in steps])
+    np.testing.assert_array_equal(q_pre, roll.qs[np.array(steps) + 1])
+    z0s, rots = m.charts(roll.qs, roll.vs, h.bases)
+    after = np.array(steps) + 1
+    from_knots = linearize.impact_maps(m.rm, kinds, q_pre, v_pre, z0s[after, 0:10], rots[after])
+    direct = linearize.linearize_impacts(m.rm, kinds, q_pre, v_pre, h.bases[steps])
+    for a, b in zip(from_knots, direct, strict=True):
+        np.testing.assert_allclose(a, b, rtol=0.0, atol=1e-12)

@@ -8,7 +8,17 @@ import numpy as np
 import pytest
 
 from service.config import OsqpConfig
-from service.qp import WHEEL_RATE_SLICE, QpBuilder, QpError, QpProblem, QpSolver, build_qp, solve_once
+from service.qp import (
+    WHEEL_RATE_SLICE,
+    QpBuilder,
+    QpError,
+    QpProblem,
+    QpSolver,
+    RowSplit,
+    ScreenedQpSolver,
+    build_qp,
+    solve_once,
+)
 
 N, NZ, NU = 20, 20, 3
 WHEEL = 2.0
@@ -161,3 +171,38 @@ def test_shape_errors_name_the_argument() -> None:
         build_qp("condensed", **sysd)
     with pytest.raises(QpError, match="formulation"):
         QpBuilder("dense", N)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("formulation", ["condensed", "sparse"])
+def test_row_split_gives_the_top_rows_and_the_product_of_the_rest(formulation: str) -> None:
+    builder = QpBuilder(formulation, N)  # type: ignore[arg-type]
+    prob = builder.build(**random_system(3))
+    m = builder.wheel_rows_start
+    split = RowSplit(prob.A_csc, m)
+    dense = prob.A.toarray()
+    np.testing.assert_array_equal(split.top(prob.A_csc).matrix().toarray(), dense[:m])
+    x = np.random.default_rng(1).normal(size=dense.shape[1])
+    np.testing.assert_allclose(split.bottom_product(prob.A_csc, x), dense[m:] @ x, rtol=1e-13, atol=1e-13)
+
+
+@pytest.mark.parametrize("formulation", ["condensed", "sparse"])
+def test_screened_solver_skips_inactive_wheel_rows_and_solves_the_full_qp_when_one_is_active(
+    formulation: str,
+) -> None:
+    builder = QpBuilder(formulation, N)  # type: ignore[arg-type]
+    m = builder.wheel_rows_start
+    loose = random_system(8)
+    loose["wheel_lo"], loose["wheel_hi"] = loose["wheel_lo"] * 1e3, loose["wheel_hi"] * 1e3
+    for sysd, screened in ((loose, True), (random_system(8), False)):  # seed 8: wheel rows active at ±2
+        prob = builder.build(**sysd)
+        solver = ScreenedQpSolver(TIGHT, m)
+        sol = solver.solve(prob)
+        full = solve_once(prob, TIGHT)
+        assert sol.ok and sol.screened is screened and solver.full_solves == (0 if screened else 1)
+        np.testing.assert_allclose(sol.x, full.x, atol=1e-6)
+        assert sol.y.shape == full.y.shape
+        if screened:
+            np.testing.assert_array_equal(sol.y[m:], 0.0)
+        else:
+            w = rollout(sysd, builder.inputs(sol.x))[1:, WHEEL_RATE_SLICE]
+            assert np.max(np.abs(w)) > WHEEL - 1e-4 and np.all(np.abs(w) <= WHEEL + 1e-6)

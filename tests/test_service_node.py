@@ -98,3 +98,60 @@ def test_a_failing_update_is_reported_and_the_service_keeps_planning(
         assert errors and "injected solver failure" in errors[0].status and errors[0].flagged
         assert node.counts["update_errors"] == 1
         assert plans[0].state_seq > errors[0].state_seq
+
+
+def test_callbacks_never_wait_for_a_running_update_and_set_params_applies_at_the_next(
+    robot: Robot, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A state, a set_params request and its reply all go through while an update is stuck in
+    its solve; the new weight is in force from the next update on, not mid-solve."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(endpoint=endpoint) as client, open_session(endpoint=endpoint) as service_session:
+        node = ServiceNode(robot, load_mpc_config(), load_service_settings(), service_session, robot_id=ROBOT_ID)
+        real_update = node.mpc.update
+        in_update, release = threading.Event(), threading.Event()
+        weights_seen: list[float] = []
+
+        def slow_update(state: Any, reference: Any) -> Any:
+            weights_seen.append(node.mpc.config.weights.position)
+            in_update.set()
+            release.wait(timeout=30.0)
+            return real_update(state, reference)
+
+        monkeypatch.setattr(node.mpc, "update", slow_update)
+        thread = threading.Thread(target=node.run, kwargs={"duration": 60.0}, daemon=True)
+        thread.start()
+        pub = client.declare_publisher(topics.key(ROBOT_ID, "state"))
+        try:
+            seq = 0
+            while not in_update.is_set() and seq < 3000:
+                seq += 1
+                pub.put(messages.encode(_state(seq, 0.005 * seq)))
+                time.sleep(0.01)
+            assert in_update.is_set(), "the service never started an update"
+            pub.put(messages.encode(_state(10_000, 100.0)))  # arrives mid-solve
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline and (node._state is None or node._state.seq != 10_000):
+                time.sleep(0.01)
+            assert node._state is not None and node._state.seq == 10_000, "the state callback waited"
+            old = node.mpc.config.weights.position
+            request = messages.CommandRequest(params={"weights.position": old + 1.0}, operator="test")
+            replies = list(
+                client.get(topics.cmd_key(ROBOT_ID, "set_params"), payload=messages.encode(request), timeout=5.0)
+            )
+            assert replies and replies[0].ok is not None, "no set_params reply while the update ran"
+            reply = messages.decode(replies[0].ok.payload.to_bytes(), messages.CommandReply)
+            assert reply.ok, reply.error
+            assert node.mpc.config.weights.position == old  # not applied mid-solve
+            release.set()
+            deadline = time.monotonic() + 20.0
+            while time.monotonic() < deadline and old + 1.0 not in weights_seen:
+                seq += 1
+                pub.put(messages.encode(_state(20_000 + seq, 100.0 + 0.01 * seq)))
+                time.sleep(0.01)
+            assert weights_seen[0] == old and old + 1.0 in weights_seen
+        finally:
+            release.set()
+            node.stop()
+            thread.join(timeout=10.0)
+            node.close()

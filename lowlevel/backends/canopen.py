@@ -92,7 +92,7 @@ from lowlevel.drivers.cia402 import (
 )
 from lowlevel.drivers.errors import FrameError
 from lowlevel.drivers.socketcand import SocketcandBus
-from lowlevel.drivers.vn100 import Vn100Reader
+from lowlevel.drivers.vn100 import Vn100ConnectionError, Vn100Reader, is_socket_url
 from lowlevel.errors import LowlevelError
 
 FloatArray = npt.NDArray[np.float64]
@@ -117,6 +117,8 @@ EMCY_NAMES = {
 LOCKSTEP_TPDO_WAIT = 5.0
 #: SocketCAN error class bit of a bus-off.
 CAN_ERR_BUSOFF = 0x040
+#: s between connection attempts to a ``socket://`` VN-100 server that refused (within ``imu.wait``).
+IMU_CONNECT_RETRY_S = 0.05
 
 
 # --------------------------------------------------------------------------- pure helpers
@@ -576,20 +578,25 @@ class CanopenBackend:
             tpdo3.save()
 
     def _open_imu(self) -> None:
+        """Open the VN-100 (a device, or a ``socket://`` server) and wait for its first packet, all
+        within ``imu.wait`` s, keeping the master heartbeat going; :class:`LowlevelError` otherwise."""
         cfg = self.config.imu
         deadline = time.monotonic() + cfg.wait
-        while not Path(cfg.path).exists():
-            if time.monotonic() > deadline:
+        if is_socket_url(cfg.path):
+            self._imu = self._connect_imu(deadline)
+        else:
+            while not Path(cfg.path).exists():
+                if time.monotonic() > deadline:
+                    self.close()
+                    raise LowlevelError(f"canopen: IMU port {cfg.path} does not exist (waited {cfg.wait:g} s)")
+                self._beat_if_due()
+                time.sleep(0.002)
+            try:
+                self._imu = Vn100Reader(cfg.path, cfg.baudrate, timeout=0.0)
+            except OSError as exc:
                 self.close()
-                raise LowlevelError(f"canopen: IMU port {cfg.path} does not exist (waited {cfg.wait:g} s)")
-            self._beat_if_due()
-            time.sleep(0.002)
-        try:
-            self._imu = Vn100Reader(cfg.path, cfg.baudrate, timeout=0.0)
-        except OSError as exc:
-            self.close()
-            raise LowlevelError(f"canopen: cannot open the IMU port {cfg.path}: {exc}") from exc
-        while not self._imu.poll():
+                raise LowlevelError(f"canopen: cannot open the IMU port {cfg.path}: {exc}") from exc
+        while not self._poll_first_imu():
             if time.monotonic() > deadline:
                 self.close()
                 raise LowlevelError(f"canopen: no VN-100 packet on {cfg.path} within {cfg.wait:g} s")
@@ -599,6 +606,37 @@ class CanopenBackend:
                 self._beat_if_due()
             time.sleep(0.002)
         self._imu_t = None
+
+    def _connect_imu(self, deadline: float) -> Vn100Reader:
+        """Connect to the ``socket://`` VN-100 server, retrying every :data:`IMU_CONNECT_RETRY_S` until
+        ``deadline`` (``time.monotonic()`` s): ``archer up`` starts the HIL first, but it may not
+        listen yet. A refusal past the deadline is a :class:`LowlevelError` saying to start ``archer hil``."""
+        cfg = self.config.imu
+        next_try = 0.0
+        while True:
+            now = time.monotonic()
+            if now >= next_try:
+                try:
+                    return Vn100Reader(cfg.path, cfg.baudrate, timeout=0.0)
+                except Vn100ConnectionError as exc:
+                    if now > deadline:
+                        self.close()
+                        raise LowlevelError(f"canopen: {exc} (retried for {cfg.wait:g} s)") from exc
+                next_try = now + IMU_CONNECT_RETRY_S
+            self._beat_if_due()
+            time.sleep(0.002)
+
+    def _poll_first_imu(self) -> bool:
+        """Whether the first VN-100 packet has arrived; a port closed meanwhile is a :class:`LowlevelError`
+        (over TCP: the HIL serves one lowlevel at a time and closes a second one's connection)."""
+        assert self._imu is not None
+        try:
+            return bool(self._imu.poll())
+        except OSError as exc:
+            path = self.config.imu.path
+            self.close()
+            hint = " (the HIL serves one lowlevel at a time: is another one connected?)" if is_socket_url(path) else ""
+            raise LowlevelError(f"canopen: the IMU port {path} closed before the first packet: {exc}{hint}") from exc
 
     # ------------------------------------------------------------------ the cycle
 

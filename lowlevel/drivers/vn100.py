@@ -11,20 +11,27 @@ writes — and that the robot's VN-100 is configured for — selects TimeStartup
 Quaternion (bit 4, 4 × f32 x, y, z, w — scalar LAST) and AngularRate (bit 5, 3 × f32 body
 rad/s): 42 bytes. Decoded samples carry the quaternion as ``quat_wxyz`` (scalar first, the
 project convention).
+
+:class:`Vn100Reader` opens either a serial device (the robot's UART, the HIL's pty) or a
+serial-over-TCP server given as ``socket://host:port`` (what a lab's ser2net serves, and the
+HIL's ``tcp`` transport), both through pyserial (``serial.serial_for_url``): the same parser
+and reader run on either.
 """
 
 from __future__ import annotations
 
 import binascii
+import select
 import struct
 import threading
 import time
+import urllib.parse
 from dataclasses import dataclass, field
 
 import numpy as np
 import serial
 
-from lowlevel.drivers.errors import Vn100Error
+from lowlevel.drivers.errors import DriverError, Vn100Error
 
 SYNC_BYTE = 0xFA
 COMMON_GROUP = 0x01
@@ -54,6 +61,13 @@ FIELD_QUATERNION = 4
 FIELD_ANGULAR_RATE = 5
 #: The field mask :func:`encode_vn100` writes: TimeStartup | Quaternion | AngularRate.
 DEFAULT_FIELDS = (1 << FIELD_TIME_STARTUP) | (1 << FIELD_QUATERNION) | (1 << FIELD_ANGULAR_RATE)
+
+#: Scheme of a serial-over-TCP port (pyserial's ``socket://`` URL handler, e.g. a ser2net server).
+SOCKET_SCHEME = "socket"
+#: Bytes asked of a socket port per ``recv`` (100 packets of 42 bytes after a stall: a few reads).
+SOCKET_READ_CHUNK = 4096
+#: Most ``recv`` calls per poll (the rest waits for the next poll).
+SOCKET_MAX_READS = 16
 
 _HEADER = struct.Struct("<BBH")
 _CRC = struct.Struct(">H")
@@ -207,16 +221,75 @@ class Vn100Parser:
         return samples
 
 
+class Vn100ConnectionError(DriverError, ConnectionError):
+    """A ``socket://`` VN-100 port could not be connected (refused, unreachable, timed out)."""
+
+
+def is_socket_url(path: str) -> bool:
+    """Whether ``path`` names a serial-over-TCP port (``socket://…``) rather than a device."""
+    return path.startswith(f"{SOCKET_SCHEME}://")
+
+
+def parse_socket_url(url: str) -> tuple[str, int]:
+    """``(host, port)`` of ``socket://host:port``; :class:`Vn100Error` for anything else.
+
+    Only the bare form is accepted (no path, no pyserial ``?logging=`` options): the HIL's
+    ``tcp`` transport and a ser2net server both take exactly that.
+    """
+    form = "expected socket://HOST:PORT (e.g. socket://127.0.0.1:29537)"
+    parts = urllib.parse.urlsplit(url)
+    if parts.scheme != SOCKET_SCHEME or parts.path or parts.query or parts.fragment or parts.username:
+        raise Vn100Error(f"VN-100 port {url!r}: {form}")
+    try:
+        port = parts.port
+    except ValueError:
+        raise Vn100Error(f"VN-100 port {url!r}: port outside 1..65535; {form}") from None
+    if not parts.hostname or port is None or not 1 <= port <= 65535:
+        raise Vn100Error(f"VN-100 port {url!r}: {form}")
+    return parts.hostname, port
+
+
+def open_vn100_port(path: str, baudrate: int = BAUDRATE, timeout: float = 0.01) -> serial.SerialBase:
+    """The pyserial port of ``path``: a device (``timeout`` s per blocking read) or ``socket://host:port``.
+
+    A socket port is opened non-blocking (timeout 0; :class:`Vn100Reader` waits with ``select``
+    itself) and the baud rate is ignored, as on any serial-over-TCP link.
+
+    Raises:
+        Vn100Error: ``path`` looks like a URL but is not ``socket://host:port``.
+        Vn100ConnectionError: nothing accepted the TCP connection (start the server: ``archer hil``).
+        serial.SerialException: the device could not be opened (an ``OSError``).
+    """
+    if "://" not in path:
+        return serial.Serial(path, baudrate, timeout=timeout)
+    host, port = parse_socket_url(path)
+    try:
+        return serial.serial_for_url(f"{SOCKET_SCHEME}://{host}:{port}", baudrate=baudrate, timeout=0.0)
+    except serial.SerialException as exc:
+        cause = exc.__context__
+        if isinstance(cause, ConnectionRefusedError):
+            raise Vn100ConnectionError(
+                f"VN-100 port {path}: connection refused, nothing listens on {host}:{port} "
+                '(start `archer hil` with hil.imu.transport = "tcp" on that port, configs/hil.toml)'
+            ) from exc
+        raise Vn100ConnectionError(f"VN-100 port {path}: cannot connect: {cause or exc}") from exc
+
+
 class Vn100Reader:
-    """Reads a VN-100 on a serial port (pyserial; a pty works) and keeps the latest sample.
+    """Reads a VN-100 on a serial port (pyserial; a pty works) or a ``socket://host:port``
+    serial-over-TCP server (:func:`open_vn100_port`) and keeps the latest sample.
 
     :meth:`poll` is non-blocking (reads what the port has); :meth:`start` runs a reader thread
     that blocks on the port with ``timeout`` s. :meth:`latest` returns the last sample and the
-    ``time.monotonic()`` at which it was read.
+    ``time.monotonic()`` at which it was read. A socket whose server closed it raises
+    ``serial.SerialException`` (an ``OSError``) from :meth:`poll` / :meth:`read`, like a vanished device.
     """
 
     def __init__(self, path: str, baudrate: int = BAUDRATE, timeout: float = 0.01):
-        self._port = serial.Serial(path, baudrate, timeout=timeout)
+        self.path = path
+        self.timeout = timeout
+        self._socket = is_socket_url(path)
+        self._port = open_vn100_port(path, baudrate, timeout)
         self._port.reset_input_buffer()  # what queued before the open is stale (the HIL's pty: up to ~1.5 s)
         self.parser = Vn100Parser()
         self._lock = threading.Lock()
@@ -226,13 +299,25 @@ class Vn100Reader:
 
     def poll(self) -> list[Vn100Sample]:
         """Decode whatever bytes are waiting on the port (never blocks)."""
+        if self._socket:
+            return self._consume(self._read_socket())
         waiting = self._port.in_waiting
         return self._consume(self._port.read(waiting) if waiting else b"")
 
     def read(self) -> list[Vn100Sample]:
         """Block up to the port timeout for at least one byte, then decode what is waiting."""
+        if self._socket:
+            readable, _, _ = select.select([self._port.fileno()], [], [], self.timeout)
+            return self._consume(self._read_socket() if readable else b"")
         data = self._port.read(max(1, self._port.in_waiting))
         return self._consume(data)
+
+    def _read_socket(self) -> bytes:
+        """What the socket port holds now (non-blocking; pyserial's ``in_waiting`` only says 0 or 1)."""
+        chunks = [self._port.read(SOCKET_READ_CHUNK)]
+        while len(chunks[-1]) == SOCKET_READ_CHUNK and len(chunks) < SOCKET_MAX_READS:
+            chunks.append(self._port.read(SOCKET_READ_CHUNK))
+        return b"".join(chunks)
 
     def _consume(self, data: bytes) -> list[Vn100Sample]:
         samples = self.parser.feed(data) if data else []
