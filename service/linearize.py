@@ -38,7 +38,14 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from service.chart import chart_jacobians, chart_xi_batch, rotation_batch, skew_batch, z_from_qv
+from service.chart import (
+    chart_jacobians,
+    chart_xi_batch,
+    right_jacobian_coefficients,
+    rotation_batch,
+    skew_batch,
+    z_from_qv,
+)
 from service.errors import ModelError
 from service.model import FLIGHT, IMPACTS, TOUCHDOWN, FloatArray, RobotModel, check_mode
 
@@ -99,11 +106,7 @@ def right_jacobian_batch(xi: FloatArray) -> FloatArray:
     ``Jr = I − a(θ) [ξ]× + b(θ) [ξ]×²`` with ``a = (1 − cos θ)/θ²``, ``b = (θ − sin θ)/θ³``
     (Taylor series below 1e-3 rad); equals Pinocchio's ``Jexp3``."""
     t2 = np.einsum("ni,ni->n", xi, xi)
-    theta = np.sqrt(t2)
-    small = theta < 1e-3
-    t = np.where(small, 1.0, theta)
-    a = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(t)) / (t * t))
-    b = np.where(small, 1.0 / 6.0 - t2 / 120.0, (t - np.sin(t)) / (t * t * t))
+    _, a, b = right_jacobian_coefficients(t2)
     sk = skew_batch(xi)
     out = b[:, None, None] * (xi[:, :, None] * xi[:, None, :]) - a[:, None, None] * sk
     out.reshape(-1, 9)[:, ::4] += (1.0 - b * t2)[:, None]  # the diagonal (a view)

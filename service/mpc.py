@@ -621,7 +621,7 @@ class Mpc:
         else:
             A, B, f = linearize.linearize_nodes(rm, modes, roll.qs[:n], roll.vs[:n], taus, z0s[:n, 3:6], rots[:n])
         impacts = {k: (str(sched.impacts[k]), qv[0], qv[1]) for k, qv in roll.pre.items()}
-        point = LinearizationPoint(sched.modes, roll.qs.copy(), roll.vs.copy(), taus, impacts)
+        point = LinearizationPoint(sched.modes, roll.qs, roll.vs, taus, impacts)  # a rollout is never modified
         return A, B, f, z0s, rots, point
 
     def _compose_impacts_and_charts(
