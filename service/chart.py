@@ -161,8 +161,8 @@ def dexp_inv_and_derivative(xi: FloatArray, omega: FloatArray) -> tuple[FloatArr
     xi = np.asarray(xi, dtype=float)
     omega = np.asarray(omega, dtype=float)
     n = xi.shape[0]
-    t2 = np.einsum("ni,ni->n", xi, xi)
-    xw = np.einsum("ni,ni->n", xi, omega)
+    t2 = np.vecdot(xi, xi)
+    xw = np.vecdot(xi, omega)
     c, dc = _c_and_dc_over_theta_batch(np.sqrt(t2))
     cxi = c[:, None] * xi
     h = dc[:, None] * (xi * xw[:, None] - omega * t2[:, None]) - 2.0 * c[:, None] * omega
@@ -198,8 +198,8 @@ def chart_jacobians(xi: FloatArray, omega: FloatArray) -> tuple[FloatArray, Floa
     (Taylor series below 1e-3 rad), Jr⁻¹ and D as in :func:`dexp_inv_and_derivative`.
     """
     n = xi.shape[0]
-    t2 = np.einsum("ni,ni->n", xi, xi)
-    xw = np.einsum("ni,ni->n", xi, omega)
+    t2 = np.vecdot(xi, xi)
+    xw = np.vecdot(xi, omega)
     theta, a, b = right_jacobian_coefficients(t2)
     c, dc = _c_and_dc_over_theta_batch(theta)
     outer = xi[:, :, None] * xi[:, None, :]
@@ -238,7 +238,7 @@ def chart_xi_batch(quat_xyzw: FloatArray, quat_base_wxyz: FloatArray) -> FloatAr
     rel *= np.where(rel[:, :1] < 0.0, -1.0, 1.0)  # w ≥ 0 hemisphere
     w = rel[:, 0]
     vec = rel[:, 1:4]
-    norm = np.sqrt(np.einsum("ni,ni->n", vec, vec))
+    norm = np.sqrt(np.vecdot(vec, vec))
     k = 2.0 * np.arctan2(norm, w) / np.where(norm < 1e-6, 1.0, norm)
     tiny = norm < 1e-6
     if tiny.any():
@@ -254,7 +254,7 @@ def rotation_batch(quat_xyzw: FloatArray) -> FloatArray:
     w = quat_xyzw[:, 3]
     out = 2.0 * vec[:, :, None] * vec[:, None, :]
     out += ((2.0 * w)[:, None] * vec @ _SKEW_BASIS).reshape(-1, 3, 3)
-    out.reshape(-1, 9)[:, ::4] += (w * w - np.einsum("ni,ni->n", vec, vec))[:, None]  # the diagonal (a view)
+    out.reshape(-1, 9)[:, ::4] += (w * w - np.vecdot(vec, vec))[:, None]  # the diagonal (a view)
     return out
 
 

@@ -62,7 +62,7 @@ def expm_batch(x: FloatArray) -> FloatArray:
     np.matmul(p[1], x, out=p[2])
     np.matmul(p[1], p[1], out=p[3])
     flat = p.reshape(4, n, m * m)
-    norms = np.sqrt(np.einsum("pnk,pnk->pn", flat[1:], flat[1:]))  # ‖X²‖_F, ‖X³‖_F, ‖X⁴‖_F
+    norms = np.sqrt(np.vecdot(flat[1:], flat[1:]))  # ‖X²‖_F, ‖X³‖_F, ‖X⁴‖_F
     d2, d3, d4 = np.sqrt(norms[0]), np.cbrt(norms[1]), np.sqrt(np.sqrt(norms[2]))
     alpha = float(np.max(np.minimum(np.maximum(d2, d3), np.maximum(d3, d4)), initial=0.0))
     s = max(0, math.ceil(math.log2(alpha / THETA_16))) if alpha > 0.0 else 0
@@ -121,7 +121,7 @@ def discretize(
     if not np.all(dt > 0.0):
         raise ModelError(f"discretize: every dt must be > 0 s, got {dt}")
     if method == "euler":
-        c = f - np.einsum("nij,nj->ni", A, z0) - np.einsum("nij,nj->ni", B, u0)
+        c = f - np.matvec(A, z0) - np.matvec(B, u0)
         h = dt[:, None, None]
         return np.eye(nz) + A * h, B * h, c * dt[:, None]
     Ad, Bd, cd = discretize_expm(A, B, f, z0, u0, dt)
@@ -135,7 +135,7 @@ def discretize_expm(
     float arrays of the documented shapes; ``(A_d, B_d, c_d)`` are views into one exponential."""
     n, nz, _ = A.shape
     nu = B.shape[2]
-    c = f - np.einsum("nij,nj->ni", A, z0) - np.einsum("nij,nj->ni", B, u0)
+    c = f - np.matvec(A, z0) - np.matvec(B, u0)
     h = dt[:, None, None]
     m = np.zeros((n, nz + nu + 1, nz + nu + 1))
     np.multiply(A, h, out=m[:, :nz, :nz])

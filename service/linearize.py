@@ -91,7 +91,7 @@ def linearize_modes(
     u = _stack(u, (n, 3), "u")
     ff = _stack(foot_force_n, (n,), "foot_force_n")
     qb = _stack(quat_base_wxyz, (n, 4), "quat_base_wxyz")
-    norm2 = np.einsum("ni,ni->n", qb, qb)
+    norm2 = np.vecdot(qb, qb)
     if np.any(np.abs(norm2 - 1.0) > 2e-6):
         raise ModelError(f"linearize_modes: every quat_base_wxyz must be a unit quaternion, got {qb}")
     qb = qb / np.sqrt(norm2)[:, None]
@@ -105,7 +105,7 @@ def right_jacobian_batch(xi: FloatArray) -> FloatArray:
     """Jr(ξ) (n, 3, 3) for a stack of rotation vectors (n, 3):
     ``Jr = I − a(θ) [ξ]× + b(θ) [ξ]×²`` with ``a = (1 − cos θ)/θ²``, ``b = (θ − sin θ)/θ³``
     (Taylor series below 1e-3 rad); equals Pinocchio's ``Jexp3``."""
-    t2 = np.einsum("ni,ni->n", xi, xi)
+    t2 = np.vecdot(xi, xi)
     _, a, b = right_jacobian_coefficients(t2)
     sk = skew_batch(xi)
     out = b[:, None, None] * (xi[:, :, None] * xi[:, None, :]) - a[:, None, None] * sk
@@ -208,8 +208,8 @@ def assemble_nodes(
     B[:, 10:20] = da_dtau[:, perm][:, :, rm.wheel_v]
 
     f = np.empty((n, 20))
-    f[:, 0:3] = np.einsum("nij,nj->ni", rot, v_lin)
-    f[:, 3:6] = np.einsum("nij,nj->ni", jinv, omega)
+    f[:, 0:3] = np.matvec(rot, v_lin)
+    f[:, 3:6] = np.matvec(jinv, omega)
     f[:, 6:10] = v[:, perm[6:10]]
     f[:, 10:20] = acc[:, perm]
     return A, B, f

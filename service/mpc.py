@@ -569,7 +569,7 @@ class Mpc:
             residuals = (sol.primal_residual, sol.dual_residual)
             if not sol.ok:
                 break
-            candidate = np.clip(self.builder.inputs(sol.x), -self.u_max, self.u_max)
+            candidate = np.minimum(np.maximum(self.builder.inputs(sol.x), -self.u_max), self.u_max)
 
             tic = time.perf_counter()
             last_pass = sqp_pass == cfg.sqp_iterations - 1
@@ -652,7 +652,7 @@ class Mpc:
                 J, z_plus, z_pre = linearize.linearize_impacts(rm, kinds, q_pre, v_pre, bases[steps])
             Ad[steps] = J @ Ad[steps]
             Bd[steps] = J @ Bd[steps]
-            cd[steps] = np.einsum("nij,nj->ni", J, cd[steps] - z_pre) + z_plus
+            cd[steps] = np.matvec(J, cd[steps] - z_pre) + z_plus
         if self.config.chart == "single" or sel.size == 0:
             return
         # knot k+1 in chart k, on the branch continuous with knot k's coordinate z0s[k] (the
@@ -663,7 +663,7 @@ class Mpc:
         T = jinv_b @ np.array([pin.Jexp3(x) for x in xi_a])
         Ad[sel, 3:6] = T @ Ad[sel, 3:6]
         Bd[sel, 3:6] = T @ Bd[sel, 3:6]
-        cd[sel, 3:6] = np.einsum("nij,nj->ni", T, cd[sel, 3:6] - xi_a) + xi_b
+        cd[sel, 3:6] = np.matvec(T, cd[sel, 3:6] - xi_a) + xi_b
 
     def stage_cost_static(
         self, pos_ref: np.ndarray, quat_ref: np.ndarray, omega_ref: np.ndarray, bases: np.ndarray, k: np.ndarray
@@ -690,7 +690,7 @@ class Mpc:
         r = rots[1:]
         rt = r.transpose(0, 2, 1)
         Q[:, 10:13, 10:13] = rt @ self._w_vel @ r
-        z_ref[:, 10:13] = np.einsum("nij,nj->ni", rt, h.vel_ref[1:])
+        z_ref[:, 10:13] = np.matvec(rt, h.vel_ref[1:])
         return Q, z_ref
 
     @staticmethod
@@ -705,10 +705,10 @@ class Mpc:
         qb = Q[:, 13:20, 13:20].copy()
         Q[:, 13:20, 13:20] += qh
         rv = z_ref[:, 13:20]
-        moving = np.flatnonzero(np.any(rv != 0.0, axis=1))
+        moving = np.flatnonzero((rv != 0.0).any(axis=1))
         if moving.size:
-            rhs = np.einsum("nij,nj->ni", qb[moving], rv[moving])
-            z_ref[moving, 13:20] = np.einsum("nij,nj->ni", np.linalg.pinv(Q[moving, 13:20, 13:20]), rhs)
+            rhs = np.matvec(qb[moving], rv[moving])
+            z_ref[moving, 13:20] = np.matvec(np.linalg.pinv(Q[moving, 13:20, 13:20]), rhs)
 
     # ------------------------------------------------------------------ results
 
@@ -726,7 +726,7 @@ class Mpc:
         stages: dict[str, float],
     ) -> MpcResult:
         quats = roll.qs[:, [6, 3, 4, 5]].copy()
-        velocities = np.einsum("nij,nj->ni", chart.rotation_batch(roll.qs[:, 3:7]), roll.vs[:, 0:3])
+        velocities = np.matvec(chart.rotation_batch(roll.qs[:, 3:7]), roll.vs[:, 0:3])
         return MpcResult(
             t=t0,
             times=sched.times.copy(),
