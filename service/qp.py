@@ -644,15 +644,6 @@ class ScreenedQpSolver:
         self._split: RowSplit | None = None
         self.full_solves = 0
 
-    @property
-    def setups(self) -> int:
-        return self.relaxed.setups + self.full.setups
-
-    def reset(self) -> None:
-        """Forget both factorizations and warm starts."""
-        self.relaxed.reset()
-        self.full.reset()
-
     def _row_split(self, a: CscArrays) -> RowSplit:
         split = self._split
         if split is None or not _same(split.pattern, a) or split.m != self.first_screened:
