@@ -34,8 +34,8 @@ an unboosted flight) and a tilt FAULT, so the node keeps them in step:
 1. *Same setpoints.* The wire's decode, then the service's own acceptance rules in the
    service's order: the rate limit (``setpoints.max_rate_hz``, counted from the last
    accepted setpoint, wall clock at arrival) and the workspace box of
-   ``configs/service.toml`` (:func:`setpoint_refusal`, the same test as
-   ``service.node.check_setpoint``; a test holds them equal). A refused setpoint changes
+   ``configs/service.toml`` (:meth:`service.settings.SetpointSettings.refusal`, which
+   the service applies too). A refused setpoint changes
    nothing here either. Undecodable payloads count in ``LowlevelStatus.decode_errors``.
 2. *Same t0.* A trajectory sent with ``t0 = 0`` starts "when it arrives": the service takes
    the ``t`` of the newest state it has received, the node the ``t`` of the newest state it
@@ -104,26 +104,9 @@ EDGE_HISTORY = 16
 
 
 def setpoint_refusal(setpoint: messages.Setpoint, settings: SetpointSettings) -> str | None:
-    """Why the service refuses ``setpoint`` (outside the workspace box), or None when it accepts it.
-
-    The same test as ``service.node.check_setpoint`` (which the lowlevel cannot import: that
-    module imports the MPC, Pinocchio and OSQP); ``tests/test_lowlevel_node.py`` holds the two equal.
-    """
-    x, y = setpoint.position
-    traj = setpoint.trajectory
-    centre = traj.center if traj is not None else (x, y)
-    reach = traj.size if traj is not None and traj.kind in ("square", "lissajous") else 0.0
-    for name, value, (lo, hi) in (
-        ("x", x, settings.workspace_x),
-        ("y", y, settings.workspace_y),
-        ("trajectory x", centre[0] - reach, settings.workspace_x),
-        ("trajectory x", centre[0] + reach, settings.workspace_x),
-        ("trajectory y", centre[1] - reach, settings.workspace_y),
-        ("trajectory y", centre[1] + reach, settings.workspace_y),
-    ):
-        if not lo <= value <= hi:
-            return f"{name} = {value:.3f} m outside the workspace [{lo}, {hi}] m"
-    return None
+    """Why the service refuses ``setpoint`` (outside the workspace box), or None when it accepts it:
+    the service's own test, :meth:`service.settings.SetpointSettings.refusal`."""
+    return settings.refusal(setpoint)
 
 
 #: A :class:`FlipTimer`'s events in their order (a flip without ``height`` has only the turn).

@@ -43,30 +43,7 @@ _LOG = logging.getLogger("archer.service")
 
 def check_setpoint(setpoint: messages.Setpoint, settings: ServiceSettings) -> str | None:
     """Why ``setpoint`` is refused (outside the workspace box), or None when acceptable."""
-    box = settings.setpoints
-    x, y = setpoint.position
-    centre = setpoint.trajectory.center if setpoint.trajectory is not None else (x, y)
-    reach = (
-        setpoint.trajectory.size
-        if setpoint.trajectory is not None
-        and setpoint.trajectory.kind
-        in (
-            "square",
-            "lissajous",
-        )
-        else 0.0
-    )
-    for name, value, (lo, hi) in (
-        ("x", x, box.workspace_x),
-        ("y", y, box.workspace_y),
-        ("trajectory x", centre[0] - reach, box.workspace_x),
-        ("trajectory x", centre[0] + reach, box.workspace_x),
-        ("trajectory y", centre[1] - reach, box.workspace_y),
-        ("trajectory y", centre[1] + reach, box.workspace_y),
-    ):
-        if not lo <= value <= hi:
-            return f"{name} = {value:.3f} m outside the workspace [{lo}, {hi}] m"
-    return None
+    return settings.setpoints.refusal(setpoint)
 
 
 def apply_params(

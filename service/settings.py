@@ -8,7 +8,7 @@ from typing import Annotated
 
 import msgspec
 
-from core import config
+from core import config, messages
 
 Positive = Annotated[float, msgspec.Meta(gt=0.0)]
 
@@ -29,6 +29,26 @@ class SetpointSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
             lo, hi = getattr(self, name)
             if not lo < hi:
                 raise ValueError(f"{name} = [{lo}, {hi}] must have lower < upper")
+
+    def refusal(self, setpoint: messages.Setpoint) -> str | None:
+        """Why ``setpoint`` is outside the workspace box, or None: its position, and for a square or
+        Lissajous trajectory the box of half-size ``size`` about its centre. The service's and the
+        lowlevel's acceptance test (this module imports no MPC, so the lowlevel can use it)."""
+        x, y = setpoint.position
+        traj = setpoint.trajectory
+        centre = traj.center if traj is not None else (x, y)
+        reach = traj.size if traj is not None and traj.kind in ("square", "lissajous") else 0.0
+        for name, value, (lo, hi) in (
+            ("x", x, self.workspace_x),
+            ("y", y, self.workspace_y),
+            ("trajectory x", centre[0] - reach, self.workspace_x),
+            ("trajectory x", centre[0] + reach, self.workspace_x),
+            ("trajectory y", centre[1] - reach, self.workspace_y),
+            ("trajectory y", centre[1] + reach, self.workspace_y),
+        ):
+            if not lo <= value <= hi:
+                return f"{name} = {value:.3f} m outside the workspace [{lo}, {hi}] m"
+        return None
 
 
 class StateSettings(_Frozen, frozen=True, forbid_unknown_fields=True):

@@ -240,7 +240,7 @@ def test_node_options_are_validated(robot: Robot) -> None:
 
 
 def test_setpoint_refusal_is_the_services_check() -> None:
-    """The lowlevel's copy of the service's workspace test (it cannot import service.node) decides the same."""
+    """The lowlevel decides setpoints as the service does (one test, SetpointSettings.refusal, behind both)."""
     from service.node import check_setpoint
     from service.settings import load_service_settings
 
