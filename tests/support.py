@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
-from collections.abc import Iterator
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from deploy.zenoh_session import free_loopback_port
 
@@ -93,3 +100,60 @@ def browser_page(tmp_dir: Path, url: str, viewport: dict[str, int], timeout_ms: 
             yield page
         finally:
             browser.close()
+
+
+class ArcherUp:
+    """``archer up --profile sim`` as a child process on its own Zenoh port, its output in
+    ``tmp_path/up.log``; :meth:`wait` polls a condition and fails the test, with the log's tail
+    (and ``context()``), when the stack exits or the time runs out; :meth:`stop` ends it with
+    Ctrl-C, then SIGTERM, then SIGKILL (each child leads its own session: a SIGKILL of
+    ``archer up`` alone would leave them running)."""
+
+    def __init__(
+        self, tmp_path: Path, *args: str, duration_s: float = 120.0, env: dict[str, str] | None = None
+    ) -> None:
+        self.zenoh_config = zenoh_config_on_port(tmp_path, free_port())
+        self.log_path = tmp_path / "up.log"
+        self.sessions_dir = tmp_path / "sessions"
+        cmd = [sys.executable, "-m", "deploy.cli", "up", "--profile", "sim", "--duration", str(duration_s),
+               "--zenoh-config", str(self.zenoh_config), "--sessions-dir", str(self.sessions_dir), *args]  # fmt: skip
+        full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        with self.log_path.open("w") as log:
+            self.proc = subprocess.Popen(cmd, cwd=ROOT, env=full_env, stdout=log, stderr=subprocess.STDOUT, text=True)
+
+    def output(self) -> str:
+        return self.log_path.read_text()
+
+    def tail(self, chars: int = 3000) -> str:
+        return self.output()[-chars:]
+
+    def wait(
+        self,
+        predicate: Callable[[], bool],
+        timeout: float,
+        what: str,
+        lock: threading.Lock,
+        context: Callable[[], str] = lambda: "",
+    ) -> None:
+        """Poll ``predicate`` (under ``lock``) every 50 ms until it holds."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with lock:
+                if predicate():
+                    return
+            if self.proc.poll() is not None:
+                pytest.fail(f"archer up exited ({self.proc.returncode}) waiting for {what}: {context()}\n{self.tail()}")
+            time.sleep(0.05)
+        pytest.fail(f"timed out after {timeout} s waiting for {what}: {context()}\n{self.tail()}")
+
+    def stop(self) -> int | None:
+        """Ctrl-C (30 s), SIGTERM (15 s), SIGKILL (10 s): the exit code."""
+        for sig, timeout in ((signal.SIGINT, 30.0), (signal.SIGTERM, 15.0), (signal.SIGKILL, 10.0)):
+            if self.proc.poll() is not None:
+                break
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                continue
+        return self.proc.returncode

@@ -17,19 +17,14 @@ duration:
 from __future__ import annotations
 
 import math
-import os
-import signal
-import subprocess
-import sys
 import threading
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from support import CHROMIUM, CHROMIUM_ARGS, free_port, niced_chromium, zenoh_config_on_port
+from support import CHROMIUM, CHROMIUM_ARGS, ArcherUp, free_port, niced_chromium
 
 from core import messages, topics
 from core.so3 import tilt_angle_wxyz
@@ -58,13 +53,12 @@ pytestmark = pytest.mark.skipif(
 class Wire:
     """What the test sees on Zenoh: ground truth, supervisor status, setpoints."""
 
-    def __init__(self, proc: subprocess.Popen[str], log_path: Path) -> None:
+    def __init__(self, up: ArcherUp) -> None:
         self.lock = threading.Lock()
         self.truth: list[messages.Truth] = []
         self.status: list[messages.LowlevelStatus] = []
         self.setpoints: list[messages.Setpoint] = []
-        self._proc = proc
-        self._log = log_path
+        self._up = up
 
     def subscribe(self, session: Any) -> None:
         for name, kind, out in (
@@ -83,31 +77,20 @@ class Wire:
         return on_sample
 
     def wait(self, predicate: Callable[[], bool], timeout: float, what: str) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                if predicate():
-                    return
-            if self._proc.poll() is not None:
-                pytest.fail(f"archer up exited ({self._proc.returncode}) waiting for {what}: {self.summary()}")
-            time.sleep(0.05)
-        pytest.fail(f"timed out after {timeout} s waiting for {what}: {self.summary()}")
+        self._up.wait(predicate, timeout, what, self.lock, self.summary)
 
     def xy(self) -> np.ndarray:
         with self.lock:
             return np.array(self.truth[-1].position[:2])
 
     def summary(self) -> str:
-        """The supervisor's transitions, the latest truth and the end of the stack's log (for a failure)."""
+        """The supervisor's transitions and the latest truth (for a failure; ArcherUp adds the log's tail)."""
         with self.lock:
             changes = [s for i, s in enumerate(self.status) if i == 0 or s.state != self.status[i - 1].state]
             last = self.truth[-1] if self.truth else None
         moves = " → ".join(f"{s.state} ({s.reason})" for s in changes[-8:])
         where = "none" if last is None else f"t = {last.t:.2f} s at {np.round(last.position, 3).tolist()}"
-        return f"supervisor: {moves or 'no status'}; truth: {where}\n{self.tail()}"
-
-    def tail(self) -> str:
-        return self._log.read_text()[-3000:]
+        return f"supervisor: {moves or 'no status'}; truth: {where}"
 
 
 def _floor_to_screen(point_xy: Sequence[float], box: dict[str, float]) -> tuple[float, float]:
@@ -165,42 +148,22 @@ def _open(browser: Any, url: str, viewport: dict[str, int]) -> tuple[Any, Any]:
     return context, page
 
 
-def _stop(proc: subprocess.Popen[str]) -> None:
-    """Ctrl-C, then SIGTERM: `archer up` stops its children (each in its own session, so a SIGKILL of
-    `archer up` alone would leave them running); SIGKILL only as the last resort."""
-    for sig, timeout in ((signal.SIGINT, 30.0), (signal.SIGTERM, 15.0), (signal.SIGKILL, 10.0)):
-        if proc.poll() is not None:
-            return
-        proc.send_signal(sig)
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            continue
-
-
 @pytest.mark.slow
 def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
     from playwright.sync_api import expect, sync_playwright
 
     expect.set_options(timeout=WAIT_MS)
-    config = zenoh_config_on_port(tmp_path, free_port())
     dashboard_port = free_port()
-    log_path = tmp_path / "up.log"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", "ARCHER_OPERATOR_TOKEN": TOKEN}
-    with log_path.open("w") as log:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", "up", "--profile", "sim", "--duration", "240",
-             "--zenoh-config", str(config), "--sessions-dir", str(tmp_path / "sessions"),
-             "--set", f"dashboard.port={dashboard_port}"],
-            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, text=True,
-        )  # fmt: skip
-    wire = Wire(proc, log_path)
+    up = ArcherUp(
+        tmp_path, "--set", f"dashboard.port={dashboard_port}", duration_s=240.0, env={"ARCHER_OPERATOR_TOKEN": TOKEN}
+    )
+    wire = Wire(up)
     url = f"http://127.0.0.1:{dashboard_port}"
     try:
-        with open_session(config) as session, sync_playwright() as pw:
+        with open_session(up.zenoh_config) as session, sync_playwright() as pw:
             wire.subscribe(session)
             wire.wait(lambda: any(s.state == "RUNNING" for s in wire.status), 90.0, "the lowlevel to reach RUNNING")
-            wire.wait(lambda: f"serving {url}" in log_path.read_text(), 60.0, f"the dashboard serving {url}")
+            wire.wait(lambda: f"serving {url}" in up.output(), 60.0, f"the dashboard serving {url}")
             wire.wait(lambda: len(wire.truth) > 200, 30.0, "1 s of hopping")
             browser = pw.chromium.launch(executable_path=str(niced_chromium(tmp_path)), args=CHROMIUM_ARGS)
             try:
@@ -279,5 +242,5 @@ def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
         max_tilt = max(tilt_angle_wxyz(np.asarray(m.quat_wxyz)) for m in hopped)
         assert math.degrees(max_tilt) < 60.0
     finally:
-        _stop(proc)
-    assert proc.returncode == 0, wire.tail()
+        up.stop()
+    assert up.proc.returncode == 0, up.tail()

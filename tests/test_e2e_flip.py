@@ -19,25 +19,18 @@ from __future__ import annotations
 
 import itertools
 import json
-import os
 import re
-import signal
-import subprocess
-import sys
 import threading
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
-from support import free_port, zenoh_config_on_port
+from support import ArcherUp
 
 from core import messages, topics
 from deploy.zenoh_session import open_session
 from sim.metrics import body_z_axes, flip_angle_deg, tilt_deg, yaw_rad
 
-ROOT = Path(__file__).resolve().parent.parent
 #: The flip, as an operator would put it (README): armed 1 s after it arrives, one boosted hop, then the turn.
 FLIP = {"position": [0.0, 0.0], "trajectory": {"kind": "flip", "axis": "pitch", "at": 1.0, "height": 0.3}}
 #: Robot time s after the setpoint by which the flip is over and the robot has hopped on for a few seconds
@@ -46,11 +39,9 @@ WATCH_AFTER_S = 7.0
 
 
 class Wire:
-    """Ground truth and supervisor statuses as they arrive."""
+    """Ground truth, supervisor statuses and MPC stats as they arrive."""
 
-    def __init__(self, proc: subprocess.Popen[str], log_path: Path) -> None:
-        self.proc = proc
-        self.log_path = log_path
+    def __init__(self) -> None:
         self.lock = threading.Lock()
         self.truth: list[messages.Truth] = []
         self.status: list[messages.LowlevelStatus] = []
@@ -71,57 +62,35 @@ class Wire:
         with self.lock:
             self.stats.append(msg)
 
-    def tail(self) -> str:
-        return self.log_path.read_text()[-4000:]
-
-    def wait(self, predicate: Callable[[], bool], timeout: float, what: str) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                if predicate():
-                    return
-            if self.proc.poll() is not None:
-                pytest.fail(f"archer up exited ({self.proc.returncode}) while waiting for {what}\n{self.tail()}")
-            time.sleep(0.05)
-        pytest.fail(f"timed out after {timeout} s waiting for {what}\n{self.tail()}")
-
 
 @pytest.mark.slow
 def test_archer_up_flips_on_a_flip_setpoint(tmp_path: Path) -> None:
-    config = zenoh_config_on_port(tmp_path, free_port())
-    log_path = tmp_path / "up.log"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    with log_path.open("w") as log:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", "up", "--profile", "sim", "--duration", "120", "--no-dashboard",
-             "--no-record", "--zenoh-config", str(config), "--sessions-dir", str(tmp_path / "sessions")],
-            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, text=True,
-        )  # fmt: skip
-    wire = Wire(proc, log_path)
+    up = ArcherUp(tmp_path, "--no-dashboard", "--no-record")
+    wire = Wire()
     try:
-        with open_session(config) as session:
+        with open_session(up.zenoh_config) as session:
             session.declare_subscriber(topics.key("archer", "truth"), wire.on_truth)
             session.declare_subscriber(topics.key("archer", "lowlevel_status"), wire.on_status)
             session.declare_subscriber(topics.key("archer", "mpc_stats"), wire.on_stats)
-            wire.wait(lambda: any(s.state == "RUNNING" for s in wire.status), 60.0, "the lowlevel to reach RUNNING")
-            wire.wait(lambda: len(wire.truth) > 400, 30.0, "2 s of hopping")
+            up.wait(
+                lambda: any(s.state == "RUNNING" for s in wire.status), 60.0, "the lowlevel to reach RUNNING", wire.lock
+            )
+            up.wait(lambda: len(wire.truth) > 400, 30.0, "2 s of hopping", wire.lock)
 
             def hopping() -> bool:  # tracking and in the air lately
                 return wire.status[-1].state == "RUNNING" and max(m.position[2] for m in wire.truth[-200:]) > 0.3
 
-            wire.wait(hopping, 30.0, "the twin hopping (RUNNING, torso above 0.3 m)")
+            up.wait(hopping, 30.0, "the twin hopping (RUNNING, torso above 0.3 m)", wire.lock)
             with wire.lock:
                 t_sent = wire.truth[-1].t
             session.put(topics.key("archer", "setpoint"), json.dumps(FLIP).encode())
-            wire.wait(lambda: wire.truth[-1].t >= t_sent + WATCH_AFTER_S, 60.0, f"{WATCH_AFTER_S} s after the flip")
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=30.0)
+            up.wait(
+                lambda: wire.truth[-1].t >= t_sent + WATCH_AFTER_S, 60.0, f"{WATCH_AFTER_S} s after the flip", wire.lock
+            )
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    output = log_path.read_text()
-    assert proc.returncode == 0, output[-3000:]
+        up.stop()
+    output = up.output()
+    assert up.proc.returncode == 0, output[-3000:]
     # Both processes took the setpoint (the lowlevel with the service's rules, module doc of lowlevel.node).
     for process in ("service", "lowlevel"):
         assert re.search(rf"\[{process}\]\s+INFO archer\.{process}: setpoint accepted flip", output), output[-3000:]

@@ -9,22 +9,16 @@ from __future__ import annotations
 
 import itertools
 import math
-import os
-import signal
-import subprocess
-import sys
 import threading
-import time
 from pathlib import Path
 
 import pytest
-from support import free_port, zenoh_config_on_port
+from support import ArcherUp
 
 from core import messages, topics
 from core.so3 import tilt_angle_wxyz
 from deploy.zenoh_session import open_session
 
-ROOT = Path(__file__).resolve().parent.parent
 TARGET_XY = (0.25, 0.0)
 
 
@@ -46,36 +40,17 @@ class Watch:
         with self.lock:
             self.states.append(msg.state)
 
-    def wait(self, predicate: object, timeout: float, what: str, proc: subprocess.Popen[str]) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                if predicate():  # type: ignore[operator]
-                    return
-            if proc.poll() is not None:
-                pytest.fail(f"archer up exited ({proc.returncode}) while waiting for {what}")
-            time.sleep(0.05)
-        pytest.fail(f"timed out after {timeout} s waiting for {what}")
-
 
 @pytest.mark.slow
 def test_archer_up_hops_and_goes_to_a_setpoint(tmp_path: Path) -> None:
-    config = zenoh_config_on_port(tmp_path, free_port())
-    log_path = tmp_path / "up.log"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    with log_path.open("w") as log:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", "up", "--profile", "sim", "--duration", "120", "--no-dashboard",
-             "--zenoh-config", str(config), "--sessions-dir", str(tmp_path / "sessions")],
-            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, text=True,
-        )  # fmt: skip
+    up = ArcherUp(tmp_path, "--no-dashboard")
     watch = Watch()
     try:
-        with open_session(config) as session:
+        with open_session(up.zenoh_config) as session:
             session.declare_subscriber(topics.key("archer", "truth"), watch.on_truth)
             session.declare_subscriber(topics.key("archer", "lowlevel_status"), watch.on_status)
-            watch.wait(lambda: "RUNNING" in watch.states, 60.0, "the lowlevel to reach RUNNING", proc)
-            watch.wait(lambda: len(watch.truth) > 400, 30.0, "2 s of hopping", proc)
+            up.wait(lambda: "RUNNING" in watch.states, 60.0, "the lowlevel to reach RUNNING", watch.lock)
+            up.wait(lambda: len(watch.truth) > 400, 30.0, "2 s of hopping", watch.lock)
             session.put(
                 topics.key("archer", "setpoint"), messages.encode(messages.Setpoint(position=TARGET_XY, source="e2e"))
             )
@@ -86,15 +61,11 @@ def test_archer_up_hops_and_goes_to_a_setpoint(tmp_path: Path) -> None:
                     math.hypot(m.position[0] - TARGET_XY[0], m.position[1] - TARGET_XY[1]) < 0.08 for m in recent
                 )
 
-            watch.wait(arrived, 60.0, f"the twin to hop over to {TARGET_XY}", proc)
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=30.0)
+            up.wait(arrived, 60.0, f"the twin to hop over to {TARGET_XY}", watch.lock)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    output = log_path.read_text()
-    assert proc.returncode == 0, output[-3000:]
+        up.stop()
+    output = up.output()
+    assert up.proc.returncode == 0, output[-3000:]
     with watch.lock:
         truth = list(watch.truth)
         states = list(watch.states)
@@ -104,4 +75,4 @@ def test_archer_up_hops_and_goes_to_a_setpoint(tmp_path: Path) -> None:
     assert math.degrees(max_tilt) < 60.0 and min_z > 0.15, (max_tilt, min_z)
     hops = sum(1 for a, b in itertools.pairwise(truth) if b.contact and not a.contact)
     assert hops >= 5
-    assert list((tmp_path / "sessions").glob("*.mcap")), "the recorder wrote no session"
+    assert list(up.sessions_dir.glob("*.mcap")), "the recorder wrote no session"
