@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from core import messages, topics
 from deploy.zenoh_session import free_loopback_port
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -157,3 +158,23 @@ class ArcherUp:
             except subprocess.TimeoutExpired:
                 continue
         return self.proc.returncode
+
+
+class Inbox:
+    """Messages of robot ``archer``'s topics, decoded as they arrive and appended to list
+    attributes the subclass declares (read them under ``lock``)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+
+    def subscribe(self, session: Any, **topics_by_attr: tuple[str, type]) -> None:
+        """For each ``attr=(topic, message type)``: append every sample of ``topic`` to ``self.attr``."""
+        for attr, (topic, kind) in topics_by_attr.items():
+            out: list[Any] = getattr(self, attr)
+
+            def on_sample(sample: Any, out: list[Any] = out, kind: type = kind) -> None:
+                msg: Any = messages.decode(sample.payload.to_bytes(), kind)
+                with self.lock:
+                    out.append(msg)
+
+            session.declare_subscriber(topics.key("archer", topic), on_sample)

@@ -17,16 +17,15 @@ duration:
 from __future__ import annotations
 
 import math
-import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from support import CHROMIUM, CHROMIUM_ARGS, ArcherUp, free_port, niced_chromium
+from support import CHROMIUM, CHROMIUM_ARGS, ArcherUp, Inbox, free_port, niced_chromium
 
-from core import messages, topics
+from core import messages
 from core.so3 import tilt_angle_wxyz
 from deploy.zenoh_session import open_session
 
@@ -50,31 +49,15 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-class Wire:
+class Wire(Inbox):
     """What the test sees on Zenoh: ground truth, supervisor status, setpoints."""
 
     def __init__(self, up: ArcherUp) -> None:
-        self.lock = threading.Lock()
+        super().__init__()
         self.truth: list[messages.Truth] = []
         self.status: list[messages.LowlevelStatus] = []
         self.setpoints: list[messages.Setpoint] = []
         self._up = up
-
-    def subscribe(self, session: Any) -> None:
-        for name, kind, out in (
-            ("truth", messages.Truth, self.truth),
-            ("lowlevel_status", messages.LowlevelStatus, self.status),
-            ("setpoint", messages.Setpoint, self.setpoints),
-        ):
-            session.declare_subscriber(topics.key("archer", name), self._append(kind, out))
-
-    def _append(self, kind: type, out: list[Any]) -> Callable[[Any], None]:
-        def on_sample(sample: Any) -> None:
-            msg: Any = messages.decode(sample.payload.to_bytes(), kind)
-            with self.lock:
-                out.append(msg)
-
-        return on_sample
 
     def wait(self, predicate: Callable[[], bool], timeout: float, what: str) -> None:
         self._up.wait(predicate, timeout, what, self.lock, self.summary)
@@ -161,7 +144,12 @@ def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
     url = f"http://127.0.0.1:{dashboard_port}"
     try:
         with open_session(up.zenoh_config) as session, sync_playwright() as pw:
-            wire.subscribe(session)
+            wire.subscribe(
+                session,
+                truth=("truth", messages.Truth),
+                status=("lowlevel_status", messages.LowlevelStatus),
+                setpoints=("setpoint", messages.Setpoint),
+            )
             wire.wait(lambda: any(s.state == "RUNNING" for s in wire.status), 90.0, "the lowlevel to reach RUNNING")
             wire.wait(lambda: f"serving {url}" in up.output(), 60.0, f"the dashboard serving {url}")
             wire.wait(lambda: len(wire.truth) > 200, 30.0, "1 s of hopping")

@@ -20,12 +20,11 @@ from __future__ import annotations
 import itertools
 import json
 import re
-import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
-from support import ArcherUp
+from support import ArcherUp, Inbox
 
 from core import messages, topics
 from deploy.zenoh_session import open_session
@@ -38,29 +37,14 @@ FLIP = {"position": [0.0, 0.0], "trajectory": {"kind": "flip", "axis": "pitch", 
 WATCH_AFTER_S = 7.0
 
 
-class Wire:
+class Wire(Inbox):
     """Ground truth, supervisor statuses and MPC stats as they arrive."""
 
     def __init__(self) -> None:
-        self.lock = threading.Lock()
+        super().__init__()
         self.truth: list[messages.Truth] = []
         self.status: list[messages.LowlevelStatus] = []
         self.stats: list[messages.MpcStats] = []
-
-    def on_truth(self, sample: object) -> None:
-        msg = messages.decode(sample.payload.to_bytes(), messages.Truth)  # type: ignore[attr-defined]
-        with self.lock:
-            self.truth.append(msg)
-
-    def on_status(self, sample: object) -> None:
-        msg = messages.decode(sample.payload.to_bytes(), messages.LowlevelStatus)  # type: ignore[attr-defined]
-        with self.lock:
-            self.status.append(msg)
-
-    def on_stats(self, sample: object) -> None:
-        msg = messages.decode(sample.payload.to_bytes(), messages.MpcStats)  # type: ignore[attr-defined]
-        with self.lock:
-            self.stats.append(msg)
 
 
 @pytest.mark.slow
@@ -69,9 +53,12 @@ def test_archer_up_flips_on_a_flip_setpoint(tmp_path: Path) -> None:
     wire = Wire()
     try:
         with open_session(up.zenoh_config) as session:
-            session.declare_subscriber(topics.key("archer", "truth"), wire.on_truth)
-            session.declare_subscriber(topics.key("archer", "lowlevel_status"), wire.on_status)
-            session.declare_subscriber(topics.key("archer", "mpc_stats"), wire.on_stats)
+            wire.subscribe(
+                session,
+                truth=("truth", messages.Truth),
+                status=("lowlevel_status", messages.LowlevelStatus),
+                stats=("mpc_stats", messages.MpcStats),
+            )
             up.wait(
                 lambda: any(s.state == "RUNNING" for s in wire.status), 60.0, "the lowlevel to reach RUNNING", wire.lock
             )

@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import itertools
 import math
-import threading
 from pathlib import Path
 
 import pytest
-from support import ArcherUp
+from support import ArcherUp, Inbox
 
 from core import messages, topics
 from core.so3 import tilt_angle_wxyz
@@ -22,23 +21,13 @@ from deploy.zenoh_session import open_session
 TARGET_XY = (0.25, 0.0)
 
 
-class Watch:
+class Watch(Inbox):
     """Ground truth and supervisor status as they arrive."""
 
     def __init__(self) -> None:
-        self.lock = threading.Lock()
+        super().__init__()
         self.truth: list[messages.Truth] = []
-        self.states: list[str] = []
-
-    def on_truth(self, sample: object) -> None:
-        msg = messages.decode(sample.payload.to_bytes(), messages.Truth)  # type: ignore[attr-defined]
-        with self.lock:
-            self.truth.append(msg)
-
-    def on_status(self, sample: object) -> None:
-        msg = messages.decode(sample.payload.to_bytes(), messages.LowlevelStatus)  # type: ignore[attr-defined]
-        with self.lock:
-            self.states.append(msg.state)
+        self.status: list[messages.LowlevelStatus] = []
 
 
 @pytest.mark.slow
@@ -47,9 +36,15 @@ def test_archer_up_hops_and_goes_to_a_setpoint(tmp_path: Path) -> None:
     watch = Watch()
     try:
         with open_session(up.zenoh_config) as session:
-            session.declare_subscriber(topics.key("archer", "truth"), watch.on_truth)
-            session.declare_subscriber(topics.key("archer", "lowlevel_status"), watch.on_status)
-            up.wait(lambda: "RUNNING" in watch.states, 60.0, "the lowlevel to reach RUNNING", watch.lock)
+            watch.subscribe(
+                session, truth=("truth", messages.Truth), status=("lowlevel_status", messages.LowlevelStatus)
+            )
+            up.wait(
+                lambda: any(s.state == "RUNNING" for s in watch.status),
+                60.0,
+                "the lowlevel to reach RUNNING",
+                watch.lock,
+            )
             up.wait(lambda: len(watch.truth) > 400, 30.0, "2 s of hopping", watch.lock)
             session.put(
                 topics.key("archer", "setpoint"), messages.encode(messages.Setpoint(position=TARGET_XY, source="e2e"))
@@ -68,7 +63,7 @@ def test_archer_up_hops_and_goes_to_a_setpoint(tmp_path: Path) -> None:
     assert up.proc.returncode == 0, output[-3000:]
     with watch.lock:
         truth = list(watch.truth)
-        states = list(watch.states)
+        states = [s.state for s in watch.status]
     assert "FAULT" not in states, output[-3000:]
     max_tilt = max(tilt_angle_wxyz(list(m.quat_wxyz)) for m in truth)
     min_z = min(m.position[2] for m in truth)
