@@ -6,7 +6,7 @@ the step), the exact discretization of the affine system over ``dt`` is
     exp(dt [[A, B, c], [0, 0, 0]]) = [[A_d, B_d, c_d], [0, I, 0], [0, 0, 1]],
     z_{k+1} = A_d z_k + B_d u_k + c_d,
 
-(``nz + nu + 1 = 24``-dimensional augmented matrix). The Euler option is
+(``nz + nu + 1``-dimensional augmented matrix: 21 for the MPC's 17-state QP model). The Euler option is
 ``A_d = I + A dt``, ``B_d = B dt``, ``c_d = c dt``.
 
 The matrix exponentials of the whole horizon are computed together by

@@ -272,13 +272,19 @@ def linearize_impacts(
     hot path): ``kinds`` (n,), pre-impact ``q`` (n, nq), ``v`` (n, nv), unit chart bases
     (n, 4); returns ``J`` (n, 20, 20), ``z_plus`` (n, 20), ``z₀`` (n, 20). The Pinocchio
     calls run per impact, the chart algebra is batched."""
-    xi = chart_xi_batch(q[:, 3:7], quat_base_wxyz)
-    z_config = np.empty((len(kinds), 10))
+    z_config, rot = impact_configurations(rm, q, quat_base_wxyz)
+    return impact_maps(rm, kinds, q, v, z_config, rot)
+
+
+def impact_configurations(rm: RobotModel, q: FloatArray, quat_base_wxyz: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The chart coordinates z[0:10] (n, 10) of configurations ``q`` (n, nq) about unit bases
+    (n, 4) and their rotations R(q) (n, 3, 3)."""
+    z_config = np.empty((len(q), 10))
     z_config[:, 0:3] = q[:, 0:3]
-    z_config[:, 3:6] = xi
+    z_config[:, 3:6] = chart_xi_batch(q[:, 3:7], quat_base_wxyz)
     z_config[:, 6:9] = np.arctan2(q[:, rm.wheel_q + 1], q[:, rm.wheel_q])
     z_config[:, 9] = q[:, rm.foot_q]
-    return impact_maps(rm, kinds, q, v, z_config, rotation_batch(q[:, 3:7]))
+    return z_config, rotation_batch(q[:, 3:7])
 
 
 def impact_maps(
@@ -286,22 +292,41 @@ def impact_maps(
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """:func:`linearize_impacts` given the chart coordinates of the impacts' configurations
     ``z_config`` (n, 10; z[0:10] of ``q`` in the chart) and their rotations ``rot`` (n, 3, 3),
-    which the MPC already has from the knots (an impact changes only the velocity)."""
+    which the MPC already has from the knots (an impact changes only the velocity): ``J`` is
+    the identity on the configuration rows and :func:`impact_velocity_rows` below them."""
+    n = len(kinds)
+    rows, v_plus = impact_velocity_rows(rm, kinds, q, v, z_config, rot)
+    J = np.zeros((n, 20, 20))
+    J.reshape(n, 400)[:, :200:21] = 1.0  # the configuration rows: identity
+    J[:, 10:20] = rows
+    z0 = np.empty((n, 20))
+    z0[:, 0:10] = z_config
+    z0[:, 10:20] = v[:, rm.perm]
+    z_plus = z0.copy()
+    z_plus[:, 10:20] = v_plus
+    return J, z_plus, z0
+
+
+def impact_velocity_rows(
+    rm: RobotModel, kinds: Sequence[str], q: FloatArray, v: FloatArray, z_config: FloatArray, rot: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The velocity rows of the impact maps, ``∂z⁺[10:20]/∂z`` (n, 10, 20), and the post-impact
+    velocities z⁺[10:20] (n, 10) (arguments as for :func:`impact_maps`). One impact at a time
+    (a horizon holds one or two: per-impact code beats batching them)."""
     n = len(kinds)
     perm, foot_v = rm.perm, rm.foot_v
-    dvp_dq = np.empty((n, 10, 10))
-    dvp_dv = np.empty((n, 10, 10))
-    v_plus = np.empty((n, 10))
+    rows = np.empty((n, 10, 20))
+    v_plus_z = np.empty((n, 10))
     for i, kind in enumerate(kinds):
         if kind == TOUCHDOWN:
-            v_plus[i] = pin.impulseDynamics(
+            v_plus = pin.impulseDynamics(
                 rm.model, rm.data, q[i], v[i], rm.contact_models, rm.contact_datas, 0.0, rm.prox_settings
             )
             pin.computeImpulseDynamicsDerivatives(
                 rm.model, rm.data, rm.contact_models, rm.contact_datas, 0.0, rm.prox_settings
             )
-            dvp_dq[i] = rm.data.ddq_dq
-            dvp_dv[i] = rm.data.ddq_dv + _EYE10
+            dvp_dq = rm.data.ddq_dq
+            dvp_dv = rm.data.ddq_dv + _EYE10
         else:  # LIFTOFF
             dy_dq = pin.computeABADerivatives(
                 rm.model_zero_gravity, rm.data_zero_gravity, q[i], np.zeros(rm.nv), _foot_unit(rm)
@@ -309,20 +334,18 @@ def impact_maps(
             y = rm.data_zero_gravity.ddq
             y_over_s = y / y[foot_v]
             alpha = v[i, foot_v]
-            v_plus[i] = v[i] - alpha * y_over_s
-            dvp_dq[i] = alpha * (np.outer(y_over_s, dy_dq[foot_v]) - dy_dq) / y[foot_v]
-            dvp_dv[i] = _EYE10
-            dvp_dv[i, :, foot_v] -= y_over_s
-    J = np.zeros((n, 20, 20))
-    J.reshape(n, 400)[:, :200:21] = 1.0  # the configuration rows: identity
-    J[:, 10:20, 0:10] = _tangent_to_chart(rm, dvp_dq, rot, right_jacobian_batch(z_config[:, 3:6]))[:, perm]
-    J[:, 10:20, 10:20] = dvp_dv[:, perm][:, :, perm]
-    z0 = np.empty((n, 20))
-    z0[:, 0:10] = z_config
-    z0[:, 10:20] = v[:, perm]
-    z_plus = z0.copy()
-    z_plus[:, 10:20] = v_plus[:, perm]
-    return J, z_plus, z0
+            v_plus = v[i] - alpha * y_over_s
+            dvp_dq = alpha * (y_over_s[:, None] * dy_dq[foot_v] - dy_dq) / y[foot_v]
+            dvp_dv = _EYE10.copy()
+            dvp_dv[:, foot_v] -= y_over_s
+        v_plus_z[i] = v_plus[perm]
+        row = rows[i]  # in z's order; columns [· Rᵀ | · Jr(ξ) | wheels | ℓ | velocities]
+        dq = dvp_dq[perm]
+        np.matmul(dq[:, 0:3], rot[i].T, out=row[:, 0:3])
+        np.matmul(dq[:, 3:6], pin.Jexp3(z_config[i, 3:6]), out=row[:, 3:6])
+        row[:, 6:10] = dq[:, perm[6:10]]
+        row[:, 10:20] = dvp_dv[perm][:, perm]
+    return rows, v_plus_z
 
 
 def _foot_unit(rm: RobotModel) -> FloatArray:

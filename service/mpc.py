@@ -67,7 +67,9 @@ each node costs one Pinocchio pass per SQP iteration; the model layer's batched 
 is booked under "linearize"). Chart states and chart changes are evaluated for all knots at
 once; an impact's configuration is its next knot's, so its chart data are reused. The
 rollout uses the model layer's Lie–Euler step without its argument checks (:meth:`Mpc.step`,
-checked against it). The QP is solved without its wheel-rate rows first
+checked against it). The QP's state is z without the wheel angles (``QP_STATE``, 17 of 20:
+nothing depends on them, tested exact), so each node's exponential is 21- instead of
+24-dimensional; an impact rewrites only the velocity rows. The QP is solved without its wheel-rate rows first
 (:class:`service.qp.ScreenedQpSolver`), and again with them only if the solution violates one.
 
 Failures are data: a QP that is not ``"solved"`` in the first SQP pass (or a
@@ -115,12 +117,22 @@ class MpcError(ServiceError, ValueError):
     """An invalid input to the MPC (a non-finite state); the message names the field."""
 
 
-#: Structural nonzeros of a stage weight Q: the diagonal of p, ξ, ω, θ̇, ℓ̇ and the body-frame
-#: velocity block (θ and ℓ carry no weight).
-Q_MASK = np.zeros((20, 20), dtype=bool)
+#: The QP's state: the chart state z (20) without the wheel angles θ = z[6:9]. The dynamics do
+#: not depend on them (axisymmetric wheels: A's θ columns are roundoff, < 1e-11 against entries
+#: of 3e4) and nothing weighs or bounds them, so they drop out exactly: 17 states
+#: ``[p 0:3, ξ 3:6, ℓ 6, v_lin 7:10, ω 10:13, θ̇ 13:16, ℓ̇ 16]``, a 21- instead of a
+#: 24-dimensional exponential per node. The rollouts still integrate θ.
+QP_STATE = np.r_[0:6, 9:20]
+#: Where θ̇ sits in the QP state (its bounded rows).
+QP_WHEEL_RATES = slice(13, 16)
+
+#: Structural nonzeros of a stage weight Q over the QP state: the diagonal of p, ξ, ω, θ̇, ℓ̇,
+#: the body-frame velocity block and the rate block ω, θ̇, ℓ̇ of the momentum term (ℓ carries
+#: no weight).
+Q_MASK = np.zeros((17, 17), dtype=bool)
 Q_MASK[np.arange(6), np.arange(6)] = True
-Q_MASK[13:20, 13:20] = True
-Q_MASK[10:13, 10:13] = True
+Q_MASK[7:10, 7:10] = True
+Q_MASK[10:17, 10:17] = True
 
 
 def _add_rollout_time(stages: dict[str, float], roll: Rollout, elapsed_s: float) -> None:
@@ -209,6 +221,7 @@ class Rollout:
 
     qs: np.ndarray  # (N+1, nq)
     vs: np.ndarray  # (N+1, nv)
+    taus: np.ndarray  # (N, nv) the generalized forces of the steps (wheel torques, foot spring, damper, cable)
     pre: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     derivatives: linearize.NodeDerivatives | None = None  # at knots 0..N−1, if the rollout computed them
     derivatives_s: float = 0.0  # wall time of those derivative calls (s), a part of the linearization
@@ -233,8 +246,8 @@ class Horizon:
     """What one update fixes before the SQP: schedule, initial state (Pinocchio q, v), references
     per knot (positions, world velocities, orientations, body rates), chart bases (N+1, 4),
     cable forces per step (N), wheel-rate bounds (N, 3), the momentum map K (3, 10) at the
-    measured state, the rollout-independent parts of the stage cost (``cost_q`` (N, 20, 20),
-    ``cost_ref`` (N, 20); see :meth:`Mpc.stage_cost_static`), and the steps k whose charts k
+    measured state, the rollout-independent parts of the stage cost (``cost_q`` (N, 17, 17),
+    ``cost_ref`` (N, 17) over the QP state; see :meth:`Mpc.stage_cost_static`), and the steps k whose charts k
     and k+1 differ (``chart_steps``, empty while the reference orientation is constant)."""
 
     sched: Schedule
@@ -290,10 +303,11 @@ class Mpc:
             self.builder = QpBuilder(
                 config.formulation,
                 self.n,
-                self.rm.nz,
+                len(QP_STATE),
                 self.rm.nu,
                 wheel_speed_constraints=config.wheel_speed_constraints,
                 q_mask=Q_MASK,
+                wheel_rates=QP_WHEEL_RATES,
             )
             if old is not None and old.horizon != config.horizon:
                 self.previous = None
@@ -307,12 +321,12 @@ class Mpc:
         w = config.weights
         self._r = np.eye(3) * w.input
         self._w_vel = np.diag([w.velocity, w.velocity, w.velocity_z])
-        # the diagonal stage weights of p, ξ, ω, θ̇, ℓ̇ (N, 20, 20), the same every update
-        diagonal = np.zeros(self.rm.nz)
+        # the diagonal stage weights of p, ξ, ω, θ̇, ℓ̇ over the QP state (N, 17, 17), the same every update
+        diagonal = np.zeros(len(QP_STATE))
         diagonal[0:6] = [w.position, w.position, w.position_z, w.orientation, w.orientation, w.orientation]
-        diagonal[13:16] = w.angular_velocity
-        diagonal[16:19] = w.wheel_speed
-        diagonal[19] = w.foot_velocity
+        diagonal[10:13] = w.angular_velocity
+        diagonal[QP_WHEEL_RATES] = w.wheel_speed
+        diagonal[16] = w.foot_velocity
         self._q_diagonal = np.tile(np.diag(diagonal), (self.n, 1, 1))
 
     # ------------------------------------------------------------------ pieces
@@ -413,24 +427,25 @@ class Mpc:
         (:func:`service.linearize.store_node_derivatives`, which also return v̇), kept in
         ``Rollout.derivatives`` for the next linearization about this rollout."""
         rm = self.rm
-        qs = np.empty((self.n + 1, rm.nq))
-        vs = np.empty((self.n + 1, rm.nv))
+        n = self.n
+        qs = np.empty((n + 1, rm.nq))
+        vs = np.empty((n + 1, rm.nv))
         qs[0], vs[0] = q0, v0
-        derivs = linearize.NodeDerivatives.empty(self.n, rm.nv) if derivatives else None
-        out = Rollout(qs, vs, derivatives=derivs)
+        taus = np.zeros((n, rm.nv))
+        taus[:, rm.wheel_v] = inputs
+        derivs = linearize.NodeDerivatives.empty(n, rm.nv) if derivatives else None
+        out = Rollout(qs, vs, taus, derivatives=derivs)
         store, perf_counter = linearize.store_node_derivatives, time.perf_counter
-        # :meth:`step` inlined (same operations, no per-step lookups or temporaries beyond numpy's)
+        # :meth:`step` inlined (same operations, no per-step lookups; v⁺ computed into ``vs``)
         model, data = rm.model, rm.data
         cmodels, cdatas, prox = rm.contact_models, rm.contact_datas, rm.prox_settings
-        tau = self._tau
-        wheel_v = rm.wheel_v
         foot_q, foot_v = int(rm.foot_q), int(rm.foot_v)
         stiffness, damping = rm.spring_stiffness, rm.spring_damping
-        aba, constraint_dynamics, integrate = pin.aba, pin.constraintDynamics, pin.integrate
+        aba, constraint_dynamics, integrate, multiply = pin.aba, pin.constraintDynamics, pin.integrate, np.multiply
         q, v = q0, v0
-        steps = zip(sched.modes[: self.n], forces.tolist(), sched.dts.tolist(), sched.impacts, strict=True)
+        steps = zip(sched.modes[:n], forces.tolist(), sched.dts.tolist(), sched.impacts, strict=True)
         for k, (mode, force, dt, impact) in enumerate(steps):
-            tau[wheel_v] = inputs[k]
+            tau = taus[k]
             tau[foot_v] = -stiffness * q[foot_q] - damping * v[foot_v] + force
             if derivs is not None:
                 tic = perf_counter()
@@ -440,7 +455,9 @@ class Mpc:
                 a = aba(model, data, q, v, tau)
             else:
                 a = constraint_dynamics(model, data, q, v, tau, cmodels, cdatas, prox)
-            v_next = v + a * dt
+            v_next = vs[k + 1]
+            multiply(a, dt, out=v_next)
+            v_next += v
             dv = v_next * dt
             q_next = integrate(model, q, dv)
             # p⁺ = p + R(q) dv_lin with R(q) w = w + 2 s (u × w) + 2 u × (u × w), q = (u, s)
@@ -454,10 +471,10 @@ class Mpc:
             )
             q, v = q_next, v_next
             if impact is not None:
-                q[rm.foot_q] = max(q[rm.foot_q], 0.0)
+                q[foot_q] = max(q[foot_q], 0.0)
                 out.pre[k] = (q.copy(), v.copy())
-                v = dynamics.touchdown(rm, q, v) if impact == TOUCHDOWN else dynamics.liftoff(rm, q, v)
-            qs[k + 1], vs[k + 1] = q, v
+                vs[k + 1] = dynamics.touchdown(rm, q, v) if impact == TOUCHDOWN else dynamics.liftoff(rm, q, v)
+            qs[k + 1] = q
         return out
 
     def bases(self, state_quat: np.ndarray, ref_quats: np.ndarray) -> np.ndarray:
@@ -506,20 +523,23 @@ class Mpc:
     def affine_model(
         self, h: Horizon, roll: Rollout, inputs: np.ndarray, stages: dict[str, float] | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, LinearizationPoint]:
-        """The QP's dynamics about a rollout: ``z_{k+1} = Ad_k z_k + Bd_k u_k + cd_k`` with z_k in
-        chart k, impacts and chart changes folded in; also z0 and R(q) of the rollout's knots."""
+        """The QP's dynamics about a rollout: ``x_{k+1} = Ad_k x_k + Bd_k u_k + cd_k`` over the QP
+        state ``x_k = z_k[QP_STATE]`` in chart k, impacts and chart changes folded in; also the
+        knots' QP states (N+1, 17) and R(q) of the rollout's knots."""
         tic = time.perf_counter()
-        A, B, f, z0s, rots, point = self._linearize(roll, inputs, h.forces, h.sched, h.bases)
+        A, B, f, z0s, rots, point = self._linearize(roll, h.sched, h.bases)
+        keep = QP_STATE
+        A, B, f, x0s = A[:, keep[:, None], keep], B[:, keep], f[:, keep], z0s[:, keep]
         toc = time.perf_counter()
         if self.config.discretization == "expm":
-            Ad, Bd, cd = discretize_expm(A, B, f, z0s[: self.n], inputs, h.sched.dts)
+            Ad, Bd, cd = discretize_expm(A, B, f, x0s[: self.n], inputs, h.sched.dts)
         else:
-            Ad, Bd, cd = discretize(A, B, f, z0s[: self.n], inputs, h.sched.dts, method=self.config.discretization)
+            Ad, Bd, cd = discretize(A, B, f, x0s[: self.n], inputs, h.sched.dts, method=self.config.discretization)
         self._compose_impacts_and_charts(Ad, Bd, cd, roll, point, z0s, rots, h.bases, h.chart_steps)
         if stages is not None:
             stages["linearize"] += (toc - tic) * 1e3
             stages["discretize"] += (time.perf_counter() - toc) * 1e3
-        return Ad, Bd, cd, z0s, rots, point
+        return Ad, Bd, cd, x0s, rots, point
 
     def update(self, state: StateLike, reference: ReferenceLike) -> MpcResult:
         """One MPC update (see the module docstring); never raises on a failed solve."""
@@ -605,17 +625,13 @@ class Mpc:
         return z, chart.rotation_batch(qs[:, 3:7])
 
     def _linearize(
-        self, roll: Rollout, inputs: np.ndarray, forces: np.ndarray, sched: Schedule, bases: np.ndarray
+        self, roll: Rollout, sched: Schedule, bases: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, LinearizationPoint]:
         """Linearize the N steps about the rollout (model layer, batched); z0 and R(q) for all N+1 knots."""
         rm, n = self.rm, self.n
         modes = sched.modes[:n]
         z0s, rots = self.charts(roll.qs, roll.vs, bases)
-        taus = np.zeros((n, rm.nv))
-        taus[:, rm.wheel_v] = inputs
-        taus[:, rm.foot_v] = (
-            -rm.spring_stiffness * roll.qs[:n, rm.foot_q] - rm.spring_damping * roll.vs[:n, rm.foot_v] + forces
-        )
+        taus = roll.taus
         if roll.derivatives is not None:
             A, B, f = linearize.assemble_nodes(rm, roll.vs[:n], z0s[:n, 3:6], rots[:n], roll.derivatives)
         else:
@@ -637,8 +653,8 @@ class Mpc:
         sel: np.ndarray,
     ) -> None:
         """Fold the impact maps and the chart changes k → k+1 (at the steps ``sel`` whose two
-        charts differ) into (Ad, Bd, cd), in place (``z0s``, ``rots``: the knots' chart states
-        and rotations)."""
+        charts differ) into the QP-state model (Ad, Bd, cd), in place (``z0s``, ``rots``: the
+        knots' full chart states and rotations)."""
         rm = self.rm
         if point.impacts:
             steps = list(point.impacts)
@@ -647,12 +663,18 @@ class Mpc:
             v_pre = np.array([point.impacts[k][2] for k in steps])
             if sel.size == 0:  # one chart: an impact at step k has knot k+1's configuration
                 after = np.array(steps) + 1
-                J, z_plus, z_pre = linearize.impact_maps(rm, kinds, q_pre, v_pre, z0s[after, 0:10], rots[after])
+                z_config, rot = z0s[after, 0:10], rots[after]
             else:
-                J, z_plus, z_pre = linearize.linearize_impacts(rm, kinds, q_pre, v_pre, bases[steps])
-            Ad[steps] = J @ Ad[steps]
-            Bd[steps] = J @ Bd[steps]
-            cd[steps] = np.matvec(J, cd[steps] - z_pre) + z_plus
+                z_config, rot = linearize.impact_configurations(rm, q_pre, bases[steps])
+            rows, v_plus = linearize.impact_velocity_rows(rm, kinds, q_pre, v_pre, z_config, rot)
+            # x⁺ = x_pre + J (x − x_pre) with J = [I; rows]: only the velocity rows 7:17 change
+            jv = rows[:, :, QP_STATE]
+            x_pre = np.empty((len(steps), len(QP_STATE)))
+            x_pre[:, 0:7] = z_config[:, QP_STATE[:7]]
+            x_pre[:, 7:17] = v_pre[:, rm.perm]
+            Ad[steps, 7:17] = jv @ Ad[steps]
+            Bd[steps, 7:17] = jv @ Bd[steps]
+            cd[steps, 7:17] = np.matvec(jv, cd[steps] - x_pre) + v_plus
         if self.config.chart == "single" or sel.size == 0:
             return
         # knot k+1 in chart k, on the branch continuous with knot k's coordinate z0s[k] (the
@@ -668,47 +690,50 @@ class Mpc:
     def stage_cost_static(
         self, pos_ref: np.ndarray, quat_ref: np.ndarray, omega_ref: np.ndarray, bases: np.ndarray, k: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """The parts of the stage weights Q (N, 20, 20) and targets (N, 20) of knots 1..N that
-        do not depend on the rollout (all but the linear-velocity block), once per update."""
-        n, nz = self.n, self.rm.nz
+        """The parts of the stage weights Q (N, 17, 17) and targets (N, 17) over the QP state of
+        knots 1..N that do not depend on the rollout (all but the linear-velocity block), once
+        per update."""
+        n = self.n
         w = self.config.weights
         Q = self._q_diagonal.copy()
-        z_ref = np.zeros((n, nz))
+        z_ref = np.zeros((n, len(QP_STATE)))
         if self.config.chart == "single":
             z_ref[:, 3:6] = chart.chart_xi_batch(quat_ref[1:, [1, 2, 3, 0]], bases[1:])
         z_ref[:, 0:3] = pos_ref[1:]
-        z_ref[:, 13:16] = omega_ref[1:]
+        z_ref[:, 10:13] = omega_ref[1:]
         if w.angular_momentum > 0.0:
             self._add_momentum_cost(Q, z_ref, k[:, 3:], w.angular_momentum)
         return Q, z_ref
 
     def _cost(self, rots: np.ndarray, h: Horizon) -> tuple[np.ndarray, np.ndarray]:
-        """Stage weights Q (N, 20, 20) and targets (N, 20) for knots 1..N (``rots``: R(q̄_k) of the
-        rollout): the update's static parts plus the world-frame velocity block about the rollout."""
+        """Stage weights Q (N, 17, 17) and targets (N, 17) over the QP state for knots 1..N
+        (``rots``: R(q̄_k) of the rollout): the update's static parts plus the world-frame
+        velocity block about the rollout."""
         Q = h.cost_q.copy()
         z_ref = h.cost_ref.copy()
         r = rots[1:]
         rt = r.transpose(0, 2, 1)
-        Q[:, 10:13, 10:13] = rt @ self._w_vel @ r
-        z_ref[:, 10:13] = np.matvec(rt, h.vel_ref[1:])
+        Q[:, 7:10, 7:10] = rt @ self._w_vel @ r
+        z_ref[:, 7:10] = np.matvec(rt, h.vel_ref[1:])
         return Q, z_ref
 
     @staticmethod
     def _add_momentum_cost(Q: np.ndarray, z_ref: np.ndarray, k: np.ndarray, weight: float) -> None:
-        """Add ``weight ‖K z[13:20]‖²`` (angular momentum about the CoM, target 0) to the stage
-        costs, in place. The QP takes one target per knot, so the velocity block's target
-        becomes r' with ``(Q_b + Q_H) r' = Q_b r`` (Q_b the block without the momentum term,
-        Q_H = weight KᵀK): ``(z − r')ᵀ(Q_b + Q_H)(z − r') = (z − r)ᵀ Q_b (z − r) + weight ‖K z‖²
-        + const`` (exact: the range of Q_b lies in that of Q_b + Q_H). Only knots with a
-        nonzero target (flips: ω_ref ≠ 0) need the solve."""
+        """Add ``weight ‖K z[13:20]‖²`` (angular momentum about the CoM, target 0; the QP state's
+        rates ω, θ̇, ℓ̇ at 10:17) to the stage costs, in place. The QP takes one target per knot,
+        so the velocity block's target becomes r' with ``(Q_b + Q_H) r' = Q_b r`` (Q_b the
+        block without the momentum term, Q_H = weight KᵀK):
+        ``(z − r')ᵀ(Q_b + Q_H)(z − r') = (z − r)ᵀ Q_b (z − r) + weight ‖K z‖² + const``
+        (exact: the range of Q_b lies in that of Q_b + Q_H). Only knots with a nonzero target
+        (flips: ω_ref ≠ 0) need the solve."""
         qh = weight * (k.T @ k)
-        qb = Q[:, 13:20, 13:20].copy()
-        Q[:, 13:20, 13:20] += qh
-        rv = z_ref[:, 13:20]
+        qb = Q[:, 10:17, 10:17].copy()
+        Q[:, 10:17, 10:17] += qh
+        rv = z_ref[:, 10:17]
         moving = np.flatnonzero((rv != 0.0).any(axis=1))
         if moving.size:
             rhs = np.matvec(qb[moving], rv[moving])
-            z_ref[moving, 13:20] = np.matvec(np.linalg.pinv(Q[moving, 13:20, 13:20]), rhs)
+            z_ref[moving, 10:17] = np.matvec(np.linalg.pinv(Q[moving, 10:17, 10:17]), rhs)
 
     # ------------------------------------------------------------------ results
 
@@ -771,7 +796,9 @@ class Mpc:
         zeros = np.zeros((self.n, 3))
         roll = self.rollout(h.q0, h.v0, zeros, h.forces, h.sched)
         if not roll.finite():
-            roll = Rollout(np.tile(h.q0, (self.n + 1, 1)), np.zeros((self.n + 1, self.rm.nv)))
+            roll = Rollout(
+                np.tile(h.q0, (self.n + 1, 1)), np.zeros((self.n + 1, self.rm.nv)), np.zeros((self.n, self.rm.nv))
+            )
         return self._result(t0, h.sched, roll, zeros, "fallback", True, qp_status, iterations, residuals, stages)
 
 

@@ -63,7 +63,8 @@ Formulation = Literal["condensed", "sparse"]
 #: OSQP's infinity (bounds beyond it are clipped to it, as ``osqp.OSQP.update`` does).
 _OSQP_INFTY = float(osqp.constant("OSQP_INFTY"))
 
-#: Index of the wheel rates θ̇ in the MPC state z (docs/mpc-interface.md).
+#: Index of the wheel rates θ̇ in the model's chart state z (docs/mpc-interface.md); the
+#: default of :class:`QpBuilder`'s ``wheel_rates``.
 WHEEL_RATE_SLICE = slice(16, 19)
 
 
@@ -217,10 +218,11 @@ class QpBuilder:
         *,
         wheel_speed_constraints: bool = True,
         q_mask: np.ndarray | None = None,
+        wheel_rates: slice = WHEEL_RATE_SLICE,
     ):
         """``q_mask`` (nz, nz) bool: where Q may be nonzero (default everywhere); entries of Q
         outside it are ignored. Rows/columns of z without any weight are left out of the
-        condensed Hessian products."""
+        condensed Hessian products. ``wheel_rates``: where θ̇ sits in z (the bounded rows)."""
         if formulation not in ("condensed", "sparse"):
             raise QpError(f"QpBuilder: unknown formulation {formulation!r} (expected 'condensed' or 'sparse')")
         self.formulation: Formulation = formulation
@@ -228,7 +230,13 @@ class QpBuilder:
         self.nz = nz
         self.nu = nu
         self.wheel = wheel_speed_constraints
-        self.nw = WHEEL_RATE_SLICE.stop - WHEEL_RATE_SLICE.start if wheel_speed_constraints else 0
+        start, stop = wheel_rates.start, wheel_rates.stop
+        if wheel_speed_constraints and not (
+            wheel_rates.step in (None, 1) and start is not None and stop is not None and 0 <= start < stop <= nz
+        ):
+            raise QpError(f"QpBuilder: wheel_rates {wheel_rates} is not a contiguous slice of z (nz = {nz})")
+        self.wheel_rates = wheel_rates
+        self.nw = wheel_rates.stop - wheel_rates.start if wheel_speed_constraints else 0
         mask = np.ones((nz, nz), dtype=bool) if q_mask is None else np.asarray(q_mask, dtype=bool)
         if mask.shape != (nz, nz):
             raise QpError(f"QpBuilder: q_mask shape {mask.shape}, expected {(nz, nz)}")
@@ -299,7 +307,7 @@ class QpBuilder:
         cols.append(nzv + np.arange(nu * n))
         src.append(np.zeros(nu * n, dtype=np.int64))
         if nw:
-            w = np.arange(WHEEL_RATE_SLICE.start, WHEEL_RATE_SLICE.stop)
+            w = np.arange(self.wheel_rates.start, self.wheel_rates.stop)
             rows.append(nzv + nu * n + np.arange(nw * n))
             cols.append((np.arange(n)[:, None] * nz + w).ravel())
             src.append(np.zeros(nw * n, dtype=np.int64))
@@ -420,8 +428,8 @@ class QpBuilder:
         if self.nw:
             assert wheel_lo is not None and wheel_hi is not None
             src = self._a_source
-            src[1:] = G[:, WHEEL_RATE_SLICE, :].ravel()
-            off = g[:, WHEEL_RATE_SLICE].ravel()
+            src[1:] = G[:, self.wheel_rates, :].ravel()
+            off = g[:, self.wheel_rates].ravel()
             lo = np.concatenate([u_lo, np.asarray(wheel_lo, dtype=float).ravel() - off])
             hi = np.concatenate([u_hi, np.asarray(wheel_hi, dtype=float).ravel() - off])
         else:

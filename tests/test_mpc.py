@@ -17,7 +17,8 @@ from core.messages import MpcStats, Plan
 from core.params import load_robot
 from service import chart, dynamics, linearize
 from service.config import MpcConfig, OsqpConfig, load_mpc_config
-from service.mpc import Mpc, MpcError, MpcResult, shift_plan
+from service.discretize import discretize
+from service.mpc import QP_STATE, Mpc, MpcError, MpcResult, shift_plan
 from service.qp import QpProblem, QpSolver, solve_once
 from service.reference import FlipReference, HoldReference
 
@@ -337,8 +338,35 @@ def test_momentum_wheel_and_foot_weights_enter_the_stage_cost() -> None:
     k = h.momentum_map[:, 3:]
     expected = np.diag([weights.angular_velocity] * 3 + [0.3] * 3 + [0.2]) + 7.0 * k.T @ k
     for node in range(m.n):
-        np.testing.assert_allclose(Q[node, 13:20, 13:20], expected, atol=1e-12)
-    np.testing.assert_allclose(Q[:, 6:10, :], 0.0, atol=0.0)  # θ and ℓ carry no weight
+        np.testing.assert_allclose(Q[node, 10:17, 10:17], expected, atol=1e-12)  # the QP state's ω, θ̇, ℓ̇
+    assert Q.shape == (m.n, 17, 17)  # the QP state: z without the wheel angles
+    np.testing.assert_allclose(Q[:, 6, :], 0.0, atol=0.0)  # ℓ carries no weight
+
+
+def test_rollout_equals_the_model_layer_step_by_step() -> None:
+    """The rollout (the model layer's step inlined) gives the knots of dynamics.step, the foot
+    clamped at the hard stop and the impact maps applied at the scheduled impacts; its
+    pre-impact states are the stepped ones."""
+    m = Mpc(ROBOT, CONFIG)
+    state = tilted(0.1, position=(0.0, 0.0, 0.40), velocity=(0.3, -0.2, -1.0))
+    h = m.prepare(state, HoldReference((0.0, 0.0)))
+    inputs = np.random.default_rng(6).normal(size=(CONFIG.horizon, 3)) * 0.2
+    roll = m.rollout(h.q0, h.v0, inputs, h.forces, h.sched)
+    rm = m.rm
+    q, v = h.q0, h.v0
+    for k in range(CONFIG.horizon):
+        q, v = dynamics.step(rm, h.sched.modes[k], q, v, inputs[k], h.forces[k], float(h.sched.dts[k]))
+        impact = h.sched.impacts[k]
+        if impact is not None:
+            q[rm.foot_q] = max(q[rm.foot_q], 0.0)
+            np.testing.assert_allclose(roll.pre[k][0], q, rtol=0.0, atol=1e-12)
+            np.testing.assert_allclose(roll.pre[k][1], v, rtol=0.0, atol=1e-12)
+            v = dynamics.touchdown(rm, q, v) if impact == "touchdown" else dynamics.liftoff(rm, q, v)
+        np.testing.assert_allclose(roll.qs[k + 1], q, rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(roll.vs[k + 1], v, rtol=0.0, atol=1e-10)
+    assert sorted(roll.pre) == [k for k, imp in enumerate(h.sched.impacts) if imp is not None]
+    assert len(roll.pre) == 2
+    assert np.ptp(roll.qs[:, 0]) > 0.01  # the positions moved
 
 
 def test_rollout_derivatives_and_knot_impact_maps_equal_the_separate_calls() -> None:
@@ -355,7 +383,7 @@ def test_rollout_derivatives_and_knot_impact_maps_equal_the_separate_calls() -> 
     np.testing.assert_allclose(roll.qs, plain.qs, rtol=0.0, atol=1e-12)
     np.testing.assert_allclose(roll.vs, plain.vs, rtol=0.0, atol=1e-9)
     n = CONFIG.horizon
-    point = m._linearize(roll, inputs, h.forces, h.sched, h.bases)[5]
+    point = m._linearize(roll, h.sched, h.bases)[5]
     expected = linearize.node_derivatives(m.rm, h.sched.modes[:n], roll.qs[:n], roll.vs[:n], point.taus)
     for name in ("acc", "da_dq", "da_dv", "da_dtau"):
         np.testing.assert_allclose(getattr(roll.derivatives, name), getattr(expected, name), rtol=1e-12, atol=1e-9)
@@ -371,3 +399,49 @@ def test_rollout_derivatives_and_knot_impact_maps_equal_the_separate_calls() -> 
     direct = linearize.linearize_impacts(m.rm, kinds, q_pre, v_pre, h.bases[steps])
     for a, b in zip(from_knots, direct, strict=True):
         np.testing.assert_allclose(a, b, rtol=0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("reference", [HoldReference((0.0, 0.0)), FLIP], ids=["one-chart", "chart-per-step"])
+def test_qp_state_model_is_the_chart_model_without_the_wheel_angles(reference: object) -> None:
+    """The QP's 17 states are z without θ, and dropping θ is exact: the dynamics' θ columns are
+    roundoff, and the MPC's composed affine model (impacts and chart changes folded into the
+    velocity and ξ rows) equals the full 20-state model — discretized by the same expm, the
+    impact maps J (20, 20) applied to every row — on the kept rows and columns. Both impact
+    paths: the knots' chart data (one chart) and impact_configurations (charts changing)."""
+    m = Mpc(ROBOT, CONFIG)
+    state = tilted(0.05, position=(0.0, 0.0, 0.40), velocity=(0.0, 0.0, -1.0))
+    h = m.prepare(state, reference)  # type: ignore[arg-type]
+    assert (h.chart_steps.size > 0) == isinstance(reference, FlipReference)
+    inputs = np.random.default_rng(5).normal(size=(CONFIG.horizon, 3)) * 0.1
+    roll = m.rollout(h.q0, h.v0, inputs, h.forces, h.sched, derivatives=True)
+    assert len(roll.pre) == 2  # touchdown and lift-off inside the horizon
+    Ad, Bd, cd, x0s, _, point = m.affine_model(h, roll, inputs)
+    A, B, f, z0s, _, _ = m._linearize(roll, h.sched, h.bases)
+    assert np.abs(A[:, :, 6:9]).max() < 1e-12 * np.abs(A).max()
+    n = CONFIG.horizon
+    Adf, Bdf, cdf = discretize(A, B, f, z0s[:n], inputs, h.sched.dts)
+    steps = sorted(point.impacts)
+    kinds = [point.impacts[k][0] for k in steps]
+    q_pre = np.array([point.impacts[k][1] for k in steps])
+    v_pre = np.array([point.impacts[k][2] for k in steps])
+    J, z_plus, z_pre = linearize.linearize_impacts(m.rm, kinds, q_pre, v_pre, h.bases[steps])
+    Adf[steps] = J @ Adf[steps]
+    Bdf[steps] = J @ Bdf[steps]
+    cdf[steps] = np.einsum("kij,kj->ki", J, cdf[steps] - z_pre) + z_plus
+    keep = QP_STATE
+    assert Ad.shape == (n, 17, 17) and x0s.shape == (n + 1, 17)
+    np.testing.assert_allclose(x0s, z0s[:, keep], rtol=0.0, atol=0.0)
+    impact_rows = np.zeros((n, 20), dtype=bool)
+    impact_rows[steps] = True
+    if h.chart_steps.size == 0:  # with chart changes the ξ rows differ by the change (tested elsewhere)
+        scale = np.abs(Adf).max()
+        np.testing.assert_allclose(Ad, Adf[:, keep][:, :, keep], rtol=0.0, atol=1e-12 * scale)
+        np.testing.assert_allclose(Bd, Bdf[:, keep], rtol=0.0, atol=1e-12 * np.abs(Bdf).max())
+        np.testing.assert_allclose(cd, cdf[:, keep], rtol=0.0, atol=1e-12 * np.abs(cdf).max())
+        np.testing.assert_allclose(Adf[:, keep][:, :, 6:9], 0.0, atol=1e-12 * scale)  # θ never feeds the kept rows
+    else:
+        rows = np.r_[0:3, 6:17]  # all but ξ, which the chart changes rewrite
+        np.testing.assert_allclose(
+            Ad[:, rows], Adf[:, keep[rows]][:, :, keep], rtol=0.0, atol=1e-12 * np.abs(Adf).max()
+        )
+        np.testing.assert_allclose(cd[:, rows], cdf[:, keep[rows]], rtol=0.0, atol=1e-12 * np.abs(cdf).max())
