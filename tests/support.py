@@ -22,6 +22,22 @@ from core import messages, topics
 from deploy.zenoh_session import free_loopback_port
 
 ROOT = Path(__file__).resolve().parent.parent
+#: Set to 1 to let the browser tests refresh the README's screenshots in docs/ (otherwise they
+#: write them to the temporary directory, and ``make test`` leaves the tree as it found it).
+UPDATE_SCREENSHOTS_ENV = "ARCHER_UPDATE_SCREENSHOTS"
+
+
+def screenshot_path(name: str) -> Path:
+    """Where a browser test saves its screenshot ``name``: ``docs/name`` when
+    ``ARCHER_UPDATE_SCREENSHOTS=1``, else ``<tmp>/archer-screenshots/name``; the folder exists."""
+    if os.environ.get(UPDATE_SCREENSHOTS_ENV) == "1":
+        folder = ROOT / "docs"
+    else:
+        folder = Path(os.environ.get("TMPDIR", "/tmp")) / "archer-screenshots"
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder / name
+
+
 #: Debian's chromium (installed by .ci/run); browser tests skip without it.
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = [

@@ -4,7 +4,8 @@ One page plays a viewer, then becomes the operator by entering the token in its
 own GUI. Every check waits for an outcome (a query reaching a test queryable, a
 setpoint on the wire, a text in the page), never for a duration. The last step
 saves a screenshot of the running dashboard, fed with synthetic hopping
-telemetry, to ``docs/dashboard.png``.
+telemetry, to ``docs/dashboard.png`` with ``ARCHER_UPDATE_SCREENSHOTS=1`` (else to the temporary
+directory: ``support.screenshot_path``).
 """
 
 from __future__ import annotations
@@ -13,13 +14,12 @@ import re
 import threading
 import time
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import pytest
 import zenoh
 from playwright.sync_api import expect
-from support import CHROMIUM, browser_page, free_port
+from support import CHROMIUM, browser_page, free_port, screenshot_path
 
 from core import topics
 from core.messages import CommandReply, CommandRequest, Setpoint, decode, encode
@@ -31,7 +31,6 @@ from deploy.zenoh_session import open_session
 
 TOKEN = "browser-operator-token"
 ROBOT_ID = "browsertest"
-SCREENSHOT = Path(__file__).resolve().parent.parent / "docs" / "dashboard.png"
 WAIT_MS = 20_000
 
 pytestmark = pytest.mark.skipif(
@@ -208,6 +207,6 @@ def test_screenshot_of_the_running_dashboard(page: Any, stack: dict[str, Any]) -
         click(page, close_notice.first)
     page.wait_for_function("() => document.querySelectorAll('canvas').length >= 2")
     page.wait_for_timeout(1500)  # let the scene settle (fade-in) before the picture; nothing is asserted on time
-    SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(SCREENSHOT))
-    assert SCREENSHOT.stat().st_size > 20_000
+    shot = screenshot_path("dashboard.png")
+    page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 20_000

@@ -10,7 +10,8 @@ duration:
   Zenoh;
 - another context, the operator (token typed into the GUI), clicks on the floor about 0.3 m from the robot:
   that setpoint, and only that one, appears on Zenoh, and the twin's ground truth closes most of the distance;
-- a screenshot of the live dashboard goes to ``docs/dashboard-live.png``;
+- a screenshot of the live dashboard goes to ``docs/dashboard-live.png`` with
+  ``ARCHER_UPDATE_SCREENSHOTS=1`` (else to the temporary directory);
 - the E-STOP button puts the lowlevel in FAULT (``lowlevel/status`` over Zenoh); Ctrl-C stops the stack cleanly.
 """
 
@@ -23,14 +24,12 @@ from typing import Any
 
 import numpy as np
 import pytest
-from support import CHROMIUM, CHROMIUM_ARGS, ArcherUp, Inbox, free_port, niced_chromium
+from support import CHROMIUM, CHROMIUM_ARGS, ArcherUp, Inbox, free_port, niced_chromium, screenshot_path
 
 from core import messages
 from core.so3 import tilt_angle_wxyz
 from deploy.zenoh_session import open_session
 
-ROOT = Path(__file__).resolve().parent.parent
-SCREENSHOT = ROOT / "docs" / "dashboard-live.png"
 TOKEN = "e2e-browser-operator-token"
 OPERATOR = "e2e operator"
 WAIT_MS = 120_000
@@ -224,9 +223,9 @@ def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
                 if close_notice.count():
                     _click(operator, close_notice.first)
                 operator.wait_for_timeout(1000)  # the scene's fade-in; nothing is asserted on time
-                SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-                operator.screenshot(path=str(SCREENSHOT), timeout=2 * WAIT_MS)
-                assert SCREENSHOT.stat().st_size > 20_000
+                shot = screenshot_path("dashboard-live.png")
+                operator.screenshot(path=str(shot), timeout=2 * WAIT_MS)
+                assert shot.stat().st_size > 20_000
                 with wire.lock:
                     hopped = list(wire.truth)
 
