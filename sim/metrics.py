@@ -177,14 +177,39 @@ def yaw_rad(quats_wxyz: FloatArray) -> FloatArray:
     return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
-def rpy_rad(quats_wxyz: FloatArray) -> FloatArray:
-    """Roll, pitch, yaw (n, 3) rad (ZYX Euler) of each orientation (n, 4), each unwrapped in time."""
+def rpy_rad(quats_wxyz: FloatArray, start: Sequence[float] | None = None) -> FloatArray:
+    """Roll, pitch, yaw (n, 3) rad of each orientation (n, 4), continuous in time.
+
+    ZYX Euler angles, each sample on the representation nearest the previous sample's: the
+    principal ``(r, p, y)`` or the equivalent ``(r + π, π − p, y + π)``, each angle up to
+    multiples of 2π. So a pitch flip reads 0 → 360° in pitch with roll and yaw staying put,
+    where the principal angles (|p| ≤ 90°) would send roll and yaw through 180° jumps at
+    |p| = 90°. At that lock itself only r − y (p = 90°) or r + y (p = −90°) is defined, so a
+    motion passing close to it swings r and y together for a sample or two. ``start`` (3,),
+    rad: the first sample takes the representation nearest to it (default: the principal
+    angles).
+    """
     q = np.asarray(quats_wxyz, dtype=np.float64).reshape(-1, 4)
     w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
     roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
     yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return np.unwrap(np.column_stack((roll, pitch, yaw)), axis=0)
+    out = np.empty((len(q), 3))
+    if len(q) == 0:
+        return out
+    two_pi = 2.0 * math.pi
+    prev = [float(a) for a in start] if start is not None else [float(roll[0]), float(pitch[0]), float(yaw[0])]
+    for k, (r, p, yw) in enumerate(zip(roll.tolist(), pitch.tolist(), yaw.tolist(), strict=True)):
+        best: list[float] = []
+        best_d = math.inf
+        for cand in ((r, p, yw), (r + math.pi, math.pi - p, yw + math.pi)):
+            near = [c + two_pi * round((a - c) / two_pi) for c, a in zip(cand, prev, strict=True)]
+            d = sum((c - a) ** 2 for c, a in zip(near, prev, strict=True))
+            if d < best_d:
+                best, best_d = near, d
+        out[k] = best
+        prev = best
+    return out
 
 
 def body_z_axes(quats_wxyz: FloatArray) -> FloatArray:

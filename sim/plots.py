@@ -8,7 +8,7 @@ shaded grey on every time axis. :func:`write_figures` writes them all as PNGs:
 - ``positions.png``: x, y, z vs time with the reference;
 - ``xy.png``: the path seen from above with the reference (the square / figure-eight);
 - ``velocities.png``: world linear velocities (truth and estimate);
-- ``orientation.png``: roll, pitch, yaw (ZYX, unwrapped) with the reference;
+- ``orientation.png``: roll, pitch, yaw (ZYX, continuous through pitch ±90°) with the reference;
 - ``torques.png``: applied wheel torques with the ±limit;
 - ``plan_vs_executed.png``: the MPC's planned horizons over a window against the
   executed x, y, z and roll, pitch, yaw;
@@ -57,18 +57,6 @@ def shade_contacts(ax: Axes, t: FloatArray, contact: npt.NDArray[np.bool_], lo: 
     for a, b in contact_intervals(t, contact):
         if b >= lo:
             ax.axvspan(a, b, color="0.85", lw=0, zorder=0)
-
-
-def _continuous_ref_rpy(series: RunSeries) -> FloatArray:
-    return rpy_rad(_same_hemisphere(series.ref_quat_wxyz))
-
-
-def _same_hemisphere(quats: FloatArray) -> FloatArray:
-    q = np.array(quats, dtype=np.float64)
-    for k in range(1, len(q)):
-        if float(q[k] @ q[k - 1]) < 0.0:
-            q[k] = -q[k]
-    return q
 
 
 def plot_positions(series: RunSeries, title: str = "") -> Figure:
@@ -122,9 +110,9 @@ def plot_velocities(series: RunSeries, title: str = "") -> Figure:
 
 
 def plot_orientation(series: RunSeries, title: str = "") -> Figure:
-    """Roll, pitch, yaw (deg, ZYX, unwrapped) vs time with the reference."""
+    """Roll, pitch, yaw (deg, ZYX, continuous: :func:`sim.metrics.rpy_rad`) vs time with the reference."""
     rpy = np.degrees(rpy_rad(series.quat_wxyz))
-    ref = np.degrees(_continuous_ref_rpy(series))
+    ref = np.degrees(rpy_rad(series.ref_quat_wxyz))
     fig, axs = plt.subplots(3, 1, sharex=True, figsize=(10, 7), constrained_layout=True)
     for i, ax in enumerate(axs):
         shade_contacts(ax, series.t, series.contact)
@@ -169,18 +157,20 @@ def plot_plans(
     t = series.t
     lo, hi = window if window is not None else (max(float(t[0]), float(t[-1]) - PLAN_WINDOW_S), float(t[-1]))
     sel = (t >= lo) & (t <= hi)
-    rpy = np.degrees(rpy_rad(series.quat_wxyz))
+    executed = rpy_rad(series.quat_wxyz)
+    rpy = np.degrees(executed)
     fig, axs = plt.subplots(3, 2, sharex=True, figsize=(12, 7), constrained_layout=True)
     shown = [p for p in plans if lo <= p.t <= hi]
+    # each plan's angles on the representation of the executed ones at its start
+    at = np.clip(np.searchsorted(t, [p.t for p in shown]), 0, len(t) - 1)
+    planned = [np.degrees(rpy_rad(p.quats_wxyz, start=executed[k])) for p, k in zip(shown, at, strict=True)]
     for i in range(3):
         ax_p, ax_q = axs[i, 0], axs[i, 1]
         for ax in (ax_p, ax_q):
             shade_contacts(ax, t[sel], series.contact[sel])
-        for p in shown:
+        for p, angles in zip(shown, planned, strict=True):
             ax_p.plot(p.times, p.positions[:, i], color="tab:red", lw=0.5, alpha=0.6)
-            planned = np.degrees(rpy_rad(_same_hemisphere(p.quats_wxyz)))
-            offset = _angle_offset(rpy, t, p.t, planned[0, i], i)
-            ax_q.plot(p.times, planned[:, i] + offset, color="tab:red", lw=0.5, alpha=0.6)
+            ax_q.plot(p.times, angles[:, i], color="tab:red", lw=0.5, alpha=0.6)
         ax_p.plot(t[sel], series.position[sel, i], color=_COLORS[i], lw=1.4, label="executed")
         ax_q.plot(t[sel], rpy[sel, i], color=_COLORS[i], lw=1.4, label="executed")
         ax_p.set_ylabel(f"{_AXES[i]} [m]")
@@ -193,12 +183,6 @@ def plot_plans(
     axs[-1, 1].set_xlabel("t [s]")
     fig.suptitle(f"{title} — planned vs executed ({lo:.2f}–{hi:.2f} s)")
     return fig
-
-
-def _angle_offset(rpy_deg: FloatArray, t: FloatArray, t_plan: float, first: float, i: int) -> float:
-    """Multiple of 360° that puts a plan's first angle next to the executed (unwrapped) one."""
-    k = int(np.clip(np.searchsorted(t, t_plan), 0, len(t) - 1))
-    return 360.0 * round((rpy_deg[k, i] - first) / 360.0)
 
 
 def plot_overview(series: RunSeries, title: str = "") -> Figure:
@@ -225,7 +209,7 @@ def plot_overview(series: RunSeries, title: str = "") -> Figure:
     ax_pos.set_ylabel("position [m]")
     ax_pos.legend(loc="upper right", fontsize=8)
     rpy = np.degrees(rpy_rad(series.quat_wxyz))
-    ref = np.degrees(_continuous_ref_rpy(series))
+    ref = np.degrees(rpy_rad(series.ref_quat_wxyz))
     for i in range(3):
         ax_rpy.plot(series.t, rpy[:, i], color=_COLORS[i], lw=0.8, label=_ANGLES[i])
         ax_rpy.plot(series.t, ref[:, i], color=_COLORS[i], lw=0.6, ls="--")

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from core import messages
+from core import messages, so3
 from core.config import config_dir
 from core.topics import TOPICS
 from core.trajectory import FLIP_DURATION_S
@@ -30,6 +30,7 @@ from sim.metrics import (
     compute_metrics,
     flight_runs,
     hop_apexes,
+    rpy_rad,
     tilt_deg,
 )
 from sim.scenario import load_scenario, parse_scenario
@@ -170,6 +171,47 @@ def test_ci_flip_turns_once_lands_upright_and_keeps_hopping(flip_run: tuple[RunR
     assert 600.0 < m["flip_wheel_speed_max"] < result.robot.limits.wheel_speed_max
     # outside the turn the robot stays upright
     assert m["max_tilt_deg"] < 10.0
+
+
+def test_ci_flip_reads_as_one_continuous_turn_in_the_plotted_angles(flip_run: tuple[RunResult, Harness]) -> None:
+    """The plots' roll, pitch, yaw (rpy_rad) of the flip run: pitch turns through a full turn
+    continuously (no step above 5° between samples); roll and yaw stay near 0 instead of jumping
+    by 180° where |pitch| passes 90° (away from that lock: there only roll − yaw or roll + yaw is
+    defined, and the two swing for a sample or two)."""
+    result, _ = flip_run
+    rpy = np.degrees(rpy_rad(result.series.quat_wxyz))
+    assert np.abs(np.diff(rpy[:, 1])).max() < 5.0
+    assert 350.0 <= abs(rpy[-1, 1] - rpy[0, 1]) <= 370.0
+    away = np.abs(np.cos(np.radians(rpy[:, 1]))) > 0.1
+    assert np.abs(rpy[away][:, [0, 2]]).max() < 20.0
+    assert np.count_nonzero(~away) < 0.01 * len(rpy)
+
+
+def test_continuous_euler_angles_through_gimbal_lock_and_back_to_the_quaternion() -> None:
+    """rpy_rad on rotations about y by 0 → 2π (pitch 0 → 360°, roll = yaw = 0), about x (roll
+    0 → 360°) and a random smooth motion: continuous, and the ZYX angles rebuild each rotation;
+    ``start`` picks the representation nearest to it."""
+    angles = np.linspace(0.0, 2.0 * np.pi, 721)
+    half = angles / 2.0
+    zeros = np.zeros_like(half)
+    pitch_flip = np.column_stack((np.cos(half), zeros, np.sin(half), zeros))
+    roll_flip = np.column_stack((np.cos(half), np.sin(half), zeros, zeros))
+    np.testing.assert_allclose(rpy_rad(pitch_flip), np.column_stack((zeros, angles, zeros)), atol=1e-6)
+    np.testing.assert_allclose(rpy_rad(roll_flip), np.column_stack((angles, zeros, zeros)), atol=1e-6)
+    rng = np.random.default_rng(3)
+    rates = np.cumsum(rng.normal(size=(2000, 3)) * 0.02, axis=0)
+    quats = [np.array([1.0, 0.0, 0.0, 0.0])]
+    for omega in rates * 0.01:
+        quats.append(so3.quat_mul_wxyz(quats[-1], so3.quat_exp_wxyz(omega)))
+    rpy = rpy_rad(np.array(quats))
+    assert np.abs(np.diff(rpy, axis=0)).max() < 0.2
+    for q, (r, p, y) in zip(quats[::50], rpy[::50], strict=True):
+        np.testing.assert_allclose(
+            so3.quat_to_matrix_wxyz(so3.quat_from_rpy_wxyz(r, p, y)), so3.quat_to_matrix_wxyz(q), atol=1e-9
+        )
+    upside_down = pitch_flip[360:361]  # pitch 180°: principal (180°, 0, 180°)
+    np.testing.assert_allclose(rpy_rad(upside_down, start=(0.0, 3.0, 0.0)), [[0.0, np.pi, 0.0]], atol=1e-9)
+    assert rpy_rad(np.zeros((0, 4))).shape == (0, 3)
 
 
 def test_ci_flip_turns_in_one_boosted_flight_started_at_a_liftoff(flip_run: tuple[RunResult, Harness]) -> None:
