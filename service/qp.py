@@ -274,9 +274,14 @@ class QpBuilder:
             src.append((1 + ((k - 1) * nw + rr) * nv + cc).ravel())
         self.A_pattern = _Pattern((self.n_con, nv), np.concatenate(rows), np.concatenate(cols), np.concatenate(src))
         self._a_source = np.ones(1 + n * nw * nv)
-        # prediction buffer [G | g] (N, nz, nv + 1): g_k in the last column; of G only
-        # G[k, :, :nu (k+1)] is ever nonzero (the zeros right of it propagate as zeros)
-        self._Gg = np.zeros((n, self.nz, nv + 1))
+        # prediction buffer (N + 1, nz + nu + 1, nv + 1): block k's top nz rows hold [G_{k−1} | g_{k−1}]
+        # ([0 | z0] for k = 0), its last nu + 1 rows the constant selector [[E_k, 0], [0, 1]] of
+        # u_k and the affine term, so [G_k | g_k] = [Ad_k | Bd_k | cd_k] · block k (one product)
+        nz = self.nz
+        self._Y = np.zeros((n + 1, nz + nu + 1, nv + 1))
+        for k in range(n):
+            self._Y[k, nz + np.arange(nu), nu * k + np.arange(nu)] = 1.0
+            self._Y[k, nz + nu, nv] = 1.0
 
     def _layout_sparse(self) -> None:
         n, nz, nu, nw = self.n, self.nz, self.nu, self.nw
@@ -386,18 +391,16 @@ class QpBuilder:
     def _predict_stacked(
         self, z0: np.ndarray, Ad: np.ndarray, Bd: np.ndarray, cd: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`predict` as views into the buffer ``[G | g]``: one full-width product per step
-        (the zeros right of the block lower triangle stay zero; g rides along as a column)."""
-        n, nu, nv = self.n, self.nu, self.n_var
-        Gg = self._Gg
-        Gg[0, :, :nu] = Bd[0]
-        Gg[0, :, nv] = Ad[0] @ z0 + cd[0]
-        for k in range(1, n):
-            m = nu * k
-            np.matmul(Ad[k], Gg[k - 1], out=Gg[k])
-            Gg[k, :, m : m + nu] = Bd[k]
-            Gg[k, :, nv] += cd[k]
-        return Gg[:, :, :nv], Gg[:, :, nv]
+        """:meth:`predict` as views into the buffer ``[G | g]``: one product per step,
+        ``[G_k | g_k] = [Ad_k | Bd_k | cd_k] [[G_{k−1} | g_{k−1}], [E_k | 0], [0 | 1]]`` (E_k selects
+        u_k; the zeros right of the block lower triangle stay zero)."""
+        n, nz = self.n, self.nz
+        abc = np.concatenate((Ad, Bd, cd[:, :, None]), axis=2)  # (N, nz, nz + nu + 1)
+        Y = self._Y
+        Y[0, :nz, -1] = z0
+        for k in range(n):
+            np.matmul(abc[k], Y[k], out=Y[k + 1, :nz])
+        return Y[1:, :nz, :-1], Y[1:, :nz, -1]
 
     def _build_condensed(
         self,
