@@ -171,6 +171,9 @@ def test_shape_errors_name_the_argument() -> None:
         build_qp("condensed", **sysd)
     with pytest.raises(QpError, match="formulation"):
         QpBuilder("dense", N)  # type: ignore[arg-type]
+    with pytest.raises(QpError, match=r"wheel_rates slice\(18, 21, None\) is not a contiguous slice of z \(nz = 20\)"):
+        QpBuilder("condensed", N, wheel_rates=slice(18, 21))
+    QpBuilder("condensed", N, wheel_rates=slice(18, 21), wheel_speed_constraints=False)  # no wheel rows: not used
 
 
 @pytest.mark.parametrize("formulation", ["condensed", "sparse"])
