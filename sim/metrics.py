@@ -191,25 +191,31 @@ def rpy_rad(quats_wxyz: FloatArray, start: Sequence[float] | None = None) -> Flo
     """
     q = np.asarray(quats_wxyz, dtype=np.float64).reshape(-1, 4)
     w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    out = np.empty((len(q), 3))
+    principal = np.column_stack(
+        (
+            np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y)),
+            np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0)),
+            np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)),
+        )
+    )
     if len(q) == 0:
-        return out
-    two_pi = 2.0 * math.pi
-    prev = [float(a) for a in start] if start is not None else [float(roll[0]), float(pitch[0]), float(yaw[0])]
-    for k, (r, p, yw) in enumerate(zip(roll.tolist(), pitch.tolist(), yaw.tolist(), strict=True)):
-        best: list[float] = []
-        best_d = math.inf
-        for cand in ((r, p, yw), (r + math.pi, math.pi - p, yw + math.pi)):
-            near = [c + two_pi * round((a - c) / two_pi) for c, a in zip(cand, prev, strict=True)]
-            d = sum((c - a) ** 2 for c, a in zip(near, prev, strict=True))
-            if d < best_d:
-                best, best_d = near, d
-        out[k] = best
-        prev = best
-    return out
+        return principal
+    other = np.column_stack((principal[:, 0] + math.pi, math.pi - principal[:, 1], principal[:, 2] + math.pi))
+    # The swap (r, p, y) ↔ (r + π, π − p, y + π) is an involution and an isometry of the angles
+    # taken mod 2π, so the representation nearest the previous sample's flips exactly where the
+    # principal angles of two samples are nearer across the swap than directly.
+    ref0 = principal[:1] if start is None else np.asarray(start, dtype=np.float64).reshape(1, 3)
+    before = np.vstack((ref0, principal[:-1]))  # the first sample is compared with the start
+    swap = _wrapped_sq_distance(before, other) < _wrapped_sq_distance(before, principal)
+    chosen = np.where((np.cumsum(swap) % 2 == 1)[:, None], other, principal)
+    # each angle's 2π multiple nearest the previous sample's (the start's, for the first)
+    return np.unwrap(np.vstack((ref0, chosen)), axis=0)[1:]
+
+
+def _wrapped_sq_distance(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Σ of squared angle differences (n,), each wrapped to [−π, π)."""
+    d = np.mod(a - b + math.pi, 2.0 * math.pi) - math.pi
+    return np.einsum("ij,ij->i", d, d)
 
 
 def body_z_axes(quats_wxyz: FloatArray) -> FloatArray:
