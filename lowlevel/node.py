@@ -103,12 +103,6 @@ STATE_HISTORY = 400
 EDGE_HISTORY = 16
 
 
-def setpoint_refusal(setpoint: messages.Setpoint, settings: SetpointSettings) -> str | None:
-    """Why the service refuses ``setpoint`` (outside the workspace box), or None when it accepts it:
-    the service's own test, :meth:`service.settings.SetpointSettings.refusal`."""
-    return settings.refusal(setpoint)
-
-
 #: A :class:`FlipTimer`'s events in their order (a flip without ``height`` has only the turn).
 _BOOSTED_EVENTS = ("t_prepare", "t_boost", "t_start")
 _PLAIN_EVENTS = ("t_start",)
@@ -341,7 +335,7 @@ class LowlevelNode:
         if now - self._last_setpoint_wall < 1.0 / rate:
             self._refuse_setpoint(f"rate limit: more than {rate:g} setpoints/s")
             return
-        reason = setpoint_refusal(setpoint, self.setpoint_settings)
+        reason = self.setpoint_settings.refusal(setpoint)
         if reason is not None:
             self._refuse_setpoint(reason)
             return

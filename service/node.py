@@ -41,11 +41,6 @@ from service.settings import ServiceSettings
 _LOG = logging.getLogger("archer.service")
 
 
-def check_setpoint(setpoint: messages.Setpoint, settings: ServiceSettings) -> str | None:
-    """Why ``setpoint`` is refused (outside the workspace box), or None when acceptable."""
-    return settings.setpoints.refusal(setpoint)
-
-
 def apply_params(
     config: MpcConfig, params: dict[str, float], settings: ServiceSettings
 ) -> tuple[MpcConfig, list[tuple[str, float, float]]]:
@@ -134,7 +129,7 @@ class ServiceNode:
         if now - self._last_setpoint_wall < 1.0 / self.settings.setpoints.max_rate_hz:
             self._refuse(f"rate limit: more than {self.settings.setpoints.max_rate_hz:g} setpoints/s")
             return
-        reason = check_setpoint(setpoint, self.settings)
+        reason = self.settings.setpoints.refusal(setpoint)
         if reason is not None:
             self._refuse(reason)
             return

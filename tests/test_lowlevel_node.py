@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -21,7 +22,7 @@ from lowlevel.backends import open_backend
 from lowlevel.config import load_lowlevel_config
 from lowlevel.errors import LowlevelError
 from lowlevel.loop import LowlevelLoop
-from lowlevel.node import FlipFollower, LowlevelNode, setpoint_refusal
+from lowlevel.node import FlipFollower, LowlevelNode
 
 ROBOT_ID = "llnode"
 DEADLINE = 20.0  # s: bound on waiting for an asynchronous event (never asserted as a duration)
@@ -239,21 +240,38 @@ def test_node_options_are_validated(robot: Robot) -> None:
 # --------------------------------------------------------------------------- setpoints and the flip
 
 
-def test_setpoint_refusal_is_the_services_check() -> None:
-    """The lowlevel decides setpoints as the service does (one test, SetpointSettings.refusal, behind both)."""
-    from service.node import check_setpoint
+def test_setpoint_refusal_is_the_workspace_box_of_position_and_trajectory() -> None:
+    """SetpointSettings.refusal, the test both the service and the lowlevel apply: a setpoint is
+    accepted iff its position, and for a square or Lissajous the box of half-size ``size`` about
+    the trajectory's centre, lie inside the workspace; a refusal names the offending axis."""
     from service.settings import load_service_settings
 
-    settings = load_service_settings()
-    setpoints = [messages.Setpoint(position=(x, y)) for x in (-6.0, -5.0, 0.0, 4.9, 5.01) for y in (-5.5, 0.0, 5.0)]
+    box = load_service_settings().setpoints
+    (x_lo, x_hi), (y_lo, y_hi) = box.workspace_x, box.workspace_y
+    cases = [messages.Setpoint(position=(x, y)) for x in (-6.0, -5.0, 0.0, 4.9, 5.01) for y in (-5.5, 0.0, 5.0)]
     for kind in ("hold", "square", "lissajous", "flip"):
         for cx in (-4.5, 0.0, 4.2, 4.6):
             for size in (0.2, 0.5, 1.0):
                 traj = messages.Trajectory(kind=kind, size=size, center=(cx, -cx / 2.0))  # type: ignore[arg-type]
-                setpoints.append(messages.Setpoint(position=(0.0, 0.0), trajectory=traj))
-    verdicts = [(setpoint_refusal(sp, settings.setpoints), check_setpoint(sp, settings)) for sp in setpoints]
-    assert all(mine == theirs for mine, theirs in verdicts), [v for v in verdicts if v[0] != v[1]]
-    assert sum(v[0] is None for v in verdicts) > 10 and sum(v[0] is not None for v in verdicts) > 10
+                cases.append(messages.Setpoint(position=(0.0, 0.0), trajectory=traj))
+    accepted = refused = 0
+    for sp in cases:
+        x, y = sp.position
+        inside = x_lo <= x <= x_hi and y_lo <= y <= y_hi
+        traj = sp.trajectory
+        if traj is not None and traj.kind in ("square", "lissajous"):
+            (cx, cy), r = traj.center, traj.size
+            inside = inside and x_lo <= cx - r and cx + r <= x_hi and y_lo <= cy - r and cy + r <= y_hi
+        elif traj is not None:
+            cx, cy = traj.center
+            inside = inside and x_lo <= cx <= x_hi and y_lo <= cy <= y_hi
+        reason = box.refusal(sp)
+        assert (reason is None) == inside, (sp, reason)
+        if reason is not None:
+            assert re.match(r"(trajectory )?[xy] = -?\d+\.\d{3} m outside the workspace", reason), reason
+        accepted += reason is None
+        refused += reason is not None
+    assert accepted > 10 and refused > 10
 
 
 def test_node_takes_setpoints_as_the_service_does_and_gives_the_controller_their_trajectory(robot: Robot) -> None:

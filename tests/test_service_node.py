@@ -13,7 +13,7 @@ from core import messages, topics
 from core.params import Robot
 from deploy.zenoh_session import open_session
 from service.config import load_mpc_config
-from service.node import ServiceNode, apply_params, check_setpoint
+from service.node import ServiceNode, apply_params
 from service.settings import load_service_settings
 
 ROBOT_ID = "svcnode"
@@ -37,13 +37,13 @@ def _state(seq: int, t: float) -> messages.State:
 
 def test_setpoint_checks_and_param_bounds() -> None:
     settings = load_service_settings()
-    assert check_setpoint(messages.Setpoint(position=(0.5, 0.0)), settings) is None
-    reason = check_setpoint(messages.Setpoint(position=(9.0, 0.0)), settings)
+    assert settings.setpoints.refusal(messages.Setpoint(position=(0.5, 0.0))) is None
+    reason = settings.setpoints.refusal(messages.Setpoint(position=(9.0, 0.0)))
     assert reason is not None and "workspace" in reason
     square = messages.Setpoint(
         position=(4.5, 0.0), trajectory=messages.Trajectory(kind="square", size=1.0, center=(4.5, 0.0))
     )
-    assert "trajectory x" in (check_setpoint(square, settings) or "")
+    assert "trajectory x" in (settings.setpoints.refusal(square) or "")
     config = load_mpc_config()
     new, changes = apply_params(config, {"weights.position": 12.0}, settings)
     assert new.weights.position == 12.0 and changes == [("weights.position", config.weights.position, 12.0)]
