@@ -177,20 +177,9 @@ def dexp_inv_and_derivative(xi: FloatArray, omega: FloatArray) -> tuple[FloatArr
     return jinv, d
 
 
-def right_jacobian_coefficients(t2: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """``(θ, a, b)`` of ``Jr = (1 − b θ²) I − a [ξ]× + b ξ ξᵀ`` from θ² = |ξ|² (n,):
-    ``a = (1 − cos θ)/θ²``, ``b = (θ − sin θ)/θ³``, Taylor series below 1e-3 rad."""
-    theta = np.sqrt(t2)
-    small = theta < 1e-3
-    t = np.where(small, 1.0, theta)
-    a = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(t)) / (t * t))
-    b = np.where(small, 1.0 / 6.0 - t2 / 120.0, (t - np.sin(t)) / (t * t * t))
-    return theta, a, b
-
-
 def chart_jacobians(xi: FloatArray, omega: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    r"""``(Jr(ξ), Jr(ξ)⁻¹, D)`` for stacks ξ, ω (n, 3): :func:`service.linearize.right_jacobian_batch`
-    and :func:`dexp_inv_and_derivative` in one pass over shared θ, ``[ξ]×`` and ``ξ ξᵀ`` (the
+    r"""``(Jr(ξ), Jr(ξ)⁻¹, D)`` for stacks ξ, ω (n, 3): Jr (Pinocchio's ``Jexp3`` per row) and
+    :func:`dexp_inv_and_derivative` in one pass over shared θ, ``[ξ]×`` and ``ξ ξᵀ`` (the
     linearization's hot path; tests check equality with both)::
 
         Jr = (1 − b θ²) I − a [ξ]× + b ξ ξᵀ,   a = (1 − cos θ)/θ²,  b = (θ − sin θ)/θ³
@@ -200,7 +189,11 @@ def chart_jacobians(xi: FloatArray, omega: FloatArray) -> tuple[FloatArray, Floa
     n = xi.shape[0]
     t2 = np.vecdot(xi, xi)
     xw = np.vecdot(xi, omega)
-    theta, a, b = right_jacobian_coefficients(t2)
+    theta = np.sqrt(t2)
+    small = theta < 1e-3
+    t = np.where(small, 1.0, theta)
+    a = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(t)) / (t * t))
+    b = np.where(small, 1.0 / 6.0 - t2 / 120.0, (t - np.sin(t)) / (t * t * t))
     c, dc = _c_and_dc_over_theta_batch(theta)
     outer = xi[:, :, None] * xi[:, None, :]
     skews = (np.concatenate([xi, omega]) @ _SKEW_BASIS).reshape(2, n, 3, 3)  # [ξ]×, [ω]×

@@ -41,7 +41,6 @@ import pinocchio as pin
 from service.chart import (
     chart_jacobians,
     chart_xi_batch,
-    right_jacobian_coefficients,
     rotation_batch,
     skew_batch,
     z_from_qv,
@@ -99,18 +98,6 @@ def linearize_modes(
     tau[:, rm.wheel_v] = u
     tau[:, rm.foot_v] = -rm.spring_stiffness * q[:, rm.foot_q] - rm.spring_damping * v[:, rm.foot_v] + ff
     return linearize_nodes(rm, modes, q, v, tau, chart_xi_batch(q[:, 3:7], qb), rotation_batch(q[:, 3:7]))
-
-
-def right_jacobian_batch(xi: FloatArray) -> FloatArray:
-    """Jr(ξ) (n, 3, 3) for a stack of rotation vectors (n, 3):
-    ``Jr = I − a(θ) [ξ]× + b(θ) [ξ]×²`` with ``a = (1 − cos θ)/θ²``, ``b = (θ − sin θ)/θ³``
-    (Taylor series below 1e-3 rad); equals Pinocchio's ``Jexp3``."""
-    t2 = np.vecdot(xi, xi)
-    _, a, b = right_jacobian_coefficients(t2)
-    sk = skew_batch(xi)
-    out = b[:, None, None] * (xi[:, :, None] * xi[:, None, :]) - a[:, None, None] * sk
-    out.reshape(-1, 9)[:, ::4] += (1.0 - b * t2)[:, None]  # the diagonal (a view)
-    return out
 
 
 @dataclass
@@ -311,22 +298,24 @@ def impact_velocity_rows(
     rm: RobotModel, kinds: Sequence[str], q: FloatArray, v: FloatArray, z_config: FloatArray, rot: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
     """The velocity rows of the impact maps, ``∂z⁺[10:20]/∂z`` (n, 10, 20), and the post-impact
-    velocities z⁺[10:20] (n, 10) (arguments as for :func:`impact_maps`). One impact at a time
-    (a horizon holds one or two: per-impact code beats batching them)."""
+    velocities z⁺[10:20] (n, 10) (arguments as for :func:`impact_maps`). The Pinocchio calls
+    and Jr(ξ) (``pin.Jexp3``) per impact, the chart columns batched (:func:`_tangent_to_chart`)."""
     n = len(kinds)
     perm, foot_v = rm.perm, rm.foot_v
-    rows = np.empty((n, 10, 20))
-    v_plus_z = np.empty((n, 10))
+    dvp_dq = np.empty((n, 10, 10))
+    dvp_dv = np.empty((n, 10, 10))
+    v_plus = np.empty((n, 10))
+    jr = np.empty((n, 3, 3))
     for i, kind in enumerate(kinds):
         if kind == TOUCHDOWN:
-            v_plus = pin.impulseDynamics(
+            v_plus[i] = pin.impulseDynamics(
                 rm.model, rm.data, q[i], v[i], rm.contact_models, rm.contact_datas, 0.0, rm.prox_settings
             )
             pin.computeImpulseDynamicsDerivatives(
                 rm.model, rm.data, rm.contact_models, rm.contact_datas, 0.0, rm.prox_settings
             )
-            dvp_dq = rm.data.ddq_dq
-            dvp_dv = rm.data.ddq_dv + _EYE10
+            dvp_dq[i] = rm.data.ddq_dq
+            dvp_dv[i] = rm.data.ddq_dv + _EYE10
         else:  # LIFTOFF
             dy_dq = pin.computeABADerivatives(
                 rm.model_zero_gravity, rm.data_zero_gravity, q[i], np.zeros(rm.nv), _foot_unit(rm)
@@ -334,18 +323,15 @@ def impact_velocity_rows(
             y = rm.data_zero_gravity.ddq
             y_over_s = y / y[foot_v]
             alpha = v[i, foot_v]
-            v_plus = v[i] - alpha * y_over_s
-            dvp_dq = alpha * (y_over_s[:, None] * dy_dq[foot_v] - dy_dq) / y[foot_v]
-            dvp_dv = _EYE10.copy()
-            dvp_dv[:, foot_v] -= y_over_s
-        v_plus_z[i] = v_plus[perm]
-        row = rows[i]  # in z's order; columns [· Rᵀ | · Jr(ξ) | wheels | ℓ | velocities]
-        dq = dvp_dq[perm]
-        np.matmul(dq[:, 0:3], rot[i].T, out=row[:, 0:3])
-        np.matmul(dq[:, 3:6], pin.Jexp3(z_config[i, 3:6]), out=row[:, 3:6])
-        row[:, 6:10] = dq[:, perm[6:10]]
-        row[:, 10:20] = dvp_dv[perm][:, perm]
-    return rows, v_plus_z
+            v_plus[i] = v[i] - alpha * y_over_s
+            dvp_dq[i] = alpha * (y_over_s[:, None] * dy_dq[foot_v] - dy_dq) / y[foot_v]
+            dvp_dv[i] = _EYE10
+            dvp_dv[i, :, foot_v] -= y_over_s
+        jr[i] = pin.Jexp3(z_config[i, 3:6])
+    rows = np.empty((n, 10, 20))  # in z's order
+    rows[:, :, 0:10] = _tangent_to_chart(rm, dvp_dq, rot, jr)[:, perm]
+    rows[:, :, 10:20] = dvp_dv[:, perm][:, :, perm]
+    return rows, v_plus[:, perm]
 
 
 def _foot_unit(rm: RobotModel) -> FloatArray:

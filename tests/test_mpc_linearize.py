@@ -21,7 +21,7 @@ import pytest
 from support import random_unit_quat, random_z
 
 from service import chart, dynamics
-from service.linearize import linearize_impact, linearize_mode, linearize_modes, right_jacobian_batch
+from service.linearize import linearize_impact, linearize_mode, linearize_modes
 from service.model import FLIGHT, GROUND, LIFTOFF, TOUCHDOWN, RobotModel
 
 N_STATES = 20
@@ -122,18 +122,19 @@ def test_batched_linearization_equals_single_calls(rm: RobotModel) -> None:
 
 
 def test_batched_right_jacobian_equals_pinocchio() -> None:
-    """Jr(ξ) used by the batched linearization vs ``pin.Jexp3``, across the small-angle switch."""
+    """Jr(ξ) used by the batched linearization (chart_jacobians) vs ``pin.Jexp3``, across the
+    small-angle switch."""
     rng = np.random.default_rng(5)
     scales = np.array([0.0, 1e-9, 1e-5, 9e-4, 1.1e-3, 0.1, 1.0, 2.5, 3.1])
     xi = rng.normal(size=(scales.size, 3))
     xi = xi / np.linalg.norm(xi, axis=1, keepdims=True) * scales[:, None]
-    jr = right_jacobian_batch(xi)
+    jr = chart.chart_jacobians(xi, np.zeros_like(xi))[0]
     for i in range(scales.size):
         np.testing.assert_allclose(jr[i], pin.Jexp3(xi[i]), rtol=0.0, atol=1e-13)
 
 
 def test_chart_jacobians_equal_their_separate_forms() -> None:
-    """The linearization's one-pass (Jr, Jr⁻¹, D) equals right_jacobian_batch and
+    """The linearization's one-pass (Jr, Jr⁻¹, D) equals ``pin.Jexp3`` and
     dexp_inv_and_derivative, across both small-angle switches (1e-3 and 0.1 rad)."""
     rng = np.random.default_rng(6)
     scales = np.array([0.0, 1e-9, 1e-5, 9e-4, 1.1e-3, 0.05, 0.1, 1.0, 2.5, 3.1, 5.0])
@@ -142,7 +143,7 @@ def test_chart_jacobians_equal_their_separate_forms() -> None:
     omega = rng.normal(size=(scales.size, 3)) * 3.0
     jr, jinv, d = chart.chart_jacobians(xi, omega)
     jinv_ref, d_ref = chart.dexp_inv_and_derivative(xi, omega)
-    np.testing.assert_allclose(jr, right_jacobian_batch(xi), rtol=0.0, atol=1e-15)
+    np.testing.assert_allclose(jr, np.array([pin.Jexp3(x) for x in xi]), rtol=0.0, atol=1e-13)
     np.testing.assert_allclose(jinv, jinv_ref, rtol=0.0, atol=1e-14)
     np.testing.assert_allclose(d, d_ref, rtol=0.0, atol=1e-13)
     # and they are what they claim: Jr⁻¹ Jr = I
