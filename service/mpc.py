@@ -66,8 +66,8 @@ each node costs one Pinocchio pass per SQP iteration; the model layer's batched 
 (``linearize.assemble_nodes``) then builds the chart rows for all nodes at once (their time
 is booked under "linearize"). Chart states and chart changes are evaluated for all knots at
 once; an impact's configuration is its next knot's, so its chart data are reused. The
-rollout uses the model layer's Lie–Euler step without its argument checks (:meth:`Mpc.step`,
-checked against it). The QP's state is z without the wheel angles (``QP_STATE``, 17 of 20:
+rollout inlines the model layer's Lie–Euler step (:func:`service.dynamics.step`) without its
+argument checks (tested equal knot by knot). The QP's state is z without the wheel angles (``QP_STATE``, 17 of 20:
 nothing depends on them, tested exact), so each node's exponential is 21- instead of
 24-dimensional; an impact rewrites only the velocity rows. The QP is solved without its wheel-rate rows first
 (:class:`service.qp.ScreenedQpSolver`), and again with them only if the solution violates one.
@@ -278,7 +278,6 @@ class Mpc:
     def __init__(self, robot: Robot, config: MpcConfig):
         self.robot = robot
         self.rm = RobotModel(robot)
-        self._tau = np.zeros(self.rm.nv)  # the rollout's generalized-force buffer (only wheel and foot entries set)
         self.u_max = np.full(3, float(robot.limits.wheel_torque_max))
         self.previous: MpcResult | None = None
         self.last_points: list[LinearizationPoint] = []
@@ -388,30 +387,6 @@ class Mpc:
         u[valid] = prev.inputs[idx[valid]]
         return u
 
-    def step(
-        self, mode: str, q: np.ndarray, v: np.ndarray, u: np.ndarray, foot_force_n: float, dt: float
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """:func:`service.dynamics.step` without its argument checks (the rollout's inner loop).
-
-        Semi-implicit Lie–Euler: ``v⁺ = v + a(q, v, τ) dt``, ``q⁺ = q ⊕ v⁺ dt`` with the
-        position advanced in the world frame, ``p⁺ = p + R(q) v_lin⁺ dt`` (tests check
-        equality with the model layer's step).
-        """
-        rm = self.rm
-        tau = self._tau
-        tau[rm.wheel_v] = u
-        tau[rm.foot_v] = -rm.spring_stiffness * q[rm.foot_q] - rm.spring_damping * v[rm.foot_v] + foot_force_n
-        if mode == FLIGHT:
-            a = pin.aba(rm.model, rm.data, q, v, tau)
-        else:
-            a = pin.constraintDynamics(
-                rm.model, rm.data, q, v, tau, rm.contact_models, rm.contact_datas, rm.prox_settings
-            )
-        v_next = v + a * dt
-        q_next = pin.integrate(rm.model, q, v_next * dt)
-        q_next[0:3] = q[0:3] + rm.rotation(q) @ (v_next[0:3] * dt)
-        return q_next, v_next
-
     def rollout(
         self,
         q0: np.ndarray,
@@ -421,7 +396,8 @@ class Mpc:
         sched: Schedule,
         derivatives: bool = False,
     ) -> Rollout:
-        """Hybrid rollout: one Lie–Euler step per node, the scheduled impact maps at boundaries.
+        """Hybrid rollout: one Lie–Euler step per node (:func:`service.dynamics.step`, inlined), the
+        scheduled impact maps at boundaries.
 
         With ``derivatives`` the accelerations come from Pinocchio's derivative calls
         (:func:`service.linearize.store_node_derivatives`, which also return v̇), kept in
@@ -436,7 +412,7 @@ class Mpc:
         derivs = linearize.NodeDerivatives.empty(n, rm.nv) if derivatives else None
         out = Rollout(qs, vs, taus, derivatives=derivs)
         store, perf_counter = linearize.store_node_derivatives, time.perf_counter
-        # :meth:`step` inlined (same operations, no per-step lookups; v⁺ computed into ``vs``)
+        # dynamics.step inlined (same operations, no per-step lookups or checks; v⁺ computed into ``vs``)
         model, data = rm.model, rm.data
         cmodels, cdatas, prox = rm.contact_models, rm.contact_datas, rm.prox_settings
         foot_q, foot_v = int(rm.foot_q), int(rm.foot_v)

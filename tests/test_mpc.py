@@ -67,26 +67,19 @@ def test_config_rejects_unknown_and_out_of_range_keys() -> None:
     )
 
 
-def test_fast_step_and_batched_charts_equal_the_model_layer(mpc: Mpc) -> None:
+def test_batched_charts_equal_the_model_layer(mpc: Mpc) -> None:
     rm = mpc.rm
     rng = np.random.default_rng(3)
-    modes = ("flight", "ground", "flight", "ground")
     qs, vs = [], []
-    for _ in modes:
+    for _ in range(4):
         quat = so3.quat_normalize_wxyz(rng.normal(size=4))
         qs.append(rm.q_from(rng.normal(size=3), quat, rng.normal(size=3), 0.02))
         vs.append(rng.normal(size=rm.nv))
-    u = rng.normal(size=(4, 3))
-    forces = np.array([100.0, 0.0, 50.0, 0.0])
-    bases = np.array([so3.quat_normalize_wxyz(rng.normal(size=4)) for _ in modes])
+    bases = np.array([so3.quat_normalize_wxyz(rng.normal(size=4)) for _ in range(4)])
     z0, rots = mpc.charts(np.array(qs), np.array(vs), bases)
-    for k, mode in enumerate(modes):
+    for k in range(4):
         np.testing.assert_allclose(z0[k], chart.z_from_qv(rm, qs[k], vs[k], bases[k]), atol=1e-12)
         np.testing.assert_allclose(rots[k], rm.rotation(qs[k]), atol=1e-12)
-        q1, v1 = mpc.step(mode, qs[k], vs[k], u[k], forces[k], 0.01)
-        q2, v2 = dynamics.step(rm, mode, qs[k], vs[k], u[k], forces[k], 0.01)
-        np.testing.assert_allclose(q1, q2, atol=1e-12)
-        np.testing.assert_allclose(v1, v2, atol=1e-12)
 
 
 def test_per_node_chart_changes_predict_the_next_knot() -> None:
