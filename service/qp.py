@@ -250,6 +250,13 @@ class QpBuilder:
         self.wheel_rows_start = self.n_con - nw * n
         #: input j of every node: ``v[self._input_index]`` is ``v`` (nu,) repeated N times
         self._input_index = np.tile(np.arange(nu), n)
+        # prediction buffer (N + 1, nz + nu + 1, nu N + 1): block k's top nz rows hold
+        # [G_{k−1} | g_{k−1}] ([0 | z0] for k = 0), its last nu + 1 rows the constant selector
+        # [[E_k, 0], [0, 1]] of u_k and the affine term, so [G_k | g_k] = [Ad_k | Bd_k | cd_k] · block k
+        self._Y = np.zeros((n + 1, nz + nu + 1, nu * n + 1))
+        for k in range(n):
+            self._Y[k, nz + np.arange(nu), nu * k + np.arange(nu)] = 1.0
+            self._Y[k, nz + nu, nu * n] = 1.0
         if formulation == "condensed":
             self._layout_condensed()
         else:
@@ -274,14 +281,6 @@ class QpBuilder:
             src.append((1 + ((k - 1) * nw + rr) * nv + cc).ravel())
         self.A_pattern = _Pattern((self.n_con, nv), np.concatenate(rows), np.concatenate(cols), np.concatenate(src))
         self._a_source = np.ones(1 + n * nw * nv)
-        # prediction buffer (N + 1, nz + nu + 1, nv + 1): block k's top nz rows hold [G_{k−1} | g_{k−1}]
-        # ([0 | z0] for k = 0), its last nu + 1 rows the constant selector [[E_k, 0], [0, 1]] of
-        # u_k and the affine term, so [G_k | g_k] = [Ad_k | Bd_k | cd_k] · block k (one product)
-        nz = self.nz
-        self._Y = np.zeros((n + 1, nz + nu + 1, nv + 1))
-        for k in range(n):
-            self._Y[k, nz + np.arange(nu), nu * k + np.arange(nu)] = 1.0
-            self._Y[k, nz + nu, nv] = 1.0
 
     def _layout_sparse(self) -> None:
         n, nz, nu, nw = self.n, self.nz, self.nu, self.nw
@@ -369,29 +368,15 @@ class QpBuilder:
         return self._build_sparse(z0, Ad, Bd, cd, Q, z_ref, np.diag(R), u_lo, u_hi, wheel_lo, wheel_hi)
 
     def predict(self, z0: np.ndarray, Ad: np.ndarray, Bd: np.ndarray, cd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Condensed prediction: G (N, nz, nu N) and g (N, nz) with z_k = G_{k−1} u + g_{k−1}, k = 1..N."""
-        G, g = self._predict(z0, Ad, Bd, cd, np.zeros((self.n, self.nz, self.nu * self.n)))
-        return G, g
-
-    def _predict(
-        self, z0: np.ndarray, Ad: np.ndarray, Bd: np.ndarray, cd: np.ndarray, G: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`predict` into ``G`` (entries right of the block lower triangle must be 0)."""
-        n, nu = self.n, self.nu
-        g = np.empty((n, self.nz))
-        G[0, :, :nu] = Bd[0]
-        g[0] = Ad[0] @ z0 + cd[0]
-        for k in range(1, n):
-            m = nu * k
-            np.matmul(Ad[k], G[k - 1, :, :m], out=G[k, :, :m])
-            G[k, :, m : m + nu] = Bd[k]
-            g[k] = Ad[k] @ g[k - 1] + cd[k]
-        return G, g
+        """Condensed prediction: G (N, nz, nu N) and g (N, nz) with z_k = G_{k−1} u + g_{k−1}, k = 1..N
+        (copies of what :meth:`build` uses)."""
+        G, g = self._predict_stacked(z0, Ad, Bd, cd)
+        return G.copy(), g.copy()
 
     def _predict_stacked(
         self, z0: np.ndarray, Ad: np.ndarray, Bd: np.ndarray, cd: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`predict` as views into the buffer ``[G | g]``: one product per step,
+        """:meth:`predict` as views into the builder's buffer ``[G | g]``: one product per step,
         ``[G_k | g_k] = [Ad_k | Bd_k | cd_k] [[G_{k−1} | g_{k−1}], [E_k | 0], [0 | 1]]`` (E_k selects
         u_k; the zeros right of the block lower triangle stay zero)."""
         n, nz = self.n, self.nz

@@ -66,6 +66,23 @@ def cost(sysd: dict[str, np.ndarray], u: np.ndarray) -> float:
 
 
 @pytest.mark.parametrize("formulation", ["condensed", "sparse"])
+def test_condensed_prediction_is_the_affine_rollout(formulation: str) -> None:
+    """predict: z_k = G_{k−1} u + g_{k−1} equals stepping the affine model, for any inputs; G is
+    block lower triangular (z_k depends on u_0 … u_{k−1} only). Repeated calls do not alias."""
+    sysd = random_system(11)
+    builder = QpBuilder(formulation, N)  # type: ignore[arg-type]
+    args = (sysd["z0"], sysd["Ad"], sysd["Bd"], sysd["cd"])
+    G, g = builder.predict(*args)
+    u = np.random.default_rng(12).normal(size=(N, 3))
+    np.testing.assert_allclose(np.einsum("kij,j->ki", G, u.ravel()) + g, rollout(sysd, u)[1:], rtol=1e-12, atol=1e-12)
+    for k in range(N):
+        assert not G[k, :, 3 * (k + 1) :].any()
+    G2, _ = builder.predict(sysd["z0"] + 1.0, *args[1:])
+    np.testing.assert_array_equal(G2, G)  # G does not depend on z0, and the first result was not overwritten
+    assert G2 is not G
+
+
+@pytest.mark.parametrize("formulation", ["condensed", "sparse"])
 def test_solution_satisfies_dynamics_and_bounds(formulation: str) -> None:
     sysd = random_system(8)  # a seed where input and wheel-rate bounds are both active
     builder = QpBuilder(formulation, N)  # type: ignore[arg-type]
