@@ -13,6 +13,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from core import affinity
 from core.errors import CoreError
 
 #: Command modules under ``deploy.commands``, in help order.
@@ -37,6 +38,14 @@ def build_parser() -> argparse.ArgumentParser:
         prog="archer",
         description="ARCHER hopping-robot MPC: hardware-in-the-loop deployment service.",
     )
+    parser.add_argument(
+        "--cpus",
+        type=_cpu_list,
+        default=None,
+        metavar="LIST",
+        help="run this process (every thread) on these CPUs, e.g. 1 or 0,2 or 0-3 (taskset -c notation; "
+        "the profiles' `cpus` pass it: core/affinity.py says why)",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMAND_MODULES:
         importlib.import_module(f"deploy.commands.{name}").register(sub)
@@ -47,12 +56,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()  # core (imported above) pinned BLAS to one thread: core/__init__.py
     args = parser.parse_args(argv)
     try:
+        if args.cpus is not None:
+            affinity.pin_process(args.cpus)
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
     except CoreError as exc:  # every package's root error subclasses CoreError
         print(f"archer {args.command}: error: {exc}", file=sys.stderr)
         return 2
+
+
+def _cpu_list(text: str) -> frozenset[int]:
+    try:
+        return affinity.parse_cpus(text)
+    except affinity.AffinityError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 if __name__ == "__main__":

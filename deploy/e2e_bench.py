@@ -11,7 +11,8 @@ is lowlevel → service (decode, MPC update, encode) → here, i.e. the service'
 reaction time as the lowlevel sees it, plus one extra loopback hop for the state.
 
 Prints ``{"state_to_plan_ms": {"p50", "p99"}}`` plus context (sample count, max,
-rates, the MPC's own solve times, the supervisor state at the end).
+rates, the MPC's own solve times, the supervisor state at the end, the children's CPUs:
+the ``sim`` profile's ``cpus``).
 """
 
 from __future__ import annotations
@@ -24,10 +25,11 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
+from core import affinity
 from deploy.errors import DeployError
 from deploy.zenoh_session import free_loopback_port
 
@@ -57,12 +59,13 @@ def loopback_mesh_config(port: int) -> dict[str, Any]:
 class Child:
     """An ``archer`` subcommand as a child process in its own process group, output to a log file."""
 
-    def __init__(self, name: str, argv: Sequence[str], log_dir: Path) -> None:
+    def __init__(self, name: str, argv: Sequence[str], log_dir: Path, cpus: frozenset[int] = frozenset()) -> None:
         self.name = name
         self.log_path = log_dir / f"{name}.log"
         self._log: IO[bytes] = self.log_path.open("wb")
+        pin = ("--cpus", affinity.format_cpus(cpus)) if cpus else ()
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", *argv],
+            [sys.executable, "-m", "deploy.cli", *pin, *argv],
             stdout=self._log,
             stderr=subprocess.STDOUT,
             start_new_session=True,
@@ -88,8 +91,12 @@ class Child:
         self._log.close()
 
 
-def bench_e2e(*, limits: str = "sim", measure_s: float = MEASURE_S) -> dict[str, Any]:
-    """Run the two processes, measure, stop them; the JSON-ready result."""
+def bench_e2e(
+    *, limits: str = "sim", measure_s: float = MEASURE_S, cpus: Mapping[str, frozenset[int]] | None = None
+) -> dict[str, Any]:
+    """Run the two processes, measure, stop them; the JSON-ready result. ``cpus``: where each
+    child (``lowlevel``, ``service``) runs (missing or empty: where this process may)."""
+    place = dict(cpus or {})
     from deploy.status import StatusMonitor
     from deploy.zenoh_session import open_session
 
@@ -109,9 +116,10 @@ def bench_e2e(*, limits: str = "sim", measure_s: float = MEASURE_S) -> dict[str,
                             "lowlevel",
                             ["lowlevel", "--backend", "twin", "--autostart", "--auto-resume", *common],
                             tmp_dir,
+                            place.get("lowlevel", frozenset()),
                         )
                     )
-                    children.append(Child("service", ["service", *common], tmp_dir))
+                    children.append(Child("service", ["service", *common], tmp_dir, place.get("service", frozenset())))
                     _wait_for_plans(monitor, children)
                     report = monitor.measure(measure_s)
                 finally:
@@ -131,6 +139,7 @@ def bench_e2e(*, limits: str = "sim", measure_s: float = MEASURE_S) -> dict[str,
         "rates_hz": report.rates_hz,
         "mpc_solve_ms": {"p50": report.mpc_solve_ms.p50, "p99": report.mpc_solve_ms.p99},
         "supervisor_state": supervisor.state if supervisor is not None else None,
+        "cpus": {name: affinity.format_cpus(place.get(name, ())) or "unpinned" for name in ("service", "lowlevel")},
     }
 
 
@@ -150,5 +159,10 @@ def _wait_for_plans(monitor: Any, children: Sequence[Child]) -> None:
 
 
 def run_e2e(args: argparse.Namespace) -> dict[str, Any]:
-    """The ``e2e`` target of ``archer bench``."""
-    return bench_e2e(limits=getattr(args, "limits", "sim"))
+    """The ``e2e`` target of ``archer bench``: the children where the ``sim`` profile runs them
+    (under ``archer --cpus``, where this process runs)."""
+    from deploy.commands.up import profile_cpus
+
+    placed = getattr(args, "cpus", None) is not None
+    cpus = {} if placed else {name: profile_cpus("sim", name) for name in ("service", "lowlevel")}
+    return bench_e2e(limits=getattr(args, "limits", "sim"), cpus=cpus)

@@ -6,6 +6,11 @@ entry (and the function). ``archer bench all`` runs every target whose module
 imports here and prints ``{target: result}`` (targets that cannot run are reported
 under ``"unavailable"`` with the reason).
 
+Each target runs where the profiles place what it measures (``PLACEMENT``: the MPC on the
+``sim`` profile's service CPUs, the loops on their lowlevel's; ``configs/profiles``,
+:mod:`core.affinity`), unless ``archer --cpus LIST bench ...`` puts the whole benchmark on
+LIST; the CPUs used are in the result (``cpus``).
+
 Benchmarks pin OpenBLAS to one thread (``OPENBLAS_NUM_THREADS=1``, the service's
 production setting): on two shared cores its thread pool makes the small matrix
 products of the MPC several times slower. The variable must be set before numpy
@@ -23,12 +28,21 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from core import affinity
+
 #: Benchmark targets: name → "module:function(args) -> dict".
 TARGETS: dict[str, str] = {
     "mpc": "deploy.commands.bench:run_mpc",
     "hil": "deploy.commands.bench:run_hil",
     "e2e": "deploy.e2e_bench:run_e2e",
     "loop": "deploy.loop_bench:run_loop",
+}
+
+#: target → (profile, process) whose ``cpus`` it runs on (e2e places its children itself).
+PLACEMENT: dict[str, tuple[str, str]] = {
+    "mpc": ("sim", "service"),
+    "hil": ("hil", "lowlevel"),
+    "loop": ("sim", "lowlevel"),
 }
 
 _THREADS_ENV = "OPENBLAS_NUM_THREADS"
@@ -135,8 +149,26 @@ def _resolve(spec: str) -> Callable[[argparse.Namespace], dict[str, Any]]:
     return target
 
 
+def placement(args: argparse.Namespace, target: str) -> frozenset[int] | None:
+    """Where ``target`` runs: None under ``archer --cpus`` (already placed) or when its profile
+    process is unpinned, else that process's CPUs (:data:`PLACEMENT`)."""
+    if getattr(args, "cpus", None) is not None or target not in PLACEMENT:
+        return None
+    from deploy.commands.up import profile_cpus
+
+    return profile_cpus(*PLACEMENT[target]) or None
+
+
+def _run_target(name: str, func: Callable[[argparse.Namespace], dict[str, Any]], args: argparse.Namespace) -> Any:
+    with affinity.pinned(placement(args, name)) as cpus:
+        result = func(args)
+    result.setdefault("cpus", affinity.format_cpus(cpus))
+    return result
+
+
 def _child_argv(args: argparse.Namespace) -> list[str]:
-    argv = [sys.executable, "-m", "deploy.cli", "bench", args.target, "--updates", str(args.updates)]
+    pin = ["--cpus", affinity.format_cpus(args.cpus)] if getattr(args, "cpus", None) is not None else []
+    argv = [sys.executable, "-m", "deploy.cli", *pin, "bench", args.target, "--updates", str(args.updates)]
     argv += ["--limits", args.limits, "--seconds", str(args.seconds)]
     for o in args.overrides:
         argv += ["--set", o]
@@ -158,11 +190,11 @@ def run(args: argparse.Namespace) -> int:
             except ImportError as exc:
                 unavailable[name] = str(exc)
                 continue
-            out[name] = func(args)
+            out[name] = _run_target(name, func, args)
         if unavailable:
             out["unavailable"] = unavailable
     else:
-        out = _resolve(TARGETS[args.target])(args)
+        out = _run_target(args.target, _resolve(TARGETS[args.target]), args)
     if args.json:
         sys.stdout.write(json.dumps(out) + "\n")
     else:

@@ -14,6 +14,10 @@ are errors)::
     autostart_args = ["--autostart"]          # appended when autostart is on
     set = ["lowlevel.rate_hz=1000"]           # passed as --set KEY=VALUE
 
+    [processes.service]
+    cmd = ["service"]
+    cpus = [1]                       # run on CPU 1 only (archer --cpus 1 service ...)
+
     [processes.recorder]
     cmd = ["record", "--sessions-dir", "${sessions_dir}"]
     optional = true                  # may die with a warning
@@ -21,11 +25,13 @@ are errors)::
     [processes.bridge]
     argv = ["${python}", "-m", "some.tool"]   # a program outside `archer` (no common arguments)
 
-Each ``cmd`` process runs as ``python -m deploy.cli CMD... --zenoh-config FILE
+Each ``cmd`` process runs as ``python -m deploy.cli [--cpus LIST] CMD... --zenoh-config FILE
 --robot ID [--set KEY=VALUE ...] [autostart_args]``; ``argv`` processes run as
 written. Both get ``$ARCHER_ZENOH_CONFIG`` and may use the placeholders
 ``${python}``, ``${robot}``, ``${zenoh_config}``, ``${sessions_dir}``,
-``${profile}`` (``$$`` is a literal ``$``).
+``${profile}`` (``$$`` is a literal ``$``). ``cpus`` pins a ``cmd`` process (every
+thread) to those CPUs (:mod:`core.affinity` says why); CPUs this machine lacks are dropped
+with a warning, and a process left with none runs unpinned.
 
 Before anything starts, ``archer up`` checks that every ``cmd`` subcommand is
 registered in :mod:`deploy.cli` and accepts the full command line it will get
@@ -55,6 +61,7 @@ from urllib.parse import urlsplit
 
 import msgspec
 
+from core import affinity
 from core import config as core_config
 from core.errors import ConfigError
 from core.topics import DEFAULT_DASHBOARD_URL, DEFAULT_ROBOT_ID, ZENOH_CONFIG_ENV, validate_robot_id
@@ -95,7 +102,8 @@ class ProcessEntry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     (the real-time parts of the ``hil`` profile) needs ``CAP_SYS_NICE`` or
     ``ulimit -e``, else the process runs at 0 with a warning. ``stop_last``: stopped
     after the others have exited (the ``hil`` bus outlives the lowlevel, which
-    disables the drives on it as it stops).
+    disables the drives on it as it stops). ``cpus``: the CPUs it runs on (``cmd`` only,
+    passed as ``archer --cpus``; empty: wherever the scheduler puts it).
     """
 
     cmd: tuple[str, ...] = ()
@@ -107,12 +115,15 @@ class ProcessEntry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     env: dict[str, str] = {}
     nice: Annotated[int, msgspec.Meta(ge=-20, le=19)] = 0
     stop_last: bool = False
+    cpus: tuple[Annotated[int, msgspec.Meta(ge=0, le=affinity.MAX_CPU)], ...] = ()
 
     def __post_init__(self) -> None:
         if bool(self.cmd) == bool(self.argv):
             raise ValueError("give exactly one of `cmd` (an archer subcommand) or `argv` (a program)")
-        if self.argv and (self.set or self.autostart_args):
-            raise ValueError("`set` and `autostart_args` apply to `cmd` processes only")
+        if self.argv and (self.set or self.autostart_args or self.cpus):
+            raise ValueError(
+                "`set`, `autostart_args` and `cpus` apply to `cmd` processes only (run a program under taskset -c)"
+            )
 
 
 class Profile(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -190,6 +201,8 @@ def run(args: argparse.Namespace) -> int:
             manager.say(f"dashboard: {detail if detail.startswith(('http://', 'https://')) else url}")
 
     manager = ProcessManager(children, stop=stop, on_ready=on_ready)
+    for line in placement_warnings(profile, affinity.available_cpus()):
+        manager.say(f"warning: {line}")
     summary = manager.run(duration=args.duration)
     print(summary.format(), flush=True)
     manager.say(summary.reason)
@@ -259,9 +272,13 @@ def build_specs(
     autostart: bool,
     without: Sequence[str] = (),
     overrides: Sequence[str] = (),
+    available_cpus: frozenset[int] | None = None,
 ) -> list[tuple[ProcessSpec, tuple[str, ...]]]:
-    """The children to launch, each with its archer command line (``()`` for ``argv`` processes)."""
+    """The children to launch, each with its archer command line (``()`` for ``argv`` processes).
+    ``available_cpus`` (default: the online CPUs) bounds each entry's ``cpus``
+    (:func:`placement`)."""
     routed = _route_overrides(profile, overrides)
+    have = affinity.available_cpus() if available_cpus is None else available_cpus
     values = {
         "python": sys.executable,
         "robot": robot,
@@ -290,12 +307,41 @@ def build_specs(
             *(arg for kv in sets for arg in ("--set", kv)),
             *(_substitute(name, entry.autostart_args, values) if autostart else ()),
         )
-        argv = (*niced, sys.executable, "-m", "deploy.cli", *command)
+        cpus = placement(entry, have)
+        pin = ("--cpus", affinity.format_cpus(cpus)) if cpus else ()
+        argv = (*niced, sys.executable, "-m", "deploy.cli", *pin, *command)
         spec = ProcessSpec(name, argv, env=env, optional=entry.optional, nice=entry.nice, stop_last=entry.stop_last)
         out.append((spec, command))
     if not out:
         raise DeployError(f"profile {profile_name!r}: every process is disabled or left out")
     return out
+
+
+def placement(entry: ProcessEntry, available: frozenset[int]) -> frozenset[int]:
+    """The CPUs of ``entry`` that are ``available`` (empty: unpinned)."""
+    return frozenset(entry.cpus) & available
+
+
+def placement_warnings(profile: Profile, available: frozenset[int]) -> list[str]:
+    """One line per process whose ``cpus`` name CPUs outside ``available``."""
+    out = []
+    for name, entry in profile.processes.items():
+        missing = frozenset(entry.cpus) - available
+        if entry.enabled and missing:
+            kept = placement(entry, available)
+            where = f"runs on CPU {affinity.format_cpus(kept)} only" if kept else "runs unpinned"
+            out.append(
+                f"process {name}: CPU {affinity.format_cpus(missing)} of its cpus is not on this machine "
+                f"(online: {affinity.format_cpus(available)}); it {where}"
+            )
+    return out
+
+
+def profile_cpus(profile: str, process: str) -> frozenset[int]:
+    """Where profile ``profile`` (a name in configs/profiles or a file) runs ``process``, on this
+    machine (empty: unpinned, or no such process). The benchmarks measure there."""
+    entry = load_profile(profile_file(profile)).processes.get(process)
+    return frozenset() if entry is None else placement(entry, affinity.available_cpus())
 
 
 def _route_overrides(profile: Profile, overrides: Sequence[str]) -> dict[str, list[str]]:

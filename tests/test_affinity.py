@@ -1,0 +1,218 @@
+"""CPU placement: ``core.affinity``, ``archer --cpus``, the profiles' ``cpus`` and the benchmarks' placement."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from core import affinity
+from core.errors import ConfigError
+from deploy.commands import bench, up
+
+REPO = Path(__file__).resolve().parents[1]
+TWO_CPUS = pytest.mark.skipif(len(affinity.available_cpus()) < 2, reason="needs two online CPUs")
+
+
+@given(st.frozensets(st.integers(min_value=0, max_value=300), min_size=1))
+def test_format_and_parse_round_trip(cpus: frozenset[int]) -> None:
+    text = affinity.format_cpus(cpus)
+    assert affinity.parse_cpus(text) == cpus
+    assert len(text.split(",")) <= len(cpus)  # runs are written as ranges
+
+
+def test_parse_reads_ranges_and_lists() -> None:
+    assert affinity.parse_cpus("0-2,5") == {0, 1, 2, 5}
+    assert affinity.parse_cpus(" 3 ") == {3}
+    assert affinity.format_cpus({1, 3, 4}) == "1,3-4"
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("", r"expected numbers and ranges"),
+        ("x", r"expected numbers and ranges"),
+        ("1,", r"expected numbers and ranges"),
+        ("-1", r"expected numbers and ranges"),
+        ("3-1", r"range 3-1 runs backwards"),
+        ("9000", r"CPU 9000 is beyond 8191"),
+    ],
+)
+def test_malformed_cpu_lists_are_refused(text: str, message: str) -> None:
+    with pytest.raises(affinity.AffinityError, match=message):
+        affinity.parse_cpus(text)
+
+
+def test_cpus_that_are_not_online_are_refused_naming_the_online_ones() -> None:
+    online = affinity.available_cpus()
+    beyond = max(online) + 1
+    with pytest.raises(affinity.AffinityError, match=rf"CPU {beyond} is not on this machine \(online: "):
+        affinity.check_cpus({beyond})
+    with pytest.raises(affinity.AffinityError, match="empty CPU set"):
+        affinity.check_cpus(set())
+
+
+def test_pin_process_places_every_thread_and_the_ones_it_starts_later() -> None:
+    # in a child process: a thread started before pinning must move too, a later one inherits
+    script = textwrap.dedent(
+        """
+        import json, os, threading
+        from core import affinity
+        stop = threading.Event()
+        early = threading.Thread(target=stop.wait); early.start()
+        target = max(affinity.available_cpus())
+        with affinity.pinned({target}):
+            late = threading.Thread(target=stop.wait); late.start()
+            inside = {tid: sorted(os.sched_getaffinity(int(tid))) for tid in os.listdir("/proc/self/task")}
+            stop.set(); early.join(); late.join()
+        after = sorted(os.sched_getaffinity(0))
+        print(json.dumps({"target": target, "inside": inside, "after": after}))
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert len(result["inside"]) >= 3  # main, early, late
+    assert all(cpus == [result["target"]] for cpus in result["inside"].values())
+    assert result["after"] == sorted(os.sched_getaffinity(0))  # restored to the child's start placement
+
+
+# --------------------------------------------------------------------------- profiles
+
+
+def test_profile_cpus_validate(tmp_path: Path) -> None:
+    cases = [
+        ("autostart = true\n[processes.a]\nargv = ['x']\ncpus = [0]\n", r"`cpus` apply to `cmd` processes only"),
+        ("autostart = true\n[processes.a]\ncmd = ['x']\ncpus = [-1]\n", r"Expected `int` >= 0"),
+        ("autostart = true\n[processes.a]\ncmd = ['x']\ncpus = '1'\n", r"Expected `array`"),
+    ]
+    for text, message in cases:
+        path = tmp_path / "bad.toml"
+        path.write_text(text)
+        with pytest.raises(ConfigError, match=message):
+            up.load_profile(path)
+
+
+def _profile(tmp_path: Path, text: str) -> up.Profile:
+    path = tmp_path / "p.toml"
+    path.write_text(textwrap.dedent(text))
+    return up.load_profile(path)
+
+
+def _commands(profile: up.Profile, tmp_path: Path, available: frozenset[int]) -> dict[str, tuple[str, ...]]:
+    zenoh = tmp_path / "zenoh.json5"
+    zenoh.write_text("{}")
+    specs = up.build_specs(
+        profile,
+        profile_name="p",
+        zenoh_config=zenoh,
+        robot="archer",
+        sessions_dir=tmp_path,
+        autostart=False,
+        available_cpus=available,
+    )
+    return {spec.name: spec.argv for spec, _ in specs}
+
+
+def test_profile_cpus_become_archer_cpus_before_the_subcommand(tmp_path: Path) -> None:
+    profile = _profile(
+        tmp_path,
+        """
+        autostart = false
+        [processes.service]
+        cmd = ["service"]
+        cpus = [1]
+        [processes.lowlevel]
+        cmd = ["lowlevel", "--backend", "twin"]
+        cpus = [0, 2, 3]
+        [processes.dashboard]
+        cmd = ["dashboard"]
+        nice = 10
+        """,
+    )
+    argv = _commands(profile, tmp_path, frozenset({0, 1, 2, 3}))
+    cli = argv["service"].index("deploy.cli")
+    assert argv["service"][cli + 1 : cli + 4] == ("--cpus", "1", "service")
+    assert argv["lowlevel"][argv["lowlevel"].index("deploy.cli") + 1 :][:3] == ("--cpus", "0,2-3", "lowlevel")
+    assert "--cpus" not in argv["dashboard"]
+    assert up.placement_warnings(profile, frozenset({0, 1, 2, 3})) == []
+
+
+def test_cpus_a_machine_lacks_are_dropped_with_a_warning(tmp_path: Path) -> None:
+    profile = _profile(
+        tmp_path,
+        """
+        autostart = false
+        [processes.service]
+        cmd = ["service"]
+        cpus = [1]
+        [processes.lowlevel]
+        cmd = ["lowlevel"]
+        cpus = [0, 1]
+        """,
+    )
+    one_cpu = frozenset({0})
+    argv = _commands(profile, tmp_path, one_cpu)
+    assert "--cpus" not in argv["service"]
+    assert argv["lowlevel"][argv["lowlevel"].index("--cpus") + 1] == "0"
+    warnings = up.placement_warnings(profile, one_cpu)
+    assert len(warnings) == 2
+    assert warnings[0].startswith("process service: CPU 1 of its cpus is not on this machine (online: 0)")
+    assert warnings[0].endswith("it runs unpinned")
+    assert warnings[1].endswith("it runs on CPU 0 only")
+
+
+@TWO_CPUS
+def test_shipped_profiles_give_the_mpc_a_core_the_real_time_loops_do_not_use() -> None:
+    for name in ("sim", "hil"):
+        service = up.profile_cpus(name, "service")
+        assert service, name
+        assert not service & up.profile_cpus(name, "lowlevel"), name
+        if name == "hil":
+            assert not service & up.profile_cpus(name, "hil")
+
+
+# --------------------------------------------------------------------------- archer --cpus, benchmarks
+
+
+def test_benchmarks_run_where_the_profiles_place_what_they_measure() -> None:
+    args = argparse.Namespace(cpus=None)
+    assert bench.placement(args, "mpc") == (up.profile_cpus("sim", "service") or None)
+    assert bench.placement(args, "loop") == (up.profile_cpus("sim", "lowlevel") or None)
+    assert bench.placement(args, "hil") == (up.profile_cpus("hil", "lowlevel") or None)
+    assert bench.placement(args, "e2e") is None  # it places its children itself
+    assert bench.placement(argparse.Namespace(cpus=frozenset({0})), "mpc") is None  # archer --cpus wins
+
+
+def _bench_mpc(*global_args: str) -> subprocess.CompletedProcess[str]:
+    argv = [sys.executable, "-m", "deploy.cli", *global_args, "bench", "mpc", "--updates", "2", "--json"]
+    return subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=300)
+
+
+@TWO_CPUS
+def test_archer_cpus_pins_the_command_and_bench_mpc_defaults_to_the_service_placement() -> None:
+    pinned = _bench_mpc("--cpus", "0")
+    assert pinned.returncode == 0, pinned.stderr
+    assert json.loads(pinned.stdout)["cpus"] == "0"
+    default = _bench_mpc()
+    assert default.returncode == 0, default.stderr
+    assert json.loads(default.stdout)["cpus"] == affinity.format_cpus(up.profile_cpus("sim", "service"))
+
+
+def test_archer_cpus_refuses_bad_lists_before_running_anything() -> None:
+    beyond = max(affinity.available_cpus()) + 1
+    out = _bench_mpc("--cpus", str(beyond))
+    assert out.returncode == 2
+    assert f"CPU {beyond} is not on this machine" in out.stderr
+    assert out.stdout == ""
+    out = _bench_mpc("--cpus", "one")
+    assert out.returncode == 2
+    assert "argument --cpus: CPU list 'one'" in out.stderr
