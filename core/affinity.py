@@ -1,4 +1,5 @@
-r"""CPU placement of a process: pin every thread to a set of CPUs (Linux ``sched_setaffinity``).
+r"""CPU placement of a process (pin every thread to a set of CPUs, Linux ``sched_setaffinity``)
+and the idle policy of CPUs (poll instead of halting, PM QoS resume latency).
 
 Why: the MPC update touches ~1.5 MiB of arrays per update, about the 2 MiB L2 cache of a
 core here. A process the scheduler moves between cores refills that cache on the new
@@ -16,6 +17,18 @@ machine, the same minutes, alternating:
 
 The profiles (``configs/profiles/*.toml``, ``cpus``) and ``archer --cpus`` use :func:`pin_process`.
 
+**Idle polling.** An idle CPU of this VM halts (cpuidle ``haltpoll``), which hands the vCPU
+back to the host: a task woken on it then runs its first milliseconds much slower (measured:
+the MPC update paced at 100 Hz, as the service runs it, p50 5.0–5.7 / p99 8.5–8.8 ms against
+3.2–3.3 / 4.2–6.7 ms for back-to-back updates, same minutes). With the CPU's PM QoS resume
+latency at ``n/a`` (``/sys/devices/system/cpu/cpuN/power/pm_qos_resume_latency_us``) cpuidle
+only polls there (its ``POLL`` state), as a real-time setup would with ``idle=poll``:
+paced p50 3.2–4.3 / p99 4.9–5.5 ms; in the sim stack (both CPUs polling, 45 s) MPC solve p50
+6.4 → 4.3 ms, p99 13.1 → 9.0 ms, lowlevel loop overruns 2505 → 837; ``archer bench loop``
+overruns 5.1 / 3.3 % → 2.0 / 0.9 %. The price: those CPUs run at 100 % for the host while
+idle. :func:`poll_when_idle` sets it (root: the files are root's) and puts the previous
+values back; a process killed by SIGKILL leaves them (``echo 0 > …`` restores the default).
+
 Linux applies an affinity per thread and a new thread inherits its creator's, so pinning
 early (before Zenoh or a backend start their threads) places the whole process;
 :func:`pin_process` also re-pins the threads that already exist.
@@ -28,6 +41,7 @@ import itertools
 import os
 import re
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 from core.errors import CoreError
@@ -35,7 +49,10 @@ from core.errors import CoreError
 #: CPU numbers accepted at all (Linux's default ``CONFIG_NR_CPUS`` range).
 MAX_CPU = 8191
 
-_ONLINE = Path("/sys/devices/system/cpu/online")
+#: The kernel's CPU devices (``online``, ``cpuN/power/pm_qos_resume_latency_us``).
+CPU_SYSFS = Path("/sys/devices/system/cpu")
+#: The resume-latency value that allows no idle state but polling.
+NO_IDLE_LATENCY = "n/a"
 _LIST = re.compile(r"^\d+(-\d+)?(,\d+(-\d+)?)*$")
 
 
@@ -48,7 +65,7 @@ def available_cpus() -> frozenset[int]:
     those a process may be pinned to, whatever its current placement (a container's cpuset may
     allow fewer; pinning outside it fails with :class:`AffinityError`)."""
     try:
-        return parse_cpus(_ONLINE.read_text())
+        return parse_cpus((CPU_SYSFS / "online").read_text())
     except (OSError, AffinityError):
         return frozenset(range(os.cpu_count() or 1))
 
@@ -132,3 +149,50 @@ def pinned(cpus: Iterable[int] | None) -> Iterator[frozenset[int]]:
         yield now
     finally:
         pin_process(before)
+
+
+@dataclass(frozen=True)
+class IdlePolicy:
+    """What :func:`poll_when_idle` did: the CPUs now polling, and why the others are not."""
+
+    polling: frozenset[int]
+    refused: dict[int, str]
+
+    def describe(self) -> str:
+        """One line for a log."""
+        parts = []
+        if self.polling:
+            parts.append(f"idle polling on CPU {format_cpus(self.polling)} (PM QoS resume latency n/a)")
+        if self.refused:
+            why = "; ".join(f"CPU {cpu}: {reason}" for cpu, reason in sorted(self.refused.items()))
+            parts.append(f"no idle polling on CPU {format_cpus(self.refused)} ({why}): slower wake-ups there")
+        return "; ".join(parts) if parts else "default idle"
+
+
+def _resume_latency(cpu: int, root: Path) -> Path:
+    return root / f"cpu{cpu}" / "power" / "pm_qos_resume_latency_us"
+
+
+@contextlib.contextmanager
+def poll_when_idle(cpus: Iterable[int], root: Path = CPU_SYSFS) -> Iterator[IdlePolicy]:
+    """Make ``cpus`` poll instead of halting when idle for the block (module docstring), then
+    put their previous PM QoS resume latency back. A CPU whose setting cannot be changed (not
+    root, no such file) is reported in :attr:`IdlePolicy.refused` and left as it is; the block
+    runs either way. ``root``: the sysfs CPU directory."""
+    previous: dict[int, str] = {}
+    refused: dict[int, str] = {}
+    for cpu in sorted(set(cpus)):
+        path = _resume_latency(cpu, root)
+        try:
+            old = path.read_text().strip()
+            path.write_text(NO_IDLE_LATENCY)
+        except OSError as exc:
+            refused[cpu] = f"{path}: {exc.strerror or exc}"
+            continue
+        previous[cpu] = old
+    try:
+        yield IdlePolicy(frozenset(previous), refused)
+    finally:
+        for cpu, old in previous.items():
+            with contextlib.suppress(OSError):
+                _resume_latency(cpu, root).write_text(old)

@@ -216,3 +216,88 @@ def test_archer_cpus_refuses_bad_lists_before_running_anything() -> None:
     out = _bench_mpc("--cpus", "one")
     assert out.returncode == 2
     assert "argument --cpus: CPU list 'one'" in out.stderr
+
+
+# --------------------------------------------------------------------------- idle polling
+
+
+def _latency_file(cpu: int) -> Path:
+    return affinity.CPU_SYSFS / f"cpu{cpu}" / "power" / "pm_qos_resume_latency_us"
+
+
+def _can_set_idle(cpu: int) -> bool:
+    return _latency_file(cpu).is_file() and os.access(_latency_file(cpu), os.W_OK)
+
+
+def _poll_state_usage(cpu: int) -> int | None:
+    """Entries into cpuidle's POLL state on ``cpu`` so far (None without such a state)."""
+    for state in sorted((affinity.CPU_SYSFS / f"cpu{cpu}" / "cpuidle").glob("state*")):
+        if (state / "name").read_text().strip() == "POLL":
+            return int((state / "usage").read_text())
+    return None
+
+
+@pytest.mark.skipif(not _can_set_idle(0), reason="needs root and a PM QoS resume latency file for CPU 0")
+def test_poll_when_idle_makes_the_cpu_poll_and_puts_the_setting_back() -> None:
+    before = _latency_file(0).read_text()
+    polls_before = _poll_state_usage(0)
+    with affinity.poll_when_idle({0}) as idle:
+        assert _latency_file(0).read_text().strip() == affinity.NO_IDLE_LATENCY
+        assert idle.polling == {0} and idle.refused == {}
+        assert idle.describe().startswith("idle polling on CPU 0")
+        # idle for a while on CPU 0: cpuidle must now enter its POLL state there
+        subprocess.run(["taskset", "-c", "0", sys.executable, "-c", "import time; time.sleep(0.3)"], check=True)
+        polls_inside = _poll_state_usage(0)
+    assert _latency_file(0).read_text() == before
+    if polls_before is not None and polls_inside is not None:
+        assert polls_inside > polls_before
+
+
+def test_poll_when_idle_reports_cpus_it_cannot_set_and_still_runs_the_block(tmp_path: Path) -> None:
+    (tmp_path / "cpu0" / "power").mkdir(parents=True)
+    (tmp_path / "cpu0" / "power" / "pm_qos_resume_latency_us").write_text("0\n")
+    (tmp_path / "cpu1" / "power" / "pm_qos_resume_latency_us").mkdir(parents=True)  # a directory: unwritable
+    ran = False
+    with affinity.poll_when_idle({0, 1, 2}, root=tmp_path) as idle:
+        ran = True
+        assert (tmp_path / "cpu0" / "power" / "pm_qos_resume_latency_us").read_text() == "n/a"
+        assert idle.polling == {0}
+        assert set(idle.refused) == {1, 2}
+        assert "cpu2/power/pm_qos_resume_latency_us" in idle.refused[2]
+        assert "no idle polling on CPU 1-2" in idle.describe()
+    assert ran
+    assert (tmp_path / "cpu0" / "power" / "pm_qos_resume_latency_us").read_text() == "0"
+
+
+def test_profile_poll_idle_cpus_validate_and_warn_about_missing_cpus(tmp_path: Path) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text("autostart = true\npoll_idle_cpus = [-2]\n[processes.a]\ncmd = ['x']\n")
+    with pytest.raises(ConfigError, match=r"Expected `int` >= 0"):
+        up.load_profile(path)
+    profile = _profile(tmp_path, "autostart = true\npoll_idle_cpus = [0, 5]\n[processes.a]\ncmd = ['x']\n")
+    assert up.placement_warnings(profile, frozenset({0, 1})) == [
+        "poll_idle_cpus: CPU 5 is not on this machine (online: 0-1); left out"
+    ]
+
+
+@pytest.mark.skipif(not _can_set_idle(0), reason="needs root and a PM QoS resume latency file for CPU 0")
+def test_archer_up_polls_the_profiles_cpus_while_the_stack_runs(tmp_path: Path) -> None:
+    before = _latency_file(0).read_text()
+    zenoh = tmp_path / "zenoh.json5"
+    zenoh.write_text('{ mode: "peer", scouting: { multicast: { enabled: false } } }\n')
+    read = f"print('latency', open({str(_latency_file(0))!r}).read().strip())"
+    profile = tmp_path / "idle.toml"
+    profile.write_text(
+        f'autostart = false\npoll_idle_cpus = [0]\n[processes.probe]\nargv = ["${{python}}", "-c", "{read}"]\n'
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "up", "--profile", str(profile), "--zenoh-config", str(zenoh)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "NO_COLOR": "1"},
+    )
+    assert "idle polling on CPU 0 (PM QoS resume latency n/a)" in out.stdout, out.stdout + out.stderr
+    assert "latency n/a" in out.stdout  # what the child saw
+    assert _latency_file(0).read_text() == before  # put back at stop

@@ -6,10 +6,11 @@ entry (and the function). ``archer bench all`` runs every target whose module
 imports here and prints ``{target: result}`` (targets that cannot run are reported
 under ``"unavailable"`` with the reason).
 
-Each target runs where the profiles place what it measures (``PLACEMENT``: the MPC on the
-``sim`` profile's service CPUs, the loops on their lowlevel's; ``configs/profiles``,
-:mod:`core.affinity`), unless ``archer --cpus LIST bench ...`` puts the whole benchmark on
-LIST; the CPUs used are in the result (``cpus``).
+Each target runs as the profiles run what it measures (``PLACEMENT``; ``configs/profiles``,
+:mod:`core.affinity`): on the CPUs of the process it measures (the MPC on the ``sim``
+profile's service CPUs, the loops on their lowlevel's) unless ``archer --cpus LIST bench ...``
+puts the whole benchmark on LIST, with the profile's ``poll_idle_cpus`` polling when idle
+(root only). The result says both (``cpus``, ``idle``).
 
 Benchmarks pin OpenBLAS to one thread (``OPENBLAS_NUM_THREADS=1``, the service's
 production setting): on two shared cores its thread pool makes the small matrix
@@ -38,10 +39,12 @@ TARGETS: dict[str, str] = {
     "loop": "deploy.loop_bench:run_loop",
 }
 
-#: target → (profile, process) whose ``cpus`` it runs on (e2e places its children itself).
-PLACEMENT: dict[str, tuple[str, str]] = {
+#: target → (profile, process): it runs under that profile's ``poll_idle_cpus`` and on that
+#: process's ``cpus`` (e2e, process None, places its children itself).
+PLACEMENT: dict[str, tuple[str, str | None]] = {
     "mpc": ("sim", "service"),
     "hil": ("hil", "lowlevel"),
+    "e2e": ("sim", None),
     "loop": ("sim", "lowlevel"),
 }
 
@@ -151,18 +154,29 @@ def _resolve(spec: str) -> Callable[[argparse.Namespace], dict[str, Any]]:
 
 def placement(args: argparse.Namespace, target: str) -> frozenset[int] | None:
     """Where ``target`` runs: None under ``archer --cpus`` (already placed) or when its profile
-    process is unpinned, else that process's CPUs (:data:`PLACEMENT`)."""
-    if getattr(args, "cpus", None) is not None or target not in PLACEMENT:
+    process is unpinned or None, else that process's CPUs (:data:`PLACEMENT`)."""
+    profile, process = PLACEMENT.get(target, ("", None))
+    if getattr(args, "cpus", None) is not None or process is None:
         return None
     from deploy.commands.up import profile_cpus
 
-    return profile_cpus(*PLACEMENT[target]) or None
+    return profile_cpus(profile, process) or None
+
+
+def idle_cpus(target: str) -> frozenset[int]:
+    """The CPUs that poll when idle while ``target`` runs: its profile's ``poll_idle_cpus`` on this machine."""
+    if target not in PLACEMENT:
+        return frozenset()
+    from deploy.commands.up import load_profile, profile_file
+
+    return frozenset(load_profile(profile_file(PLACEMENT[target][0])).poll_idle_cpus) & affinity.available_cpus()
 
 
 def _run_target(name: str, func: Callable[[argparse.Namespace], dict[str, Any]], args: argparse.Namespace) -> Any:
-    with affinity.pinned(placement(args, name)) as cpus:
+    with affinity.poll_when_idle(idle_cpus(name)) as idle, affinity.pinned(placement(args, name)) as cpus:
         result = func(args)
     result.setdefault("cpus", affinity.format_cpus(cpus))
+    result["idle"] = idle.describe()
     return result
 
 

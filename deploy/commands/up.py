@@ -31,7 +31,9 @@ written. Both get ``$ARCHER_ZENOH_CONFIG`` and may use the placeholders
 ``${python}``, ``${robot}``, ``${zenoh_config}``, ``${sessions_dir}``,
 ``${profile}`` (``$$`` is a literal ``$``). ``cpus`` pins a ``cmd`` process (every
 thread) to those CPUs (:mod:`core.affinity` says why); CPUs this machine lacks are dropped
-with a warning, and a process left with none runs unpinned.
+with a warning, and a process left with none runs unpinned. The top-level
+``poll_idle_cpus = [0, 1]`` makes those CPUs poll instead of halting when idle while the
+stack runs (root only; otherwise a line says it was not set), restored at stop.
 
 Before anything starts, ``archer up`` checks that every ``cmd`` subcommand is
 registered in :mod:`deploy.cli` and accepts the full command line it will get
@@ -127,12 +129,14 @@ class ProcessEntry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 
 class Profile(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """A ``configs/profiles/<name>.toml`` file."""
+    """A ``configs/profiles/<name>.toml`` file. ``poll_idle_cpus``: CPUs that poll instead of
+    halting when idle while the stack runs (:func:`core.affinity.poll_when_idle`)."""
 
     processes: dict[ProcessName, ProcessEntry]
     autostart: bool
     description: str = ""
     stop: StopSettings = StopSettings()
+    poll_idle_cpus: tuple[Annotated[int, msgspec.Meta(ge=0, le=affinity.MAX_CPU)], ...] = ()
 
     def __post_init__(self) -> None:
         if not self.processes:
@@ -201,9 +205,13 @@ def run(args: argparse.Namespace) -> int:
             manager.say(f"dashboard: {detail if detail.startswith(('http://', 'https://')) else url}")
 
     manager = ProcessManager(children, stop=stop, on_ready=on_ready)
-    for line in placement_warnings(profile, affinity.available_cpus()):
+    online = affinity.available_cpus()
+    for line in placement_warnings(profile, online):
         manager.say(f"warning: {line}")
-    summary = manager.run(duration=args.duration)
+    with affinity.poll_when_idle(frozenset(profile.poll_idle_cpus) & online) as idle:
+        if profile.poll_idle_cpus:
+            manager.say(idle.describe())
+        summary = manager.run(duration=args.duration)
     print(summary.format(), flush=True)
     manager.say(summary.reason)
     return summary.exit_code
@@ -323,8 +331,15 @@ def placement(entry: ProcessEntry, available: frozenset[int]) -> frozenset[int]:
 
 
 def placement_warnings(profile: Profile, available: frozenset[int]) -> list[str]:
-    """One line per process whose ``cpus`` name CPUs outside ``available``."""
+    """One line per process whose ``cpus`` name CPUs outside ``available``, and one for such
+    ``poll_idle_cpus``."""
     out = []
+    idle_missing = frozenset(profile.poll_idle_cpus) - available
+    if idle_missing:
+        out.append(
+            f"poll_idle_cpus: CPU {affinity.format_cpus(idle_missing)} is not on this machine "
+            f"(online: {affinity.format_cpus(available)}); left out"
+        )
     for name, entry in profile.processes.items():
         missing = frozenset(entry.cpus) - available
         if entry.enabled and missing:
