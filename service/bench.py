@@ -19,9 +19,11 @@ Measured per update, in the same run:
   p50(update) / p50(floor) shows the Python overhead on top of the unavoidable kernels;
 - ``update_paced_ms`` (beyond the contract): the same closed loop, continued for another
   ``updates`` at the service's cadence (``rate_hz``, sleeping between updates as the
-  service does). On this 2-vCPU VM a thread woken from a sleep runs its update slower than
-  one that just ran (measured: p50 4.6–5.1 vs 3.3–3.6 ms, p99 8.6–9.5 vs 4.3–5.2 ms, same
-  code and states): the service's ``mpc/stats`` see these numbers, not the stream's.
+  service does). On this 2-vCPU VM a thread woken on a CPU that halted while idle runs its
+  update slower than one that just ran (measured: p50 4.6–5.1 vs 3.3–3.6 ms, p99 8.6–9.5 vs
+  4.3–5.2 ms, same code and states); with the CPU polling when idle (the profiles'
+  ``poll_idle_cpus``, which ``archer bench`` applies as root: :mod:`core.affinity`) the gap
+  mostly closes (p50 3.2–4.3, p99 4.9–5.5 ms). The service's ``mpc/stats`` see these numbers.
 """
 
 from __future__ import annotations
