@@ -122,22 +122,22 @@ def _commands(profile: up.Profile, tmp_path: Path, available: frozenset[int]) ->
     return {spec.name: spec.argv for spec, _ in specs}
 
 
+PLACED_PROFILE = """
+autostart = false
+[processes.service]
+cmd = ["service"]
+cpus = [1]
+[processes.lowlevel]
+cmd = ["lowlevel", "--backend", "twin"]
+cpus = [0, 2, 3]
+[processes.dashboard]
+cmd = ["dashboard"]
+nice = 10
+"""
+
+
 def test_profile_cpus_become_archer_cpus_before_the_subcommand(tmp_path: Path) -> None:
-    profile = _profile(
-        tmp_path,
-        """
-        autostart = false
-        [processes.service]
-        cmd = ["service"]
-        cpus = [1]
-        [processes.lowlevel]
-        cmd = ["lowlevel", "--backend", "twin"]
-        cpus = [0, 2, 3]
-        [processes.dashboard]
-        cmd = ["dashboard"]
-        nice = 10
-        """,
-    )
+    profile = _profile(tmp_path, PLACED_PROFILE)
     argv = _commands(profile, tmp_path, frozenset({0, 1, 2, 3}))
     cli = argv["service"].index("deploy.cli")
     assert argv["service"][cli + 1 : cli + 4] == ("--cpus", "1", "service")
@@ -147,18 +147,7 @@ def test_profile_cpus_become_archer_cpus_before_the_subcommand(tmp_path: Path) -
 
 
 def test_cpus_a_machine_lacks_are_dropped_with_a_warning(tmp_path: Path) -> None:
-    profile = _profile(
-        tmp_path,
-        """
-        autostart = false
-        [processes.service]
-        cmd = ["service"]
-        cpus = [1]
-        [processes.lowlevel]
-        cmd = ["lowlevel"]
-        cpus = [0, 1]
-        """,
-    )
+    profile = _profile(tmp_path, PLACED_PROFILE)
     one_cpu = frozenset({0})
     argv = _commands(profile, tmp_path, one_cpu)
     assert "--cpus" not in argv["service"]
@@ -167,6 +156,7 @@ def test_cpus_a_machine_lacks_are_dropped_with_a_warning(tmp_path: Path) -> None
     assert len(warnings) == 2
     assert warnings[0].startswith("process service: CPU 1 of its cpus is not on this machine (online: 0)")
     assert warnings[0].endswith("it runs unpinned")
+    assert warnings[1].startswith("process lowlevel: CPU 2-3 of its cpus")
     assert warnings[1].endswith("it runs on CPU 0 only")
 
 
