@@ -27,7 +27,8 @@ paced p50 3.2–4.3 / p99 4.9–5.5 ms; in the sim stack (both CPUs polling, 45 
 6.4 → 4.3 ms, p99 13.1 → 9.0 ms, lowlevel loop overruns 2505 → 837; ``archer bench loop``
 overruns 5.1 / 3.3 % → 2.0 / 0.9 %. The price: those CPUs run at 100 % for the host while
 idle. :func:`poll_when_idle` sets it (root: the files are root's) and puts the previous
-values back; a process killed by SIGKILL leaves them (``echo 0 > …`` restores the default).
+values back; a process killed by SIGKILL leaves them (``echo 0 > …`` restores the default),
+and a CPU found polling is left to whoever set it.
 
 Linux applies an affinity per thread and a new thread inherits its creator's, so pinning
 early (before Zenoh or a backend start their threads) places the whole process;
@@ -176,22 +177,28 @@ def _resume_latency(cpu: int, root: Path) -> Path:
 @contextlib.contextmanager
 def poll_when_idle(cpus: Iterable[int], root: Path = CPU_SYSFS) -> Iterator[IdlePolicy]:
     """Make ``cpus`` poll instead of halting when idle for the block (module docstring), then
-    put their previous PM QoS resume latency back. A CPU whose setting cannot be changed (not
-    root, no such file) is reported in :attr:`IdlePolicy.refused` and left as it is; the block
-    runs either way. ``root``: the sysfs CPU directory."""
+    put their previous PM QoS resume latency back. A CPU already polling (another ``archer up``,
+    or one killed before it could restore) is left to whoever set it: neither written nor
+    restored here, so overlapping holders never leave a CPU polling for good. A CPU whose
+    setting cannot be changed (not root, no such file) is reported in
+    :attr:`IdlePolicy.refused` and left as it is; the block runs either way. ``root``: the
+    sysfs CPU directory."""
     previous: dict[int, str] = {}
+    polling: set[int] = set()
     refused: dict[int, str] = {}
     for cpu in sorted(set(cpus)):
         path = _resume_latency(cpu, root)
         try:
             old = path.read_text().strip()
-            path.write_text(NO_IDLE_LATENCY)
+            if old != NO_IDLE_LATENCY:
+                path.write_text(NO_IDLE_LATENCY)
+                previous[cpu] = old
         except OSError as exc:
             refused[cpu] = f"{path}: {exc.strerror or exc}"
             continue
-        previous[cpu] = old
+        polling.add(cpu)
     try:
-        yield IdlePolicy(frozenset(previous), refused)
+        yield IdlePolicy(frozenset(polling), refused)
     finally:
         for cpu, old in previous.items():
             with contextlib.suppress(OSError):

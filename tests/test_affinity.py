@@ -259,6 +259,20 @@ def test_poll_when_idle_reports_cpus_it_cannot_set_and_still_runs_the_block(tmp_
     assert (tmp_path / "cpu0" / "power" / "pm_qos_resume_latency_us").read_text() == "0"
 
 
+def test_a_cpu_already_polling_is_left_to_whoever_set_it(tmp_path: Path) -> None:
+    for cpu, value in ((0, "n/a"), (1, "0")):
+        (tmp_path / f"cpu{cpu}" / "power").mkdir(parents=True)
+        (tmp_path / f"cpu{cpu}" / "power" / "pm_qos_resume_latency_us").write_text(value)
+    with affinity.poll_when_idle({0, 1}, root=tmp_path) as outer:
+        assert outer.polling == {0, 1}
+        with affinity.poll_when_idle({1}, root=tmp_path) as inner:  # an overlapping holder
+            assert inner.polling == {1}
+        # the inner holder found CPU 1 polling already: it must not have restored it
+        assert (tmp_path / "cpu1" / "power" / "pm_qos_resume_latency_us").read_text() == "n/a"
+    assert (tmp_path / "cpu1" / "power" / "pm_qos_resume_latency_us").read_text() == "0"
+    assert (tmp_path / "cpu0" / "power" / "pm_qos_resume_latency_us").read_text() == "n/a"  # not ours to reset
+
+
 def test_profile_poll_idle_cpus_validate_and_warn_about_missing_cpus(tmp_path: Path) -> None:
     path = tmp_path / "bad.toml"
     path.write_text("autostart = true\npoll_idle_cpus = [-2]\n[processes.a]\ncmd = ['x']\n")
