@@ -1,8 +1,8 @@
 r"""CPU placement of a process (pin every thread to a set of CPUs, Linux ``sched_setaffinity``)
 and the idle policy of CPUs (poll instead of halting, PM QoS resume latency).
 
-Why: the MPC update touches ~1.5 MiB of arrays per update, about the 2 MiB L2 cache of a
-core here. A process the scheduler moves between cores refills that cache on the new
+Why: the MPC update works through arrays of the size of a core's 2 MiB L2 cache here (the
+batched matrix exponential alone: ~0.8 MiB of stacked powers and blocks, twice per update). A process the scheduler moves between cores refills that cache on the new
 core, and core 0 of this VM also takes most device interrupts. Measured on this 2-vCPU
 machine, the same minutes, alternating:
 
