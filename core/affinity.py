@@ -1,9 +1,10 @@
 r"""CPU placement of a process (pin every thread to a set of CPUs, Linux ``sched_setaffinity``)
 and the idle policy of CPUs (poll instead of halting, PM QoS resume latency).
 
-Why: the MPC update works through arrays of the size of a core's 2 MiB L2 cache here (the
-batched matrix exponential alone: ~0.8 MiB of stacked powers and blocks, twice per update). A process the scheduler moves between cores refills that cache on the new
-core, and core 0 of this VM also takes most device interrupts. Measured on this 2-vCPU
+Why: the MPC update works through arrays of the size of a core's 2 MiB L2 cache here
+(the batched matrix exponential alone: ~0.8 MiB of stacked powers and blocks, twice per
+update). A process the scheduler moves between cores refills that cache on the new core,
+and core 0 of this VM also takes most device interrupts. Measured on this 2-vCPU
 machine, the same minutes, alternating:
 
 - ``archer bench mpc`` (300 updates): pinned to CPU 1 the update's p99 was 3.7–4.9 ms in
