@@ -179,6 +179,9 @@ def test_benchmarks_run_where_the_profiles_place_what_they_measure() -> None:
     assert bench.placement(args, "loop") == (up.profile_cpus("sim", "lowlevel") or None)
     assert bench.placement(args, "hil") == (up.profile_cpus("hil", "lowlevel") or None)
     assert bench.placement(args, "e2e") is None  # it places its children itself
+    sim_polling = frozenset(up.load_profile(up.profile_file("sim")).poll_idle_cpus) & affinity.available_cpus()
+    assert bench.idle_cpus("mpc", frozenset({1})) == sim_polling & {1}  # the measured process's CPUs only
+    assert bench.idle_cpus("e2e", frozenset({0})) == sim_polling  # the stack: all of the profile's
     assert bench.placement(argparse.Namespace(cpus=frozenset({0})), "mpc") is None  # archer --cpus wins
 
 
@@ -194,7 +197,11 @@ def test_archer_cpus_pins_the_command_and_bench_mpc_defaults_to_the_service_plac
     assert json.loads(pinned.stdout)["cpus"] == "0"
     default = _bench_mpc()
     assert default.returncode == 0, default.stderr
-    assert json.loads(default.stdout)["cpus"] == affinity.format_cpus(up.profile_cpus("sim", "service"))
+    result = json.loads(default.stdout)
+    service = up.profile_cpus("sim", "service")
+    assert result["cpus"] == affinity.format_cpus(service)
+    if all(_can_set_idle(cpu) for cpu in service):
+        assert result["idle"] == f"idle polling on CPU {affinity.format_cpus(service)} (PM QoS resume latency n/a)"
 
 
 def test_archer_cpus_refuses_bad_lists_before_running_anything() -> None:

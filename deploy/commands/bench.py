@@ -9,8 +9,9 @@ under ``"unavailable"`` with the reason).
 Each target runs as the profiles run what it measures (``PLACEMENT``; ``configs/profiles``,
 :mod:`core.affinity`): on the CPUs of the process it measures (the MPC on the ``sim``
 profile's service CPUs, the loops on their lowlevel's) unless ``archer --cpus LIST bench ...``
-puts the whole benchmark on LIST, with the profile's ``poll_idle_cpus`` polling when idle
-(root only). The result says both (``cpus``, ``idle``).
+puts the whole benchmark on LIST, and those of its CPUs that are in the profile's
+``poll_idle_cpus`` polling when idle (root only; e2e: all of them). The result says both
+(``cpus``, ``idle``).
 
 Benchmarks pin OpenBLAS to one thread (``OPENBLAS_NUM_THREADS=1``, the service's
 production setting): on two shared cores its thread pool makes the small matrix
@@ -163,17 +164,22 @@ def placement(args: argparse.Namespace, target: str) -> frozenset[int] | None:
     return profile_cpus(profile, process) or None
 
 
-def idle_cpus(target: str) -> frozenset[int]:
-    """The CPUs that poll when idle while ``target`` runs: its profile's ``poll_idle_cpus`` on this machine."""
+def idle_cpus(target: str, cpus: frozenset[int]) -> frozenset[int]:
+    """The CPUs that poll when idle while ``target`` runs on ``cpus``: its profile's
+    ``poll_idle_cpus`` among them (all of them for e2e, which runs the stack's processes).
+    Only the measured process's own: an idle CPU polling next to it slowed the MPC stream
+    (p99 4.1–6.2 vs 3.7–4.2 ms with CPU 1 alone polling, three alternations)."""
     if target not in PLACEMENT:
         return frozenset()
     from deploy.commands.up import load_profile, profile_file
 
-    return frozenset(load_profile(profile_file(PLACEMENT[target][0])).poll_idle_cpus) & affinity.available_cpus()
+    profile, process = PLACEMENT[target]
+    polling = frozenset(load_profile(profile_file(profile)).poll_idle_cpus) & affinity.available_cpus()
+    return polling if process is None else polling & cpus
 
 
 def _run_target(name: str, func: Callable[[argparse.Namespace], dict[str, Any]], args: argparse.Namespace) -> Any:
-    with affinity.poll_when_idle(idle_cpus(name)) as idle, affinity.pinned(placement(args, name)) as cpus:
+    with affinity.pinned(placement(args, name)) as cpus, affinity.poll_when_idle(idle_cpus(name, cpus)) as idle:
         result = func(args)
     result.setdefault("cpus", affinity.format_cpus(cpus))
     result["idle"] = idle.describe()
