@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 from core import affinity
 from core.errors import CoreError
@@ -64,6 +64,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CoreError as exc:  # every package's root error subclasses CoreError
         print(f"archer {args.command}: error: {exc}", file=sys.stderr)
         return 2
+
+
+def cpus_argv(cpus: Iterable[int] | None) -> tuple[str, ...]:
+    """The global option that runs a child ``archer`` on ``cpus`` (``()`` for None or none):
+    goes between ``-m deploy.cli`` and the subcommand."""
+    return ("--cpus", affinity.format_cpus(cpus)) if cpus else ()
 
 
 def _cpu_list(text: str) -> frozenset[int]:

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from core import affinity
+from deploy.cli import cpus_argv
 from deploy.errors import DeployError
 from deploy.zenoh_session import free_loopback_port
 
@@ -63,9 +64,8 @@ class Child:
         self.name = name
         self.log_path = log_dir / f"{name}.log"
         self._log: IO[bytes] = self.log_path.open("wb")
-        pin = ("--cpus", affinity.format_cpus(cpus)) if cpus else ()
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", *pin, *argv],
+            [sys.executable, "-m", "deploy.cli", *cpus_argv(cpus), *argv],
             stdout=self._log,
             stderr=subprocess.STDOUT,
             start_new_session=True,

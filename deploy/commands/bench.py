@@ -31,6 +31,7 @@ from collections.abc import Callable
 from typing import Any
 
 from core import affinity
+from deploy.cli import cpus_argv
 
 #: Benchmark targets: name → "module:function(args) -> dict".
 TARGETS: dict[str, str] = {
@@ -187,9 +188,8 @@ def _run_target(name: str, func: Callable[[argparse.Namespace], dict[str, Any]],
 
 
 def _child_argv(args: argparse.Namespace) -> list[str]:
-    pin = ["--cpus", affinity.format_cpus(args.cpus)] if getattr(args, "cpus", None) is not None else []
-    argv = [sys.executable, "-m", "deploy.cli", *pin, "bench", args.target, "--updates", str(args.updates)]
-    argv += ["--limits", args.limits, "--seconds", str(args.seconds)]
+    argv = [sys.executable, "-m", "deploy.cli", *cpus_argv(getattr(args, "cpus", None)), "bench", args.target]
+    argv += ["--updates", str(args.updates), "--limits", args.limits, "--seconds", str(args.seconds)]
     for o in args.overrides:
         argv += ["--set", o]
     if args.json:

@@ -67,6 +67,7 @@ from core import affinity
 from core import config as core_config
 from core.errors import ConfigError
 from core.topics import DEFAULT_DASHBOARD_URL, DEFAULT_ROBOT_ID, ZENOH_CONFIG_ENV, validate_robot_id
+from deploy.cli import cpus_argv
 from deploy.errors import DeployError
 from deploy.procman import ProcessManager, ProcessSpec, ReadyProbe, StopPolicy
 
@@ -315,9 +316,7 @@ def build_specs(
             *(arg for kv in sets for arg in ("--set", kv)),
             *(_substitute(name, entry.autostart_args, values) if autostart else ()),
         )
-        cpus = placement(entry, have)
-        pin = ("--cpus", affinity.format_cpus(cpus)) if cpus else ()
-        argv = (*niced, sys.executable, "-m", "deploy.cli", *pin, *command)
+        argv = (*niced, sys.executable, "-m", "deploy.cli", *cpus_argv(placement(entry, have)), *command)
         spec = ProcessSpec(name, argv, env=env, optional=entry.optional, nice=entry.nice, stop_last=entry.stop_last)
         out.append((spec, command))
     if not out:
