@@ -186,8 +186,11 @@ def test_benchmarks_run_where_the_profiles_place_what_they_measure() -> None:
 
 
 def _bench_mpc(*global_args: str) -> subprocess.CompletedProcess[str]:
+    """``archer [global_args] bench mpc`` with OPENBLAS_NUM_THREADS=2 in the environment, so it
+    re-runs itself in a child with one BLAS thread, which must keep the global options."""
     argv = [sys.executable, "-m", "deploy.cli", *global_args, "bench", "mpc", "--updates", "2", "--json"]
-    return subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=300)
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "2"}
+    return subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=300, env=env)
 
 
 @TWO_CPUS

@@ -16,7 +16,8 @@ puts the whole benchmark on LIST, and those of its CPUs that are in the profile'
 Benchmarks pin OpenBLAS to one thread (``OPENBLAS_NUM_THREADS=1``, the service's
 production setting): on two shared cores its thread pool makes the small matrix
 products of the MPC several times slower. The variable must be set before numpy
-loads, so without it the command re-runs itself in a child process that has it.
+loads: ``core`` sets it unless the environment has one, and when that is not 1 the
+command re-runs itself in a child process with 1 (keeping ``archer --cpus``).
 """
 
 from __future__ import annotations
