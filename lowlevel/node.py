@@ -31,13 +31,14 @@ setpoint (the service for the reference it plans to, the lowlevel for the foot b
 the tilt limit). A one-hop disagreement between them is a failed flip (the turn planned in
 an unboosted flight) and a tilt FAULT, so the node keeps them in step:
 
-1. *Same setpoints.* The wire's decode, then the service's own acceptance rules in the
-   service's order: the rate limit (``setpoints.max_rate_hz``, counted from the last
-   accepted setpoint, wall clock at arrival) and the workspace box of
-   ``configs/service.toml`` (:meth:`service.settings.SetpointSettings.refusal`, which
-   the service applies too). A refused setpoint changes
-   nothing here either. Undecodable payloads count in ``LowlevelStatus.decode_errors``.
-2. *Same t0.* A trajectory sent with ``t0 = 0`` starts "when it arrives": the service takes
+1. *Same setpoints.* The wire's decode, then the service's own acceptance test
+   (:meth:`service.settings.SetpointSettings.refusal`, which the service calls too): the
+   rate limit (``setpoints.max_rate_hz``, counted from the last accepted setpoint, wall
+   clock at arrival), then the workspace box of ``configs/service.toml``. A refused
+   setpoint changes nothing here either. Undecodable payloads count in
+   ``LowlevelStatus.decode_errors``.
+2. *Same t0.* A trajectory sent with ``t0 = 0`` starts "when it arrives"
+   (:func:`service.settings.starting_at`, as in the service): the service takes
    the ``t`` of the newest state it has received, the node the ``t`` of the newest state it
    has published — the same state unless one is still in flight at that instant, or one
    process handles the setpoint late (a starved Zenoh thread). A sender that sets ``t0``
@@ -90,7 +91,7 @@ from core.trajectory import FlipTimer
 from lowlevel.can_tap import CanTap
 from lowlevel.errors import LowlevelError
 from lowlevel.loop import LOOP_VERBS, LowlevelLoop
-from service.settings import SetpointSettings, load_service_settings
+from service.settings import SetpointSettings, load_service_settings, starting_at
 
 _LOG = logging.getLogger("archer.lowlevel")
 #: s without a ``recorder/status`` after which ``LowlevelStatus.recording`` is False.
@@ -331,20 +332,12 @@ class LowlevelNode:
             self.command_errors += 1
             self._refuse_setpoint(f"invalid setpoint: {exc}")
             return
-        rate = self.setpoint_settings.max_rate_hz
-        if now - self._last_setpoint_wall < 1.0 / rate:
-            self._refuse_setpoint(f"rate limit: more than {rate:g} setpoints/s")
-            return
-        reason = self.setpoint_settings.refusal(setpoint)
+        reason = self.setpoint_settings.refusal(setpoint, now - self._last_setpoint_wall)
         if reason is not None:
             self._refuse_setpoint(reason)
             return
         seq, state_t = self._last_state
-        if setpoint.trajectory is not None and setpoint.trajectory.t0 == 0.0:
-            # Starts when it arrives (robot time), as the service does: the newest state's t.
-            setpoint = msgspec.structs.replace(
-                setpoint, trajectory=msgspec.structs.replace(setpoint.trajectory, t0=state_t)
-            )
+        setpoint = starting_at(setpoint, state_t)  # when it arrives, as the service reads it
         with self._setpoint_lock:
             self._pending_setpoint = (setpoint, seq)
         self._last_setpoint_wall = now

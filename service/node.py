@@ -36,7 +36,7 @@ from core.params import Robot
 from service.config import MpcConfig
 from service.mpc import Mpc
 from service.reference import SetpointReference
-from service.settings import ServiceSettings
+from service.settings import ServiceSettings, starting_at
 
 _LOG = logging.getLogger("archer.service")
 
@@ -126,20 +126,13 @@ class ServiceNode:
         except WireError as exc:
             self._refuse(f"invalid setpoint: {exc}")
             return
-        if now - self._last_setpoint_wall < 1.0 / self.settings.setpoints.max_rate_hz:
-            self._refuse(f"rate limit: more than {self.settings.setpoints.max_rate_hz:g} setpoints/s")
-            return
-        reason = self.settings.setpoints.refusal(setpoint)
+        reason = self.settings.setpoints.refusal(setpoint, now - self._last_setpoint_wall)
         if reason is not None:
             self._refuse(reason)
             return
         with self._lock:
-            state_t = self._state.t if self._state is not None else 0.0
-            if setpoint.trajectory is not None and setpoint.trajectory.t0 == 0.0:
-                # A trajectory starts when it arrives (robot time), unless the sender said when.
-                setpoint = msgspec.structs.replace(
-                    setpoint, trajectory=msgspec.structs.replace(setpoint.trajectory, t0=state_t)
-                )
+            # a trajectory starts when it arrives (robot time), unless the sender said when
+            setpoint = starting_at(setpoint, self._state.t if self._state is not None else 0.0)
             self._setpoint = setpoint
             kind = setpoint.trajectory.kind if setpoint.trajectory is not None else "hold"
             self._setpoint_status = f"accepted {kind} at ({setpoint.position[0]:.2f}, {setpoint.position[1]:.2f})"

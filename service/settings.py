@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated
@@ -30,10 +31,14 @@ class SetpointSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
             if not lo < hi:
                 raise ValueError(f"{name} = [{lo}, {hi}] must have lower < upper")
 
-    def refusal(self, setpoint: messages.Setpoint) -> str | None:
-        """Why ``setpoint`` is outside the workspace box, or None: its position, and for a square or
-        Lissajous trajectory the box of half-size ``size`` about its centre. The service's and the
-        lowlevel's acceptance test (this module imports no MPC, so the lowlevel can use it)."""
+    def refusal(self, setpoint: messages.Setpoint, since_last_s: float = math.inf) -> str | None:
+        """Why ``setpoint`` is refused, or None: first the rate limit (``since_last_s``, s since the
+        last accepted setpoint, below ``1 / max_rate_hz``), then the workspace box: its position,
+        and for a square or Lissajous trajectory the box of half-size ``size`` about its centre.
+        The service's and the lowlevel's acceptance test (this module imports no MPC, so the
+        lowlevel can use it)."""
+        if since_last_s < 1.0 / self.max_rate_hz:
+            return f"rate limit: more than {self.max_rate_hz:g} setpoints/s"
         x, y = setpoint.position
         traj = setpoint.trajectory
         centre = traj.center if traj is not None else (x, y)
@@ -49,6 +54,15 @@ class SetpointSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
             if not lo <= value <= hi:
                 return f"{name} = {value:.3f} m outside the workspace [{lo}, {hi}] m"
         return None
+
+
+def starting_at(setpoint: messages.Setpoint, t: float) -> messages.Setpoint:
+    """``setpoint`` with a trajectory sent with ``t0 = 0`` ("when it arrives") starting at ``t``
+    (robot time: the newest state's), as the service and the lowlevel both read it."""
+    traj = setpoint.trajectory
+    if traj is None or traj.t0 != 0.0:
+        return setpoint
+    return msgspec.structs.replace(setpoint, trajectory=msgspec.structs.replace(traj, t0=t))
 
 
 class StateSettings(_Frozen, frozen=True, forbid_unknown_fields=True):

@@ -6,6 +6,7 @@ import threading
 import time
 from typing import Any
 
+import msgspec
 import pytest
 from support import free_port
 
@@ -14,7 +15,7 @@ from core.params import Robot
 from deploy.zenoh_session import open_session
 from service.config import load_mpc_config
 from service.node import ServiceNode, apply_params
-from service.settings import load_service_settings
+from service.settings import load_service_settings, starting_at
 
 ROBOT_ID = "svcnode"
 
@@ -35,6 +36,16 @@ def _state(seq: int, t: float) -> messages.State:
     )
 
 
+def test_a_trajectory_sent_with_t0_zero_starts_at_its_arrival() -> None:
+    traj = messages.Trajectory(kind="square", size=1.0, center=(0.0, 0.0))
+    moved = starting_at(messages.Setpoint(position=(0.0, 0.0), trajectory=traj), 12.5)
+    assert moved.trajectory is not None and moved.trajectory.t0 == 12.5
+    timed = messages.Setpoint(position=(0.0, 0.0), trajectory=msgspec.structs.replace(traj, t0=3.0))
+    assert starting_at(timed, 12.5) is timed  # the sender said when
+    hold = messages.Setpoint(position=(0.0, 0.0))
+    assert starting_at(hold, 12.5) is hold
+
+
 def test_setpoint_checks_and_param_bounds() -> None:
     settings = load_service_settings()
     assert settings.setpoints.refusal(messages.Setpoint(position=(0.5, 0.0))) is None
@@ -44,6 +55,14 @@ def test_setpoint_checks_and_param_bounds() -> None:
         position=(4.5, 0.0), trajectory=messages.Trajectory(kind="square", size=1.0, center=(4.5, 0.0))
     )
     assert "trajectory x" in (settings.setpoints.refusal(square) or "")
+    period = 1.0 / settings.setpoints.max_rate_hz
+    ok = messages.Setpoint(position=(0.5, 0.0))
+    assert settings.setpoints.refusal(ok, since_last_s=0.5 * period) == (
+        f"rate limit: more than {settings.setpoints.max_rate_hz:g} setpoints/s"
+    )
+    assert settings.setpoints.refusal(ok, since_last_s=1.01 * period) is None
+    far = messages.Setpoint(position=(9.0, 0.0))  # the rate limit is checked first, as the service does
+    assert "rate limit" in (settings.setpoints.refusal(far, since_last_s=0.0) or "")
     config = load_mpc_config()
     new, changes = apply_params(config, {"weights.position": 12.0}, settings)
     assert new.weights.position == 12.0 and changes == [("weights.position", config.weights.position, 12.0)]
