@@ -411,7 +411,8 @@ class DashboardApp:
         with self.operator_tab:
             name = g.add_text("Your name", f"operator {cid}", order=1.0)
             token = g.add_text("Operator token", "", order=2.0, hint="unlocks the operator controls")
-            unlock = g.add_button("Take control", icon=viser.Icon.LOCK_OPEN, order=3.0)
+            # Enabled last: viser drops a click on a button whose callback is not registered yet.
+            unlock = g.add_button("Take control", icon=viser.Icon.LOCK_OPEN, order=3.0, disabled=True)
             release = g.add_button("Release control", icon=viser.Icon.LOCK, order=4.0, disabled=True)
             feedback = g.add_markdown(VIEWER_MESSAGE, order=5.0)
             controls = _ClientControls(name=name, token=token, feedback=feedback)
@@ -479,6 +480,7 @@ class DashboardApp:
                 controls, self.send_tuning(cid, {n: float(h.value) for n, h in controls.tuning.items()})
             )
         )
+        unlock.disabled = False
 
     def _command_button(
         self, cid: int, controls: _ClientControls, verb: str

@@ -159,7 +159,9 @@ def test_viewer_cannot_arm_but_can_estop(page: Any, stack: dict[str, Any]) -> No
 
 def test_operator_click_on_the_floor_sends_a_setpoint(page: Any, stack: dict[str, Any]) -> None:
     field(page, "Operator token").fill(TOKEN)
-    click(page, page.get_by_role("button", name="Take control"))
+    unlock = page.get_by_role("button", name="Take control")
+    expect(unlock).to_be_enabled()  # once the dashboard registered this client's callbacks
+    click(page, unlock)
     page.get_by_text("you hold control").wait_for()
     expect(page.get_by_role("button", name="arm", exact=True)).to_be_enabled()
     box = scene_canvas_box(page)

@@ -106,27 +106,33 @@ def _field(page: Any, label: str) -> Any:
     )
 
 
-def _take_control(page: Any, attempts: int = 3) -> None:
-    """Name and token into the GUI, then "Take control", until the page says the operator holds it.
+def _take_control(page: Any, up: ArcherUp, attempts: int = 3) -> None:
+    """Name and token into the GUI, then "Take control" once it is enabled (the dashboard enables it when
+    the client's callbacks are registered), until the page says the operator holds it.
 
     Viser's client sends a text field's value and a button click as separate messages; on a loaded
     machine the click can reach the server first, which then checks an empty token ("wrong operator
     token", measured twice in CI). The server clears the field after every attempt, so a refusal of
-    that kind is retried with the fields filled again; any other refusal fails the test."""
+    that kind is retried with the fields filled again; any other outcome fails the test, with the
+    dashboard's log of the requests it saw."""
     from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
+    from playwright.sync_api import expect
 
     held = page.get_by_text("you hold control")
     refused = page.get_by_text("refused: wrong operator token")
+    button = page.get_by_role("button", name="Take control")
     for attempt in range(attempts):
         _field(page, "Your name").fill(OPERATOR)
         _field(page, "Operator token").fill(TOKEN)
-        _click(page, page.get_by_role("button", name="Take control"))
+        expect(button).to_be_enabled()
+        _click(page, button)
         try:
             held.wait_for(timeout=WAIT_MS / 2)
             return
         except PlaywrightTimeoutError:
             if not refused.count() or attempt == attempts - 1:
-                raise
+                asked = [line for line in up.output().splitlines() if "asked for control" in line]
+                pytest.fail(f"no control after attempt {attempt + 1}; the dashboard saw: {asked or 'no request'}")
 
 
 def _scene_canvas_box(page: Any) -> dict[str, float]:
@@ -191,7 +197,7 @@ def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
 
                 # The operator: token in the GUI, then a click on the floor ~0.3 m from the robot.
                 _, operator = _open(browser, url, VIEWPORT)
-                _take_control(operator)
+                _take_control(operator, up)
                 expect(operator.get_by_role("button", name="arm", exact=True)).to_be_enabled()
 
                 def hopping() -> bool:  # upright and in the air lately (a starved machine can make it fall)
