@@ -156,8 +156,12 @@ def _pct(values: list[float]) -> dict[str, float]:
     return {"p50": round(float(np.percentile(arr, 50)), 4), "p99": round(float(np.percentile(arr, 99)), 4)}
 
 
+#: Measured updates by default: 10 s of hopping (~20 hops) at 100 Hz, so p99 is the 10th slowest update.
+DEFAULT_UPDATES = 1000
+
+
 def bench_mpc(
-    updates: int = 300,
+    updates: int = DEFAULT_UPDATES,
     warmup: int = 10,
     robot: Robot | None = None,
     config: MpcConfig | None = None,

@@ -36,3 +36,24 @@ def test_bench_loop_reports_periods_and_overruns() -> None:
     assert 0.0 < result["period_ms"]["p50"] <= result["period_ms"]["p99"] <= result["period_ms"]["max"]
     assert 0.0 <= result["overrun_fraction"] <= 1.0
     assert result["cycles"] > 100
+
+
+def test_bench_refuses_a_count_or_duration_that_measures_nothing() -> None:
+    for args, message in (
+        (("mpc", "--updates", "0"), "'0' must be at least 1"),
+        (("mpc", "--updates", "ten"), "'ten' is not a whole number"),
+        (("loop", "--seconds", "-1"), "must be a finite duration > 0 s"),
+    ):
+        out = subprocess.run(
+            [sys.executable, "-m", "deploy.cli", "bench", *args, "--json"],
+            cwd=ROOT, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert out.returncode == 2 and message in out.stderr, (args, out.stderr)
+        assert out.stdout == ""
+
+
+def test_the_cli_default_update_count_is_the_benchmark_default() -> None:
+    from deploy.commands import bench as command
+    from service import bench
+
+    assert command.DEFAULT_UPDATES == bench.DEFAULT_UPDATES

@@ -33,6 +33,7 @@ from typing import Any
 
 from core import affinity
 from deploy.cli import cpus_argv
+from deploy.commands.common import positive_count, positive_seconds
 
 #: Benchmark targets: name → "module:function(args) -> dict".
 TARGETS: dict[str, str] = {
@@ -52,14 +53,21 @@ PLACEMENT: dict[str, tuple[str, str | None]] = {
 }
 
 _THREADS_ENV = "OPENBLAS_NUM_THREADS"
+#: ``--updates`` by default (:data:`service.bench.DEFAULT_UPDATES`, not imported here: it loads numpy and Pinocchio).
+DEFAULT_UPDATES = 1000
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="run a benchmark and print its JSON summary")
     p.add_argument("target", choices=(*TARGETS, "all"), help="what to measure ('all' runs every available target)")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
-    p.add_argument("--updates", type=int, default=300, help="mpc: measured updates (default 300)")
-    p.add_argument("--seconds", type=float, default=5.0, help="hil, loop: measured seconds (default 5)")
+    p.add_argument(
+        "--updates",
+        type=positive_count,
+        default=DEFAULT_UPDATES,
+        help=f"mpc: measured updates (default {DEFAULT_UPDATES}: 10 s of hopping, ~20 hops; p99 is the 10th slowest)",
+    )
+    p.add_argument("--seconds", type=positive_seconds, default=5.0, help="hil, loop: measured seconds (default 5)")
     p.add_argument("--limits", choices=("sim", "hardware"), default="sim", help="robot limits profile (default sim)")
     p.add_argument(
         "--set",

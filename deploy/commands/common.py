@@ -21,6 +21,17 @@ def positive_seconds(text: str) -> float:
     return value
 
 
+def positive_count(text: str) -> int:
+    """argparse type: a whole number ≥ 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be at least 1")
+    return value
+
+
 def add_process_arguments(p: argparse.ArgumentParser, *, set_help: str, duration_help: str) -> None:
     """``--limits``, ``--robot``, ``--duration``, ``--set KEY=VALUE`` (repeatable) and ``--zenoh-config``."""
     p.add_argument("--limits", choices=LIMITS_PROFILES, default="sim", help="robot.toml limits profile")
