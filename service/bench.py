@@ -160,6 +160,22 @@ def _pct(values: list[float]) -> dict[str, float]:
 DEFAULT_UPDATES = 1000
 
 
+@dataclass
+class MpcBenchRun:
+    """One benchmark run: the JSON-ready ``summary`` (:func:`bench_mpc`) and, per measured update
+    of the unpaced stream, the plant's time ``t_s`` (s), ``update_ms``, ``floor_ms`` (its kernel
+    floor), ``contact`` (the state was in stance) and ``impacts`` (impacts in the horizon of its
+    first SQP pass); ``paced_ms`` for the paced stream."""
+
+    summary: dict[str, Any]
+    t_s: np.ndarray
+    update_ms: np.ndarray
+    floor_ms: np.ndarray
+    contact: np.ndarray
+    impacts: np.ndarray
+    paced_ms: np.ndarray
+
+
 def bench_mpc(
     updates: int = DEFAULT_UPDATES,
     warmup: int = 10,
@@ -171,16 +187,28 @@ def bench_mpc(
     Extra keys beyond the contract: ``update_paced_ms`` (module docstring), ``stance_fraction`` (of measured updates),
     ``flagged`` (count), ``hops`` (touchdowns seen), ``max_tilt_deg``, ``formulation``, ``chart``.
     """
+    return run_mpc_bench(updates, warmup, robot, config).summary
+
+
+def run_mpc_bench(
+    updates: int = DEFAULT_UPDATES,
+    warmup: int = 10,
+    robot: Robot | None = None,
+    config: MpcConfig | None = None,
+) -> MpcBenchRun:
+    """:func:`bench_mpc` with the per-update series (for :func:`service.bench_plot.plot_mpc_bench`)."""
     robot = robot if robot is not None else load_robot("sim")
     config = config if config is not None else load_mpc_config()
     mpc = Mpc(robot, config)
     plant = HoppingPlant(mpc.rm)
     reference = HoldReference((0.0, 0.0))
     period = 1.0 / config.rate_hz
+    t_s: list[float] = []
     update_ms: list[float] = []
     floor_ms: list[float] = []
+    contact: list[bool] = []
+    impacts: list[int] = []
     stage_ms: dict[str, list[float]] = {s: [] for s in STAGES}
-    stance = 0
     flagged = 0
     hops = 0
     max_tilt = 0.0
@@ -193,11 +221,13 @@ def bench_mpc(
         elapsed = (time.perf_counter() - tic) * 1e3
         floor = kernel_ms(mpc.rm, mpc.last_points) + sum(s.osqp_ms for s in mpc.last_qp_solutions)
         if i >= warmup:
+            t_s.append(state.t)
             update_ms.append(elapsed)
             floor_ms.append(floor)
+            contact.append(bool(state.contact))
+            impacts.append(len(mpc.last_points[0].impacts) if mpc.last_points else 0)
             for s in STAGES:
                 stage_ms[s].append(result.stages_ms[s])
-            stance += int(state.contact)
             flagged += int(result.flagged)
         plant.advance(result.inputs[0], period)
         if plant.mode == GROUND and not was_ground:
@@ -218,7 +248,7 @@ def bench_mpc(
         plant.advance(result.inputs[0], period)
     p50_update = float(np.percentile(update_ms, 50))
     p50_floor = float(np.percentile(floor_ms, 50))
-    return {
+    summary = {
         "update_ms": _pct(update_ms),
         "stages_ms": {s: _pct(v) for s, v in stage_ms.items()},
         "kernel_floor_ms": _pct(floor_ms),
@@ -227,10 +257,19 @@ def bench_mpc(
         "N": config.horizon,
         "sqp_iterations": config.sqp_iterations,
         "updates": updates,
-        "stance_fraction": round(stance / max(updates, 1), 3),
+        "stance_fraction": round(sum(contact) / max(updates, 1), 3),
         "flagged": flagged,
         "hops": hops,
         "max_tilt_deg": round(max_tilt, 2),
         "formulation": config.formulation,
         "chart": config.chart,
     }
+    return MpcBenchRun(
+        summary=summary,
+        t_s=np.asarray(t_s),
+        update_ms=np.asarray(update_ms),
+        floor_ms=np.asarray(floor_ms),
+        contact=np.asarray(contact, dtype=bool),
+        impacts=np.asarray(impacts, dtype=int),
+        paced_ms=np.asarray(paced_ms),
+    )

@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
+import numpy as np
 from support import ROOT
 
 
@@ -57,3 +59,39 @@ def test_the_cli_default_update_count_is_the_benchmark_default() -> None:
     from service import bench
 
     assert command.DEFAULT_UPDATES == bench.DEFAULT_UPDATES
+
+
+def test_bench_mpc_draws_its_figure(tmp_path: Path) -> None:
+    figure = tmp_path / "mpc.png"
+    result = _bench("mpc", "--updates", "20", "--plot", str(figure))
+    assert result["plot"] == str(figure)
+    data = figure.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000  # a drawn figure, not an empty canvas
+
+
+def test_bench_refuses_a_figure_it_could_not_write(tmp_path: Path) -> None:
+    for path, message in (
+        (tmp_path / "missing" / "mpc.png", "does not exist"),
+        (tmp_path / "mpc.txt", "must end in one of .png, .svg, .pdf"),
+    ):
+        out = subprocess.run(
+            [sys.executable, "-m", "deploy.cli", "bench", "mpc", "--plot", str(path), "--json"],
+            cwd=ROOT, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert out.returncode == 2 and message in out.stderr, (path, out.stderr)
+        assert not path.exists()
+
+
+def test_the_figure_draws_every_update_once_by_its_impacts() -> None:
+    from matplotlib.collections import PathCollection
+
+    from service.bench import run_mpc_bench
+    from service.bench_plot import plot_mpc_bench
+
+    run = run_mpc_bench(updates=40, warmup=2)
+    series = plot_mpc_bench(run).axes[0]
+    drawn = [c.get_offsets() for c in series.collections if isinstance(c, PathCollection)]
+    assert sum(len(d) for d in drawn) == run.update_ms.size == 40
+    points = {(float(x), float(y)) for d in drawn for x, y in d}
+    assert points == {(float(t), float(u)) for t, u in zip(run.t_s, run.update_ms, strict=True)}
+    assert run.summary["update_ms"]["p50"] == round(float(np.percentile(run.update_ms, 50)), 4)

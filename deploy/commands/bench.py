@@ -29,11 +29,13 @@ import os
 import subprocess
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from core import affinity
 from deploy.cli import cpus_argv
 from deploy.commands.common import positive_count, positive_seconds
+from deploy.errors import DeployError
 
 #: Benchmark targets: name → "module:function(args) -> dict".
 TARGETS: dict[str, str] = {
@@ -53,6 +55,8 @@ PLACEMENT: dict[str, tuple[str, str | None]] = {
 }
 
 _THREADS_ENV = "OPENBLAS_NUM_THREADS"
+#: Figure formats ``--plot`` writes.
+FIGURE_SUFFIXES = (".png", ".svg", ".pdf")
 #: ``--updates`` by default (:data:`service.bench.DEFAULT_UPDATES`, not imported here: it loads numpy and Pinocchio).
 DEFAULT_UPDATES = 1000
 
@@ -70,6 +74,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=positive_seconds, default=5.0, help="hil, loop: measured seconds (default 5)")
     p.add_argument("--limits", choices=("sim", "hardware"), default="sim", help="robot limits profile (default sim)")
     p.add_argument(
+        "--plot",
+        type=figure_path,
+        default=None,
+        metavar="FILE",
+        help="mpc: also draw every update's time, its kernel floor and the histogram into FILE (.png, .svg or .pdf)",
+    )
+    p.add_argument(
         "--set",
         dest="overrides",
         action="append",
@@ -80,15 +91,36 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def figure_path(text: str) -> Path:
+    """argparse type: a figure file to write, in a directory that exists, of a format matplotlib writes."""
+    path = Path(text)
+    if path.suffix.lower() not in FIGURE_SUFFIXES:
+        raise argparse.ArgumentTypeError(f"{text!r}: the figure must end in one of {', '.join(FIGURE_SUFFIXES)}")
+    if not path.parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r}: directory {str(path.parent)!r} does not exist")
+    return path
+
+
 def run_mpc(args: argparse.Namespace) -> dict[str, Any]:
-    """The ``mpc`` target: :func:`service.bench.bench_mpc`."""
+    """The ``mpc`` target: :func:`service.bench.bench_mpc`; with ``--plot`` also its figure
+    (:func:`service.bench_plot.plot_mpc_bench`), the file named under ``"plot"``."""
     from core.params import load_robot
-    from service.bench import bench_mpc
+    from service.bench import run_mpc_bench
     from service.config import load_mpc_config
 
     robot = load_robot(args.limits)
     config = load_mpc_config(overrides=tuple(args.overrides))
-    return bench_mpc(updates=args.updates, robot=robot, config=config)
+    run = run_mpc_bench(updates=args.updates, robot=robot, config=config)
+    if args.plot is None:
+        return run.summary
+    from service.bench_plot import plot_mpc_bench
+
+    fig = plot_mpc_bench(run, title=f"archer bench mpc ({args.limits} limits)")
+    try:
+        fig.savefig(args.plot, dpi=120)
+    except OSError as exc:
+        raise DeployError(f"bench mpc: cannot write the figure {args.plot}: {exc}") from exc
+    return {**run.summary, "plot": str(args.plot)}
 
 
 def run_hil(args: argparse.Namespace) -> dict[str, Any]:
@@ -201,6 +233,8 @@ def _child_argv(args: argparse.Namespace) -> list[str]:
     argv += ["--updates", str(args.updates), "--limits", args.limits, "--seconds", str(args.seconds)]
     for o in args.overrides:
         argv += ["--set", o]
+    if args.plot is not None:
+        argv += ["--plot", str(args.plot)]
     if args.json:
         argv.append("--json")
     return argv
