@@ -95,3 +95,21 @@ def test_the_figure_draws_every_update_once_by_its_impacts() -> None:
     points = {(float(x), float(y)) for d in drawn for x, y in d}
     assert points == {(float(t), float(u)) for t, u in zip(run.t_s, run.update_ms, strict=True)}
     assert run.summary["update_ms"]["p50"] == round(float(np.percentile(run.update_ms, 50)), 4)
+
+
+def test_a_loop_that_completes_every_cycle_completes_all_of_them() -> None:
+    from deploy.commands.bench import nominal_cycles
+
+    # 500 Hz from t0: cycles at 0, 2, …, 5000 ms start in a 5.0013 s window; all 2501 complete → 1.0
+    assert nominal_cycles(5.0013, 500.0) == 2501
+    assert nominal_cycles(0.0, 500.0) == 1
+    assert nominal_cycles(0.0039, 500.0) == 2
+
+
+def test_bench_hil_reports_a_real_time_bus_within_its_bounds() -> None:
+    result = _bench("hil", "--seconds", "1")
+    assert result["supervisor"] == "ARMED"
+    assert 0.0 < result["cycles_completed_fraction"] <= 1.0
+    assert 0.0 < result["bus_load_fraction"] < 1.0
+    assert 0.0 < result["sync_to_tpdo_ms"]["p50"] <= result["sync_to_tpdo_ms"]["p99"]
+    assert result["rate_hz"] == 500.0 and result["realtime_factor"] > 0.0

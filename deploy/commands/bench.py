@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import math
 import os
 import subprocess
 import sys
@@ -130,7 +131,8 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
 
     ``realtime_factor`` simulated / wall time of the plant; ``sync_to_tpdo_ms`` SYNC sent → last
     TPDO1 received (complete cycles); ``cycles_completed_fraction`` cycles with every TPDO1 in
-    time over the nominal cycles of the run (skipped periods count as not completed);
+    time over the nominal cycles of the run (:func:`nominal_cycles`; skipped periods count as
+    not completed);
     ``bus_load_fraction`` bits on the wire / (bitrate × duration).
     """
     import tempfile
@@ -174,7 +176,7 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
             backend.close()
             plant.close_plant()
     latencies = np.array(list(backend.stats.sync_to_tpdo)[n_lat:]) * 1e3
-    nominal = wall * backend.config.rate_hz
+    nominal = nominal_cycles(wall, backend.config.rate_hz)
     return {
         "realtime_factor": (stats1.sim_s - stats0.sim_s) / (stats1.wall_s - stats0.wall_s),
         "sync_to_tpdo_ms": {
@@ -187,6 +189,13 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
         "seconds": wall,
         "supervisor": loop.supervisor.state,
     }
+
+
+def nominal_cycles(wall_s: float, rate_hz: float) -> int:
+    """Cycles a loop at ``rate_hz`` starts in ``wall_s`` seconds from its first: one at 0, then one
+    every period (``⌊wall·rate⌋ + 1``; ``wall·rate`` alone undercounts by the fencepost, and a run
+    that completed every cycle read above 1)."""
+    return math.floor(wall_s * rate_hz) + 1
 
 
 def _resolve(spec: str) -> Callable[[argparse.Namespace], dict[str, Any]]:
