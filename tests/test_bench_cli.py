@@ -18,6 +18,8 @@ def _bench(*args: str) -> dict:
     )  # fmt: skip
     lines = [line for line in out.stdout.splitlines() if line.strip()]
     assert len(lines) == 1, out.stdout
+    target = args[0]
+    assert f"archer bench {target}: " in out.stderr and f"archer bench {target}: done in " in out.stderr, out.stderr
     result: dict = json.loads(lines[0])
     return result
 

@@ -29,6 +29,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -136,7 +137,6 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
     ``bus_load_fraction`` bits on the wire / (bitrate × duration).
     """
     import tempfile
-    import time
 
     import numpy as np
 
@@ -229,9 +229,23 @@ def idle_cpus(target: str, cpus: frozenset[int]) -> frozenset[int]:
     return polling if process is None else polling & cpus
 
 
+#: What each target measures, for the progress line on stderr.
+_WORK: dict[str, Callable[[argparse.Namespace], str]] = {
+    "mpc": lambda a: f"{a.updates} closed-loop updates, then {a.updates} paced at the service's rate",
+    "hil": lambda a: f"{a.seconds:g} s of the canopen lowlevel against the HIL plant",
+    "e2e": lambda a: "the sim stack as processes over Zenoh, state → plan latency",
+    "loop": lambda a: f"{a.seconds:g} s of the 1 kHz loop on the twin",
+}
+
+
 def _run_target(name: str, func: Callable[[argparse.Namespace], dict[str, Any]], args: argparse.Namespace) -> Any:
+    """Run one target where its process runs; progress on stderr (stdout carries only the JSON)."""
     with affinity.pinned(placement(args, name)) as cpus, affinity.poll_when_idle(idle_cpus(name, cpus)) as idle:
+        work = _WORK[name](args) if name in _WORK else "running"
+        print(f"archer bench {name}: {work} on CPU {affinity.format_cpus(cpus)} …", file=sys.stderr, flush=True)
+        start = time.monotonic()
         result = func(args)
+        print(f"archer bench {name}: done in {time.monotonic() - start:.1f} s", file=sys.stderr, flush=True)
     result.setdefault("cpus", affinity.format_cpus(cpus))
     result["idle"] = idle.describe()
     return result
