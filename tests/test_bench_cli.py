@@ -82,6 +82,13 @@ def test_bench_refuses_a_figure_it_could_not_write(tmp_path: Path) -> None:
         )  # fmt: skip
         assert out.returncode == 2 and message in out.stderr, (path, out.stderr)
         assert not path.exists()
+    figure = tmp_path / "loop.png"
+    out = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "bench", "loop", "--plot", str(figure), "--json"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 2 and "--plot draws the mpc target's figure, not loop's" in out.stderr, out.stderr
+    assert out.stdout == "" and not figure.exists()
 
 
 def test_the_figure_draws_every_update_once_by_its_impacts() -> None:

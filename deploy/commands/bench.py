@@ -264,6 +264,9 @@ def _child_argv(args: argparse.Namespace) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.plot is not None and args.target not in ("mpc", "all"):
+        print(f"archer bench: error: --plot draws the mpc target's figure, not {args.target}'s", file=sys.stderr)
+        return 2
     if os.environ.get(_THREADS_ENV) != "1":
         env = {**os.environ, _THREADS_ENV: "1"}
         return subprocess.run(_child_argv(args), env=env, check=False).returncode
