@@ -156,13 +156,9 @@ def _pct(values: list[float]) -> dict[str, float]:
     return {"p50": round(float(np.percentile(arr, 50)), 4), "p99": round(float(np.percentile(arr, 99)), 4)}
 
 
-#: Measured updates by default: 10 s of hopping (~20 hops) at 100 Hz, so p99 is the 10th slowest update.
-DEFAULT_UPDATES = 1000
-
-
 @dataclass
 class MpcBenchRun:
-    """One benchmark run: the JSON-ready ``summary`` (:func:`bench_mpc`) and, per measured update
+    """One benchmark run: the JSON-ready ``summary`` (:func:`run_mpc_bench`) and, per measured update
     of the unpaced stream, the plant's time ``t_s`` (s), ``update_ms``, ``floor_ms`` (its kernel
     floor), ``contact`` (the state was in stance) and ``impacts`` (impacts in the horizon of its
     first SQP pass); ``paced_ms`` for the paced stream."""
@@ -176,27 +172,20 @@ class MpcBenchRun:
     paced_ms: np.ndarray
 
 
-def bench_mpc(
-    updates: int = DEFAULT_UPDATES,
-    warmup: int = 10,
-    robot: Robot | None = None,
-    config: MpcConfig | None = None,
-) -> dict[str, Any]:
-    """Run ``updates`` closed-loop MPC updates on the hopping plant; the JSON-ready summary.
-
-    Extra keys beyond the contract: ``update_paced_ms`` (module docstring), ``stance_fraction`` (of measured updates),
-    ``flagged`` (count), ``hops`` (touchdowns seen), ``max_tilt_deg``, ``formulation``, ``chart``.
-    """
-    return run_mpc_bench(updates, warmup, robot, config).summary
-
-
 def run_mpc_bench(
-    updates: int = DEFAULT_UPDATES,
+    updates: int,
     warmup: int = 10,
     robot: Robot | None = None,
     config: MpcConfig | None = None,
 ) -> MpcBenchRun:
-    """:func:`bench_mpc` with the per-update series (for :func:`service.bench_plot.plot_mpc_bench`)."""
+    """Run ``updates`` closed-loop MPC updates on the hopping plant, then ``updates`` more paced at
+    ``rate_hz``: the JSON-ready summary and the per-update series (for
+    :func:`service.bench_plot.plot_mpc_bench`).
+
+    Extra summary keys beyond the contract: ``update_paced_ms`` (module docstring),
+    ``stance_fraction`` (of measured updates), ``flagged`` (count), ``hops`` (touchdowns seen),
+    ``max_tilt_deg``, ``formulation``, ``chart``.
+    """
     robot = robot if robot is not None else load_robot("sim")
     config = config if config is not None else load_mpc_config()
     mpc = Mpc(robot, config)

@@ -56,13 +56,6 @@ def test_bench_refuses_a_count_or_duration_that_measures_nothing() -> None:
         assert out.stdout == ""
 
 
-def test_the_cli_default_update_count_is_the_benchmark_default() -> None:
-    from deploy.commands import bench as command
-    from service import bench
-
-    assert command.DEFAULT_UPDATES == bench.DEFAULT_UPDATES
-
-
 def test_bench_mpc_draws_its_figure(tmp_path: Path) -> None:
     figure = tmp_path / "mpc.png"
     result = _bench("mpc", "--updates", "20", "--plot", str(figure))

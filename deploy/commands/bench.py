@@ -59,7 +59,7 @@ PLACEMENT: dict[str, tuple[str, str | None]] = {
 _THREADS_ENV = "OPENBLAS_NUM_THREADS"
 #: Figure formats ``--plot`` writes.
 FIGURE_SUFFIXES = (".png", ".svg", ".pdf")
-#: ``--updates`` by default (:data:`service.bench.DEFAULT_UPDATES`, not imported here: it loads numpy and Pinocchio).
+#: ``--updates`` by default: 10 s of hopping (~20 hops) at 100 Hz, so p99 is the 10th slowest update.
 DEFAULT_UPDATES = 1000
 
 
@@ -104,7 +104,7 @@ def figure_path(text: str) -> Path:
 
 
 def run_mpc(args: argparse.Namespace) -> dict[str, Any]:
-    """The ``mpc`` target: :func:`service.bench.bench_mpc`; with ``--plot`` also its figure
+    """The ``mpc`` target: :func:`service.bench.run_mpc_bench`'s summary; with ``--plot`` also its figure
     (:func:`service.bench_plot.plot_mpc_bench`), the file named under ``"plot"``."""
     from core.params import load_robot
     from service.bench import run_mpc_bench
