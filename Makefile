@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: up test lint bench clean venv
+.PHONY: up test lint bench clean venv native
 
 venv: $(STAMP)
 
@@ -14,10 +14,29 @@ $(STAMP): requirements.lock pyproject.toml
 	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .
 	@touch $(STAMP)
 
-up: $(STAMP)
+# The MPC's compiled rollout kernel (service/native.py): C++ against the venv's Pinocchio
+# (headers, libraries and Eigen from its cmeel wheels). Rebuilt when its source or the venv changes.
+NATIVE := build/native/libarcher_native.so
+CXX ?= g++
+NATIVE_DEFINES := -DNDEBUG -DPINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION -DBOOST_MPL_LIMIT_LIST_SIZE=30 \
+	-DBOOST_MPL_LIMIT_VECTOR_SIZE=30 -DBOOST_MPL_CFG_NO_PREPROCESSED_HEADERS -DBOOST_FUSION_INVOKE_MAX_ARITY=12
+
+native: $(NATIVE)
+
+$(NATIVE): service/native_rollout.cpp $(STAMP)
+	@command -v $(CXX) >/dev/null || { echo "make native: no C++ compiler ($(CXX)); install g++ (Debian: apt-get install g++)" >&2; exit 1; }
+	@mkdir -p $(@D)
+	@echo "== building the native rollout kernel $@ (about 3 min on 2 cores, once)"
+	@prefix=$$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/cmeel.prefix; \
+	$(CXX) -O2 -std=c++17 -fPIC -shared -Wall -Wextra -Werror -Wno-deprecated-declarations $(NATIVE_DEFINES) \
+		-isystem $$prefix/include -isystem $$prefix/include/eigen3 $< -o $@.tmp \
+		-L$$prefix/lib -lpinocchio_default -lboost_serialization -Wl,-rpath,$$prefix/lib
+	@mv $@.tmp $@
+
+up: $(STAMP) $(NATIVE)
 	$(BIN)/archer up --profile sim $(ARGS)
 
-test: $(STAMP)
+test: $(STAMP) $(NATIVE)
 	$(BIN)/python -m pytest -q $(ARGS)
 
 lint: $(STAMP)
@@ -25,8 +44,8 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
-bench: $(STAMP)
+bench: $(STAMP) $(NATIVE)
 	$(BIN)/archer bench all --json
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) build .pytest_cache .mypy_cache .ruff_cache

@@ -184,7 +184,7 @@ def run_mpc_bench(
 
     Extra summary keys beyond the contract: ``update_paced_ms`` (module docstring),
     ``stance_fraction`` (of measured updates), ``flagged`` (count), ``hops`` (touchdowns seen),
-    ``max_tilt_deg``, ``formulation``, ``chart``.
+    ``max_tilt_deg``, ``formulation``, ``chart``, ``rollout`` (the rollout implementation).
     """
     robot = robot if robot is not None else load_robot("sim")
     config = config if config is not None else load_mpc_config()
@@ -252,6 +252,7 @@ def run_mpc_bench(
         "max_tilt_deg": round(max_tilt, 2),
         "formulation": config.formulation,
         "chart": config.chart,
+        "rollout": config.rollout,
     }
     return MpcBenchRun(
         summary=summary,

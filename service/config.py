@@ -104,6 +104,7 @@ class MpcConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     discretization: Literal["expm", "euler"] = "expm"
     chart: Literal["per_node", "single"] = "per_node"
     formulation: Literal["condensed", "sparse"] = "condensed"
+    rollout: Literal["native", "python"] = "native"
     wheel_speed_constraints: bool = True
     schedule: ScheduleConfig = msgspec.field(default_factory=ScheduleConfig)
     weights: Weights = msgspec.field(default_factory=Weights)

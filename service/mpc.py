@@ -67,9 +67,12 @@ each node costs one Pinocchio pass per SQP iteration; the model layer's batched 
 is booked under "linearize"). Chart states and chart changes are evaluated for all knots at
 once; an impact's configuration is its next knot's, so its chart data are reused. The
 rollout inlines the model layer's Lie–Euler step (:func:`service.dynamics.step`) without its
-argument checks (tested equal knot by knot). The QP's state is z without the wheel angles (``QP_STATE``, 17 of 20:
-nothing depends on them, tested exact), so each node's exponential is 21- instead of
-24-dimensional; an impact rewrites only the velocity rows. The QP is solved without its wheel-rate rows first
+argument checks (tested equal knot by knot); by default (``rollout = "native"``) the same loop
+runs in C++ (:mod:`service.native`), ≈ 0.10 instead of 0.22 ms per 20-node rollout with
+derivatives, 0.04 instead of 0.12 without (tested equal to the Python loop). The QP's state
+is z without the wheel angles (``QP_STATE``, 17 of 20: nothing depends on them, tested
+exact), so each node's exponential is 21- instead of 24-dimensional; an impact rewrites only
+the velocity rows. The QP is solved without its wheel-rate rows first
 (:class:`service.qp.ScreenedQpSolver`), and again with them only if the solution violates one.
 
 Failures are data: a QP that is not ``"solved"`` in the first SQP pass (or a
@@ -89,11 +92,12 @@ import numpy as np
 import pinocchio as pin
 
 from core.params import Robot
-from service import chart, dynamics, linearize
+from service import chart, dynamics, linearize, native
 from service.config import MpcConfig
 from service.discretize import discretize, discretize_expm
 from service.errors import ServiceError
 from service.model import FLIGHT, TOUCHDOWN, RobotModel, quat_xyzw_to_wxyz
+from service.native import NativeRollout
 from service.qp import QpBuilder, QpProblem, QpSolution, QpSolver, ScreenedQpSolver, solver_settings
 from service.reference import ReferenceLike
 from service.schedule import Schedule, StateLike, build_schedule
@@ -284,6 +288,8 @@ class Mpc:
         self.last_qp_solutions: list[QpSolution] = []
         self.last_qp_problems: list[QpProblem] = []
         self._config: MpcConfig | None = None
+        self._native: NativeRollout | None = None
+        self._codes: tuple[Schedule, native.ScheduleCodes] | None = None
         self.config = config
 
     @property
@@ -310,6 +316,8 @@ class Mpc:
             )
             if old is not None and old.horizon != config.horizon:
                 self.previous = None
+        if old is None or old.rollout != config.rollout:
+            self._native = NativeRollout(self.rm) if config.rollout == "native" else None
         if (
             old is None
             or old.osqp != config.osqp
@@ -404,6 +412,8 @@ class Mpc:
         ``Rollout.derivatives`` for the next linearization about this rollout."""
         rm = self.rm
         n = self.n
+        if self._native is not None:
+            return self._rollout_native(q0, v0, inputs, forces, sched, derivatives)
         qs = np.empty((n + 1, rm.nq))
         vs = np.empty((n + 1, rm.nv))
         qs[0], vs[0] = q0, v0
@@ -451,6 +461,29 @@ class Mpc:
                 out.pre[k] = (q.copy(), v.copy())
                 vs[k + 1] = dynamics.touchdown(rm, q, v) if impact == TOUCHDOWN else dynamics.liftoff(rm, q, v)
             qs[k + 1] = q
+        return out
+
+    def _rollout_native(
+        self,
+        q0: np.ndarray,
+        v0: np.ndarray,
+        inputs: np.ndarray,
+        forces: np.ndarray,
+        sched: Schedule,
+        derivatives: bool,
+    ) -> Rollout:
+        """:meth:`rollout` by the compiled kernel (:mod:`service.native`; the same steps)."""
+        assert self._native is not None
+        codes = self._codes
+        if codes is None or codes[0] is not sched:
+            codes = self._codes = (sched, native.ScheduleCodes(sched.modes[: self.n], sched.impacts))
+        arr = self._native.run(q0, v0, inputs, forces, sched.dts, codes[1], derivatives)
+        derivs = None
+        if arr.acc is not None and arr.da_dq is not None and arr.da_dv is not None and arr.da_dtau is not None:
+            derivs = linearize.NodeDerivatives(arr.acc, arr.da_dq, arr.da_dv, arr.da_dtau)
+        out = Rollout(arr.qs, arr.vs, arr.taus, derivatives=derivs, derivatives_s=arr.derivatives_s)
+        for k in codes[1].impact_steps:
+            out.pre[k] = (arr.pre_q[k], arr.pre_v[k])
         return out
 
     def bases(self, state_quat: np.ndarray, ref_quats: np.ndarray) -> np.ndarray:

@@ -336,11 +336,12 @@ def test_momentum_wheel_and_foot_weights_enter_the_stage_cost() -> None:
     np.testing.assert_allclose(Q[:, 6, :], 0.0, atol=0.0)  # ℓ carries no weight
 
 
-def test_rollout_equals_the_model_layer_step_by_step() -> None:
-    """The rollout (the model layer's step inlined) gives the knots of dynamics.step, the foot
-    clamped at the hard stop and the impact maps applied at the scheduled impacts; its
-    pre-impact states are the stepped ones."""
-    m = Mpc(ROBOT, CONFIG)
+@pytest.mark.parametrize("rollout", ["native", "python"])
+def test_rollout_equals_the_model_layer_step_by_step(rollout: str) -> None:
+    """The rollout (the model layer's step inlined, in Python or in the C++ kernel) gives the
+    knots of dynamics.step, the foot clamped at the hard stop and the impact maps applied at the
+    scheduled impacts; its pre-impact states are the stepped ones."""
+    m = Mpc(ROBOT, msgspec.structs.replace(CONFIG, rollout=rollout))
     state = tilted(0.1, position=(0.0, 0.0, 0.40), velocity=(0.3, -0.2, -1.0))
     h = m.prepare(state, HoldReference((0.0, 0.0)))
     inputs = np.random.default_rng(6).normal(size=(CONFIG.horizon, 3)) * 0.2
@@ -362,11 +363,12 @@ def test_rollout_equals_the_model_layer_step_by_step() -> None:
     assert np.ptp(roll.qs[:, 0]) > 0.01  # the positions moved
 
 
-def test_rollout_derivatives_and_knot_impact_maps_equal_the_separate_calls() -> None:
+@pytest.mark.parametrize("rollout", ["native", "python"])
+def test_rollout_derivatives_and_knot_impact_maps_equal_the_separate_calls(rollout: str) -> None:
     """The rollout that also returns Pinocchio's derivatives steps exactly like the plain one, and
     they equal linearize_nodes' own calls; an impact's configuration is its next knot's, so the
     impact maps from the knots' chart data equal linearize_impacts at the pre-impact state."""
-    m = Mpc(ROBOT, CONFIG)
+    m = Mpc(ROBOT, msgspec.structs.replace(CONFIG, rollout=rollout))
     state = tilted(0.05, position=(0.0, 0.0, 0.40), velocity=(0.0, 0.0, -1.0))
     h = m.prepare(state, HoldReference((0.0, 0.0)))
     inputs = np.random.default_rng(4).normal(size=(CONFIG.horizon, 3))

@@ -1,0 +1,262 @@
+r"""The compiled rollout kernel (``service/native_rollout.cpp``), loaded with ctypes.
+
+:meth:`service.mpc.Mpc.rollout` runs one Lie–Euler step per node in a Python loop; each
+step costs ≈ 10 µs of interpreter work around its Pinocchio call, ≈ 0.6 ms of the three
+rollouts of an update. The kernel runs the same loop in C++ against the same Pinocchio
+library (the model handed over as Pinocchio's own serialization,
+``pinocchio.Model.saveToString``, so both sides hold the identical model), and the MPC
+picks the implementation by name (``rollout = "native" | "python"`` in
+``configs/mpc.toml``). The tests hold the two equal knot by knot, derivatives included.
+
+The library is built by ``make native`` (``make up``, ``make test`` and ``make bench``
+depend on it) into ``build/native/libarcher_native.so``; ``ARCHER_NATIVE_LIB`` names
+another file.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Final
+
+import numpy as np
+
+from service.errors import ServiceError
+from service.model import FLIGHT, GROUND, LIFTOFF, TOUCHDOWN, RobotModel
+
+#: The C interface version this module speaks (``archer_native_abi`` in native_rollout.cpp).
+ABI: Final = 2
+#: Where ``make native`` puts the library (repository root / build / native).
+DEFAULT_LIBRARY: Final = Path(__file__).resolve().parents[1] / "build" / "native" / "libarcher_native.so"
+#: Environment variable naming another library file.
+LIBRARY_ENV: Final = "ARCHER_NATIVE_LIB"
+#: Mode and impact codes of the C interface.
+MODE_CODES: Final = {FLIGHT: 0, GROUND: 1}
+IMPACT_CODES: Final = {None: 0, TOUCHDOWN: 1, LIFTOFF: 2}
+
+_ERROR_SIZE: Final = 512
+_D = ctypes.POINTER(ctypes.c_double)
+_I32 = ctypes.POINTER(ctypes.c_int32)
+
+
+class NativeError(ServiceError, RuntimeError):
+    """The native kernel is missing, of another version, or failed; the message says what to do."""
+
+
+def library_path() -> Path:
+    """The library file: ``$ARCHER_NATIVE_LIB`` if set, else :data:`DEFAULT_LIBRARY`."""
+    env = os.environ.get(LIBRARY_ENV)
+    return Path(env) if env else DEFAULT_LIBRARY
+
+
+def load_library(path: Path | None = None) -> ctypes.CDLL:
+    """Load and check the kernel library (``pinocchio`` is imported first by ``service.model``,
+    so its shared libraries are already in the process)."""
+    path = library_path() if path is None else path
+    if not path.is_file():
+        raise NativeError(
+            f"the native rollout kernel {path} is not built: run `make native` "
+            f'(or set rollout = "python" in configs/mpc.toml)'
+        )
+    try:
+        lib = ctypes.CDLL(str(path))
+    except OSError as exc:
+        raise NativeError(f"cannot load the native rollout kernel {path}: {exc}; rebuild it: `make native`") from exc
+    lib.archer_native_abi.restype = ctypes.c_int
+    abi = int(lib.archer_native_abi())
+    if abi != ABI:
+        raise NativeError(f"the native rollout kernel {path} speaks ABI {abi}, expected {ABI}: run `make native`")
+    lib.archer_rollout_new.restype = ctypes.c_void_p
+    lib.archer_rollout_new.argtypes = [
+        ctypes.c_char_p,
+        ctypes.c_int,
+        _D,
+        ctypes.c_int,
+        ctypes.c_int,
+        _I32,
+        ctypes.c_double,
+        ctypes.c_double,
+        ctypes.c_char_p,
+        ctypes.c_int,
+    ]
+    lib.archer_rollout_free.restype = None
+    lib.archer_rollout_free.argtypes = [ctypes.c_void_p]
+    lib.archer_rollout_run.restype = ctypes.c_int
+    lib.archer_rollout_run.argtypes = [
+        ctypes.c_void_p,
+        ctypes.c_int,
+        ctypes.c_int,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_char_p,
+        ctypes.c_int,
+    ]
+    return lib
+
+
+class Layout:
+    """Where each array sits in one rollout's buffer (doubles; the order of native_rollout.cpp):
+    ``qs`` (n+1, nq) with q₀ in row 0, ``vs`` (n+1, nv) with v₀ in row 0, ``inputs`` (n, 3)
+    wheel torques (N·m), ``forces`` (n,) cable forces (N), ``dts`` (n,) s, ``taus`` (n, nv),
+    ``acc`` (n, nv), ``da_dq``/``da_dv``/``da_dtau`` (n, nv, nv), ``pre_q`` (n, nq),
+    ``pre_v`` (n, nv), ``derivatives_s`` (1,)."""
+
+    def __init__(self, n: int, nq: int, nv: int):
+        shapes = {
+            "qs": (n + 1, nq),
+            "vs": (n + 1, nv),
+            "inputs": (n, 3),
+            "forces": (n,),
+            "dts": (n,),
+            "taus": (n, nv),
+            "acc": (n, nv),
+            "da_dq": (n, nv, nv),
+            "da_dv": (n, nv, nv),
+            "da_dtau": (n, nv, nv),
+            "pre_q": (n, nq),
+            "pre_v": (n, nv),
+            "derivatives_s": (1,),
+        }
+        self.shapes = shapes
+        self.slices: dict[str, slice] = {}
+        offset = 0
+        for name, shape in shapes.items():
+            size = int(np.prod(shape))
+            self.slices[name] = slice(offset, offset + size)
+            offset += size
+        self.size = offset
+
+    def view(self, buffer: np.ndarray, name: str) -> np.ndarray:
+        """Array ``name`` of ``buffer`` (a view, shaped)."""
+        return buffer[self.slices[name]].reshape(self.shapes[name])
+
+
+@dataclass
+class NativeRolloutArrays:
+    """The outputs of one :meth:`NativeRollout.run` (views into its buffer; see
+    :class:`Layout`); the derivative stacks are None unless asked for, and only the impact
+    steps' rows of ``pre_q``/``pre_v`` are written."""
+
+    qs: np.ndarray
+    vs: np.ndarray
+    taus: np.ndarray
+    acc: np.ndarray | None
+    da_dq: np.ndarray | None
+    da_dv: np.ndarray | None
+    da_dtau: np.ndarray | None
+    pre_q: np.ndarray
+    pre_v: np.ndarray
+    derivatives_s: float
+
+
+class ScheduleCodes:
+    """A schedule's mode and impact codes (int32, :data:`MODE_CODES`, :data:`IMPACT_CODES`)
+    for the kernel, with their addresses (computed once per schedule)."""
+
+    def __init__(self, modes: Sequence[str], impacts: Sequence[str | None]):
+        if len(modes) != len(impacts):
+            raise NativeError(f"native rollout: {len(modes)} modes but {len(impacts)} impacts")
+        try:
+            self.modes = np.array([MODE_CODES[m] for m in modes], dtype=np.int32)
+            self.impacts = np.array([IMPACT_CODES[i] for i in impacts], dtype=np.int32)
+        except KeyError as exc:
+            raise NativeError(f"native rollout: unknown mode or impact {exc.args[0]!r}") from exc
+        self.n = len(modes)
+        self.impact_steps: list[int] = np.flatnonzero(self.impacts).tolist()
+        self.modes_address = int(self.modes.ctypes.data)
+        self.impacts_address = int(self.impacts.ctypes.data)
+
+
+class NativeRollout:
+    """The kernel for one :class:`service.model.RobotModel` (its own Pinocchio model and data)."""
+
+    def __init__(self, rm: RobotModel, path: Path | None = None):
+        self._lib = load_library(path)
+        placement = rm.model.frames[rm.foot_frame_id].placement
+        contact = np.ascontiguousarray(np.concatenate([placement.rotation.ravel(), placement.translation]))
+        wheel_v = np.ascontiguousarray(rm.wheel_v, dtype=np.int32)
+        error = ctypes.create_string_buffer(_ERROR_SIZE)
+        handle = self._lib.archer_rollout_new(
+            rm.model.saveToString().encode(),
+            rm.foot_joint_id,
+            contact.ctypes.data_as(_D),
+            rm.foot_q,
+            rm.foot_v,
+            wheel_v.ctypes.data_as(_I32),
+            rm.spring_stiffness,
+            rm.spring_damping,
+            error,
+            _ERROR_SIZE,
+        )
+        if not handle:
+            raise NativeError(error.value.decode(errors="replace"))
+        self._handle = ctypes.c_void_p(handle)
+        self._run = self._lib.archer_rollout_run
+        self._error = error
+        self.nq, self.nv = rm.nq, rm.nv
+        self._layouts: dict[int, Layout] = {}
+
+    def __del__(self) -> None:
+        handle = getattr(self, "_handle", None)
+        if handle is not None:
+            self._lib.archer_rollout_free(handle)
+
+    def layout(self, n: int) -> Layout:
+        """The buffer layout of an n-node rollout (cached)."""
+        layout = self._layouts.get(n)
+        if layout is None:
+            layout = self._layouts[n] = Layout(n, self.nq, self.nv)
+        return layout
+
+    def run(
+        self,
+        q0: np.ndarray,
+        v0: np.ndarray,
+        inputs: np.ndarray,
+        forces: np.ndarray,
+        dts: np.ndarray,
+        codes: ScheduleCodes,
+        derivatives: bool,
+    ) -> NativeRolloutArrays:
+        """Roll out n = ``codes.n`` nodes from ``(q0 (nq,), v0 (nv,))`` with wheel torques
+        ``inputs`` (n, 3) N·m, cable forces ``forces`` (n,) N and steps ``dts`` (n,) s (copied
+        into a fresh buffer, so the outputs are independent of the arguments). Raises
+        :class:`NativeError` if Pinocchio throws."""
+        n = codes.n
+        layout = self.layout(n)
+        buffer = np.empty(layout.size)
+        sl = layout.slices
+        buffer[sl["qs"].start : sl["qs"].start + self.nq] = q0
+        buffer[sl["vs"].start : sl["vs"].start + self.nv] = v0
+        buffer[sl["inputs"]] = np.ravel(inputs)
+        buffer[sl["forces"]] = forces
+        buffer[sl["dts"]] = dts
+        status = self._run(
+            self._handle,
+            n,
+            int(derivatives),
+            buffer.ctypes.data,
+            codes.modes_address,
+            codes.impacts_address,
+            self._error,
+            _ERROR_SIZE,
+        )
+        if status != 0:
+            raise NativeError(self._error.value.decode(errors="replace"))
+        view = layout.view
+        return NativeRolloutArrays(
+            qs=view(buffer, "qs"),
+            vs=view(buffer, "vs"),
+            taus=view(buffer, "taus"),
+            acc=view(buffer, "acc") if derivatives else None,
+            da_dq=view(buffer, "da_dq") if derivatives else None,
+            da_dv=view(buffer, "da_dv") if derivatives else None,
+            da_dtau=view(buffer, "da_dtau") if derivatives else None,
+            pre_q=view(buffer, "pre_q"),
+            pre_v=view(buffer, "pre_v"),
+            derivatives_s=float(buffer[-1]),
+        )
