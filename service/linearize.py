@@ -116,6 +116,19 @@ class NodeDerivatives:
         return cls(np.empty((n, nv)), np.empty((n, nv, nv)), np.empty((n, nv, nv)), np.empty((n, nv, nv)))
 
 
+@dataclass
+class ChartModel:
+    """The continuous chart model about a rollout: per node ``A`` (n, 20, 20), ``B`` (n, 20, 3),
+    ``f`` (n, 20) (:func:`assemble_nodes`), and the knots' chart states ``z`` (n+1, 20) about
+    their bases and rotations R(q) ``rot`` (n+1, 3, 3) (``Mpc.charts``)."""
+
+    A: FloatArray
+    B: FloatArray
+    f: FloatArray
+    z: FloatArray
+    rot: FloatArray
+
+
 def node_derivatives(
     rm: RobotModel, modes: Sequence[str], q: FloatArray, v: FloatArray, tau: FloatArray
 ) -> NodeDerivatives:

@@ -68,8 +68,10 @@ is booked under "linearize"). Chart states and chart changes are evaluated for a
 once; an impact's configuration is its next knot's, so its chart data are reused. The
 rollout inlines the model layer's Lie–Euler step (:func:`service.dynamics.step`) without its
 argument checks (tested equal knot by knot); by default (``rollout = "native"``) the same loop
-runs in C++ (:mod:`service.native`), ≈ 0.10 instead of 0.22 ms per 20-node rollout with
-derivatives, 0.04 instead of 0.12 without (tested equal to the Python loop). The QP's state
+runs in C++ (:mod:`service.native`), which with the derivatives also assembles the chart model
+(``linearize.assemble_nodes`` and the knots' charts, ``Rollout.chart_model``; tested equal to
+the Python code): 20-node rollout ≈ 0.10 instead of 0.22 ms with derivatives, 0.04 instead of
+0.12 without; update p50 2.5–2.6 vs 3.2–3.3 ms, the "linearize" stage 0.32 vs 0.89 ms. The QP's state
 is z without the wheel angles (``QP_STATE``, 17 of 20: nothing depends on them, tested
 exact), so each node's exponential is 21- instead of 24-dimensional; an impact rewrites only
 the velocity rows. The QP is solved without its wheel-rate rows first
@@ -142,8 +144,8 @@ Q_MASK[10:17, 10:17] = True
 def _add_rollout_time(stages: dict[str, float], roll: Rollout, elapsed_s: float) -> None:
     """Book a rollout's wall time (s) in ``stages`` (ms): its derivative calls under
     "linearize" (they are the next linearization's Pinocchio pass), the rest under "rollout"."""
-    stages["linearize"] += roll.derivatives_s * 1e3
-    stages["rollout"] += (elapsed_s - roll.derivatives_s) * 1e3
+    stages["linearize"] += roll.linearize_s * 1e3
+    stages["rollout"] += (elapsed_s - roll.linearize_s) * 1e3
 
 
 def _rows(a: np.ndarray) -> tuple[tuple[float, ...], ...]:
@@ -228,7 +230,8 @@ class Rollout:
     taus: np.ndarray  # (N, nv) the generalized forces of the steps (wheel torques, foot spring, damper, cable)
     pre: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     derivatives: linearize.NodeDerivatives | None = None  # at knots 0..N−1, if the rollout computed them
-    derivatives_s: float = 0.0  # wall time of those derivative calls (s), a part of the linearization
+    chart_model: linearize.ChartModel | None = None  # the linearization about it, if the rollout assembled it
+    linearize_s: float = 0.0  # wall time of that work (s), a part of the linearization
 
     def finite(self) -> bool:
         return bool(np.isfinite(self.qs).all() and np.isfinite(self.vs).all())
@@ -403,17 +406,20 @@ class Mpc:
         forces: np.ndarray,
         sched: Schedule,
         derivatives: bool = False,
+        bases: np.ndarray | None = None,
     ) -> Rollout:
         """Hybrid rollout: one Lie–Euler step per node (:func:`service.dynamics.step`, inlined), the
         scheduled impact maps at boundaries.
 
         With ``derivatives`` the accelerations come from Pinocchio's derivative calls
         (:func:`service.linearize.store_node_derivatives`, which also return v̇), kept in
-        ``Rollout.derivatives`` for the next linearization about this rollout."""
+        ``Rollout.derivatives`` for the next linearization about this rollout. The native
+        kernel given the chart ``bases`` (N+1, 4) also assembles that linearization
+        (``Rollout.chart_model``; the Python rollout leaves it to :meth:`affine_model`)."""
         rm = self.rm
         n = self.n
         if self._native is not None:
-            return self._rollout_native(q0, v0, inputs, forces, sched, derivatives)
+            return self._rollout_native(q0, v0, inputs, forces, sched, derivatives, bases)
         qs = np.empty((n + 1, rm.nq))
         vs = np.empty((n + 1, rm.nv))
         qs[0], vs[0] = q0, v0
@@ -436,7 +442,7 @@ class Mpc:
             if derivs is not None:
                 tic = perf_counter()
                 a = store(rm, mode, q, v, tau, derivs, k)
-                out.derivatives_s += perf_counter() - tic
+                out.linearize_s += perf_counter() - tic
             elif mode == FLIGHT:
                 a = aba(model, data, q, v, tau)
             else:
@@ -471,17 +477,22 @@ class Mpc:
         forces: np.ndarray,
         sched: Schedule,
         derivatives: bool,
+        bases: np.ndarray | None,
     ) -> Rollout:
         """:meth:`rollout` by the compiled kernel (:mod:`service.native`; the same steps)."""
         assert self._native is not None
         codes = self._codes
         if codes is None or codes[0] is not sched:
             codes = self._codes = (sched, native.ScheduleCodes(sched.modes[: self.n], sched.impacts))
-        arr = self._native.run(q0, v0, inputs, forces, sched.dts, codes[1], derivatives)
-        derivs = None
-        if arr.acc is not None and arr.da_dq is not None and arr.da_dv is not None and arr.da_dtau is not None:
-            derivs = linearize.NodeDerivatives(arr.acc, arr.da_dq, arr.da_dv, arr.da_dtau)
-        out = Rollout(arr.qs, arr.vs, arr.taus, derivatives=derivs, derivatives_s=arr.derivatives_s)
+        arr = self._native.run(q0, v0, inputs, forces, sched.dts, codes[1], derivatives, bases if derivatives else None)
+        out = Rollout(
+            arr.qs,
+            arr.vs,
+            arr.taus,
+            derivatives=arr.derivatives,
+            chart_model=arr.chart_model,
+            linearize_s=arr.linearize_s,
+        )
         for k in codes[1].impact_steps:
             out.pre[k] = (arr.pre_q[k], arr.pre_v[k])
         return out
@@ -564,7 +575,7 @@ class Mpc:
         stages["schedule"] += (time.perf_counter() - tic) * 1e3
 
         tic = time.perf_counter()
-        roll = self.rollout(h.q0, h.v0, inputs, h.forces, sched, derivatives=cfg.sqp_iterations > 0)
+        roll = self.rollout(h.q0, h.v0, inputs, h.forces, sched, cfg.sqp_iterations > 0, h.bases)
         _add_rollout_time(stages, roll, time.perf_counter() - tic)
 
         status = "solved"
@@ -602,7 +613,7 @@ class Mpc:
 
             tic = time.perf_counter()
             last_pass = sqp_pass == cfg.sqp_iterations - 1
-            new_roll = self.rollout(h.q0, h.v0, candidate, h.forces, sched, derivatives=not last_pass)
+            new_roll = self.rollout(h.q0, h.v0, candidate, h.forces, sched, not last_pass, h.bases)
             _add_rollout_time(stages, new_roll, time.perf_counter() - tic)
             if not new_roll.finite():
                 qp_status = "rollout non-finite"
@@ -639,14 +650,17 @@ class Mpc:
         """Linearize the N steps about the rollout (model layer, batched); z0 and R(q) for all N+1 knots."""
         rm, n = self.rm, self.n
         modes = sched.modes[:n]
-        z0s, rots = self.charts(roll.qs, roll.vs, bases)
         taus = roll.taus
+        impacts = {k: (str(sched.impacts[k]), qv[0], qv[1]) for k, qv in roll.pre.items()}
+        point = LinearizationPoint(sched.modes, roll.qs, roll.vs, taus, impacts)  # a rollout is never modified
+        model = roll.chart_model
+        if model is not None:  # assembled by the native rollout
+            return model.A, model.B, model.f, model.z, model.rot, point
+        z0s, rots = self.charts(roll.qs, roll.vs, bases)
         if roll.derivatives is not None:
             A, B, f = linearize.assemble_nodes(rm, roll.vs[:n], z0s[:n, 3:6], rots[:n], roll.derivatives)
         else:
             A, B, f = linearize.linearize_nodes(rm, modes, roll.qs[:n], roll.vs[:n], taus, z0s[:n, 3:6], rots[:n])
-        impacts = {k: (str(sched.impacts[k]), qv[0], qv[1]) for k, qv in roll.pre.items()}
-        point = LinearizationPoint(sched.modes, roll.qs, roll.vs, taus, impacts)  # a rollout is never modified
         return A, B, f, z0s, rots, point
 
     def _compose_impacts_and_charts(

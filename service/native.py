@@ -1,12 +1,17 @@
 r"""The compiled rollout kernel (``service/native_rollout.cpp``), loaded with ctypes.
 
-:meth:`service.mpc.Mpc.rollout` runs one Lie–Euler step per node in a Python loop; each
-step costs ≈ 10 µs of interpreter work around its Pinocchio call, ≈ 0.6 ms of the three
-rollouts of an update. The kernel runs the same loop in C++ against the same Pinocchio
-library (the model handed over as Pinocchio's own serialization,
-``pinocchio.Model.saveToString``, so both sides hold the identical model), and the MPC
-picks the implementation by name (``rollout = "native" | "python"`` in
-``configs/mpc.toml``). The tests hold the two equal knot by knot, derivatives included.
+:meth:`service.mpc.Mpc.rollout` runs one Lie–Euler step per node in a Python loop, ≈ 10 µs of
+interpreter work per step around its Pinocchio call, and the chart model about a rollout
+(``linearize.assemble_nodes`` and ``Mpc.charts``) is ≈ 60 small numpy operations per SQP
+pass. The kernel does both in C++ against the same Pinocchio library (the model handed over
+as Pinocchio's own serialization, ``pinocchio.Model.saveToString``, so both sides hold the
+identical model): one call per rollout, its arrays in one buffer (:class:`Layout`). The MPC
+picks the implementation by name (``rollout = "native" | "python"`` in ``configs/mpc.toml``);
+the tests hold the two equal knot by knot and node by node, and update by update in closed loop.
+
+Measured (``archer bench mpc``-style 500-update runs, the two alternating in the same minutes
+on one core): update p50 2.53–2.62 ms native vs 3.23–3.31 ms Python, p99 3.47–3.67 vs
+4.03–4.33 ms; the stage "linearize" 0.32 vs 0.89 ms, "rollout" 0.24 vs 0.45 ms.
 
 The library is built by ``make native`` (``make up``, ``make test`` and ``make bench``
 depend on it) into ``build/native/libarcher_native.so``; ``ARCHER_NATIVE_LIB`` names
@@ -25,10 +30,11 @@ from typing import Final
 import numpy as np
 
 from service.errors import ServiceError
+from service.linearize import ChartModel, NodeDerivatives
 from service.model import FLIGHT, GROUND, LIFTOFF, TOUCHDOWN, RobotModel
 
 #: The C interface version this module speaks (``archer_native_abi`` in native_rollout.cpp).
-ABI: Final = 2
+ABI: Final = 3
 #: Where ``make native`` puts the library (repository root / build / native).
 DEFAULT_LIBRARY: Final = Path(__file__).resolve().parents[1] / "build" / "native" / "libarcher_native.so"
 #: Environment variable naming another library file.
@@ -74,8 +80,6 @@ def load_library(path: Path | None = None) -> ctypes.CDLL:
         ctypes.c_char_p,
         ctypes.c_int,
         _D,
-        ctypes.c_int,
-        ctypes.c_int,
         _I32,
         ctypes.c_double,
         ctypes.c_double,
@@ -99,19 +103,23 @@ def load_library(path: Path | None = None) -> ctypes.CDLL:
 
 
 class Layout:
-    """Where each array sits in one rollout's buffer (doubles; the order of native_rollout.cpp):
-    ``qs`` (n+1, nq) with q₀ in row 0, ``vs`` (n+1, nv) with v₀ in row 0, ``inputs`` (n, 3)
-    wheel torques (N·m), ``forces`` (n,) cable forces (N), ``dts`` (n,) s, ``taus`` (n, nv),
-    ``acc`` (n, nv), ``da_dq``/``da_dv``/``da_dtau`` (n, nv, nv), ``pre_q`` (n, nq),
-    ``pre_v`` (n, nv), ``derivatives_s`` (1,)."""
+    """Where each array sits in one rollout's buffer (doubles; the order of native_rollout.cpp).
+    Inputs: ``qs`` (n+1, nq) with q₀ in row 0, ``vs`` (n+1, nv) with v₀ in row 0, ``inputs``
+    (n, 3) wheel torques (N·m), ``forces`` (n,) cable forces (N), ``dts`` (n,) s, ``bases``
+    (n+1, 4) chart bases (w, x, y, z). Outputs: ``taus`` (n, nv), ``acc`` (n, nv),
+    ``da_dq``/``da_dv``/``da_dtau`` (n, nv, nv), ``pre_q`` (n, nq), ``pre_v`` (n, nv), the
+    knots' chart states ``z`` (n+1, 20) and rotations ``rot`` (n+1, 3, 3), the nodes' chart
+    models ``A`` (n, 20, 20), ``B`` (n, 20, 3), ``f`` (n, 20), ``linearize_s`` (1,)."""
 
     def __init__(self, n: int, nq: int, nv: int):
+        nz = 2 * nv
         shapes = {
             "qs": (n + 1, nq),
             "vs": (n + 1, nv),
             "inputs": (n, 3),
             "forces": (n,),
             "dts": (n,),
+            "bases": (n + 1, 4),
             "taus": (n, nv),
             "acc": (n, nv),
             "da_dq": (n, nv, nv),
@@ -119,7 +127,12 @@ class Layout:
             "da_dtau": (n, nv, nv),
             "pre_q": (n, nq),
             "pre_v": (n, nv),
-            "derivatives_s": (1,),
+            "z": (n + 1, nz),
+            "rot": (n + 1, 3, 3),
+            "A": (n, nz, nz),
+            "B": (n, nz, 3),
+            "f": (n, nz),
+            "linearize_s": (1,),
         }
         self.shapes = shapes
         self.slices: dict[str, slice] = {}
@@ -138,19 +151,18 @@ class Layout:
 @dataclass
 class NativeRolloutArrays:
     """The outputs of one :meth:`NativeRollout.run` (views into its buffer; see
-    :class:`Layout`); the derivative stacks are None unless asked for, and only the impact
-    steps' rows of ``pre_q``/``pre_v`` are written."""
+    :class:`Layout`): knots ``qs``/``vs``, generalized forces ``taus``, the pre-impact states
+    ``pre_q``/``pre_v`` (only the impact steps' rows are written), Pinocchio's derivatives and
+    the chart model if asked for, and the wall time of that work (s)."""
 
     qs: np.ndarray
     vs: np.ndarray
     taus: np.ndarray
-    acc: np.ndarray | None
-    da_dq: np.ndarray | None
-    da_dv: np.ndarray | None
-    da_dtau: np.ndarray | None
     pre_q: np.ndarray
     pre_v: np.ndarray
-    derivatives_s: float
+    derivatives: NodeDerivatives | None
+    chart_model: ChartModel | None
+    linearize_s: float
 
 
 class ScheduleCodes:
@@ -178,15 +190,13 @@ class NativeRollout:
         self._lib = load_library(path)
         placement = rm.model.frames[rm.foot_frame_id].placement
         contact = np.ascontiguousarray(np.concatenate([placement.rotation.ravel(), placement.translation]))
-        wheel_v = np.ascontiguousarray(rm.wheel_v, dtype=np.int32)
+        indices = np.array([rm.foot_q, rm.foot_v, *rm.wheel_q, *rm.wheel_v], dtype=np.int32)
         error = ctypes.create_string_buffer(_ERROR_SIZE)
         handle = self._lib.archer_rollout_new(
             rm.model.saveToString().encode(),
             rm.foot_joint_id,
             contact.ctypes.data_as(_D),
-            rm.foot_q,
-            rm.foot_v,
-            wheel_v.ctypes.data_as(_I32),
+            indices.ctypes.data_as(_I32),
             rm.spring_stiffness,
             rm.spring_damping,
             error,
@@ -220,12 +230,17 @@ class NativeRollout:
         forces: np.ndarray,
         dts: np.ndarray,
         codes: ScheduleCodes,
-        derivatives: bool,
+        derivatives: bool = False,
+        bases: np.ndarray | None = None,
     ) -> NativeRolloutArrays:
         """Roll out n = ``codes.n`` nodes from ``(q0 (nq,), v0 (nv,))`` with wheel torques
-        ``inputs`` (n, 3) N·m, cable forces ``forces`` (n,) N and steps ``dts`` (n,) s (copied
-        into a fresh buffer, so the outputs are independent of the arguments). Raises
-        :class:`NativeError` if Pinocchio throws."""
+        ``inputs`` (n, 3) N·m, cable forces ``forces`` (n,) N and steps ``dts`` (n,) s; with
+        ``derivatives`` also Pinocchio's derivatives at the knots and, given chart ``bases``
+        (n+1, 4; w, x, y, z), the chart model about the rollout. The arguments are copied into
+        a fresh buffer, so the outputs are independent of them. Raises :class:`NativeError` if
+        Pinocchio throws."""
+        if bases is not None and not derivatives:
+            raise NativeError("native rollout: the chart model needs the derivatives (derivatives=True)")
         n = codes.n
         layout = self.layout(n)
         buffer = np.empty(layout.size)
@@ -235,10 +250,12 @@ class NativeRollout:
         buffer[sl["inputs"]] = np.ravel(inputs)
         buffer[sl["forces"]] = forces
         buffer[sl["dts"]] = dts
+        if bases is not None:
+            buffer[sl["bases"]] = np.ravel(bases)
         status = self._run(
             self._handle,
             n,
-            int(derivatives),
+            (2 if bases is not None else 1) if derivatives else 0,
             buffer.ctypes.data,
             codes.modes_address,
             codes.impacts_address,
@@ -248,15 +265,18 @@ class NativeRollout:
         if status != 0:
             raise NativeError(self._error.value.decode(errors="replace"))
         view = layout.view
+        derivs = chart_model = None
+        if derivatives:
+            derivs = NodeDerivatives(*(view(buffer, name) for name in ("acc", "da_dq", "da_dv", "da_dtau")))
+        if bases is not None:
+            chart_model = ChartModel(*(view(buffer, name) for name in ("A", "B", "f", "z", "rot")))
         return NativeRolloutArrays(
             qs=view(buffer, "qs"),
             vs=view(buffer, "vs"),
             taus=view(buffer, "taus"),
-            acc=view(buffer, "acc") if derivatives else None,
-            da_dq=view(buffer, "da_dq") if derivatives else None,
-            da_dv=view(buffer, "da_dv") if derivatives else None,
-            da_dtau=view(buffer, "da_dtau") if derivatives else None,
             pre_q=view(buffer, "pre_q"),
             pre_v=view(buffer, "pre_v"),
-            derivatives_s=float(buffer[-1]),
+            derivatives=derivs,
+            chart_model=chart_model,
+            linearize_s=float(buffer[-1]) if derivatives else 0.0,
         )

@@ -12,7 +12,7 @@ import pytest
 
 from core.errors import ConfigError
 from core.params import load_robot
-from service import native
+from service import linearize, native
 from service.bench import HoppingPlant
 from service.config import load_mpc_config
 from service.model import GROUND, RobotModel
@@ -86,17 +86,30 @@ def test_a_file_that_is_not_the_library_is_refused(tmp_path: Path) -> None:
 
 
 def test_the_kernel_refuses_a_bad_model_and_bad_indices_with_a_message() -> None:
+    rm = RobotModel(ROBOT)
     lib = native.load_library()
     placement = (ctypes.c_double * 12)(1, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, -0.02)
-    wheels = (ctypes.c_int32 * 3)(7, 8, 9)
+    good = [rm.foot_q, rm.foot_v, *rm.wheel_q, *rm.wheel_v]
+    indices = (ctypes.c_int32 * 8)(*good)
     error = ctypes.create_string_buffer(512)
-    handle = lib.archer_rollout_new(b"not a serialized model", 2, placement, 7, 6, wheels, 1e4, 10.0, error, 512)
+    model_text = rm.model.saveToString().encode()
+    handle = lib.archer_rollout_new(model_text, rm.foot_joint_id, placement, indices, 1e4, 10.0, error, 512)
+    assert handle is not None  # the arguments NativeRollout passes
+    lib.archer_rollout_free(handle)
+    handle = lib.archer_rollout_new(
+        b"not a serialized model", rm.foot_joint_id, placement, indices, 1e4, 10.0, error, 512
+    )
     assert handle is None
     assert error.value.startswith(b"archer_rollout_new: ")
-    model_text = RobotModel(ROBOT).model.saveToString().encode()
-    handle = lib.archer_rollout_new(model_text, 99, placement, 7, 6, wheels, 1e4, 10.0, error, 512)
-    assert handle is None
-    assert b"out of the model's range" in error.value
+    for bad_joint, bad_index in ((99, None), (rm.foot_joint_id, (2, rm.nq - 1)), (rm.foot_joint_id, (1, rm.nv))):
+        wrong = list(good)
+        if bad_index is not None:
+            wrong[bad_index[0]] = bad_index[1]  # a wheel's sin entry past q's end; ℓ̇ past v's end
+        handle = lib.archer_rollout_new(
+            model_text, bad_joint, placement, (ctypes.c_int32 * 8)(*wrong), 1e4, 10.0, error, 512
+        )
+        assert handle is None
+        assert b"out of its range" in error.value
 
 
 def test_schedule_codes_refuse_unknown_modes_and_mismatched_lengths() -> None:
@@ -116,12 +129,55 @@ def test_the_kernel_outputs_do_not_alias_its_arguments() -> None:
     assert m._native is not None
     codes = ScheduleCodes(h.sched.modes[: m.n], h.sched.impacts)
     inputs = np.full((m.n, 3), 0.1)
-    first = m._native.run(h.q0, h.v0, inputs, h.forces, h.sched.dts, codes, True)
+    first = m._native.run(h.q0, h.v0, inputs, h.forces, h.sched.dts, codes, derivatives=True)
     kept = first.qs.copy(), first.vs.copy()
     inputs[:] = -0.1
-    second = m._native.run(h.q0, h.v0, inputs, h.forces, h.sched.dts, codes, False)
+    second = m._native.run(h.q0, h.v0, inputs, h.forces, h.sched.dts, codes)
     np.testing.assert_array_equal(first.qs, kept[0])
     np.testing.assert_array_equal(first.vs, kept[1])
     wheels = m.rm.wheel_v
     assert not np.allclose(second.vs[1:, wheels], first.vs[1:, wheels])  # the wheels saw other torques
-    assert second.acc is None and first.acc is not None and first.derivatives_s > 0.0
+    assert second.derivatives is None and first.derivatives is not None and first.linearize_s > 0.0
+    assert first.chart_model is None  # no bases given
+    with pytest.raises(NativeError, match=r"needs the derivatives"):
+        m._native.run(h.q0, h.v0, inputs, h.forces, h.sched.dts, codes, bases=h.bases)
+
+
+def _random_bases(rng: np.random.Generator, n: int) -> np.ndarray:
+    quats = rng.normal(size=(n, 4))
+    return quats / np.linalg.norm(quats, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_native_chart_model_equals_the_model_layer(seed: int) -> None:
+    """The chart model the kernel assembles with its derivatives (knots' z and R(q), per node
+    A, B, f) equals Mpc.charts + linearize.assemble_nodes on the same rollout, with random
+    chart bases (|ξ| up to π: every series switch of the chart Jacobians on both sides) through
+    touchdown, stance and lift-off."""
+    rng = np.random.default_rng(seed)
+    m = Mpc(ROBOT, CONFIG)
+    assert m._native is not None
+    state = HoppingPlant(m.rm).state()
+    state.position[2] = 0.40
+    state.velocity[:] = (0.2, -0.1, -1.0)
+    h = m.prepare(state, HoldReference((0.0, 0.0)))
+    inputs = rng.normal(size=(m.n, 3)) * 0.3
+    knots = m.rollout(h.q0, h.v0, inputs, h.forces, h.sched).qs[:, [6, 3, 4, 5]]  # w, x, y, z
+    bases = _random_bases(rng, m.n + 1)  # |ξ| up to π
+    bases[:4] = knots[:4]  # ξ ≈ 0: Jr's series
+    bases[4:10] = h.bases[4:10]  # the plant's 0.05 rad tilt: Jr⁻¹'s series only
+    roll = m.rollout(h.q0, h.v0, inputs, h.forces, h.sched, True, bases)
+    assert roll.chart_model is not None and roll.derivatives is not None
+    assert {str(h.sched.impacts[k]) for k in roll.pre} == {"touchdown", "liftoff"}
+    z, rot = m.charts(roll.qs, roll.vs, bases)
+    xi = z[:, 3:6]
+    angles = np.linalg.norm(xi, axis=1)
+    assert angles.min() < 1e-3 and ((angles > 1e-3) & (angles < 0.1)).any() and angles.max() > 2.0
+    A, B, f = linearize.assemble_nodes(m.rm, roll.vs[: m.n], xi[: m.n], rot[: m.n], roll.derivatives)
+    model = roll.chart_model
+    np.testing.assert_allclose(model.z, z, rtol=0.0, atol=1e-13)
+    np.testing.assert_allclose(model.rot, rot, rtol=0.0, atol=1e-14)
+    for name, expected in (("A", A), ("B", B), ("f", f)):
+        got = getattr(model, name)
+        scale = np.abs(expected).max(axis=(1, 2) if expected.ndim == 3 else 1, keepdims=True)
+        np.testing.assert_allclose(got / scale, expected / scale, rtol=0.0, atol=1e-12, err_msg=name)
