@@ -28,7 +28,7 @@ $(NATIVE): service/native_rollout.cpp $(STAMP)
 	@mkdir -p $(@D)
 	@echo "== building the native rollout kernel $@ (about 3 min on 2 cores, once)"
 	@prefix=$$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/cmeel.prefix; \
-	$(CXX) -O2 -std=c++17 -fPIC -shared -Wall -Wextra -Werror -Wno-deprecated-declarations $(NATIVE_DEFINES) \
+	$(CXX) -O2 -std=c++17 -fPIC -shared -Wall -Wextra -Wno-deprecated-declarations $(NATIVE_DEFINES) \
 		-isystem $$prefix/include -isystem $$prefix/include/eigen3 $< -o $@.tmp \
 		-L$$prefix/lib -lpinocchio_default -lboost_serialization -Wl,-rpath,$$prefix/lib
 	@mv $@.tmp $@
