@@ -23,13 +23,17 @@ NATIVE_DEFINES := -DNDEBUG -DPINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION -DBOOST_MPL
 
 native: $(NATIVE)
 
-$(NATIVE): service/native_rollout.cpp $(STAMP)
+# The Pinocchio part is compiled for the wheels' baseline ISA (its Eigen types are shared with
+# libpinocchio); the discretization, which includes neither, for this machine's vector units.
+$(NATIVE): service/native_rollout.cpp service/native_expm.cpp $(STAMP)
 	@command -v $(CXX) >/dev/null || { echo "make native: no C++ compiler ($(CXX)); install g++ (Debian: apt-get install g++)" >&2; exit 1; }
 	@mkdir -p $(@D)
 	@echo "== building the native rollout kernel $@ (about 3 min on 2 cores, once)"
 	@prefix=$$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/cmeel.prefix; \
-	$(CXX) -O2 -std=c++17 -fPIC -shared -Wall -Wextra -Wno-deprecated-declarations $(NATIVE_DEFINES) \
-		-isystem $$prefix/include -isystem $$prefix/include/eigen3 $< -o $@.tmp \
+	$(CXX) -O2 -std=c++17 -fPIC -Wall -Wextra -Wno-deprecated-declarations $(NATIVE_DEFINES) \
+		-isystem $$prefix/include -isystem $$prefix/include/eigen3 -c service/native_rollout.cpp -o $(@D)/native_rollout.o && \
+	$(CXX) -O3 -march=native -std=c++17 -fPIC -Wall -Wextra -c service/native_expm.cpp -o $(@D)/native_expm.o && \
+	$(CXX) -shared $(@D)/native_rollout.o $(@D)/native_expm.o -o $@.tmp \
 		-L$$prefix/lib -lpinocchio_default -lboost_serialization -Wl,-rpath,$$prefix/lib
 	@mv $@.tmp $@
 

@@ -71,7 +71,9 @@ argument checks (tested equal knot by knot); by default (``rollout = "native"``)
 runs in C++ (:mod:`service.native`), which with the derivatives also assembles the chart model
 (``linearize.assemble_nodes`` and the knots' charts, ``Rollout.chart_model``; tested equal to
 the Python code): 20-node rollout ≈ 0.10 instead of 0.22 ms with derivatives, 0.04 instead of
-0.12 without; update p50 2.5–2.6 vs 3.2–3.3 ms, the "linearize" stage 0.32 vs 0.89 ms. The QP's state
+0.12 without. The kernel also discretizes that model over the QP state (``"expm"``: the same
+exponential per node, ``NativeRollout.discretize``, 0.10 instead of 0.20 ms for 20 nodes). Update
+p50 2.0–2.2 ms vs 3.0 ms with ``rollout = "python"``. The QP's state
 is z without the wheel angles (``QP_STATE``, 17 of 20: nothing depends on them, tested
 exact), so each node's exponential is 21- instead of 24-dimensional; an impact rewrites only
 the velocity rows. The QP is solved without its wheel-rate rows first
@@ -292,6 +294,7 @@ class Mpc:
         self.last_qp_problems: list[QpProblem] = []
         self._config: MpcConfig | None = None
         self._native: NativeRollout | None = None
+        self._qp_state = np.ascontiguousarray(QP_STATE, dtype=np.int32)  # for the native discretization
         self._codes: tuple[Schedule, native.ScheduleCodes] | None = None
         self.config = config
 
@@ -549,11 +552,15 @@ class Mpc:
         tic = time.perf_counter()
         A, B, f, z0s, rots, point = self._linearize(roll, h.sched, h.bases)
         keep = QP_STATE
-        A, B, f, x0s = A[:, keep[:, None], keep], B[:, keep], f[:, keep], z0s[:, keep]
+        x0s = z0s[:, keep]
         toc = time.perf_counter()
-        if self.config.discretization == "expm":
+        if self._native is not None and roll.chart_model is not None and self.config.discretization == "expm":
+            Ad, Bd, cd = self._native.discretize(roll.chart_model, inputs, h.sched.dts, self._qp_state)
+        elif self.config.discretization == "expm":
+            A, B, f = A[:, keep[:, None], keep], B[:, keep], f[:, keep]
             Ad, Bd, cd = discretize_expm(A, B, f, x0s[: self.n], inputs, h.sched.dts)
         else:
+            A, B, f = A[:, keep[:, None], keep], B[:, keep], f[:, keep]
             Ad, Bd, cd = discretize(A, B, f, x0s[: self.n], inputs, h.sched.dts, method=self.config.discretization)
         self._compose_impacts_and_charts(Ad, Bd, cd, roll, point, z0s, rots, h.bases, h.chart_steps)
         if stages is not None:

@@ -5,13 +5,17 @@ interpreter work per step around its Pinocchio call, and the chart model about a
 (``linearize.assemble_nodes`` and ``Mpc.charts``) is ≈ 60 small numpy operations per SQP
 pass. The kernel does both in C++ against the same Pinocchio library (the model handed over
 as Pinocchio's own serialization, ``pinocchio.Model.saveToString``, so both sides hold the
-identical model): one call per rollout, its arrays in one buffer (:class:`Layout`). The MPC
-picks the implementation by name (``rollout = "native" | "python"`` in ``configs/mpc.toml``);
-the tests hold the two equal knot by knot and node by node, and update by update in closed loop.
+identical model): one call per rollout, its arrays in one buffer (:class:`Layout`). A second
+call discretizes that chart model over the QP state (``native_expm.cpp``: the exponential of
+``service.discretize`` per node, on the matrices' nonzero rows). The MPC picks the
+implementation by name (``rollout = "native" | "python"`` in ``configs/mpc.toml``); the tests
+hold the two equal knot by knot and node by node, and update by update in closed loop.
 
-Measured (``archer bench mpc``-style 500-update runs, the two alternating in the same minutes
-on one core): update p50 2.53–2.62 ms native vs 3.23–3.31 ms Python, p99 3.47–3.67 vs
-4.03–4.33 ms; the stage "linearize" 0.32 vs 0.89 ms, "rollout" 0.24 vs 0.45 ms.
+Measured (500-update closed-loop runs as ``archer bench mpc``, the two implementations
+alternating on one core in the same minutes): update p50 2.18 ms native vs 2.98 ms Python, p99
+3.18 vs 3.69 ms; the stages "linearize" 0.28 vs 0.81 ms, "discretize" 0.41 vs 0.58 ms,
+"rollout" 0.22 vs 0.42 ms. Alone, hot: a 20-node rollout with derivatives 0.10 vs 0.22 ms,
+without 0.04 vs 0.12 ms; the discretization 0.10 vs 0.20 ms.
 
 The library is built by ``make native`` (``make up``, ``make test`` and ``make bench``
 depend on it) into ``build/native/libarcher_native.so``; ``ARCHER_NATIVE_LIB`` names
@@ -34,7 +38,7 @@ from service.linearize import ChartModel, NodeDerivatives
 from service.model import FLIGHT, GROUND, LIFTOFF, TOUCHDOWN, RobotModel
 
 #: The C interface version this module speaks (``archer_native_abi`` in native_rollout.cpp).
-ABI: Final = 3
+ABI: Final = 4
 #: Where ``make native`` puts the library (repository root / build / native).
 DEFAULT_LIBRARY: Final = Path(__file__).resolve().parents[1] / "build" / "native" / "libarcher_native.so"
 #: Environment variable naming another library file.
@@ -86,6 +90,8 @@ def load_library(path: Path | None = None) -> ctypes.CDLL:
         ctypes.c_char_p,
         ctypes.c_int,
     ]
+    lib.archer_discretize.restype = ctypes.c_int
+    lib.archer_discretize.argtypes = [ctypes.c_int] * 3 + [ctypes.c_void_p] * 10
     lib.archer_rollout_free.restype = None
     lib.archer_rollout_free.argtypes = [ctypes.c_void_p]
     lib.archer_rollout_run.restype = ctypes.c_int
@@ -280,3 +286,53 @@ class NativeRollout:
             chart_model=chart_model,
             linearize_s=float(buffer[-1]) if derivatives else 0.0,
         )
+
+    def discretize(
+        self, model: ChartModel, inputs: np.ndarray, dts: np.ndarray, keep: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The exact discretization (``service.discretize.discretize_expm``, native_expm.cpp) of
+        the chart model of n nodes restricted to the QP state ``x = z[keep]`` (``keep`` int32
+        (17,)): about the knots' states ``model.z[:n]`` and the inputs (n, 3) N·m held over the
+        steps ``dts`` (n,) s. Returns ``(Ad (n, 17, 17), Bd (n, 17, 3), cd (n, 17))``, views into
+        one fresh buffer. Raises :class:`NativeError` for a QP state of another size or a step
+        that is not > 0 s."""
+        n, nz = model.f.shape
+        nx = len(keep)
+        if keep.dtype != np.int32 or not keep.flags.c_contiguous:
+            raise NativeError(f"native discretize: keep must be C-contiguous int32, got {keep.dtype}")
+        for name, arr, shape in (("A", model.A, (n, nz, nz)), ("B", model.B, (n, nz, 3)), ("z", model.z, (n + 1, nz))):
+            if arr.shape != shape or arr.dtype != np.float64 or not arr.flags.c_contiguous:
+                raise NativeError(
+                    f"native discretize: model.{name} must be C-contiguous float64 {shape}, got {arr.shape}"
+                )
+        inputs = np.ascontiguousarray(inputs, dtype=float)
+        dts = np.ascontiguousarray(dts, dtype=float)
+        if inputs.shape != (n, 3) or dts.shape != (n,):
+            raise NativeError(
+                f"native discretize: expected inputs ({n}, 3) and dts ({n},), got {inputs.shape}, {dts.shape}"
+            )
+        out = np.empty(n * nx * (nx + 3 + 1))
+        status = self._lib.archer_discretize(
+            n,
+            nz,
+            nx,
+            keep.ctypes.data,
+            model.A.ctypes.data,
+            model.B.ctypes.data,
+            model.f.ctypes.data,
+            model.z.ctypes.data,
+            inputs.ctypes.data,
+            dts.ctypes.data,
+            out.ctypes.data,
+            out[n * nx * nx :].ctypes.data,
+            out[n * nx * (nx + 3) :].ctypes.data,
+        )
+        if status != 0:
+            raise NativeError(
+                f"native discretize: refused (the QP state must have 17 entries of z, got {nx}; "
+                f"every step > 0 s, got {dts})"
+            )
+        ad = out[: n * nx * nx].reshape(n, nx, nx)
+        bd = out[n * nx * nx : n * nx * (nx + 3)].reshape(n, nx, 3)
+        cd = out[n * nx * (nx + 3) :].reshape(n, nx)
+        return ad, bd, cd

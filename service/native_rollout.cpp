@@ -189,7 +189,7 @@ void assemble(const Rollout& r, ptrdiff_t n, const double* qs, const double* vs,
 extern "C" {
 
 // Version of this C interface; service/native.py refuses a library of another version.
-int archer_native_abi(void) { return 3; }
+int archer_native_abi(void) { return 4; }
 
 // A rollout kernel for the model serialized by pinocchio.Model.saveToString(), with the
 // foot's 3D point contact at `contact_placement` (12 values: the rotation row-major, then

@@ -4,6 +4,7 @@ rollout it replaces, and its boundary: missing or foreign libraries, bad models,
 from __future__ import annotations
 
 import ctypes
+from dataclasses import replace
 from pathlib import Path
 
 import msgspec
@@ -15,9 +16,10 @@ from core.params import load_robot
 from service import linearize, native
 from service.bench import HoppingPlant
 from service.config import load_mpc_config
+from service.discretize import discretize_expm
 from service.model import GROUND, RobotModel
-from service.mpc import Mpc
-from service.native import NativeError, ScheduleCodes
+from service.mpc import QP_STATE, Mpc
+from service.native import NativeError, NativeRollout, ScheduleCodes
 from service.reference import HoldReference
 
 ROBOT = load_robot("sim")
@@ -181,3 +183,85 @@ def test_the_native_chart_model_equals_the_model_layer(seed: int) -> None:
         got = getattr(model, name)
         scale = np.abs(expected).max(axis=(1, 2) if expected.ndim == 3 else 1, keepdims=True)
         np.testing.assert_allclose(got / scale, expected / scale, rtol=0.0, atol=1e-12, err_msg=name)
+
+
+def _python_discretization(model: linearize.ChartModel, inputs: np.ndarray, dts: np.ndarray) -> tuple[np.ndarray, ...]:
+    keep = QP_STATE
+    n = len(dts)
+    return discretize_expm(
+        model.A[:, keep[:, None], keep], model.B[:, keep], model.f[:, keep], model.z[:n, keep], inputs, dts
+    )
+
+
+def _assert_same_discretization(got: tuple[np.ndarray, ...], expected: tuple[np.ndarray, ...]) -> None:
+    for name, a, b in zip(("Ad", "Bd", "cd"), got, expected, strict=True):
+        scale = np.abs(b).reshape(len(b), -1).max(axis=1)
+        scale = scale.reshape((-1,) + (1,) * (b.ndim - 1))
+        np.testing.assert_allclose(a / scale, b / scale, rtol=0.0, atol=1e-13, err_msg=name)
+
+
+def test_the_native_discretization_equals_the_batched_exponential() -> None:
+    """On the chart models of a hopping stream (flight nodes of 10 ms, stance nodes of 5 ms and
+    the steps cut at impacts) the kernel's per-node exponential equals discretize_expm's
+    batched one to roundoff (the kernel picks the scaling per node, the batch the largest)."""
+    m = Mpc(ROBOT, CONFIG)
+    assert m._native is not None
+    plant = HoppingPlant(m.rm)
+    reference = HoldReference((0.0, 0.0))
+    keep = np.ascontiguousarray(QP_STATE, dtype=np.int32)
+    ground_nodes = 0
+    for _ in range(120):
+        state = plant.state()
+        result = m.update(state, reference)
+        h = m.prepare(state, reference)
+        roll = m.rollout(h.q0, h.v0, result.inputs, h.forces, h.sched, True, h.bases)
+        assert roll.chart_model is not None
+        got = m._native.discretize(roll.chart_model, result.inputs, h.sched.dts, keep)
+        _assert_same_discretization(got, _python_discretization(roll.chart_model, result.inputs, h.sched.dts))
+        ground_nodes += h.sched.modes[: m.n].count(GROUND)
+        plant.advance(result.inputs[0], 1.0 / CONFIG.rate_hz)
+    assert ground_nodes > 50
+
+
+@pytest.mark.parametrize("positions_free", [True, False], ids=["position-columns-zero", "general"])
+def test_the_native_discretization_of_random_models(positions_free: bool) -> None:
+    """Random dense chart models (norms up to the flight nodes'): equal to discretize_expm
+    whether or not the position columns are zero (the kernel skips them only when they are)."""
+    rng = np.random.default_rng(3)
+    n = 12
+    a = rng.normal(size=(n, 20, 20)) * rng.uniform(1.0, 300.0, size=(n, 1, 1))
+    if positions_free:
+        a[:, :, 0:3] = 0.0
+    model = linearize.ChartModel(
+        A=a, B=rng.normal(size=(n, 20, 3)), f=rng.normal(size=(n, 20)), z=rng.normal(size=(n + 1, 20)), rot=np.empty(0)
+    )
+    inputs = rng.normal(size=(n, 3))
+    dts = rng.uniform(1e-4, 0.01, size=n)
+    nat = NativeRollout(RobotModel(ROBOT))
+    got = nat.discretize(model, inputs, dts, np.ascontiguousarray(QP_STATE, dtype=np.int32))
+    _assert_same_discretization(got, _python_discretization(model, inputs, dts))
+
+
+def test_the_native_discretization_refuses_bad_arguments() -> None:
+    rng = np.random.default_rng(0)
+    n = 4
+    model = linearize.ChartModel(
+        A=rng.normal(size=(n, 20, 20)),
+        B=rng.normal(size=(n, 20, 3)),
+        f=rng.normal(size=(n, 20)),
+        z=rng.normal(size=(n + 1, 20)),
+        rot=np.empty(0),
+    )
+    nat = NativeRollout(RobotModel(ROBOT))
+    keep = np.ascontiguousarray(QP_STATE, dtype=np.int32)
+    inputs = np.zeros((n, 3))
+    with pytest.raises(NativeError, match=r"17 entries of z, got 16"):
+        nat.discretize(model, inputs, np.full(n, 0.01), keep[:16].copy())
+    with pytest.raises(NativeError, match=r"every step > 0 s"):
+        nat.discretize(model, inputs, np.array([0.01, 0.0, 0.01, 0.01]), keep)
+    with pytest.raises(NativeError, match=r"int32"):
+        nat.discretize(model, inputs, np.full(n, 0.01), QP_STATE)
+    with pytest.raises(NativeError, match=r"model.A must be C-contiguous"):
+        nat.discretize(replace(model, A=model.A.transpose(0, 2, 1)), inputs, np.full(n, 0.01), keep)
+    with pytest.raises(NativeError, match=r"inputs \(4, 3\)"):
+        nat.discretize(model, np.zeros((n, 2)), np.full(n, 0.01), keep)

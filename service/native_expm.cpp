@@ -1,0 +1,177 @@
+// The MPC's discretization in C++ (service/native.py loads it with ctypes): for each node the
+// exact discretization of the affine QP-state model (paper eq. (12), service/discretize.py),
+//
+//     exp(h [[A, B, c], [0, 0, 0]]) = [[A_d, B_d, c_d], [0, I, 0], [0, 0, 1]],
+//     c = f - A x0 - B u0,
+//
+// from the continuous chart model of the full state z (20) restricted to the QP state
+// (x = z[keep], 17 entries). The exponential is service.discretize.expm_batch's: degree-16
+// Taylor polynomial evaluated Paterson-Stockmeyer style (powers X^1..X^4, Horner in X^4),
+// scaling 2^s from alpha = min(max(d2, d3), max(d3, d4)), d_p = ||X^p||_F^(1/p), until
+// alpha / 2^s <= theta_16 (Al-Mohy & Higham 2009), the scaling folded into the coefficients.
+// Two differences, both exact: s is chosen per node (service/discretize.py takes the stack's
+// largest; a 5 ms stance node then skips the squarings a 10 ms flight node needs), and every
+// matrix is held as its top 17 rows plus the scalar d of its [0, d I] bottom rows (the
+// augmented rows of X are zero, so every polynomial in X has that form): a product costs
+// 17 x 17 x 21 multiply-adds instead of 21^3.
+//
+// This file includes neither Eigen nor Pinocchio, so it can be compiled for the build
+// machine's vector units (-march=native) without touching the other file's types.
+#include <cmath>
+#include <cstddef>
+#include <cstdint>
+#include <cstring>
+
+namespace {
+
+constexpr int kNx = 17;              // the QP state (service.mpc.QP_STATE)
+constexpr int kNu = 3;               // wheel torques
+constexpr int kAug = kNu + 1;        // the augmented columns: inputs and the affine term
+constexpr int kCols = kNx + kAug;    // 21
+constexpr double kTheta16 = 0.8246031916386087;
+constexpr int kPositions = 3;        // the position entries lead the QP state
+
+// A polynomial in the augmented matrix: top rows [U1 | U2] (17 x 21, padded with zero columns
+// to a multiple of the vector width) and bottom rows [0 | d I].
+constexpr int kPad = 24;
+struct Aug {
+  alignas(64) double top[kNx][kPad];
+  double d;
+};
+
+// out = a b: top = [a1 b1 | a1 b2 + d_b a2], d = d_a d_b, with the products over a's columns
+// `first`..16 only. Columns 0..2 of the QP state are the positions, on which nothing depends:
+// when they are zero in X, they are zero in every power of X (a product with a power of X on
+// the left starts at k = 3, `a_eye` false) and [I; 0] in any polynomial with constant term I
+// (`a_eye` true: row i < 3 of b is added instead).
+void multiply(const Aug& a, const Aug& b, Aug& out, int first, bool a_eye) {
+  for (int i = 0; i < kNx; ++i) {
+    alignas(64) double row[kPad];
+    for (int j = 0; j < kNx; ++j) row[j] = 0.0;
+    for (int j = kNx; j < kPad; ++j) row[j] = b.d * a.top[i][j];
+    for (int k = first; k < kNx; ++k) {
+      const double aik = a.top[i][k];
+      for (int j = 0; j < kPad; ++j) row[j] += aik * b.top[k][j];
+    }
+    if (a_eye && i < first) {
+      for (int j = 0; j < kPad; ++j) row[j] += b.top[i][j];
+    }
+    std::memcpy(out.top[i], row, sizeof(row));
+  }
+  out.d = a.d * b.d;
+}
+
+// ||X||_F of the whole augmented matrix (the bottom block d I4 included).
+double frobenius(const Aug& a) {
+  double sum = 4.0 * a.d * a.d;
+  for (int i = 0; i < kNx; ++i)
+    for (int j = 0; j < kPad; ++j) sum += a.top[i][j] * a.top[i][j];
+  return std::sqrt(sum);
+}
+
+// r = sum_i coeff[i] p[i] over the powers p[0] = I, p[1..3] = X^1..X^3.
+void combine(const Aug* const powers[4], const double coeff[4], Aug& r) {
+  for (int i = 0; i < kNx; ++i)
+    for (int j = 0; j < kPad; ++j)
+      r.top[i][j] = coeff[1] * powers[1]->top[i][j] + coeff[2] * powers[2]->top[i][j] + coeff[3] * powers[3]->top[i][j];
+  for (int i = 0; i < kNx; ++i) r.top[i][i] += coeff[0];
+  r.d = coeff[0] + coeff[1] * powers[1]->d + coeff[2] * powers[2]->d + coeff[3] * powers[3]->d;
+}
+
+// exp(x) (the top rows; its bottom rows are [0, I]).
+void expm(const Aug& x, Aug& e) {
+  Aug x2, x3, x4, tmp, identity;
+  std::memset(&identity, 0, sizeof(identity));
+  for (int i = 0; i < kNx; ++i) identity.top[i][i] = 1.0;
+  identity.d = 1.0;
+  bool positions_free = true;  // X's position columns are zero (in the MPC's models: exactly)
+  for (int i = 0; i < kNx; ++i)
+    for (int j = 0; j < kPositions; ++j) positions_free = positions_free && x.top[i][j] == 0.0;
+  const int first = positions_free ? kPositions : 0;
+  multiply(x, x, x2, first, false);
+  multiply(x2, x, x3, first, false);
+  multiply(x2, x2, x4, first, false);
+  const double d2 = std::sqrt(frobenius(x2)), d3 = std::cbrt(frobenius(x3)), d4 = std::sqrt(std::sqrt(frobenius(x4)));
+  const double alpha = std::fmin(std::fmax(d2, d3), std::fmax(d3, d4));
+  const int needed = alpha > 0.0 ? static_cast<int>(std::ceil(std::log2(alpha / kTheta16))) : 0;
+  const int s = needed > 0 ? needed : 0;
+  // c_k 2^(-s k), c_k = 1/k!
+  double coeff[17];
+  double factorial = 1.0;
+  for (int k = 0; k <= 16; ++k) {
+    if (k > 0) factorial *= k;
+    coeff[k] = std::ldexp(1.0 / factorial, -s * k);
+  }
+  const Aug* const powers[4] = {&identity, &x, &x2, &x3};
+  // Horner in X^4: e = B0 + X^4 (B1 + X^4 (B2 + X^4 (B3 + c16 X^4))), B_j = sum_i c_{4j+i} X^i.
+  Aug block;
+  combine(powers, coeff + 12, e);
+  for (int i = 0; i < kNx; ++i)
+    for (int j = 0; j < kPad; ++j) e.top[i][j] += coeff[16] * x4.top[i][j];
+  e.d += coeff[16] * x4.d;
+  for (int j = 2; j >= 0; --j) {
+    multiply(x4, e, tmp, first, false);
+    combine(powers, coeff + 4 * j, block);
+    for (int i = 0; i < kNx; ++i)
+      for (int c = 0; c < kPad; ++c) e.top[i][c] = tmp.top[i][c] + block.top[i][c];
+    e.d = tmp.d + block.d;
+  }
+  for (int k = 0; k < s; ++k) {
+    multiply(e, e, tmp, first, positions_free);
+    e = tmp;
+  }
+}
+
+}  // namespace
+
+extern "C" {
+
+// Discretize n nodes (see the file comment). Inputs, C-contiguous: the chart model of z
+// (nz = 20) A (n, nz, nz), B (n, nz, 3), f (n, nz); the linearization points z0 (n, nz) and
+// u0 (n, 3); the steps dts (n) s; keep (17) the QP state's entries of z. Outputs: Ad (n, 17, 17),
+// Bd (n, 17, 3), cd (n, 17). Returns 0, or -1 for a QP state of another size or a step <= 0.
+int archer_discretize(int n, int nz, int nx, const int32_t* keep, const double* a_mat, const double* b_mat,
+                      const double* f_vec, const double* z0, const double* u0, const double* dts, double* ad,
+                      double* bd, double* cd) {
+  if (nx != kNx) return -1;
+  for (int i = 0; i < kNx; ++i)
+    if (keep[i] < 0 || keep[i] >= nz) return -1;
+  Aug x, e;
+  std::memset(&x, 0, sizeof(x));  // the padding columns stay zero
+  for (int k = 0; k < n; ++k) {
+    const double h = dts[k];
+    if (!(h > 0.0)) return -1;
+    const double* a = a_mat + static_cast<std::ptrdiff_t>(k) * nz * nz;
+    const double* b = b_mat + static_cast<std::ptrdiff_t>(k) * nz * kNu;
+    const double* f = f_vec + static_cast<std::ptrdiff_t>(k) * nz;
+    const double* z = z0 + static_cast<std::ptrdiff_t>(k) * nz;
+    const double* u = u0 + static_cast<std::ptrdiff_t>(k) * kNu;
+    for (int i = 0; i < kNx; ++i) {
+      const double* a_row = a + keep[i] * nz;
+      const double* b_row = b + keep[i] * kNu;
+      double c = f[keep[i]];
+      for (int j = 0; j < kNx; ++j) {
+        x.top[i][j] = h * a_row[keep[j]];
+        c -= a_row[keep[j]] * z[keep[j]];
+      }
+      for (int j = 0; j < kNu; ++j) {
+        x.top[i][kNx + j] = h * b_row[j];
+        c -= b_row[j] * u[j];
+      }
+      x.top[i][kCols - 1] = h * c;
+    }
+    x.d = 0.0;
+    expm(x, e);
+    double* ad_k = ad + static_cast<std::ptrdiff_t>(k) * kNx * kNx;
+    double* bd_k = bd + static_cast<std::ptrdiff_t>(k) * kNx * kNu;
+    double* cd_k = cd + static_cast<std::ptrdiff_t>(k) * kNx;
+    for (int i = 0; i < kNx; ++i) {
+      for (int j = 0; j < kNx; ++j) ad_k[i * kNx + j] = e.top[i][j];
+      for (int j = 0; j < kNu; ++j) bd_k[i * kNu + j] = e.top[i][kNx + j];
+      cd_k[i] = e.top[i][kCols - 1];
+    }
+  }
+  return 0;
+}
+
+}  // extern "C"
