@@ -14,27 +14,37 @@ $(STAMP): requirements.lock pyproject.toml
 	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .
 	@touch $(STAMP)
 
-# The MPC's compiled rollout kernel (service/native.py): C++ against the venv's Pinocchio
-# (headers, libraries and Eigen from its cmeel wheels). Rebuilt when its source or the venv changes.
-NATIVE := build/native/libarcher_native.so
+# The MPC's compiled kernels (service/native.py): C++ against the venv's Pinocchio (headers,
+# libraries and Eigen from its cmeel wheels). Each object is rebuilt when its source or the venv
+# changes. The Pinocchio part is compiled for the wheels' baseline ISA (its Eigen types are
+# shared with libpinocchio); the discretization, which includes neither, for this machine's
+# vector units.
+NATIVE_DIR := build/native
+NATIVE := $(NATIVE_DIR)/libarcher_native.so
+NATIVE_OBJECTS := $(NATIVE_DIR)/native_rollout.o $(NATIVE_DIR)/native_expm.o
 CXX ?= g++
+CXXFLAGS_NATIVE := -std=c++17 -fPIC -Wall -Wextra
 NATIVE_DEFINES := -DNDEBUG -DPINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION -DBOOST_MPL_LIMIT_LIST_SIZE=30 \
 	-DBOOST_MPL_LIMIT_VECTOR_SIZE=30 -DBOOST_MPL_CFG_NO_PREPROCESSED_HEADERS -DBOOST_FUSION_INVOKE_MAX_ARITY=12
+CMEEL_PREFIX = $$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/cmeel.prefix
 
 native: $(NATIVE)
 
-# The Pinocchio part is compiled for the wheels' baseline ISA (its Eigen types are shared with
-# libpinocchio); the discretization, which includes neither, for this machine's vector units.
-$(NATIVE): service/native_rollout.cpp service/native_expm.cpp $(STAMP)
+$(NATIVE_DIR)/.compiler:
 	@command -v $(CXX) >/dev/null || { echo "make native: no C++ compiler ($(CXX)); install g++ (Debian: apt-get install g++)" >&2; exit 1; }
-	@mkdir -p $(@D)
-	@echo "== building the native rollout kernel $@ (about 3 min on 2 cores, once)"
-	@prefix=$$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/cmeel.prefix; \
-	$(CXX) -O2 -std=c++17 -fPIC -Wall -Wextra -Wno-deprecated-declarations $(NATIVE_DEFINES) \
-		-isystem $$prefix/include -isystem $$prefix/include/eigen3 -c service/native_rollout.cpp -o $(@D)/native_rollout.o && \
-	$(CXX) -O3 -march=native -std=c++17 -fPIC -Wall -Wextra -c service/native_expm.cpp -o $(@D)/native_expm.o && \
-	$(CXX) -shared $(@D)/native_rollout.o $(@D)/native_expm.o -o $@.tmp \
-		-L$$prefix/lib -lpinocchio_default -lboost_serialization -Wl,-rpath,$$prefix/lib
+	@mkdir -p $(@D) && touch $@
+
+$(NATIVE_DIR)/native_rollout.o: service/native_rollout.cpp $(STAMP) | $(NATIVE_DIR)/.compiler
+	@echo "== compiling $< against Pinocchio (about 3 min on 2 cores, once)"
+	@prefix=$(CMEEL_PREFIX); $(CXX) -O2 $(CXXFLAGS_NATIVE) -Wno-deprecated-declarations $(NATIVE_DEFINES) \
+		-isystem $$prefix/include -isystem $$prefix/include/eigen3 -c $< -o $@
+
+$(NATIVE_DIR)/%.o: service/%.cpp | $(NATIVE_DIR)/.compiler
+	$(CXX) -O3 -march=native $(CXXFLAGS_NATIVE) -c $< -o $@
+
+$(NATIVE): $(NATIVE_OBJECTS)
+	@prefix=$(CMEEL_PREFIX); $(CXX) -shared $^ -o $@.tmp -L$$prefix/lib -lpinocchio_default -lboost_serialization \
+		-Wl,-rpath,$$prefix/lib
 	@mv $@.tmp $@
 
 up: $(STAMP) $(NATIVE)
