@@ -36,7 +36,7 @@ $(NATIVE_DIR)/.compiler:
 
 $(NATIVE_DIR)/native_rollout.o: service/native_rollout.cpp $(STAMP) | $(NATIVE_DIR)/.compiler
 	@echo "== compiling $< against Pinocchio (about 3 min on 2 cores, once)"
-	@prefix=$(CMEEL_PREFIX); $(CXX) -O2 $(CXXFLAGS_NATIVE) -Wno-deprecated-declarations $(NATIVE_DEFINES) \
+	@prefix=$(CMEEL_PREFIX); $(CXX) -O2 $(CXXFLAGS_NATIVE) -Wno-deprecated-declarations -Wno-maybe-uninitialized $(NATIVE_DEFINES) \
 		-isystem $$prefix/include -isystem $$prefix/include/eigen3 -c $< -o $@
 
 $(NATIVE_DIR)/%.o: service/%.cpp | $(NATIVE_DIR)/.compiler

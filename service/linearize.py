@@ -117,16 +117,30 @@ class NodeDerivatives:
 
 
 @dataclass
+class ImpactRows:
+    """The impact maps of a rollout's impact steps (rows k of steps with an impact; the others
+    unset): their velocity rows in the step's chart ``rows`` (n, 10, 20) and post-impact
+    velocities ``v_plus`` (n, 10) (:func:`impact_velocity_rows`), and the chart coordinates
+    z[0:10] of their configurations ``z_config`` (n, 10) (:func:`impact_configurations`)."""
+
+    rows: FloatArray
+    v_plus: FloatArray
+    z_config: FloatArray
+
+
+@dataclass
 class ChartModel:
     """The continuous chart model about a rollout: per node ``A`` (n, 20, 20), ``B`` (n, 20, 3),
     ``f`` (n, 20) (:func:`assemble_nodes`), and the knots' chart states ``z`` (n+1, 20) about
-    their bases and rotations R(q) ``rot`` (n+1, 3, 3) (``Mpc.charts``)."""
+    their bases and rotations R(q) ``rot`` (n+1, 3, 3) (``Mpc.charts``); ``impacts`` the impact
+    maps' rows if the rollout computed them."""
 
     A: FloatArray
     B: FloatArray
     f: FloatArray
     z: FloatArray
     rot: FloatArray
+    impacts: ImpactRows | None = None
 
 
 def node_derivatives(

@@ -69,11 +69,12 @@ once; an impact's configuration is its next knot's, so its chart data are reused
 rollout inlines the model layer's Lie–Euler step (:func:`service.dynamics.step`) without its
 argument checks (tested equal knot by knot); by default (``rollout = "native"``) the same loop
 runs in C++ (:mod:`service.native`), which with the derivatives also assembles the chart model
-(``linearize.assemble_nodes`` and the knots' charts, ``Rollout.chart_model``; tested equal to
-the Python code): 20-node rollout ≈ 0.10 instead of 0.22 ms with derivatives, 0.04 instead of
-0.12 without. The kernel also discretizes that model over the QP state (``"expm"``: the same
-exponential per node, ``NativeRollout.discretize``, 0.10 instead of 0.20 ms for 20 nodes). Update
-p50 2.0–2.2 ms vs 3.0 ms with ``rollout = "python"``. The QP's state
+(``linearize.assemble_nodes``, the knots' charts and the impact maps' rows,
+``Rollout.chart_model``; tested equal to the Python code): 20-node rollout ≈ 0.10 instead of
+0.22 ms with derivatives, 0.04 instead of 0.12 without. The kernel also discretizes that model
+over the QP state (``"expm"``: the same exponential per node, ``NativeRollout.discretize``,
+0.10 instead of 0.20 ms for 20 nodes). Update p50 2.0–2.2 ms vs 3.0 ms with
+``rollout = "python"``. The QP's state
 is z without the wheel angles (``QP_STATE``, 17 of 20: nothing depends on them, tested
 exact), so each node's exponential is 21- instead of 24-dimensional; an impact rewrites only
 the velocity rows. The QP is solved without its wheel-rate rows first
@@ -691,12 +692,16 @@ class Mpc:
             kinds = [point.impacts[k][0] for k in steps]
             q_pre = np.array([point.impacts[k][1] for k in steps])
             v_pre = np.array([point.impacts[k][2] for k in steps])
-            if sel.size == 0:  # one chart: an impact at step k has knot k+1's configuration
-                after = np.array(steps) + 1
-                z_config, rot = z0s[after, 0:10], rots[after]
+            done = roll.chart_model.impacts if roll.chart_model is not None else None
+            if done is not None:  # the native rollout computed them
+                rows, v_plus, z_config = done.rows[steps], done.v_plus[steps], done.z_config[steps]
             else:
-                z_config, rot = linearize.impact_configurations(rm, q_pre, bases[steps])
-            rows, v_plus = linearize.impact_velocity_rows(rm, kinds, q_pre, v_pre, z_config, rot)
+                if sel.size == 0:  # one chart: an impact at step k has knot k+1's configuration
+                    after = np.array(steps) + 1
+                    z_config, rot = z0s[after, 0:10], rots[after]
+                else:
+                    z_config, rot = linearize.impact_configurations(rm, q_pre, bases[steps])
+                rows, v_plus = linearize.impact_velocity_rows(rm, kinds, q_pre, v_pre, z_config, rot)
             # x⁺ = x_pre + J (x − x_pre) with J = [I; rows]: only the velocity rows 7:17 change
             jv = rows[:, :, QP_STATE]
             x_pre = np.empty((len(steps), len(QP_STATE)))

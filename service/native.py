@@ -5,7 +5,8 @@ interpreter work per step around its Pinocchio call, and the chart model about a
 (``linearize.assemble_nodes`` and ``Mpc.charts``) is ≈ 60 small numpy operations per SQP
 pass. The kernel does both in C++ against the same Pinocchio library (the model handed over
 as Pinocchio's own serialization, ``pinocchio.Model.saveToString``, so both sides hold the
-identical model): one call per rollout, its arrays in one buffer (:class:`Layout`). A second
+identical model): one call per rollout, its arrays in one buffer (:class:`Layout`), the impact
+maps' rows included (``linearize.impact_velocity_rows``). A second
 call discretizes that chart model over the QP state (``native_expm.cpp``: the exponential of
 ``service.discretize`` per node, on the matrices' nonzero rows). The MPC picks the
 implementation by name (``rollout = "native" | "python"`` in ``configs/mpc.toml``); the tests
@@ -34,11 +35,11 @@ from typing import Final
 import numpy as np
 
 from service.errors import ServiceError
-from service.linearize import ChartModel, NodeDerivatives
+from service.linearize import ChartModel, ImpactRows, NodeDerivatives
 from service.model import FLIGHT, GROUND, LIFTOFF, TOUCHDOWN, RobotModel
 
 #: The C interface version this module speaks (``archer_native_abi`` in native_rollout.cpp).
-ABI: Final = 4
+ABI: Final = 5
 #: Where ``make native`` puts the library (repository root / build / native).
 DEFAULT_LIBRARY: Final = Path(__file__).resolve().parents[1] / "build" / "native" / "libarcher_native.so"
 #: Environment variable naming another library file.
@@ -115,7 +116,9 @@ class Layout:
     (n+1, 4) chart bases (w, x, y, z). Outputs: ``taus`` (n, nv), ``acc`` (n, nv),
     ``da_dq``/``da_dv``/``da_dtau`` (n, nv, nv), ``pre_q`` (n, nq), ``pre_v`` (n, nv), the
     knots' chart states ``z`` (n+1, 20) and rotations ``rot`` (n+1, 3, 3), the nodes' chart
-    models ``A`` (n, 20, 20), ``B`` (n, 20, 3), ``f`` (n, 20), ``linearize_s`` (1,)."""
+    models ``A`` (n, 20, 20), ``B`` (n, 20, 3), ``f`` (n, 20), at impact steps the impact maps'
+    velocity rows ``impact_rows`` (n, 10, 20), post-impact velocities ``impact_v_plus`` (n, 10)
+    and configurations' chart coordinates ``impact_z`` (n, 10), ``linearize_s`` (1,)."""
 
     def __init__(self, n: int, nq: int, nv: int):
         nz = 2 * nv
@@ -138,6 +141,9 @@ class Layout:
             "A": (n, nz, nz),
             "B": (n, nz, 3),
             "f": (n, nz),
+            "impact_rows": (n, nv, nz),
+            "impact_v_plus": (n, nv),
+            "impact_z": (n, nv),
             "linearize_s": (1,),
         }
         self.shapes = shapes
@@ -275,7 +281,16 @@ class NativeRollout:
         if derivatives:
             derivs = NodeDerivatives(*(view(buffer, name) for name in ("acc", "da_dq", "da_dv", "da_dtau")))
         if bases is not None:
-            chart_model = ChartModel(*(view(buffer, name) for name in ("A", "B", "f", "z", "rot")))
+            chart_model = ChartModel(
+                A=view(buffer, "A"),
+                B=view(buffer, "B"),
+                f=view(buffer, "f"),
+                z=view(buffer, "z"),
+                rot=view(buffer, "rot"),
+                impacts=ImpactRows(
+                    view(buffer, "impact_rows"), view(buffer, "impact_v_plus"), view(buffer, "impact_z")
+                ),
+            )
         return NativeRolloutArrays(
             qs=view(buffer, "qs"),
             vs=view(buffer, "vs"),

@@ -10,7 +10,9 @@
 // v+ = v - y l' / y_l with y = M^-1 e from the gravity-free ABA at v = 0, tau = e).
 // With the derivatives it also assembles the linearization about the rollout in the charts
 // (service.linearize.assemble_nodes; service.chart for the chart maps): the knots' chart
-// states z and rotations, and per node the continuous model (A, B, f) of z.
+// states z and rotations, per node the continuous model (A, B, f) of z, and at each impact
+// the velocity rows of its map (service.linearize.impact_velocity_rows: the impulse-dynamics
+// derivatives at touchdown, the gravity-free ABA derivatives at lift-off).
 // The Python code does the same operations with the same Pinocchio functions; the tests
 // hold the two equal knot by knot and node by node.
 //
@@ -19,6 +21,7 @@
 #include <pinocchio/algorithm/aba.hpp>
 #include <pinocchio/algorithm/constrained-dynamics-derivatives.hpp>
 #include <pinocchio/algorithm/constrained-dynamics.hpp>
+#include <pinocchio/algorithm/impulse-dynamics-derivatives.hpp>
 #include <pinocchio/algorithm/impulse-dynamics.hpp>
 #include <pinocchio/algorithm/joint-configuration.hpp>
 #include <pinocchio/multibody.hpp>
@@ -64,6 +67,7 @@ struct Rollout {
   double damping = 0.0;    // b, N s/m
   // scratch vectors of the explicitly instantiated argument type (no per-step allocation)
   Eigen::VectorXd q, v, tau, dv, q_next, zeros, foot_unit;
+  Eigen::MatrixXd dvp_dq, dvp_dv;  // an impact map's derivatives
 };
 
 void set_error(char* error, int error_size, const std::string& message) {
@@ -184,12 +188,42 @@ void assemble(const Rollout& r, ptrdiff_t n, const double* qs, const double* vs,
   }
 }
 
+// The velocity rows of an impact map in the chart of its step (service.linearize.
+// impact_velocity_rows): from dv+/dq (Pinocchio's tangent) and dv+/dv at the pre-impact
+// configuration q (its chart coordinates about `base` in z_config (10)), rows (10, 20) in z's
+// order [dv+/dq [R^T | Jr | wheels | l] | dv+/dv], and v+ (10) in z's order.
+void impact_rows(const Rollout& r, const Eigen::MatrixXd& dvp_dq, const Eigen::MatrixXd& dvp_dv,
+                 const Eigen::VectorXd& v_plus, const Eigen::VectorXd& q, const double* base, double* rows,
+                 double* v_plus_z, double* z_config) {
+  const int32_t* perm = r.perm;
+  const Eigen::Vector3d xi = chart_xi(q.data() + 3, base);
+  for (int j = 0; j < 3; ++j) {
+    z_config[j] = q[j];
+    z_config[3 + j] = xi[j];
+    z_config[6 + j] = std::atan2(q[r.wheel_q[j] + 1], q[r.wheel_q[j]]);
+  }
+  z_config[9] = q[r.foot_q];
+  Eigen::Matrix3d jr, jinv, d;
+  chart_jacobians(xi, Eigen::Vector3d::Zero(), jr, jinv, d);
+  const Eigen::Quaterniond orientation(q[6], q[3], q[4], q[5]);
+  const Eigen::Matrix3d rt = orientation.toRotationMatrix().transpose();
+  for (int row = 0; row < 10; ++row) {
+    const int i = perm[row];
+    Eigen::Map<Eigen::Matrix<double, 1, kNz>> out(rows + row * kNz);
+    out.segment<3>(0) = dvp_dq.row(i).segment<3>(0) * rt;
+    out.segment<3>(3) = dvp_dq.row(i).segment<3>(3) * jr;
+    for (int j = 6; j < 10; ++j) out[j] = dvp_dq(i, perm[j]);
+    for (int j = 0; j < 10; ++j) out[10 + j] = dvp_dv(i, perm[j]);
+    v_plus_z[row] = v_plus[i];
+  }
+}
+
 }  // namespace
 
 extern "C" {
 
 // Version of this C interface; service/native.py refuses a library of another version.
-int archer_native_abi(void) { return 4; }
+int archer_native_abi(void) { return 5; }
 
 // A rollout kernel for the model serialized by pinocchio.Model.saveToString(), with the
 // foot's 3D point contact at `contact_placement` (12 values: the rotation row-major, then
@@ -262,13 +296,16 @@ void archer_rollout_free(void* handle) { delete static_cast<Rollout*>(handle); }
 //            bases (w, x, y, z)
 //   outputs: taus (n, nv) | acc (n, nv) | da_dq, da_dv, da_dtau (n, nv, nv) each | pre_q (n, nq)
 //            | pre_v (n, nv) | z (n+1, 20) | rot (n+1, 3, 3) | A (n, 20, 20) | B (n, 20, 3)
-//            | f (n, 20) | linearize_s (1)
+//            | f (n, 20) | impact_rows (n, 10, 20) | impact_v_plus (n, 10) | impact_z (n, 10)
+//            | linearize_s (1)
 // One hybrid rollout of n nodes (see the file comment) in `buffer`. modes[k]: 0 flight,
 // 1 ground; impacts[k]: 0 none, 1 touchdown, 2 lift-off at the end of step k.
 // `derivatives` 1: acc and the da_* stacks receive v' and its derivatives at knots 0..n-1
 // (Pinocchio's tangent and column order; in stance those of the constrained dynamics) and
 // linearize_s their wall time (s); 2: also z and rot, the knots' chart states about `bases`
-// and R(q), and A, B, f, the nodes' continuous chart models (their time in linearize_s too);
+// and R(q), A, B, f, the nodes' continuous chart models, and at impact steps the impact map's
+// velocity rows in the step's chart, its v+ and the chart coordinates z[0:10] of its
+// configuration (service.linearize.impact_velocity_rows; their time in linearize_s too);
 // 0: none of these (left untouched). pre_q/pre_v rows are written at impact steps only.
 // Returns 0, or -1 with a message in `error` (a Pinocchio exception).
 int archer_rollout_run(void* handle, int n, int derivatives, double* buffer, const int32_t* modes,
@@ -300,6 +337,9 @@ int archer_rollout_run(void* handle, int n, int derivatives, double* buffer, con
     double* a_mat = take(nn * kNz * kNz);
     double* b_mat = take(nn * kNz * kNu);
     double* f_vec = take(nn * kNz);
+    double* impact_row = take(nn * 10 * kNz);
+    double* impact_v_plus = take(nn * 10);
+    double* impact_z = take(nn * 10);
     double* linearize_s = take(1);
     pin::Data& data = r->data;
     double derivative_time = 0.0;  // derivative calls and chart assembly, s
@@ -348,13 +388,32 @@ int archer_rollout_run(void* handle, int n, int derivatives, double* buffer, con
         r->q_next[r->foot_q] = std::max(r->q_next[r->foot_q], 0.0);
         Eigen::Map<Eigen::VectorXd>(pre_q + k * nq, nq) = r->q_next;
         Eigen::Map<Eigen::VectorXd>(pre_v + k * nv, nv) = r->v;
+        const auto tic = Clock::now();
         if (impacts[k] == kTouchdown) {
           pin::impulseDynamics(r->model, data, r->q_next, r->v, r->contact_models, r->contact_datas, 0.0, r->prox);
+          if (derivatives == 2) {
+            pin::computeImpulseDynamicsDerivatives(r->model, data, r->contact_models, r->contact_datas, 0.0, r->prox);
+            r->dvp_dq = data.ddq_dq;
+            r->dvp_dv = data.ddq_dv + Eigen::MatrixXd::Identity(nv, nv);  // ddq_dv is d(v+ - v)/dv
+          }
           r->v = data.dq_after;
         } else if (impacts[k] == kLiftoff) {
           pin::aba(r->model_zero_gravity, r->data_zero_gravity, r->q_next, r->zeros, r->foot_unit);
-          const Eigen::VectorXd& y = r->data_zero_gravity.ddq;
-          r->v -= y * (r->v[r->foot_v] / y[r->foot_v]);
+          const Eigen::VectorXd y = r->data_zero_gravity.ddq;
+          const double alpha = r->v[r->foot_v], s = y[r->foot_v];
+          r->v -= y * (alpha / s);
+          if (derivatives == 2) {  // dv+/dq = (alpha/s) (y/s dy_l/dq - dy/dq), dv+/dv = I - y e^T / s
+            pin::computeABADerivatives(r->model_zero_gravity, r->data_zero_gravity, r->q_next, r->zeros, r->foot_unit);
+            const Eigen::MatrixXd& dy_dq = r->data_zero_gravity.ddq_dq;
+            r->dvp_dq = alpha * ((y / s) * dy_dq.row(r->foot_v) - dy_dq) / s;
+            r->dvp_dv.setIdentity(nv, nv);
+            r->dvp_dv.col(r->foot_v) -= y / s;
+          }
+        }
+        if (derivatives == 2) {
+          impact_rows(*r, r->dvp_dq, r->dvp_dv, r->v, r->q_next, bases + 4 * k, impact_row + k * 10 * kNz,
+                      impact_v_plus + k * 10, impact_z + k * 10);
+          derivative_time += std::chrono::duration<double>(Clock::now() - tic).count();
         }
         v_next = r->v;
       }

@@ -183,6 +183,19 @@ def test_the_native_chart_model_equals_the_model_layer(seed: int) -> None:
         got = getattr(model, name)
         scale = np.abs(expected).max(axis=(1, 2) if expected.ndim == 3 else 1, keepdims=True)
         np.testing.assert_allclose(got / scale, expected / scale, rtol=0.0, atol=1e-12, err_msg=name)
+    # the impact maps, in the chart of their step (the Python path's impact_configurations)
+    steps = sorted(roll.pre)
+    kinds = [str(h.sched.impacts[k]) for k in steps]
+    q_pre = np.array([roll.pre[k][0] for k in steps])
+    v_pre = np.array([roll.pre[k][1] for k in steps])
+    z_config, rot_pre = linearize.impact_configurations(m.rm, q_pre, bases[steps])
+    rows, v_plus = linearize.impact_velocity_rows(m.rm, kinds, q_pre, v_pre, z_config, rot_pre)
+    assert model.impacts is not None
+    np.testing.assert_allclose(model.impacts.z_config[steps], z_config, rtol=0.0, atol=1e-13)
+    np.testing.assert_allclose(model.impacts.v_plus[steps], v_plus, rtol=0.0, atol=1e-11)
+    for k in range(len(steps)):
+        scale = np.abs(rows[k]).max()
+        np.testing.assert_allclose(model.impacts.rows[steps[k]] / scale, rows[k] / scale, rtol=0.0, atol=1e-12)
 
 
 def _python_discretization(model: linearize.ChartModel, inputs: np.ndarray, dts: np.ndarray) -> tuple[np.ndarray, ...]:
