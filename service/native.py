@@ -1,16 +1,17 @@
-r"""The compiled rollout kernel (``service/native_rollout.cpp``), loaded with ctypes.
+r"""The MPC's compiled kernels (``service/native_rollout.cpp``, ``service/native_expm.cpp``),
+loaded with ctypes.
 
 :meth:`service.mpc.Mpc.rollout` runs one Lie–Euler step per node in a Python loop, ≈ 10 µs of
 interpreter work per step around its Pinocchio call, and the chart model about a rollout
-(``linearize.assemble_nodes`` and ``Mpc.charts``) is ≈ 60 small numpy operations per SQP
-pass. The kernel does both in C++ against the same Pinocchio library (the model handed over
-as Pinocchio's own serialization, ``pinocchio.Model.saveToString``, so both sides hold the
-identical model): one call per rollout, its arrays in one buffer (:class:`Layout`), the impact
-maps' rows included (``linearize.impact_velocity_rows``). A second
-call discretizes that chart model over the QP state (``native_expm.cpp``: the exponential of
-``service.discretize`` per node, on the matrices' nonzero rows). The MPC picks the
-implementation by name (``rollout = "native" | "python"`` in ``configs/mpc.toml``); the tests
-hold the two equal knot by knot and node by node, and update by update in closed loop.
+(``linearize.assemble_nodes``, ``Mpc.charts``, ``linearize.impact_velocity_rows``) is ≈ 60
+small numpy operations per SQP pass. The rollout kernel does both in C++ against the same
+Pinocchio library (the model handed over as Pinocchio's own serialization,
+``pinocchio.Model.saveToString``, so both sides hold the identical model): one call per
+rollout, its arrays in one buffer (:class:`Layout`). A second call discretizes that chart
+model over the QP state (the exponential of ``service.discretize`` per node, on the matrices'
+nonzero rows). The MPC picks the implementation by name (``rollout = "native" | "python"`` in
+``configs/mpc.toml``); the tests hold the two equal knot by knot and node by node, and update
+by update in closed loop.
 
 Measured (500-update closed-loop runs as ``archer bench mpc``, the two implementations
 alternating on one core in the same minutes): update p50 2.18 ms native vs 2.98 ms Python, p99
