@@ -74,11 +74,11 @@ runs in C++ (:mod:`service.native`), which with the derivatives also assembles t
 0.22 ms with derivatives, 0.04 instead of 0.12 without. The kernel also discretizes that model
 over the QP state (``"expm"``: the same exponential per node, ``NativeRollout.discretize``,
 0.10 instead of 0.20 ms for 20 nodes). Update p50 2.0–2.2 ms vs 3.0 ms with
-``rollout = "python"``. The QP's state
-is z without the wheel angles (``QP_STATE``, 17 of 20: nothing depends on them, tested
-exact), so each node's exponential is 21- instead of 24-dimensional; an impact rewrites only
-the velocity rows. The QP is solved without its wheel-rate rows first
-(:class:`service.qp.ScreenedQpSolver`), and again with them only if the solution violates one.
+``rollout = "python"``. The QP's state is z without the wheel angles (``QP_STATE``, 17 of 20:
+nothing depends on them, tested exact), so each node's exponential is 21- instead of
+24-dimensional; an impact rewrites only the velocity rows. The QP is solved without its
+wheel-rate rows first (:class:`service.qp.ScreenedQpSolver`), and again with them only if the
+solution violates one.
 
 Failures are data: a QP that is not ``"solved"`` in the first SQP pass (or a
 non-finite rollout) makes :meth:`Mpc.update` return the previous plan shifted in
@@ -689,13 +689,13 @@ class Mpc:
         rm = self.rm
         if point.impacts:
             steps = list(point.impacts)
-            kinds = [point.impacts[k][0] for k in steps]
             q_pre = np.array([point.impacts[k][1] for k in steps])
             v_pre = np.array([point.impacts[k][2] for k in steps])
             done = roll.chart_model.impacts if roll.chart_model is not None else None
             if done is not None:  # the native rollout computed them
                 rows, v_plus, z_config = done.rows[steps], done.v_plus[steps], done.z_config[steps]
             else:
+                kinds = [point.impacts[k][0] for k in steps]
                 if sel.size == 0:  # one chart: an impact at step k has knot k+1's configuration
                     after = np.array(steps) + 1
                     z_config, rot = z0s[after, 0:10], rots[after]
