@@ -555,14 +555,15 @@ class Mpc:
         keep = QP_STATE
         x0s = z0s[:, keep]
         toc = time.perf_counter()
-        if self._native is not None and roll.chart_model is not None and self.config.discretization == "expm":
+        method = self.config.discretization
+        if self._native is not None and roll.chart_model is not None and method == "expm":
             Ad, Bd, cd = self._native.discretize(roll.chart_model, inputs, h.sched.dts, self._qp_state)
-        elif self.config.discretization == "expm":
-            A, B, f = A[:, keep[:, None], keep], B[:, keep], f[:, keep]
-            Ad, Bd, cd = discretize_expm(A, B, f, x0s[: self.n], inputs, h.sched.dts)
         else:
             A, B, f = A[:, keep[:, None], keep], B[:, keep], f[:, keep]
-            Ad, Bd, cd = discretize(A, B, f, x0s[: self.n], inputs, h.sched.dts, method=self.config.discretization)
+            if method == "expm":
+                Ad, Bd, cd = discretize_expm(A, B, f, x0s[: self.n], inputs, h.sched.dts)
+            else:
+                Ad, Bd, cd = discretize(A, B, f, x0s[: self.n], inputs, h.sched.dts, method=method)
         self._compose_impacts_and_charts(Ad, Bd, cd, roll, point, z0s, rots, h.bases, h.chart_steps)
         if stages is not None:
             stages["linearize"] += (toc - tic) * 1e3

@@ -316,7 +316,13 @@ class NativeRollout:
         nx = len(keep)
         if keep.dtype != np.int32 or not keep.flags.c_contiguous:
             raise NativeError(f"native discretize: keep must be C-contiguous int32, got {keep.dtype}")
-        for name, arr, shape in (("A", model.A, (n, nz, nz)), ("B", model.B, (n, nz, 3)), ("z", model.z, (n + 1, nz))):
+        checked = (
+            ("A", model.A, (n, nz, nz)),
+            ("B", model.B, (n, nz, 3)),
+            ("f", model.f, (n, nz)),
+            ("z", model.z, (n + 1, nz)),
+        )
+        for name, arr, shape in checked:
             if arr.shape != shape or arr.dtype != np.float64 or not arr.flags.c_contiguous:
                 raise NativeError(
                     f"native discretize: model.{name} must be C-contiguous float64 {shape}, got {arr.shape}"

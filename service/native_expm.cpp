@@ -69,21 +69,17 @@ double frobenius(const Aug& a) {
   return std::sqrt(sum);
 }
 
-// r = sum_i coeff[i] p[i] over the powers p[0] = I, p[1..3] = X^1..X^3.
-void combine(const Aug* const powers[4], const double coeff[4], Aug& r) {
+// r = coeff[0] I + coeff[1] X + coeff[2] X^2 + coeff[3] X^3.
+void combine(const Aug& x, const Aug& x2, const Aug& x3, const double coeff[4], Aug& r) {
   for (int i = 0; i < kNx; ++i)
-    for (int j = 0; j < kPad; ++j)
-      r.top[i][j] = coeff[1] * powers[1]->top[i][j] + coeff[2] * powers[2]->top[i][j] + coeff[3] * powers[3]->top[i][j];
+    for (int j = 0; j < kPad; ++j) r.top[i][j] = coeff[1] * x.top[i][j] + coeff[2] * x2.top[i][j] + coeff[3] * x3.top[i][j];
   for (int i = 0; i < kNx; ++i) r.top[i][i] += coeff[0];
-  r.d = coeff[0] + coeff[1] * powers[1]->d + coeff[2] * powers[2]->d + coeff[3] * powers[3]->d;
+  r.d = coeff[0] + coeff[1] * x.d + coeff[2] * x2.d + coeff[3] * x3.d;
 }
 
 // exp(x) (the top rows; its bottom rows are [0, I]).
 void expm(const Aug& x, Aug& e) {
-  Aug x2, x3, x4, tmp, identity;
-  std::memset(&identity, 0, sizeof(identity));
-  for (int i = 0; i < kNx; ++i) identity.top[i][i] = 1.0;
-  identity.d = 1.0;
+  Aug x2, x3, x4, tmp;
   bool positions_free = true;  // X's position columns are zero (in the MPC's models: exactly)
   for (int i = 0; i < kNx; ++i)
     for (int j = 0; j < kPositions; ++j) positions_free = positions_free && x.top[i][j] == 0.0;
@@ -102,16 +98,15 @@ void expm(const Aug& x, Aug& e) {
     if (k > 0) factorial *= k;
     coeff[k] = std::ldexp(1.0 / factorial, -s * k);
   }
-  const Aug* const powers[4] = {&identity, &x, &x2, &x3};
   // Horner in X^4: e = B0 + X^4 (B1 + X^4 (B2 + X^4 (B3 + c16 X^4))), B_j = sum_i c_{4j+i} X^i.
   Aug block;
-  combine(powers, coeff + 12, e);
+  combine(x, x2, x3, coeff + 12, e);
   for (int i = 0; i < kNx; ++i)
     for (int j = 0; j < kPad; ++j) e.top[i][j] += coeff[16] * x4.top[i][j];
   e.d += coeff[16] * x4.d;
   for (int j = 2; j >= 0; --j) {
     multiply(x4, e, tmp, first, false);
-    combine(powers, coeff + 4 * j, block);
+    combine(x, x2, x3, coeff + 4 * j, block);
     for (int i = 0; i < kNx; ++i)
       for (int c = 0; c < kPad; ++c) e.top[i][c] = tmp.top[i][c] + block.top[i][c];
     e.d = tmp.d + block.d;
