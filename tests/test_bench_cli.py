@@ -8,7 +8,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from support import ROOT
+
+from deploy.errors import DeployError
 
 
 def _bench(*args: str) -> dict:
@@ -100,12 +103,16 @@ def test_the_figure_draws_every_update_once_by_its_impacts() -> None:
 
 
 def test_a_loop_that_completes_every_cycle_completes_all_of_them() -> None:
-    from deploy.commands.bench import nominal_cycles
+    from deploy.commands.bench import completed_fraction
+    from lowlevel.backends.canopen import CycleStats
 
-    # 500 Hz from t0: cycles at 0, 2, …, 5000 ms start in a 5.0013 s window; all 2501 complete → 1.0
-    assert nominal_cycles(5.0013, 500.0) == 2501
-    assert nominal_cycles(0.0, 500.0) == 1
-    assert nominal_cycles(0.0039, 500.0) == 2
+    before = CycleStats(cycles=40, complete=39, skipped=1)
+    # a window opened just after a late cycle: 502 cycles run in 1.0 s at 500 Hz, all complete
+    assert completed_fraction(before, CycleStats(cycles=542, complete=541, skipped=1)) == 1.0
+    # two periods skipped and one TPDO missing out of 500 scheduled periods
+    assert completed_fraction(before, CycleStats(cycles=538, complete=536, skipped=3)) == 497 / 500
+    with pytest.raises(DeployError, match="no cycle ran"):
+        completed_fraction(before, before)
 
 
 def test_bench_hil_reports_a_real_time_bus_within_its_bounds() -> None:

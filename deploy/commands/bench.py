@@ -25,19 +25,21 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import math
 import os
 import subprocess
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from core import affinity
 from deploy.cli import cpus_argv
 from deploy.commands.common import positive_count, positive_seconds
 from deploy.errors import DeployError
+
+if TYPE_CHECKING:
+    from lowlevel.backends.canopen import CycleStats
 
 #: Benchmark targets: name → "module:function(args) -> dict".
 TARGETS: dict[str, str] = {
@@ -132,11 +134,12 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
 
     ``realtime_factor`` simulated / wall time of the plant; ``sync_to_tpdo_ms`` SYNC sent → last
     TPDO1 received (complete cycles); ``cycles_completed_fraction`` cycles with every TPDO1 in
-    time over the nominal cycles of the run (:func:`nominal_cycles`; skipped periods count as
-    not completed);
+    time over the periods the schedule called for (:func:`completed_fraction`; skipped periods
+    count as not completed);
     ``bus_load_fraction`` bits on the wire / (bitrate × duration).
     """
     import tempfile
+    from dataclasses import replace
 
     import numpy as np
 
@@ -165,7 +168,7 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
                 loop.cycle()
             for _ in range(50):
                 loop.cycle()
-            stats0, cycles0 = plant.stats(), (backend.stats.cycles, backend.stats.complete)
+            stats0, cycles0 = plant.stats(), replace(backend.stats)
             n_lat = len(backend.stats.sync_to_tpdo)
             t0 = time.monotonic()
             while time.monotonic() - t0 < args.seconds:
@@ -176,14 +179,13 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
             backend.close()
             plant.close_plant()
     latencies = np.array(list(backend.stats.sync_to_tpdo)[n_lat:]) * 1e3
-    nominal = nominal_cycles(wall, backend.config.rate_hz)
     return {
         "realtime_factor": (stats1.sim_s - stats0.sim_s) / (stats1.wall_s - stats0.wall_s),
         "sync_to_tpdo_ms": {
             "p50": float(np.percentile(latencies, 50)) if latencies.size else None,
             "p99": float(np.percentile(latencies, 99)) if latencies.size else None,
         },
-        "cycles_completed_fraction": (backend.stats.complete - cycles0[1]) / nominal,
+        "cycles_completed_fraction": completed_fraction(cycles0, backend.stats),
         "bus_load_fraction": (stats1.bus.bits - stats0.bus.bits) / (hil_config.bus.bitrate * wall),
         "rate_hz": backend.config.rate_hz,
         "seconds": wall,
@@ -191,11 +193,20 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-def nominal_cycles(wall_s: float, rate_hz: float) -> int:
-    """Cycles a loop at ``rate_hz`` starts in ``wall_s`` seconds from its first: one at 0, then one
-    every period (``⌊wall·rate⌋ + 1``; ``wall·rate`` alone undercounts by the fencepost, and a run
-    that completed every cycle read above 1)."""
-    return math.floor(wall_s * rate_hz) + 1
+def completed_fraction(before: CycleStats, after: CycleStats) -> float:
+    """Cycles completed (every TPDO1 in time) over the periods the schedule called for between two
+    snapshots of the backend's counters: Δcomplete / (Δcycles + Δskipped).
+
+    Counted in periods, not wall time: a window opened just after a late cycle (one that ran into
+    the next period) holds one cycle more than ``wall·rate + 1``, and a run that completed every
+    cycle read 1.002. Each period is either run (and completes or not) or skipped, so the fraction
+    is at most 1 and is 1 exactly when every period completed. Raises :class:`DeployError` when
+    no period passed.
+    """
+    periods = (after.cycles - before.cycles) + (after.skipped - before.skipped)
+    if periods <= 0:
+        raise DeployError("bench hil: no cycle ran between the two snapshots; raise --seconds")
+    return (after.complete - before.complete) / periods
 
 
 def _resolve(spec: str) -> Callable[[argparse.Namespace], dict[str, Any]]:
