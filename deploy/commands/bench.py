@@ -169,7 +169,6 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
             for _ in range(50):
                 loop.cycle()
             stats0, cycles0 = plant.stats(), replace(backend.stats)
-            n_lat = len(backend.stats.sync_to_tpdo)
             t0 = time.monotonic()
             while time.monotonic() - t0 < args.seconds:
                 loop.cycle()
@@ -178,7 +177,10 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
         finally:
             backend.close()
             plant.close_plant()
-    latencies = np.array(list(backend.stats.sync_to_tpdo)[n_lat:]) * 1e3
+    # one latency per complete cycle, newest last; the deque keeps the last 20000 (a long run's)
+    recent = list(backend.stats.sync_to_tpdo)
+    window = min(backend.stats.complete - cycles0.complete, len(recent))
+    latencies = np.array(recent[len(recent) - window :]) * 1e3
     return {
         "realtime_factor": (stats1.sim_s - stats0.sim_s) / (stats1.wall_s - stats0.wall_s),
         "sync_to_tpdo_ms": {
