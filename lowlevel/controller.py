@@ -36,6 +36,7 @@ import numpy as np
 import numpy.typing as npt
 
 from core.errors import CoreError
+from core.feasibility import flip_refusal
 from core.messages import Trajectory
 from core.params import Robot
 from core.so3 import quat_from_rpy_wxyz, quat_to_rpy_wxyz
@@ -135,13 +136,23 @@ class LowlevelController:
         self._periods_s: deque[float] = deque(maxlen=config.stats_window)
         self.trajectory: Trajectory | None = None
         self.flip: FlipTimer | None = None
+        #: Why the active flip arms nothing (this robot's limits cannot fly it), else ``None``.
+        self.flip_refused: str | None = None
         self.reset()
 
     def set_trajectory(self, trajectory: Trajectory | None) -> None:
         """The active setpoint's trajectory (``None``: a held position). A flip starts a new
-        :class:`~core.trajectory.FlipTimer`; any other kind (or ``None``) drops it."""
+        :class:`~core.trajectory.FlipTimer`; any other kind (or ``None``) drops it. A flip this
+        robot's limits cannot fly (:func:`core.feasibility.flip_refusal`, which the service refuses)
+        arms nothing: no boost, and the tilt limit stays measured from upright
+        (:attr:`flip_refused` says why)."""
         self.trajectory = trajectory
-        self.flip = FlipTimer(trajectory) if trajectory is not None and trajectory.kind == "flip" else None
+        self.flip = None
+        self.flip_refused = None
+        if trajectory is not None and trajectory.kind == "flip":
+            self.flip_refused = flip_refusal(trajectory, self.robot)
+            if self.flip_refused is None:
+                self.flip = FlipTimer(trajectory)
 
     def reference_quat_wxyz(self, t: float) -> FloatArray:
         """The reference orientation (w, x, y, z) at robot time ``t`` (s): upright, or the flip's

@@ -25,7 +25,8 @@ Boosted hop (the hop before a flip, :class:`core.trajectory.FlipTimer`; the call
 passes the timer's phase and the trajectory's ``height`` h):
 
 - ``"prepare"`` flight: as above with ``ℓ*`` raised to what the cable can hold,
-  ``ℓ_b = min(BOOST_CABLE_FRACTION f_max / k, BOOST_COMPRESSION_MAX_M)`` (3.9 cm with the
+  ``ℓ_b = min(BOOST_CABLE_FRACTION f_max / k, BOOST_COMPRESSION_MAX_M)``
+  (:func:`core.feasibility.boost_compression_m`) (3.9 cm with the
   sim spring: 455 of 480 N, the rest for the PD);
 - ``"boost"`` stance: the cable keeps its touchdown force ``f₀`` while the landing
   compresses the spring, and lets go (at once) when its work ``f₀ (ℓ − ℓ₀)`` reaches
@@ -43,6 +44,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+from core.feasibility import BOOST_TRAVEL_MARGIN_M, boost_compression_m
 from core.params import Robot
 from core.trajectory import FlipPhase
 from lowlevel.config import FootConfig
@@ -51,13 +53,6 @@ FootPhase = Literal["flight", "stance"]
 #: What a flip asks of the foot is the :class:`core.trajectory.FlipTimer` phase: ``"prepare"``
 #: flight, ``"boost"`` stance; anything else is a normal hop.
 BoostPhase = FlipPhase
-
-#: Fraction of the cable's pull used for the boost pre-load (the rest is the PD's margin).
-BOOST_CABLE_FRACTION = 0.95
-#: Upper bound of the boost pre-load ℓ_b, m (a soft spring would otherwise use most of the travel).
-BOOST_COMPRESSION_MAX_M = 0.05
-#: The boost stance lets go this far (m) before the end of the foot's travel.
-BOOST_TRAVEL_MARGIN_M = 0.01
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,7 +85,7 @@ class FootController:
         self.reduced_mass = mf * (m - mf) / m
         self.weight_n = m * float(robot.gravity)
         self.travel_max = float(robot.foot.travel[1])
-        self.boost_compression = min(BOOST_CABLE_FRACTION * self.force_max / self.stiffness, BOOST_COMPRESSION_MAX_M)
+        self.boost_compression = boost_compression_m(robot)
         self.phase: FootPhase = "flight"
         self._t_phase: float | None = None
         self._compression_start = 0.0

@@ -1,7 +1,8 @@
 """The MPC service on Zenoh: latest state + active setpoint in, plan + stats out.
 
 - subscribes ``state`` (latest wins) and ``setpoint`` (validated: the wire's
-  checks, then the workspace box and a rate limit of ``configs/service.toml``;
+  checks, then a rate limit, the trajectory's parameters and whether this robot's limits
+  can fly a flip (:mod:`core.feasibility`), and the workspace box of ``configs/service.toml``;
   refusals are counted, logged and reported in ``MpcStats.setpoint_status``);
 - replans at ``mpc.toml``'s ``rate_hz`` from the newest state, publishing
   ``plan`` (BLOCK) and ``mpc/stats`` (DROP) every update; with no state, or a
@@ -126,12 +127,13 @@ class ServiceNode:
         except WireError as exc:
             self._refuse(f"invalid setpoint: {exc}")
             return
-        reason = self.settings.setpoints.refusal(setpoint, now - self._last_setpoint_wall)
+        reason = self.settings.setpoints.refusal(setpoint, now - self._last_setpoint_wall, robot=self.robot)
         if reason is not None:
             self._refuse(reason)
             return
         with self._lock:
-            # a trajectory starts when it arrives (robot time), unless the sender said when
+            # a trajectory starts when it arrives (robot time), unless the sender said when; a flip
+            # without height gets the boost its turn needs
             setpoint = starting_at(setpoint, self._state.t if self._state is not None else 0.0)
             self._setpoint = setpoint
             kind = setpoint.trajectory.kind if setpoint.trajectory is not None else "hold"

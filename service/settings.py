@@ -9,7 +9,8 @@ from typing import Annotated
 
 import msgspec
 
-from core import config, messages
+from core import config, feasibility, messages
+from core.params import Robot
 
 Positive = Annotated[float, msgspec.Meta(gt=0.0)]
 
@@ -31,16 +32,24 @@ class SetpointSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
             if not lo < hi:
                 raise ValueError(f"{name} = [{lo}, {hi}] must have lower < upper")
 
-    def refusal(self, setpoint: messages.Setpoint, since_last_s: float = math.inf) -> str | None:
+    def refusal(
+        self, setpoint: messages.Setpoint, since_last_s: float = math.inf, *, robot: Robot | None = None
+    ) -> str | None:
         """Why ``setpoint`` is refused, or None: first the rate limit (``since_last_s``, s since the
-        last accepted setpoint, below ``1 / max_rate_hz``), then the workspace box: its position,
-        and for a square or Lissajous trajectory the box of half-size ``size`` about its centre.
-        The service's and the lowlevel's acceptance test (this module imports no MPC, so the
-        lowlevel can use it)."""
+        last accepted setpoint, below ``1 / max_rate_hz``), then the trajectory's own parameters
+        (:func:`core.feasibility.trajectory_refusal`: finite, a period a hopping robot can follow, a
+        flip's ``at`` and ``height``; with ``robot``, whether its limits can fly the flip), then the
+        workspace box: its position, and for a square or Lissajous trajectory the box of half-size
+        ``size`` about its centre. The service's and the lowlevel's acceptance test (this module
+        imports no MPC, so the lowlevel can use it)."""
         if since_last_s < 1.0 / self.max_rate_hz:
             return f"rate limit: more than {self.max_rate_hz:g} setpoints/s"
         x, y = setpoint.position
         traj = setpoint.trajectory
+        if traj is not None:
+            reason = feasibility.trajectory_refusal(traj, robot)
+            if reason is not None:
+                return reason
         centre = traj.center if traj is not None else (x, y)
         reach = traj.size if traj is not None and traj.kind in ("square", "lissajous") else 0.0
         for name, value, (lo, hi) in (
@@ -57,12 +66,19 @@ class SetpointSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
 
 
 def starting_at(setpoint: messages.Setpoint, t: float) -> messages.Setpoint:
-    """``setpoint`` with a trajectory sent with ``t0 = 0`` ("when it arrives") starting at ``t``
-    (robot time: the newest state's), as the service and the lowlevel both read it."""
+    """``setpoint`` as the service and the lowlevel both fly it: a trajectory sent with ``t0 = 0``
+    ("when it arrives") starts at ``t`` (robot time: the newest state's), and a flip without
+    ``height`` gets the boost its turn needs (:func:`core.feasibility.resolve_trajectory`). The
+    setpoint itself when nothing changes."""
     traj = setpoint.trajectory
-    if traj is None or traj.t0 != 0.0:
+    if traj is None:
         return setpoint
-    return msgspec.structs.replace(setpoint, trajectory=msgspec.structs.replace(traj, t0=t))
+    resolved = feasibility.resolve_trajectory(traj)
+    if resolved.t0 == 0.0:
+        resolved = msgspec.structs.replace(resolved, t0=t)
+    if resolved is traj:
+        return setpoint
+    return msgspec.structs.replace(setpoint, trajectory=resolved)
 
 
 class StateSettings(_Frozen, frozen=True, forbid_unknown_fields=True):

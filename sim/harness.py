@@ -32,6 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
+import msgspec
 import numpy as np
 import numpy.typing as npt
 
@@ -42,6 +43,7 @@ from lowlevel.config import LowlevelConfig, load_lowlevel_config
 from lowlevel.controller import LowlevelController
 from service.config import MpcConfig, load_mpc_config
 from service.mpc import Mpc
+from service.settings import SetpointSettings, load_service_settings, starting_at
 from sim.errors import SimError
 from sim.metrics import (
     FALL_HEIGHT_M,
@@ -202,7 +204,8 @@ class RunLog:
 class RunResult:
     """A finished run: the scenario, options, robot and reference, the log and its series, the plans,
     the metrics (contract keys), the wall-clock time (s), the count of plans the lowlevel rejected,
-    and the flip as it happened (its observed start; ``t_start = inf`` if it never turned)."""
+    the flip as it happened (its observed start; ``t_start = inf`` if it never turned), and why the
+    scenario's trajectory was refused (``None``: flown; :func:`flown_scenario`)."""
 
     scenario: Scenario
     options: RunOptions
@@ -215,6 +218,7 @@ class RunResult:
     wall_s: float
     plans_rejected: int
     flip: FlipSpec | None = None
+    refused: str | None = None
 
 
 def flip_spec(scenario: Scenario, t_start: float | None = None) -> FlipSpec | None:
@@ -227,6 +231,28 @@ def flip_spec(scenario: Scenario, t_start: float | None = None) -> FlipSpec | No
     if traj is None or traj.kind != "flip":
         return None
     return FlipSpec(axis=traj.axis, t_start=traj.t0 + traj.at if t_start is None else t_start)
+
+
+def flown_scenario(
+    scenario: Scenario, robot: Robot, settings: SetpointSettings | None = None
+) -> tuple[Scenario, str | None]:
+    """The scenario as the stack flies it, and why its trajectory was refused (``None``: accepted).
+
+    The trajectory goes through the service's acceptance test with ``robot``
+    (:meth:`~service.settings.SetpointSettings.refusal`, ``settings`` default ``configs/service.toml``)
+    and is filled in as the service and the lowlevel fill it in (:func:`~service.settings.starting_at`:
+    a flip without ``height`` gets the boost its turn needs). A refused one is not attempted: the
+    scenario holds its initial position instead."""
+    traj = scenario.trajectory
+    if traj is None:
+        return scenario, None
+    settings = settings if settings is not None else load_service_settings().setpoints
+    setpoint = messages.Setpoint(position=traj.center, trajectory=traj, source="scenario")
+    refused = settings.refusal(setpoint, robot=robot)
+    flown = None if refused is not None else starting_at(setpoint, 0.0).trajectory
+    if flown is traj:
+        return scenario, None
+    return msgspec.structs.replace(scenario, trajectory=flown), refused
 
 
 def _divisor(rate_hz: float, dt: float, what: str) -> int:
@@ -253,6 +279,7 @@ class Harness:
         robot: Robot | None = None,
         mpc_config: MpcConfig | None = None,
         lowlevel_config: LowlevelConfig | None = None,
+        setpoint_settings: SetpointSettings | None = None,
     ) -> None:
         self.scenario = scenario
         self.options = options if options is not None else RunOptions()
@@ -261,8 +288,10 @@ class Harness:
         self.robot = robot if robot is not None else load_robot(scenario.scenario.limits)
         self.lowlevel_config = lowlevel_config if lowlevel_config is not None else load_lowlevel_config()
         self.mpc_config = mpc_config if mpc_config is not None else load_mpc_config()
-        self.reference = ScenarioReference(scenario)
-        self.flip = flip_spec(scenario)
+        #: The scenario as flown (:func:`flown_scenario`) and why its trajectory was refused.
+        self.flown, self.refused = flown_scenario(scenario, self.robot, setpoint_settings)
+        self.reference = ScenarioReference(self.flown)
+        self.flip = flip_spec(scenario)  # a refused flip still reports its (never started) turn
         self.twin = Twin(
             self.robot, seed=scenario.scenario.seed, sensors=scenario.sensors, model_error=scenario.model_error
         )
@@ -270,7 +299,7 @@ class Harness:
             self.twin.add_disturbance(d.t_start, d.t_end, d.force)
         self.dt = self.twin.dt
         self.lowlevel = LowlevelController(self.robot, self.lowlevel_config)
-        self.lowlevel.set_trajectory(scenario.trajectory)
+        self.lowlevel.set_trajectory(self.flown.trajectory)
         self.ll_every = _divisor(self.lowlevel_config.rate_hz, self.dt, "lowlevel")
         self.mpc: Mpc | None = None
         self.mpc_every = 0
@@ -421,9 +450,21 @@ class Harness:
             statuses=[r.plan.status for r in log.mpc],
             wall_s=wall_s,
             flip=self.flip,
+            refused=self.refused,
         )
         return RunResult(
-            sc, self.options, self.robot, self.reference, log, series, plans, metrics, wall_s, plans_rejected, self.flip
+            sc,
+            self.options,
+            self.robot,
+            self.reference,
+            log,
+            series,
+            plans,
+            metrics,
+            wall_s,
+            plans_rejected,
+            self.flip,
+            self.refused,
         )
 
     def series(self, log: RunLog) -> RunSeries:

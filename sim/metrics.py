@@ -45,6 +45,11 @@ landing).
   (status ``shifted``, ``fallback`` or ``partial``);
   ``torque_saturation_fraction``: fraction of controller steps with a wheel
   torque at its limit; ``realtime_factor``: simulated / wall-clock time.
+- ``refused``: why the scenario's trajectory request was refused
+  (:meth:`service.settings.SetpointSettings.refusal` with the run's robot, as the service
+  refuses it: e.g. a flip its limits cannot fly), ``null`` when it was accepted. A refused
+  request is never attempted: the robot holds its initial position, and a refused flip
+  reports ``flip_completed`` false with ``flip_t_start`` null.
 """
 
 from __future__ import annotations
@@ -80,6 +85,7 @@ METRIC_KEYS = (
     "qp_failures",
     "torque_saturation_fraction",
     "realtime_factor",
+    "refused",
 )
 
 FALL_HEIGHT_M = 0.15
@@ -359,12 +365,13 @@ def compute_metrics(
     statuses: Sequence[str] = (),
     wall_s: float,
     flip: FlipSpec | None = None,
+    refused: str | None = None,
 ) -> dict[str, Any]:
     """The metrics dict of a run: exactly :data:`METRIC_KEYS`, then :data:`FLIP_KEYS` with a flip.
 
     ``solve_ms`` the measured MPC update times (empty without an MPC),
     ``statuses`` their plan statuses, ``wall_s`` the wall-clock time of the run
-    (s), ``flip`` the flip of the reference if any.
+    (s), ``flip`` the flip of the reference if any, ``refused`` why the request was refused.
     """
     t = series.t
     if t.size == 0:
@@ -398,6 +405,7 @@ def compute_metrics(
         "qp_failures": sum(1 for s in statuses if s in FAILED_STATUSES),
         "torque_saturation_fraction": float(np.mean(series.saturated)) if series.saturated.size else 0.0,
         "realtime_factor": _finite_or_none(duration / wall_s) if wall_s > 0.0 else None,
+        "refused": refused,
     }
     if flip is not None:
         details = flip_details(series, flip)

@@ -110,7 +110,9 @@ def test_metrics_json_has_exactly_the_contract_keys(hop_run: tuple[dict[str, obj
         "qp_failures",
         "torque_saturation_fraction",
         "realtime_factor",
+        "refused",  # DESIGN.md: a request that cannot fly is refused, the metrics say so
     }
+    assert metrics["refused"] is None
     assert json.loads((out / "metrics.json").read_text()) == metrics
 
 
@@ -171,6 +173,29 @@ def test_ci_flip_turns_once_lands_upright_and_keeps_hopping(flip_run: tuple[RunR
     assert 600.0 < m["flip_wheel_speed_max"] < result.robot.limits.wheel_speed_max
     # outside the turn the robot stays upright
     assert m["max_tilt_deg"] < 10.0
+
+
+def test_the_default_roll_flip_request_flies() -> None:
+    """``ci_flip_roll.toml`` asks for a roll flip without ``height``: the stack fills in the boost the turn
+    needs (core.feasibility.FLIP_HEIGHT_DEFAULT_M) and the flip flies (before, it fell at 1.6 s)."""
+    result = run_scenario(load_scenario(SCENARIOS / "ci_flip_roll.toml"), FIXED)
+    m = result.metrics
+    assert m["refused"] is None and m["fell"] is False and m["flip_completed"] is True, m
+    assert 350.0 <= abs(m["flip_turned_deg"]) <= 370.0 and m["flip_landed_upright"] is True
+
+
+def test_a_flip_the_hardware_limits_cannot_fly_is_refused_not_attempted() -> None:
+    """``ci_flip_hardware.toml``: a pitch flip on 600 rad/s wheels is refused with the numbers, the robot
+    keeps hopping upright in place, and no turn starts (before, it was attempted)."""
+    result = run_scenario(load_scenario(SCENARIOS / "ci_flip_hardware.toml"), FIXED)
+    m = result.metrics
+    assert result.refused == m["refused"]
+    assert isinstance(m["refused"], str) and "the hardware limits allow 600" in m["refused"], m
+    assert m["fell"] is False and m["flip_completed"] is False and m["flip_t_start"] is None, m
+    assert tuple(m) == METRIC_KEYS + FLIP_KEYS
+    assert m["hops"] >= 5 and m["max_tilt_deg"] < 10.0
+    assert m["flip_wheel_speed_max"] is None
+    assert m["xy_final_error"] < 0.1
 
 
 def test_ci_flip_reads_as_one_continuous_turn_in_the_plotted_angles(flip_run: tuple[RunResult, Harness]) -> None:

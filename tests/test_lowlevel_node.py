@@ -8,12 +8,14 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 import zenoh
 from support import free_port
 
 from core import messages, topics
+from core.feasibility import FLIP_HEIGHT_DEFAULT_M
 from core.params import Robot
 from core.trajectory import FlipTimer
 from deploy.recorder import Recorder, RecorderOptions, status_key
@@ -325,7 +327,9 @@ def test_node_takes_setpoints_as_the_service_does_and_gives_the_controller_their
 
             explicit = messages.Trajectory(kind="flip", axis="roll", at=0.5, t0=1.25)
             publisher.put(messages.encode(messages.Setpoint(position=(0.0, 0.0), trajectory=explicit)))
-            wait_until(lambda: controller.trajectory == explicit, "a flip with its own t0, kept as sent")
+            # its own t0 kept as sent; without height, the boost the turn needs (core.feasibility)
+            flown = msgspec.structs.replace(explicit, height=FLIP_HEIGHT_DEFAULT_M)
+            wait_until(lambda: controller.trajectory == flown, "a flip with its own t0, the default height filled in")
             now[0] += 1.0
             publisher.put(b'{"position": [0.3, -0.2]}')
             wait_until(lambda: controller.trajectory is None, "a plain hold dropping the trajectory")

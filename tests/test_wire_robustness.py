@@ -229,6 +229,14 @@ SETPOINT_CASES: dict[str, tuple[bytes, str]] = {
         "size",
     ),
     "trajectory_unknown_kind": (_json({"position": [0.0, 0.0], "trajectory": {"kind": "moonwalk"}}), "kind"),
+    "trajectory_period_subnormal": (
+        b'{"position": [0.0, 0.0], "trajectory": {"kind": "lissajous", "size": 0.5, "period": 1e-320}}',
+        "period = 1e-320 s: must be >= 1.64 s",
+    ),
+    "flip_at_absurd": (
+        _json({"position": [0.0, 0.0], "trajectory": {"kind": "flip", "at": 1e300}}),
+        "at = 1e+300 s: must be within [0, 3600] s",
+    ),
 }
 
 
