@@ -35,10 +35,15 @@ kind                plant effect                                          superv
 ``imu_dropout``     no VN-100 packet for ``duration``                     > 20 ms: FAULT ``imu_lost``; else tolerated
 ``imu_garbage``     ``code`` random bytes (default 64) before the next    tolerated (the parser resynchronises)
                     packet
-``mocap_dropout``   no mocap sample for ``duration``                      > 250 ms: FAULT ``mocap_lost``; shorter:
+``mocap_dropout``   no mocap sample for ``duration``                      > 250 ms: FAULT ``mocap_lost`` (also when no
+                                                                          sample came since arming; disarmed, a mocap
+                                                                          not yet up is a warning); > 100 ms
+                                                                          (``mocap_timeout``) while RUNNING: SAFE
+                                                                          first ("position invalid"); shorter:
                                                                           tolerated (position extrapolated)
 ``bus_off``         error frame (bus-off) to every client, no frame for   FAULT ``bus_off`` at once; the drives take
-                    ``duration``, the drives' connection-lost reaction    their 0x6007 reaction (fault)
+                    ``duration``, the drives' connection-lost reaction    their 0x6007 reaction (fault); after a
+                                                                          ``reset`` a new bus-off faults again
 ``clear``           every active fault undone                             —
 ==================  ====================================================  ==========================================
 

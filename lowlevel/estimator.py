@@ -115,7 +115,8 @@ class Estimate:
     world m/s, ``angular_velocity_body`` rad/s, ``contact`` foot on the ground,
     ``wheel_angles`` rad, ``wheel_speeds`` rad/s, ``foot_deflection`` m,
     ``foot_velocity`` m/s; ``position_valid`` False before the first mocap sample
-    or after ``mocap_timeout`` s without one; ``excess_deflection`` ε m (the
+    or after ``mocap_timeout`` s without one (the loop's supervisor then leaves RUNNING
+    for SAFE: :meth:`lowlevel.supervisor.Supervisor.position_check`); ``excess_deflection`` ε m (the
     contact statistic); ``spring_stiffness`` k̂ N/m, the leg stiffness learned in flight.
     """
 
@@ -218,13 +219,19 @@ class Estimator:
             wheel_speeds=self._wheel_speeds.copy(),
             foot_deflection=self._deflection,
             foot_velocity=self._deflection_rate,
-            position_valid=self._position_valid(t),
+            position_valid=self.position_valid(t),
             excess_deflection=self._excess,
             spring_stiffness=self.stiffness,
         )
 
-    def _position_valid(self, t: float) -> bool:
+    def position_valid(self, t: float) -> bool:
+        """Whether the position is valid at robot time ``t`` s: a mocap sample was fused, the last
+        one at most ``mocap_timeout`` s before ``t`` (the loop's supervisor acts on it)."""
         return self._position_init and (t - self._t_last_mocap) <= self.config.mocap_timeout
+
+    def mocap_age(self, t: float) -> float:
+        """Seconds from the last fused mocap sample to robot time ``t`` (inf before the first)."""
+        return t - self._t_last_mocap if self._position_init else math.inf
 
     def update(self, reading: SensorReadingLike, t: float, foot_force_n: float) -> Estimate:
         """Fold in one reading at robot time ``t`` (s); ``foot_force_n`` the cable force in effect (N).
@@ -268,7 +275,7 @@ class Estimator:
     def _learn_stiffness(self, t: float, foot_force_n: float) -> None:
         """One flight sample of the leg stiffness fit (module doc), if the foot is free and clear."""
         ell = self._deflection
-        if ell < STIFFNESS_MIN_DEFLECTION_M or not self._position_valid(t):
+        if ell < STIFFNESS_MIN_DEFLECTION_M or not self.position_valid(t):
             return
         if math.hypot(self._omega[0], self._omega[1]) > STIFFNESS_MAX_TILT_RATE:
             return

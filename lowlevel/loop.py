@@ -5,9 +5,12 @@ Per cycle (robot time ``t`` from the backend's clock):
 1. take the newest plan and the queued operator commands (handed over from
    other threads through :meth:`LowlevelLoop.submit_plan` / :meth:`command`);
 2. tick the supervisor (plan deadline, SAFE timeout) and feed it backend faults,
-   repeated sensor faults and limit violations (tilt beyond ``fault_tilt`` from the
+   repeated sensor faults, limit violations (tilt beyond ``fault_tilt`` from the
    controller's reference orientation: upright, or a flip's turn, see
-   :meth:`lowlevel.supervisor.Supervisor.check_tilt`);
+   :meth:`lowlevel.supervisor.Supervisor.check_tilt`) and whether the estimated
+   position is valid (:meth:`lowlevel.supervisor.Supervisor.position_check`: invalid
+   → SAFE); an accepted ``reset`` also clears the backend's fault latches
+   (``reset_faults``, when it has one) at the next cycle;
 3. read the sensors, run :class:`lowlevel.controller.LowlevelController` — tracking
    the plan in RUNNING, attitude hold without feed-forward in SAFE;
 4. write the command, or zero torque whenever the supervisor does not allow
@@ -77,6 +80,7 @@ class LowlevelLoop:
         self._sensor_fault_run = 0
         self._enabled = False
         self._released = False
+        self._reset_backend = False
         self.t = 0.0
         self.last: CycleResult | None = None
 
@@ -112,6 +116,8 @@ class LowlevelLoop:
             reason = f"{reason} (by {request.operator})"
         with self._lock:
             result: CommandResult = getattr(self.supervisor, verb)(self.t, reason)
+            if verb == "reset" and result.ok:
+                self._reset_backend = True  # on the loop's thread, at the next cycle
         return messages.CommandReply(ok=result.ok, error="" if result.ok else result.reason, state=result.state)
 
     def service_lost(self) -> None:
@@ -127,6 +133,12 @@ class LowlevelLoop:
             self.t = t
             plan, self._pending_plan = self._pending_plan, None
             sup = self.supervisor
+            if self._reset_backend:
+                self._reset_backend = False
+                reset_faults = getattr(self.backend, "reset_faults", None)
+                if reset_faults is not None:
+                    reset_faults()
+            self._check_position(t)
             if plan is not None:
                 self._take_plan(plan, t)
             for code, message in self.backend.poll_faults():
@@ -179,6 +191,14 @@ class LowlevelLoop:
         elif enabled != self._enabled:
             self.backend.set_enabled(enabled)
             self._enabled = enabled
+
+    def _check_position(self, t: float) -> None:
+        """Tell the supervisor, before the plan and the step, whether the estimated position is
+        valid at ``t`` (a mocap sample fused within ``mocap_timeout``; this cycle's sample counts
+        from the next): an invalid one takes RUNNING to SAFE and keeps a plan from starting it."""
+        estimator = self.controller.estimator
+        valid = estimator.position_valid(t)
+        self.supervisor.position_check(t, valid=valid, mocap_age_s=0.0 if valid else estimator.mocap_age(t))
 
     def _check_limits(self, command: Command, t: float) -> None:
         if command.info.fault is not None:

@@ -2,7 +2,7 @@
 
 States (the wire's ``LowlevelStatus.state``)::
 
-    IDLE ──arm──▶ ARMED ──fresh plan──▶ RUNNING ──plan stale / invalid, service lost──▶ SAFE
+    IDLE ──arm──▶ ARMED ──fresh plan──▶ RUNNING ──plan stale / invalid, service lost, position invalid──▶ SAFE
      ▲              │                      │                                           │
      └──disarm──────┴──────────────────────┴────────────── disarm, safe timeout ◀──────┘
      ▲
@@ -12,8 +12,17 @@ States (the wire's ``LowlevelStatus.state``)::
 - ``ARMED``: drives enabled, zero torque; the first fresh plan starts ``RUNNING``.
 - ``RUNNING``: tracking plans (feed-forward included).
 - ``SAFE``: the plan went stale (robot time past its deadline) or was invalid, or
-  the service's liveliness token vanished: attitude hold, no feed-forward; after
-  ``safe_timeout`` s in SAFE the supervisor disarms (→ ``IDLE``).
+  the service's liveliness token vanished, or the estimated position went invalid
+  (no mocap sample for the estimator's ``mocap_timeout``, :meth:`Supervisor.position_check`):
+  attitude hold, no feed-forward; after ``safe_timeout`` s in SAFE the supervisor
+  disarms (→ ``IDLE``).
+
+An invalid position is SAFE, not FAULT: the plan was computed from a position the robot no
+longer knows, so tracking it is wrong, but the attitude hold needs only the IMU and the
+drives are healthy. While the position is invalid a fresh plan neither starts RUNNING from
+ARMED nor resumes it from SAFE. A mocap that stays away is a FAULT on the hardware path: the
+canopen backend's ``mocap_lost`` (``canopen.mocap.fault_timeout``, longer than
+``mocap_timeout``), also when it never arrived after arming.
 - ``FAULT``: drive fault, sensor loss, limit exceeded or e-stop: quick stop,
   latched until an explicit ``reset`` (→ ``IDLE``; arming again is a separate
   command).
@@ -191,6 +200,7 @@ class Supervisor:
         self._history: deque[Transition] = deque(maxlen=self._config.max_transitions)
         self._pending: deque[Transition] = deque(maxlen=self._config.max_transitions)
         self._faults: deque[Fault] = deque(maxlen=self._config.max_faults)
+        self._position_valid = True
 
     # ------------------------------------------------------------------ queries
 
@@ -285,7 +295,8 @@ class Supervisor:
         Its effective deadline is ``min(deadline, plan_t + plan_deadline)``. A plan
         already stale on arrival changes nothing. A fresh plan extends the deadline
         (in ARMED / RUNNING / SAFE) and starts RUNNING from ARMED, or from SAFE when
-        ``auto_resume`` is set. Ignored in IDLE and FAULT.
+        ``auto_resume`` is set — unless the position is invalid (:meth:`position_check`).
+        Ignored in IDLE and FAULT.
         """
         if self._state in (IDLE, FAULT):
             return None
@@ -293,6 +304,8 @@ class Supervisor:
         if not (math.isfinite(effective) and t <= effective):
             return None
         self._plan_deadline = effective
+        if not self._position_valid:
+            return None
         if self._state == ARMED:
             return self._go(t, RUNNING, "fresh plan: tracking")
         if self._state == SAFE and self._config.auto_resume:
@@ -311,6 +324,16 @@ class Supervisor:
         if self._state != RUNNING:
             return None
         return self._go(t, SAFE, "service lost (liveliness)")
+
+    def position_check(self, t: float, *, valid: bool, mocap_age_s: float = math.inf) -> Transition | None:
+        """The estimated position's validity at ``t`` (the loop reports it every cycle; ``mocap_age_s``
+        s since the last mocap sample): invalid takes RUNNING → SAFE, and keeps a fresh plan from
+        starting or resuming RUNNING until it is valid again; otherwise nothing."""
+        self._position_valid = valid
+        if valid or self._state != RUNNING:
+            return None
+        age = f"for {1e3 * mocap_age_s:.0f} ms" if math.isfinite(mocap_age_s) else "yet"
+        return self._go(t, SAFE, f"position invalid: no mocap sample {age}")
 
     def fault(self, t: float, code: str, message: str = "") -> Transition | None:
         """A drive fault, sensor loss or exceeded limit: any state → FAULT (latched); always recorded."""

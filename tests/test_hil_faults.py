@@ -85,11 +85,18 @@ IMU_CASES = [case for case in CASES if case[0].kind.startswith("imu_")]
 
 class Rig:
     def __init__(
-        self, robot: Robot, plant: PlantProcess, tmp_path: Path, settings: dict[str, object], transport: str = "pty"
+        self,
+        robot: Robot,
+        plant: PlantProcess,
+        tmp_path: Path,
+        settings: dict[str, object],
+        transport: str = "pty",
+        *,
+        mocap: bool = True,
     ) -> None:
         self.mocap = MocapBuffer()
         self.plant = plant
-        plant.on_mocap = lambda p, lat, t: self.mocap.push(p, lat)
+        plant.on_mocap = (lambda p, lat, t: self.mocap.push(p, lat)) if mocap else None
         hil_config = load_hil_config(overrides=['hil.plant.stand="always"', f'hil.imu.transport="{transport}"'])
         info = plant.open(hil_config, imu_link=str(tmp_path / "imu"))  # tcp: info.imu_link is the socket:// URL
         options = {**RELAXED, **settings}
@@ -124,8 +131,8 @@ def plant_process() -> Iterator[PlantProcess]:
 def make_rig(robot: Robot, tmp_path: Path, plant_process: PlantProcess) -> Iterator[object]:
     rigs: list[Rig] = []
 
-    def make(settings: dict[str, object], transport: str = "pty") -> Rig:
-        rigs.append(Rig(robot, plant_process, tmp_path, settings, transport))
+    def make(settings: dict[str, object], transport: str = "pty", *, mocap: bool = True) -> Rig:
+        rigs.append(Rig(robot, plant_process, tmp_path, settings, transport, mocap=mocap))
         return rigs[-1]
 
     yield make
@@ -231,3 +238,43 @@ def test_inject_fault_over_zenoh(robot: Robot, tmp_path: Path) -> None:
             assert not messages.decode(bad_sample.payload.to_bytes(), messages.CommandReply).ok
         finally:
             process.close()
+
+
+def test_mocap_that_never_arrives_faults_after_arming_not_before(make_rig: object) -> None:
+    """No mocap sample ever (the plant's mocap unplugged): disarmed that is not a fault (on the stand
+    mocap may come up late), but ``mocap.fault_timeout`` after arming it is ``mocap_lost``, as a
+    mocap that stops is."""
+    timeout = 0.25
+    rig: Rig = make_rig({"mocap.fault_timeout": timeout}, mocap=False)  # type: ignore[operator]
+    rig.loop.autostart = False
+    rig.loop.start()
+    assert rig.run_until(lambda: rig.loop.t > 4.0 * timeout)
+    assert rig.loop.supervisor.state == "IDLE" and rig.loop.supervisor.faults == ()
+    assert rig.loop.command("arm").ok
+    assert rig.run_until(lambda: rig.loop.supervisor.state == FAULT), "no FAULT after arming without mocap"
+    first = rig.loop.supervisor.faults[0]
+    assert first.code == "mocap_lost" and "since the drives were enabled" in first.message, first
+    assert rig.mocap.received == 0
+
+
+def test_a_bus_off_after_a_reset_faults_again(make_rig: object) -> None:
+    """The CAN error flag is cleared by ``reset``: error frame → FAULT ``bus_off``; reset; a second
+    error frame → FAULT ``bus_off`` again (not swallowed by the first one's latch)."""
+    rig: Rig = make_rig({})  # type: ignore[operator]
+    rig.loop.start()
+    assert rig.run_until(lambda: _armed(rig))
+    assert rig.plant.inject(FaultSpec(kind="bus_off", duration=0.3))
+    assert rig.run_until(lambda: rig.loop.supervisor.state == FAULT)
+    assert rig.loop.supervisor.faults[0].code == "bus_off", rig.loop.supervisor.faults
+    rig.plant.clear_faults()
+    settle = time.monotonic() + 1.0  # the drives' own reaction (EMCYs, FAULT states) comes and goes
+    rig.run_until(lambda: time.monotonic() > settle)
+    assert rig.loop.command("reset").ok
+    settle = time.monotonic() + 0.5
+    rig.run_until(lambda: time.monotonic() > settle)
+    assert rig.loop.supervisor.state == "IDLE", rig.loop.supervisor.faults
+    t_reset = rig.loop.t
+    assert rig.plant.inject(FaultSpec(kind="bus_off", duration=0.3))
+    assert rig.run_until(lambda: rig.loop.supervisor.state == FAULT), "the second bus-off was not reported"
+    after = [f for f in rig.loop.supervisor.faults if f.t > t_reset]
+    assert after and after[0].code == "bus_off", rig.loop.supervisor.faults

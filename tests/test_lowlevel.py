@@ -18,12 +18,15 @@ from core.errors import ConfigError
 from core.params import Robot
 from core.trajectory import FLIP_DURATION_S
 from lowlevel.attitude import limit_wheel_speed, saturate_keep_direction, wheel_torques_to_body_torque
+from lowlevel.backends.twin import TwinBackend
 from lowlevel.config import EstimatorConfig, FootConfig, LowlevelConfig, load_lowlevel_config
 from lowlevel.controller import LowlevelController
 from lowlevel.errors import LowlevelError, PlanError
 from lowlevel.estimator import Estimator
 from lowlevel.foot import FootController, smoothstep
+from lowlevel.loop import LowlevelLoop
 from lowlevel.plan_tracker import PlanTracker
+from lowlevel.supervisor import ARMED, RUNNING, SAFE, SupervisorConfig
 from sim.sensors import SensorConfig, SensorReading
 from sim.twin import Twin
 
@@ -532,3 +535,39 @@ def test_lowlevel_alone_hops_for_ten_seconds(profile: str, robot: Robot, robot_h
     assert run.min_height > 0.15 and run.max_tilt_deg < 60.0
     assert run.apex_mean > 0.42  # clearly airborne: the foot leaves the floor above 0.38 m
     assert run.apex_std < 0.02  # roughly steady
+
+
+def _run_until(loop: LowlevelLoop, t_end: float) -> list[str]:
+    """Cycle to robot time ``t_end`` s, handing over a fresh plan every cycle; the states seen."""
+    states = []
+    while loop.t < t_end:
+        loop.submit_plan(make_plan(loop.t, n=10, dt=0.01, deadline=loop.t + 0.03))
+        states.append(loop.cycle().state)
+    return states
+
+
+def test_an_invalid_position_is_never_tracked(robot: Robot, config: LowlevelConfig) -> None:
+    """The estimator's ``position_valid`` is acted on (the supervisor's documented reaction): over
+    the twin with one mocap sample a second (at t = 1, 2 s; each valid for ``mocap_timeout``) and a
+    fresh plan every cycle, the armed loop does not start tracking before the first sample, tracks
+    after it, goes SAFE (attitude hold) once ``mocap_timeout`` passed without one and does not
+    resume (auto-resume on) until the next sample."""
+    timeout = config.estimator.mocap_timeout
+    backend = TwinBackend(robot, sensors=SensorConfig(mocap_rate_hz=1.0), realtime=False)
+    supervisor = SupervisorConfig(safe_timeout=60.0, auto_resume=True)
+    loop = LowlevelLoop(robot, config, backend, supervisor_config=supervisor, autostart=True)
+    loop.start()
+    try:
+        assert set(_run_until(loop, 1.0 - timeout)) == {ARMED}  # no position yet: the plans wait
+        _run_until(loop, 1.0 + 0.5 * timeout)
+        assert loop.supervisor.state == RUNNING and loop.controller.estimate.position_valid
+        states = _run_until(loop, 2.0 - 0.1 * timeout)
+        assert loop.supervisor.state == SAFE and not loop.controller.estimate.position_valid
+        assert loop.supervisor.reason.startswith("position invalid: no mocap sample for")
+        assert RUNNING not in states[states.index(SAFE) :]  # fresh plans, but no resume without a position
+        assert loop.last is not None and loop.last.command.info.mode == "hold"
+        _run_until(loop, 2.0 + 0.5 * timeout)
+        assert loop.supervisor.state == RUNNING, loop.supervisor.reason  # the sample at 2 s: resumed
+        assert loop.supervisor.faults == ()
+    finally:
+        backend.close()

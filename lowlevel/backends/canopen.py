@@ -30,11 +30,15 @@ TPDO3 3/10 × 79–95 ≈ 24–29 → 767–924 bits: **38–46 % at 500 Hz, 77�
 handles what arrived (EMCY → fault ``emcy_0x8311`` "node 2 over-current", heartbeats, error
 frames → ``bus_off`` / ``can_error``), sends SYNC, collects the TPDO1s until
 ``tpdo_timeout_ms`` (a drive missing ``missed_cycles_fault`` cycles in a row → ``tpdo_timeout``),
-polls the VN-100 (none for ``imu.timeout`` → ``imu_lost``) and the mocap source;
+polls the VN-100 (none for ``imu.timeout`` → ``imu_lost``) and the mocap source (none for
+``mocap.fault_timeout`` since the last sample, or since the drives were enabled → ``mocap_lost``;
+before arming a mocap not yet up is a warning);
 :meth:`~CanopenBackend.write` sends the RPDOs (applied by the drives at the next SYNC). While
 enabled, a drive not reporting OPERATION ENABLED → ``drive_state``; a drive heartbeat missing
 for ``drive_heartbeat_timeout_ms`` → ``heartbeat_lost``; a heartbeat not OPERATIONAL →
-``nmt_state``. Each fault is reported once per occurrence through :meth:`poll_faults`.
+``nmt_state``. Each fault is reported once per occurrence through :meth:`poll_faults`;
+:meth:`~CanopenBackend.reset_faults` (the operator's ``reset``) clears those latches, so a
+condition still present (a bus still off, an IMU still silent) is reported again.
 
 **Enable / disable**: :meth:`set_enabled` (True) runs the CiA 402 bring-up on the PDO channel
 (fault reset 0x00 → 0x80 if needed, then 0x06 → 0x07 → 0x0F, one SYNC per step, each drive
@@ -382,7 +386,9 @@ class CanopenBackend:
         self._imu_t: float | None = None
         self._imu_fault = False
         self._mocap_t_last: float | None = None
+        self._mocap_armed_t: float | None = None
         self._mocap_fault = False
+        self._mocap_warned = False
         self._mocap_reading: tuple[FloatArray, float] | None = None
         self._bus_error = False
         self._closed = False
@@ -813,6 +819,7 @@ class CanopenBackend:
         drive.hb_state = state
 
     def _on_error_frame(self, msg: can.Message) -> None:
+        """An error frame: fault ``bus_off`` / ``can_error``, once until :meth:`reset_faults`."""
         if self._bus_error:
             return
         self._bus_error = True
@@ -820,6 +827,20 @@ class CanopenBackend:
             self._fault("bus_off", "CAN controller bus-off (error frame)")
         else:
             self._fault("can_error", f"CAN error frame class 0x{msg.arbitration_id:X}")
+
+    def reset_faults(self) -> None:
+        """The operator reset the faults (``cmd/reset``): clear every once-per-occurrence latch.
+
+        The CAN error flag (a later error frame or failed send is reported again), the IMU and
+        mocap loss flags and each drive's heartbeat and TPDO flags: a condition that is still
+        present after the reset is reported again at the next check, so a reset never hides it.
+        """
+        self._bus_error = False
+        self._imu_fault = False
+        self._mocap_fault = False
+        for drive in self.drives:
+            drive.hb_fault = False
+            drive.tpdo_fault = False
 
     def _poll_imu(self) -> None:
         assert self._imu is not None
@@ -844,6 +865,13 @@ class CanopenBackend:
             self._fault("imu_lost", f"no VN-100 packet for {1e3 * (self._t - self._imu_t):.0f} ms")
 
     def _poll_mocap(self) -> None:
+        """Take the newest mocap sample; fault ``mocap_lost`` after ``mocap.fault_timeout`` s without one.
+
+        The gap is counted from the last sample or, when the drives were enabled later, from
+        that enable: a mocap that stops faults, and so does one that never arrived after arming
+        (the loop must not run on a position it never had). Before arming, a mocap that has not
+        come up yet (on the stand it may start late) is only a warning, once.
+        """
         self._mocap_reading = None
         if self.mocap is None:
             return
@@ -856,10 +884,27 @@ class CanopenBackend:
             self._mocap_fault = False
             return
         timeout = self.config.mocap.fault_timeout
-        if timeout > 0.0 and self._mocap_t_last is not None and not self._mocap_fault:
-            if self._t - self._mocap_t_last > timeout:
+        if timeout <= 0.0 or self._mocap_fault:
+            return
+        armed_t = self._mocap_armed_t if self._enabled else None
+        last = self._mocap_t_last
+        if armed_t is not None and (last is None or armed_t > last):
+            if self._t - armed_t > timeout:
                 self._mocap_fault = True
-                self._fault("mocap_lost", f"no mocap sample for {1e3 * (self._t - self._mocap_t_last):.0f} ms")
+                gap_ms = 1e3 * (self._t - armed_t)
+                self._fault("mocap_lost", f"no mocap sample since the drives were enabled {gap_ms:.0f} ms ago")
+        elif last is not None:
+            if self._t - last > timeout:
+                self._mocap_fault = True
+                self._fault("mocap_lost", f"no mocap sample for {1e3 * (self._t - last):.0f} ms")
+        elif self._t > timeout and not self._mocap_warned:
+            self._mocap_warned = True
+            _LOG.warning(
+                "no mocap sample yet after %.0f ms (disarmed: not a fault; arming without one faults mocap_lost "
+                "after %.0f ms)",
+                1e3 * self._t,
+                1e3 * timeout,
+            )
 
     def _check_health(self) -> None:
         now = self._bus_time()
@@ -973,6 +1018,7 @@ class CanopenBackend:
                 d.controlword == CW_ENABLE_OPERATION for d in self.drives
             ):
                 self._enabled = True
+                self._mocap_armed_t = self._t
                 return
             if self._bus_time() > deadline:
                 stuck = ", ".join(
