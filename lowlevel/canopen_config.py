@@ -82,7 +82,9 @@ class ImuConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
 
     path: Annotated[str, msgspec.Meta(min_length=1)] = "/tmp/archer-imu"
     baudrate: Annotated[int, msgspec.Meta(gt=0)] = 921600
-    timeout: Positive = 0.02
+    # ≤ 1 s: the attitude loop runs on the last orientation until then, and a second of a
+    # stale one is a fall; 1 s still lets the parser resynchronise after a burst of garbage.
+    timeout: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.02
     wait: Positive = 10.0
 
     def __post_init__(self) -> None:
@@ -92,10 +94,13 @@ class ImuConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
 
 class MocapConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     """Motion capture: ``source`` "zenoh" (the ``mocap`` topic) or "none"; ``fault_timeout`` s
-    without a sample (once one was seen) → fault ``mocap_lost`` (0 disables the check)."""
+    without a sample (since the last one, or since the drives were enabled) → fault
+    ``mocap_lost`` (0 disables the check)."""
 
     source: Literal["zenoh", "none"] = "zenoh"
-    fault_timeout: Annotated[float, msgspec.Meta(ge=0.0)] = 0.25
+    # ≤ 1 s: the position is extrapolated ballistically meanwhile (g t²/2 ≈ 5 m of error at 1 s
+    # in free fall), longer is not a position at all.
+    fault_timeout: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.25
 
 
 class CanopenConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
@@ -120,11 +125,19 @@ class CanopenConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     master_node_id: NodeId = 127
     master_heartbeat_ms: Millis = 20
     drive_heartbeat_ms: Millis = 50
-    consumer_timeout_ms: Millis = 100
-    drive_heartbeat_timeout_ms: Millis = 150
+    # ≤ 500 ms: a dead or hung master leaves the drives on their last torque this long (at the
+    # hardware 1.5 N·m a wheel reaches its speed limit well within it); 500 ms is still ≥ 7× the
+    # 30–70 ms scheduling stalls of a loaded host.
+    consumer_timeout_ms: Annotated[int, msgspec.Meta(ge=1, le=500)] = 100
+    # ≤ 1000 ms: a drive that died unnoticed longer than a hop's flight leaves the loop
+    # commanding a wheel that does not turn; the drive's own consumer covers the master side.
+    drive_heartbeat_timeout_ms: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 150
     abort_connection_option: Annotated[int, msgspec.Meta(ge=1, le=3)] = 1
+    # Below the cycle period (checked with rate_hz in __post_init__): the wait must end before
+    # the next SYNC is due.
     tpdo_timeout_ms: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 1.5
-    missed_cycles_fault: Annotated[int, msgspec.Meta(ge=1)] = 25
+    # ≤ 500 cycles (1 s at 500 Hz): longer, the loop controls a wheel whose feedback is gone.
+    missed_cycles_fault: Annotated[int, msgspec.Meta(ge=1, le=500)] = 25
     enable_timeout: Positive = 0.5
     sdo_timeout: Positive = 0.3
     boot_timeout: Positive = 3.0
@@ -154,7 +167,10 @@ class CanopenConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
         if self.drive_heartbeat_timeout_ms <= self.drive_heartbeat_ms:
             raise ValueError("drive_heartbeat_timeout_ms must exceed drive_heartbeat_ms")
         if self.tpdo_timeout_ms * 1e-3 >= 1.0 / self.rate_hz:
-            raise ValueError(f"tpdo_timeout_ms {self.tpdo_timeout_ms} must be shorter than the cycle")
+            raise ValueError(
+                f"tpdo_timeout_ms {self.tpdo_timeout_ms} must be shorter than the cycle"
+                f" ({1e3 / self.rate_hz:g} ms at rate_hz {self.rate_hz:g})"
+            )
 
     @property
     def period_s(self) -> float:

@@ -84,7 +84,9 @@ class EstimatorConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     mocap_beta: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.1
     mocap_period: Positive = 1.0 / 120.0
     mocap_latency: NonNegative = 0.0
-    mocap_timeout: Positive = 0.1
+    # ≤ 0.5 s: the position is propagated without mocap meanwhile (≈ 1.2 m of free-fall error at
+    # 0.5 s); beyond that the supervisor would let the robot track plans made from a guess.
+    mocap_timeout: Annotated[float, msgspec.Meta(gt=0.0, le=0.5)] = 0.1
     stance_velocity_tau: NonNegative = 0.01
     history: Positive = 0.2
 
@@ -108,8 +110,12 @@ class LowlevelConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
 
     rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=5000.0)] = 1000.0
     state_decimation: Annotated[int, msgspec.Meta(ge=1)] = 5
-    plan_deadline: Positive = 0.03
-    safe_timeout: Positive = 1.0
+    # ≤ 0.2 s: older, a plan starts from a state more than half a hop's flight away (a flight is
+    # ≈ 0.3 s); the lowlevel would track a trajectory for a robot that is elsewhere.
+    plan_deadline: Annotated[float, msgspec.Meta(gt=0.0, le=0.2)] = 0.03
+    # ≤ 10 s: in SAFE the attitude hold has no position control and the robot drifts; ten
+    # seconds is ample for a service restart, after that it must disarm.
+    safe_timeout: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 1.0
     overrun_factor: Annotated[float, msgspec.Meta(gt=1.0)] = 1.5
     stats_window: Annotated[int, msgspec.Meta(ge=10)] = 5000
     attitude: AttitudeConfig = AttitudeConfig()

@@ -208,7 +208,7 @@ def test_attach_taps_a_canopen_network_on_a_virtual_bus() -> None:
 
 # --------------------------------------------------------------------------- the backend over the bus
 
-RELAXED = {"consumer_timeout_ms": 2000, "drive_heartbeat_timeout_ms": 5000, "enable_timeout": 5.0}
+RELAXED = {"consumer_timeout_ms": 500, "drive_heartbeat_timeout_ms": 1000, "enable_timeout": 5.0}
 
 
 @pytest.fixture

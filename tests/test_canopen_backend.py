@@ -27,6 +27,7 @@ import can
 import numpy as np
 import pytest
 
+from core.errors import ConfigError
 from core.params import Robot
 from hil.config import load_hil_config
 from hil.drive import DriveConfig, drive_configs
@@ -52,7 +53,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 #: Detectors not under test, relaxed so a loaded machine does not trip them (the kill test and
 #: tests/test_hil_faults.py exercise them at their configured values).
-RELAXED = {"consumer_timeout_ms": 2000, "drive_heartbeat_timeout_ms": 5000, "enable_timeout": 5.0}
+RELAXED = {"consumer_timeout_ms": 500, "drive_heartbeat_timeout_ms": 1000, "enable_timeout": 5.0}
 
 
 def canopen_config(plant: PlantProcess, **extra: object) -> CanopenConfig:
@@ -270,9 +271,10 @@ def test_killed_lowlevel_stops_every_drive_through_the_heartbeat_consumer(plant:
     text = re.sub(r"^port = \d+", f"port = {plant.port}", text, flags=re.M)
     text = re.sub(r'^path = ".*"', f'path = "{plant.imu_link}"', text, flags=re.M)
     text = text.replace('source = "zenoh"', 'source = "none"')
-    for key in ("drive_heartbeat_timeout_ms", "missed_cycles_fault"):  # the master's detectors: not under test
-        text = re.sub(rf"^{key} = \d+", f"{key} = 5000", text, flags=re.M)
-    text = re.sub(r"^timeout = [\d.]+", "timeout = 5.0", text, flags=re.M)
+    # The master's detectors are not under test: each at its configuration bound.
+    for key, bound in (("drive_heartbeat_timeout_ms", 1000), ("missed_cycles_fault", 500)):
+        text = re.sub(rf"^{key} = \d+", f"{key} = {bound}", text, flags=re.M)
+    text = re.sub(r"^timeout = [\d.]+", "timeout = 1.0", text, flags=re.M)
     canopen_toml.write_text(text)
     zenoh_cfg = tmp_path / "zenoh.json5"
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -341,3 +343,24 @@ def test_killed_lowlevel_stops_every_drive_through_the_heartbeat_consumer(plant:
         f"(requirement 150 ms); in drive time {[round(1e3 * (e.detected - e.last), 1) for e in expiries]} ms "
         "after the last heartbeat consumed"
     )
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        ("consumer_timeout_ms", 501),
+        ("drive_heartbeat_timeout_ms", 1001),
+        ("missed_cycles_fault", 501),
+        ("imu.timeout", 1.5),
+        ("mocap.fault_timeout", 2.0),
+    ],
+)
+def test_a_safety_timeout_beyond_its_bound_is_rejected_naming_the_key(key: str, value: float) -> None:
+    """Each safety timeout of the canopen backend has an upper bound; the error names the key."""
+    with pytest.raises(ConfigError, match=rf"\$\.canopen\.{re.escape(key)}`"):
+        load_canopen_config(overrides=[f"canopen.{key}={value}"])
+
+
+def test_a_tpdo_wait_past_the_cycle_is_rejected_naming_the_key() -> None:
+    with pytest.raises(ConfigError, match=r"tpdo_timeout_ms 2\.0 must be shorter than the cycle \(2 ms"):
+        load_canopen_config(overrides=["canopen.tpdo_timeout_ms=2.0"])

@@ -31,12 +31,12 @@ from lowlevel.loop import LowlevelLoop
 from lowlevel.supervisor import ARMED, FAULT, SupervisorConfig
 
 DEADLINE = 10.0  # s: bound on waiting for an asynchronous reaction (never asserted as a time)
-RELAXED = {
-    "missed_cycles_fault": 5000,
-    "drive_heartbeat_timeout_ms": 5000,
-    "imu.timeout": 5.0,
+RELAXED = {  # each at its configuration bound (lowlevel/canopen_config.py)
+    "missed_cycles_fault": 500,
+    "drive_heartbeat_timeout_ms": 1000,
+    "imu.timeout": 1.0,
     "mocap.fault_timeout": 0.0,
-    "consumer_timeout_ms": 2000,
+    "consumer_timeout_ms": 500,
 }
 
 #: A tolerated disturbance is checked with its detector on, at a threshold that a scheduling stall

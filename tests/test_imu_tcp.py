@@ -251,7 +251,7 @@ def plant_process() -> Iterator[PlantProcess]:
 def backend_on(plant: PlantProcess, robot: Robot, path: str, **extra: object) -> CanopenBackend:
     """A canopen backend on ``plant``'s bus reading the VN-100 at ``path``, detectors not under test relaxed."""
     overrides = [f"canopen.bus.port={plant.port}", f'canopen.imu.path="{path}"', 'canopen.mocap.source="none"']
-    settings = {"consumer_timeout_ms": 2000, "drive_heartbeat_timeout_ms": 5000, "imu.timeout": 5.0, **extra}
+    settings = {"consumer_timeout_ms": 500, "drive_heartbeat_timeout_ms": 1000, "imu.timeout": 1.0, **extra}
     overrides += [f"canopen.{k}={v}" for k, v in settings.items()]
     return CanopenBackend(robot, config=load_canopen_config(overrides=overrides))
 

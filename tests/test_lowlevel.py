@@ -7,6 +7,7 @@ here to judge it (that is what these tests are for).
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, replace
 
 import msgspec
@@ -571,3 +572,13 @@ def test_an_invalid_position_is_never_tracked(robot: Robot, config: LowlevelConf
         assert loop.supervisor.faults == ()
     finally:
         backend.close()
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [("plan_deadline", 0.25), ("safe_timeout", 11.0), ("estimator.mocap_timeout", 0.6)],
+)
+def test_a_safety_timeout_beyond_its_bound_is_rejected_naming_the_key(key: str, value: float) -> None:
+    """The supervisor's and the estimator's timeouts have upper bounds; the error names the key."""
+    with pytest.raises(ConfigError, match=rf"\$\.lowlevel\.{re.escape(key)}`"):
+        load_lowlevel_config(overrides=[f"lowlevel.{key}={value}"])

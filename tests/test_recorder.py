@@ -580,8 +580,8 @@ def test_canopen_lowlevel_can_frames_recorded_and_exported_to_candump(
     with PlantProcess() as plant:
         plant.open(load_hil_config(overrides=['hil.plant.stand="always"']), imu_link=str(tmp_path / "imu"))
         overrides = [f"canopen.bus.port={plant.port}", f"canopen.imu.path={plant.imu_link}"]
-        overrides += ['canopen.mocap.source="none"', "canopen.consumer_timeout_ms=2000"]
-        overrides += ["canopen.drive_heartbeat_timeout_ms=5000", "canopen.missed_cycles_fault=5000"]
+        overrides += ['canopen.mocap.source="none"', "canopen.consumer_timeout_ms=500"]
+        overrides += ["canopen.drive_heartbeat_timeout_ms=1000", "canopen.missed_cycles_fault=500"]
         backend = CanopenBackend(robot, config=load_canopen_config(overrides=overrides))
         with open_session(endpoint=endpoint) as rec_session, open_session(endpoint=endpoint) as node_session:
             rec = Recorder(rec_session, RecorderOptions(robot_id=robot_id, sessions_dir=tmp_path, publish_status=False))
