@@ -1,4 +1,8 @@
-"""``archer lowlevel --backend twin|canopen``: the real-time loop as a Zenoh process."""
+"""``archer lowlevel --backend twin|canopen``: the real-time loop as a Zenoh process.
+
+It refuses to start (before the backend starts) when a lowlevel or a replay is already alive
+under its robot id (:mod:`deploy.stack_guard`).
+"""
 
 from __future__ import annotations
 
@@ -8,6 +12,7 @@ import logging
 from core.params import load_robot
 from deploy import zenoh_session
 from deploy.commands.common import add_process_arguments
+from deploy.stack_guard import RobotIdInUseError, ensure_robot_id_free
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -59,6 +64,11 @@ def run(args: argparse.Namespace) -> int:
         autostart=args.autostart,
     )
     with zenoh_session.open_session(args.zenoh_config) as session:
+        try:  # before this process's token and before the backend starts (node.run commissions the drives)
+            ensure_robot_id_free(session, args.robot, ("lowlevel",))
+        except RobotIdInUseError:
+            backend.close()  # the canopen backend's mocap session
+            raise
         node = LowlevelNode(loop, session, robot_id=args.robot)
         install_signal_handlers(node)
         print(f"lowlevel: backend {backend.name}, robot {args.robot}, {config.rate_hz:.0f} Hz", flush=True)

@@ -1,4 +1,8 @@
-"""``archer service``: the long-running MPC service on Zenoh."""
+"""``archer service``: the long-running MPC service on Zenoh.
+
+It refuses to start when a service or a replay is already alive under its robot id
+(:mod:`deploy.stack_guard`).
+"""
 
 from __future__ import annotations
 
@@ -9,6 +13,7 @@ from typing import Any
 
 from deploy import zenoh_session
 from deploy.commands.common import add_process_arguments
+from deploy.stack_guard import ensure_robot_id_free
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
     config = load_mpc_config(overrides=mpc_overrides)
     settings = load_service_settings(overrides=service_overrides)
     with zenoh_session.open_session(args.zenoh_config) as session:
+        ensure_robot_id_free(session, args.robot, ("service",))  # before this process's own token
         node = ServiceNode(robot, config, settings, session, robot_id=args.robot)
 
         def handler(signum: int, frame: Any) -> None:

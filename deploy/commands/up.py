@@ -196,6 +196,7 @@ def run(args: argparse.Namespace) -> int:
         overrides=tuple(args.overrides),
     )
     check_commands(specs, profile_path.stem)
+    _ensure_robot_id_free(specs, args.robot, args.zenoh_config)  # before any child starts
     url = dashboard_url(next((command for spec, command in specs if spec.name == DASHBOARD), ()))
     children = [_with_dashboard_probe(spec) if spec.name == DASHBOARD else spec for spec, _ in specs]
     stop = StopPolicy(profile.stop.grace, profile.stop.term_timeout, profile.stop.kill_timeout)
@@ -216,6 +217,19 @@ def run(args: argparse.Namespace) -> int:
     print(summary.format(), flush=True)
     manager.say(summary.reason)
     return summary.exit_code
+
+
+def _ensure_robot_id_free(specs: Sequence[tuple[ProcessSpec, tuple[str, ...]]], robot: str, zenoh: str | None) -> None:
+    """Refuse when a process this profile starts (by its archer subcommand) is already alive under
+    ``robot`` on the mesh (:mod:`deploy.stack_guard`); a profile of ``argv`` programs only is not checked."""
+    from deploy.stack_guard import ensure_robot_id_free
+    from deploy.zenoh_session import open_session
+
+    starting = {command[0] for _, command in specs if command}
+    if not starting:
+        return
+    with open_session(zenoh) as session:
+        ensure_robot_id_free(session, robot, starting, what="archer up")
 
 
 # --------------------------------------------------------------------------- profile
