@@ -81,10 +81,18 @@ def test_idle_and_armed_command_no_torque_and_hold_the_robot(robot: Robot) -> No
     assert loop.backend.truth().position[2] == pytest.approx(z0, abs=1e-9)  # still on its stand
 
 
+def _until_positioned(loop: LowlevelLoop) -> None:
+    """Cycle until the estimator has a position (the twin's first mocap sample, 120 Hz): before it
+    the supervisor lets no plan start RUNNING."""
+    while not loop.controller.estimator.position_valid(loop.t):
+        assert loop.t < 0.1, "no mocap sample in 0.1 s of robot time"
+        loop.cycle()
+
+
 def test_fresh_plan_runs_then_stale_plan_goes_safe_then_idle(robot: Robot) -> None:
     loop = _loop(robot, autostart=True)
     loop.start()
-    loop.cycle()
+    _until_positioned(loop)
     loop.submit_plan(_plan_at(loop, loop.t))
     result = loop.cycle()
     assert result.state == "RUNNING"
@@ -100,7 +108,7 @@ def test_fresh_plan_runs_then_stale_plan_goes_safe_then_idle(robot: Robot) -> No
 def test_flagged_plan_never_runs(robot: Robot) -> None:
     loop = _loop(robot, autostart=True)
     loop.start()
-    loop.cycle()
+    _until_positioned(loop)
     loop.submit_plan(_plan_at(loop, loop.t, flagged=True))
     assert loop.cycle().state == "ARMED"
 
