@@ -56,6 +56,38 @@ TRAJECTORY_HEIGHT_MAX_M = 5.0
 UINT16_MAX = 0xFFFF
 #: Largest 32-bit value (injected fault codes).
 UINT32_MAX = 0xFFFF_FFFF
+#: Largest counter or sequence number (a signed 64-bit integer: what C and numpy readers hold).
+COUNTER_MAX = 2**63 - 1
+
+#: Largest MPC horizon N (intervals) a plan may carry; the service's ``mpc.horizon`` is bounded by it.
+#: Impacts fall on node boundaries (``service.schedule``), so a plan always has N + 1 knots.
+PLAN_HORIZON_MAX = 200
+#: Largest number of knots of a :class:`Plan` (N + 1).
+PLAN_KNOTS_MAX = PLAN_HORIZON_MAX + 1
+
+#: Bytes of the longest JSON a float encodes to (``-1.2345678901234567e-308``, 24) plus a separator, with room.
+FLOAT_JSON_BYTES_MAX = 32
+#: Bytes one character of a string takes at worst in msgspec's JSON (a control character as ``\u00XX``).
+CHAR_JSON_BYTES_MAX = 6
+#: Bytes of a message's envelope and field names, with room.
+ENVELOPE_JSON_BYTES_MAX = 1024
+
+#: Longest name-like string (a fault code, a drive state, a backend, a channel, a source, a status word), chars.
+NAME_MAX = 128
+#: Longest free-text string (a reason, a fault message, an error, a status line), chars.
+TEXT_MAX = 1024
+#: Longest file path or token, chars.
+PATH_MAX = 4096
+#: Most entries of a small name → value map (``params``, ``stages_ms``, ``detail``).
+ENTRIES_MAX = 64
+#: Longest Zenoh key a message names (a :class:`RecorderStatus` count's key), chars.
+KEY_MAX = 256
+#: Most wire keys a :class:`RecorderStatus` counts.
+RECORDER_KEYS_MAX = 64
+#: Most faults a :class:`LowlevelStatus` carries (the supervisor keeps at most this many).
+FAULTS_MAX = 32
+#: Most drives a :class:`LowlevelStatus` carries (one per CANopen node id).
+DRIVES_MAX = 127
 
 #: Supervisor states of the lowlevel process, in order of the nominal sequence.
 SUPERVISOR_STATES = ("IDLE", "ARMED", "RUNNING", "SAFE", "FAULT")
@@ -71,7 +103,7 @@ Mode = Literal["flight", "ground"]
 TrajectoryKind = Literal["hold", "square", "lissajous", "flip"]
 FlipAxis = Literal["roll", "pitch"]
 
-NonNegInt = Annotated[int, msgspec.Meta(ge=0)]
+NonNegInt = Annotated[int, msgspec.Meta(ge=0, le=COUNTER_MAX)]
 NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
 Coord = Annotated[float, msgspec.Meta(ge=-POSITION_LIMIT_M, le=POSITION_LIMIT_M)]
 Vec2 = tuple[float, float]
@@ -201,7 +233,7 @@ class Message(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True)
     def __post_init__(self) -> None:
         if self.schema != SCHEMA_VERSION:
             raise _fail("$.schema", f"wire schema version {self.schema!r} is not supported (expected {SCHEMA_VERSION})")
-        _int_range("$.seq", self.seq, 0)
+        _int_range("$.seq", self.seq, 0, COUNTER_MAX)
         _finite("$.t", self.t)
 
 
@@ -252,7 +284,7 @@ class Truth(_Kinematics, kw_only=True, frozen=True, forbid_unknown_fields=True):
 
 
 class Plan(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
-    """The MPC's horizon (topic ``plan``), N intervals / N+1 knots.
+    """The MPC's horizon (topic ``plan``), N intervals / N+1 knots (1 <= N <= :data:`PLAN_HORIZON_MAX`).
 
     ``t`` is the robot time of the state the plan was computed from,
     ``state_seq`` that state's ``seq``. Per knot (N+1 rows): ``times`` absolute
@@ -266,13 +298,13 @@ class Plan(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
     """
 
     state_seq: NonNegInt = 0
-    times: tuple[float, ...]
-    modes: tuple[Mode, ...]
-    positions: tuple[Position3, ...]
-    quats_wxyz: tuple[Quat, ...]
-    velocities: tuple[Vec3, ...]
-    angular_velocities_body: tuple[Vec3, ...]
-    inputs: tuple[Vec3, ...]
+    times: Annotated[tuple[float, ...], msgspec.Meta(max_length=PLAN_KNOTS_MAX)]
+    modes: Annotated[tuple[Mode, ...], msgspec.Meta(max_length=PLAN_KNOTS_MAX)]
+    positions: Annotated[tuple[Position3, ...], msgspec.Meta(max_length=PLAN_KNOTS_MAX)]
+    quats_wxyz: Annotated[tuple[Quat, ...], msgspec.Meta(max_length=PLAN_KNOTS_MAX)]
+    velocities: Annotated[tuple[Vec3, ...], msgspec.Meta(max_length=PLAN_KNOTS_MAX)]
+    angular_velocities_body: Annotated[tuple[Vec3, ...], msgspec.Meta(max_length=PLAN_KNOTS_MAX)]
+    inputs: Annotated[tuple[Vec3, ...], msgspec.Meta(max_length=PLAN_HORIZON_MAX)]
     status: str
     flagged: bool = False
     deadline: float
@@ -286,8 +318,8 @@ class Plan(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
         super().__post_init__()
         _int_range("$.state_seq", self.state_seq, 0)
         knots = len(self.times)
-        if knots < 2:
-            raise _fail("$.times", f"must have at least 2 knots (N >= 1), got {knots}")
+        if not 2 <= knots <= PLAN_KNOTS_MAX:
+            raise _fail("$.times", f"must have 2 to {PLAN_KNOTS_MAX} knots (1 <= N <= {PLAN_HORIZON_MAX}), got {knots}")
         _vec("$.times", self.times, knots)
         for i in range(1, knots):
             if not self.times[i] > self.times[i - 1]:
@@ -720,13 +752,13 @@ class RecorderStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     recording: bool
     path: str = ""
     error: str = ""
-    received: int = 0
-    written: int = 0
-    decode_errors: int = 0
-    unrecorded: int = 0
-    dropped: int = 0
-    counts: dict[str, int] = {}
-    errors: dict[str, int] = {}
+    received: NonNegInt = 0
+    written: NonNegInt = 0
+    decode_errors: NonNegInt = 0
+    unrecorded: NonNegInt = 0
+    dropped: NonNegInt = 0
+    counts: dict[str, NonNegInt] = {}
+    errors: dict[str, NonNegInt] = {}
     started_utc: str = ""
 
 
@@ -772,6 +804,70 @@ NESTED_TYPES: Mapping[str, type[WireStruct]] = MappingProxyType(
 )
 
 
+def _text_bytes(chars: int) -> int:
+    """Bytes of a JSON string of ``chars`` characters at worst, with its quotes and a separator."""
+    return 3 + chars * CHAR_JSON_BYTES_MAX
+
+
+def _map_bytes(entries: int, value_bytes: int, key_chars: int = NAME_MAX) -> int:
+    """Bytes of a JSON object of ``entries`` name → value pairs at worst."""
+    return 2 + entries * (_text_bytes(key_chars) + value_bytes)
+
+
+_F, _E = FLOAT_JSON_BYTES_MAX, ENVELOPE_JSON_BYTES_MAX
+_TRAJECTORY_BYTES = _E + 8 * _F
+_FAULT_BYTES = _E + _F + _text_bytes(NAME_MAX) + _text_bytes(TEXT_MAX)
+_DRIVE_BYTES = _E + 4 * _F + _text_bytes(NAME_MAX)
+_FAULT_SPEC_BYTES = _E + 4 * _F + _text_bytes(NAME_MAX)
+#: One plan knot at worst: 17 floats (time, position, quaternion, velocity, rate, input), a mode, 5 rows' brackets.
+_KNOT_BYTES = 17 * _F + _text_bytes(len("flight")) + 5 * 3
+_CAN_RECORDS_BYTES = 4 * ((CAN_FRAMES_MAX * CAN_RECORD_SIZE + 2) // 3)
+
+#: Largest accepted payload per wire type (by class name), bytes, checked before JSON parsing:
+#: the encoding of the largest message the struct's own bounds allow (:data:`PLAN_KNOTS_MAX`,
+#: :data:`TEXT_MAX`, ...), each float and character at its longest, with room.
+PAYLOAD_BYTES_MAX: Mapping[str, int] = MappingProxyType(
+    {
+        "State": _E + 22 * _F,
+        "Truth": _E + 22 * _F,
+        "Plan": _E + 3 * _F + _text_bytes(NAME_MAX) + PLAN_KNOTS_MAX * _KNOT_BYTES,
+        "Setpoint": _E + 3 * _F + _text_bytes(NAME_MAX) + _TRAJECTORY_BYTES,
+        "MpcStats": _E + 12 * _F + _map_bytes(ENTRIES_MAX, _F) + _text_bytes(NAME_MAX) + 2 * _text_bytes(TEXT_MAX),
+        "LowlevelStatus": _E
+        + 12 * _F
+        + _text_bytes(TEXT_MAX)
+        + _text_bytes(NAME_MAX)
+        + FAULTS_MAX * _FAULT_BYTES
+        + DRIVES_MAX * _DRIVE_BYTES,
+        "Mocap": _E + 4 * _F,
+        "CommandRequest": _E
+        + _text_bytes(NAME_MAX)
+        + _text_bytes(PATH_MAX)
+        + _text_bytes(TEXT_MAX)
+        + _map_bytes(ENTRIES_MAX, _F)
+        + _FAULT_SPEC_BYTES,
+        "CommandReply": _E
+        + _text_bytes(TEXT_MAX)
+        + _text_bytes(NAME_MAX)
+        + _map_bytes(ENTRIES_MAX, _text_bytes(TEXT_MAX)),
+        "RecorderStatus": _E
+        + 8 * _F
+        + _text_bytes(PATH_MAX)
+        + _text_bytes(TEXT_MAX)
+        + _text_bytes(NAME_MAX)
+        + 2 * _map_bytes(RECORDER_KEYS_MAX, _F, key_chars=KEY_MAX),
+        "ReplayStatus": _E + 5 * _F + _text_bytes(PATH_MAX) + _text_bytes(NAME_MAX),
+        "CanFrames": _E + 5 * _F + _text_bytes(NAME_MAX) + _CAN_RECORDS_BYTES,
+        "Trajectory": _TRAJECTORY_BYTES,
+        "Fault": _FAULT_BYTES,
+        "DriveStatus": _DRIVE_BYTES,
+        "FaultSpec": _FAULT_SPEC_BYTES,
+    }
+)
+#: Longest text of a decode error taken from the payload (msgspec's reason, a field name), chars.
+WIRE_ERROR_DETAIL_MAX = 160
+
+
 class _Envelope(msgspec.Struct):
     """Reads only the schema version of any message (unknown fields ignored)."""
 
@@ -802,6 +898,11 @@ def _join(prefix: str, rel: str) -> str:
     return prefix + rel[1:] if rel.startswith("$") else f"{prefix}.{rel}"
 
 
+def _clip(text: str, limit: int = WIRE_ERROR_DETAIL_MAX) -> str:
+    """``text``, cut to ``limit`` characters (an ellipsis marks the cut)."""
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
 def _validation_error(exc: msgspec.ValidationError, where: str, key: str | None) -> WireError:
     text = str(exc)
     m = _AT_PATH.match(text)
@@ -816,35 +917,73 @@ def _validation_error(exc: msgspec.ValidationError, where: str, key: str | None)
         field = prefix
     if reason == "Number out of range":
         reason = "Number out of range (overflows a float: non-finite values are rejected)"
+    field, reason = _clip(field), _clip(reason)
     return WireError(f"{where}: {field}: {reason}", field=field, key=key)
+
+
+def _payload_bytes(
+    data: bytes | bytearray | memoryview | str, limit: int
+) -> tuple[int, bytes | bytearray | memoryview]:
+    """The payload's size in bytes, and the payload as bytes when that size is within ``limit``."""
+    if isinstance(data, str):
+        if len(data) > limit:  # at least one byte per character: too long whatever it encodes to
+            return len(data), b""
+        raw = data.encode("utf-8", errors="surrogatepass")
+        return len(raw), raw
+    if isinstance(data, memoryview):
+        return data.nbytes, data
+    return len(data), data
 
 
 def decode(data: bytes | bytearray | memoryview | str, cls: type[M], *, key: str | None = None) -> M:
     """Decode and validate a JSON payload into ``cls`` (a type of :data:`MESSAGE_TYPES` or :data:`NESTED_TYPES`).
 
     Raises :class:`WireError` (``.field`` the offending path, ``.key`` = ``key``)
-    for malformed JSON, wrong types, unknown or missing fields, non-finite or
-    out-of-range values, non-unit quaternions, inconsistent plans and a
-    schema version other than :data:`SCHEMA_VERSION`.
+    for a payload larger than :data:`PAYLOAD_BYTES_MAX` of ``cls`` (checked before
+    parsing; ``.size`` and ``.limit`` in bytes), malformed JSON (also nested too
+    deep, invalid UTF-8), wrong types, unknown or missing fields, non-finite or
+    out-of-range values, strings and arrays beyond their bounds, non-unit
+    quaternions, inconsistent plans and a schema version other than
+    :data:`SCHEMA_VERSION`. No other exception escapes for any input bytes.
     """
     decoder = _DECODERS.get(cls)
     if decoder is None:
         raise TypeError(f"decode: {cls!r} is not a wire type (have {sorted(MESSAGE_TYPES) + sorted(NESTED_TYPES)})")
     where = cls.__name__ if key is None else f"{cls.__name__} on {key!r}"
+    limit = PAYLOAD_BYTES_MAX[cls.__name__]
+    size, raw = _payload_bytes(data, limit)
+    if size > limit:
+        raise WireError(
+            f"{where}: payload of {size} bytes exceeds the {limit}-byte limit of {cls.__name__}",
+            key=key,
+            size=size,
+            limit=limit,
+        )
     try:
-        result: M = decoder.decode(data)
+        result: M = decoder.decode(raw)
     except msgspec.ValidationError as exc:
         if issubclass(cls, Message):
             try:
-                version = _ENVELOPE_DECODER.decode(data).schema
-            except msgspec.DecodeError:
+                version = _ENVELOPE_DECODER.decode(raw).schema
+            except (msgspec.DecodeError, RecursionError, MemoryError):
                 version = SCHEMA_VERSION
             if version != SCHEMA_VERSION:
-                reason = f"wire schema version {version!r} is not supported (expected {SCHEMA_VERSION})"
+                reason = f"wire schema version {_clip(repr(version))} is not supported (expected {SCHEMA_VERSION})"
                 raise WireError(f"{where}: $.schema: {reason}", field="$.schema", key=key) from None
         raise _validation_error(exc, where, key) from None
     except msgspec.DecodeError as exc:
-        raise WireError(f"{where}: malformed JSON: {exc}", field=None, key=key) from None
+        raise WireError(f"{where}: malformed JSON: {_clip(str(exc))}", field=None, key=key) from None
+    except RecursionError:
+        raise WireError(f"{where}: malformed JSON: nested too deep", field=None, key=key) from None
+    except MemoryError:
+        raise WireError(f"{where}: payload of {size} bytes: out of memory while decoding", key=key) from None
+    except WireError:
+        raise
+    except (ValueError, UnicodeDecodeError, OverflowError) as exc:
+        # Any other failure of the C decoder on hostile bytes (a WireError from a __post_init__ arrives as a
+        # msgspec.ValidationError above); a payload never becomes any other exception.
+        reason = _clip(f"{type(exc).__name__}: {exc}")
+        raise WireError(f"{where}: undecodable payload: {reason}", field=None, key=key) from None
     return result
 
 

@@ -16,6 +16,7 @@ from typing import Annotated, Any, Literal
 import msgspec
 
 from core import config
+from core.messages import PLAN_HORIZON_MAX
 
 Positive = Annotated[float, msgspec.Meta(gt=0.0)]
 NonNegative = Annotated[float, msgspec.Meta(ge=0.0)]
@@ -97,7 +98,7 @@ class OsqpConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
 class MpcConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     """Everything the optimizer layer (schedule, QP, SQP) needs besides the robot."""
 
-    horizon: Annotated[int, msgspec.Meta(ge=1, le=200)] = 20
+    horizon: Annotated[int, msgspec.Meta(ge=1, le=PLAN_HORIZON_MAX)] = 20  # a plan carries N + 1 knots
     sqp_iterations: Annotated[int, msgspec.Meta(ge=1, le=20)] = 2
     rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=2000.0)] = 100.0
     deadline_s: Seconds = 0.03
