@@ -4,6 +4,7 @@ Per cycle (robot time ``t`` from the backend's clock):
 
 1. take the newest plan and the queued operator commands (handed over from
    other threads through :meth:`LowlevelLoop.submit_plan` / :meth:`command`);
+   a flagged or stale plan never replaces the tracked one (:meth:`LowlevelLoop._take_plan`);
 2. tick the supervisor (plan deadline, SAFE timeout) and feed it backend faults,
    repeated sensor faults and limit violations (tilt beyond ``fault_tilt`` from the
    controller's reference orientation: upright, or a flip's turn, see
@@ -74,6 +75,8 @@ class LowlevelLoop:
         self._pending_plan: messages.Plan | None = None
         self.plan_errors = 0
         self.plans_received = 0
+        self.plans_flagged = 0
+        self.plans_stale = 0
         self._sensor_fault_run = 0
         self._enabled = False
         self._released = False
@@ -148,7 +151,15 @@ class LowlevelLoop:
         return self.last
 
     def _take_plan(self, plan: messages.Plan, t: float) -> None:
-        """Hand a plan to the controller and the supervisor.
+        """Hand a plan to the controller and the supervisor — unless it must not replace the tracked one.
+
+        A plan the service ``flagged`` (its previous plan shifted after a failed solve) is never
+        tracked: the supervisor hears of it as an invalid plan (RUNNING → SAFE) and the tracked
+        plan and its feed-forward stay as they were. A stale plan — robot time ``t`` already past
+        its ``deadline`` or its last knot, or older than the tracked plan (``plan.t`` before the
+        tracked plan's, a late delivery) — is dropped and counted in ``plans_stale``: it changes
+        nothing, as the supervisor treats a plan stale on arrival, and the tracked plan's own
+        deadline keeps running.
 
         The age limit (``plan_deadline``) counts from the robot time ``t`` the plan was
         taken: a 100 Hz service whose plans take ~10–20 ms to arrive would otherwise
@@ -156,14 +167,18 @@ class LowlevelLoop:
         the plan's source state may be is the service's ``deadline`` (its publish time
         plus ``deadline_s``), which the plan carries and both checks honour.
         """
+        if plan.flagged:
+            self.plans_flagged += 1
+            self.supervisor.plan_invalid(t, f"plan flagged by the service ({plan.status})")
+            return
+        if self._stale(plan, t):
+            self.plans_stale += 1
+            return
         try:
             self.controller.set_plan(plan, received_t=t)
         except PlanError as exc:
             self.plan_errors += 1
             self.supervisor.plan_invalid(t, f"invalid plan: {exc}")
-            return
-        if plan.flagged:
-            self.supervisor.plan_invalid(t, f"plan flagged by the service ({plan.status})")
             return
         self.supervisor.plan_received(t, plan_t=t, deadline=plan.deadline)
         if self.supervisor.state == RUNNING and not self._released:
@@ -171,6 +186,11 @@ class LowlevelLoop:
             if release is not None:
                 release()
             self._released = True
+
+    def _stale(self, plan: messages.Plan, t: float) -> bool:
+        """``plan`` is of no use at robot time ``t``: past its deadline or last knot, or older than the tracked plan."""
+        tracked_t = self.controller.tracker.plan_t
+        return not t <= plan.deadline or not t <= plan.times[-1] or (tracked_t is not None and plan.t < tracked_t)
 
     def _apply_drive_state(self, enabled: bool, quick_stop: bool) -> None:
         if quick_stop and self._enabled:

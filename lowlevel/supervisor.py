@@ -40,7 +40,11 @@ robot may follow it, while a robot that falls away from it still faults.
 
 Every transition is kept in a bounded history and queued for publishing
 (:meth:`take_transitions`); faults are kept in a bounded list of
-:class:`core.messages.Fault`. :attr:`output` tells the loop what to command.
+:class:`core.messages.Fault` (the newest ``max_faults`` ≤ :data:`core.messages.FAULTS_MAX`,
+each code cut to :data:`~core.messages.NAME_MAX` and message to :data:`~core.messages.TEXT_MAX`
+characters; a transition's reason too), which :meth:`Supervisor.reset` clears: a fault storm
+or a backend's huge message never grows ``LowlevelStatus``. :attr:`output` tells the loop what
+to command.
 
 No numpy, Pinocchio, OSQP, MuJoCo or Zenoh here.
 """
@@ -53,7 +57,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Final
 
-from core.messages import Fault, SupervisorState
+from core.messages import FAULTS_MAX, NAME_MAX, TEXT_MAX, Fault, SupervisorState
 from lowlevel.errors import LowlevelConfigError
 
 if TYPE_CHECKING:
@@ -103,7 +107,8 @@ class SupervisorConfig:
     plan's own deadline (``configs/lowlevel.toml``'s ``plan_deadline``);
     ``safe_timeout`` s in SAFE before disarming; ``auto_resume`` whether a fresh
     plan takes SAFE back to RUNNING; ``max_faults`` / ``max_transitions`` how
-    many recent faults / transitions are kept.
+    many recent faults (at most :data:`core.messages.FAULTS_MAX`, what ``LowlevelStatus``
+    carries) / transitions are kept.
     """
 
     plan_deadline: float = 0.03
@@ -121,6 +126,10 @@ class SupervisorConfig:
             value = getattr(self, name)
             if value < 1:
                 raise LowlevelConfigError(f"supervisor {name} must be >= 1, got {value!r}")
+        if self.max_faults > FAULTS_MAX:
+            raise LowlevelConfigError(
+                f"supervisor max_faults must be <= {FAULTS_MAX} (what LowlevelStatus carries), got {self.max_faults!r}"
+            )
 
     @classmethod
     def from_lowlevel(cls, config: LowlevelConfig, *, auto_resume: bool = False) -> SupervisorConfig:
@@ -264,15 +273,16 @@ class Supervisor:
         return self._refuse("cannot disarm from FAULT: it is latched, reset instead")
 
     def reset(self, t: float, reason: str = "") -> CommandResult:
-        """FAULT → IDLE; refused from every other state."""
+        """FAULT → IDLE, clearing the recorded faults; refused from every other state."""
         if self._state == FAULT:
+            self._faults.clear()
             return self._accept(t, IDLE, _with(reason, "fault reset"))
         return self._refuse(f"cannot reset from {self._state}: reset only clears FAULT")
 
     def estop(self, t: float, reason: str = "") -> CommandResult:
         """Any state → FAULT (quick stop, latched); recorded as a fault with code ``"estop"``."""
         text = _with(reason, "emergency stop")
-        self._faults.append(Fault(t=t, code=ESTOP_CODE, message=text))
+        self._record_fault(t, ESTOP_CODE, text)
         if self._state == FAULT:
             return CommandResult(ok=True, state=FAULT, reason="already FAULT (e-stop recorded)")
         return self._accept(t, FAULT, f"{ESTOP_CODE}: {text}")
@@ -315,7 +325,7 @@ class Supervisor:
     def fault(self, t: float, code: str, message: str = "") -> Transition | None:
         """A drive fault, sensor loss or exceeded limit: any state → FAULT (latched); always recorded."""
         code = code or "fault"
-        self._faults.append(Fault(t=t, code=code, message=message))
+        self._record_fault(t, code, message)
         if self._state == FAULT:
             return None
         return self._go(t, FAULT, f"{code}: {message}" if message else code)
@@ -360,7 +370,12 @@ class Supervisor:
     def _refuse(self, reason: str) -> CommandResult:
         return CommandResult(ok=False, state=self._state, reason=reason)
 
+    def _record_fault(self, t: float, code: str, message: str) -> None:
+        """Keep a fault, its code and message cut to the wire's bounds (the oldest goes beyond ``max_faults``)."""
+        self._faults.append(Fault(t=t, code=_clip(code, NAME_MAX), message=_clip(message, TEXT_MAX)))
+
     def _go(self, t: float, to_state: SupervisorState, reason: str) -> Transition:
+        reason = _clip(reason, TEXT_MAX)
         transition = Transition(t=t, from_state=self._state, to_state=to_state, reason=reason)
         self._state = to_state
         self._entered_at = t
@@ -370,6 +385,11 @@ class Supervisor:
         self._history.append(transition)
         self._pending.append(transition)
         return transition
+
+
+def _clip(text: str, limit: int) -> str:
+    """``text``, cut to ``limit`` characters (an ellipsis marks the cut)."""
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 def _with(reason: str, default: str) -> str:

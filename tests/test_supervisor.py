@@ -10,9 +10,25 @@ import numpy as np
 import pytest
 
 from core import trajectory
-from core.messages import SUPERVISOR_STATES, Fault, LowlevelStatus, Trajectory
+from core.messages import (
+    FAULTS_MAX,
+    NAME_MAX,
+    PAYLOAD_BYTES_MAX,
+    SUPERVISOR_STATES,
+    TEXT_MAX,
+    Fault,
+    LowlevelStatus,
+    Mode,
+    Plan,
+    Trajectory,
+    decode,
+    encode,
+)
+from core.params import Robot
+from lowlevel.backends import open_backend
 from lowlevel.config import load_lowlevel_config
 from lowlevel.errors import LowlevelConfigError
+from lowlevel.loop import LowlevelLoop
 from lowlevel.supervisor import (
     ARMED,
     ESTOP_CODE,
@@ -339,13 +355,135 @@ def test_take_transitions_returns_each_once_and_status_accepts_them() -> None:
 
 
 def test_histories_are_bounded() -> None:
+    """The newest ``max_faults`` faults are kept; ``reset`` clears them (it used to keep them: now cleared)."""
     sup = Supervisor(SupervisorConfig(max_faults=3, max_transitions=4))
     for k in range(10):
         sup.fault(float(k), "drive", f"#{k}")
-        sup.reset(float(k) + 0.5)
     assert [f.message for f in sup.faults] == ["#7", "#8", "#9"]
+    for k in range(10):
+        sup.reset(float(k) + 0.5)
+        sup.fault(float(k) + 0.6, "drive", f"#{k}")
+    assert [f.message for f in sup.faults] == ["#9"]
     assert len(sup.transitions) == 4
-    assert sup.transitions[-1].to_state == IDLE
+    assert sup.transitions[-1].to_state == FAULT
+
+
+def _status(sup: Supervisor) -> LowlevelStatus:
+    return LowlevelStatus(
+        state=sup.state,
+        reason=sup.reason,
+        backend="canopen",
+        loop_period_ms_p50=1.0,
+        loop_period_ms_p99=1.0,
+        loop_period_ms_max=1.0,
+        wheel_torques=(0.0, 0.0, 0.0),
+        foot_force=0.0,
+        faults=sup.faults,
+    )
+
+
+def test_a_fault_storm_keeps_the_status_bounded_and_reset_clears_it() -> None:
+    """10 000 faults with huge codes and messages (a backend gone wild) give a status of bounded size that
+    decodes within its payload limit; ``reset`` leaves no fault behind."""
+    sup = Supervisor(SupervisorConfig(max_faults=FAULTS_MAX))
+    huge = "x" * 1_000_000
+    for k in range(10_000):
+        sup.fault(float(k), f"emcy_{k}_{huge}", f"node {k % 4 + 1}: {huge}")
+    faults = sup.faults
+    assert len(faults) == FAULTS_MAX and faults[-1].t == 9999.0
+    assert all(len(f.code) <= NAME_MAX and len(f.message) <= TEXT_MAX for f in faults)
+    assert faults[-1].message.startswith("node 4: xxx") and faults[-1].message.endswith("…")
+    assert len(sup.reason) <= TEXT_MAX and sup.reason.startswith("emcy_0_")  # the first fault's transition
+    sup.estop(1e4, huge)
+    assert len(sup.faults) == FAULTS_MAX and len(sup.faults[-1].message) <= TEXT_MAX
+    payload = encode(_status(sup))
+    assert len(payload) <= PAYLOAD_BYTES_MAX["LowlevelStatus"]
+    assert decode(payload, LowlevelStatus).faults == sup.faults
+    assert sup.reset(1e4 + 1.0).ok
+    assert sup.faults == () and _status(sup).faults == ()
+    assert sup.state == IDLE and len(sup.reason) <= TEXT_MAX
+    with pytest.raises(LowlevelConfigError, match="max_faults"):
+        SupervisorConfig(max_faults=FAULTS_MAX + 1)
+
+
+# --------------------------------------------------------------------------- plans in the loop
+
+
+def _loop_running(robot: Robot) -> tuple[LowlevelLoop, Plan]:
+    """A twin loop (stepped, not real time) tracking a plan with a feed-forward, and that plan."""
+    loop = LowlevelLoop(robot, load_lowlevel_config(), open_backend("twin", robot, realtime=False), autostart=True)
+    loop.start()
+    loop.cycle()
+    tracked = _hover_plan(loop.t, feed_forward=(0.05, -0.05, 0.02))
+    loop.submit_plan(tracked)
+    assert loop.cycle().state == RUNNING
+    return loop, tracked
+
+
+def _hover_plan(t: float, *, feed_forward: tuple[float, float, float], **fields: object) -> Plan:
+    n = 20
+    knots = n + 1
+    flight: tuple[Mode, ...] = ("flight",)
+    zeros3 = ((0.0, 0.0, 0.0),) * knots
+    defaults: dict[str, object] = {"status": "solved", "deadline": t + 0.03}
+    return Plan(
+        t=t,
+        times=tuple(t + 0.01 * k for k in range(knots)),
+        modes=flight * knots,
+        positions=((0.0, 0.0, 0.55),) * knots,
+        quats_wxyz=((1.0, 0.0, 0.0, 0.0),) * knots,
+        velocities=zeros3,
+        angular_velocities_body=zeros3,
+        inputs=(feed_forward,) * n,
+        **(defaults | fields),  # type: ignore[arg-type]
+    )
+
+
+def _tracking(loop: LowlevelLoop, plan: Plan) -> bool:
+    """The loop's controller tracks ``plan``: its time and its feed-forward now."""
+    sample = loop.controller.tracker.sample(loop.t)
+    return (
+        loop.controller.tracker.plan_t == plan.t
+        and sample is not None
+        and tuple(sample.wheel_torques_nm) == plan.inputs[0]
+    )
+
+
+def test_a_flagged_plan_never_replaces_the_tracked_plan(robot: Robot) -> None:
+    """Flagged (a shifted plan after a failed solve): the tracked plan and its feed-forward stay; the supervisor
+    treats it as an invalid plan, RUNNING → SAFE, as documented."""
+    loop, tracked = _loop_running(robot)
+    flagged = _hover_plan(loop.t, feed_forward=(1.0, 1.0, 1.0), flagged=True, status="shifted")
+    loop.submit_plan(flagged)
+    result = loop.cycle()
+    assert loop.controller.tracker.plan_t == tracked.t and loop.plans_flagged == 1
+    sample = loop.controller.tracker.sample(tracked.t + 0.005)
+    assert sample is not None and tuple(sample.wheel_torques_nm) == tracked.inputs[0]
+    assert result.state == SAFE and "flagged" in loop.supervisor.reason
+
+
+@pytest.mark.parametrize("kind", ["deadline_past", "last_knot_past", "older_than_tracked"])
+def test_a_stale_plan_never_replaces_the_tracked_plan(robot: Robot, kind: str) -> None:
+    """Stale on arrival (deadline or last knot already past at robot time t) or older than the tracked plan:
+    dropped and counted; tracking and the supervisor go on as before (still RUNNING)."""
+    loop, tracked = _loop_running(robot)
+    loop.cycle()
+    t = loop.t
+    stale = {
+        "deadline_past": _hover_plan(t, feed_forward=(1.0, 1.0, 1.0), deadline=t - 1e-3),
+        "last_knot_past": _hover_plan(t - 0.25, feed_forward=(1.0, 1.0, 1.0), deadline=t + 0.03),
+        "older_than_tracked": _hover_plan(tracked.t - 0.001, feed_forward=(1.0, 1.0, 1.0), deadline=t + 0.5),
+    }[kind]
+    deadline = loop.supervisor.plan_deadline
+    loop.submit_plan(stale)
+    result = loop.cycle()
+    assert result.state == RUNNING and loop.plans_stale == 1
+    assert _tracking(loop, tracked)
+    assert loop.supervisor.plan_deadline == deadline  # a stale plan extends nothing
+    fresh = _hover_plan(loop.t, feed_forward=(0.01, 0.02, 0.03))
+    loop.submit_plan(fresh)
+    loop.cycle()
+    assert _tracking(loop, fresh)  # a fresh one still does
 
 
 def test_config_validation_and_lowlevel_toml() -> None:
