@@ -114,7 +114,12 @@ Position3 = tuple[Coord, Coord, Coord]
 NodeId = Annotated[int, msgspec.Meta(ge=1, le=127)]
 FootDeflection = Annotated[float, msgspec.Meta(ge=FOOT_DEFLECTION_RANGE_M[0], le=FOOT_DEFLECTION_RANGE_M[1])]
 Probability = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
-NonEmptyStr = Annotated[str, msgspec.Meta(min_length=1)]
+NonEmptyStr = Annotated[str, msgspec.Meta(min_length=1, max_length=NAME_MAX)]
+#: A name-like string (:data:`NAME_MAX`), a free text (:data:`TEXT_MAX`), a path or token (:data:`PATH_MAX`).
+Name = Annotated[str, msgspec.Meta(max_length=NAME_MAX)]
+Text = Annotated[str, msgspec.Meta(max_length=TEXT_MAX)]
+PathText = Annotated[str, msgspec.Meta(max_length=PATH_MAX)]
+WireKey = Annotated[str, msgspec.Meta(max_length=KEY_MAX)]
 
 M = TypeVar("M", bound=msgspec.Struct)
 
@@ -305,7 +310,7 @@ class Plan(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
     velocities: Annotated[tuple[Vec3, ...], msgspec.Meta(max_length=PLAN_KNOTS_MAX)]
     angular_velocities_body: Annotated[tuple[Vec3, ...], msgspec.Meta(max_length=PLAN_KNOTS_MAX)]
     inputs: Annotated[tuple[Vec3, ...], msgspec.Meta(max_length=PLAN_HORIZON_MAX)]
-    status: str
+    status: Name
     flagged: bool = False
     deadline: float
 
@@ -391,7 +396,7 @@ class Setpoint(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
 
     position: Position2
     trajectory: Trajectory | None = None
-    source: str = ""
+    source: Name = ""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -416,9 +421,9 @@ class MpcStats(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
     """
 
     solve_ms: NonNeg
-    stages_ms: dict[str, NonNeg] = {}
-    status: str
-    qp_status: str = ""
+    stages_ms: Annotated[dict[Name, NonNeg], msgspec.Meta(max_length=ENTRIES_MAX)] = {}
+    status: Text
+    qp_status: Name = ""
     iterations: NonNegInt = 0
     sqp_iterations: NonNegInt = 0
     primal_residual: NonNeg | None = None
@@ -427,7 +432,7 @@ class MpcStats(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
     flagged: bool = False
     state_seq: NonNegInt = 0
     state_age_ms: float = 0.0
-    setpoint_status: str = ""
+    setpoint_status: Text = ""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -450,7 +455,7 @@ class Fault(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True):
 
     t: float
     code: NonEmptyStr
-    message: str = ""
+    message: Text = ""
 
     def __post_init__(self) -> None:
         _finite("$.t", self.t)
@@ -467,7 +472,7 @@ class DriveStatus(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=T
     """
 
     node: NodeId
-    state: str
+    state: Name
     statusword: Annotated[int, msgspec.Meta(ge=0, le=UINT16_MAX)]
     last_emcy: Annotated[int, msgspec.Meta(ge=0, le=UINT16_MAX)] = 0
     last_emcy_t: float = 0.0
@@ -492,8 +497,8 @@ class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     """
 
     state: SupervisorState
-    reason: str = ""
-    backend: str
+    reason: Text = ""
+    backend: Name
     loop_period_ms_p50: NonNeg
     loop_period_ms_p99: NonNeg
     loop_period_ms_max: NonNeg
@@ -501,9 +506,9 @@ class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     plan_age_ms: NonNeg | None = None
     wheel_torques: Vec3
     foot_force: NonNeg
-    faults: tuple[Fault, ...] = ()
+    faults: Annotated[tuple[Fault, ...], msgspec.Meta(max_length=FAULTS_MAX)] = ()
     decode_errors: NonNegInt = 0
-    drives: tuple[DriveStatus, ...] = ()
+    drives: Annotated[tuple[DriveStatus, ...], msgspec.Meta(max_length=DRIVES_MAX)] = ()
     recording: bool = False
 
     def __post_init__(self) -> None:
@@ -519,6 +524,14 @@ class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
         _vec("$.wheel_torques", self.wheel_torques, 3)
         _nonneg("$.foot_force", self.foot_force)
         _int_range("$.decode_errors", self.decode_errors, 0)
+        for field, length, limit in (
+            ("$.reason", len(self.reason), TEXT_MAX),
+            ("$.backend", len(self.backend), NAME_MAX),
+            ("$.faults", len(self.faults), FAULTS_MAX),
+            ("$.drives", len(self.drives), DRIVES_MAX),
+        ):
+            if length > limit:
+                raise _fail(field, f"must have length <= {limit}, got {length}")
 
 
 # --------------------------------------------------------------------------- mocap
@@ -608,7 +621,7 @@ class CanFrames(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
 
     channel: NonEmptyStr = "can0"
     count: Annotated[int, msgspec.Meta(ge=0, le=CAN_FRAMES_MAX)]
-    records: Annotated[str, msgspec.Meta(pattern=_BASE64)]
+    records: Annotated[str, msgspec.Meta(pattern=_BASE64, max_length=4 * ((CAN_FRAMES_MAX * CAN_RECORD_SIZE + 2) // 3))]
     dropped: NonNegInt = 0
     total: NonNegInt = 0
 
@@ -705,10 +718,10 @@ class CommandRequest(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     name → value for ``set_params``; ``fault`` for ``inject_fault``.
     """
 
-    operator: str = ""
-    token: str = ""
-    reason: str = ""
-    params: dict[str, float] = {}
+    operator: Name = ""
+    token: PathText = ""
+    reason: Text = ""
+    params: Annotated[dict[Name, float], msgspec.Meta(max_length=ENTRIES_MAX)] = {}
     fault: FaultSpec | None = None
 
     def __post_init__(self) -> None:
@@ -724,9 +737,9 @@ class CommandReply(Message, kw_only=True, frozen=True, forbid_unknown_fields=Tru
     """
 
     ok: bool
-    error: str = ""
-    state: str = ""
-    detail: dict[str, str | float | int | bool] = {}
+    error: Text = ""
+    state: Name = ""
+    detail: Annotated[dict[Name, Text | float | int | bool], msgspec.Meta(max_length=ENTRIES_MAX)] = {}
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -750,16 +763,16 @@ class RecorderStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     """
 
     recording: bool
-    path: str = ""
-    error: str = ""
+    path: PathText = ""
+    error: Text = ""
     received: NonNegInt = 0
     written: NonNegInt = 0
     decode_errors: NonNegInt = 0
     unrecorded: NonNegInt = 0
     dropped: NonNegInt = 0
-    counts: dict[str, NonNegInt] = {}
-    errors: dict[str, NonNegInt] = {}
-    started_utc: str = ""
+    counts: Annotated[dict[WireKey, NonNegInt], msgspec.Meta(max_length=RECORDER_KEYS_MAX)] = {}
+    errors: Annotated[dict[WireKey, NonNegInt], msgspec.Meta(max_length=RECORDER_KEYS_MAX)] = {}
+    started_utc: Name = ""
 
 
 class ReplayStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
@@ -770,8 +783,8 @@ class ReplayStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=Tru
     the playback rate (1 = real time); ``t`` the robot time at ``position``.
     """
 
-    source: str
-    robot_id: str
+    source: PathText
+    robot_id: Name
     position: NonNeg
     duration: NonNeg
     playing: bool
@@ -879,7 +892,7 @@ _DECODERS: Mapping[type, msgspec.json.Decoder[Any]] = MappingProxyType(
     {cls: msgspec.json.Decoder(cls) for cls in (*MESSAGE_TYPES.values(), *NESTED_TYPES.values())}
 )
 _ENVELOPE_DECODER = msgspec.json.Decoder(_Envelope)
-_AT_PATH = re.compile(r"^(?P<msg>.*) - at `(?P<path>\$[^`]*)`$", re.DOTALL)
+_AT_PATH = re.compile(r"^(?P<msg>.*) - at (?P<key>`key` in )?`(?P<path>\$[^`]*)`$", re.DOTALL)
 _NAMED_FIELD = re.compile(r"(?:unknown|required) field `(?P<name>[^`]+)`")
 
 
@@ -907,6 +920,8 @@ def _validation_error(exc: msgspec.ValidationError, where: str, key: str | None)
     text = str(exc)
     m = _AT_PATH.match(text)
     reason, prefix = (m.group("msg"), m.group("path")) if m else (text, "$")
+    if m and m.group("key"):
+        reason = f"a key: {reason}"
     cause = exc.__cause__
     if isinstance(cause, WireError) and cause.field is not None:
         field = _join(prefix, cause.field)

@@ -215,3 +215,84 @@ def _field_documents(cls: type[m.WireStruct]) -> st.SearchStrategy[bytes]:
 def test_fuzzed_payloads_only_ever_raise_wire_errors(cls: type[m.WireStruct], data: st.DataObject) -> None:
     valid = SAMPLES.get(cls, b"{}")
     _decode_or_wire_error(data.draw(st.one_of(st.binary(max_size=512), _mutations(valid), _field_documents(cls))), cls)
+
+
+OVERLONG = [
+    (m.Setpoint, {"position": [0, 0], "source": "s" * (m.NAME_MAX + 1)}, "$.source"),
+    (m.Plan, {"status": "s" * (m.NAME_MAX + 1)}, "$.status"),
+    (m.MpcStats, {"solve_ms": 1.0, "status": "s" * (m.TEXT_MAX + 1)}, "$.status"),
+    (
+        m.MpcStats,
+        {"solve_ms": 1.0, "status": "", "stages_ms": {str(k): 1.0 for k in range(m.ENTRIES_MAX + 1)}},
+        "$.stages_ms",
+    ),
+    (m.CommandRequest, {"reason": "r" * (m.TEXT_MAX + 1)}, "$.reason"),
+    (m.CommandRequest, {"operator": "o" * (m.NAME_MAX + 1)}, "$.operator"),
+    (m.CommandRequest, {"params": {"p" * (m.NAME_MAX + 1): 1.0}}, "$.params"),
+    (m.CommandReply, {"ok": True, "detail": {"d": "x" * (m.TEXT_MAX + 1)}}, "$.detail"),
+    (m.RecorderStatus, {"recording": True, "counts": {str(k): 1 for k in range(m.RECORDER_KEYS_MAX + 1)}}, "$.counts"),
+    (
+        m.ReplayStatus,
+        {"source": "a" * (m.PATH_MAX + 1), "robot_id": "r", "position": 0, "duration": 0, "playing": True},
+        "$.source",
+    ),
+    (m.Fault, {"t": 0.0, "code": "c" * (m.NAME_MAX + 1)}, "$.code"),
+    (m.DriveStatus, {"node": 1, "state": "s" * (m.NAME_MAX + 1), "statusword": 0}, "$.state"),
+]
+
+
+@pytest.mark.parametrize(("cls", "doc", "field"), OVERLONG, ids=[f"{c.__name__}{f}" for c, _, f in OVERLONG])
+def test_strings_maps_and_arrays_beyond_their_bounds_are_refused(
+    cls: type[m.WireStruct], doc: dict[str, object], field: str
+) -> None:
+    payload = json.dumps(doc).encode()
+    assert len(payload) <= m.PAYLOAD_BYTES_MAX[cls.__name__]  # refused for its content, not its size
+    with pytest.raises(WireError) as info:
+        m.decode(payload, cls)
+    assert info.value.field is not None and info.value.field.startswith(field)
+    assert "length <=" in str(info.value)
+
+
+def test_lowlevel_status_bounds_its_faults_and_drives_on_decode_and_construction() -> None:
+    fault = {"t": 0.0, "code": "drive", "message": "m"}
+    doc = {
+        "state": "FAULT",
+        "backend": "canopen",
+        "loop_period_ms_p50": 1.0,
+        "loop_period_ms_p99": 1.0,
+        "loop_period_ms_max": 1.0,
+        "wheel_torques": [0, 0, 0],
+        "foot_force": 0.0,
+        "faults": [fault] * (m.FAULTS_MAX + 1),
+    }
+    with pytest.raises(WireError, match=r"\$\.faults"):
+        m.decode(json.dumps(doc).encode(), m.LowlevelStatus)
+    doc["faults"] = [fault] * m.FAULTS_MAX
+    status = m.decode(json.dumps(doc).encode(), m.LowlevelStatus)
+    with pytest.raises(WireError, match=r"\$\.faults"):
+        m.msgspec.structs.replace(status, faults=status.faults + status.faults[:1])
+    with pytest.raises(WireError, match=r"\$\.reason"):
+        m.msgspec.structs.replace(status, reason="r" * (m.TEXT_MAX + 1))
+
+
+@pytest.mark.parametrize("cls", ALL_TYPES, ids=_ids)
+def test_json_schemas_carry_the_bounds(cls: type[m.WireStruct]) -> None:
+    """Every string, array and map of a wire type has a maximum length in its JSON Schema."""
+    schema = m.json_schema(cls)
+
+    def unbounded(node: object, path: str) -> list[str]:
+        if isinstance(node, dict):
+            kind = node.get("type")
+            missing = []
+            if kind == "string" and "maxLength" not in node and "enum" not in node:
+                missing.append(path)
+            if kind == "array" and "maxItems" not in node:
+                missing.append(path)
+            if kind == "object" and isinstance(node.get("additionalProperties"), dict) and "maxProperties" not in node:
+                missing.append(path)
+            return missing + [p for k, v in node.items() for p in unbounded(v, f"{path}.{k}")]
+        if isinstance(node, list):
+            return [p for i, v in enumerate(node) for p in unbounded(v, f"{path}[{i}]")]
+        return []
+
+    assert unbounded(schema, "$") == []
