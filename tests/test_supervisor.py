@@ -414,6 +414,9 @@ def _loop_running(robot: Robot) -> tuple[LowlevelLoop, Plan]:
     loop = LowlevelLoop(robot, load_lowlevel_config(), open_backend("twin", robot, realtime=False), autostart=True)
     loop.start()
     loop.cycle()
+    while not loop.controller.estimator.position_valid(loop.t):  # the first mocap sample: no RUNNING before it
+        assert loop.t < 0.1, "no mocap sample in 0.1 s of robot time"
+        loop.cycle()
     tracked = _hover_plan(loop.t, feed_forward=(0.05, -0.05, 0.02))
     loop.submit_plan(tracked)
     assert loop.cycle().state == RUNNING
