@@ -71,9 +71,10 @@ class PlantSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
 
 
 class HilConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
-    """``archer hil``: the robot ``limits`` profile, the noise ``seed``, bus, IMU, plant, sensors."""
+    """``archer hil``: the robot ``limits`` profile (``hardware``: the robot the canopen lowlevel is
+    configured for; ``archer up`` passes its profile's), the noise ``seed``, bus, IMU, plant, sensors."""
 
-    limits: str = "sim"
+    limits: str = "hardware"
     seed: int = 0
     bus: BusSettings = BusSettings()
     imu: ImuSettings = ImuSettings()

@@ -113,7 +113,10 @@ class CanopenConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     ``wheel_counts_per_rev`` and ``foot_counts_per_mm`` encoder scaling; ``vendor_id``
     expected in 0x1018:1 (ELMO 0x9A); ``eds`` the drives' EDS (relative to the repository);
     ``record_can`` every frame the master sends and receives is kept for the ``lowlevel/can``
-    topic (:mod:`lowlevel.can_tap`; the session recorder writes it).
+    topic (:mod:`lowlevel.can_tap`; the session recorder writes it); ``peak_torque_ratio`` the
+    largest max torque 0x6072 commissioned, as a multiple of a drive's rated torque 0x6076 (the
+    drive's peak / continuous current): limits asking more are refused at commissioning
+    (docs/decisions.md, "peak torque ratio").
     """
 
     rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=2000.0)] = 500.0
@@ -134,6 +137,7 @@ class CanopenConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     vendor_id: Annotated[int, msgspec.Meta(ge=0, le=0xFFFFFFFF)] = 0x9A
     eds: str = "hil/eds/elmo_gold_twitter.eds"
     record_can: bool = True
+    peak_torque_ratio: Annotated[float, msgspec.Meta(ge=1.0, le=4.0)] = 2.0
     bus: BusConfig = BusConfig()
     imu: ImuConfig = ImuConfig()
     mocap: MocapConfig = MocapConfig()

@@ -124,6 +124,7 @@ def _commands(profile: up.Profile, tmp_path: Path, available: frozenset[int]) ->
 
 PLACED_PROFILE = """
 autostart = false
+limits = "sim"
 [processes.service]
 cmd = ["service"]
 cpus = [1]

@@ -211,6 +211,13 @@ def test_attach_taps_a_canopen_network_on_a_virtual_bus() -> None:
 RELAXED = {"consumer_timeout_ms": 2000, "drive_heartbeat_timeout_ms": 5000, "enable_timeout": 5.0}
 
 
+@pytest.fixture(scope="session")
+def robot(robot_hw: Robot) -> Robot:
+    """The canopen backend runs the hardware limits, as the HIL's drives and twin do (the sim ones
+    need an explicit opt-in: lowlevel/drive_limits.py)."""
+    return robot_hw
+
+
 @pytest.fixture
 def plant(tmp_path: Path) -> Iterator[PlantProcess]:
     with PlantProcess() as process:

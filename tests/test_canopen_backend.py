@@ -61,6 +61,13 @@ def canopen_config(plant: PlantProcess, **extra: object) -> CanopenConfig:
     return load_canopen_config(overrides=overrides)
 
 
+@pytest.fixture(scope="session")
+def robot(robot_hw: Robot) -> Robot:
+    """The canopen backend runs the hardware limits, as the HIL's drives and twin do (the sim ones
+    need an explicit opt-in: lowlevel/drive_limits.py)."""
+    return robot_hw
+
+
 @pytest.fixture(scope="module")
 def plant_process() -> Iterator[PlantProcess]:
     with PlantProcess() as process:

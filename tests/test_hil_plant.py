@@ -82,7 +82,11 @@ def test_imu_link_and_mocap_in_real_time(robot: Robot, tmp_path: Path) -> None:
 def test_lockstep_plant_stays_upright_under_the_attitude_hold(
     robot: Robot, tmp_path: Path, plant_process: PlantProcess
 ) -> None:
-    hil_config = load_hil_config(overrides=["hil.plant.lockstep_steps_per_sync=2", "hil.plant.release_after=0.2"])
+    # The sim limits, opted in on both sides (plant and backend): the standing height asserted below is
+    # that of the sim spring (11732 N/m; the hardware's 6213 N/m stands the torso at 0.29 m).
+    hil_config = load_hil_config(
+        overrides=['hil.limits="sim"', "hil.plant.lockstep_steps_per_sync=2", "hil.plant.release_after=0.2"]
+    )
     mocap = MocapBuffer()
     truths: list[TruthSample] = []
     plant_process.on_mocap = lambda p, lat, t: mocap.push(p, lat)
@@ -92,7 +96,9 @@ def test_lockstep_plant_stays_upright_under_the_attitude_hold(
     # by the plant process (VN-100 pty, mocap pipe): their arrival is not tied to a SYNC.
     overrides = [f"canopen.bus.port={info.port}", f"canopen.imu.path={info.imu_link}", "canopen.rate_hz=500"]
     overrides += ["canopen.imu.timeout=1.0", "canopen.mocap.fault_timeout=0.0"]
-    backend = CanopenBackend(robot, config=load_canopen_config(overrides=overrides), mocap=mocap, lockstep=True)
+    backend = CanopenBackend(
+        robot, config=load_canopen_config(overrides=overrides), mocap=mocap, lockstep=True, allow_sim_limits=True
+    )
     loop = LowlevelLoop(
         robot,
         load_lowlevel_config(overrides=["lowlevel.rate_hz=500"]),

@@ -64,6 +64,13 @@ def refusing_port() -> Iterator[int]:
         yield s.getsockname()[1]
 
 
+@pytest.fixture(scope="session")
+def robot(robot_hw: Robot) -> Robot:
+    """The canopen backend runs the hardware limits, as the HIL's drives and twin do (the sim ones
+    need an explicit opt-in: lowlevel/drive_limits.py)."""
+    return robot_hw
+
+
 @pytest.fixture
 def refused_port() -> Iterator[int]:
     yield from refusing_port()

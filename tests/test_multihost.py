@@ -291,7 +291,17 @@ def test_robot_and_desktop_over_tls_with_auth_and_acl(hosts: Hosts) -> None:
     service = hosts.start(
         hosts.desktop,
         "service",
-        ["-m", "deploy.cli", "service", *SERVICE_SETS, "--zenoh-config", str(configs["service"]), *common],
+        [
+            "-m",
+            "deploy.cli",
+            "service",
+            "--limits",
+            "sim",
+            *SERVICE_SETS,
+            "--zenoh-config",
+            str(configs["service"]),
+            *common,
+        ],
     )
     _wait_for_log(hosts, "service", "service: MPC", service, timeout=60.0)
     running = hosts.probe(configs["monitor"], "--until", "RUNNING", "--min-plans", "5", seconds=90.0)

@@ -572,8 +572,9 @@ def test_zenoh_session_listen_or_connect_from_a_config_file(tmp_path: Path, monk
 
 
 def test_canopen_lowlevel_can_frames_recorded_and_exported_to_candump(
-    robot: Robot, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    robot_hw: Robot, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    robot = robot_hw  # the canopen backend's limits (the HIL plant's too)
     robot_id = "rcan"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     published: list[m.CanFrames] = []

@@ -173,7 +173,8 @@ def test_service_killed_while_running_goes_safe_then_idle(robot: Robot, tmp_path
         thread.start()
         log = (tmp_path / "service.log").open("wb")
         service = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", "service", "--zenoh-config", str(config), "--robot", ROBOT_ID]
+            [sys.executable, "-m", "deploy.cli", "service", "--limits", "sim", "--zenoh-config", str(config)]
+            + ["--robot", ROBOT_ID]
             + [f"--set={o}" for o in MPC_OVERRIDES]
             + [f"--set=service.{o}" for o in SERVICE_OVERRIDES],
             cwd=ROOT,

@@ -160,7 +160,8 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
             f"canopen.imu.path={info.imu_link}",
             'canopen.mocap.source="none"',
         ]
-        backend = CanopenBackend(robot, config=load_canopen_config(overrides=overrides))
+        # a benchmark of the bus, on the limits it was asked for (the plant runs the same ones)
+        backend = CanopenBackend(robot, config=load_canopen_config(overrides=overrides), allow_sim_limits=True)
         loop = LowlevelLoop(robot, load_lowlevel_config(overrides=["lowlevel.rate_hz=500"]), backend, autostart=True)
         try:
             loop.start()

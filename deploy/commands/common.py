@@ -6,7 +6,7 @@ import argparse
 import math
 
 from core import topics
-from core.params import LIMITS_PROFILES
+from core.params import LIMITS_PROFILES, Robot
 from deploy import zenoh_session
 
 
@@ -32,10 +32,22 @@ def positive_count(text: str) -> int:
     return value
 
 
-def add_process_arguments(p: argparse.ArgumentParser, *, set_help: str, duration_help: str) -> None:
-    """``--limits``, ``--robot``, ``--duration``, ``--set KEY=VALUE`` (repeatable) and ``--zenoh-config``."""
-    p.add_argument("--limits", choices=LIMITS_PROFILES, default="sim", help="robot.toml limits profile")
+def add_process_arguments(p: argparse.ArgumentParser, *, set_help: str, duration_help: str, limits_help: str) -> None:
+    """``--limits`` (no default here: each command says what its absence means), ``--robot``,
+    ``--duration``, ``--set KEY=VALUE`` (repeatable) and ``--zenoh-config``."""
+    p.add_argument("--limits", choices=LIMITS_PROFILES, default=None, help=limits_help)
     p.add_argument("--robot", default=topics.DEFAULT_ROBOT_ID, help="robot id (key prefix archer/<id>/)")
     p.add_argument("--duration", type=positive_seconds, default=None, help=duration_help)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=set_help)
     zenoh_session.add_arguments(p)
+
+
+def describe_limits(robot: Robot) -> str:
+    """One line of the limits ``robot`` runs with (the banners of ``archer up`` and its processes)."""
+    lim = robot.limits
+    return (
+        f"limits {robot.profile}: wheel torque {lim.wheel_torque_max:g} N·m, "
+        f"wheel speed {lim.wheel_speed_max:g} rad/s, "
+        f"spring {lim.spring_stiffness:g} N/m, foot force {robot.foot.cable_force_max:.0f} N "
+        f"({robot.foot.motor_torque_max:g} N·m motor)"
+    )

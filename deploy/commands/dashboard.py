@@ -14,7 +14,7 @@ import signal
 import threading
 from types import FrameType
 
-from core.params import load_robot
+from core.params import LIMITS_PROFILES, load_robot
 from dashboard.app import DashboardApp
 from dashboard.config import OPERATOR_TOKEN_ENV, load_dashboard_config, resolve_operator_token, tuning_defaults
 from dashboard.server import check_port_free
@@ -30,6 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--robot", default=None, help="robot id: keys under archer/<robot>/ (default: archer)")
     p.add_argument("--config", default=None, help="dashboard TOML (default: configs/dashboard.toml)")
     p.add_argument("--robot-config", default=None, help="robot TOML (default: configs/robot.toml)")
+    p.add_argument(
+        "--limits", choices=LIMITS_PROFILES, default=None, help="limits profile drawn (default: dashboard.toml's)"
+    )
     p.add_argument(
         "--set",
         dest="overrides",
@@ -49,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         args.config, overrides=tuple(args.overrides), host=args.host, port=args.port, robot_id=args.robot
     )
     token = resolve_operator_token(cfg)
-    robot = load_robot(cfg.limits, args.robot_config)
+    robot = load_robot(args.limits or cfg.limits, args.robot_config)
     if token is None:
         log.warning("no operator token (set $%s): every browser is a read-only viewer", OPERATOR_TOKEN_ENV)
     if cfg.host not in ("127.0.0.1", "localhost", "::1"):

@@ -5,10 +5,15 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from core import topics
+from core.params import LIMITS_PROFILES
 from deploy import zenoh_session
+from deploy.commands.common import describe_limits
+
+if TYPE_CHECKING:
+    from hil.config import HilConfig
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,6 +23,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lockstep", action="store_true", help="advance the physics one period per SYNC (tests)")
     p.add_argument("--imu-link", default=None, metavar="PATH", help="symlink to the VN-100 pty (default: hil.toml)")
     p.add_argument("--seed", type=int, default=None, help="sensor-noise and fault seed (default: hil.toml)")
+    p.add_argument(
+        "--limits",
+        choices=LIMITS_PROFILES,
+        default=None,
+        help="robot.toml limits profile of the simulated robot and its drives (default: hil.toml's, hardware)",
+    )
     p.add_argument("--faults", default=None, metavar="FILE", help="TOML with [[faults]] (at = s after release)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--stats-file", default=None, metavar="FILE", help="rewrite a JSON stats object every second")
@@ -28,9 +39,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def hil_config(args: argparse.Namespace) -> HilConfig:
+    """configs/hil.toml with ``--set`` and ``--limits`` (which wins) applied."""
+    from hil.config import load_hil_config
+
+    limits = () if args.limits is None else (f'hil.limits="{args.limits}"',)
+    return load_hil_config(overrides=(*args.overrides, *limits))
+
+
 def run(args: argparse.Namespace) -> int:
     from core.params import load_robot
-    from hil.config import load_hil_config
     from hil.faults import load_fault_schedule
     from hil.process import HilProcess
 
@@ -39,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("archer hil: --duration must be > 0 s")
     if args.port is not None and not 0 <= args.port <= 65535:
         raise SystemExit(f"archer hil: --port {args.port} outside 0..65535")
-    config = load_hil_config(overrides=tuple(args.overrides))
+    config = hil_config(args)
     robot = load_robot(config.limits)
     schedule = load_fault_schedule(args.faults) if args.faults else ()
     with zenoh_session.open_session(args.zenoh_config) as session:
@@ -63,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, handler)
         try:
             process.start()
-            print(process.announce(), flush=True)
+            print(f"{process.announce()}; {describe_limits(robot)}", flush=True)
             process.run(args.duration)
         finally:
             process.close()

@@ -1,13 +1,26 @@
-"""``archer lowlevel --backend twin|canopen``: the real-time loop as a Zenoh process."""
+"""``archer lowlevel --backend twin|canopen``: the real-time loop as a Zenoh process.
+
+The limits: ``--limits``, else the backend's own (``twin`` → ``sim``, ``canopen`` → ``hardware``,
+:data:`BACKEND_LIMITS`); ``archer up`` always passes its profile's. The canopen backend refuses the
+``sim`` limits unless ``--allow-sim-limits`` (a HIL rehearsal of the simulation; logged as a warning).
+The loop runs at the backend's rate (the twin's physics step, the canopen cycle ``canopen.rate_hz``):
+a ``lowlevel.rate_hz`` that differs is refused, naming both.
+"""
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 
 from core.params import load_robot
 from deploy import zenoh_session
-from deploy.commands.common import add_process_arguments
+from deploy.commands.common import add_process_arguments, describe_limits
+from deploy.errors import DeployError
+from lowlevel.drive_limits import ALLOW_SIM_LIMITS_FLAG
+
+#: The limits profile of each backend when ``--limits`` is not given.
+BACKEND_LIMITS = {"twin": "sim", "canopen": "hardware"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,12 +34,41 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="no real-time pacing (twin: one physics step per cycle; canopen: the plant's lockstep)",
     )
     p.add_argument("--seed", type=int, default=0, help="twin sensor-noise seed")
+    p.add_argument(
+        ALLOW_SIM_LIMITS_FLAG,
+        action="store_true",
+        help="canopen: run the drives with the sim limits (15 N·m; a HIL rehearsal only, never the robot)",
+    )
     add_process_arguments(
         p,
         set_help="override lowlevel.toml (canopen.* keys: configs/canopen.toml)",
         duration_help="stop after this many seconds of robot time",
+        limits_help="robot.toml limits profile (default: the backend's: twin sim, canopen hardware)",
     )
     p.set_defaults(func=run)
+
+
+def resolve_limits(args: argparse.Namespace) -> str:
+    """``--limits``, else the backend's (:data:`BACKEND_LIMITS`)."""
+    return str(args.limits) if args.limits is not None else BACKEND_LIMITS.get(args.backend, "sim")
+
+
+def split_overrides(overrides: list[str] | tuple[str, ...]) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(lowlevel.toml overrides, ``canopen.*`` overrides) of ``--set``."""
+    canopen = tuple(o for o in overrides if o.startswith("canopen."))
+    return tuple(o for o in overrides if not o.startswith("canopen.")), canopen
+
+
+def check_rate(config_rate_hz: float, backend_rate_hz: float, backend: str) -> None:
+    """Refuse a ``lowlevel.rate_hz`` other than the rate the backend cycles at."""
+    if math.isclose(config_rate_hz, backend_rate_hz, rel_tol=1e-9):
+        return
+    source = "canopen.rate_hz, configs/canopen.toml" if backend == "canopen" else "the twin's physics step"
+    raise DeployError(
+        f"lowlevel.rate_hz is {config_rate_hz:g} Hz but the {backend} backend cycles at {backend_rate_hz:g} Hz "
+        f"({source}): the loop's overrun and state rates would be wrong. Pass --set lowlevel.rate_hz="
+        f"{backend_rate_hz:g} (and lowlevel.state_decimation for the state rate)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -37,9 +79,9 @@ def run(args: argparse.Namespace) -> int:
     from lowlevel.supervisor import SupervisorConfig
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    robot = load_robot(args.limits)
-    canopen_overrides = tuple(o for o in args.overrides if o.startswith("canopen."))
-    config = load_lowlevel_config(overrides=tuple(o for o in args.overrides if not o.startswith("canopen.")))
+    robot = load_robot(resolve_limits(args))
+    lowlevel_overrides, canopen_overrides = split_overrides(args.overrides)
+    config = load_lowlevel_config(overrides=lowlevel_overrides)
     options: dict[str, object] = {}
     if args.backend == "twin":
         options = {"seed": args.seed, "realtime": not args.lockstep}
@@ -49,8 +91,15 @@ def run(args: argparse.Namespace) -> int:
             "zenoh_config": args.zenoh_config,
             "robot_id": args.robot,
             "overrides": canopen_overrides,
+            "allow_sim_limits": args.allow_sim_limits,
         }
     backend = open_backend(args.backend, robot, **options)
+    rate_hz = 1.0 / backend.period_s
+    try:
+        check_rate(config.rate_hz, rate_hz, backend.name)
+    except DeployError:
+        backend.close()
+        raise
     loop = LowlevelLoop(
         robot,
         config,
@@ -61,7 +110,11 @@ def run(args: argparse.Namespace) -> int:
     with zenoh_session.open_session(args.zenoh_config) as session:
         node = LowlevelNode(loop, session, robot_id=args.robot)
         install_signal_handlers(node)
-        print(f"lowlevel: backend {backend.name}, robot {args.robot}, {config.rate_hz:.0f} Hz", flush=True)
+        print(
+            f"lowlevel: backend {backend.name}, robot {args.robot}, loop {rate_hz:g} Hz, state "
+            f"{config.state_rate_hz:g} Hz; {describe_limits(robot)}",
+            flush=True,
+        )
         try:
             node.run(args.duration)
         finally:

@@ -1,4 +1,8 @@
-"""``archer service``: the long-running MPC service on Zenoh."""
+"""``archer service``: the long-running MPC service on Zenoh.
+
+``--limits`` is required: the MPC must plan with the limits (wheel torque, spring) of the lowlevel it
+serves, and a service alone cannot know them (``archer up`` passes its profile's to every process).
+"""
 
 from __future__ import annotations
 
@@ -8,7 +12,8 @@ import signal
 from typing import Any
 
 from deploy import zenoh_session
-from deploy.commands.common import add_process_arguments
+from deploy.commands.common import add_process_arguments, describe_limits
+from deploy.errors import DeployError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,6 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         p,
         set_help="override mpc.toml (e.g. weights.position=12); service.toml keys with a service. prefix",
         duration_help="stop after this many seconds",
+        limits_help="robot.toml limits profile the MPC plans with: those of the lowlevel it serves (required)",
     )
     p.set_defaults(func=run)
 
@@ -28,6 +34,11 @@ def run(args: argparse.Namespace) -> int:
     from service.settings import load_service_settings
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.limits is None:
+        raise DeployError(
+            "give --limits sim|hardware: the MPC must plan with the limits of the lowlevel it serves "
+            "(archer up passes its profile's: sim → sim, hil and hardware → hardware)"
+        )
     service_overrides = tuple(o.removeprefix("service.") for o in args.overrides if o.startswith("service."))
     mpc_overrides = tuple(o for o in args.overrides if not o.startswith("service."))
     robot = load_robot(args.limits)
@@ -41,7 +52,11 @@ def run(args: argparse.Namespace) -> int:
 
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
-        print(f"service: MPC N={config.horizon} at {config.rate_hz:.0f} Hz for robot {args.robot}", flush=True)
+        print(
+            f"service: MPC N={config.horizon} at {config.rate_hz:g} Hz for robot {args.robot}; "
+            f"{describe_limits(robot)}",
+            flush=True,
+        )
         try:
             node.run(args.duration)
         finally:

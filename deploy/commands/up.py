@@ -5,6 +5,8 @@ are errors)::
 
     description = "the stack on the MuJoCo twin"
     autostart = true                 # arm and hop without an operator (false on hardware)
+    limits = "sim"                   # robot.toml limits profile of every process (hil, hardware: "hardware")
+    require_operator = false         # true: refuse to start without an operator credential (hardware)
 
     [stop]                           # seconds; SIGINT → grace → SIGTERM → term_timeout → SIGKILL
     grace = 5.0
@@ -25,7 +27,7 @@ are errors)::
     [processes.bridge]
     argv = ["${python}", "-m", "some.tool"]   # a program outside `archer` (no common arguments)
 
-Each ``cmd`` process runs as ``python -m deploy.cli [--cpus LIST] CMD... --zenoh-config FILE
+Each ``cmd`` process runs as ``python -m deploy.cli [--cpus LIST] CMD... [--limits L] --zenoh-config FILE
 --robot ID [--set KEY=VALUE ...] [autostart_args]``; ``argv`` processes run as
 written. Both get ``$ARCHER_ZENOH_CONFIG`` and may use the placeholders
 ``${python}``, ``${robot}``, ``${zenoh_config}``, ``${sessions_dir}``,
@@ -34,6 +36,13 @@ thread) to those CPUs (:mod:`core.affinity` says why); CPUs this machine lacks a
 with a warning, and a process left with none runs unpinned. The top-level
 ``poll_idle_cpus = [0, 1]`` makes those CPUs poll instead of halting when idle while the
 stack runs (root only; otherwise a line says it was not set), restored at stop.
+
+**The profile's ``limits`` is the one source of the limits**: every subcommand that takes
+``--limits`` (service, lowlevel, hil, dashboard) gets ``--limits L``, and a ``cmd``, ``set`` or
+``--set`` that names limits itself is refused; a profile without ``limits`` may run none of them.
+The banner prints the limits and each loop's effective rate; a lowlevel rate that is not its
+canopen cycle's is refused before anything starts. ``require_operator = true`` (the hardware
+profile): without an operator credential nothing starts (:mod:`deploy.stack_limits`).
 
 Before anything starts, ``archer up`` checks that every ``cmd`` subcommand is
 registered in :mod:`deploy.cli` and accepts the full command line it will get
@@ -66,10 +75,12 @@ import msgspec
 from core import affinity
 from core import config as core_config
 from core.errors import ConfigError
+from core.params import LIMITS_PROFILES
 from core.topics import DEFAULT_DASHBOARD_URL, DEFAULT_ROBOT_ID, ZENOH_CONFIG_ENV, validate_robot_id
 from deploy.cli import cpus_argv
 from deploy.errors import DeployError
 from deploy.procman import ProcessManager, ProcessSpec, ReadyProbe, StopPolicy
+from deploy.stack_limits import LIMITS_COMMANDS, check_operator_credential, refuse_own_limits, stack_banner
 
 #: Profiles shipped in ``configs/profiles/``.
 PROFILES = ("sim", "hil", "hardware")
@@ -131,10 +142,14 @@ class ProcessEntry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 class Profile(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """A ``configs/profiles/<name>.toml`` file. ``poll_idle_cpus``: CPUs that poll instead of
-    halting when idle while the stack runs (:func:`core.affinity.poll_when_idle`)."""
+    halting when idle while the stack runs (:func:`core.affinity.poll_when_idle`). ``limits``: the
+    ``robot.toml`` limits profile of every process that takes ``--limits``; ``require_operator``:
+    refuse to start without an operator credential."""
 
     processes: dict[ProcessName, ProcessEntry]
     autostart: bool
+    limits: str | None = None
+    require_operator: bool = False
     description: str = ""
     stop: StopSettings = StopSettings()
     poll_idle_cpus: tuple[Annotated[int, msgspec.Meta(ge=0, le=affinity.MAX_CPU)], ...] = ()
@@ -142,6 +157,8 @@ class Profile(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     def __post_init__(self) -> None:
         if not self.processes:
             raise ValueError("a profile needs at least one [processes.<name>] table")
+        if self.limits is not None and self.limits not in LIMITS_PROFILES:
+            raise ValueError(f"limits {self.limits!r} must be one of {list(LIMITS_PROFILES)}")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -183,6 +200,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     profile_path = profile_file(args.profile)
     profile = load_profile(profile_path)
+    if profile.require_operator:
+        check_operator_credential(profile_path.stem)
     if args.duration is not None and not args.duration > 0.0:
         raise DeployError(f"--duration must be > 0 s, got {args.duration!r}")
     specs = build_specs(
@@ -196,6 +215,7 @@ def run(args: argparse.Namespace) -> int:
         overrides=tuple(args.overrides),
     )
     check_commands(specs, profile_path.stem)
+    banner = stack_banner(profile.limits, [(spec.name, command) for spec, command in specs])
     url = dashboard_url(next((command for spec, command in specs if spec.name == DASHBOARD), ()))
     children = [_with_dashboard_probe(spec) if spec.name == DASHBOARD else spec for spec, _ in specs]
     stop = StopPolicy(profile.stop.grace, profile.stop.term_timeout, profile.stop.kill_timeout)
@@ -206,6 +226,8 @@ def run(args: argparse.Namespace) -> int:
             manager.say(f"dashboard: {detail if detail.startswith(('http://', 'https://')) else url}")
 
     manager = ProcessManager(children, stop=stop, on_ready=on_ready)
+    for line in banner:
+        manager.say(line)
     online = affinity.available_cpus()
     for line in placement_warnings(profile, online):
         manager.say(f"warning: {line}")
@@ -307,8 +329,16 @@ def build_specs(
             out.append((spec, ()))
             continue
         sets = [*entry.set, *routed.get(name, ())]
+        refuse_own_limits(name, (*entry.cmd, *entry.autostart_args), sets)
+        takes_limits = entry.cmd[0] in LIMITS_COMMANDS
+        if takes_limits and profile.limits is None:
+            raise DeployError(
+                f"profile {profile_name!r}: process {name} (`archer {entry.cmd[0]}`) takes --limits but the profile "
+                f'names none: add `limits = "sim"` or `limits = "hardware"` at its top level'
+            )
         command = (
             *_substitute(name, entry.cmd, values),
+            *(("--limits", str(profile.limits)) if takes_limits else ()),
             "--zenoh-config",
             str(zenoh_config),
             "--robot",

@@ -4,7 +4,8 @@
 configured python-can bus): NMT reset communication and the four boot-ups; per drive, the
 vendor id (0x1018:1), the rated current 0x6075 and rated torque 0x6076 read and checked
 against ``configs/canopen.toml`` (never written), mode 0x6060 = 10 written and 0x6061 read
-back, max torque 0x6072 from the robot's limits profile written and read back, abort
+back, max torque 0x6072 from the robot's limits profile written and read back (refused above
+rated × ``peak_torque_ratio``, and the ``sim`` profile without an opt-in: :mod:`lowlevel.drive_limits`), abort
 connection option 0x6007, heartbeat consumer 0x1016:1 = master id << 16 | ms, producer 0x1017,
 and the PDO mapping; then the master heartbeat starts (0x700 + id, sent by the cycle's own
 thread when due: :meth:`~CanopenBackend._beat_if_due`), NMT start, and every drive must report
@@ -77,6 +78,7 @@ from core import messages
 from core.params import Robot
 from lowlevel.can_tap import CanTap
 from lowlevel.canopen_config import CanopenConfig, DriveEntry, load_canopen_config
+from lowlevel.drive_limits import check_limits_profile, check_torque_rating, max_torque_permille
 from lowlevel.drivers import cia301
 from lowlevel.drivers.cia301 import NmtCommand, NmtState
 from lowlevel.drivers.cia402 import (
@@ -354,8 +356,11 @@ class CanopenBackend:
         mocap: MocapSource | None = None,
         lockstep: bool = False,
         clock: Callable[[], float] = time.monotonic,
+        allow_sim_limits: bool = False,
     ) -> None:
+        check_limits_profile(robot, allow_sim_limits=allow_sim_limits)
         self.robot = robot
+        self.allow_sim_limits = allow_sim_limits
         self.config = config
         self.period_s = config.period_s
         self.lockstep = lockstep
@@ -495,6 +500,7 @@ class CanopenBackend:
             self._expect(node, 0x1018, 1, cfg.vendor_id, "vendor id")
             self._expect(node, 0x6075, 0, entry.rated_current_ma, "rated current (mA)")
             self._expect(node, 0x6076, 0, entry.rated_torque_mnm, "rated torque (mN·m)")
+            self._check_rating(entry)
             self._write(node, 0x6060, 0, MODE_CST, "modes of operation")
             self._expect(node, 0x6061, 0, MODE_CST, "modes of operation display")
             self._write(node, 0x6072, 0, self._max_torque_permille(entry), "max torque (‰)", check=True)
@@ -508,12 +514,22 @@ class CanopenBackend:
             self.close()
             raise LowlevelError(f"canopen: drive node {drive.node} ({entry.kind}) commissioning failed: {exc}") from exc
 
+    def _check_rating(self, entry: DriveEntry) -> None:
+        """The limits' torque for this drive within its rated torque (just read back) × the peak ratio."""
+        try:
+            check_torque_rating(
+                self.robot,
+                entry,
+                entry.rated_torque_mnm,
+                self.config.peak_torque_ratio,
+                allow_sim_limits=self.allow_sim_limits,
+            )
+        except LowlevelError:
+            self.close()
+            raise
+
     def _max_torque_permille(self, entry: DriveEntry) -> int:
-        if entry.kind == "wheel":
-            limit_nm = self.robot.limits.wheel_torque_max
-        else:
-            limit_nm = self.robot.foot.motor_torque_max
-        return min(0xFFFF, round(limit_nm * 1e6 / entry.rated_torque_mnm))
+        return max_torque_permille(self.robot, entry, entry.rated_torque_mnm)
 
     def _variable(self, node: canopen.RemoteNode, index: int, sub: int) -> Any:
         obj = node.sdo[index]
@@ -1061,14 +1077,18 @@ def open_canopen_backend(
     lockstep: bool = False,
     zenoh_config: str | Path | None = None,
     robot_id: str | None = None,
+    allow_sim_limits: bool = False,
 ) -> CanopenBackend:
     """The ``canopen`` backend of :data:`lowlevel.backends.BACKENDS`.
 
     ``config`` (else loaded from ``config_path`` / ``$ARCHER_CANOPEN_CONFIG`` /
     ``configs/canopen.toml`` with ``overrides``); ``mocap`` a source, else — when the config's
     ``mocap.source`` is "zenoh" — a subscriber of ``archer/<robot_id>/mocap`` on a session opened
-    with ``zenoh_config`` (``deploy.zenoh_session`` resolution).
+    with ``zenoh_config`` (``deploy.zenoh_session`` resolution). ``allow_sim_limits``: run a limits
+    profile other than ``hardware`` (refused otherwise, before anything is opened; :mod:`lowlevel.drive_limits`).
     """
+    if not allow_sim_limits:
+        check_limits_profile(robot, allow_sim_limits=False)  # before the Zenoh session (the backend warns)
     cfg = config if config is not None else load_canopen_config(config_path, overrides=overrides)
     if mocap is None and cfg.mocap.source == "zenoh":
         from core import topics
@@ -1076,4 +1096,4 @@ def open_canopen_backend(
 
         session = open_session(zenoh_config)
         mocap = ZenohMocapSource(session, robot_id or topics.DEFAULT_ROBOT_ID, owns_session=True)
-    return CanopenBackend(robot, config=cfg, mocap=mocap, lockstep=lockstep)
+    return CanopenBackend(robot, config=cfg, mocap=mocap, lockstep=lockstep, allow_sim_limits=allow_sim_limits)
