@@ -70,8 +70,44 @@ class PlantSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
     lockstep_steps_per_sync: Annotated[int, msgspec.Meta(ge=1, le=100)] = 2
 
 
+class MocapSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
+    """The mocap system on its real wire (:mod:`hil.natnet`): an OptiTrack NatNet 3.1 server.
+
+    ``enabled`` serves it (``protocol`` "natnet", the only one); the command socket on
+    ``host``:``command_port`` answers NAT_CONNECT / NAT_REQUEST_MODELDEF (0 = ephemeral, tests);
+    frames go to ``data_port`` of every client that connected (``transport`` "unicast") or to
+    ``multicast_group``:``data_port`` on ``host``'s interface ("multicast"). One rigid body
+    ``rigid_body_name`` / ``rigid_body_id``, sampled at ``rate_hz`` of simulated time, sent
+    ``latency_s`` after its exposure (stamped in the frame), position noise ``position_noise_m``
+    std per axis. Its position is the marker-set pivot, ``marker_offset_m`` (torso frame) from the
+    torso origin — the plant's physical marker placement, which the bridge's body-to-torso offset
+    undoes; the pose is published in a world with ``up_axis`` up ("y": OptiTrack's default,
+    ``(x, z, −y)`` of archer's Z-up world; "z": archer's own axes)."""
+
+    enabled: bool = True
+    protocol: Literal["natnet"] = "natnet"
+    host: str = "127.0.0.1"
+    command_port: Annotated[int, msgspec.Meta(ge=0, le=65535)] = 1510
+    data_port: Annotated[int, msgspec.Meta(ge=1, le=65535)] = 1511
+    transport: Literal["unicast", "multicast"] = "unicast"
+    multicast_group: str = "239.255.42.99"
+    rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 120.0
+    latency_s: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.005
+    position_noise_m: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
+    rigid_body_name: Annotated[str, msgspec.Meta(min_length=1, max_length=255)] = "archer"
+    rigid_body_id: Annotated[int, msgspec.Meta(ge=0, le=2**31 - 1)] = 1
+    up_axis: Literal["y", "z"] = "y"
+    marker_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.1016)
+
+    def __post_init__(self) -> None:
+        if self.command_port != 0 and self.command_port == self.data_port:
+            raise ValueError(f"mocap.data_port {self.data_port} is mocap.command_port: choose another")
+        if "\0" in self.rigid_body_name or not self.rigid_body_name.isprintable():
+            raise ValueError(f"mocap.rigid_body_name {self.rigid_body_name!r} must be printable (a NatNet C string)")
+
+
 class HilConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
-    """``archer hil``: the robot ``limits`` profile, the noise ``seed``, bus, IMU, plant, sensors."""
+    """``archer hil``: the robot ``limits`` profile, the noise ``seed``, bus, IMU, plant, sensors, mocap."""
 
     limits: str = "sim"
     seed: int = 0
@@ -79,6 +115,7 @@ class HilConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     imu: ImuSettings = ImuSettings()
     plant: PlantSettings = PlantSettings()
     sensors: SensorConfig = SensorConfig(mocap_latency=0.005)
+    mocap: MocapSettings = MocapSettings()
 
     def __post_init__(self) -> None:
         if self.limits not in LIMITS_PROFILES:

@@ -35,12 +35,29 @@ kind                plant effect                                          superv
 ``imu_dropout``     no VN-100 packet for ``duration``                     > 20 ms: FAULT ``imu_lost``; else tolerated
 ``imu_garbage``     ``code`` random bytes (default 64) before the next    tolerated (the parser resynchronises)
                     packet
-``mocap_dropout``   no mocap sample for ``duration``                      > 250 ms: FAULT ``mocap_lost``; shorter:
-                                                                          tolerated (position extrapolated)
+``mocap_dropout``   each mocap sample dropped with ``probability`` (1:     p = 1 > 250 ms: FAULT ``mocap_lost``;
+                    none) for ``duration``: the ``mocap`` topic and the   shorter: tolerated (position extrapolated);
+                    NatNet frames                                         p = 0.2: tolerated (bridge: dropouts counted)
+``mocap_occlusion`` NatNet: the body reported not tracked (params bit 0   bridge: the samples dropped, counted as not
+                    clear; ``motioncapture`` omits it)                    visible; > 250 ms: FAULT ``mocap_lost``
+``mocap_latency``   NatNet: frames sent ``code`` ms later (default 50;    bridge: tolerated, its latency reported;
+                    a network delay, not stamped)                         the lowlevel dates samples by the latency
+``mocap_stop``      NatNet: no frame at all                               bridge: stream stopped; FAULT ``mocap_lost``
+                                                                          after 250 ms
+``mocap_jump``      NatNet: position offset ``code`` mm (default 500) in  bridge: a jump beyond its bound, the samples
+                    archer's +x                                           flagged or dropped, counted
+``mocap_up_axis_``  NatNet: the pose published with the other up axis     bridge: orientation disagrees with the IMU's
+``flipped``         (Y ↔ Z: a mis-set Motive "Up Axis")                   gravity, samples flagged or dropped
 ``bus_off``         error frame (bus-off) to every client, no frame for   FAULT ``bus_off`` at once; the drives take
                     ``duration``, the drives' connection-lost reaction    their 0x6007 reaction (fault)
 ``clear``           every active fault undone                             —
 ==================  ====================================================  ==========================================
+
+The NatNet kinds (``mocap_occlusion`` … ``mocap_up_axis_flipped``) act on
+:class:`hil.natnet.NatNetStream` alone, for ``duration`` (0: until ``clear``); ``mocap_dropout``
+acts on it and on the ``mocap`` topic the plant publishes on Zenoh today. Their reactions are the bridge's
+(``archer mocap``) once the ``hil`` profile reads mocap through it; a plant without the NatNet
+stream (``hil.mocap.enabled = false``) refuses them.
 
 The IMU faults act above the VN-100's transport (:class:`hil.imu.ImuSimulator`), so they and their
 reactions are the same on the pty and over TCP (tests/test_hil_faults.py runs both).
@@ -76,15 +93,24 @@ KINDS = (
     "imu_dropout",
     "imu_garbage",
     "mocap_dropout",
+    "mocap_occlusion",
+    "mocap_latency",
+    "mocap_stop",
+    "mocap_jump",
+    "mocap_up_axis_flipped",
     "bus_off",
     "clear",
 )
+#: The kinds that act on the NatNet stream alone (undone after ``duration``, or by ``clear``).
+NATNET_KINDS = ("mocap_occlusion", "mocap_latency", "mocap_stop", "mocap_jump", "mocap_up_axis_flipped")
 _NODE_KINDS = ("heartbeat_stop", "drive_fault")
 _TIMED_KINDS = ("imu_dropout", "mocap_dropout", "bus_off")
 #: ELMO EMCY codes with their names (any other non-zero 16-bit code is accepted too).
 EMCY_CODES = {0x8311: "over-current", 0x3120: "under-voltage", 0x7300: "feedback error", 0xFF20: "STO"}
 DEFAULT_DELAY_MS = 5
 DEFAULT_GARBAGE_BYTES = 64
+DEFAULT_MOCAP_LATENCY_MS = 50
+DEFAULT_MOCAP_JUMP_MM = 500
 
 
 class FaultError(HilError, ValueError):
@@ -105,6 +131,10 @@ def validate_fault(spec: FaultSpec, nodes: set[int]) -> FaultSpec:
         raise FaultError(f"frame_delay code is the delay in ms (≤ 1000), got {spec.code}")
     if spec.kind == "imu_garbage" and spec.code > 4096:
         raise FaultError(f"imu_garbage code is a byte count (≤ 4096), got {spec.code}")
+    if spec.kind == "mocap_latency" and spec.code > 1000:
+        raise FaultError(f"mocap_latency code is the extra delay in ms (≤ 1000), got {spec.code}")
+    if spec.kind == "mocap_jump" and spec.code > 10_000:
+        raise FaultError(f"mocap_jump code is the offset in mm (≤ 10000), got {spec.code}")
     return spec
 
 
@@ -116,8 +146,12 @@ def describe(spec: FaultSpec) -> str:
         return f"drive {spec.node} {name} (EMCY 0x{spec.code:04X}){until}"
     if spec.kind == "heartbeat_stop":
         return f"drive {spec.node} heartbeat stopped{until}"
-    if spec.kind.startswith("frame_"):
+    if spec.kind.startswith("frame_") or spec.kind == "mocap_dropout":
         return f"{spec.kind} p={spec.probability:g}{until}"
+    if spec.kind == "mocap_latency":
+        return f"mocap_latency +{spec.code or DEFAULT_MOCAP_LATENCY_MS} ms{until}"
+    if spec.kind == "mocap_jump":
+        return f"mocap_jump {(spec.code or DEFAULT_MOCAP_JUMP_MM) / 1000.0:g} m{until}"
     return f"{spec.kind}{until}"
 
 
@@ -183,8 +217,10 @@ class FaultInjector:
             plant.imu.inject_garbage(spec.code or DEFAULT_GARBAGE_BYTES)
             return None
         if kind == "mocap_dropout":
-            plant.mocap_dropout(spec.duration)
+            plant.mocap_dropout(spec.duration, spec.probability)
             return None
+        if kind in NATNET_KINDS:
+            return self._natnet_fault(spec)
         bus.bus_off(spec.duration)
         return None
 
@@ -207,6 +243,26 @@ class FaultInjector:
                 self.plant.bus.set_faults(self._frame)
 
         return undo
+
+    def _natnet_fault(self, spec: FaultSpec) -> Callable[[], None]:
+        stream = self.plant.natnet
+        if stream is None:
+            raise FaultError(f"fault {spec.kind} needs the NatNet mocap stream: hil.mocap.enabled is false")
+        faults = stream.faults
+        if spec.kind == "mocap_occlusion":
+            faults.occluded = True
+            return lambda: setattr(faults, "occluded", False)
+        if spec.kind == "mocap_latency":
+            faults.extra_latency_s = (spec.code or DEFAULT_MOCAP_LATENCY_MS) / 1000.0
+            return lambda: setattr(faults, "extra_latency_s", 0.0)
+        if spec.kind == "mocap_stop":
+            faults.stopped = True
+            return lambda: setattr(faults, "stopped", False)
+        if spec.kind == "mocap_jump":
+            faults.jump_m = ((spec.code or DEFAULT_MOCAP_JUMP_MM) / 1000.0, 0.0, 0.0)
+            return lambda: setattr(faults, "jump_m", (0.0, 0.0, 0.0))
+        faults.up_axis_flipped = True
+        return lambda: setattr(faults, "up_axis_flipped", False)
 
     def _resume_heartbeat(self, node: int) -> None:
         with self.plant.bus.lock:

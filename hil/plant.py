@@ -10,7 +10,10 @@ Per 1 ms physics step (:meth:`Plant._step`, under the drive bus's lock):
    feedback (:meth:`~hil.drive.Drive.set_feedback`; the drives quantize to counts);
 4. the IMU sample (the twin's sensor model: VN-100 noise) is what the VN-100 writes next, a fresh
    mocap sample (the sensor model's rate and latency) goes to ``on_mocap(position, latency,
-   t)``, and ``on_truth(TruthSample)`` runs at ``truth_rate_hz``.
+   t)``, the torso pose to the NatNet stream (``mocap`` settings, :mod:`hil.natnet`: it samples
+   at ``mocap.rate_hz`` and queues the frames due), and ``on_truth(TruthSample)`` runs at
+   ``truth_rate_hz``. The NatNet frames go out with the other publications, after the bus is
+   served and outside its lock, through a non-blocking socket.
 
 **Real time** (default): one thread (:meth:`Plant._run`) serves the socketcand clients (the
 server's :meth:`~hil.socketcand.SocketcandServer.poll`), ticks the drives
@@ -49,6 +52,7 @@ of robot time to match).
 from __future__ import annotations
 
 import os
+import random
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -66,6 +70,7 @@ from hil.config import HilConfig
 from hil.drive import Drive, DriveConfig, drive_configs
 from hil.errors import HilError
 from hil.imu import ImuSimulator, open_transport
+from hil.natnet import NatNetStream
 from hil.socketcand import BusStatsSnapshot, SocketcandServer
 from lowlevel.drivers.cia402 import State402
 from sim.twin import TruthSample, Twin
@@ -108,6 +113,8 @@ class Plant:
     :param imu_link: overrides ``config.imu.link`` ("" = no symlink; pty transport only).
     :param imu_port: overrides ``config.imu.port`` (tcp transport; 0 = ephemeral, for tests: read
         :attr:`imu_path`).
+    :param mocap_command_port: overrides ``config.mocap.command_port`` (0 = ephemeral: read
+        ``natnet.server.command_port``).
     """
 
     def __init__(
@@ -120,6 +127,7 @@ class Plant:
         port: int | None = None,
         imu_link: str | None = None,
         imu_port: int | None = None,
+        mocap_command_port: int | None = None,
         seed: int | None = None,
         on_mocap: MocapSink | None = None,
         on_truth: TruthSink | None = None,
@@ -173,6 +181,14 @@ class Plant:
         link = imu_cfg.link if imu_link is None else imu_link
         self._symlink = link if imu_cfg.transport == "pty" else ""
         self._mocap_off_until = 0.0
+        self._mocap_drop_probability = 1.0
+        self._mocap_rng = random.Random(seed)
+        #: The mocap system on its wire (None: ``mocap.enabled`` false).
+        self.natnet: NatNetStream | None = (
+            NatNetStream(config.mocap, seed=seed, command_port=mocap_command_port, clock=clock)
+            if config.mocap.enabled
+            else None
+        )
         self._next_truth = 0.0
         self._truth_period = 1.0 / config.plant.truth_rate_hz
         self._mocap_seq = 0
@@ -215,6 +231,8 @@ class Plant:
         self.bus.start(thread=threads)
         if self._symlink:
             self._link_imu(Path(self._symlink))
+        if self.natnet is not None:
+            self.natnet.start()
         self._wall0 = self._clock()
         if self.lockstep:
             self.imu.write_packet(*self._imu_sample, t=0.0)
@@ -248,6 +266,8 @@ class Plant:
             self._thread = None
         self.bus.stop()
         self.imu.close()
+        if self.natnet is not None:
+            self.natnet.close()
         self.server.close()
         link = Path(self._symlink) if self._symlink else None
         if link is not None and link.is_symlink() and os.readlink(link) == self.imu.path:
@@ -288,9 +308,15 @@ class Plant:
         with self.bus.lock:
             return self.twin.truth()
 
-    def mocap_dropout(self, duration: float) -> None:
-        """Publish no mocap sample for ``duration`` s."""
-        self._mocap_off_until = self._clock() + duration
+    def mocap_dropout(self, duration: float, probability: float = 1.0) -> None:
+        """For ``duration`` s drop each mocap sample (the ``mocap`` sink's and the NatNet frames)
+        with ``probability`` (1: none published)."""
+        until = self._clock() + duration
+        self._mocap_drop_probability = probability
+        self._mocap_off_until = until
+        if self.natnet is not None:
+            self.natnet.faults.dropout_probability = probability
+            self.natnet.faults.dropout_until = until
 
     # ------------------------------------------------------------------ physics
 
@@ -313,8 +339,12 @@ class Plant:
         self._imu_sample = (reading.imu_quat_wxyz, reading.imu_gyro_body)
         mocap = None
         if reading.mocap_position is not None and reading.mocap_t is not None:
-            if self._clock() >= self._mocap_off_until:
+            if self._clock() >= self._mocap_off_until or (
+                self._mocap_drop_probability < 1.0 and self._mocap_rng.random() >= self._mocap_drop_probability
+            ):
                 mocap = (reading.mocap_position, reading.t - reading.mocap_t, reading.t)
+        if self.natnet is not None:
+            self.natnet.sample(truth.t, truth.position, truth.quat_wxyz)
         due_truth = None
         if truth.t >= self._next_truth - 1e-9:
             self._next_truth = truth.t + self._truth_period
@@ -378,6 +408,8 @@ class Plant:
             published, self._published = self._published, []
             for mocap, truth in published:
                 self._publish(mocap, truth)
+            if self.natnet is not None:
+                self.natnet.flush()
 
     def _catch_up(self, now: float, *, final: bool) -> None:
         """Run the physics steps due by ``now`` (wall clock); the caller holds the bus lock. Their
@@ -421,6 +453,8 @@ class Plant:
                 out += drive.tick(self.dt, t_drive)
             mocap, truth = self._step()
             self._publish(mocap, truth)
+        if self.natnet is not None:
+            self.natnet.flush()
         quat, gyro = self._imu_sample
         self.imu.write_packet(quat, gyro, t=self.twin.t)
         return out
