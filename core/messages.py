@@ -605,11 +605,18 @@ class CanFrames(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
         return cls(count=len(raw) // CAN_RECORD_SIZE, records=base64.b64encode(raw).decode("ascii"), **fields)
 
     def raw(self) -> bytes:
-        """The packed records (``count`` × :data:`CAN_RECORD_SIZE` bytes)."""
+        """The packed records (``count`` × :data:`CAN_RECORD_SIZE` bytes); :class:`WireError` if they are not."""
         try:
-            return base64.b64decode(self.records, validate=True)
+            raw = base64.b64decode(self.records, validate=True)
         except (binascii.Error, ValueError) as exc:
             raise _fail("$.records", f"not valid base64: {exc}") from None
+        if len(raw) != self.count * CAN_RECORD_SIZE:
+            raise _fail(
+                "$.records",
+                f"must hold {self.count} records of {CAN_RECORD_SIZE} bytes ({self.count * CAN_RECORD_SIZE} bytes), "
+                f"got {len(raw)} bytes (padded base64?)",
+            )
+        return raw
 
     def frames(self) -> list[CanFrame]:
         """The decoded records, oldest first. Raises :class:`WireError` on an undefined flag or a bad value."""

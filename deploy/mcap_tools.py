@@ -1,63 +1,50 @@
 """Inspecting and salvaging session MCAP files (``archer log info`` / ``archer log recover``).
 
-Both read the file once, front to back, with mcap's non-seeking record stream
-(:class:`mcap.stream_reader.StreamReader`, what ``NonSeekingReader`` iterates
-with ``log_time_order=False``): a file whose writer was killed has no summary
-or footer, so the seeking reader (``make_reader``) cannot open it, but every
-complete chunk before the cut is still readable. Reading stops at the first
-record that is truncated or corrupt (:attr:`Scan.tail_error`); everything before
-it is used.
+Both read the file once, front to back (:mod:`deploy.mcap_stream`: also a file whose writer
+was killed, up to the first truncated or corrupt record, :attr:`Scan.tail_error`).
 
 :func:`info` summarizes a file (works on unfinished files, and says so):
 duration, messages per topic and their rates, gaps longer than
 :data:`GAP_PERIODS` nominal periods (nominal rates from :data:`core.topics.TOPICS`),
 supervisor transitions and faults (from ``lowlevel/status``, with the recorder's
 :class:`~deploy.recorder.SupervisorTracker`), MPC solve-time percentiles (from
-``mpc/stats`` ``solve_ms``), the session metadata.
+``mpc/stats`` ``solve_ms``), the CAN frames (:mod:`deploy.mcap_can`), the session metadata.
+A recorded payload is untrusted (the recorder keeps what it received): one that does not
+decode is counted per topic (``decode_errors``) and the first :data:`BAD_MESSAGES_LISTED`
+are listed under ``invalid_messages`` with their topic, log time and error; none stops it.
 
 :func:`recover` rewrites what a truncated file holds (header, schemas, channels,
-messages, metadata, attachments) as a new, finished and indexed MCAP, adding an
-``archer.recovery`` metadata record.
+messages, metadata, attachments) as a new, finished and indexed MCAP (0600, as session
+files are), adding an ``archer.recovery`` metadata record.
 
-The lowlevel's CAN frames (``lowlevel/can``, :class:`core.messages.CanFrames` batches at
-20 Hz) are summarized by :func:`info` under ``can`` (frames, rate, received / sent, frames
-the master's tap dropped, batches and frames lost on the wire, frames per arbitration id)
-and exported by :func:`export_can` to python-can's candump ``.log`` format
-(``archer log can``).
+``archer log can`` (:func:`export_can`) lives in :mod:`deploy.mcap_can`.
 """
 
 from __future__ import annotations
 
 import json
-import math
-import struct
-import zlib
 from array import array
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
-import zstandard
-from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel
 from mcap.writer import CompressionType, Writer
 
-from core.errors import WireError
-from core.messages import (
-    CAN_FLAG_ERROR,
-    CAN_FLAG_RX,
-    CAN_RECORD_SIZE,
-    CanFrames,
-    LowlevelStatus,
-    MpcStats,
-    decode,
-)
+from core.messages import LowlevelStatus, MpcStats, decode
 from core.topics import topic_for_key
 from deploy.errors import McapToolError
+from deploy.mcap_can import CAN_DTYPE as CAN_DTYPE
+from deploy.mcap_can import CAN_TIME_BASES as CAN_TIME_BASES
+from deploy.mcap_can import CAN_TOPIC, CanSummary, decode_can_batch
+from deploy.mcap_can import CanExportReport as CanExportReport
+from deploy.mcap_can import can_topics as can_topics
+from deploy.mcap_can import default_can_output as default_can_output
+from deploy.mcap_can import export_can as export_can
+from deploy.mcap_stream import Scan, stream_messages
+from deploy.private_files import create_private
 from deploy.recorder import DEFAULT_CHUNK_BYTES, SESSION_END_METADATA, SESSION_METADATA, SupervisorTracker
 
 #: A gap is a silence longer than this many nominal periods of a topic.
@@ -66,95 +53,9 @@ GAP_PERIODS = 3.0
 RECOVERY_METADATA = "archer.recovery"
 #: Percentiles of the MPC solve time reported by :func:`info`.
 PERCENTILES = (50, 90, 99)
-#: Name of the CAN frames topic (:data:`core.topics.TOPICS`).
-CAN_TOPIC = "lowlevel_can"
-#: Time bases of :func:`export_can`: wall clock (as ``candump -L``) or the robot's clock.
-CAN_TIME_BASES = ("epoch", "robot")
+#: Messages that failed to decode that :func:`info` lists one by one (all are counted).
+BAD_MESSAGES_LISTED = 20
 _NS = 1e9
-#: :data:`core.messages.CAN_RECORD` as a numpy record (vectorized summaries).
-CAN_DTYPE = np.dtype([("t", "<f8"), ("id", "<u4"), ("flags", "u1"), ("dlc", "u1"), ("pad", "V2"), ("data", "u1", (8,))])
-assert CAN_DTYPE.itemsize == CAN_RECORD_SIZE
-
-
-# --------------------------------------------------------------------------- streaming
-
-
-@dataclass
-class Scan:
-    """What a front-to-back read found besides the messages.
-
-    ``finished`` the footer was reached (the writer called ``finish``);
-    ``tail_error`` why reading stopped early ("" when it did not); ``bytes_read``
-    offset up to which the file was understood; ``bytes_total`` file size.
-    """
-
-    path: Path
-    bytes_total: int
-    header: Header | None = None
-    schemas: dict[int, Schema] = field(default_factory=dict)
-    channels: dict[int, Channel] = field(default_factory=dict)
-    metadata: list[Metadata] = field(default_factory=list)
-    attachments: list[Attachment] = field(default_factory=list)
-    finished: bool = False
-    tail_error: str = ""
-    bytes_read: int = 0
-    messages: int = 0
-
-
-def stream_messages(path: Path | str, scan: Scan | None = None) -> Iterator[tuple[Channel, Message]]:
-    """Yield ``(channel, message)`` in file order; fill ``scan`` (schemas, channels, metadata, tail state).
-
-    Raises :class:`McapToolError` when the file cannot be opened or is not an MCAP at all.
-    """
-    path = Path(path)
-    try:
-        f = path.open("rb")
-    except OSError as exc:
-        raise McapToolError(f"{path}: cannot open: {exc.strerror or exc}") from None
-    with f:
-        size = path.stat().st_size
-        if scan is None:
-            scan = Scan(path, size)
-        else:
-            scan.bytes_total = size
-        if f.read(8) != b"\x89MCAP0\r\n":
-            raise McapToolError(f"{path}: not an MCAP file (bad magic)")
-        f.seek(0)
-        yield from _records(f, scan)
-
-
-def _records(f: IO[bytes], scan: Scan) -> Iterator[tuple[Channel, Message]]:
-    reader = StreamReader(f, validate_crcs=True, record_size_limit=1 << 30)
-    records = reader.records
-    while True:
-        try:
-            record = next(records)
-        except StopIteration:
-            break
-        except (McapError, struct.error, EOFError, ValueError, zlib.error, zstandard.ZstdError, MemoryError) as exc:
-            # a record cut by the crash: short read, bad CRC, undecompressible chunk
-            scan.tail_error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-            break
-        scan.bytes_read = f.tell()
-        if isinstance(record, Message):
-            channel = scan.channels.get(record.channel_id)
-            if channel is None:
-                scan.tail_error = f"message on unknown channel id {record.channel_id}"
-                break
-            scan.messages += 1
-            yield channel, record
-        elif isinstance(record, Schema):
-            scan.schemas[record.id] = record
-        elif isinstance(record, Channel):
-            scan.channels[record.id] = record
-        elif isinstance(record, Metadata):
-            scan.metadata.append(record)
-        elif isinstance(record, Attachment):
-            scan.attachments.append(record)
-        elif isinstance(record, Header):
-            scan.header = record
-        elif isinstance(record, Footer):
-            scan.finished = True
 
 
 # --------------------------------------------------------------------------- info
@@ -180,7 +81,8 @@ def info(path: Path | str) -> dict[str, Any]:
     events: list[tuple[int, dict[str, Any]]] = []
     solve_ms = array("d")
     decode_errors: dict[str, int] = {}
-    can: dict[str, _CanAcc] = {}
+    can: dict[str, CanSummary] = {}
+    bad: list[tuple[int, str, str]] = []
     for channel, msg in stream_messages(path, scan):
         acc = topics.get(channel.id)
         if acc is None:
@@ -195,14 +97,17 @@ def info(path: Path | str) -> dict[str, Any]:
             if topic.name == "mpc_stats":
                 solve_ms.append(decode(msg.data, MpcStats).solve_ms)
             elif topic.name == CAN_TOPIC:
-                batch = decode(msg.data, CanFrames)
-                records = np.frombuffer(batch.raw(), dtype=CAN_DTYPE)
-                can.setdefault(channel.topic, _CanAcc()).add(batch, records)
+                batch, records, _ = decode_can_batch(msg.data, channel.topic)
+                can.setdefault(channel.topic, CanSummary()).add(batch, records)
             else:
                 for event in tracker.update(decode(msg.data, LowlevelStatus)):
                     events.append((msg.log_time, _event_dict(event)))
-        except WireError:
+        except Exception as exc:  # a recorded payload is untrusted: a WireError, or what a hostile one raises
             decode_errors[channel.topic] = decode_errors.get(channel.topic, 0) + 1
+            if topic.name == CAN_TOPIC:
+                can.setdefault(channel.topic, CanSummary()).bad_batches += 1
+            if len(bad) < BAD_MESSAGES_LISTED:
+                bad.append((msg.log_time, channel.topic, f"{type(exc).__name__}: {exc}"[:300]))
     for channel in scan.channels.values():
         if channel.id not in topics:
             schema = scan.schemas.get(channel.schema_id)
@@ -211,79 +116,16 @@ def info(path: Path | str) -> dict[str, Any]:
         scan.bytes_read = scan.bytes_total
     summary = _summarize(scan, topics, events, solve_ms, decode_errors)
     summary["can"] = {key: acc.summary() for key, acc in sorted(can.items())}
+    t0 = _first_log_time(topics)
+    summary["invalid_messages"] = [
+        {"topic": topic, "time_s": round((ns - t0) / _NS, 6), "log_time_utc": _utc(ns), "error": error}
+        for ns, topic, error in bad
+    ]
     return summary
 
 
-@dataclass
-class _CanRun:
-    """Batches of one lowlevel process (``seq`` restarts at 1 with a new process)."""
-
-    last_seq: int = 0
-    counted: int = 0
-    last_total: int = 0
-
-    def lost_frames(self) -> int:
-        return max(0, self.last_total - self.counted)
-
-
-@dataclass
-class _CanAcc:
-    """What :func:`info` gathers of one ``lowlevel/can`` channel."""
-
-    batches: int = 0
-    frames: int = 0
-    rx: int = 0
-    errors: int = 0
-    dropped: int = 0
-    lost_batches: int = 0
-    runs: list[_CanRun] = field(default_factory=list)
-    t_min: float = math.inf
-    t_max: float = -math.inf
-    channels: set[str] = field(default_factory=set)
-    ids: list[np.ndarray] = field(default_factory=list)
-
-    def add(self, batch: CanFrames, records: np.ndarray) -> None:
-        if not self.runs or batch.seq <= self.runs[-1].last_seq:
-            self.runs.append(_CanRun())
-        run = self.runs[-1]
-        if run.last_seq and batch.seq > run.last_seq + 1:
-            self.lost_batches += batch.seq - run.last_seq - 1
-        run.last_seq, run.last_total = batch.seq, batch.total
-        run.counted += batch.count + batch.dropped
-        self.batches += 1
-        self.frames += batch.count
-        self.dropped += batch.dropped
-        self.channels.add(batch.channel)
-        if len(records):
-            flags = records["flags"]
-            self.rx += int(np.count_nonzero(flags & CAN_FLAG_RX))
-            self.errors += int(np.count_nonzero(flags & CAN_FLAG_ERROR))
-            t = records["t"]
-            self.t_min, self.t_max = min(self.t_min, float(t.min())), max(self.t_max, float(t.max()))
-            self.ids.append(records["id"].copy())
-
-    def summary(self) -> dict[str, Any]:
-        span = self.t_max - self.t_min if self.frames > 1 else 0.0
-        ids: dict[str, int] = {}
-        if self.ids:
-            values, counts = np.unique(np.concatenate(self.ids), return_counts=True)
-            ids = {f"0x{int(v):03X}": int(c) for v, c in zip(values, counts, strict=True)}
-        return {
-            "channels": sorted(self.channels),
-            "batches": self.batches,
-            "frames": self.frames,
-            "frames_per_s": round((self.frames - 1) / span, 1) if span > 0 else None,
-            "rx": self.rx,
-            "tx": self.frames - self.rx,
-            "error_frames": self.errors,
-            "first_t": round(self.t_min, 6) if self.frames else None,
-            "last_t": round(self.t_max, 6) if self.frames else None,
-            "dropped": self.dropped,
-            "lost_batches": self.lost_batches,
-            "lost_frames": sum(run.lost_frames() for run in self.runs),
-            "runs": len(self.runs),
-            "ids": ids,
-        }
+def _first_log_time(topics: dict[int, _TopicAcc]) -> int:
+    return min((acc.times[0] for acc in topics.values() if acc.times), default=0)
 
 
 def _event_dict(event: Any) -> dict[str, Any]:
@@ -414,8 +256,10 @@ def format_info(summary: dict[str, Any]) -> str:
     if rec:
         lines.append(
             f"recorder:  {rec.get('received')} received, {rec.get('decode_errors')} failed to decode (kept raw), "
-            f"{rec.get('unrecorded')} unrecorded, {rec.get('dropped')} dropped"
+            f"{rec.get('unrecorded')} unrecorded, {rec.get('dropped')} dropped, {rec.get('failed', 0)} failed"
         )
+        if rec.get("writer_error"):
+            lines.append(f"           {rec['writer_error']}")
     solve = summary["mpc_solve_ms"]
     if solve["count"]:
         pct = ", ".join(f"p{p} {solve[f'p{p}']:.3f}" for p in PERCENTILES)
@@ -430,9 +274,20 @@ def format_info(summary: dict[str, Any]) -> str:
             f"           not recorded: {c['dropped']} dropped by the master's tap, "
             f"{c['lost_batches']} batches / {c['lost_frames']} frames lost on the wire"
         )
+        if c["bad_batches"]:
+            lines.append(f"           {c['bad_batches']} invalid batches (not counted above; see invalid:)")
         busiest = sorted(c["ids"].items(), key=lambda kv: -kv[1])[:12]
         if busiest:
             lines.append("           ids: " + ", ".join(f"{k} {v}" for k, v in busiest))
+    invalid = summary.get("invalid_messages", [])
+    if invalid:
+        total = sum(t["decode_errors"] for t in summary["topics"].values())
+        lines.append(
+            f"invalid:   {total} messages failed to decode"
+            + (f", the first {len(invalid)}:" if total > len(invalid) else ":")
+        )
+        for bad in invalid:
+            lines.append(f"  {bad['time_s']:9.3f} s ({bad['log_time_utc']})  {bad['topic']}: {bad['error']}")
     return "\n".join(lines) + "\n"
 
 
@@ -487,7 +342,7 @@ def recover(
         raise McapToolError(f"{dst}: already exists (choose another output with -o)")
     scan = Scan(src, 0)
     try:
-        out = dst.open("xb")
+        out = create_private(dst)
     except OSError as exc:
         raise McapToolError(f"{dst}: cannot create: {exc.strerror or exc}") from None
     topics: dict[str, int] = {}
@@ -568,161 +423,3 @@ def _copy_channel(writer: Writer, scan: Scan, channel: Channel, schema_ids: dict
                 schema.name, schema.encoding, schema.data
             )
     return writer.register_channel(channel.topic, channel.message_encoding, schema_id, dict(channel.metadata))
-
-
-# --------------------------------------------------------------------------- CAN export
-
-
-@dataclass
-class CanExportReport:
-    """What :func:`export_can` wrote: frames, batches, the time base and offset, what was not recorded."""
-
-    source: Path
-    output: Path
-    topic: str
-    frames: int
-    batches: int
-    rx: int
-    tx: int
-    time_base: str
-    offset_s: float
-    first_timestamp: float | None
-    last_timestamp: float | None
-    dropped: int
-    lost_batches: int
-    lost_frames: int
-    decode_errors: int
-    source_finished: bool
-
-    def to_json(self) -> dict[str, Any]:
-        """A JSON-ready dict (paths as strings)."""
-        out = dict(vars(self))
-        out["source"] = str(self.source)
-        out["output"] = str(self.output)
-        return out
-
-
-def default_can_output(path: Path) -> Path:
-    """``x.mcap`` → ``x.can.log``."""
-    return path.with_name(f"{path.stem}.can.log")
-
-
-def can_topics(path: Path | str) -> list[str]:
-    """The ``lowlevel/can`` channels' topics of a file (reads the whole file)."""
-    scan = Scan(Path(path), 0)
-    for _ in stream_messages(path, scan):
-        pass
-    return sorted({c.topic for c in scan.channels.values() if _is_can(c.topic)})
-
-
-def _is_can(topic: str) -> bool:
-    match = topic_for_key(topic)
-    return match is not None and match[1].name == CAN_TOPIC
-
-
-def export_can(
-    path: Path | str,
-    output: Path | str | None = None,
-    *,
-    robot_id: str | None = None,
-    time_base: str = "epoch",
-) -> CanExportReport:
-    """Write the recorded CAN frames of ``path`` as a candump ``.log`` (python-can's writer).
-
-    ``output`` defaults to :func:`default_can_output` and must not exist; ``robot_id`` picks
-    ``archer/<robot_id>/lowlevel/can`` when the file holds several; ``time_base`` "epoch"
-    (the candump ``-L`` convention: robot time plus the offset from the first batch's receive
-    time, within the delivery latency) or "robot" (the lowlevel's clock, s; commissioning
-    frames come before 0). Frames keep their direction (``R`` received / ``T`` sent by the
-    master); the candump format keeps of an error frame only that it is one, and python-can
-    writes a remote frame without the length it requests. Batches that fail to decode are
-    skipped and counted. Raises
-    :class:`McapToolError` when the file has no such channel or the output cannot be written.
-    """
-    import can
-
-    src = Path(path)
-    if time_base not in CAN_TIME_BASES:
-        raise McapToolError(f"time base {time_base!r}: choose one of {list(CAN_TIME_BASES)}")
-    dst = Path(output) if output is not None else default_can_output(src)
-    if dst.exists():
-        raise McapToolError(f"{dst}: already exists (choose another output with --out)")
-    topics = can_topics(src)
-    if robot_id is not None:
-        wanted = f"archer/{robot_id}/lowlevel/can"
-        if wanted not in topics:
-            raise McapToolError(f"{src}: no channel {wanted} (CAN channels: {topics or 'none'})")
-        topics = [wanted]
-    if not topics:
-        raise McapToolError(
-            f"{src}: no lowlevel/can channel (the lowlevel ran on the twin, or canopen.record_can was off)"
-        )
-    if len(topics) > 1:
-        raise McapToolError(f"{src}: several CAN channels {topics}: choose one with --robot")
-    topic = topics[0]
-    scan = Scan(src, 0)
-    acc = _CanAcc()
-    offset: float | None = 0.0 if time_base == "robot" else None
-    decode_errors = 0
-    first: float | None = None
-    last: float | None = None
-    try:
-        out = dst.open("x", encoding="ascii", newline="\n")
-    except OSError as exc:
-        raise McapToolError(f"{dst}: cannot create: {exc.strerror or exc}") from None
-    try:
-        with out:
-            writer = can.CanutilsLogWriter(out)
-            for channel, msg in stream_messages(src, scan):
-                if channel.topic != topic:
-                    continue
-                try:
-                    batch = decode(msg.data, CanFrames, key=topic)
-                    frames = batch.frames()
-                except WireError:
-                    decode_errors += 1
-                    continue
-                acc.add(batch, np.frombuffer(batch.raw(), dtype=CAN_DTYPE))
-                if offset is None:
-                    offset = msg.log_time / _NS - batch.t
-                for f in frames:
-                    stamp = f.t + offset
-                    first = stamp if first is None else first
-                    last = stamp
-                    writer.on_message_received(
-                        can.Message(
-                            timestamp=stamp,
-                            arbitration_id=f.arbitration_id,
-                            is_extended_id=f.extended,
-                            is_remote_frame=f.remote,
-                            is_error_frame=f.error,
-                            is_rx=f.rx,
-                            dlc=f.dlc if f.remote else len(f.data),
-                            data=None if f.remote else f.data,
-                            channel=batch.channel,
-                            check=False,
-                        )
-                    )
-            writer.stop()
-    except OSError as exc:
-        dst.unlink(missing_ok=True)
-        raise McapToolError(f"{dst}: cannot write: {exc.strerror or exc}") from None
-    summary = acc.summary()
-    return CanExportReport(
-        source=src,
-        output=dst,
-        topic=topic,
-        frames=acc.frames,
-        batches=acc.batches,
-        rx=summary["rx"],
-        tx=summary["tx"],
-        time_base=time_base,
-        offset_s=offset or 0.0,
-        first_timestamp=first,
-        last_timestamp=last,
-        dropped=acc.dropped,
-        lost_batches=acc.lost_batches,
-        lost_frames=summary["lost_frames"],
-        decode_errors=decode_errors,
-        source_finished=scan.finished,
-    )

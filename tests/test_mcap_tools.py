@@ -11,6 +11,7 @@ reads back as the same frames.
 
 from __future__ import annotations
 
+import base64
 import json
 from pathlib import Path
 
@@ -312,6 +313,7 @@ def test_info_summarizes_the_can_frames(tmp_path: Path, capsys: pytest.CaptureFi
             "lost_frames": 3,
             "runs": 2,
             "ids": {"0x040": 1, "0x080": 7, "0x181": 7, "0x201": 7, "0x601": 1, "0x701": 1, "0x1ABCDEF": 1},
+            "bad_batches": 1,
         }
     }
     assert cli.main(["log", "info", str(path)]) == 0
@@ -380,3 +382,57 @@ def test_export_can_refusals(tmp_path: Path, session_file: Path, capsys: pytest.
     # a channel without a single batch: an empty log, and the report says so
     empty = mcap_tools.export_can(session_file, tmp_path / "empty.log")
     assert empty.frames == 0 and (tmp_path / "empty.log").read_text() == ""
+
+
+def crafted_can_payloads() -> list[tuple[str, bytes]]:
+    """Hostile ``lowlevel/can`` batches, each ``(what, payload)``, that decode into no valid batch."""
+    good = can_batch(1, 0.05, total=3)
+    record = m.CAN_RECORD.pack(0.05, 0x080, 0, 0, b"")
+    padded = m.encode(good).replace(good.records.encode(), (good.records[:-2] + "==").encode())
+    short = base64.b64encode(record[:-3]).decode()  # 21 bytes: not a multiple of 24, padding-free length
+    return [
+        ("padded base64", padded),
+        ("invalid base64", m.encode(good).replace(good.records.encode(), b"!" * len(good.records))),
+        ("21-byte record", json.dumps({"seq": 2, "t": 0.1, "count": 1, "records": short, "total": 9}).encode()),
+        ("count beyond total", m.encode(good).replace(b'"total":3', b'"total":1')),
+        ("deeply nested", b'{"seq": 3, "t": 0.2, "count": ' + b"[" * 100_000 + b"]" * 100_000 + b"}"),
+    ]
+
+
+def test_info_and_can_export_report_crafted_batches_instead_of_crashing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Padded / invalid base64, records not a multiple of 24 bytes, count > total, a nested document:
+    each is counted with its log time by ``log info``, skipped and counted by ``log can``; the good
+    batches around them are summarized and exported."""
+    crafted = crafted_can_payloads()
+    assert b"==" in crafted[0][1] and len(base64.b64decode(json.loads(crafted[0][1])["records"])) % 24 != 0
+    path = tmp_path / "crafted.mcap"
+    with path.open("wb") as f:
+        w = Writer(f, chunk_size=256, compression=CompressionType.ZSTD)
+        w.start(profile="", library="test")
+        (spec,) = [s for s in wire_channels(ROBOT) if s.wire and s.wire.name == "lowlevel_can"]
+        channel = w.register_channel(spec.topic, "json", w.register_schema(spec.schema_name, "jsonschema", b"{}"))
+        payloads = [m.encode(can_batch(1, 0.05, total=3))] + [p for _, p in crafted]
+        payloads.append(m.encode(can_batch(2, 0.1, total=6)))
+        for i, data in enumerate(payloads):
+            w.add_message(channel, log_time=T0_NS + i * CAN_BATCH_NS, data=data, publish_time=0)
+        w.finish()
+
+    s = mcap_tools.info(path)
+    assert s["topics"][CAN_KEY]["decode_errors"] == len(crafted)
+    assert s["can"][CAN_KEY]["batches"] == 2 and s["can"][CAN_KEY]["frames"] == 6
+    assert s["can"][CAN_KEY]["bad_batches"] == len(crafted)
+    invalid = s["invalid_messages"]
+    assert [b["time_s"] for b in invalid] == [pytest.approx((i + 1) * CAN_BATCH_NS / 1e9) for i in range(len(crafted))]
+    assert all(b["topic"] == CAN_KEY and b["error"] for b in invalid)
+    assert "records" in invalid[0]["error"] and "RecursionError" in invalid[-1]["error"]
+    assert cli.main(["log", "info", str(path)]) == 0
+    text = capsys.readouterr().out
+    assert f"invalid:   {len(crafted)} messages failed to decode:" in text
+    assert f"{len(crafted)} invalid batches" in text
+
+    report = mcap_tools.export_can(path, tmp_path / "crafted.can.log")
+    assert (report.batches, report.frames, report.decode_errors) == (2, 6, len(crafted))
+    assert len(list(can.LogReader(str(report.output)))) == 6
+    assert cli.main(["log", "can", str(path), "--out", str(tmp_path / "cli.can.log")]) == 0
