@@ -719,7 +719,8 @@ class RecorderStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     samples received; ``written`` messages written (wire and derived);
     ``decode_errors`` received payloads that failed to decode (still written);
     ``unrecorded`` samples received while not recording; ``dropped`` samples
-    lost because the writer queue was full; ``counts`` / ``errors`` per wire key
+    lost because the writer queue was full; ``failed`` samples the recorder's writer
+    raised on (counted, logged, skipped); ``counts`` / ``errors`` per wire key
     received and failed-to-decode; ``started_utc`` ISO time the recorder started.
     ``t`` is the robot time of the last message seen (0 before any).
     """
@@ -732,6 +733,7 @@ class RecorderStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     decode_errors: int = 0
     unrecorded: int = 0
     dropped: int = 0
+    failed: int = 0
     counts: dict[str, int] = {}
     errors: dict[str, int] = {}
     started_utc: str = ""

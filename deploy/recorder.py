@@ -7,26 +7,24 @@ so the tokens already alive are recorded at the start).
 
 What it writes (``<sessions_dir>/<robot>-<UTC YYYYmmddTHHMMSSZ>.mcap``):
 
-- one channel per wire key (topic = the Zenoh key, ``message_encoding`` "json",
-  the JSON Schema of the topic's struct from :func:`core.messages.json_schema`,
-  schema encoding "jsonschema"). Payloads are written exactly as received, also
+- one channel per wire key and the derived channels (pose, supervisor events, liveliness),
+  see :mod:`deploy.recorder_channels`. Payloads are written exactly as received, also
   when they fail to decode (then counted per topic in ``decode_errors``);
-- derived channels (:data:`DERIVED`): ``archer/<robot>/derived/pose``
-  (``foxglove.PoseInFrame`` from ``state``, frame "world"),
-  ``archer/<robot>/derived/supervisor`` (:class:`SupervisorEvent`: supervisor
-  transitions and new faults, from ``lowlevel/status``) and
-  ``archer/<robot>/derived/alive`` (:class:`LivelinessEvent`);
 - the lowlevel's CAN frames when it runs on CAN: ``lowlevel/can`` is a topic like the
   others (:class:`core.messages.CanFrames` batches at 20 Hz of packed records; ``archer
   log info`` summarizes them, ``archer log can`` exports a candump log);
 - a metadata record ``archer.session`` (:func:`session_metadata`): profile, robot
-  id, software version, git revision, host, start time (UTC), and the full text of
-  every config file used.
+  id, software version, git revision, host, start time (UTC), the config overrides and
+  the text of every config file used, with every secret (tokens, passwords, private keys
+  and their paths, Zenoh ``usrpwd``) replaced by ``"<redacted>"`` (:mod:`deploy.redact`).
 
 Times: ``log_time`` is the receive time (ns since the Unix epoch);
 ``publish_time`` is the message's ``t`` (robot time, s → ns) when it decodes,
 else the receive time; ``sequence`` is the message's ``seq`` (mod 2³²) when it
 decodes, else a per-channel counter.
+
+Files are the owner's only: session files 0600, the directories the recorder creates
+0700, whatever the umask (:mod:`deploy.private_files`).
 
 Crash safety: chunks are zstd-compressed and at most :data:`DEFAULT_CHUNK_BYTES`
 uncompressed, and the writer thread closes the chunk in progress and flushes the
@@ -38,8 +36,20 @@ or written, or a write error (disk full), is logged once with the path and the O
 error, the recorder reports ``recording=false`` on ``archer/<robot>/recorder/status``
 (:class:`RecorderStatus`, every :data:`DEFAULT_STATUS_PERIOD` s and on change) and
 retries a new file every ``retry_period`` s. Messages received while not
-recording are counted (``unrecorded``). :meth:`Recorder.finish` writes the summary
-(index, statistics) and closes the file.
+recording are counted (``unrecorded``). A file that fails keeps no stub: one that
+never got a message to disk (a full disk at creation, or before the first flush) is
+removed; one that did is kept as it is, salvageable with ``archer log recover``.
+:meth:`Recorder.finish` writes the summary (index, statistics) and closes the file.
+
+Hostile payloads: a payload that fails to decode in any way (a ``WireError``, but also a
+``RecursionError`` of a deeply nested document) is written raw and counted in
+``decode_errors``; any other exception while handling one message is counted in
+``failed`` and logged (the first of each kind per topic, then at most every
+:data:`ERROR_LOG_PERIOD` s with the count), and the next message is handled. Should the
+writer thread die anyway, :attr:`Recorder.writer_error` says why, the status reports it,
+:meth:`Recorder.run_until` returns at once (``archer record`` then exits 1, so the
+supervisor sees it) and :meth:`Recorder.finish` counts what was still queued as
+``unrecorded``.
 
 Threads: Zenoh callbacks only time-stamp and enqueue (bounded queue; overflow is
 counted as ``dropped``); one writer thread decodes, derives and writes.
@@ -48,33 +58,36 @@ counted as ``dropped``); one writer thread decodes, derives and writes.
 from __future__ import annotations
 
 import contextlib
-import importlib.metadata
 import json
 import logging
 import math
-import os
-import platform
 import queue
-import socket
-import subprocess
-import sys
 import threading
 import time
-from collections import deque
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, Any, Literal, cast
+from typing import Any, cast
 
 import msgspec
 import zenoh
-from mcap.writer import CompressionType, Writer
 
-from core import config as core_config
-from core.messages import LowlevelStatus, Message, RecorderStatus, State, WireStruct, decode, encode, json_schema
-from core.topics import TOPICS, Topic, alive_keyexpr, robot_prefix
+from core.messages import LowlevelStatus, Message, RecorderStatus, State, decode, encode
+from core.topics import alive_keyexpr
 from deploy.errors import RecorderError
+from deploy.recorder_channels import (
+    LivelinessEvent,
+    SupervisorTracker,
+    derived_channels,
+    pose_in_frame,
+    status_key,
+    wire_channels,
+)
+from deploy.session_file import SessionFile, SessionFileError
+from deploy.session_metadata import SESSION_END_METADATA as SESSION_END_METADATA
+from deploy.session_metadata import SESSION_METADATA as SESSION_METADATA
+from deploy.session_metadata import config_files, session_metadata
 
 #: Uncompressed bytes after which a chunk is closed (platform notes: 16–64 KiB lose almost nothing on a crash).
 DEFAULT_CHUNK_BYTES = 32 * 1024
@@ -86,288 +99,13 @@ DEFAULT_STATUS_PERIOD = 1.0
 DEFAULT_RETRY_PERIOD = 5.0
 #: Largest number of received samples waiting for the writer thread.
 DEFAULT_QUEUE_SIZE = 200_000
-#: Name of the session metadata record.
-SESSION_METADATA = "archer.session"
-#: Name of the metadata record written when a file is finished (the recorder's counters).
-SESSION_END_METADATA = "archer.session.end"
-#: Frame of the derived poses.
-WORLD_FRAME = "world"
-#: Suffixes (after ``archer/<robot>/``) of the derived channels.
-DERIVED = {"pose": "derived/pose", "supervisor": "derived/supervisor", "alive": "derived/alive"}
-#: Key suffix of the recorder's own status (proposed for the core.topics table).
-STATUS_SUFFIX = "recorder/status"
+#: s between two log lines about the same kind of failure on the same topic (the first is logged at once).
+ERROR_LOG_PERIOD = 10.0
 
 _LOG = logging.getLogger(__name__)
 _NS = 1_000_000_000
 _SEQ_MOD = 1 << 32
-
-
-# --------------------------------------------------------------------------- structs
-
-
-class SupervisorEvent(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True):
-    """A supervisor transition or a new fault, derived from ``lowlevel/status``.
-
-    ``t`` robot time s of the status that showed it; ``kind`` "transition" |
-    "fault"; ``state`` the supervisor state after it; ``previous`` the state
-    before ("" for the first status seen); ``reason`` the transition's reason;
-    ``code`` / ``message`` the fault's (faults only); ``fault_t`` robot time s the
-    lowlevel stamped the fault with.
-    """
-
-    t: float
-    kind: Literal["transition", "fault"]
-    state: str
-    previous: str = ""
-    reason: str = ""
-    code: str = ""
-    message: str = ""
-    fault_t: float = 0.0
-
-
-class LivelinessEvent(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True):
-    """A process's liveliness token appeared (``alive`` true) or went away, on ``key``."""
-
-    key: str
-    process: str
-    alive: bool
-
-
-def status_key(robot_id: str) -> str:
-    """``archer/<robot_id>/recorder/status``."""
-    return f"{robot_prefix(robot_id)}/{STATUS_SUFFIX}"
-
-
-#: Foxglove's ``foxglove.PoseInFrame`` as a JSON Schema (its published definition).
-POSE_IN_FRAME_SCHEMA: Mapping[str, Any] = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    "title": "foxglove.PoseInFrame",
-    "description": "A timestamped pose for an object or reference frame in 3D space",
-    "type": "object",
-    "properties": {
-        "timestamp": {
-            "type": "object",
-            "title": "time",
-            "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0}},
-            "description": "Timestamp of pose",
-        },
-        "frame_id": {"type": "string", "description": "Frame of reference for pose position and orientation"},
-        "pose": {
-            "title": "foxglove.Pose",
-            "description": "Pose in 3D space",
-            "type": "object",
-            "properties": {
-                "position": {
-                    "title": "foxglove.Vector3",
-                    "description": "Point denoting position in 3D space",
-                    "type": "object",
-                    "properties": {c: {"type": "number"} for c in "xyz"},
-                },
-                "orientation": {
-                    "title": "foxglove.Quaternion",
-                    "description": "Quaternion denoting orientation in 3D space",
-                    "type": "object",
-                    "properties": {c: {"type": "number"} for c in "xyzw"},
-                },
-            },
-        },
-    },
-}
-
-
-def pose_in_frame(state: State) -> dict[str, Any]:
-    """``state``'s torso pose as a ``foxglove.PoseInFrame`` (timestamp = robot time ``t``, frame "world")."""
-    t = max(state.t, 0.0)
-    sec = math.floor(t)
-    w, x, y, z = state.quat_wxyz
-    px, py, pz = state.position
-    return {
-        "timestamp": {"sec": sec, "nsec": min(round((t - sec) * _NS), _NS - 1)},
-        "frame_id": WORLD_FRAME,
-        "pose": {"position": {"x": px, "y": py, "z": pz}, "orientation": {"x": x, "y": y, "z": z, "w": w}},
-    }
-
-
-class SupervisorTracker:
-    """Turns a stream of :class:`LowlevelStatus` into :class:`SupervisorEvent` (also used by ``archer log info``).
-
-    A transition when ``state`` differs from the previous status's (and for the
-    first status); a fault for every entry of ``faults`` not seen before
-    (identified by its time and code; the last ``memory`` are remembered).
-    """
-
-    def __init__(self, memory: int = 4096) -> None:
-        self._state = ""
-        self._seen: set[tuple[float, str]] = set()
-        self._order: deque[tuple[float, str]] = deque()
-        self._memory = memory
-
-    def update(self, status: LowlevelStatus) -> list[SupervisorEvent]:
-        """The events ``status`` reveals, transition first."""
-        events: list[SupervisorEvent] = []
-        if status.state != self._state:
-            events.append(
-                SupervisorEvent(
-                    t=status.t, kind="transition", state=status.state, previous=self._state, reason=status.reason
-                )
-            )
-            self._state = status.state
-        for fault in status.faults:
-            ident = (fault.t, fault.code)
-            if ident in self._seen:
-                continue
-            self._seen.add(ident)
-            self._order.append(ident)
-            if len(self._order) > self._memory:
-                self._seen.discard(self._order.popleft())
-            events.append(
-                SupervisorEvent(
-                    t=status.t,
-                    kind="fault",
-                    state=status.state,
-                    reason=status.reason,
-                    code=fault.code,
-                    message=fault.message,
-                    fault_t=fault.t,
-                )
-            )
-        return events
-
-
-# --------------------------------------------------------------------------- channels
-
-
-@dataclass(frozen=True)
-class ChannelSpec:
-    """One MCAP channel: its ``topic``, schema name and JSON Schema, channel metadata, wire topic if any."""
-
-    topic: str
-    schema_name: str
-    schema: Mapping[str, Any]
-    metadata: Mapping[str, str]
-    wire: Topic | None = None
-
-
-def wire_channels(robot_id: str) -> list[ChannelSpec]:
-    """A channel per topic of :data:`core.topics.TOPICS` for ``robot_id`` (topic = the Zenoh key).
-
-    The recorder's own status is not recorded (its counters would count themselves).
-    """
-    out = []
-    for topic in TOPICS.values():
-        if topic.name == "recorder_status":
-            continue
-        meta = {
-            "source": "zenoh",
-            "topic_name": topic.name,
-            "congestion": topic.congestion,
-            "rate_hz": "" if topic.rate_hz is None else repr(topic.rate_hz),
-        }
-        schema_name = f"archer.{topic.message_type.__name__}"
-        out.append(ChannelSpec(topic.key(robot_id), schema_name, json_schema(topic.message_type), meta, topic))
-    return out
-
-
-def derived_channels(robot_id: str) -> dict[str, ChannelSpec]:
-    """The derived channels (:data:`DERIVED`) for ``robot_id``, by short name."""
-    prefix = robot_prefix(robot_id)
-    state_key = TOPICS["state"].key(robot_id)
-    status_topic_key = TOPICS["lowlevel_status"].key(robot_id)
-    return {
-        "pose": ChannelSpec(
-            f"{prefix}/{DERIVED['pose']}",
-            "foxglove.PoseInFrame",
-            POSE_IN_FRAME_SCHEMA,
-            {"source": "derived", "from": state_key},
-        ),
-        "supervisor": ChannelSpec(
-            f"{prefix}/{DERIVED['supervisor']}",
-            "archer.SupervisorEvent",
-            json_schema(SupervisorEvent),
-            {"source": "derived", "from": status_topic_key},
-        ),
-        "alive": ChannelSpec(
-            f"{prefix}/{DERIVED['alive']}",
-            "archer.LivelinessEvent",
-            json_schema(LivelinessEvent),
-            {"source": "derived", "from": alive_keyexpr(robot_id)},
-        ),
-    }
-
-
-# --------------------------------------------------------------------------- metadata
-
-
-def software_version() -> str:
-    """The installed ``archer`` distribution's version, else "unknown"."""
-    try:
-        return importlib.metadata.version("archer")
-    except importlib.metadata.PackageNotFoundError:
-        return "unknown"
-
-
-def git_revision(repo: Path | None = None) -> str:
-    """``git rev-parse HEAD`` of the source tree (``+dirty`` when tracked files changed), else "unknown"."""
-    where = repo or Path(__file__).resolve().parent.parent
-    try:
-        rev = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True, timeout=5.0, check=True
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=where,
-            capture_output=True,
-            text=True,
-            timeout=5.0,
-            check=True,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return f"{rev}+dirty" if dirty else rev
-
-
-def config_files(profile: str | None, extra: Sequence[Path] = ()) -> list[Path]:
-    """The config files a session used: ``configs/*.toml``, the profile's overlay, and ``extra`` (Zenoh config)."""
-    root = core_config.config_dir()
-    files = sorted(root.glob("*.toml"))
-    if profile:
-        overlay = root / "profiles" / f"{profile}.toml"
-        if overlay.is_file():
-            files.append(overlay)
-    files.extend(p for p in extra if p.is_file())
-    return files
-
-
-def session_metadata(
-    *, robot_id: str, profile: str | None, files: Sequence[Path], start: datetime, overrides: Sequence[str] = ()
-) -> dict[str, str]:
-    """The ``archer.session`` metadata record (string → string; each config file's text under ``config:<path>``)."""
-    root = core_config.config_dir()
-    meta = {
-        "robot_id": robot_id,
-        "profile": profile or "",
-        "software_version": software_version(),
-        "git_revision": git_revision(),
-        "host": socket.gethostname(),
-        "platform": platform.platform(),
-        "python": sys.version.split()[0],
-        "start_time_utc": start.isoformat().replace("+00:00", "Z"),
-        "overrides": json.dumps(list(overrides)),
-        "config_files": json.dumps([_rel(p, root) for p in files]),
-    }
-    for path in files:
-        try:
-            meta[f"config:{_rel(path, root)}"] = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as exc:
-            meta[f"config:{_rel(path, root)}"] = f"<unreadable: {exc}>"
-    return meta
-
-
-def _rel(path: Path, root: Path) -> str:
-    try:
-        return str(path.resolve().relative_to(root.resolve()))
-    except ValueError:
-        return str(path)
+_U64_MAX = (1 << 64) - 1
 
 
 # --------------------------------------------------------------------------- counters
@@ -375,12 +113,16 @@ def _rel(path: Path, root: Path) -> str:
 
 @dataclass
 class TopicCounters:
-    """Per wire key: samples ``received``, ``decode_errors``, ``written`` to a file, payload ``bytes`` received."""
+    """Per wire key: samples ``received``, ``decode_errors``, ``written`` to a file, payload ``bytes`` received.
+
+    ``failed`` samples the writer thread raised on (not decode errors: counted, logged, skipped).
+    """
 
     received: int = 0
     decode_errors: int = 0
     written: int = 0
     bytes: int = 0
+    failed: int = 0
 
 
 @dataclass
@@ -402,7 +144,12 @@ class RecorderOptions:
 
 @dataclass
 class RecorderSummary:
-    """What :meth:`Recorder.finish` reports: every file written, counters per wire key, totals."""
+    """What :meth:`Recorder.finish` reports: every file written, counters per wire key, totals.
+
+    What was lost: ``unrecorded`` (received while no file was open, or still queued when the
+    writer thread died), ``dropped`` (the queue was full), ``failed`` (the writer raised on
+    them); ``writer_error`` why the writer thread died ("" if it did not).
+    """
 
     files: list[Path]
     topics: dict[str, TopicCounters]
@@ -411,22 +158,32 @@ class RecorderSummary:
     unrecorded: int
     dropped: int
     errors: list[str] = field(default_factory=list)
+    failed: int = 0
+    writer_error: str = ""
 
 
 _Sample = tuple[int, bytes, int]  # channel index, payload, receive time ns
 _Alive = tuple[str, bool, int]  # key, alive, receive time ns
 
 
-class _OpenFile:
-    """An MCAP file being written: its stream, writer and channel ids (index of the spec → id)."""
+class _ErrorLog:
+    """Logs a failure the first time it happens (per topic and exception type), then every ``period`` s."""
 
-    def __init__(self, path: Path, stream: IO[bytes], writer: Writer, ids: list[int], derived: dict[str, int]):
-        self.path = path
-        self.stream = stream
-        self.writer = writer
-        self.ids = ids
-        self.derived = derived
-        self.sequences: dict[int, int] = {}
+    def __init__(self, period: float) -> None:
+        self._period = period
+        self._next: dict[tuple[str, str], float] = {}
+        self._suppressed: dict[tuple[str, str], int] = {}
+
+    def log(self, what: str, where: str, exc: BaseException) -> None:
+        ident = (where, type(exc).__name__)
+        now = time.monotonic()
+        if now < self._next.get(ident, 0.0):
+            self._suppressed[ident] = self._suppressed.get(ident, 0) + 1
+            return
+        self._next[ident] = now + self._period
+        more = self._suppressed.pop(ident, 0)
+        since = f" ({more} more since the last report)" if more else ""
+        _LOG.error("recorder: %s on %s: %s: %.200s%s", what, where, type(exc).__name__, exc, since)
 
 
 class Recorder:
@@ -450,17 +207,22 @@ class Recorder:
         self._queue: queue.Queue[_Sample | _Alive] = queue.Queue(maxsize=options.queue_size)
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._dead = threading.Event()
         self._thread: threading.Thread | None = None
+        self._in_hand: _Sample | _Alive | None = None
         self._subscribers: list[Any] = []
         self._publisher: zenoh.Publisher | None = None
-        self._file: _OpenFile | None = None
+        self._file: SessionFile | None = None
         self._files: list[Path] = []
         self._errors: list[str] = []
         self._error = ""
+        self._writer_error = ""
+        self._error_log = _ErrorLog(ERROR_LOG_PERIOD)
         self._retry_at = 0.0
         self._written = 0
         self._unrecorded = 0
         self._dropped = 0
+        self._failed = 0
         self._status_seq = 0
         self._last_t = 0.0
         self._tracker = SupervisorTracker()
@@ -489,8 +251,20 @@ class Recorder:
         self._thread.start()
         self._publish_status()
 
+    def run_until(self, stop: threading.Event, duration: float | None = None) -> bool:
+        """Wait for ``stop`` (or ``duration`` s); False at once if the writer thread dies meanwhile."""
+        end = None if duration is None else time.monotonic() + duration
+        while not self._dead.is_set():
+            wait = 0.25 if end is None else min(0.25, end - time.monotonic())
+            if wait <= 0 or stop.wait(wait):
+                return True
+        return False
+
     def finish(self) -> RecorderSummary:
-        """Stop receiving, write what is queued, finish the file (summary, index), publish a last status."""
+        """Stop receiving, write what is queued, finish the file (summary, index), publish a last status.
+
+        When the writer thread had died, what it left in the queue is counted as ``unrecorded``.
+        """
         if self._finished:
             return self.summary()
         self._finished = True
@@ -501,8 +275,9 @@ class Recorder:
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
+        self._count_left_in_queue()
         self._close_file(finish=True)
-        self._error = self._error or "finished"
+        self._error = self._writer_error or self._error or "finished"
         self._publish_status()
         if self._publisher is not None:
             with contextlib.suppress(zenoh.ZError):
@@ -516,6 +291,11 @@ class Recorder:
     def recording(self) -> bool:
         """A file is open and being written."""
         return self._file is not None
+
+    @property
+    def writer_error(self) -> str:
+        """Why the writer thread died ("" while it runs, or after it stopped normally)."""
+        return self._writer_error
 
     @property
     def path(self) -> Path | None:
@@ -545,6 +325,7 @@ class Recorder:
                 decode_errors=sum(errors.values()),
                 unrecorded=self._unrecorded,
                 dropped=self._dropped,
+                failed=self._failed,
                 counts=counts,
                 errors=errors,
                 started_utc=self._started.isoformat().replace("+00:00", "Z"),
@@ -561,6 +342,8 @@ class Recorder:
             unrecorded=self._unrecorded,
             dropped=self._dropped,
             errors=list(self._errors),
+            failed=self._failed,
+            writer_error=self._writer_error,
         )
 
     # ------------------------------------------------------------------ Zenoh callbacks (Zenoh threads)
@@ -577,15 +360,41 @@ class Recorder:
         self._enqueue((str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, self._clock()))
 
     def _enqueue(self, item: _Sample | _Alive) -> None:
+        if self._dead.is_set():
+            self._count_unrecorded(item)
+            return
         try:
             self._queue.put_nowait(item)
         except queue.Full:
             with self._lock:
                 self._dropped += 1
 
+    def _count_unrecorded(self, item: _Sample | _Alive) -> None:
+        with self._lock:
+            self._unrecorded += 1
+            if not isinstance(item[0], str):
+                index, payload, _ = cast(_Sample, item)
+                counter = self._counters[self._channels[index].topic]
+                counter.received += 1
+                counter.bytes += len(payload)
+
+    def _count_left_in_queue(self) -> None:
+        while True:
+            try:
+                self._count_unrecorded(self._queue.get_nowait())
+            except queue.Empty:
+                return
+
     # ------------------------------------------------------------------ writer thread
 
     def _run(self) -> None:
+        try:
+            self._loop()
+        except BaseException as exc:
+            self._writer_died(exc)
+            raise
+
+    def _loop(self) -> None:
         next_flush = time.monotonic() + self._opt.flush_interval
         next_status = time.monotonic() + self._opt.status_period
         while True:
@@ -596,7 +405,9 @@ class Recorder:
             except queue.Empty:
                 item = None
             if item is not None:
-                self._handle(item)
+                self._in_hand = item
+                self._handle_guarded(item)
+                self._in_hand = None
             elif self._stop.is_set():
                 return
             now = time.monotonic()
@@ -609,6 +420,32 @@ class Recorder:
                 next_status = now + self._opt.status_period
                 self._publish_status()
 
+    def _writer_died(self, exc: BaseException) -> None:
+        """The writer thread is ending on ``exc``: say so everywhere, keep the file salvageable."""
+        self._writer_error = f"recorder writer thread died: {type(exc).__name__}: {exc}"
+        self._errors.append(self._writer_error)
+        self._dead.set()
+        if self._in_hand is not None:
+            self._count_unrecorded(self._in_hand)
+        _LOG.critical("recorder: %s; nothing more is recorded", self._writer_error)
+        with contextlib.suppress(Exception):
+            self._close_file(finish=True)
+        self._error = self._writer_error
+        with contextlib.suppress(Exception):
+            self._publish_status()
+
+    def _handle_guarded(self, item: _Sample | _Alive) -> None:
+        """:meth:`_handle` ``item``; an exception is counted in ``failed`` and logged, never raised."""
+        try:
+            self._handle(item)
+        except Exception as exc:
+            where = item[0] if isinstance(item[0], str) else self._channels[cast(_Sample, item)[0]].topic
+            with self._lock:
+                self._failed += 1
+                if where in self._counters:
+                    self._counters[where].failed += 1
+            self._error_log.log("cannot record a message", where, exc)
+
     def _handle(self, item: _Sample | _Alive) -> None:
         if isinstance(item[0], str):
             key, alive, alive_ns = cast(_Alive, item)
@@ -616,19 +453,22 @@ class Recorder:
             self._write_derived("alive", encode(token), alive_ns, alive_ns, 0)
             return
         index, payload, recv_ns = cast(_Sample, item)
+        recv_ns = min(max(recv_ns, 0), _U64_MAX)
         spec = self._channels[index]
         wire = spec.wire
         assert wire is not None
-        msg: Message | None
-        try:
-            msg = decode(payload, wire.message_type, key=spec.topic)
-        except ValueError as exc:
-            _LOG.debug("recorder: %s", exc)
-            msg = None
         with self._lock:
             counter = self._counters[spec.topic]
             counter.received += 1
             counter.bytes += len(payload)
+        msg: Message | None
+        try:
+            msg = decode(payload, wire.message_type, key=spec.topic)
+        except Exception as exc:  # a WireError, or anything a hostile payload makes the decoder raise
+            if not isinstance(exc, ValueError):
+                self._error_log.log("payload failed to decode (recorded raw)", spec.topic, exc)
+            msg = None
+        with self._lock:
             if msg is None:
                 counter.decode_errors += 1
             else:
@@ -654,93 +494,63 @@ class Recorder:
         if sequence is None:
             sequence = f.sequences.get(channel_id, 0)
             f.sequences[channel_id] = (sequence + 1) % _SEQ_MOD
+        return self._add(f, channel_id, payload, log_ns, publish_ns, sequence)
+
+    def _write_derived(self, name: str, payload: bytes, log_ns: int, publish_ns: int, sequence: int) -> None:
+        f = self._file
+        if f is not None:
+            self._add(f, f.derived[name], payload, log_ns, publish_ns, sequence)
+
+    def _add(self, f: SessionFile, channel_id: int, payload: bytes, log_ns: int, publish_ns: int, seq: int) -> bool:
+        """Add one message to ``f``; a failure (the disk, or the writer raising) ends that file."""
         try:
-            f.writer.add_message(channel_id, log_time=log_ns, data=payload, publish_time=publish_ns, sequence=sequence)
-        except OSError as exc:
-            self._fail(f"cannot write {f.path}: {exc}")
+            f.add(channel_id, payload, log_ns, publish_ns, seq)
+        except Exception as exc:  # OSError (disk full) or the writer in an unknown state: the file ends here
+            self._fail(f"cannot write {f.path}: {getattr(exc, 'strerror', None) or exc}")
             return False
         with self._lock:
             self._written += 1
         return True
-
-    def _write_derived(self, name: str, payload: bytes, log_ns: int, publish_ns: int, sequence: int) -> None:
-        f = self._file
-        if f is None:
-            return
-        try:
-            f.writer.add_message(
-                f.derived[name], log_time=log_ns, data=payload, publish_time=publish_ns, sequence=sequence
-            )
-        except OSError as exc:
-            self._fail(f"cannot write {f.path}: {exc}")
-            return
-        with self._lock:
-            self._written += 1
 
     def _flush(self) -> None:
         f = self._file
         if f is None:
             return
         try:
-            f.writer.flush()
-        except OSError as exc:
-            self._fail(f"cannot write {f.path}: {exc}")
+            f.flush()
+        except Exception as exc:
+            self._fail(f"cannot write {f.path}: {getattr(exc, 'strerror', None) or exc}")
 
     # ------------------------------------------------------------------ files
 
-    def _new_path(self) -> Path:
-        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-        base = self._opt.sessions_dir / f"{self._opt.robot_id}-{stamp}"
-        path = base.with_suffix(".mcap")
-        n = 1
-        while path.exists():
-            path = Path(f"{base}-{n}.mcap")
-            n += 1
-        return path
-
     def _open_file(self) -> None:
-        """Open a new session file; on failure report it and schedule a retry."""
-        stream: IO[bytes] | None = None
+        """Open a new session file (0600, in a 0700 directory); on failure report it and retry later."""
         try:
-            self._opt.sessions_dir.mkdir(parents=True, exist_ok=True)
-            path = self._new_path()
-            stream = open(path, "xb")  # closed by _close_file
-            writer = Writer(stream, chunk_size=self._opt.chunk_bytes, compression=CompressionType.ZSTD)
-            writer.start(profile="", library=f"archer-recorder {software_version()}")
-            ids = []
-            for spec in self._channels:
-                ids.append(self._register(writer, spec))
-            derived = {name: self._register(writer, spec) for name, spec in self._derived.items()}
-            files = config_files(self._opt.profile, self._opt.extra_config_files)
-            meta = session_metadata(
-                robot_id=self._opt.robot_id,
-                profile=self._opt.profile,
-                files=files,
-                start=datetime.now(UTC),
-                overrides=self._opt.overrides,
+            f = SessionFile.create(
+                self._opt.sessions_dir,
+                self._opt.robot_id,
+                self._channels,
+                self._derived,
+                lambda: session_metadata(
+                    robot_id=self._opt.robot_id,
+                    profile=self._opt.profile,
+                    files=config_files(self._opt.profile, self._opt.extra_config_files),
+                    start=datetime.now(UTC),
+                    overrides=self._opt.overrides,
+                ),
+                chunk_bytes=self._opt.chunk_bytes,
             )
-            writer.add_metadata(SESSION_METADATA, meta)
-            writer.flush()
-        except OSError as exc:
-            if stream is not None:
-                with contextlib.suppress(OSError):
-                    stream.close()
-            where = getattr(exc, "filename", None) or self._opt.sessions_dir
-            self._report_failure(f"cannot record into {where}: {exc.strerror or exc}")
+        except SessionFileError as exc:
+            self._report_failure(str(exc))
             return
-        self._file = _OpenFile(path, stream, writer, ids, derived)
-        self._files.append(path)
+        self._file = f
+        self._files.append(f.path)
         self._error = ""
-        _LOG.info("recorder: recording to %s", path)
+        _LOG.info("recorder: recording to %s", f.path)
         self._publish_status()
 
-    @staticmethod
-    def _register(writer: Writer, spec: ChannelSpec) -> int:
-        schema_id = writer.register_schema(spec.schema_name, "jsonschema", json.dumps(spec.schema).encode())
-        return writer.register_channel(spec.topic, "json", schema_id, dict(spec.metadata))
-
     def _fail(self, reason: str) -> None:
-        """A write failed: drop the file (it stays on disk, recoverable), report, retry later."""
+        """A write failed: drop the file (kept if a message reached the disk: recoverable), report, retry later."""
         self._close_file(finish=False)
         self._report_failure(reason)
 
@@ -752,22 +562,16 @@ class Recorder:
         self._publish_status()
 
     def _close_file(self, *, finish: bool) -> None:
+        """Close the open file (``finish``: with its summary); a file that kept no message is removed."""
         f = self._file
         if f is None:
             return
         self._file = None
-        try:
-            if finish:
-                f.writer.add_metadata(SESSION_END_METADATA, self._end_metadata())
-                f.writer.finish()
-                f.stream.flush()
-                os.fsync(f.stream.fileno())
-        except OSError as exc:
-            self._errors.append(f"cannot finish {f.path}: {exc}")
-            _LOG.error("recorder: cannot finish %s: %s (recover it with `archer log recover`)", f.path, exc)
-        finally:
-            with contextlib.suppress(OSError):
-                f.stream.close()
+        error = f.close(self._end_metadata() if finish else None)
+        if error:
+            self._errors.append(error)
+        if f.removed:
+            self._files.remove(f.path)
 
     def _end_metadata(self) -> dict[str, str]:
         status = self.status()
@@ -778,6 +582,8 @@ class Recorder:
             "decode_errors": str(status.decode_errors),
             "unrecorded": str(status.unrecorded),
             "dropped": str(status.dropped),
+            "failed": str(status.failed),
+            "writer_error": self._writer_error,
             "counts": json.dumps(status.counts),
             "errors": json.dumps(status.errors),
         }
@@ -795,4 +601,4 @@ def _robot_ns(t: float) -> int:
     """Robot time ``t`` s → ns, clamped to MCAP's unsigned range."""
     if not math.isfinite(t) or t <= 0.0:
         return 0
-    return min(round(t * _NS), (1 << 64) - 1)
+    return min(round(t * _NS), _U64_MAX)

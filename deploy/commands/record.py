@@ -1,7 +1,9 @@
 """``archer record``: record everything on the wire about one robot into ``<sessions-dir>/<robot>-<UTC>.mcap``.
 
 Runs until SIGINT or SIGTERM (or ``--duration`` s), then finishes the file
-(summary and index) and prints one line per wire key with its counts. Prints
+(summary and index) and prints one line per wire key with its counts and the totals
+of what was lost (unrecorded, dropped, failed). Exits 1 if the recorder's writer thread
+died (the file is finished with what it had; ``archer up`` sees the exit). Prints
 ``recording to PATH`` once the file is open (a readiness line for ``archer up``);
 when the sessions directory cannot be written it says why, keeps running, reports
 ``recording=false`` on ``archer/<robot>/recorder/status`` and retries.
@@ -98,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
             recorder.start()
             if recorder.recording:
                 print(f"recording to {recorder.path}", flush=True)
-            stop.wait(args.duration)
+            writer_alive = recorder.run_until(stop, args.duration)
             summary = recorder.finish()
     finally:
         for s, handler in previous.items():
@@ -106,12 +108,13 @@ def run(args: argparse.Namespace) -> int:
     for path in summary.files:
         print(f"wrote {path}")
     for key, c in summary.topics.items():
-        print(f"  {key}: {c.received} received, {c.written} written, {c.decode_errors} failed to decode")
+        failed = f", {c.failed} failed" if c.failed else ""
+        print(f"  {key}: {c.received} received, {c.written} written, {c.decode_errors} failed to decode{failed}")
     print(
         f"  total: {summary.written} messages written (incl. derived), {summary.unrecorded} unrecorded, "
-        f"{summary.dropped} dropped",
+        f"{summary.dropped} dropped, {summary.failed} failed",
         flush=True,
     )
     for error in summary.errors:
         print(f"  error: {error}", file=sys.stderr)
-    return 0
+    return 0 if writer_alive else 1
