@@ -16,10 +16,12 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import stat
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -375,3 +377,50 @@ def test_a_full_disk_leaves_no_stub_and_a_file_with_data_is_kept(tmp_path: Path,
     assert sorted(sessions.iterdir()) == [path] and path.stat().st_size > 0
     report = mcap_tools.recover(path, tmp_path / "recovered.mcap")
     assert 0 < report.topics[TOPICS["truth"].key("full")] < i
+
+
+DYING_RECORD = """
+import sys
+from deploy import cli, recorder
+
+
+def boom(self, item):
+    raise SystemExit("injected: the writer loop itself failed")
+
+
+recorder.Recorder._handle_guarded = boom
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+def test_archer_record_exits_nonzero_when_its_writer_dies(tmp_path: Path) -> None:
+    """The real ``archer record`` process (its writer loop made to fail) exits 1 by itself, the file finished."""
+    port = free_port()
+    config = tmp_path / "zenoh.json5"
+    endpoint = f"tcp/127.0.0.1:{port}"
+    scouting = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
+    table = {"mode": "peer", "listen": {"endpoints": [endpoint]}, "connect": {"endpoints": [endpoint]}}
+    config.write_text(json.dumps({**table, "scouting": scouting}))
+    argv = [sys.executable, "-c", DYING_RECORD, "record", "--sessions-dir", str(tmp_path / "s")]
+    argv += ["--robot", "dies", "--zenoh-config", str(config)]
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().startswith("recording to ")
+        with open_session(endpoint=endpoint) as session:
+            pub = session.declare_publisher(
+                TOPICS["state"].key("dies"), congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            wait_for(lambda: matched(pub), "the recorder's subscriber")
+            pub.put(m.encode(state(0)))
+            out, err = proc.communicate(timeout=DEADLINE)  # no signal sent: it ends by itself
+            pub.undeclare()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1, err
+    assert "writer thread died" in err and "1 unrecorded" in out
+    (path,) = (tmp_path / "s").iterdir()
+    with path.open("rb") as f:
+        assert make_reader(f).get_summary() is not None
