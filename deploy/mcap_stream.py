@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import struct
 import zlib
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
@@ -46,7 +46,7 @@ class Scan:
     messages: int = 0
 
 
-def stream_messages(path: Path | str, scan: Scan | None = None) -> Iterator[tuple[Channel, Message]]:
+def stream_messages(path: Path | str, scan: Scan | None = None) -> Generator[tuple[Channel, Message]]:
     """Yield ``(channel, message)`` in file order; fill ``scan`` (schemas, channels, metadata, tail state).
 
     Raises :class:`McapToolError` when the file cannot be opened or is not an MCAP at all.

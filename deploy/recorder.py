@@ -36,9 +36,9 @@ or written, or a write error (disk full), is logged once with the path and the O
 error, the recorder reports ``recording=false`` on ``archer/<robot>/recorder/status``
 (:class:`RecorderStatus`, every :data:`DEFAULT_STATUS_PERIOD` s and on change) and
 retries a new file every ``retry_period`` s. Messages received while not
-recording are counted (``unrecorded``). A file that fails keeps no stub: one that
-never got a message to disk (a full disk at creation, or before the first flush) is
-removed; one that did is kept as it is, salvageable with ``archer log recover``.
+recording are counted (``unrecorded``). A file that fails keeps no stub: one without
+a single readable message (a full disk at creation, or before its first chunk) is
+removed; one with messages is kept as it is, salvageable with ``archer log recover``.
 :meth:`Recorder.finish` writes the summary (index, statistics) and closes the file.
 
 Hostile payloads: a payload that fails to decode in any way (a ``WireError``, but also a
@@ -76,6 +76,7 @@ import zenoh
 from core.messages import LowlevelStatus, Message, RecorderStatus, State, decode, encode
 from core.topics import alive_keyexpr
 from deploy.errors import RecorderError
+from deploy.rate_limited_log import RateLimitedLog
 from deploy.recorder_channels import (
     LivelinessEvent,
     SupervisorTracker,
@@ -166,26 +167,6 @@ _Sample = tuple[int, bytes, int]  # channel index, payload, receive time ns
 _Alive = tuple[str, bool, int]  # key, alive, receive time ns
 
 
-class _ErrorLog:
-    """Logs a failure the first time it happens (per topic and exception type), then every ``period`` s."""
-
-    def __init__(self, period: float) -> None:
-        self._period = period
-        self._next: dict[tuple[str, str], float] = {}
-        self._suppressed: dict[tuple[str, str], int] = {}
-
-    def log(self, what: str, where: str, exc: BaseException) -> None:
-        ident = (where, type(exc).__name__)
-        now = time.monotonic()
-        if now < self._next.get(ident, 0.0):
-            self._suppressed[ident] = self._suppressed.get(ident, 0) + 1
-            return
-        self._next[ident] = now + self._period
-        more = self._suppressed.pop(ident, 0)
-        since = f" ({more} more since the last report)" if more else ""
-        _LOG.error("recorder: %s on %s: %s: %.200s%s", what, where, type(exc).__name__, exc, since)
-
-
 class Recorder:
     """Records the wire traffic of one robot to MCAP (see the module docstring).
 
@@ -217,7 +198,7 @@ class Recorder:
         self._errors: list[str] = []
         self._error = ""
         self._writer_error = ""
-        self._error_log = _ErrorLog(ERROR_LOG_PERIOD)
+        self._error_log = RateLimitedLog(_LOG, ERROR_LOG_PERIOD, "recorder")
         self._retry_at = 0.0
         self._written = 0
         self._unrecorded = 0

@@ -5,8 +5,8 @@
 and writes the header, every schema and channel and the ``archer.session`` metadata; if any of
 that fails (a full disk) the file is removed and :class:`SessionFileError` says why.
 :meth:`SessionFile.close` finishes it (summary, index, fsync) or just closes it; a file that
-was not finished and never had a message reach the disk (by a :meth:`SessionFile.flush`) is
-removed, one that had is kept for ``archer log recover``.
+was not finished is read back (up to its first message): without one readable message it is
+removed, with one it is kept for ``archer log recover``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,8 @@ from typing import IO
 
 from mcap.writer import CompressionType, Writer
 
-from deploy.errors import RecorderError
+from deploy.errors import McapToolError, RecorderError
+from deploy.mcap_stream import stream_messages
 from deploy.private_files import create_private, make_private_dirs
 from deploy.recorder_channels import ChannelSpec
 from deploy.session_metadata import SESSION_END_METADATA, SESSION_METADATA, software_version
@@ -50,7 +51,7 @@ class SessionFile:
     """An MCAP file being written: its ``path``, channel ids (``ids`` by wire spec index, ``derived`` by name).
 
     ``sequences`` the per-channel counters of messages without their own ``seq``;
-    ``durable`` messages a flush has put in the file; ``removed`` :meth:`close` removed it (a stub).
+    ``removed`` :meth:`close` removed it (a stub).
     """
 
     def __init__(self, path: Path, stream: IO[bytes], writer: Writer, ids: list[int], derived: dict[str, int]):
@@ -58,11 +59,9 @@ class SessionFile:
         self.ids = ids
         self.derived = derived
         self.sequences: dict[int, int] = {}
-        self.durable = 0
         self.removed = False
         self._stream = stream
         self._writer = writer
-        self._pending = 0
 
     @classmethod
     def create(
@@ -104,18 +103,15 @@ class SessionFile:
     def add(self, channel_id: int, payload: bytes, log_ns: int, publish_ns: int, sequence: int) -> None:
         """Add one message (raises what the writer raises: :class:`OSError` on a full disk)."""
         self._writer.add_message(channel_id, log_time=log_ns, data=payload, publish_time=publish_ns, sequence=sequence)
-        self._pending += 1
 
     def flush(self) -> None:
         """Close the chunk in progress and flush the file (raises what the writer raises)."""
         self._writer.flush()
-        self.durable += self._pending
-        self._pending = 0
 
     def close(self, end_metadata: dict[str, str] | None) -> str:
         """Finish the file with ``end_metadata`` (None: just close it); "" or why finishing failed.
 
-        A file left unfinished that never had a message reach the disk is removed.
+        A file left unfinished without a single readable message is removed.
         """
         error = ""
         finished = False
@@ -132,10 +128,21 @@ class SessionFile:
         finally:
             with contextlib.suppress(OSError):
                 self._stream.close()
-        if not finished and self.durable == 0:
+        if not finished and not holds_a_message(self.path):
             remove_stub(self.path)
             self.removed = True
         return error
+
+
+def holds_a_message(path: Path) -> bool:
+    """``path`` is an MCAP with at least one readable message (read up to the first one only)."""
+    messages = stream_messages(path)
+    try:
+        return next(messages, None) is not None
+    except McapToolError:
+        return False
+    finally:
+        messages.close()
 
 
 def remove_stub(path: Path) -> None:
@@ -145,7 +152,7 @@ def remove_stub(path: Path) -> None:
     except OSError as exc:
         _LOG.error("recorder: cannot remove the unwritten file %s: %s", path, exc)
     else:
-        _LOG.info("recorder: removed %s (no message reached the disk)", path)
+        _LOG.info("recorder: removed %s (not one message of it could be written)", path)
 
 
 def _register(writer: Writer, spec: ChannelSpec) -> int:

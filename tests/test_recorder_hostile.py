@@ -226,7 +226,9 @@ GARBAGE_10MB = np.random.default_rng(0).integers(0, 256, 10 * 1024 * 1024, dtype
 HOSTILE = (NESTED, INVALID_UTF8, GARBAGE_10MB)
 
 
-def test_hostile_payloads_are_counted_and_the_states_after_them_recorded(tmp_path: Path) -> None:
+def test_hostile_payloads_are_counted_and_the_states_after_them_recorded(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     """Measured before: the nested document raised RecursionError in decode and killed the writer thread."""
 
     def publish(put: Callable[[str, bytes], None]) -> None:
@@ -236,6 +238,7 @@ def test_hostile_payloads_are_counted_and_the_states_after_them_recorded(tmp_pat
             put("state", payload)
             put("lowlevel_status", payload)
             put("lowlevel_can", payload)
+        put("state", NESTED)  # the same failure again on the same topic: counted, not logged again
         for i in range(50, 100):
             put("state", m.encode(state(i)))
 
@@ -243,22 +246,24 @@ def test_hostile_payloads_are_counted_and_the_states_after_them_recorded(tmp_pat
         tmp_path,
         RecorderOptions(robot_id="hostile", sessions_dir=tmp_path / "sessions", publish_status=False),
         publish,
-        {"state": 103, "lowlevel_status": 3, "lowlevel_can": 3},
+        {"state": 104, "lowlevel_status": 3, "lowlevel_can": 3},
     )
     summary = rec.summary()
     assert summary.writer_error == "" and summary.failed == 0 and summary.unrecorded == 0 and summary.dropped == 0
-    assert summary.decode_errors == 9
-    for name, n in (("state", 103), ("lowlevel_status", 3), ("lowlevel_can", 3)):
+    assert summary.decode_errors == 10
+    for name, n, bad in (("state", 104, 4), ("lowlevel_status", 3, 3), ("lowlevel_can", 3, 3)):
         c = summary.topics[TOPICS[name].key("hostile")]
-        assert (c.received, c.written, c.decode_errors) == (n, n, 3), name
+        assert (c.received, c.written, c.decode_errors) == (n, n, bad), name
     (path,) = summary.files
     with path.open("rb") as f:
         data = [msg.data for _, _, msg in make_reader(f).iter_messages(topics=[TOPICS["state"].key("hostile")])]
     valid = [m.decode(d, m.State).seq for d in data if d not in HOSTILE]
     assert valid == list(range(100))
-    assert [d for d in data if d in HOSTILE] == list(HOSTILE)  # kept raw, in order
+    assert [d for d in data if d in HOSTILE] == [*HOSTILE, NESTED]  # kept raw, in order
+    logged = [r.getMessage() for r in caplog.records if "failed to decode" in r.getMessage()]
+    assert len(logged) == 3 and all("RecursionError" in line for line in logged)  # once per topic, not per payload
     info = mcap_tools.info(path)
-    assert info["recorder"]["decode_errors"] == 9 and info["recorder"]["failed"] == 0
+    assert info["recorder"]["decode_errors"] == 10 and info["recorder"]["failed"] == 0
     assert {b["topic"] for b in info["invalid_messages"]} == {
         TOPICS["lowlevel_status"].key("hostile"),
         TOPICS["lowlevel_can"].key("hostile"),
