@@ -650,11 +650,18 @@ class CanFrames(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
         return cls(count=len(raw) // CAN_RECORD_SIZE, records=base64.b64encode(raw).decode("ascii"), **fields)
 
     def raw(self) -> bytes:
-        """The packed records (``count`` × :data:`CAN_RECORD_SIZE` bytes)."""
+        """The packed records (``count`` × :data:`CAN_RECORD_SIZE` bytes); :class:`WireError` if they are not."""
         try:
-            return base64.b64decode(self.records, validate=True)
+            raw = base64.b64decode(self.records, validate=True)
         except (binascii.Error, ValueError) as exc:
             raise _fail("$.records", f"not valid base64: {exc}") from None
+        if len(raw) != self.count * CAN_RECORD_SIZE:
+            raise _fail(
+                "$.records",
+                f"must hold {self.count} records of {CAN_RECORD_SIZE} bytes ({self.count * CAN_RECORD_SIZE} bytes), "
+                f"got {len(raw)} bytes (padded base64?)",
+            )
+        return raw
 
     def frames(self) -> list[CanFrame]:
         """The decoded records, oldest first. Raises :class:`WireError` on an undefined flag or a bad value."""
@@ -757,7 +764,8 @@ class RecorderStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     samples received; ``written`` messages written (wire and derived);
     ``decode_errors`` received payloads that failed to decode (still written);
     ``unrecorded`` samples received while not recording; ``dropped`` samples
-    lost because the writer queue was full; ``counts`` / ``errors`` per wire key
+    lost because the writer queue was full; ``failed`` samples the recorder's writer
+    raised on (counted, logged, skipped); ``counts`` / ``errors`` per wire key
     received and failed-to-decode; ``started_utc`` ISO time the recorder started.
     ``t`` is the robot time of the last message seen (0 before any).
     """
@@ -770,6 +778,7 @@ class RecorderStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     decode_errors: NonNegInt = 0
     unrecorded: NonNegInt = 0
     dropped: NonNegInt = 0
+    failed: NonNegInt = 0
     counts: Annotated[dict[WireKey, NonNegInt], msgspec.Meta(max_length=RECORDER_KEYS_MAX)] = {}
     errors: Annotated[dict[WireKey, NonNegInt], msgspec.Meta(max_length=RECORDER_KEYS_MAX)] = {}
     started_utc: Name = ""
