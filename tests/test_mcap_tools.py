@@ -426,7 +426,9 @@ def test_info_and_can_export_report_crafted_batches_instead_of_crashing(
     invalid = s["invalid_messages"]
     assert [b["time_s"] for b in invalid] == [pytest.approx((i + 1) * CAN_BATCH_NS / 1e9) for i in range(len(crafted))]
     assert all(b["topic"] == CAN_KEY and b["error"] for b in invalid)
-    assert "records" in invalid[0]["error"] and "RecursionError" in invalid[-1]["error"]
+    assert "records" in invalid[0]["error"] and invalid[-1]["error"].startswith(
+        "WireError"
+    )  # the nesting: typed, not a RecursionError
     assert cli.main(["log", "info", str(path)]) == 0
     text = capsys.readouterr().out
     assert f"invalid:   {len(crafted)} messages failed to decode:" in text
