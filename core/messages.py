@@ -456,7 +456,8 @@ class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     plan in use (None when no plan was received); ``wheel_torques`` last
     commanded [3] N·m; ``foot_force`` last commanded cable force N (≥ 0);
     ``faults`` recent faults; ``decode_errors`` count of rejected payloads;
-    ``drives`` per-drive status (canopen backend); ``recording``.
+    ``drives`` per-drive status (canopen backend); ``recording``; ``publish_dropped``
+    payloads the lowlevel's publishing hand-off dropped (a full queue: a put waiting in Zenoh).
     """
 
     state: SupervisorState
@@ -473,6 +474,7 @@ class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     decode_errors: NonNegInt = 0
     drives: tuple[DriveStatus, ...] = ()
     recording: bool = False
+    publish_dropped: NonNegInt = 0
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -5,7 +5,9 @@
 - answers ``cmd/arm|disarm|estop|reset`` (queryables replying a ``CommandReply``);
 - publishes ``state`` every ``state_decimation`` cycles (200 Hz at 1 kHz, DROP),
   ``truth`` at the same rate when the backend has a ground truth (the twin),
-  ``lowlevel/status`` at ``status_rate_hz`` and on every supervisor transition (BLOCK);
+  ``lowlevel/status`` at ``status_rate_hz`` and on every supervisor transition (BLOCK),
+  through :class:`lowlevel.publisher.Handoff` (the loop thread encodes and queues, a thread per key
+  calls Zenoh: a peer that stops reading never stalls the loop; drops in ``publish_dropped``);
 - declares ``alive/lowlevel`` and watches ``alive/service``: the service's token
   vanishing sends the supervisor to SAFE at once (a hung service is caught by the
   plan deadline instead);
@@ -91,6 +93,7 @@ from core.trajectory import FlipTimer
 from lowlevel.can_tap import CanTap
 from lowlevel.errors import LowlevelError
 from lowlevel.loop import LOOP_VERBS, LowlevelLoop
+from lowlevel.publisher import Handoff
 from service.settings import SetpointSettings, load_service_settings, starting_at
 
 _LOG = logging.getLogger("archer.lowlevel")
@@ -102,6 +105,9 @@ CAN_RATE_HZ = 20.0
 STATE_HISTORY = 400
 #: Contact edges the loop remembers (its own times of them).
 EDGE_HISTORY = 16
+#: Bytes of a ``plan`` payload refused unread (decoding holds the GIL: a 38 MB plan held the loop 0.53 s;
+#: a 20-knot horizon is ~6 kB) until ``core.messages.decode`` bounds every key's payload itself.
+PLAN_PAYLOAD_MAX_BYTES = 256 * 1024
 
 
 #: A :class:`FlipTimer`'s events in their order (a flip without ``height`` has only the turn).
@@ -296,6 +302,10 @@ class LowlevelNode:
         self._pub_can = (
             session.declare_publisher(key("lowlevel_can"), congestion_control=drop) if self.can_tap else None
         )
+        publishers = {"state": self._pub_state, "truth": self._pub_truth, "lowlevel_status": self._pub_status}
+        publishers |= {"lowlevel_can": self._pub_can} if self._pub_can is not None else {}
+        #: The loop thread's only way to Zenoh (module doc); its ``dropped`` counts are in the status.
+        self.handoff = Handoff(publishers)
         self._subs = [
             session.declare_subscriber(key("plan"), self._on_plan),
             session.declare_subscriber(key("recorder_status"), self._on_recorder_status),
@@ -313,6 +323,12 @@ class LowlevelNode:
     # Callbacks (Zenoh threads) ------------------------------------------------------
     def _on_plan(self, sample: zenoh.Sample) -> None:
         try:
+            size = len(sample.payload)
+            if size > PLAN_PAYLOAD_MAX_BYTES:  # refused unread (PLAN_PAYLOAD_MAX_BYTES)
+                raise WireError(
+                    f"payload of {size} bytes exceeds {PLAN_PAYLOAD_MAX_BYTES} (PLAN_PAYLOAD_MAX_BYTES)",
+                    key=str(sample.key_expr),
+                )
             plan = messages.decode(sample.payload.to_bytes(), messages.Plan, key=str(sample.key_expr))
         except WireError as exc:
             self.decode_errors += 1
@@ -399,7 +415,20 @@ class LowlevelNode:
         self._stop.set()
 
     def run(self, duration: float | None = None) -> None:
-        """Run cycles until :meth:`stop` (or ``duration`` s of robot time); always ends with torque off."""
+        """Run cycles until :meth:`stop` (or ``duration`` s of robot time); always ends with torque off:
+        :meth:`_shutdown` disables the drives first, then runs the other steps each on its own (a failing
+        one, e.g. a closed session, is logged and skips nothing); the first failure is raised afterwards
+        unless the loop itself raised."""
+        failed = True
+        try:
+            self._cycles(duration)
+            failed = False
+        finally:
+            errors = self._shutdown()
+        if errors and not failed:
+            raise LowlevelError(f"lowlevel shutdown: {len(errors)} step(s) failed, first: {errors[0]}") from errors[0]
+
+    def _cycles(self, duration: float | None) -> None:
         loop = self.loop
         decimation = loop.config.state_decimation
         loop.start()
@@ -408,37 +437,49 @@ class LowlevelNode:
         next_can = 0.0
         last_state = ""
         contact = False
-        try:
-            while not self._stop.is_set():
-                if self._pending_setpoint is not None:
-                    self._apply_setpoint()
-                result = loop.cycle()
-                if duration is not None and result.t >= duration:
-                    break
-                was, contact = contact, result.command.info.contact  # (building the Estimate costs ~30 µs)
-                if was != contact:
-                    self.flip_follower.edge(result.t, contact)
-                seq += 1
-                if seq % decimation == 0:
-                    self._publish_state(seq // decimation, result.t)
-                if self.flip_follower.pending:
-                    self._follow_service()
-                if loop.controller.flip is not None:
-                    self._log_flip_events()
-                if result.t >= next_status or result.state != last_state:
-                    self._publish_status()
-                    next_status = result.t + self.status_period
-                    last_state = result.state
-                if self.can_tap is not None and result.t >= next_can:
-                    self._publish_can(result.t)
-                    next_can = result.t + self.can_period
-        finally:
-            loop.backend.set_enabled(False)
-            loop.supervisor.disarm(loop.t, "lowlevel stopping")
-            self._publish_status()
-            loop.backend.close()
-            if self.can_tap is not None:
-                self._publish_can(loop.t)
+        while not self._stop.is_set():
+            if self._pending_setpoint is not None:
+                self._apply_setpoint()
+            result = loop.cycle()
+            if duration is not None and result.t >= duration:
+                break
+            was, contact = contact, result.command.info.contact  # (building the Estimate costs ~30 µs)
+            if was != contact:
+                self.flip_follower.edge(result.t, contact)
+            seq += 1
+            if seq % decimation == 0:
+                self._publish_state(seq // decimation, result.t)
+            if self.flip_follower.pending:
+                self._follow_service()
+            if loop.controller.flip is not None:
+                self._log_flip_events()
+            if result.t >= next_status or result.state != last_state:
+                self._publish_status()
+                next_status = result.t + self.status_period
+                last_state = result.state
+            if self.can_tap is not None and result.t >= next_can:
+                self._publish_can(result.t)
+                next_can = result.t + self.can_period
+
+    def _shutdown(self) -> list[Exception]:
+        """Torque off first, then the rest, each step on its own (:meth:`run`); the steps' exceptions."""
+        loop = self.loop
+        steps: list[tuple[str, Callable[[], object]]] = [
+            ("disable the drives", lambda: loop.backend.set_enabled(False)),
+            ("disarm", lambda: loop.supervisor.disarm(loop.t, "lowlevel stopping")),
+            ("publish the last status", self._publish_status),
+            ("close the backend", loop.backend.close),
+        ]
+        if self.can_tap is not None:
+            steps.append(("publish the last CAN batch", lambda: self._publish_can(loop.t)))
+        errors: list[Exception] = []
+        for what, step in steps:
+            try:
+                step()
+            except Exception as exc:
+                _LOG.exception("lowlevel shutdown: could not %s", what)
+                errors.append(exc)
+        return errors
 
     # Setpoints and the flip (loop thread) ---------------------------------------------------
     def _apply_setpoint(self) -> None:
@@ -494,14 +535,14 @@ class LowlevelNode:
     def _publish_state(self, seq: int, t: float) -> None:
         try:
             state = self.loop.controller.estimate.to_message(seq)
-            self._pub_state.put(messages.encode(state))
+            self.handoff.put("state", messages.encode(state))
             self._last_state = (seq, state.t)
             self.flip_follower.published(seq, state.t, state.contact)
             self.counts["state"] += 1
             if self.publish_truth:
                 truth = self.loop.backend.truth()
                 if truth is not None:
-                    self._pub_truth.put(messages.encode(truth.to_message(seq)))
+                    self.handoff.put("truth", messages.encode(truth.to_message(seq)))
                     self.counts["truth"] += 1
         except WireError as exc:  # an estimate outside the wire's bounds: report, keep running
             _LOG.warning("state not published at t=%.3f: %s", t, exc)
@@ -509,35 +550,43 @@ class LowlevelNode:
     def _publish_status(self) -> None:
         status = self.loop.status()
         status = msgspec.structs.replace(
-            status, decode_errors=status.decode_errors + self.command_errors, recording=self.recording
+            status,
+            decode_errors=status.decode_errors + self.command_errors,
+            recording=self.recording,
+            publish_dropped=self.handoff.dropped_total,
         )
-        self._pub_status.put(messages.encode(status))
+        self.handoff.put("lowlevel_status", messages.encode(status))
         self.counts["lowlevel_status"] += 1
 
     def _publish_can(self, t: float) -> None:
         """Drain the CAN tap into one ``lowlevel/can`` batch (also when empty: a steady 20 Hz channel)."""
-        tap, pub = self.can_tap, self._pub_can
-        if tap is None or pub is None:
+        tap = self.can_tap
+        if tap is None:
             return
         batch = tap.drain()
         self._can_seq += 1
         msg = messages.CanFrames.pack(
             batch.records, seq=self._can_seq, t=t, channel=tap.channel, dropped=batch.dropped, total=batch.total
         )
-        pub.put(messages.encode(msg))
+        self.handoff.put("lowlevel_can", messages.encode(msg))
         self.counts["lowlevel_can"] += 1
         self.can_frames += batch.count
         self.can_dropped += batch.dropped
         if batch.dropped:
             _LOG.warning("CAN tap full: %d frames not recorded (%d so far)", batch.dropped, self.can_dropped)
 
-    def close(self) -> None:
+    def close(self, flush_timeout: float = 1.0) -> None:
+        """Publish what the hand-off holds (≤ ``flush_timeout`` s), then undeclare each entity (failures logged)."""
+        self.handoff.close(flush_timeout)
         entities: list[Any] = [*self._subs, *self._queryables, self._alive_sub, self._token]
         entities += [self._pub_state, self._pub_truth, self._pub_status]
         if self._pub_can is not None:
             entities.append(self._pub_can)
         for entity in entities:
-            entity.undeclare()
+            try:
+                entity.undeclare()
+            except zenoh.ZError as exc:
+                _LOG.warning("lowlevel node close: %s", exc)
 
 
 def install_signal_handlers(node: LowlevelNode) -> None:
