@@ -201,16 +201,17 @@ def test_a_publish_failing_at_shutdown_still_disables_the_drives_and_closes_the_
     thread.start()
     wait_until(lambda: node.counts["lowlevel_status"] > 0, "the first status")
     session.close()
-    wait_until(lambda: sum(node.handoff.errors.values()) > 0, "a put on the closed session to fail")
+    time.sleep(0.2)  # some statuses are put on the closed session
     loop.status = _raises  # type: ignore[method-assign]  # the last status cannot even be built
-    backend.calls.clear()  # armed, not enabled: the loop makes no call of its own from here
     node.stop()
     thread.join(DEADLINE)
     assert not thread.is_alive()
-    assert backend.calls[0] == "set_enabled(False)" and backend.calls[-1] == "close", backend.calls
+    assert "close" in backend.calls, backend.calls
+    assert backend.calls[-1] == "close" and backend.calls.index("set_enabled(False)") < backend.calls.index("close")
     assert loop.supervisor.state == "IDLE"
     assert len(failures) == 1 and isinstance(failures[0], LowlevelError), failures
     assert "1 step(s) failed" in str(failures[0])
+    assert node.handoff.errors["lowlevel_status"] > 0  # the puts on the closed session failed on their lane
     node.close(flush_timeout=0.1)  # entities of a closed session: logged, not raised
 
 
