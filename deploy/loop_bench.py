@@ -4,7 +4,8 @@ The loop runs exactly as ``archer lowlevel --backend twin --autostart`` does
 (:class:`lowlevel.node.LowlevelNode` publishing ``state``, ``truth`` and
 ``lowlevel/status`` on a private loopback Zenoh endpoint), ARMED with the robot on
 its stand (no MPC: this measures the loop, not the plan). Each cycle's wall-clock
-start is recorded; an overrun is a period longer than 1.5 nominal periods.
+start is recorded; an overrun is a period longer than 1.5 nominal periods. ``handoff_dropped``:
+payloads the node's publishing hand-off dropped, per key (:class:`lowlevel.publisher.Handoff`).
 """
 
 from __future__ import annotations
@@ -59,4 +60,5 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
         "nominal_ms": nominal_ms,
         "cycles": int(periods_ms.size + 1),
         "late_physics_steps": int(getattr(backend, "late_steps", 0)),
+        "handoff_dropped": node.handoff.dropped,
     }

@@ -43,6 +43,8 @@ def test_bench_loop_reports_periods_and_overruns() -> None:
     assert 0.0 < result["period_ms"]["p50"] <= result["period_ms"]["p99"] <= result["period_ms"]["max"]
     assert 0.0 <= result["overrun_fraction"] <= 1.0
     assert result["cycles"] > 100
+    assert set(result["handoff_dropped"]) == {"state", "truth", "lowlevel_status"}
+    assert all(isinstance(n, int) and n >= 0 for n in result["handoff_dropped"].values())
 
 
 def test_bench_refuses_a_count_or_duration_that_measures_nothing() -> None:
@@ -122,3 +124,5 @@ def test_bench_hil_reports_a_real_time_bus_within_its_bounds() -> None:
     assert 0.0 < result["bus_load_fraction"] < 1.0
     assert 0.0 < result["sync_to_tpdo_ms"]["p50"] <= result["sync_to_tpdo_ms"]["p99"]
     assert result["rate_hz"] == 500.0 and result["realtime_factor"] > 0.0
+    assert set(result["handoff_dropped"]) == {"state", "truth", "lowlevel_status", "lowlevel_can"}
+    assert all(isinstance(n, int) and n >= 0 for n in result["handoff_dropped"].values())

@@ -28,6 +28,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -130,13 +131,16 @@ def run_mpc(args: argparse.Namespace) -> dict[str, Any]:
 def run_hil(args: argparse.Namespace) -> dict[str, Any]:
     """The ``hil`` target: the plant (real time, robot on its stand) in its own process
     (:class:`hil.remote.PlantProcess`, as ``archer hil``) and the canopen lowlevel loop (armed,
-    drives enabled, 500 Hz) in this one, over the socketcand bus, for ``--seconds``.
+    drives enabled, 500 Hz) in this one, over the socketcand bus, for ``--seconds``: run by its
+    :class:`lowlevel.node.LowlevelNode` on a private loopback Zenoh endpoint (publishing ``state``,
+    ``lowlevel/status`` and ``lowlevel/can`` as ``archer lowlevel`` does) on its own thread.
 
     ``realtime_factor`` simulated / wall time of the plant; ``sync_to_tpdo_ms`` SYNC sent → last
     TPDO1 received (complete cycles); ``cycles_completed_fraction`` cycles with every TPDO1 in
     time over the periods the schedule called for (:func:`completed_fraction`; skipped periods
     count as not completed);
-    ``bus_load_fraction`` bits on the wire / (bitrate × duration).
+    ``bus_load_fraction`` bits on the wire / (bitrate × duration); ``handoff_dropped`` payloads the
+    node's publishing hand-off dropped, per key (:class:`lowlevel.publisher.Handoff`).
     """
     import tempfile
     from dataclasses import replace
@@ -144,16 +148,19 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
 
     from core.params import load_robot
+    from deploy.zenoh_session import free_loopback_port, open_session
     from hil.config import load_hil_config
     from hil.remote import PlantProcess
     from lowlevel.backends.canopen import CanopenBackend
     from lowlevel.canopen_config import load_canopen_config
     from lowlevel.config import load_lowlevel_config
     from lowlevel.loop import LowlevelLoop
+    from lowlevel.node import LowlevelNode
 
     robot = load_robot(args.limits)
     hil_config = load_hil_config(overrides=['hil.plant.stand="always"', f'hil.limits="{args.limits}"'])
-    with tempfile.TemporaryDirectory() as tmp, PlantProcess() as plant:
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    with tempfile.TemporaryDirectory() as tmp, PlantProcess() as plant, open_session(endpoint=endpoint) as session:
         info = plant.open(hil_config, imu_link=f"{tmp}/imu")
         overrides = [
             f"canopen.bus.port={info.port}",
@@ -162,20 +169,24 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
         ]
         backend = CanopenBackend(robot, config=load_canopen_config(overrides=overrides))
         loop = LowlevelLoop(robot, load_lowlevel_config(overrides=["lowlevel.rate_hz=500"]), backend, autostart=True)
+        node = LowlevelNode(loop, session, robot_id="bench")
+        thread = threading.Thread(target=node.run, name="archer-bench-lowlevel", daemon=True)
         try:
-            loop.start()
-            while not backend.drive_states() or loop.supervisor.state != "ARMED" or not loop.last:
-                loop.cycle()
-            for _ in range(50):
-                loop.cycle()
+            thread.start()
+            _wait_for(thread, "armed with every drive", lambda: bool(backend.drive_states()) and _armed(loop))
+            start = loop.controller.cycles
+            _wait_for(thread, "50 more cycles", lambda: loop.controller.cycles >= start + 50)
             stats0, cycles0 = plant.stats(), replace(backend.stats)
             t0 = time.monotonic()
-            while time.monotonic() - t0 < args.seconds:
-                loop.cycle()
+            time.sleep(args.seconds)
             wall = time.monotonic() - t0
             stats1 = plant.stats()
+            supervisor = loop.supervisor.state
         finally:
-            backend.close()
+            node.stop()
+            thread.join(_NODE_WAIT_S)
+            node.close()
+            backend.close()  # already closed by the node's shutdown unless it never started
             plant.close_plant()
     # one latency per complete cycle, newest last; the deque keeps the last 20000 (a long run's)
     recent = list(backend.stats.sync_to_tpdo)
@@ -191,8 +202,28 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
         "bus_load_fraction": (stats1.bus.bits - stats0.bus.bits) / (hil_config.bus.bitrate * wall),
         "rate_hz": backend.config.rate_hz,
         "seconds": wall,
-        "supervisor": loop.supervisor.state,
+        "supervisor": supervisor,
+        "handoff_dropped": node.handoff.dropped,
     }
+
+
+#: s the hil bench waits for the node to arm (commissioning four drives) or to stop.
+_NODE_WAIT_S = 60.0
+
+
+def _armed(loop: Any) -> bool:
+    return loop.supervisor.state == "ARMED" and loop.last is not None
+
+
+def _wait_for(thread: threading.Thread, what: str, condition: Callable[[], bool]) -> None:
+    """Poll ``condition`` while the node's ``thread`` runs; :class:`DeployError` when it ended or took too long."""
+    end = time.monotonic() + _NODE_WAIT_S
+    while not condition():
+        if not thread.is_alive():
+            raise DeployError(f"bench hil: the lowlevel node stopped before being {what} (see the log above)")
+        if time.monotonic() > end:
+            raise DeployError(f"bench hil: the lowlevel node was not {what} within {_NODE_WAIT_S:g} s")
+        time.sleep(0.005)
 
 
 def completed_fraction(before: CycleStats, after: CycleStats) -> float:
