@@ -31,6 +31,8 @@ ROBOT_ID = "handoff"
 DEADLINE = 30.0  # s: bound on waiting for an asynchronous event (never asserted as a duration)
 #: Knots of the giant plan (as measured in the issue: 600 000 knots, ~38 MB, held the loop 0.53 s).
 GIANT_KNOTS = 600_000
+#: s: no loop period nor ``state`` gap may reach this (the test's docstring says why this value).
+STALL_BOUND_S = 0.5
 
 #: A peer that subscribes everything of the robot with a 4 kB socket receive buffer, and whose
 #: callback blocks forever at the first sample: it stops reading its link (prints "hung" then).
@@ -103,9 +105,10 @@ def test_a_hung_subscriber_and_a_giant_plan_never_stall_the_loop(robot: Robot) -
     structurally: the status *lane* (not the loop thread) is the one inside Zenoh's ``put`` while
     the loop keeps cycling, the hand-off's drop counter rises and reaches ``LowlevelStatus``, the
     plan is refused unread, a healthy subscriber keeps receiving ``state``, nothing FAULTs. The
-    time bounds (the loop's own period max < 100 ms over the whole run, robot time of a twin that
-    catches up every missed step; no ``state`` gap ≥ 1 s at the healthy subscriber) are ≥ 1.4× this
-    VM's 30–70 ms stalls and far under the 5000 ms / 530 ms they fail on.
+    time bounds, :data:`STALL_BOUND_S` on the loop's own period max over the whole run (robot time of
+    a twin that catches up every missed step) and on the ``state`` gaps at the healthy subscriber, sit
+    between this VM's stalls (30–70 ms, 108 ms seen with this test among others at load 4.4) and the
+    failures: 5000 ms for the hung peer, 530 ms (issue) to 2700 ms (here) for the plan's decode.
     """
     # The node's listener sends through a 4 kB socket buffer: the hung peer's queue fills in ~1 s.
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -158,9 +161,9 @@ def test_a_hung_subscriber_and_a_giant_plan_never_stall_the_loop(robot: Robot) -
             hung.wait()
     stats = loop.controller.loop_stats()
     assert stats.cycles > 2000
-    assert stats.period_ms_max < 100.0, stats
+    assert stats.period_ms_max < 1e3 * STALL_BOUND_S, stats
     gaps = [b - a for a, b in itertools.pairwise(arrivals)]
-    assert max(gaps) < 1.0, f"state stream stalled {max(gaps):.3f} s"
+    assert max(gaps) < STALL_BOUND_S, f"state stream stalled {max(gaps):.3f} s"
     assert all(s.state == "ARMED" for s in statuses[:-1]), sorted({s.state for s in statuses})
     assert "FAULT" not in {s.state for s in statuses}
 
