@@ -576,12 +576,11 @@ class LowlevelNode:
             _LOG.warning("CAN tap full: %d frames not recorded (%d so far)", batch.dropped, self.can_dropped)
 
     def close(self, flush_timeout: float = 1.0) -> None:
-        """Publish what the hand-off holds (≤ ``flush_timeout`` s), then undeclare each entity (failures logged)."""
+        """Publish what the hand-off holds (≤ ``flush_timeout`` s), then undeclare each entity (failures logged;
+        a publisher whose lane is still inside ``put`` is left to the session's close)."""
         self.handoff.close(flush_timeout)
         entities: list[Any] = [*self._subs, *self._queryables, self._alive_sub, self._token]
-        entities += [self._pub_state, self._pub_truth, self._pub_status]
-        if self._pub_can is not None:
-            entities.append(self._pub_can)
+        entities += self.handoff.idle_publishers()
         for entity in entities:
             try:
                 entity.undeclare()

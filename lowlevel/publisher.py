@@ -136,6 +136,10 @@ class Handoff:
         """Keys whose lane is inside a Zenoh ``put`` now."""
         return [key for key, lane in self._lanes.items() if lane.busy]
 
+    def idle_publishers(self) -> list[Publisher]:
+        """The publishers no lane is using now (safe to undeclare once the hand-off is closed)."""
+        return [lane.publisher for lane in self._lanes.values() if not lane.busy]
+
     def flush(self, timeout: float) -> bool:
         """Wait up to ``timeout`` s (wall clock) for every queue to be published; True if all were."""
         end = time.monotonic() + timeout
