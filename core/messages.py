@@ -33,7 +33,7 @@ import re
 import struct
 from collections.abc import Iterable, Mapping, Sequence
 from types import MappingProxyType
-from typing import Annotated, Any, Literal, NamedTuple, TypeVar
+from typing import Annotated, Any, Literal, NamedTuple, Protocol, TypeVar
 
 import msgspec
 
@@ -947,10 +947,21 @@ def _validation_error(exc: msgspec.ValidationError, where: str, key: str | None)
     return WireError(f"{where}: {field}: {reason}", field=field, key=key)
 
 
+class ZenohPayload(Protocol):
+    """A received payload that knows its size before it is copied out (``zenoh.ZBytes``)."""
+
+    def __len__(self) -> int: ...
+
+    def to_bytes(self) -> bytes: ...
+
+
 def _payload_bytes(
-    data: bytes | bytearray | memoryview | str, limit: int
+    data: bytes | bytearray | memoryview | str | ZenohPayload, limit: int
 ) -> tuple[int, bytes | bytearray | memoryview]:
-    """The payload's size in bytes, and the payload as bytes when that size is within ``limit``."""
+    """The payload's size in bytes, and the payload as bytes when that size is within ``limit``
+    (a :class:`ZenohPayload` beyond it is never copied: copying holds the GIL too)."""
+    if isinstance(data, bytes | bytearray):
+        return len(data), data
     if isinstance(data, str):
         if len(data) > limit:  # at least one byte per character: too long whatever it encodes to
             return len(data), b""
@@ -958,10 +969,11 @@ def _payload_bytes(
         return len(raw), raw
     if isinstance(data, memoryview):
         return data.nbytes, data
-    return len(data), data
+    size = len(data)
+    return size, (data.to_bytes() if size <= limit else b"")
 
 
-def decode(data: bytes | bytearray | memoryview | str, cls: type[M], *, key: str | None = None) -> M:
+def decode(data: bytes | bytearray | memoryview | str | ZenohPayload, cls: type[M], *, key: str | None = None) -> M:
     """Decode and validate a JSON payload into ``cls`` (a type of :data:`MESSAGE_TYPES` or :data:`NESTED_TYPES`).
 
     Raises :class:`WireError` (``.field`` the offending path, ``.key`` = ``key``)

@@ -105,9 +105,6 @@ CAN_RATE_HZ = 20.0
 STATE_HISTORY = 400
 #: Contact edges the loop remembers (its own times of them).
 EDGE_HISTORY = 16
-#: Bytes of a ``plan`` payload refused unread (decoding holds the GIL: a 38 MB plan held the loop 0.53 s;
-#: a 20-knot horizon is ~6 kB) until ``core.messages.decode`` bounds every key's payload itself.
-PLAN_PAYLOAD_MAX_BYTES = 256 * 1024
 
 
 #: A :class:`FlipTimer`'s events in their order (a flip without ``height`` has only the turn).
@@ -322,14 +319,8 @@ class LowlevelNode:
 
     # Callbacks (Zenoh threads) ------------------------------------------------------
     def _on_plan(self, sample: zenoh.Sample) -> None:
-        try:
-            size = len(sample.payload)
-            if size > PLAN_PAYLOAD_MAX_BYTES:  # refused unread (PLAN_PAYLOAD_MAX_BYTES)
-                raise WireError(
-                    f"payload of {size} bytes exceeds {PLAN_PAYLOAD_MAX_BYTES} (PLAN_PAYLOAD_MAX_BYTES)",
-                    key=str(sample.key_expr),
-                )
-            plan = messages.decode(sample.payload.to_bytes(), messages.Plan, key=str(sample.key_expr))
+        try:  # a payload beyond the Plan's byte limit is refused before it is copied or parsed
+            plan = messages.decode(sample.payload, messages.Plan, key=str(sample.key_expr))
         except WireError as exc:
             self.decode_errors += 1
             self.loop.plan_errors += 1
@@ -342,13 +333,13 @@ class LowlevelNode:
         """Decode and check as the service does (module doc); the loop applies what passes."""
         now = self._clock()
         try:
-            setpoint = messages.decode(sample.payload.to_bytes(), messages.Setpoint, key=str(sample.key_expr))
+            setpoint = messages.decode(sample.payload, messages.Setpoint, key=str(sample.key_expr))
         except WireError as exc:
             self.decode_errors += 1
             self.command_errors += 1
             self._refuse_setpoint(f"invalid setpoint: {exc}")
             return
-        reason = self.setpoint_settings.refusal(setpoint, now - self._last_setpoint_wall)
+        reason = self.setpoint_settings.refusal(setpoint, now - self._last_setpoint_wall, robot=self.loop.robot)
         if reason is not None:
             self._refuse_setpoint(reason)
             return
@@ -369,7 +360,7 @@ class LowlevelNode:
 
     def _on_recorder_status(self, sample: zenoh.Sample) -> None:
         try:
-            status = messages.decode(sample.payload.to_bytes(), messages.RecorderStatus, key=str(sample.key_expr))
+            status = messages.decode(sample.payload, messages.RecorderStatus, key=str(sample.key_expr))
         except WireError as exc:
             self.decode_errors += 1
             self.command_errors += 1

@@ -24,7 +24,7 @@ from lowlevel.backends.twin import TwinBackend
 from lowlevel.config import load_lowlevel_config
 from lowlevel.errors import LowlevelError
 from lowlevel.loop import LowlevelLoop
-from lowlevel.node import PLAN_PAYLOAD_MAX_BYTES, LowlevelNode
+from lowlevel.node import LowlevelNode
 from lowlevel.publisher import Handoff
 
 ROBOT_ID = "handoff"
@@ -114,7 +114,7 @@ def test_a_hung_subscriber_and_a_giant_plan_never_stall_the_loop(robot: Robot) -
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     config = load_lowlevel_config(overrides=["lowlevel.stats_window=100000"])  # the whole run's periods
     payload = _giant_plan_payload(GIANT_KNOTS)  # built before the loop runs: it holds the GIL ~0.1 s
-    assert len(payload) > 100 * PLAN_PAYLOAD_MAX_BYTES
+    assert len(payload) > 100 * messages.PAYLOAD_BYTES_MAX["Plan"]
     node_endpoint = f"{endpoint}#so_sndbuf=4096"
     with open_session(endpoint=node_endpoint) as node_session, open_session(endpoint=endpoint) as healthy:
         arrivals: list[float] = []
