@@ -80,7 +80,7 @@ class Topic:
         return f"{robot_prefix(robot_id)}/{self.suffix}"
 
 
-#: The published topics by name (see DESIGN.md, "Wire contract").
+#: The published topics by name (docs/wire.md, generated from this table: ``archer docs wire``).
 TOPICS: Mapping[str, Topic] = MappingProxyType(
     {
         t.name: t
@@ -96,6 +96,24 @@ TOPICS: Mapping[str, Topic] = MappingProxyType(
             Topic("replay_status", "replay/status", ReplayStatus, "drop", None),
             Topic("lowlevel_can", "lowlevel/can", CanFrames, "drop", 20.0),
         )
+    }
+)
+
+
+#: Who publishes each topic of :data:`TOPICS` and who subscribes to it (``name → (from, to)``), for
+#: docs/wire.md; a topic missing here is listed with "—".
+DIRECTIONS: Mapping[str, tuple[str, str]] = MappingProxyType(
+    {
+        "state": ("lowlevel (decimated from the loop)", "service, dashboard, recorder"),
+        "plan": ("service (every MPC update)", "lowlevel, dashboard, recorder"),
+        "setpoint": ("dashboard / authorized client", "service (only)"),
+        "mpc_stats": ("service (every update)", "dashboard, recorder, `archer status`"),
+        "lowlevel_status": ("lowlevel (20 Hz and on change)", "dashboard, recorder, `archer status`, `archer up`"),
+        "truth": ("twin / hil plant", "dashboard, recorder"),
+        "mocap": ("mocap bridge / hil plant", "lowlevel"),
+        "recorder_status": ("recorder (~1 Hz and on change)", "dashboard, `archer status`"),
+        "replay_status": ("`archer replay` (~10 Hz and on change)", "dashboard"),
+        "lowlevel_can": ("lowlevel's CANopen master (batched)", "recorder"),
     }
 )
 
