@@ -41,8 +41,14 @@ def _num(x: float | int) -> str:
     return repr(x) if isinstance(x, float) and not float(x).is_integer() else str(int(x))
 
 
+def _bare(t: mi.Type) -> mi.Type:
+    """``t`` without a ``Metadata`` wrapper (a ``Meta`` with a description but no constraint)."""
+    return _bare(t.type) if isinstance(t, mi.Metadata) else t
+
+
 def _bounds(t: mi.Type) -> str:
     """``≥ 0``, ``[lo, hi]``, ``(lo, hi]``, ``length ≥ 1``, ``pattern …`` of one scalar type ('' if none)."""
+    t = _bare(t)
     if isinstance(t, (mi.FloatType, mi.IntType)):
         lo = (f"[{_num(t.ge)}", t.ge) if t.ge is not None else (f"({_num(t.gt)}", t.gt) if t.gt is not None else None
         hi = (f"{_num(t.le)}]", t.le) if t.le is not None else (f"{_num(t.lt)})", t.lt) if t.lt is not None else None
@@ -67,6 +73,7 @@ def _bounds(t: mi.Type) -> str:
 
 def _item_bounds(t: mi.Type) -> str:
     """Bounds of a field: its own, or ``each in …`` for the items of an array or the values of an object."""
+    t = _bare(t)
     own = _bounds(t)
     if own:
         return own
@@ -88,6 +95,7 @@ def _item_bounds(t: mi.Type) -> str:
 
 def type_name(t: mi.Type) -> str:
     """The JSON type of ``t`` in the tables' notation (module docstring)."""
+    t = _bare(t)
     if isinstance(t, mi.FloatType):
         return "float"
     if isinstance(t, mi.IntType):
@@ -118,6 +126,7 @@ def type_name(t: mi.Type) -> str:
 
 
 def _nested_structs(t: mi.Type) -> list[type[msgspec.Struct]]:
+    t = _bare(t)
     if isinstance(t, mi.StructType):
         return [t.cls]
     children: Iterable[mi.Type] = ()

@@ -1,4 +1,4 @@
-r"""Metrics of a closed-loop run, from plain time series (the contract keys of ``DESIGN.md``).
+r"""Metrics of a closed-loop run, from plain time series (the contract keys of docs/scenarios.md).
 
 Everything here takes numpy arrays (:class:`RunSeries`), not harness objects, so
 the same code scores a simulated run and a recorded session. Definitions (t in
@@ -68,7 +68,7 @@ from core.trajectory import FLIP_DURATION_S
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
-#: The metrics JSON keys, in the order they are printed (the contract of DESIGN.md).
+#: The metrics JSON keys, in the order they are printed (the contract of docs/scenarios.md).
 METRIC_KEYS = (
     "fell",
     "t_fell",

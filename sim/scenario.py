@@ -1,7 +1,7 @@
 """Scenario files (``configs/scenarios/*.toml``): what ``archer sim run`` simulates.
 
-A scenario is TOML in the format fixed by ``DESIGN.md`` ("Scenarios and
-metrics"), loaded with :func:`load_scenario` into the frozen, validated
+A scenario is TOML in the format of docs/scenarios.md (generated
+from these structs), loaded with :func:`load_scenario` into the frozen, validated
 :class:`Scenario` (``core.config``: unknown keys, wrong types and out-of-range
 values raise :class:`core.errors.ConfigError` naming the file and key path).
 Tables, all optional except ``[scenario]``:

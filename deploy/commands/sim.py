@@ -3,7 +3,7 @@
 Options:
 
 - ``--json``: print ONE JSON object of metrics on stdout (the keys of
-  ``DESIGN.md``, :data:`sim.metrics.METRIC_KEYS`); without it a short summary
+  docs/scenarios.md, :data:`sim.metrics.METRIC_KEYS`); without it a short summary
   is printed instead.
 - ``--out DIR``: also write ``DIR/metrics.json``, the PNG figures of
   :mod:`sim.plots` and ``DIR/run.mcap`` (:mod:`sim.mcaplog`).
