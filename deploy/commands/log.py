@@ -12,6 +12,11 @@ same code) from a recorded session or a sim ``run.mcap``, finished or not; the
 series are built by :mod:`deploy.session_series`. It prints one line per figure
 and what the series were made of.
 
+``report FILE [--out DIR] [--robot ID] [--json]`` writes ``DIR/report.html`` with PNG
+plots beside it (:mod:`deploy.report_html`) and/or prints the numbers (:mod:`deploy.report`);
+``list [DIR] [--json]`` lists the sessions of a directory (default ``./sessions``),
+unreadable files with their error.
+
 ``can FILE [--out X.log] [--robot ID] [--time epoch|robot] [--json]`` exports the
 lowlevel's recorded CAN frames (``lowlevel/can``) to a candump ``.log`` (python-can's
 writer; ``can.LogReader``, ``canplayer`` and cantools read it), finished or not.
@@ -73,6 +78,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     pc.add_argument("--json", action="store_true", help="print the report as one JSON object")
     pc.set_defaults(func=run_can)
+
+    prep = log_sub.add_parser("report", help="write a self-contained HTML report with PNG plots of a session")
+    prep.add_argument("file", type=Path, help="the .mcap file (finished or not)")
+    prep.add_argument("--out", type=Path, default=None, metavar="DIR", help="directory for report.html and its PNGs")
+    prep.add_argument("--robot", default=None, help="robot id when the file holds several (default: the only one)")
+    prep.add_argument("--json", action="store_true", help="print the report's numbers as one JSON object")
+    prep.set_defaults(func=run_report)
+
+    pl = log_sub.add_parser("list", help="list the sessions of a directory (start, duration, profile, hops, faults)")
+    pl.add_argument("dir", type=Path, nargs="?", default=Path("sessions"), help="sessions directory (./sessions)")
+    pl.add_argument("--json", action="store_true", help="print a JSON list of objects instead of text")
+    pl.set_defaults(func=run_list)
 
 
 def run_info(args: argparse.Namespace) -> int:
@@ -155,4 +172,42 @@ def run_can(args: argparse.Namespace) -> int:
             f"  not exported: {report.dropped} frames dropped by the master's tap, {report.lost_batches} batches "
             f"({report.lost_frames} frames) lost on the wire, {report.decode_errors} batches failed to decode"
         )
+    return 0
+
+
+def run_report(args: argparse.Namespace) -> int:
+    from deploy.report import summarize
+
+    if args.out is None and not args.json:
+        raise McapToolError("log report: give --out DIR (the HTML page and PNGs) and/or --json (the numbers)")
+    report = summarize(args.file, robot_id=args.robot)
+    n = report.numbers
+    if args.out is not None:
+        from deploy.report_html import write_report
+
+        paths = write_report(report, args.out)
+        if not args.json:
+            state = (
+                "finished" if n["finished"] else f"UNFINISHED, read up to the cut ({n['tail_error'] or 'no footer'})"
+            )
+            print(f"{args.file}: {state}; {n['duration_s']:.1f} s, {n['hops'] if n['hops'] is not None else 'no'} hops")
+            if n["kinematics_error"]:
+                print(f"  no kinematics: {n['kinematics_error']}")
+            for path in paths:
+                print(f"wrote {path}")
+    if args.json:
+        json.dump(n, sys.stdout)
+        sys.stdout.write("\n")
+    return 0
+
+
+def run_list(args: argparse.Namespace) -> int:
+    from deploy.report import format_list, list_sessions
+
+    entries = list_sessions(args.dir)
+    if args.json:
+        json.dump(entries, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        sys.stdout.write(format_list(entries) or f"{args.dir}: no .mcap sessions\n")
     return 0
