@@ -142,7 +142,7 @@ def _tracking(report: SessionReport) -> Figure | None:
         label = f"{seg['source'] or '?'} #{seg['seq']}" if seg["seq"] is not None else "default hold"
         color = f"C{k % 10}"
         ax.plot(s.t[rows], err, color=color, lw=1.0, label=f"{label} ({seg['kind']}): rms {seg['error_m_rms']:.3f} m")
-        ax2.plot(ref[:, 0], ref[:, 1], color=color, lw=2.0, alpha=0.4)
+        ax2.plot(ref[:, 0], ref[:, 1], color=color, lw=2.0, alpha=0.5, marker="o", markevery=[0], label=label)
     ax.set_xlabel("robot time t [s]")
     ax.set_ylabel("|xy - reference xy| [m]")
     ax.grid(True, alpha=0.3)

@@ -23,9 +23,11 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
+from PIL import Image
 from support import CHROMIUM, ArcherUp, Inbox, browser_page
 
 from core import messages, topics
@@ -98,8 +100,16 @@ def test_report_writes_the_page_and_its_plots(
     page = (out / "report.html").read_text()
     for name in PNGS:
         png = out / name
-        data = png.read_bytes()
-        assert data[:8] == PNG_MAGIC and png.stat().st_size > 15_000, name  # a drawn figure, not an empty canvas
+        assert png.read_bytes()[:8] == PNG_MAGIC, name
+        with Image.open(png) as image:
+            image.verify()
+        with Image.open(png) as image:
+            pixels = np.asarray(image.convert("RGB"))
+        height, width, _ = pixels.shape
+        assert width >= 800 and height >= 250, (name, width, height)
+        # drawn: axes, text and data, not a blank canvas (a 0.2 % share is ~600 pixels)
+        assert np.mean(np.any(pixels < 200, axis=2)) > 0.002, name
+        assert np.count_nonzero(np.any(pixels[:, :, :1] != pixels[:, :, 1:], axis=2)) > 200, name  # coloured data
         assert f"wrote {png}" in text
         assert f'src="{name}"' in page
     assert "no preflight recorded" in page and "no notes recorded" in page
