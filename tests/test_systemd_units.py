@@ -197,7 +197,9 @@ def test_restart_and_hardening_are_safe() -> None:
 
 def test_targets_want_what_is_installed_into_them() -> None:
     for target, members in (("archer-robot.target", ROBOT), ("archer-desktop.target", DESKTOP)):
-        wants = set(one(load(target), "Unit", "Wants").split())
+        wants_line = one(load(target), "Unit", "Wants")
+        assert wants_line, target
+        wants = set(wants_line.split())
         assert wants == members, target
         for name in members:
             unit = load(name)
