@@ -86,6 +86,8 @@ KEY_MAX = 256
 RECORDER_KEYS_MAX = 64
 #: Most faults a :class:`LowlevelStatus` carries (the supervisor keeps at most this many).
 FAULTS_MAX = 32
+#: Most operator commands a :class:`LowlevelStatus` carries in its audit trail (the newest).
+AUDIT_MAX = 32
 #: Most drives a :class:`LowlevelStatus` carries (one per CANopen node id).
 DRIVES_MAX = 127
 
@@ -451,16 +453,48 @@ class MpcStats(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
 
 
 class Fault(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True):
-    """A fault the lowlevel recorded: robot time ``t`` s, a short ``code``, a human ``message``."""
+    """A fault the lowlevel recorded: robot time ``t`` s, a short ``code``, a human ``message``.
+
+    A fault that repeats is one entry: ``count`` occurrences (≥ 1), the first at robot time
+    ``first_t`` s and the latest at ``last_t`` s (both default to ``t``, the first occurrence,
+    which identifies the entry); ``message`` is the latest occurrence's.
+    """
 
     t: float
     code: NonEmptyStr
     message: Text = ""
+    count: Annotated[int, msgspec.Meta(ge=1, le=COUNTER_MAX)] = 1
+    first_t: float | None = None
+    last_t: float | None = None
 
     def __post_init__(self) -> None:
         _finite("$.t", self.t)
         if not self.code:
             raise _fail("$.code", "must not be empty")
+        _int_range("$.count", self.count, 1, COUNTER_MAX)
+        for name in ("first_t", "last_t"):
+            if getattr(self, name) is None:
+                msgspec.structs.force_setattr(self, name, self.t)
+            _finite(f"$.{name}", getattr(self, name))
+        if self.last_t < self.first_t:  # type: ignore[operator]  # both set just above
+            raise _fail("$.last_t", f"must be >= first_t = {self.first_t!r}, got {self.last_t!r}")
+
+
+class AuditEntry(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """One operator command the lowlevel handled: robot time ``t`` s, the ``verb``, the ``operator``
+    who asked ("" when none was named), whether it was accepted (``ok``) and the ``reason`` (the
+    transition's reason when accepted, the refusal's when not)."""
+
+    t: float
+    verb: NonEmptyStr
+    operator: Name = ""
+    ok: bool
+    reason: Text = ""
+
+    def __post_init__(self) -> None:
+        _finite("$.t", self.t)
+        if not self.verb:
+            raise _fail("$.verb", "must not be empty")
 
 
 class DriveStatus(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True):
@@ -493,7 +527,8 @@ class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     plan in use (None when no plan was received); ``wheel_torques`` last
     commanded [3] N·m; ``foot_force`` last commanded cable force N (≥ 0);
     ``faults`` recent faults; ``decode_errors`` count of rejected payloads;
-    ``drives`` per-drive status (canopen backend); ``recording``.
+    ``drives`` per-drive status (canopen backend); ``recording``; ``audit`` the
+    newest operator commands (:class:`AuditEntry`, oldest first, at most :data:`AUDIT_MAX`).
     """
 
     state: SupervisorState
@@ -510,6 +545,7 @@ class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     decode_errors: NonNegInt = 0
     drives: Annotated[tuple[DriveStatus, ...], msgspec.Meta(max_length=DRIVES_MAX)] = ()
     recording: bool = False
+    audit: Annotated[tuple[AuditEntry, ...], msgspec.Meta(max_length=AUDIT_MAX)] = ()
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -529,6 +565,7 @@ class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
             ("$.backend", len(self.backend), NAME_MAX),
             ("$.faults", len(self.faults), FAULTS_MAX),
             ("$.drives", len(self.drives), DRIVES_MAX),
+            ("$.audit", len(self.audit), AUDIT_MAX),
         ):
             if length > limit:
                 raise _fail(field, f"must have length <= {limit}, got {length}")
@@ -822,7 +859,7 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
 )
 #: Nested (envelope-less) wire structs, by class name.
 NESTED_TYPES: Mapping[str, type[WireStruct]] = MappingProxyType(
-    {cls.__name__: cls for cls in (Trajectory, Fault, DriveStatus, FaultSpec)}
+    {cls.__name__: cls for cls in (Trajectory, Fault, AuditEntry, DriveStatus, FaultSpec)}
 )
 
 
@@ -838,7 +875,8 @@ def _map_bytes(entries: int, value_bytes: int, key_chars: int = NAME_MAX) -> int
 
 _F, _E = FLOAT_JSON_BYTES_MAX, ENVELOPE_JSON_BYTES_MAX
 _TRAJECTORY_BYTES = _E + 8 * _F
-_FAULT_BYTES = _E + _F + _text_bytes(NAME_MAX) + _text_bytes(TEXT_MAX)
+_FAULT_BYTES = _E + 4 * _F + _text_bytes(NAME_MAX) + _text_bytes(TEXT_MAX)
+_AUDIT_BYTES = _E + 2 * _F + 2 * _text_bytes(NAME_MAX) + _text_bytes(TEXT_MAX)
 _DRIVE_BYTES = _E + 4 * _F + _text_bytes(NAME_MAX)
 _FAULT_SPEC_BYTES = _E + 4 * _F + _text_bytes(NAME_MAX)
 #: One plan knot at worst: 17 floats (time, position, quaternion, velocity, rate, input), a mode, 5 rows' brackets.
@@ -860,7 +898,8 @@ PAYLOAD_BYTES_MAX: Mapping[str, int] = MappingProxyType(
         + _text_bytes(TEXT_MAX)
         + _text_bytes(NAME_MAX)
         + FAULTS_MAX * _FAULT_BYTES
-        + DRIVES_MAX * _DRIVE_BYTES,
+        + DRIVES_MAX * _DRIVE_BYTES
+        + AUDIT_MAX * _AUDIT_BYTES,
         "Mocap": _E + 4 * _F,
         "CommandRequest": _E
         + _text_bytes(NAME_MAX)
@@ -882,6 +921,7 @@ PAYLOAD_BYTES_MAX: Mapping[str, int] = MappingProxyType(
         "CanFrames": _E + 5 * _F + _text_bytes(NAME_MAX) + _CAN_RECORDS_BYTES,
         "Trajectory": _TRAJECTORY_BYTES,
         "Fault": _FAULT_BYTES,
+        "AuditEntry": _AUDIT_BYTES,
         "DriveStatus": _DRIVE_BYTES,
         "FaultSpec": _FAULT_SPEC_BYTES,
     }

@@ -8,7 +8,11 @@ duration, messages per topic and their rates, gaps longer than
 :data:`GAP_PERIODS` nominal periods (nominal rates from :data:`core.topics.TOPICS`),
 supervisor transitions and faults (from ``lowlevel/status``, with the recorder's
 :class:`~deploy.recorder.SupervisorTracker`), MPC solve-time percentiles (from
-``mpc/stats`` ``solve_ms``), the CAN frames (:mod:`deploy.mcap_can`), the session metadata.
+``mpc/stats`` ``solve_ms``), the CAN frames (:mod:`deploy.mcap_can`), the session metadata,
+and the lowlevel's audit trail of operator commands (``LowlevelStatus.audit``, each command once).
+A fault the lowlevel counts (``Fault.count``) is one event with its latest ``count`` and ``last_t``;
+:func:`format_info` prints consecutive identical events once (:func:`collapse`: same transition
+and reason, or same fault code and message, numbers masked) with "×N, first t … last t …".
 A recorded payload is untrusted (the recorder keeps what it received): one that does not
 decode is counted per topic (``decode_errors``) and the first :data:`BAD_MESSAGES_LISTED`
 are listed under ``invalid_messages`` with their topic, log time and error; none stops it.
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import json
 from array import array
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -46,6 +51,7 @@ from deploy.mcap_can import export_can as export_can
 from deploy.mcap_stream import Scan, stream_messages
 from deploy.private_files import create_private
 from deploy.recorder import DEFAULT_CHUNK_BYTES, SESSION_END_METADATA, SESSION_METADATA, SupervisorTracker
+from lowlevel.supervisor import fault_key
 
 #: A gap is a silence longer than this many nominal periods of a topic.
 GAP_PERIODS = 3.0
@@ -55,6 +61,8 @@ RECOVERY_METADATA = "archer.recovery"
 PERCENTILES = (50, 90, 99)
 #: Messages that failed to decode that :func:`info` lists one by one (all are counted).
 BAD_MESSAGES_LISTED = 20
+#: Operator commands of the audit trail that :func:`info` lists (the first ones).
+AUDIT_LISTED = 10_000
 _NS = 1e9
 
 
@@ -79,6 +87,8 @@ def info(path: Path | str) -> dict[str, Any]:
     topics: dict[int, _TopicAcc] = {}
     tracker = SupervisorTracker()
     events: list[tuple[int, dict[str, Any]]] = []
+    fault_events: dict[tuple[float, str], dict[str, Any]] = {}
+    audit: dict[tuple[float, str, str, bool], tuple[int, dict[str, Any]]] = {}
     solve_ms = array("d")
     decode_errors: dict[str, int] = {}
     can: dict[str, CanSummary] = {}
@@ -100,8 +110,16 @@ def info(path: Path | str) -> dict[str, Any]:
                 batch, records, _ = decode_can_batch(msg.data, channel.topic)
                 can.setdefault(channel.topic, CanSummary()).add(batch, records)
             else:
-                for event in tracker.update(decode(msg.data, LowlevelStatus)):
+                status = decode(msg.data, LowlevelStatus)
+                for event in tracker.update(status):
                     events.append((msg.log_time, _event_dict(event)))
+                    if event.kind == "fault":
+                        fault_events[(event.fault_t, event.code)] = events[-1][1]
+                _count_faults(status, fault_events)
+                for entry in status.audit:
+                    ident = (entry.t, entry.verb, entry.operator, entry.ok)
+                    if ident not in audit and len(audit) < AUDIT_LISTED:
+                        audit[ident] = (msg.log_time, {f: getattr(entry, f) for f in entry.__struct_fields__})
         except Exception as exc:  # a recorded payload is untrusted: a WireError, or what a hostile one raises
             decode_errors[channel.topic] = decode_errors.get(channel.topic, 0) + 1
             if topic.name == CAN_TOPIC:
@@ -117,11 +135,42 @@ def info(path: Path | str) -> dict[str, Any]:
     summary = _summarize(scan, topics, events, solve_ms, decode_errors)
     summary["can"] = {key: acc.summary() for key, acc in sorted(can.items())}
     t0 = _first_log_time(topics)
+    summary["audit"] = [{"time_s": round((ns - t0) / _NS, 6), **e} for ns, e in sorted(audit.values(), key=_by_t)]
     summary["invalid_messages"] = [
         {"topic": topic, "time_s": round((ns - t0) / _NS, 6), "log_time_utc": _utc(ns), "error": error}
         for ns, topic, error in bad
     ]
     return summary
+
+
+def _count_faults(status: LowlevelStatus, fault_events: dict[tuple[float, str], dict[str, Any]]) -> None:
+    """Bring each fault event's ``count`` / ``last_t`` / ``message`` up to what ``status`` says of it."""
+    for fault in status.faults:
+        event = fault_events.get((fault.t, fault.code))
+        if event is not None and fault.count >= event["count"]:
+            event.update(count=fault.count, last_t=fault.last_t, message=fault.message)
+
+
+def _by_t(item: tuple[int, dict[str, Any]]) -> float:
+    return float(item[1]["t"])
+
+
+def collapse(events: list[dict[str, Any]], key: Callable[[dict[str, Any]], Any]) -> list[list[dict[str, Any]]]:
+    """Runs of consecutive events with the same ``key(event)``, oldest first."""
+    runs: list[list[dict[str, Any]]] = []
+    for e in events:
+        if runs and key(runs[-1][0]) == key(e):
+            runs[-1].append(e)
+        else:
+            runs.append([e])
+    return runs
+
+
+def _repeats(run: list[dict[str, Any]]) -> str:
+    """How often a run of events repeated and the (log) times of its first and last, or nothing for one event."""
+    if len(run) == 1:
+        return ""
+    return f"  ×{len(run)}, first t {run[0]['time_s']:.3f} s, last t {run[-1]['time_s']:.3f} s"
 
 
 def _first_log_time(topics: dict[int, _TopicAcc]) -> int:
@@ -130,7 +179,10 @@ def _first_log_time(topics: dict[int, _TopicAcc]) -> int:
 
 def _event_dict(event: Any) -> dict[str, Any]:
     keys = ("kind", "t", "state", "previous", "reason", "code", "message", "fault_t")
-    return {k: getattr(event, k) for k in keys}
+    out = {k: getattr(event, k) for k in keys}
+    if event.kind == "fault":
+        out.update(count=1, last_t=event.fault_t)
+    return out
 
 
 def _summarize(
@@ -247,11 +299,27 @@ def format_info(summary: dict[str, Any]) -> str:
     sup = summary["supervisor"]
     if sup["transitions"] or sup["faults"]:
         lines.append("supervisor:")
-        for e in sup["transitions"]:
+        for run in collapse(sup["transitions"], lambda e: (e["previous"], e["state"], fault_key("", e["reason"]))):
+            e = run[0]
             prev = e["previous"] or "(start)"
-            lines.append(f"  {e['time_s']:9.3f} s  {prev} -> {e['state']}  {e['reason']}")
-        for e in sup["faults"]:
-            lines.append(f"  {e['time_s']:9.3f} s  FAULT {e['code']}: {e['message']} (state {e['state']})")
+            lines.append(f"  {e['time_s']:9.3f} s  {prev} -> {e['state']}  {e['reason']}{_repeats(run)}")
+        for run in collapse(sup["faults"], lambda e: fault_key(e["code"], e["message"])):
+            e, count = run[0], sum(x["count"] for x in run)
+            times = f" ×{count} (robot t {e['fault_t']:.3f} … {run[-1]['last_t']:.3f} s)" if count > 1 else ""
+            lines.append(
+                f"  {e['time_s']:9.3f} s  FAULT {e['code']}: {run[-1]['message']}{times} (state {e['state']})"
+                f"{_repeats(run)}"
+            )
+    if summary.get("audit"):
+        lines.append("audit:")
+        for run in collapse(summary["audit"], lambda e: (e["verb"], e["operator"], e["ok"], e["reason"])):
+            e = run[0]
+            result = "accepted" if e["ok"] else "refused"
+            who = e["operator"] or "(no operator)"
+            lines.append(
+                f"  {e['time_s']:9.3f} s  robot t {e['t']:.3f} s  {e['verb']} by {who}: {result} ({e['reason']})"
+                f"{_repeats(run)}"
+            )
     rec = summary["recorder"]
     if rec:
         lines.append(

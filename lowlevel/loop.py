@@ -18,6 +18,10 @@ Per cycle (robot time ``t`` from the backend's clock):
    torque (IDLE, ARMED, FAULT). Drive enable / quick stop follow the supervisor's
    output on every change.
 
+Every operator command (:meth:`LowlevelLoop.command`) is kept in a bounded audit trail — robot
+time, verb, operator, accepted or refused and why (the newest :data:`core.messages.AUDIT_MAX`,
+``LowlevelStatus.audit``, so the recorder keeps it in the session).
+
 No Zenoh here (see :mod:`lowlevel.node`); the same object runs in-process.
 """
 
@@ -25,6 +29,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -76,6 +81,7 @@ class LowlevelLoop:
         self.sensor_fault_cycles = sensor_fault_cycles
         self._lock = threading.Lock()
         self._pending_plan: messages.Plan | None = None
+        self._audit: deque[messages.AuditEntry] = deque(maxlen=messages.AUDIT_MAX)
         self.plan_errors = 0
         self.plans_received = 0
         self.plans_flagged = 0
@@ -111,17 +117,30 @@ class LowlevelLoop:
             self.plans_received += 1
 
     def command(self, verb: str, request: messages.CommandRequest | None = None) -> messages.CommandReply:
-        """Execute an operator command (any thread) and reply ok or why not."""
+        """Execute an operator command (any thread) and reply ok or why not (kept in the audit trail)."""
+        operator = request.operator if request is not None else ""
         if verb not in LOOP_VERBS:
-            return messages.CommandReply(ok=False, error=f"unknown command {verb!r}; have {list(LOOP_VERBS)}")
+            error = f"unknown command {verb!r}; have {list(LOOP_VERBS)}"
+            with self._lock:
+                self._audit_command(verb, operator, ok=False, reason=error)
+            return messages.CommandReply(ok=False, error=error)
         reason = request.reason if request is not None and request.reason else f"cmd/{verb}"
-        if request is not None and request.operator:
-            reason = f"{reason} (by {request.operator})"
+        if operator:
+            reason = f"{reason} (by {operator})"
         with self._lock:
             result: CommandResult = getattr(self.supervisor, verb)(self.t, reason)
             if verb == "reset" and result.ok:
                 self._reset_backend = True  # on the loop's thread, at the next cycle
+            self._audit_command(verb, operator, ok=result.ok, reason=result.reason)
         return messages.CommandReply(ok=result.ok, error="" if result.ok else result.reason, state=result.state)
+
+    def _audit_command(self, verb: str, operator: str, *, ok: bool, reason: str) -> None:
+        """Keep one command in the audit trail (under the lock), texts cut to the wire's bounds."""
+        name, text = messages.NAME_MAX, messages.TEXT_MAX
+        entry = messages.AuditEntry(
+            t=self.t, verb=verb[:name] or "?", operator=operator[:name], ok=ok, reason=reason[:text]
+        )
+        self._audit.append(entry)
 
     def service_lost(self) -> None:
         """The MPC service's liveliness token vanished."""
@@ -253,6 +272,7 @@ class LowlevelLoop:
                 faults=self.supervisor.faults,
                 decode_errors=self.plan_errors,
                 drives=self._drive_statuses(),
+                audit=tuple(self._audit),
             )
 
     def _drive_statuses(self) -> tuple[messages.DriveStatus, ...]:

@@ -52,7 +52,11 @@ Every transition is kept in a bounded history and queued for publishing
 :class:`core.messages.Fault` (the newest ``max_faults`` ≤ :data:`core.messages.FAULTS_MAX`,
 each code cut to :data:`~core.messages.NAME_MAX` and message to :data:`~core.messages.TEXT_MAX`
 characters; a transition's reason too), which :meth:`Supervisor.reset` clears: a fault storm
-or a backend's huge message never grows ``LowlevelStatus``. :attr:`output` tells the loop what
+or a backend's huge message never grows ``LowlevelStatus``. A fault is kept once: a repeat —
+the same code and the same message once its numbers are masked (:func:`fault_key`, so
+"tilt 47°" repeats "tilt 52°") — counts in the existing entry (``count``, ``last_t``, the
+latest message) and moves it to the newest end, instead of being appended; the entry keeps
+its first time ``t`` (= ``first_t``), which identifies it to the recorder. :attr:`output` tells the loop what
 to command.
 
 No numpy, Pinocchio, OSQP, MuJoCo or Zenoh here.
@@ -61,6 +65,7 @@ No numpy, Pinocchio, OSQP, MuJoCo or Zenoh here.
 from __future__ import annotations
 
 import math
+import re
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -394,8 +399,18 @@ class Supervisor:
         return CommandResult(ok=False, state=self._state, reason=reason)
 
     def _record_fault(self, t: float, code: str, message: str) -> None:
-        """Keep a fault, its code and message cut to the wire's bounds (the oldest goes beyond ``max_faults``)."""
-        self._faults.append(Fault(t=t, code=_clip(code, NAME_MAX), message=_clip(message, TEXT_MAX)))
+        """Keep a fault, its code and message cut to the wire's bounds (the oldest goes beyond ``max_faults``);
+        a repeat of a kept one (:func:`fault_key`) counts in it and makes it the newest."""
+        code, message = _clip(code, NAME_MAX), _clip(message, TEXT_MAX)
+        key = fault_key(code, message)
+        for i, kept in enumerate(self._faults):
+            if kept.code == code and fault_key(kept.code, kept.message) == key:
+                del self._faults[i]
+                self._faults.append(
+                    Fault(t=kept.t, code=code, message=message, count=kept.count + 1, first_t=kept.t, last_t=t)
+                )
+                return
+        self._faults.append(Fault(t=t, code=code, message=message))
 
     def _go(self, t: float, to_state: SupervisorState, reason: str) -> Transition:
         reason = _clip(reason, TEXT_MAX)
@@ -408,6 +423,14 @@ class Supervisor:
         self._history.append(transition)
         self._pending.append(transition)
         return transition
+
+
+_NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
+
+
+def fault_key(code: str, message: str) -> tuple[str, str]:
+    """What makes two faults the same one: the code and the message with every number masked as ``#``."""
+    return code, _NUMBER.sub("#", message)
 
 
 def _clip(text: str, limit: int) -> str:

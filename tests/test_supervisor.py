@@ -355,17 +355,48 @@ def test_take_transitions_returns_each_once_and_status_accepts_them() -> None:
 
 
 def test_histories_are_bounded() -> None:
-    """The newest ``max_faults`` faults are kept; ``reset`` clears them (it used to keep them: now cleared)."""
+    """The newest ``max_faults`` faults are kept; ``reset`` clears them (it used to keep them: now cleared).
+    Distinct codes: a repeat of the same code and message is counted in one entry (the next test)."""
     sup = Supervisor(SupervisorConfig(max_faults=3, max_transitions=4))
     for k in range(10):
-        sup.fault(float(k), "drive", f"#{k}")
+        sup.fault(float(k), f"drive_{k}", f"#{k}")
     assert [f.message for f in sup.faults] == ["#7", "#8", "#9"]
     for k in range(10):
         sup.reset(float(k) + 0.5)
-        sup.fault(float(k) + 0.6, "drive", f"#{k}")
+        sup.fault(float(k) + 0.6, f"drive_{k}", f"#{k}")
     assert [f.message for f in sup.faults] == ["#9"]
     assert len(sup.transitions) == 4
     assert sup.transitions[-1].to_state == FAULT
+
+
+def test_a_fault_repeated_every_cycle_is_one_entry_with_its_count_and_times() -> None:
+    """A 10 s tilt storm at 1 kHz (the message's numbers change as the robot falls) is one fault with
+    count 10 000, its first and last robot times and the latest message; another fault in the storm is
+    its own entry; a repeat makes its entry the newest; reset clears the count."""
+    sup = Supervisor(SupervisorConfig(max_faults=4))
+    upright, fallen = (1.0, 0.0, 0.0, 0.0), (math.cos(0.6), math.sin(0.6), 0.0, 0.0)
+    sup.check_tilt(0.0, upright)
+    for k in range(10_000):
+        t = 1.0 + k * 1e-3
+        angle = 0.6 + 0.4 * k / 10_000  # half-angle: the tilt grows from 69° to 115°
+        sup.check_tilt(t, (math.cos(angle), math.sin(angle), 0.0, 0.0))
+        if k == 5_000:
+            sup.fault(t, "drive_emcy", "node 2: over-current 12.5 A")
+    assert sup.state == FAULT
+    tilt = [f for f in sup.faults if f.code == TILT_CODE]
+    assert len(sup.faults) == 2 and len(tilt) == 1
+    (fault,) = tilt
+    assert fault.count == 10_000 and fault.t == fault.first_t == 1.0
+    assert fault.last_t == pytest.approx(1.0 + 9_999e-3)
+    assert fault.message.startswith("tilt 115°") and sup.faults[-1] is fault  # the latest message, the newest
+    assert decode(encode(_status(sup)), LowlevelStatus).faults == sup.faults
+    sup.fault(20.0, "drive_emcy", "node 2: over-current 13 A")
+    assert [(f.code, f.count) for f in sup.faults] == [(TILT_CODE, 10_000), ("drive_emcy", 2)]
+    sup.fault(21.0, "drive_emcy", "node 3 lost")  # another text: another entry
+    assert len(sup.faults) == 3
+    assert sup.reset(22.0).ok and sup.faults == ()
+    sup.check_tilt(23.0, fallen)
+    assert [(f.count, f.t) for f in sup.faults] == [(1, 23.0)]
 
 
 def _status(sup: Supervisor) -> LowlevelStatus:
