@@ -3,7 +3,8 @@
 :func:`collect` listens to one robot's keys for a window (≈ 2 s) on an open Zenoh
 session and returns a :class:`StatusReport`:
 
-- ``alive``: the processes whose liveliness tokens ``alive/<process>`` exist;
+- ``alive``: the processes whose liveliness tokens ``alive/<process>`` exist; the screen lists
+  every process of the stack (:data:`STACK_PROCESSES`) as alive or "not running", then any other;
 - ``supervisor``: the last ``lowlevel/status`` (state, reason, backend, robot time,
   plan age, overruns, faults, the lowlevel's count of rejected payloads);
 - ``rates_hz``: messages per second received on ``state``, ``plan``, ``mpc/stats``,
@@ -18,7 +19,8 @@ session and returns a :class:`StatusReport`:
 - ``decode_errors``: the lowlevel's count and this tool's own per key.
 
 Every wait is bounded: the liveliness query has a timeout, the window is fixed, and
-nothing blocks on a process that is not there. :func:`format_report` renders one screen.
+nothing blocks on a process that is not there. :func:`format_report` renders one screen and
+:func:`health_line` one line of it (``archer up``'s periodic summary, :mod:`deploy.console`).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import math
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -45,6 +48,8 @@ LIVELINESS_TIMEOUT_S = 1.0
 STATE_MEMORY = 4096
 #: Topics whose rates are measured (names of :data:`core.topics.TOPICS`).
 RATE_TOPICS = ("state", "plan", "mpc_stats", "truth", "lowlevel_status")
+#: The processes of a stack (``archer up``), by liveliness name, in the order listed.
+STACK_PROCESSES = ("hil", "service", "lowlevel", "dashboard", "recorder", "mocap")
 
 
 @dataclass
@@ -116,8 +121,14 @@ class StatusReport:
 class _Listener:
     """Zenoh callbacks store receive times and the last messages; nothing else runs in them."""
 
-    def __init__(self, session: zenoh.Session, robot_id: str) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        robot_id: str,
+        on_status: Callable[[messages.LowlevelStatus], None] | None = None,
+    ) -> None:
         self.robot_id = robot_id
+        self._on_status = on_status
         self._lock = threading.Lock()
         self.times: dict[str, list[float]] = {name: [] for name in RATE_TOPICS}
         self.state_rx: OrderedDict[int, float] = OrderedDict()
@@ -160,6 +171,8 @@ class _Listener:
                     self.last_stats = msg
                 elif isinstance(msg, messages.LowlevelStatus):
                     self.last_status = msg
+            if self._on_status is not None and isinstance(msg, messages.LowlevelStatus):
+                self._on_status(msg)
 
         return on_sample
 
@@ -239,13 +252,23 @@ def _rate(times: list[float]) -> float | None:
 
 
 class StatusMonitor:
-    """Subscriptions kept open across windows (``--watch``); :meth:`measure` returns one report."""
+    """Subscriptions kept open across windows (``--watch``); :meth:`measure` returns one report.
 
-    def __init__(self, session: zenoh.Session, robot_id: str, endpoint: str) -> None:
+    ``on_status`` is called with every ``lowlevel/status`` received (on Zenoh's thread).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        robot_id: str,
+        endpoint: str,
+        on_status: Callable[[messages.LowlevelStatus], None] | None = None,
+    ) -> None:
         self.session = session
         self.robot_id = topics.validate_robot_id(robot_id)
         self.endpoint = endpoint
-        self._listener = _Listener(session, self.robot_id)
+        self._listener = _Listener(session, self.robot_id, on_status)
+        self._window_start = time.monotonic()
         for reply in session.liveliness().get(topics.alive_keyexpr(self.robot_id), timeout=LIVELINESS_TIMEOUT_S):
             if reply.ok is not None:
                 self._listener.alive.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
@@ -270,6 +293,14 @@ class StatusMonitor:
     def snapshot(self) -> StatusReport:
         """What has been received since the last window started, without waiting."""
         return self._listener.report(self.endpoint, 0.0)
+
+    def take(self) -> StatusReport:
+        """What has been received since the last window started, and start the next window now."""
+        now = time.monotonic()
+        report = self._listener.report(self.endpoint, now - self._window_start)
+        self._listener.reset()
+        self._window_start = now
+        return report
 
     def close(self) -> None:
         self._listener.close()
@@ -310,7 +341,9 @@ def _ms(p: Percentiles) -> str:
 def format_report(report: StatusReport) -> str:
     """One screen of text."""
     lines = [f"archer status: robot {report.robot_id} on {report.endpoint} ({report.window_s:g} s window)"]
-    lines.append(f"alive:          {', '.join(report.alive) if report.alive else 'none'}")
+    others = [p for p in report.alive if p not in STACK_PROCESSES]
+    listed = [f"{p} {'alive' if p in report.alive else 'not running'}" for p in STACK_PROCESSES]
+    lines.append(f"processes:      {', '.join(listed + [f'{p} alive' for p in others])}")
     sup = report.supervisor
     if sup is None:
         lines.append("supervisor:     no lowlevel/status received")
@@ -334,6 +367,24 @@ def format_report(report: StatusReport) -> str:
     lines.append(f"decode errors:  {errors}")
     lines.append(f"setpoint:       {report.setpoint_status or '—'}")
     return "\n".join(lines)
+
+
+def _opt(value: float | None, fmt: str) -> str:
+    return "—" if value is None else format(value, fmt)
+
+
+def health_line(report: StatusReport) -> str:
+    """One line: supervisor state, state and plan rates (Hz), MPC solve and loop period p99 (ms), faults."""
+    sup = report.supervisor
+    faults = "none"
+    if sup is not None and sup.faults:
+        faults = f"{len(sup.faults)} (last {sup.faults[-1]})"
+    return (
+        f"health: {sup.state if sup is not None else 'no lowlevel/status'}, "
+        f"state {_opt(report.rates_hz.get('state'), '.0f')} Hz, plan {_opt(report.rates_hz.get('plan'), '.1f')} Hz, "
+        f"MPC p99 {_opt(report.mpc_solve_ms.p99, '.2f')} ms, loop p99 {_opt(report.loop_period_ms['p99'], '.2f')} ms, "
+        f"faults {faults}"
+    )
 
 
 def report_from_json(table: dict[str, Any]) -> StatusReport:

@@ -147,9 +147,11 @@ def test_status_reports_a_running_stack(running_stack: tuple[Path, LowlevelNode,
 
     text = _archer("status", "--zenoh-config", str(config), "--robot", ROBOT_ID, "--window", "1")
     assert text.returncode == 0, text.stderr
-    for heading in ("alive:", "supervisor:", "rates (Hz):", "state → plan:", "MPC solve:", "loop period:"):
+    for heading in ("processes:", "supervisor:", "rates (Hz):", "state → plan:", "MPC solve:", "loop period:"):
         assert heading in text.stdout
-    assert "lowlevel, service" in text.stdout
+    # every process of a stack, by its liveliness token (this stack runs two of them)
+    processes = "hil not running, service alive, lowlevel alive, dashboard not running, recorder not running"
+    assert f"processes:      {processes}, mocap not running\n" in text.stdout
     assert "recording:      no" in text.stdout
 
 

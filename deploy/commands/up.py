@@ -235,7 +235,10 @@ def run(args: argparse.Namespace) -> int:
     with affinity.poll_when_idle(frozenset(profile.poll_idle_cpus) & online) as idle:
         if profile.poll_idle_cpus:
             manager.say(idle.describe())
-        summary = manager.run(duration=args.duration)
+        from deploy.console import watching_stack  # Zenoh: imported when the stack runs
+
+        with watching_stack(args.zenoh_config, args.robot, manager.say):  # state changes, health lines
+            summary = manager.run(duration=args.duration)
     print(summary.format(), flush=True)
     manager.say(summary.reason)
     return summary.exit_code
