@@ -111,6 +111,13 @@ class MpcConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     weights: Weights = msgspec.field(default_factory=Weights)
     osqp: OsqpConfig = msgspec.field(default_factory=OsqpConfig)
 
+    def plan_deadline(self, state_t: float, since_state_s: float) -> float:
+        """A plan's ``deadline`` (robot time, s): usable until ``deadline_s`` after it is published,
+        ``state_t + max(0, since_state_s) + deadline_s`` — the state's time plus the time from that
+        state to the plan's publication (robot time ≈ the state's ``t`` plus that delay), not
+        ``deadline_s`` after the state it started from."""
+        return state_t + max(0.0, since_state_s) + self.deadline_s
+
 
 def load_mpc_config(
     path: Path | str | None = None,

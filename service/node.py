@@ -244,10 +244,7 @@ class ServiceNode:
             self.counts["qp_failures"] += 1
         try:
             fields = result.plan_fields()
-            # Usable until deadline_s after it is published (robot time ≈ the state's t plus
-            # the time since that state arrived), not after the state it started from.
-            since_state = max(0.0, time.monotonic() - state_wall)
-            fields["deadline"] = state.t + since_state + self.mpc.config.deadline_s
+            fields["deadline"] = self.mpc.config.plan_deadline(state.t, time.monotonic() - state_wall)
             plan = messages.Plan(seq=seq, state_seq=state.seq, **fields)
             self._pub_plan.put(messages.encode(plan))
             self.counts["plans"] += 1

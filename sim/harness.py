@@ -1,26 +1,37 @@
-r"""The closed loop in simulated time: twin + lowlevel controller + MPC, stepped deterministically.
+r"""The closed loop in simulated time: the processes' lowlevel loop over the twin + the MPC, stepped deterministically.
 
-One physics step of the twin is ``dt`` (1 ms). At step k (time ``t_k = k dt``):
+The lowlevel is the real :class:`~lowlevel.loop.LowlevelLoop` with its
+:class:`~lowlevel.supervisor.Supervisor`, over the ``twin`` backend in lockstep
+(:class:`~lowlevel.backends.twin.TwinBackend`, ``realtime=False``: one 1 ms physics step
+per cycle, robot time ``t_k = k dt``), started as ``archer up --profile sim`` starts it
+(``--autostart --auto-resume``): ARMED at t = 0 (drives on, zero torque), RUNNING with the
+first fresh plan, SAFE on a stale or flagged plan or an invalid position, back to RUNNING on
+a fresh plan. At cycle k:
 
-1. plans whose delivery time has come (``≤ t_k``) are handed to the lowlevel;
-2. on a lowlevel tick (every ``1/(rate_hz dt)`` steps: 1 kHz → every step) the
-   :class:`~lowlevel.controller.LowlevelController` steps with the latest sensor
-   reading (a mocap sample delivered on a skipped physics step is carried over to
-   the next tick) and its command is held until the next tick;
+1. plans whose delivery time has come (``≤ t_k``) are handed over as the lowlevel node
+   does (:meth:`~lowlevel.loop.LowlevelLoop.submit_plan`) — unless an ``mpc_outage``
+   fault (:mod:`sim.faults`) is active: then they are lost;
+2. the loop cycles: the backend's clock steps the twin with the previous command
+   (cycle 0 reads the reset state), the supervisor ticks, the controller steps, the
+   command (zero unless the supervisor allows torque) is written; a ``mocap_dropout``
+   fault strips the mocap samples from the readings;
 3. on an MPC tick the MPC is updated from the lowlevel's **estimate** at ``t_k``
    (never the twin's truth) and the scenario's reference; the plan is delivered at
-   ``t_k + delay``. The delay is the measured update time (``--delay measured``,
-   the CLI default: results reflect what real time would do) or a fixed one
-   (``--delay fixed:MS``, deterministic, the default of :class:`RunOptions` and of
-   the tests), rounded **up** to whole physics steps. The MPC is one sequential
-   process: the next update starts at the next MPC tick (``1/(mpc rate_hz)``)
-   or, if the update took longer, as soon as its plan is delivered;
-4. the twin steps with the held command.
+   ``t_k + delay`` with the service's ``deadline``
+   (:meth:`service.config.MpcConfig.plan_deadline`, the delay as the time since the state). The
+   delay is the measured update time (``--delay measured``, the CLI default: results
+   reflect what real time would do) or a fixed one (``--delay fixed:MS``, deterministic,
+   the default of :class:`RunOptions` and of the tests), rounded **up** to whole physics
+   steps. The MPC is one sequential process: the next update starts at the next MPC
+   tick (``1/(mpc rate_hz)``) or, if the update took longer, as soon as its plan is
+   delivered.
 
-The run stops early when the robot falls (:func:`sim.metrics.fall_time`). With
-``controller = "lowlevel_only"`` no MPC runs (attitude hold + foot regulation:
-for comparison only). Everything is recorded at the physics rate
-(:class:`RunLog`) for metrics, plots and the MCAP log.
+The supervisor's transitions are collected every cycle (:class:`sim.faults.TransitionLog`)
+into the metrics' ``supervisor_transitions``. The run stops early when the robot falls
+(:func:`sim.metrics.fall_time`). With ``controller = "lowlevel_only"`` no MPC runs and,
+with no plan to supervise, the loop's controller is stepped without the supervisor
+(attitude hold + foot regulation: for comparison only). Everything is recorded at the
+physics rate (:class:`RunLog`) for metrics, plots and the MCAP log.
 """
 
 from __future__ import annotations
@@ -37,14 +48,16 @@ import numpy as np
 import numpy.typing as npt
 
 from core import heap, messages
-from core.errors import CoreError
 from core.params import Robot, load_robot
+from lowlevel.backends.twin import TwinBackend
 from lowlevel.config import LowlevelConfig, load_lowlevel_config
-from lowlevel.controller import LowlevelController
+from lowlevel.loop import CycleResult, LowlevelLoop
+from lowlevel.supervisor import SupervisorConfig
 from service.config import MpcConfig, load_mpc_config
 from service.mpc import Mpc
 from service.settings import SetpointSettings, load_service_settings, starting_at
 from sim.errors import SimError
+from sim.faults import FaultSchedule, TransitionLog
 from sim.metrics import (
     FALL_HEIGHT_M,
     FALL_TILT_DEG,
@@ -54,8 +67,6 @@ from sim.metrics import (
     compute_metrics,
 )
 from sim.scenario import Scenario, ScenarioReference
-from sim.sensors import SensorReading
-from sim.twin import Twin
 
 FloatArray = npt.NDArray[np.float64]
 ControllerKind = Literal["mpc", "lowlevel_only"]
@@ -292,15 +303,34 @@ class Harness:
         self.flown, self.refused = flown_scenario(scenario, self.robot, setpoint_settings)
         self.reference = ScenarioReference(self.flown)
         self.flip = flip_spec(scenario)  # a refused flip still reports its (never started) turn
-        self.twin = Twin(
-            self.robot, seed=scenario.scenario.seed, sensors=scenario.sensors, model_error=scenario.model_error
+        self.faults = FaultSchedule(scenario.faults)
+        self.backend = TwinBackend(
+            self.robot,
+            seed=scenario.scenario.seed,
+            sensors=scenario.sensors,
+            model_error=scenario.model_error,
+            realtime=False,
         )
+        self.twin = self.backend.twin
         for d in scenario.disturbances:
             self.twin.add_disturbance(d.t_start, d.t_end, d.force)
         self.dt = self.twin.dt
-        self.lowlevel = LowlevelController(self.robot, self.lowlevel_config)
+        if _divisor(self.lowlevel_config.rate_hz, self.dt, "lowlevel") != 1:
+            raise SimError(
+                f"lowlevel rate {self.lowlevel_config.rate_hz:g} Hz: the loop runs in lockstep with the twin, "
+                f"one cycle per {self.dt * 1e3:g} ms physics step (set lowlevel.rate_hz = {1.0 / self.dt:g})"
+            )
+        # As `archer up --profile sim` starts the lowlevel: --autostart --auto-resume.
+        self.loop = LowlevelLoop(
+            self.robot,
+            self.lowlevel_config,
+            self.backend,
+            supervisor_config=SupervisorConfig.from_lowlevel(self.lowlevel_config, auto_resume=True),
+            autostart=True,
+        )
+        #: The loop's controller (estimate, plan tracker, flip timer).
+        self.lowlevel = self.loop.controller
         self.lowlevel.set_trajectory(self.flown.trajectory)
-        self.ll_every = _divisor(self.lowlevel_config.rate_hz, self.dt, "lowlevel")
         self.mpc: Mpc | None = None
         self.mpc_every = 0
         if self.options.controller == "mpc":
@@ -327,7 +357,7 @@ class Harness:
         qp_failures += int(failed)
         fields = result.plan_fields()
         # As the service process does: usable until deadline_s after it is published.
-        fields["deadline"] = state.t + steps * self.dt + self.mpc_config.deadline_s
+        fields["deadline"] = self.mpc_config.plan_deadline(state.t, steps * self.dt)
         plan = messages.Plan(seq=seq, state_seq=seq, **fields)
         stats = messages.MpcStats(
             seq=seq,
@@ -339,6 +369,20 @@ class Harness:
         )
         return MpcRecord(state, (k + steps) * self.dt, plan, stats, True), steps
 
+    def _plans_refused(self) -> int:
+        loop = self.loop
+        return loop.plans_flagged + loop.plans_stale + loop.plan_errors
+
+    def _cycle(self) -> CycleResult:
+        """One lowlevel cycle: the real loop and supervisor, or (``lowlevel_only``: no plans to
+        supervise, the supervisor would hold zero torque) the loop's controller alone, drives on."""
+        if self.mpc is not None:
+            return self.loop.cycle()
+        t = self.backend.wait_next()
+        command = self.lowlevel.step(self.backend.read(), t)
+        self.backend.write(command.wheel_torques_nm, command.foot_force_n)
+        return CycleResult(t, command, command.wheel_torques_nm, command.foot_force_n, "unsupervised")
+
     def run(self) -> RunResult:
         """Run the scenario to its duration or a fall; the log, the series and the metrics."""
         heap.keep_freed_memory()  # the MPC's measured solve times as in the service (core.heap)
@@ -346,41 +390,47 @@ class Harness:
         init = sc.initial
         n = max(1, round(sc.scenario.duration / self.dt))
         log = RunLog(n)
-        reading: SensorReading = self.twin.reset(
-            position=init.position,
-            quat_wxyz=init.quat_wxyz,
-            velocity_world=init.velocity,
-            angular_velocity_body=init.angular_velocity,
-        )
+        self.backend.reset(init.position, init.quat_wxyz, init.velocity, init.angular_velocity)
+        self.backend.release()  # free from t = 0 (the scenario's initial velocity), not on the stand
         self.lowlevel.reset()
+        transitions = TransitionLog()
+        if self.mpc is not None:
+            self.loop.start()  # arms (autostart): RUNNING comes with the first fresh plan
+        else:
+            self.backend.start()
+            self.backend.set_enabled(True)
         pending: list[tuple[int, MpcRecord]] = []
         next_mpc = 0
         qp_failures = 0
         plans_rejected = 0
         seq = 0
-        carried_mocap: SensorReading | None = None
-        command = None
         wall0 = time.perf_counter()
         next_progress = 0.0
         rows = n
         for k in range(n):
             t = k * self.dt
+            self.backend.mocap_dropped = self.faults.active("mocap_dropout", t)
+            handed: MpcRecord | None = None
             while pending and pending[0][0] <= k:
                 record = pending.pop(0)[1]
-                try:
-                    self.lowlevel.set_plan(record.plan, received_t=t)
-                except CoreError:
-                    record.accepted = False
-                    plans_rejected += 1
-            if reading.mocap_fresh:
-                carried_mocap = reading
-            if k % self.ll_every == 0 or command is None:
-                if carried_mocap is not None and not reading.mocap_fresh:
-                    reading = dataclasses.replace(
-                        reading, mocap_position=carried_mocap.mocap_position, mocap_t=carried_mocap.mocap_t
-                    )
-                carried_mocap = None
-                command = self.lowlevel.step(reading, t)
+                if self.faults.active("mpc_outage", t):
+                    record.accepted = False  # lost in the outage, never seen by the lowlevel
+                    continue
+                if handed is not None:
+                    handed.accepted = False  # overtaken before the loop took it
+                self.loop.submit_plan(record.plan)
+                handed = record
+            refused_before = self._plans_refused()
+            cycle = self._cycle()
+            if handed is not None and self._plans_refused() > refused_before:
+                handed.accepted = False
+                plans_rejected += 1
+            transitions.collect(self.loop.supervisor)
+            command = cycle.command
+            if k > 0:  # the step this cycle's clock made applied the previous row's command
+                applied = self.twin.truth()
+                log.wheel_torques[k - 1] = applied.wheel_torques_applied
+                log.disturbance[k - 1] = applied.disturbance_force_world
             if self.mpc is not None and k >= next_mpc:
                 record, steps = self._mpc_update(k, t, seq, qp_failures)
                 qp_failures = record.stats.qp_failures
@@ -410,25 +460,26 @@ class Harness:
             log.est_wheel_speeds[k] = est.wheel_speeds
             log.est_foot_deflection[k] = est.foot_deflection
             log.est_foot_velocity[k] = est.foot_velocity
-            log.wheel_torques_cmd[k] = command.wheel_torques_nm
-            log.foot_force[k] = command.foot_force_n
+            log.wheel_torques_cmd[k] = cycle.wheel_torques_nm
+            log.foot_force[k] = cycle.foot_force_n
             log.saturated[k] = command.info.saturated
             log.mode[k] = MODE_CODES[command.info.mode]
 
             if self._fallen(t, float(truth.position[2]), truth.quat_wxyz):
                 rows = k + 1
                 break
-            reading = self.twin.step(command.wheel_torques_nm, command.foot_force_n)
-            applied = self.twin.truth()
-            log.wheel_torques[k] = applied.wheel_torques_applied
-            log.disturbance[k] = applied.disturbance_force_world
-
             if self.options.progress is not None and t >= next_progress:
                 elapsed = time.perf_counter() - wall0
                 self.options.progress(Progress(t, sc.scenario.duration, t / elapsed if elapsed > 0 else 0.0))
                 next_progress = t + self.options.progress_every_s
+        else:  # the last row's command is applied for its step too
+            self.backend.wait_next()
+            applied = self.twin.truth()
+            log.wheel_torques[n - 1] = applied.wheel_torques_applied
+            log.disturbance[n - 1] = applied.disturbance_force_world
         wall_s = time.perf_counter() - wall0
         log.truncate(rows)
+        self.backend.mocap_dropped = False
         if self.flip is not None:  # the turn as it happened (never: no tilt is excused)
             start = self.reference.flip_start
             self.flip = flip_spec(sc, math.inf if start is None else start)
@@ -451,6 +502,7 @@ class Harness:
             wall_s=wall_s,
             flip=self.flip,
             refused=self.refused,
+            supervisor_transitions=transitions.rows,
         )
         return RunResult(
             sc,

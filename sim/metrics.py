@@ -86,6 +86,7 @@ METRIC_KEYS = (
     "torque_saturation_fraction",
     "realtime_factor",
     "refused",
+    "supervisor_transitions",
 )
 
 FALL_HEIGHT_M = 0.15
@@ -366,12 +367,14 @@ def compute_metrics(
     wall_s: float,
     flip: FlipSpec | None = None,
     refused: str | None = None,
+    supervisor_transitions: Sequence[Sequence[float | str]] = (),
 ) -> dict[str, Any]:
     """The metrics dict of a run: exactly :data:`METRIC_KEYS`, then :data:`FLIP_KEYS` with a flip.
 
     ``solve_ms`` the measured MPC update times (empty without an MPC),
     ``statuses`` their plan statuses, ``wall_s`` the wall-clock time of the run
-    (s), ``flip`` the flip of the reference if any, ``refused`` why the request was refused.
+    (s), ``flip`` the flip of the reference if any, ``refused`` why the request was refused,
+    ``supervisor_transitions`` the lowlevel supervisor's transitions as ``[t s, state entered, reason]``.
     """
     t = series.t
     if t.size == 0:
@@ -406,6 +409,7 @@ def compute_metrics(
         "torque_saturation_fraction": float(np.mean(series.saturated)) if series.saturated.size else 0.0,
         "realtime_factor": _finite_or_none(duration / wall_s) if wall_s > 0.0 else None,
         "refused": refused,
+        "supervisor_transitions": [list(row) for row in supervisor_transitions],
     }
     if flip is not None:
         details = flip_details(series, flip)

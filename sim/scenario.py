@@ -27,6 +27,9 @@ Tables, all optional except ``[scenario]``:
 - ``[sensors]``: :class:`sim.sensors.SensorConfig` (``imu_gyro_noise`` rad/s,
   ``imu_gyro_bias`` rad/s, ``imu_quat_noise`` rad, ``mocap_noise`` m,
   ``mocap_latency`` s, ``mocap_rate_hz``, ``wheel_speed_source``, ``quantize``).
+- ``[[faults]]``: :class:`sim.faults.FaultSpec` (``kind`` "mpc_outage" | "mocap_dropout",
+  ``t_start`` < ``t_end`` s), run through the real loop and supervisor; each must start before
+  the scenario's ``duration``.
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ from core.trajectory import (
     reference_quats_wxyz,
     reference_velocities_xy,
 )
+from sim.faults import FaultSpec
 from sim.sensors import SensorConfig
 from sim.twin import ModelError
 
@@ -127,8 +131,15 @@ class Scenario(_Frozen, frozen=True, forbid_unknown_fields=True):
     disturbances: tuple[DisturbanceSpec, ...] = ()
     model_error: ModelError = msgspec.field(default_factory=ModelError)
     sensors: SensorConfig = msgspec.field(default_factory=SensorConfig)
+    faults: tuple[FaultSpec, ...] = ()
 
     def __post_init__(self) -> None:
+        for i, fault in enumerate(self.faults):
+            if not fault.t_start < self.scenario.duration:
+                raise ValueError(
+                    f"faults[{i}] ({fault.kind}): t_start ({fault.t_start!r} s) must be before the scenario's "
+                    f"duration ({self.scenario.duration!r} s), or the fault never happens"
+                )
         if self.setpoints and self.trajectory is not None:
             raise ValueError("give either [[setpoints]] or [trajectory], not both")
         for i in range(1, len(self.setpoints)):

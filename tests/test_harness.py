@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -111,8 +112,14 @@ def test_metrics_json_has_exactly_the_contract_keys(hop_run: tuple[dict[str, obj
         "torque_saturation_fraction",
         "realtime_factor",
         "refused",  # DESIGN.md: a request that cannot fly is refused, the metrics say so
+        "supervisor_transitions",  # from the real supervisor the loop ran
     }
     assert metrics["refused"] is None
+    # armed at start as `archer up --profile sim` does, RUNNING with the first plan (10 ms), then nothing
+    assert metrics["supervisor_transitions"] == [
+        [0.0, "ARMED", "armed: autostart"],
+        [0.01, "RUNNING", "fresh plan: tracking"],
+    ]
     assert json.loads((out / "metrics.json").read_text()) == metrics
 
 
@@ -281,6 +288,11 @@ def test_model_error_hops_with_a_contact_estimate_that_matches_the_twin() -> Non
     assert m["fell"] is False, m
     true_td = np.flatnonzero(~log.contact[:-1] & log.contact[1:]) + 1
     est_td = np.flatnonzero(~log.est_contact[:-1] & log.est_contact[1:]) + 1
+    # Not in the initial drop (no real touchdown before ≈ 0.18 s): the loop starts ARMED with a slack
+    # cable until the first plan (5 ms) while the foot's compression ramp runs, and the catch-up
+    # compression reads as ground once (at 30 ms) before k̂ is learned.
+    est_td = est_td[log.t[est_td] > 0.1]
+    assert log.t[true_td[0]] > 0.1
     assert len(est_td) == len(true_td) >= 10
     lag = log.t[est_td] - log.t[true_td]
     assert np.all((lag >= 0.0) & (lag <= 0.008))  # measured 4–5 ms
@@ -307,6 +319,38 @@ def test_fixed_delay_runs_are_deterministic() -> None:
     assert {k: v for k, v in first.items() if k not in TIMING_KEYS} == {
         k: v for k, v in second.items() if k not in TIMING_KEYS
     }
+
+
+def test_an_mpc_outage_goes_safe_on_the_plan_deadline_and_resumes(capsys: pytest.CaptureFixture[str]) -> None:
+    """``ci_mpc_outage.toml`` through ``archer sim run --json``: no plan reaches the loop in
+    [2.5, 2.7) s; the last one (delivered at 2.49 s) goes stale 30 ms later, the real supervisor
+    holds the attitude in SAFE, and the first plan after the outage resumes RUNNING (auto-resume,
+    well inside the 1 s safe timeout). The robot keeps hopping."""
+    path = SCENARIOS / "ci_mpc_outage.toml"
+    assert main(["sim", "run", str(path), "--json", "--delay", "fixed:10", "--quiet"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert tuple(m) == METRIC_KEYS
+    states = [(state, reason.split(":")[0]) for _, state, reason in m["supervisor_transitions"]]
+    assert states == [("ARMED", "armed"), ("RUNNING", "fresh plan"), ("SAFE", "plan stale"), ("RUNNING", "fresh plan")]
+    t_safe, t_resume = m["supervisor_transitions"][2][0], m["supervisor_transitions"][3][0]
+    assert t_safe == pytest.approx(2.49 + 0.03) and t_resume == pytest.approx(2.7)
+    assert m["fell"] is False and m["hops"] >= 8, m
+
+
+def test_a_mocap_dropout_makes_the_position_invalid_and_safe_until_samples_return() -> None:
+    """Mocap gone for 0.3 s at 1.0 s: 100 ms later (``mocap_timeout``) the position is invalid →
+    SAFE; plans keep coming but resume RUNNING only once a sample is fused again."""
+    table = tomllib.loads((SCENARIOS / "ci_hop.toml").read_text())
+    table["scenario"]["duration"] = 2.0
+    table["faults"] = [{"kind": "mocap_dropout", "t_start": 1.0, "t_end": 1.3}]
+    result = run_scenario(parse_scenario(table), FIXED)
+    rows = result.metrics["supervisor_transitions"]
+    assert [state for _, state, _ in rows] == ["ARMED", "RUNNING", "SAFE", "RUNNING"]
+    (t_safe, _, reason), (t_resume, _, _) = rows[2], rows[3]
+    # the last sample came within one 120 Hz mocap period before 1.0 s
+    assert reason.startswith("position invalid") and 1.1 - 1 / 120 < t_safe <= 1.1 + 1e-9
+    assert 1.3 <= t_resume < 1.33
+    assert result.metrics["fell"] is False
 
 
 def test_lowlevel_only_runs_without_an_mpc() -> None:

@@ -52,6 +52,23 @@ def test_shipped_scenarios_cover_the_issue() -> None:
     err = load_scenario(config_dir() / "scenarios" / "model_error.toml")
     assert (err.model_error.torso_mass_scale, err.model_error.spring_stiffness_scale) == (1.1, 0.9)
     assert err.sensors.mocap_latency == 0.005 and err.scenario.duration == 30.0
+    outage = load_scenario(config_dir() / "scenarios" / "ci_mpc_outage.toml")
+    (fault,) = outage.faults
+    assert fault.kind == "mpc_outage" and math.isclose(fault.t_end - fault.t_start, 0.2)
+
+
+def test_faults_parse_in_order_and_default_to_none() -> None:
+    assert parse_scenario(MINIMAL).faults == ()
+    sc = parse_scenario(
+        with_table(
+            faults=[
+                {"kind": "mpc_outage", "t_start": 0.2, "t_end": 0.4},
+                {"kind": "mocap_dropout", "t_start": 0.5, "t_end": 2.0},
+            ]
+        )
+    )
+    assert [(f.kind, f.t_start, f.t_end) for f in sc.faults] == [("mpc_outage", 0.2, 0.4), ("mocap_dropout", 0.5, 2.0)]
+    assert sc.faults[0].active(0.2) and not sc.faults[0].active(0.4)
 
 
 def test_defaults_of_a_minimal_file() -> None:
@@ -72,6 +89,7 @@ def test_defaults_of_a_minimal_file() -> None:
         (with_table(trajectory={"kind": "square", "radius": 1.0}), "radius"),
         (with_table(disturbances=[{"t_start": 1.0, "t_end": 1.1, "force": [1.0, 0.0, 0.0], "torque": 1}]), "torque"),
         (with_table(controller={"kind": "mpc"}), "controller"),
+        (with_table(faults=[{"kind": "mpc_outage", "t_start": 0.1, "t_end": 0.2, "during": 1}]), "during"),
     ],
 )
 def test_unknown_keys_are_errors_naming_the_key(table: dict[str, object], named: str) -> None:
@@ -98,6 +116,10 @@ def test_unknown_keys_are_errors_naming_the_key(table: dict[str, object], named:
             with_table(setpoints=[{"t": 0.0, "position": [0.0, 0.0]}], trajectory={"kind": "square"}),
             "not both",
         ),
+        (with_table(faults=[{"kind": "imu_melt", "t_start": 0.1, "t_end": 0.2}]), "expected one of mpc_outage"),
+        (with_table(faults=[{"kind": "mpc_outage", "t_start": 0.5, "t_end": 0.5}]), r"t_end.*faults\[0\]"),
+        (with_table(faults=[{"kind": "mocap_dropout", "t_start": 0.5}]), "t_end"),
+        (with_table(faults=[{"kind": "mpc_outage", "t_start": 1.0, "t_end": 1.2}]), "never happens"),
     ],
 )
 def test_invalid_values_are_errors_naming_the_key(table: dict[str, object], named: str) -> None:

@@ -6,7 +6,13 @@ until the next period and then advances the physics by however many 1 ms steps
 wall-clock time requires (holding the last command, as a real drive would), at
 most ``max_catchup`` at once — a stalled loop has physical consequences, and
 they are counted in :attr:`TwinBackend.late_steps`. In lockstep
-(``realtime=False``, for deterministic tests) every cycle is exactly one step.
+(``realtime=False``, for deterministic tests and ``archer sim run``) every cycle
+is exactly one step and robot time is ``steps × dt``; after :meth:`TwinBackend.reset`
+the first cycle reads the reset state itself, at robot time 0.
+
+A scenario's sensor fault: while :attr:`TwinBackend.mocap_dropped` is set the
+readings carry no mocap sample (the estimator's position goes invalid after its
+``mocap_timeout``).
 
 Until the drives are first enabled the twin holds the torso in place (the robot
 "on its stand", :meth:`sim.twin.Twin.hold`); it is released when tracking starts
@@ -15,6 +21,7 @@ Until the drives are first enabled the twin holds the torso in place (the robot
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
@@ -55,12 +62,35 @@ class TwinBackend:
         self._enabled = False
         self._wall0: float | None = None
         self._steps = 0
+        self._at_reset = False
         self.late_steps = 0
+        self.mocap_dropped = False
 
     def start(self) -> None:
         """Start the clock: robot time 0 is now."""
         self._wall0 = self._clock()
         self._steps = 0
+
+    def reset(
+        self,
+        position: FloatArray | tuple[float, float, float],
+        quat_wxyz: FloatArray | tuple[float, float, float, float],
+        velocity_world: FloatArray | tuple[float, float, float],
+        angular_velocity_body: FloatArray | tuple[float, float, float],
+    ) -> None:
+        """Put the twin at a state (world m, wxyz, world m/s, body rad/s) at robot time 0
+        (:meth:`sim.twin.Twin.reset`; held while the backend holds it); in lockstep the next
+        :meth:`wait_next` reads this state at t = 0 instead of stepping."""
+        self._reading = self.twin.reset(
+            position=position,
+            quat_wxyz=quat_wxyz,
+            velocity_world=velocity_world,
+            angular_velocity_body=angular_velocity_body,
+        )
+        if self.twin.held:
+            self.twin.hold(True)
+        self._steps = 0
+        self._at_reset = not self.realtime
 
     def release(self) -> None:
         """Let the torso go (tracking has started)."""
@@ -71,6 +101,9 @@ class TwinBackend:
         if self._wall0 is None:
             self.start()
         assert self._wall0 is not None
+        if self._at_reset:
+            self._at_reset = False
+            return 0.0
         n = 1
         if self.realtime:
             target = self._wall0 + (self._steps + 1) * self.period_s
@@ -83,9 +116,13 @@ class TwinBackend:
         for _ in range(n):
             self._reading = self.twin.step(self._torques, self._foot_force)
         self._steps += n
-        return self.twin.t
+        # Lockstep: exactly steps × dt (MuJoCo's accumulated time is off by ulps, enough to tip a
+        # comparison of plan times and make a run differ from the same run clocked by k dt).
+        return self.twin.t if self.realtime else self._steps * self.period_s
 
     def read(self) -> SensorReading:
+        if self.mocap_dropped and self._reading.mocap_fresh:
+            return dataclasses.replace(self._reading, mocap_position=None, mocap_t=None)
         return self._reading
 
     def write(self, wheel_torques_nm: FloatArray, foot_force_n: float) -> None:
