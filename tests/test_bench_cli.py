@@ -104,7 +104,7 @@ def test_the_figure_draws_every_update_once_by_its_impacts() -> None:
 
 def test_a_loop_that_completes_every_cycle_completes_all_of_them() -> None:
     from deploy.commands.bench import completed_fraction
-    from lowlevel.backends.canopen import CycleStats
+    from lowlevel.backends.canopen_drives import CycleStats
 
     before = CycleStats(cycles=40, complete=39, skipped=1)
     # a window opened just after a late cycle: 502 cycles run in 1.0 s at 500 Hz, all complete

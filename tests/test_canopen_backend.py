@@ -34,17 +34,9 @@ from hil.drive import DriveConfig, drive_configs
 from hil.od import EDS_PATH
 from hil.remote import PlantProcess
 from lowlevel.backends import BACKENDS
-from lowlevel.backends.canopen import (
-    CanopenBackend,
-    bring_up_controlword,
-    bus_load,
-    foot_motor_torque,
-    parse_tpdo1,
-    torque_permille,
-)
+from lowlevel.backends.canopen import CanopenBackend
 from lowlevel.canopen_config import CanopenConfig, load_canopen_config
 from lowlevel.drivers.cia402 import State402
-from lowlevel.drivers.errors import FrameError
 from lowlevel.errors import LowlevelError
 
 DEADLINE = 10.0  # s: generous bound for waiting on an asynchronous event (never asserted)
@@ -108,32 +100,6 @@ def cycle_until(
 
 
 # --------------------------------------------------------------------------- pure parts
-
-
-def test_bus_load_of_the_compact_mapping() -> None:
-    lo500, hi500 = bus_load(500.0)
-    lo1k, hi1k = bus_load(1000.0)
-    assert 0.38 <= lo500 < hi500 <= 0.47
-    assert 0.76 <= lo1k < hi1k <= 0.93
-
-
-def test_torque_scaling_and_pull_only_cable() -> None:
-    assert torque_permille(0.498, 996) == 500
-    assert torque_permille(1e6, 996) == 32767 and torque_permille(-1e6, 996) == -32767
-    assert torque_permille(float("nan"), 996) == 0
-    assert foot_motor_torque(100.0, 0.0375, 3.0) == pytest.approx(1.25)
-    assert foot_motor_torque(-50.0, 0.0375, 3.0) == 0.0
-    with pytest.raises(FrameError):
-        parse_tpdo1(b"\x00\x01")
-
-
-def test_bring_up_sequence_from_every_state() -> None:
-    assert bring_up_controlword(State402.SWITCH_ON_DISABLED, 0) == 0x06
-    assert bring_up_controlword(State402.READY_TO_SWITCH_ON, 0x06) == 0x07
-    assert bring_up_controlword(State402.SWITCHED_ON, 0x07) == 0x0F
-    assert bring_up_controlword(State402.FAULT, 0x00) == 0x80  # rising edge of fault reset
-    assert bring_up_controlword(State402.FAULT, 0x80) == 0x00
-    assert bring_up_controlword(State402.QUICK_STOP_ACTIVE, 0x02) == 0x00
 
 
 def test_config_matches_the_simulated_drives(robot: Robot) -> None:

@@ -23,11 +23,12 @@ from hil.config import load_hil_config
 from hil.faults import FaultError, load_fault_schedule, validate_fault
 from hil.process import HilProcess
 from hil.remote import PlantProcess
-from lowlevel.backends.canopen import CanopenBackend, MocapBuffer
+from lowlevel.backends.canopen import CanopenBackend
 from lowlevel.canopen_config import load_canopen_config
 from lowlevel.config import load_lowlevel_config
 from lowlevel.drivers.cia402 import State402
 from lowlevel.loop import LowlevelLoop
+from lowlevel.mocap_source import MocapBuffer
 from lowlevel.supervisor import ARMED, FAULT, SupervisorConfig
 
 DEADLINE = 10.0  # s: bound on waiting for an asynchronous reaction (never asserted as a time)

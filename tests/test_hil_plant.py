@@ -23,10 +23,11 @@ from core.params import Robot
 from hil.config import load_hil_config
 from hil.plant import RELEASE_TIME, RELEASE_TORQUE, Plant
 from hil.remote import PlantProcess
-from lowlevel.backends.canopen import CanopenBackend, MocapBuffer
+from lowlevel.backends.canopen import CanopenBackend
 from lowlevel.canopen_config import load_canopen_config
 from lowlevel.config import load_lowlevel_config
 from lowlevel.loop import LowlevelLoop
+from lowlevel.mocap_source import MocapBuffer
 from lowlevel.supervisor import ARMED, RUNNING, SAFE, SupervisorConfig
 from sim.twin import TruthSample
 

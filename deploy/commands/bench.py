@@ -39,7 +39,7 @@ from deploy.commands.common import positive_count, positive_seconds
 from deploy.errors import DeployError
 
 if TYPE_CHECKING:
-    from lowlevel.backends.canopen import CycleStats
+    from lowlevel.backends.canopen_drives import CycleStats
 
 #: Benchmark targets: name → "module:function(args) -> dict".
 TARGETS: dict[str, str] = {

@@ -19,6 +19,9 @@ Protocol (socketcand rawmode): server ``< hi >``; client ``< open CHANNEL >`` �
 ``< rawmode >`` → ``< ok >``; then ``< send ID DLC B0 … >`` out and ``< frame ID SEC.USEC HEX >``
 / ``< error CLASS SEC.USEC >`` in. Error frames come back as python-can's client makes them
 (``is_error_frame``, extended id = the SocketCAN error class, one data byte).
+
+:func:`open_can_bus` opens the configured bus (this client for ``socketcand``, python-can's
+``can.Bus`` otherwise) and :func:`send_frames` sends a cycle's frames in one write where it can.
 """
 
 from __future__ import annotations
@@ -217,3 +220,24 @@ class SocketcandBus(can.BusABC):
     def shutdown(self) -> None:
         super().shutdown()
         self._sock.close()
+
+
+def open_can_bus(kwargs: dict[str, Any]) -> can.BusABC:
+    """The CAN bus of ``kwargs`` (``CanopenConfig.bus.bus_kwargs()``): python-can's ``can.Bus``, except
+    ``interface = "socketcand"``, which gets :class:`~lowlevel.drivers.socketcand.SocketcandBus`
+    (several frames per TCP write, no per-frame debug formatting; python-can's own client
+    cost the cyclic path ~5 ``sendall`` + 5 ``setsockopt`` calls per cycle)."""
+    if kwargs.get("interface") == "socketcand":
+        return SocketcandBus(
+            kwargs["channel"], kwargs["host"], int(kwargs["port"]), tcp_tune=bool(kwargs.get("tcp_tune", True))
+        )
+    return can.Bus(**kwargs)
+
+
+def send_frames(bus: can.BusABC, frames: list[can.Message]) -> None:
+    """Send ``frames`` in order: one write when the bus can batch (:class:`SocketcandBus`)."""
+    if isinstance(bus, SocketcandBus):
+        bus.send_batch(frames)
+    else:
+        for frame in frames:
+            bus.send(frame)
