@@ -492,20 +492,33 @@ class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
 # --------------------------------------------------------------------------- mocap
 
 
+#: :attr:`Mocap.flags` bit: the bridge could not compare the orientation with the IMU (no fresh ``state``).
+MOCAP_FLAG_ORIENTATION_UNCHECKED = 0x01
+#: :attr:`Mocap.flags` bit: the first sample after the bridge re-anchored on a jumped track.
+MOCAP_FLAG_REACQUIRED = 0x02
+#: Every defined :attr:`Mocap.flags` bit.
+MOCAP_FLAGS_MASK = 0x03
+
+
 class Mocap(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
     """A motion-capture sample (topic ``mocap``).
 
     ``position`` marker [x, y, z] world m; ``latency`` s between the
-    measurement and ``t`` (the sample describes the robot at ``t - latency``).
+    measurement and ``t`` (the sample describes the robot at ``t - latency``);
+    ``flags`` bits of ``MOCAP_FLAG_*`` (0: every check of the bridge passed; a
+    sample that failed a check is not published at all, see
+    :mod:`lowlevel.mocap_bridge`).
     """
 
     position: Position3
     latency: NonNeg = 0.0
+    flags: Annotated[int, msgspec.Meta(ge=0, le=MOCAP_FLAGS_MASK)] = 0
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _vec("$.position", self.position, 3, POSITION_LIMIT_M)
         _nonneg("$.latency", self.latency)
+        _int_range("$.flags", self.flags, 0, MOCAP_FLAGS_MASK)
 
 
 # --------------------------------------------------------------------------- CAN frames
@@ -746,6 +759,64 @@ class ReplayStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=Tru
     speed: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 1.0
 
 
+#: States of the mocap bridge (:class:`MocapStatus`).
+MOCAP_BRIDGE_STATES = ("connecting", "streaming", "occluded", "stalled", "jump_hold", "error")
+#: Results of the bridge's orientation check against the IMU.
+MOCAP_IMU_CHECKS = ("agrees", "disagrees", "no_state")
+
+MocapBridgeState = Literal["connecting", "streaming", "occluded", "stalled", "jump_hold", "error"]
+MocapImuCheck = Literal["agrees", "disagrees", "no_state"]
+
+
+class MocapStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """The mocap bridge's health (topic ``mocap/status``, a few Hz; :mod:`lowlevel.mocap_bridge`).
+
+    ``state``: "connecting" (no frame yet), "streaming", "occluded" (frames arrive, the body is
+    not in them), "stalled" (no frame for the configured bound), "jump_hold" (samples dropped
+    after a position jump), "error" (the library failed; ``error`` says how). ``system`` the
+    ``motioncapture`` type, ``rigid_body`` the body's name. ``frames`` frames the library
+    delivered; ``published`` samples put on ``mocap``; ``dropped`` / ``flagged`` counts by reason
+    (see the bridge's table). ``rate_hz`` measured frame rate; ``latency_ms_p50`` / ``_p99`` of the
+    published samples' latency (ms). ``imu_check`` the last orientation check ("no_state": no fresh
+    lowlevel ``state`` to compare with, the check was skipped); ``tilt_error_deg`` the angle between
+    the gravity directions in the body of mocap and IMU (None unchecked). ``position`` the torso
+    origin [x, y, z] archer world m and ``tilt_deg`` the torso's tilt from vertical, of the last
+    visible sample (None before one).
+    """
+
+    state: MocapBridgeState
+    system: str
+    rigid_body: str
+    frames: NonNegInt = 0
+    published: NonNegInt = 0
+    dropped: dict[str, NonNegInt] = {}
+    flagged: dict[str, NonNegInt] = {}
+    rate_hz: NonNeg = 0.0
+    latency_ms_p50: NonNeg = 0.0
+    latency_ms_p99: NonNeg = 0.0
+    imu_check: MocapImuCheck = "no_state"
+    tilt_error_deg: NonNeg | None = None
+    position: Position3 | None = None
+    tilt_deg: NonNeg | None = None
+    error: str = ""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.state not in MOCAP_BRIDGE_STATES:
+            raise _fail("$.state", f"must be one of {MOCAP_BRIDGE_STATES}, got {self.state!r}")
+        if self.imu_check not in MOCAP_IMU_CHECKS:
+            raise _fail("$.imu_check", f"must be one of {MOCAP_IMU_CHECKS}, got {self.imu_check!r}")
+        _nonneg("$.rate_hz", self.rate_hz)
+        _nonneg("$.latency_ms_p50", self.latency_ms_p50)
+        _nonneg("$.latency_ms_p99", self.latency_ms_p99)
+        if self.tilt_error_deg is not None:
+            _nonneg("$.tilt_error_deg", self.tilt_error_deg)
+        if self.position is not None:
+            _vec("$.position", self.position, 3, POSITION_LIMIT_M)
+        if self.tilt_deg is not None:
+            _nonneg("$.tilt_deg", self.tilt_deg)
+
+
 #: Every top-level message type, by class name.
 MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
     {
@@ -763,6 +834,7 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
             RecorderStatus,
             ReplayStatus,
             CanFrames,
+            MocapStatus,
         )
     }
 )

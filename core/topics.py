@@ -23,6 +23,7 @@ from core.messages import (
     LowlevelStatus,
     Message,
     Mocap,
+    MocapStatus,
     MpcStats,
     Plan,
     RecorderStatus,
@@ -95,6 +96,7 @@ TOPICS: Mapping[str, Topic] = MappingProxyType(
             Topic("recorder_status", "recorder/status", RecorderStatus, "block", None),
             Topic("replay_status", "replay/status", ReplayStatus, "drop", None),
             Topic("lowlevel_can", "lowlevel/can", CanFrames, "drop", 20.0),
+            Topic("mocap_status", "mocap/status", MocapStatus, "block", 5.0),
         )
     }
 )
