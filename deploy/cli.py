@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "service",
     "lowlevel",
     "hil",
+    "mocap",
     "bench",
     "dashboard",
     "record",

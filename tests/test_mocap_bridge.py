@@ -1,0 +1,501 @@
+"""The mocap bridge (`archer mocap`): frame transforms, each check's reaction, the process over Zenoh.
+
+Real parts: the `motioncapture` library's `mock` system (in this process for the pipeline's
+inputs, in the bridge's reader child end to end), its `optitrack` client (against no server:
+it blocks in connect), Zenoh sessions on a private loopback port, `python -m deploy.cli mocap`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import motioncapture
+import numpy as np
+import pytest
+
+from core import messages, topics
+from core.params import load_robot
+from core.so3 import quat_from_rpy_wxyz, quat_mul_wxyz
+from deploy.zenoh_session import open_session
+from lowlevel.mocap_bridge import BodyObservation, ImuReference, SamplePipeline, observe
+from lowlevel.mocap_config import MocapBridgeConfig, load_mocap_config
+from lowlevel.mocap_frames import (
+    FrameAlignment,
+    axis_angle_quat_wxyz,
+    gravity_disagreement_rad,
+    marker_point,
+    tilt_rad,
+)
+from lowlevel.mocap_process import MocapBridge
+from tests.support import ROOT, free_port, zenoh_config_on_port
+
+MARKER = np.asarray(load_robot("hardware").sensors.mocap_marker_offset, dtype=np.float64)
+UPRIGHT = np.array([1.0, 0.0, 0.0, 0.0])
+PERIOD = 1.0 / 120.0
+
+
+def _wait(pred: Callable[[], bool], what: str, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.02)
+
+
+def _config(*overrides: str) -> MocapBridgeConfig:
+    return load_mocap_config(overrides=("mocap.system=mock", *overrides))
+
+
+def _same_rotation(q_a: np.ndarray, q_b: np.ndarray) -> bool:
+    return bool(abs(abs(float(np.dot(q_a, q_b))) - 1.0) < 1e-9)
+
+
+# --------------------------------------------------------------------------- frame transforms
+
+
+def test_y_up_system_maps_its_y_to_archer_z() -> None:
+    a = FrameAlignment.create(up_axis="y")
+    p, q = a.torso_pose(np.array([1.0, 2.0, 3.0]), UPRIGHT)
+    np.testing.assert_allclose(p, [1.0, -3.0, 2.0], atol=1e-12)  # (x, y, z)_M → (x, −z, y)_W
+    # A body whose axes are the torso's and read identity in a Y-up world lies on its back.
+    assert tilt_rad(q) == pytest.approx(math.pi / 2)
+
+
+def test_yaw_offset_and_origin_offset() -> None:
+    a = FrameAlignment.create(yaw_offset_deg=90.0, origin_offset_m=(0.5, 0.0, 0.0))
+    np.testing.assert_allclose(a.torso_pose(np.array([1.0, 0.0, 0.0]), UPRIGHT)[0], [0.5, 1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(a.torso_pose(np.array([0.0, 1.0, 0.0]), UPRIGHT)[0], [-0.5, 0.0, 0.0], atol=1e-12)
+    # Y-up then 90° of yaw: (1, 2, 3) → (1, −3, 2) → (3, 1, 2).
+    b = FrameAlignment.create(up_axis="y", yaw_offset_deg=90.0)
+    np.testing.assert_allclose(b.torso_pose(np.array([1.0, 2.0, 3.0]), UPRIGHT)[0], [3.0, 1.0, 2.0], atol=1e-12)
+    # The orientation turns with the axes: a body facing the mocap +x faces archer's +y.
+    _, q = a.torso_pose(np.zeros(3), UPRIGHT)
+    assert _same_rotation(q, axis_angle_quat_wxyz((0.0, 0.0, 1.0), math.pi / 2))
+
+
+def test_body_pivot_offset_to_torso_origin() -> None:
+    a = FrameAlignment.create(pivot_offset_torso_m=(0.0, 0.0, 0.1016))
+    p, _ = a.torso_pose(np.array([0.0, 0.0, 0.6016]), UPRIGHT)
+    np.testing.assert_allclose(p, [0.0, 0.0, 0.5], atol=1e-12)
+    # Pitched 90° about y the torso's z points along the world's +x: the pivot is 0.1016 m in +x of the origin.
+    pitched = axis_angle_quat_wxyz((0.0, 1.0, 0.0), math.pi / 2)
+    p, q = a.torso_pose(np.array([1.0, 0.0, 0.5]), pitched)
+    np.testing.assert_allclose(p, [1.0 - 0.1016, 0.0, 0.5], atol=1e-12)
+    # The wire carries the marker point of robot.toml: the pivot again when they are the same point.
+    np.testing.assert_allclose(marker_point(p, q, MARKER), [1.0, 0.0, 0.5], atol=1e-12)
+
+
+def test_body_axes_of_the_mocap_world() -> None:
+    """Motive's default body (axes of the Y-up world, made with the robot upright facing +x)."""
+    a = FrameAlignment.create(up_axis="y", body_axes="mocap_world")
+    _, q = a.torso_pose(np.zeros(3), UPRIGHT)
+    assert _same_rotation(q, UPRIGHT)
+    # A turn about the mocap's z (archer's −y) by 0.3 rad is a pitch of −0.3 rad about archer's y.
+    _, q = a.torso_pose(np.zeros(3), axis_angle_quat_wxyz((0.0, 0.0, 1.0), 0.3))
+    assert _same_rotation(q, axis_angle_quat_wxyz((0.0, 1.0, 0.0), -0.3))
+
+
+def test_frame_round_trips() -> None:
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        a = FrameAlignment.create(
+            up_axis=str(rng.choice(["y", "z"])),
+            yaw_offset_deg=float(rng.uniform(-180, 180)),
+            origin_offset_m=tuple(rng.uniform(-3, 3, 3)),
+            body_axes=str(rng.choice(["torso", "mocap_world"])),
+            pivot_offset_torso_m=tuple(rng.uniform(-0.2, 0.2, 3)),
+        )
+        p = rng.uniform(-2, 2, 3)
+        q = quat_from_rpy_wxyz(*rng.uniform(-math.pi, math.pi, 3))
+        p_m, q_m = a.mocap_pose(p, q)
+        p_back, q_back = a.torso_pose(p_m, q_m)
+        np.testing.assert_allclose(p_back, p, atol=1e-12)
+        assert _same_rotation(q_back, q)
+
+
+def test_gravity_disagreement_ignores_yaw() -> None:
+    tilted = axis_angle_quat_wxyz((1.0, 0.0, 0.0), math.radians(30.0))
+    assert math.degrees(gravity_disagreement_rad(tilted, UPRIGHT)) == pytest.approx(30.0)
+    yawed = quat_mul_wxyz(axis_angle_quat_wxyz((0.0, 0.0, 1.0), 2.0), tilted)
+    assert math.degrees(gravity_disagreement_rad(yawed, tilted)) == pytest.approx(0.0, abs=1e-6)
+
+
+# --------------------------------------------------------------------------- checks, from the real mock
+
+
+def _mock_observations(body: str, pose: str, n: int, t0: float = 0.0) -> list[BodyObservation]:
+    """``n`` frames of the library's mock with ``body(x,y,z,qw,qx,qy,qz)``, read as the bridge reads
+    them, dated one period apart from ``t0`` (the mock's own timing is a sleep)."""
+    mc = motioncapture.connect("mock", {"rigid_bodies": f"{body}({pose})", "frequency": "1000"})
+    out = []
+    for i in range(n):
+        mc.waitForNextFrame()
+        obs = observe(mc.rigidBodies, "archer", t0 + i * PERIOD)
+        out.append(obs)
+    return out
+
+
+def _feed(pipeline: SamplePipeline, obs: list[BodyObservation], imu_quat: np.ndarray | None = None) -> list[Any]:
+    return [pipeline.process(o, None if imu_quat is None else ImuReference(imu_quat, o.t - 0.001)) for o in obs]
+
+
+def test_occluded_body_is_dropped_and_counted() -> None:
+    pipeline = SamplePipeline(_config(), MARKER)
+    verdicts = _feed(pipeline, _mock_observations("other", "0,0,0.6016,1,0,0,0", 5))
+    assert [v.reason for v in verdicts] == ["occluded"] * 5
+    assert pipeline.published == 0 and pipeline.dropped["occluded"] == 5
+    assert pipeline.state(4 * PERIOD) == "occluded"
+    status = pipeline.status(4 * PERIOD, t=0.0, seq=1)
+    assert status.state == "occluded" and status.dropped["occluded"] == 5 and status.position is None
+
+
+def test_non_finite_pose_is_dropped() -> None:
+    pipeline = SamplePipeline(_config(), MARKER)
+    v = pipeline.process(BodyObservation(t=0.0, position_m=np.array([np.nan, 0, 0]), quat_wxyz=UPRIGHT), None)
+    assert v.reason == "invalid" and pipeline.dropped["invalid"] == 1 and pipeline.published == 0
+
+
+def test_stream_that_stops_is_stalled_once() -> None:
+    pipeline = SamplePipeline(_config(), MARKER)
+    obs = _mock_observations("archer", "0,0,0.6016,1,0,0,0", 3)
+    _feed(pipeline, obs)
+    t_last = obs[-1].t
+    stall = pipeline.config.rate.stall_timeout_s
+    assert pipeline.state(t_last + 0.5 * stall) == "streaming"
+    assert pipeline.state(t_last + 2.0 * stall) == "stalled"
+    assert pipeline.state(t_last + 3.0 * stall) == "stalled"
+    assert pipeline.dropped["stall"] == 1  # one stop, counted once
+    status = pipeline.status(t_last + 3.0 * stall, t=0.0, seq=1)
+    assert status.state == "stalled" and status.rate_hz == 0.0
+    pipeline.process(BodyObservation(t=t_last + 4.0 * stall, position_m=obs[0].position_m, quat_wxyz=UPRIGHT), None)
+    assert pipeline.state(t_last + 4.0 * stall) == "streaming"
+
+
+def test_half_metre_jump_is_dropped_then_the_glitch_ends() -> None:
+    pipeline = SamplePipeline(_config(), MARKER)
+    here = _mock_observations("archer", "0,0,0.6016,1,0,0,0", 10)
+    there = _mock_observations("archer", "0.5,0,0.6016,1,0,0,0", 3, t0=10 * PERIOD)
+    back = _mock_observations("archer", "0.01,0,0.6016,1,0,0,0", 2, t0=13 * PERIOD)
+    verdicts = _feed(pipeline, here + there + back, UPRIGHT)
+    assert [v.reason for v in verdicts] == [None] * 10 + ["jump"] * 3 + [None] * 2
+    assert all(v.flags == 0 for v in verdicts if v.accepted)
+    assert pipeline.dropped["jump"] == 3 and pipeline.published == 12
+
+
+def test_jumped_track_is_accepted_after_the_reacquire_time() -> None:
+    pipeline = SamplePipeline(_config(), MARKER)
+    reacquire = pipeline.config.checks.jump_reacquire_s
+    here = _mock_observations("archer", "0,0,0.6016,1,0,0,0", 5)
+    n_there = int(reacquire / PERIOD) + 3
+    there = _mock_observations("archer", "0.5,0,0.6016,1,0,0,0", n_there, t0=5 * PERIOD)
+    verdicts = _feed(pipeline, here + there, UPRIGHT)
+    held = verdicts[5:]
+    first = next(i for i, v in enumerate(held) if v.accepted)
+    assert all(v.reason == "jump" for v in held[:first])
+    assert held[first].flags & messages.MOCAP_FLAG_REACQUIRED
+    assert there[first].t - there[0].t == pytest.approx(reacquire, abs=1.5 * PERIOD)
+    assert all(v.accepted and v.flags == 0 for v in held[first + 1 :])
+    assert pipeline.flagged["reacquired"] == 1
+    # While held the state said so.
+    p2 = SamplePipeline(_config(), MARKER)
+    _feed(p2, here + there[:2], UPRIGHT)
+    assert p2.state(there[1].t) == "jump_hold"
+
+
+def test_flipped_up_axis_disagrees_with_the_imu() -> None:
+    # The robot stands upright in a Y-up system (body axes the torso's): the body reads R_x(−90°).
+    q_mb = axis_angle_quat_wxyz((1.0, 0.0, 0.0), -math.pi / 2)
+    pose = "0,0.6016,0," + ",".join(f"{v:.9g}" for v in q_mb)
+    obs = _mock_observations("archer", pose, 3)
+    right = SamplePipeline(_config("mocap.frame.up_axis=y"), MARKER)
+    verdicts = _feed(right, obs, UPRIGHT)
+    assert all(v.accepted and v.flags == 0 for v in verdicts) and right.imu_check == "agrees"
+    np.testing.assert_allclose(verdicts[-1].torso_m, [0.0, 0.0, 0.5], atol=1e-6)
+    wrong = SamplePipeline(_config("mocap.frame.up_axis=z"), MARKER)
+    verdicts = _feed(wrong, obs, UPRIGHT)
+    assert [v.reason for v in verdicts] == ["orientation"] * 3
+    assert wrong.dropped["orientation"] == 3 and wrong.published == 0 and wrong.imu_check == "disagrees"
+    assert verdicts[-1].tilt_error_rad == pytest.approx(math.pi / 2, abs=1e-6)
+    # Without the IMU the same samples go out, flagged as unchecked.
+    blind = SamplePipeline(_config("mocap.frame.up_axis=z"), MARKER)
+    verdicts = _feed(blind, obs, None)
+    assert all(v.accepted and v.flags == messages.MOCAP_FLAG_ORIENTATION_UNCHECKED for v in verdicts)
+    assert blind.flagged["orientation_unchecked"] == 3 and blind.imu_check == "no_state"
+
+
+def test_an_old_state_is_not_compared() -> None:
+    pipeline = SamplePipeline(_config("mocap.frame.up_axis=z"), MARKER)
+    tilted = axis_angle_quat_wxyz((1.0, 0.0, 0.0), math.pi / 2)
+    stale = ImuReference(tilted, -10.0)
+    v = pipeline.process(BodyObservation(t=0.0, position_m=np.array([0, 0, 0.6]), quat_wxyz=UPRIGHT), stale)
+    assert v.accepted and v.flags == messages.MOCAP_FLAG_ORIENTATION_UNCHECKED
+
+
+def test_old_mocap_payload_decodes_with_no_flags() -> None:
+    msg = messages.decode(b'{"position": [0.0, 0.0, 0.6], "latency": 0.01}', messages.Mocap)
+    assert msg.flags == 0
+    with pytest.raises(messages.WireError):
+        messages.decode(b'{"position": [0.0, 0.0, 0.6], "flags": 64}', messages.Mocap)
+
+
+# --------------------------------------------------------------------------- the process over Zenoh
+
+ROBOT = "archer"
+
+
+class _Collected:
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.mocap: list[messages.Mocap] = []
+        self.status: list[messages.MocapStatus] = []
+
+    def subscribe(self, session: Any) -> list[Any]:
+        def on_mocap(sample: Any) -> None:
+            msg = messages.decode(sample.payload.to_bytes(), messages.Mocap)
+            with self.lock:
+                self.mocap.append(msg)
+
+        def on_status(sample: Any) -> None:
+            msg = messages.decode(sample.payload.to_bytes(), messages.MocapStatus)
+            with self.lock:
+                self.status.append(msg)
+
+        return [
+            session.declare_subscriber(topics.key(ROBOT, "mocap"), on_mocap),
+            session.declare_subscriber(topics.key(ROBOT, "mocap_status"), on_status),
+        ]
+
+    def last_status(self) -> messages.MocapStatus | None:
+        with self.lock:
+            return self.status[-1] if self.status else None
+
+    def n_mocap(self) -> int:
+        with self.lock:
+            return len(self.mocap)
+
+
+class _StatePublisher:
+    """The lowlevel's ``state`` (only its orientation matters here) at 100 Hz from a thread."""
+
+    def __init__(self, session: Any) -> None:
+        self.pub = session.declare_publisher(topics.key(ROBOT, "state"))
+        self.quat_wxyz = UPRIGHT
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        seq = 0
+        while not self._stop.wait(0.01):
+            seq += 1
+            z3 = (0.0, 0.0, 0.0)
+            state = messages.State(
+                seq=seq,
+                t=time.monotonic(),
+                position=(0.0, 0.0, 0.5),
+                quat_wxyz=messages.as_quat_wxyz(self.quat_wxyz),
+                velocity=z3,
+                angular_velocity_body=z3,
+                contact=False,
+                wheel_angles=z3,
+                wheel_speeds=z3,
+                foot_deflection=0.0,
+                foot_velocity=0.0,
+            )
+            self.pub.put(messages.encode(state))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+        self.pub.undeclare()
+
+
+def _alive(session: Any) -> bool:
+    replies = list(session.liveliness().get(topics.alive_key(ROBOT, "mocap"), timeout=1.0))
+    return any(r.ok is not None for r in replies)
+
+
+def test_archer_mocap_mock_publishes_in_archer_frame(tmp_path: Path) -> None:
+    port = free_port()
+    config = zenoh_config_on_port(tmp_path, port)
+    log = (tmp_path / "mocap.log").open("w")
+    seen = _Collected()
+    with open_session(endpoint=f"tcp/127.0.0.1:{port}") as session:
+        subs = seen.subscribe(session)
+        proc = subprocess.Popen(
+            [
+                *(sys.executable, "-m", "deploy.cli", "mocap", "--system", "mock", "--zenoh-config", str(config)),
+                *("--set", "mocap.frame.yaw_offset_deg=90", "--set", "mocap.mock.position_m=[1.0, 0.0, 0.6016]"),
+            ],
+            cwd=ROOT,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+        try:
+            _wait(
+                lambda: seen.n_mocap() >= 20 and (s := seen.last_status()) is not None and s.published >= 20,
+                "mocap samples and a status from `archer mocap --system mock`",
+            )
+            assert _alive(session)
+            proc.send_signal(signal.SIGINT)
+            assert proc.wait(timeout=20) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            log.close()
+            for sub in subs:
+                sub.undeclare()
+        _wait(lambda: not _alive(session), "alive/mocap to go away")
+    text = (tmp_path / "mocap.log").read_text()
+    assert "mocap: mock" in text and "mocap: stopped" in text, text
+    # The mock's pivot (1, 0, 0.6016) in the mocap world, turned 90° about z: archer's (0, 1, 0.6016),
+    # the marker point 0.1016 m above the torso origin (0, 1, 0.5).
+    for msg in seen.mocap:
+        np.testing.assert_allclose(msg.position, [0.0, 1.0, 0.6016], atol=1e-6)
+        assert msg.flags == messages.MOCAP_FLAG_ORIENTATION_UNCHECKED  # no lowlevel here
+        assert msg.latency >= 0.0
+    assert [m.seq for m in seen.mocap] == sorted(m.seq for m in seen.mocap)
+    status = [s for s in seen.status if s.published > 0][-1]
+    assert status.system == "mock" and status.rigid_body == "archer" and status.state == "streaming"
+    assert status.rate_hz > 0.0 and status.imu_check == "no_state"
+    assert status.dropped["jump"] == status.dropped["occluded"] == 0
+    assert status.position is not None
+    np.testing.assert_allclose(status.position, [0.0, 1.0, 0.5], atol=1e-6)
+
+
+def test_bridge_against_the_lowlevel_state_and_a_stopped_stream() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    seen = _Collected()
+    with open_session(endpoint=endpoint) as test_session, open_session(endpoint=endpoint) as bridge_session:
+        subs = seen.subscribe(test_session)
+        state = _StatePublisher(test_session)
+        bridge = MocapBridge(_config("mocap.status_hz=20.0"), MARKER, bridge_session, robot_id=ROBOT).start()
+        runner = threading.Thread(target=bridge.run, daemon=True)
+        runner.start()
+        try:
+            # Upright IMU, upright body: published unflagged.
+            _wait(lambda: any(m.flags == 0 for m in list(seen.mocap)), "an unflagged sample")
+            _wait(lambda: (s := seen.last_status()) is not None and s.imu_check == "agrees", "imu_check agrees")
+            # The IMU says the robot lies on its side: nothing more is published, the drops are counted.
+            state.quat_wxyz = axis_angle_quat_wxyz((1.0, 0.0, 0.0), math.pi / 2)
+            _wait(lambda: (s := seen.last_status()) is not None and s.imu_check == "disagrees", "disagreement")
+            n_before = seen.n_mocap()
+            first = seen.last_status()
+            assert first is not None
+            _wait(
+                lambda: (
+                    (s := seen.last_status()) is not None
+                    and s.dropped["orientation"] >= first.dropped["orientation"] + 20
+                ),
+                "more orientation drops",
+            )
+            assert seen.n_mocap() <= n_before + 1  # at most one sample already on its way
+            # The reader stops delivering frames: stalled, once; then it resumes.
+            state.quat_wxyz = UPRIGHT
+            assert bridge.reader is not None
+            before = seen.last_status()
+            assert before is not None
+            os.kill(bridge.reader.pid, signal.SIGSTOP)
+            try:
+                _wait(lambda: (s := seen.last_status()) is not None and s.state == "stalled", "a stalled status")
+            finally:
+                os.kill(bridge.reader.pid, signal.SIGCONT)
+            _wait(lambda: (s := seen.last_status()) is not None and s.state == "streaming", "streaming again")
+            final = seen.last_status()
+            assert final is not None and final.dropped["stall"] >= before.dropped["stall"] + 1
+        finally:
+            bridge.stop()
+            runner.join(10.0)
+            bridge.close()
+            state.close()
+            for sub in subs:
+                sub.undeclare()
+    assert bridge.reader is not None and bridge.reader.poll() is not None
+
+
+def test_a_system_that_never_answers_never_blocks_the_shutdown() -> None:
+    """OptiTrack's client waits in ``connect`` (holding its GIL) for a server: here none."""
+    silent_port = free_port()
+    cfg = load_mocap_config(
+        overrides=(
+            "mocap.system=optitrack",
+            "mocap.hostname=127.0.0.1",
+            f'mocap.options={{port_command = "{silent_port}"}}',
+        )
+    )
+    with open_session(endpoint=f"tcp/127.0.0.1:{free_port()}") as session:
+        bridge = MocapBridge(cfg, MARKER, session, robot_id=ROBOT).start()
+        bridge.run(1.0)  # the status loop keeps going although the reader is stuck
+        status = bridge.status()
+        assert status.state == "connecting" and status.frames == 0
+        assert bridge.reader is not None and bridge.reader.poll() is None  # still waiting in connect
+        bridge.close()
+    assert bridge.reader.poll() is not None
+
+
+def _check(tmp_path: Path, port: int, *extra: str) -> subprocess.CompletedProcess[str]:
+    config = zenoh_config_on_port(tmp_path, port)
+    return subprocess.run(
+        [
+            *(sys.executable, "-m", "deploy.cli", "mocap", "--system", "mock", "--check", "--check-seconds", "1.5"),
+            *("--zenoh-config", str(config), *extra),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+def test_check_prints_the_pose_and_the_imu_agreement(tmp_path: Path) -> None:
+    port = free_port()
+    with open_session(endpoint=f"tcp/127.0.0.1:{port}") as session:
+        alone = _check(tmp_path, port)
+        assert alone.returncode == 0, alone.stdout + alone.stderr
+        assert "z +0.500 m" in alone.stdout and "NOT CHECKED" in alone.stdout
+        assert _check(tmp_path, port, "--require-imu").returncode == 1
+        state = _StatePublisher(session)
+        try:
+            agrees = _check(tmp_path, port)
+            flipped = _check(tmp_path, port, "--set", "mocap.frame.up_axis=y")
+        finally:
+            state.close()
+    assert agrees.returncode == 0 and "orientation vs IMU gravity: agrees" in agrees.stdout, agrees.stdout
+    assert flipped.returncode == 1 and "DISAGREES" in flipped.stdout, flipped.stdout
+    assert "check frame.up_axis" in flipped.stdout
+
+
+def test_a_body_the_system_does_not_see_is_never_published() -> None:
+    """The reader's frames without the body (the mock streams another one) → occluded, nothing on ``mocap``."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    seen = _Collected()
+    cfg = _config("mocap.status_hz=20.0", 'mocap.options={rigid_bodies = "other(0,0,0.6,1,0,0,0)"}')
+    with open_session(endpoint=endpoint) as test_session, open_session(endpoint=endpoint) as bridge_session:
+        subs = seen.subscribe(test_session)
+        bridge = MocapBridge(cfg, MARKER, bridge_session, robot_id=ROBOT).start()
+        runner = threading.Thread(target=bridge.run, daemon=True)
+        runner.start()
+        try:
+            _wait(
+                lambda: (s := seen.last_status()) is not None and s.state == "occluded" and s.dropped["occluded"] >= 20,
+                "an occluded status",
+            )
+        finally:
+            bridge.stop()
+            runner.join(10.0)
+            bridge.close()
+            for sub in subs:
+                sub.undeclare()
+    assert seen.n_mocap() == 0
+    last = seen.last_status()
+    assert last is not None and last.published == 0 and last.position is None
