@@ -25,6 +25,7 @@ from core import messages, topics
 from core.params import load_robot
 from core.so3 import quat_from_rpy_wxyz
 from deploy.zenoh_session import open_session
+from lowlevel.backends.canopen import ZenohMocapSource
 from lowlevel.mocap_config import MocapBridgeConfig, load_mocap_config
 from lowlevel.mocap_frames import axis_angle_quat_wxyz, marker_point
 from lowlevel.mocap_process import MocapBridge
@@ -129,6 +130,7 @@ def test_archer_mocap_mock_publishes_in_archer_frame(tmp_path: Path) -> None:
     seen = _Collected()
     with open_session(endpoint=f"tcp/127.0.0.1:{port}") as session:
         subs = seen.subscribe(session)
+        lowlevel_source = ZenohMocapSource(session, ROBOT)  # what the canopen backend reads
         proc = subprocess.Popen(
             [
                 *(sys.executable, "-m", "deploy.cli", "mocap", "--system", "mock", "--zenoh-config", str(config)),
@@ -144,6 +146,9 @@ def test_archer_mocap_mock_publishes_in_archer_frame(tmp_path: Path) -> None:
                 "mocap samples and a status from `archer mocap --system mock`",
             )
             assert _alive(session)
+            taken = lowlevel_source.take()
+            assert taken is not None and lowlevel_source.decode_errors == 0 and lowlevel_source.received >= 20
+            np.testing.assert_allclose(taken[0], [0.0, 1.0, 0.6016], atol=1e-6)
             proc.send_signal(signal.SIGINT)
             assert proc.wait(timeout=20) == 0
         finally:
@@ -151,6 +156,7 @@ def test_archer_mocap_mock_publishes_in_archer_frame(tmp_path: Path) -> None:
                 proc.kill()
                 proc.wait()
             log.close()
+            lowlevel_source.close()
             for sub in subs:
                 sub.undeclare()
         _wait(lambda: not _alive(session), "alive/mocap to go away")
