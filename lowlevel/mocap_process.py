@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import subprocess
 import sys
 import threading
@@ -39,6 +40,7 @@ from core.errors import WireError
 from lowlevel.mocap_bridge import BodyObservation, ImuReference, SamplePipeline
 from lowlevel.mocap_config import MocapBridgeConfig
 from lowlevel.mocap_frames import heading_rad
+from lowlevel.mocap_reader import PARENT_PID_ENV
 
 _LOG = logging.getLogger(__name__)
 
@@ -46,6 +48,8 @@ _LOG = logging.getLogger(__name__)
 RECONNECT_S = 1.0
 #: s :meth:`MocapBridge.close` waits for the reader child and thread to end.
 JOIN_TIMEOUT_S = 1.0
+#: The directory holding the ``lowlevel`` package (the reader child runs ``-m lowlevel.mocap_reader`` there).
+_PACKAGE_ROOT = Path(__file__).resolve().parent.parent
 #: ``--check`` passes with at least this fraction of ``rate.expected_hz`` measured.
 CHECK_RATE_FRACTION = 0.5
 
@@ -121,14 +125,22 @@ class MocapBridge:
         """Start the reader child (:mod:`lowlevel.mocap_reader`) and handle its lines until it ends."""
         argv = [
             sys.executable,
-            str(Path(__file__).with_name("mocap_reader.py")),
+            "-m",
+            "lowlevel.mocap_reader",
             self.config.system,
             json.dumps(self.config.connect_options()),
             self.config.rigid_body,
         ]
         while not self._stop.is_set():
             try:
-                child = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
+                child = subprocess.Popen(
+                    argv,
+                    cwd=_PACKAGE_ROOT,
+                    env={**os.environ, PARENT_PID_ENV: str(os.getpid())},
+                    stdin=subprocess.DEVNULL,
+                    stdout=subprocess.PIPE,
+                    text=True,
+                )
             except OSError as exc:
                 self._set_error(f"cannot start the reader: {exc}")
                 self._stop.wait(RECONNECT_S)

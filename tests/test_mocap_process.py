@@ -411,3 +411,50 @@ def test_bridge_reads_the_hil_natnet_server_and_its_faults() -> None:
                     sub.undeclare()
     finally:
         driver.close()
+
+
+def _readers(pid: int) -> set[int]:
+    """The children of ``pid`` running ``lowlevel.mocap_reader``."""
+    out: set[int] = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            try:
+                if "lowlevel.mocap_reader" in Path(f"/proc/{child}/cmdline").read_text():
+                    out.add(int(child))
+            except FileNotFoundError:
+                continue
+    return out
+
+
+def test_a_killed_bridge_leaves_no_reader_behind(tmp_path: Path) -> None:
+    """SIGKILL of `archer mocap` while its reader waits in OptiTrack's connect (no frame, no pipe to
+    break): the kernel ends the reader too (PR_SET_PDEATHSIG)."""
+    port = free_port()
+    config = zenoh_config_on_port(tmp_path, port)
+    silent = free_port()
+    proc = subprocess.Popen(
+        [
+            *(sys.executable, "-m", "deploy.cli", "mocap", "--system", "optitrack", "--zenoh-config", str(config)),
+            *("--set", f'mocap.options={{port_command = "{silent}"}}'),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        _wait(lambda: bool(_readers(proc.pid)), "the reader child")
+        (reader,) = _readers(proc.pid)
+        proc.kill()
+        proc.wait(timeout=10)
+        _wait(lambda: not Path(f"/proc/{reader}").exists() or "Z" in _proc_state(reader), "the reader to end")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def _proc_state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, IndexError):
+        return "Z"
