@@ -878,12 +878,12 @@ class MocapStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=True
     """
 
     state: MocapBridgeState
-    system: str
-    rigid_body: str
+    system: Name
+    rigid_body: Name
     frames: NonNegInt = 0
     published: NonNegInt = 0
-    dropped: dict[str, NonNegInt] = {}
-    flagged: dict[str, NonNegInt] = {}
+    dropped: Annotated[dict[Name, NonNegInt], msgspec.Meta(max_length=ENTRIES_MAX)] = {}
+    flagged: Annotated[dict[Name, NonNegInt], msgspec.Meta(max_length=ENTRIES_MAX)] = {}
     rate_hz: NonNeg = 0.0
     latency_ms_p50: NonNeg = 0.0
     latency_ms_p99: NonNeg = 0.0
@@ -891,7 +891,7 @@ class MocapStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=True
     tilt_error_deg: NonNeg | None = None
     position: Position3 | None = None
     tilt_deg: NonNeg | None = None
-    error: str = ""
+    error: Text = ""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -974,7 +974,13 @@ PAYLOAD_BYTES_MAX: Mapping[str, int] = MappingProxyType(
         + FAULTS_MAX * _FAULT_BYTES
         + DRIVES_MAX * _DRIVE_BYTES
         + AUDIT_MAX * _AUDIT_BYTES,
-        "Mocap": _E + 4 * _F,
+        "Mocap": _E + 5 * _F,
+        "MocapStatus": _E
+        + 12 * _F
+        + 2 * _text_bytes(NAME_MAX)
+        + _text_bytes(TEXT_MAX)
+        + 4 * _text_bytes(NAME_MAX)
+        + 2 * _map_bytes(ENTRIES_MAX, _F),
         "CommandRequest": _E
         + _text_bytes(NAME_MAX)
         + _text_bytes(PATH_MAX)

@@ -116,6 +116,10 @@ DIRECTIONS: Mapping[str, tuple[str, str]] = MappingProxyType(
         "recorder_status": ("recorder (~1 Hz and on change)", "dashboard, `archer status`"),
         "replay_status": ("`archer replay` (~10 Hz and on change)", "dashboard"),
         "lowlevel_can": ("lowlevel's CANopen master (batched)", "recorder"),
+        "mocap_status": (
+            "mocap bridge (`archer mocap`)",
+            "dashboard, recorder, `archer status`, `archer mocap --check`",
+        ),
     }
 )
 
