@@ -49,7 +49,8 @@ def _left_enabled(plant: PlantProcess) -> dict[int, int]:
     return {n: sum(t.old is State402.OPERATION_ENABLED for t in plant.transitions(n)) for n in NODES}
 
 
-def test_a_hung_subscriber_never_lets_the_drives_heartbeat_lapse(robot: Robot, plant: PlantProcess) -> None:
+def test_a_hung_subscriber_never_lets_the_drives_heartbeat_lapse(robot_hw: Robot, plant: PlantProcess) -> None:
+    robot = robot_hw  # the canopen backend drives the hardware limits
     """While the status lane waits in Zenoh's put (the hand-off's status queue overflows: ≥ 0.4 s), the
     canopen loop keeps cycling and beating: no drive leaves OPERATION ENABLED, no EMCY 0x8130, no FAULT
     (the drives' consumer at the shipped 100 ms)."""

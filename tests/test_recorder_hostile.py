@@ -261,7 +261,7 @@ def test_hostile_payloads_are_counted_and_the_states_after_them_recorded(
     assert valid == list(range(100))
     assert [d for d in data if d in HOSTILE] == [*HOSTILE, NESTED]  # kept raw, in order
     logged = [r.getMessage() for r in caplog.records if "failed to decode" in r.getMessage()]
-    assert len(logged) == 3 and all("RecursionError" in line for line in logged)  # once per topic, not per payload
+    assert logged == []  # the nesting is decode's typed WireError now: counted above, not an exception to log
     info = mcap_tools.info(path)
     assert info["recorder"]["decode_errors"] == 10 and info["recorder"]["failed"] == 0
     assert {b["topic"] for b in info["invalid_messages"]} == {
