@@ -722,9 +722,12 @@ class FaultSpec(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=Tru
 class CommandRequest(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
     """The payload of a ``cmd/<verb>`` query (every field optional).
 
-    ``operator`` who asks; ``token`` an authorization token (hardware
-    profile); ``reason`` free text recorded with the transition; ``params``
-    name → value for ``set_params``; ``fault`` for ``inject_fault``.
+    ``operator`` who asks (recorded, not trusted); ``reason`` free text recorded with
+    the transition; ``params`` name → value for ``set_params``; ``fault`` for
+    ``inject_fault``. ``token`` is deprecated: ignored and never sent (old payloads
+    still decode). Authorization is the Zenoh identity of the caller (its role's
+    certificate and the ACL of ``deploy/acl.py``); the dashboard's operator token
+    gates browsers at the dashboard and never travels on the wire.
     """
 
     operator: Name = ""

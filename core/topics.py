@@ -159,6 +159,12 @@ def cmd_keyexpr(robot_id: str = DEFAULT_ROBOT_ID) -> str:
     return f"{robot_prefix(robot_id)}/cmd/*"
 
 
+def estop_key(robot_id: str) -> str:
+    """``archer/<robot_id>/estop``: the E-STOP put (a ``CommandRequest``) the lowlevel subscribes, besides
+    ``cmd/estop``: a path no queryable can intercept (every subscriber gets it)."""
+    return f"{robot_prefix(robot_id)}/estop"
+
+
 def alive_key(robot_id: str, process: str) -> str:
     """``archer/<robot_id>/alive/<process>``: a process's liveliness token (process: ``[a-z0-9_-]``)."""
     return f"{robot_prefix(robot_id)}/alive/{_check_name('process', process)}"

@@ -212,7 +212,6 @@ class DashboardApp:
         self.session = session
         self.geometry = RobotGeometry.from_robot(robot)
         self.gate = OperatorGate(operator_token)
-        self._token = operator_token or ""
         self.telemetry = Telemetry(cfg.robot_id)
         self._tuning_bounds: dict[str, TuningBound] = dict(cfg.tuning)
         initial = dict(tuning_values or {})
@@ -692,7 +691,6 @@ class DashboardApp:
         operator = self._operator_name(client_id)
         request = CommandRequest(
             operator=operator or f"viewer {client_id}",
-            token=self._token if operator else "",
             reason=f"dashboard {verb}",
             params=dict(params or {}),
         )

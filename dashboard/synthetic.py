@@ -217,7 +217,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--plan-hz", type=float, default=100.0)
     p.add_argument("--no-truth", action="store_true")
     args = p.parse_args(argv)
-    with open_session(args.zenoh_config, endpoint=args.endpoint) as session:
+    with open_session(args.zenoh_config, endpoint=args.endpoint, role="replay") as session:
         feeder = Feeder(
             session,
             load_robot("sim"),

@@ -103,11 +103,11 @@ class Bundle:
             "transport/link/tls/connect_certificate": str(where / f"{role}.pem"),
             "transport/link/tls/connect_private_key": str(where / f"{role}.key"),
         }
-        return _filled(core_config.config_path(DESKTOP_TEMPLATE), values)
+        return filled(core_config.config_path(DESKTOP_TEMPLATE), values)
 
     def write_role_config(self, role: str, path: Path, *, password: str | None = None) -> Path:
         """Write :meth:`role_config` to ``path`` (mode 0600) and return it."""
-        _write_secret(path, json.dumps(self.role_config(role, password=password), indent=2) + "\n")
+        write_secret(path, json.dumps(self.role_config(role, password=password), indent=2) + "\n")
         return path
 
 
@@ -224,8 +224,8 @@ def make_bundle(
     # Both sides check the other: the robot knows the roles, the desktop peers know each
     # other (their loopback links authenticate too) and the robot.
     dictionary = "".join(f"{user}:{pw}\n" for user, pw in passwords.items())
-    _write_secret(robot_dir / "users.txt", dictionary)
-    _write_secret(desktop_dir / "users.txt", dictionary)
+    write_secret(robot_dir / "users.txt", dictionary)
+    write_secret(desktop_dir / "users.txt", dictionary)
     where = install_dir if install_dir is not None else robot_dir
     robot_values: dict[str, Any] = {
         "listen/endpoints": [tls_endpoint(robot_address, port)],
@@ -238,8 +238,8 @@ def make_bundle(
         "access_control": json.loads(_load(core_config.config_path(POLICY_FILE)).get_json("access_control")),
     }
     robot_config = robot_dir / "zenoh.json5"
-    robot_table = _filled(core_config.config_path(ROBOT_TEMPLATE), robot_values)
-    _write_secret(robot_config, json.dumps(robot_table, indent=2) + "\n")
+    robot_table = filled(core_config.config_path(ROBOT_TEMPLATE), robot_values)
+    write_secret(robot_config, json.dumps(robot_table, indent=2) + "\n")
     bundle = Bundle(
         root=out,
         robot_address=robot_address,
@@ -271,12 +271,18 @@ def _new_key(path: Path) -> None:
     path.chmod(0o600)
 
 
-def _write_secret(path: Path, text: str) -> None:
+def write_secret(path: Path, text: str) -> None:
+    """Write ``text`` to ``path``, readable by the user only (0600 from its creation on)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write(text)
     path.chmod(0o600)
+
+
+def copy_private(source: Path, path: Path) -> None:
+    """Copy ``source`` to ``path`` (mode 0600)."""
+    write_secret(path, source.read_text())
 
 
 def _load(path: Path) -> zenoh.Config:
@@ -286,7 +292,7 @@ def _load(path: Path) -> zenoh.Config:
         raise DeployError(f"Zenoh config {path}: invalid: {exc}") from None
 
 
-def _filled(template: Path, values: Mapping[str, Any]) -> dict[str, Any]:
+def filled(template: Path, values: Mapping[str, Any]) -> dict[str, Any]:
     """``template`` (a Zenoh JSON5 file) with ``values`` (``a/b/c`` → value) inserted, as the
     table of its non-default settings (validated by Zenoh on the way)."""
     config = _load(template)

@@ -30,6 +30,7 @@ COMMAND_MODULES = (
     "replay",
     "sim",
     "status",
+    "estop",
     "docs",
 )
 

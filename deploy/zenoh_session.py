@@ -1,7 +1,11 @@
 """Opening the Zenoh session of an archer process.
 
-Which config: ``--zenoh-config FILE``, else ``$ARCHER_ZENOH_CONFIG``, else
-``configs/zenoh/local.json5`` (:func:`resolve_config_path`).
+Which config: ``--zenoh-config FILE``, else ``$ARCHER_ZENOH_CONFIG``, else the
+generated config of the process's role (:func:`resolve_config_path`): the one-machine
+mesh is authenticated (mutual TLS, user/password, the ACL of :mod:`deploy.acl`), with
+credentials made on first use by :mod:`deploy.credentials` from
+``configs/zenoh/local.json5``. A file given explicitly is used as it is (tests write
+unauthenticated ones on private ports).
 
 Listen-or-connect (:func:`open_session`). Only one process can listen on a TCP
 port, so every process of a machine is given the same rendezvous endpoint
@@ -46,9 +50,8 @@ from pathlib import Path
 
 import zenoh
 
-from core import config as core_config
 from core.topics import ZENOH_CONFIG_ENV
-from deploy.errors import ZenohSessionError
+from deploy.errors import DeployError, ZenohSessionError
 
 #: The default config, relative to the configs directory.
 DEFAULT_CONFIG_NAME = "zenoh/local.json5"
@@ -67,17 +70,30 @@ def free_loopback_port() -> int:
         return int(s.getsockname()[1])
 
 
-def resolve_config_path(option: str | Path | None = None) -> Path:
-    """``option`` (``--zenoh-config``), else ``$ARCHER_ZENOH_CONFIG``, else ``configs/zenoh/local.json5``.
+def resolve_config_path(option: str | Path | None = None, *, role: str | None = None) -> Path:
+    """``option`` (``--zenoh-config``), else ``$ARCHER_ZENOH_CONFIG``, else ``role``'s generated config.
 
-    Raises :class:`ZenohSessionError` naming the source when the file does not exist.
+    ``role`` (a role of :data:`deploy.acl.ROLES`, chosen by the command) is needed only for
+    the default; its credentials are generated when missing (:func:`deploy.credentials.ensure`).
+    Raises :class:`ZenohSessionError` naming the source when the file does not exist or no
+    role was given.
     """
     if option:
         path, source = Path(option), "--zenoh-config"
     elif os.environ.get(ZENOH_CONFIG_ENV):
         path, source = Path(os.environ[ZENOH_CONFIG_ENV]), f"${ZENOH_CONFIG_ENV}"
+    elif role is None:
+        raise ZenohSessionError(
+            f"no Zenoh config: pass --zenoh-config FILE or set ${ZENOH_CONFIG_ENV} (this caller has no role "
+            f"for the authenticated default, configs/{DEFAULT_CONFIG_NAME})"
+        )
     else:
-        path, source = core_config.config_path(DEFAULT_CONFIG_NAME), "the default"
+        from deploy import credentials  # imports openssl helpers: only for the default
+
+        try:
+            path, source = credentials.ensure().config(role), f"the {role} role's generated config"
+        except DeployError as exc:
+            raise ZenohSessionError(f"Zenoh credentials: {exc}") from None
     if not path.is_file():
         raise ZenohSessionError(f"Zenoh config {path} ({source}) does not exist")
     return path.resolve()
@@ -104,10 +120,12 @@ def ephemeral_endpoint(endpoint: str) -> str:
     return f"{m.group('proto')}/{m.group('host')}:0{m.group('rest') or ''}"
 
 
-def open_session(config_file: str | Path | None = None, *, endpoint: str | None = None) -> zenoh.Session:
+def open_session(
+    config_file: str | Path | None = None, *, endpoint: str | None = None, role: str | None = None
+) -> zenoh.Session:
     """Open a Zenoh session, listening on the rendezvous endpoint if free, else connecting to it.
 
-    ``config_file`` as for :func:`resolve_config_path`. ``endpoint`` (tests):
+    ``config_file`` and ``role`` as for :func:`resolve_config_path`. ``endpoint`` (tests):
     ignore the file's endpoints and scouting and use the strict loopback config
     of :func:`loopback_config` on that one endpoint (listen if free, else
     connect-only). Raises :class:`ZenohSessionError` with the config and the
@@ -119,7 +137,7 @@ def open_session(config_file: str | Path | None = None, *, endpoint: str | None 
         first = loopback_config([endpoint], [])
         fallback = loopback_config([], [endpoint])
         return _open_first(source, first, fallback, endpoint_text=endpoint)
-    path = resolve_config_path(config_file)
+    path = resolve_config_path(config_file, role=role)
     source = f"Zenoh config {path}"
     first = _load(path)
     listen = _endpoints(path, first, "listen/endpoints")
@@ -139,7 +157,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--zenoh-config",
         default=None,
         metavar="FILE",
-        help=f"Zenoh config (default: ${ZENOH_CONFIG_ENV}, else configs/{DEFAULT_CONFIG_NAME})",
+        help=f"Zenoh config (default: ${ZENOH_CONFIG_ENV}, else this command's role's authenticated config, "
+        "generated on first use: deploy/credentials.py)",
     )
 
 

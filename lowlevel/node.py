@@ -2,7 +2,7 @@
 
 - subscribes ``plan`` (decoded and validated; bad payloads are counted in
   ``LowlevelStatus.decode_errors``, never crash the loop);
-- answers ``cmd/arm|disarm|estop|reset`` (queryables replying a ``CommandReply``);
+- answers ``cmd/arm|disarm|estop|reset`` (complete queryables, a ``CommandReply``) and the ``estop`` put;
 - publishes ``state`` every ``state_decimation`` cycles (200 Hz at 1 kHz, DROP),
   ``truth`` at the same rate when the backend has a ground truth (the twin),
   ``lowlevel/status`` at ``status_rate_hz`` and on every supervisor transition (BLOCK),
@@ -307,9 +307,10 @@ class LowlevelNode:
             session.declare_subscriber(key("plan"), self._on_plan),
             session.declare_subscriber(key("recorder_status"), self._on_recorder_status),
             session.declare_subscriber(key("setpoint"), self._on_setpoint),
+            session.declare_subscriber(topics.estop_key(self.robot_id), self._on_estop),
         ]
         self._queryables = [
-            session.declare_queryable(topics.cmd_key(self.robot_id, verb), self._make_handler(verb))
+            session.declare_queryable(topics.cmd_key(self.robot_id, verb), self._make_handler(verb), complete=True)
             for verb in LOOP_VERBS
         ]
         self._token = session.liveliness().declare_token(topics.alive_key(self.robot_id, "lowlevel"))
@@ -373,6 +374,15 @@ class LowlevelNode:
         """The recorder said it is recording, within the last ``recorder_timeout`` s."""
         latest = self._recorder
         return latest is not None and latest[0] and self._clock() - latest[1] <= self.recorder_timeout
+
+    def _on_estop(self, sample: zenoh.Sample) -> None:
+        request: messages.CommandRequest | None = None  # E-STOP by put: as cmd/estop, even unreadable
+        try:
+            request = messages.decode(sample.payload, messages.CommandRequest, key=str(sample.key_expr))
+        except WireError as exc:  # counted as a decode error
+            self.decode_errors += 1
+            _LOG.warning("E-STOP put, unreadable payload (stopping anyway): %s", exc)
+        _LOG.warning("estop (put): %s", self.loop.command("estop", request))
 
     def _make_handler(self, verb: str) -> Callable[[zenoh.Query], None]:
         def handle(query: zenoh.Query) -> None:

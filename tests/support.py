@@ -57,10 +57,11 @@ def free_port() -> int:
 
 
 def zenoh_config_on_port(tmp_path: Path, port: int) -> Path:
-    """The shipped loopback config (configs/zenoh/local.json5) moved to a private port."""
+    """The shipped loopback config (configs/zenoh/local.json5) moved to a private port, on plain TCP
+    without credentials (the template's TLS endpoints need the generated certificates)."""
     text = (ROOT / "configs" / "zenoh" / "local.json5").read_text()
     path = tmp_path / "zenoh.json5"
-    path.write_text(re.sub(r"127\.0\.0\.1:7447", f"127.0.0.1:{port}", text))
+    path.write_text(re.sub(r"tls/127\.0\.0\.1:7447", f"tcp/127.0.0.1:{port}", text))
     return path
 
 

@@ -63,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     def on_signal(signum: int, frame: FrameType | None) -> None:
         stop.set()
 
-    with open_session(args.zenoh_config, endpoint=args.endpoint) as session:
+    with open_session(args.zenoh_config, endpoint=args.endpoint, role="operator") as session:
         app = DashboardApp(session, cfg, robot, operator_token=token, tuning_values=tuning_defaults(cfg.tuning))
         app.start()
         previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}

@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     config = hil_config(args)
     robot = load_robot(config.limits)
     schedule = load_fault_schedule(args.faults) if args.faults else ()
-    with zenoh_session.open_session(args.zenoh_config) as session:
+    with zenoh_session.open_session(args.zenoh_config, role="hil") as session:
         process = HilProcess(
             robot,
             config,

@@ -111,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
         supervisor_config=SupervisorConfig.from_lowlevel(config, auto_resume=args.auto_resume),
         autostart=args.autostart,
     )
-    with zenoh_session.open_session(args.zenoh_config) as session:
+    with zenoh_session.open_session(args.zenoh_config, role="robot") as session:
         try:  # before this process's token and before the backend starts (node.run commissions the drives)
             ensure_robot_id_free(session, args.robot, ("lowlevel",))
         except RobotIdInUseError:

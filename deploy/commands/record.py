@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         raise DeployError(f"--duration must be > 0 s, got {args.duration!r}")
     if args.chunk_kib <= 0 or args.flush_interval <= 0 or args.retry_period <= 0:
         raise DeployError("--chunk-kib, --flush-interval and --retry-period must be > 0")
-    config_path = zenoh_session.resolve_config_path(args.zenoh_config)
+    config_path = zenoh_session.resolve_config_path(args.zenoh_config, role="monitor")
     options = RecorderOptions(
         robot_id=robot,
         sessions_dir=Path(args.sessions_dir),

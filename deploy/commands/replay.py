@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with zenoh_session.open_session(args.zenoh_config, endpoint=args.endpoint) as session:
+        with zenoh_session.open_session(args.zenoh_config, endpoint=args.endpoint, role="replay") as session:
             replayer = Replayer(session, source, options)
             replayer.start()
             try:

@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     robot = load_robot(args.limits)
     config = load_mpc_config(overrides=mpc_overrides)
     settings = load_service_settings(overrides=service_overrides)
-    with zenoh_session.open_session(args.zenoh_config) as session:
+    with zenoh_session.open_session(args.zenoh_config, role="service") as session:
         ensure_robot_id_free(session, args.robot, ("service",))  # before this process's own token
         node = ServiceNode(robot, config, settings, session, robot_id=args.robot)
 

@@ -43,7 +43,7 @@ def endpoint_text(config_file: str | None) -> str:
 
     from deploy.errors import ZenohSessionError
 
-    path = zenoh_session.resolve_config_path(config_file)
+    path = zenoh_session.resolve_config_path(config_file, role="monitor")
     try:
         config = zenoh.Config.from_file(str(path))
     except zenoh.ZError as exc:
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit(f"archer status: --{name} must be within (0, 600] s, got {value}")
     robot_id = topics.validate_robot_id(args.robot)
     endpoint = endpoint_text(args.zenoh_config)
-    with zenoh_session.open_session(args.zenoh_config) as session:
+    with zenoh_session.open_session(args.zenoh_config, role="monitor") as session:
         monitor = StatusMonitor(session, robot_id, endpoint)
         try:
             if not monitor.wait_for_anything(args.discover):

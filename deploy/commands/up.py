@@ -67,7 +67,7 @@ import string
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 from urllib.parse import urlsplit
 
 import msgspec
@@ -77,10 +77,14 @@ from core import config as core_config
 from core.errors import ConfigError
 from core.params import LIMITS_PROFILES
 from core.topics import DEFAULT_DASHBOARD_URL, DEFAULT_ROBOT_ID, ZENOH_CONFIG_ENV, validate_robot_id
+from deploy.acl import COMMAND_ROLES
 from deploy.cli import cpus_argv
 from deploy.errors import DeployError
 from deploy.procman import ProcessManager, ProcessSpec, ReadyProbe, StopPolicy
 from deploy.stack_limits import LIMITS_COMMANDS, check_operator_credential, refuse_own_limits, stack_banner
+
+if TYPE_CHECKING:
+    from deploy.credentials import Credentials
 
 #: Profiles shipped in ``configs/profiles/``.
 PROFILES = ("sim", "hil", "hardware")
@@ -177,7 +181,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--zenoh-config",
         default=None,
         metavar="FILE",
-        help=f"Zenoh config for every process (default: ${ZENOH_CONFIG_ENV} or configs/zenoh/local.json5)",
+        help=f"Zenoh config for every process (default: ${ZENOH_CONFIG_ENV}, else each process its role's "
+        "authenticated config, generated on first use: deploy/credentials.py)",
     )
     p.add_argument("--robot", default=DEFAULT_ROBOT_ID, metavar="ID", help=f"robot id (default: {DEFAULT_ROBOT_ID})")
     p.add_argument(
@@ -215,7 +220,7 @@ def run(args: argparse.Namespace) -> int:
         overrides=tuple(args.overrides),
     )
     check_commands(specs, profile_path.stem)
-    _ensure_robot_id_free(specs, args.robot, args.zenoh_config)  # before any child starts
+    _ensure_robot_id_free(specs, args.robot, args.zenoh_config)  # before any child starts (and after credentials)
     banner = stack_banner(profile.limits, [(spec.name, command) for spec, command in specs])
     url = dashboard_url(next((command for spec, command in specs if spec.name == DASHBOARD), ()))
     children = [_with_dashboard_probe(spec) if spec.name == DASHBOARD else spec for spec, _ in specs]
@@ -250,7 +255,7 @@ def _ensure_robot_id_free(specs: Sequence[tuple[ProcessSpec, tuple[str, ...]]], 
     starting = {command[0] for _, command in specs if command}
     if not starting:
         return
-    with open_session(zenoh) as session:
+    with open_session(zenoh, role=COMMAND_ROLES["up"]) as session:
         ensure_robot_id_free(session, robot, starting, what="archer up")
 
 
@@ -278,11 +283,28 @@ def load_profile(path: Path) -> Profile:
         raise ConfigError(f"{path}: {exc}") from None
 
 
-def resolve_zenoh_config(option: str | None) -> Path:
-    """``--zenoh-config``, else ``$ARCHER_ZENOH_CONFIG``, else ``configs/zenoh/local.json5``; it must exist."""
-    from deploy.zenoh_session import resolve_config_path  # imports zenoh: only when `archer up` runs
+def resolve_zenoh_config(option: str | None) -> Path | Credentials:
+    """``--zenoh-config``, else ``$ARCHER_ZENOH_CONFIG`` (one file for every process; it must exist), else
+    the machine's credentials (generated when missing): each process gets its role's config."""
+    if option or os.environ.get(ZENOH_CONFIG_ENV):
+        from deploy.zenoh_session import resolve_config_path  # imports zenoh: only when `archer up` runs
 
-    return resolve_config_path(option)
+        return resolve_config_path(option)
+    from deploy import credentials  # makes certificates with openssl on first use
+
+    return credentials.ensure()
+
+
+def process_role(name: str, command: Sequence[str]) -> str:
+    """The Zenoh role of process ``name`` running ``archer COMMAND...`` (``()`` for an ``argv`` process: by
+    its name); :class:`DeployError` when neither names a role of :data:`deploy.acl.COMMAND_ROLES`."""
+    role = COMMAND_ROLES.get(command[0] if command else name)
+    if role is None:
+        raise DeployError(
+            f"process {name}: no Zenoh role for {'`archer ' + command[0] + '`' if command else 'this name'} "
+            f"(roles by command: {', '.join(f'{c}={r}' for c, r in COMMAND_ROLES.items())}); pass --zenoh-config"
+        )
+    return role
 
 
 def dashboard_url(command: Sequence[str] = ()) -> str:
@@ -311,7 +333,7 @@ def build_specs(
     profile: Profile,
     *,
     profile_name: str,
-    zenoh_config: Path,
+    zenoh_config: Path | Credentials,
     robot: str,
     sessions_dir: Path,
     autostart: bool,
@@ -320,6 +342,8 @@ def build_specs(
     available_cpus: frozenset[int] | None = None,
 ) -> list[tuple[ProcessSpec, tuple[str, ...]]]:
     """The children to launch, each with its archer command line (``()`` for ``argv`` processes).
+    ``zenoh_config``: one file for every process, or the credentials whose role config each gets
+    (:func:`process_role`).
     ``available_cpus`` (default: the online CPUs) bounds each entry's ``cpus``
     (:func:`placement`)."""
     routed = _route_overrides(profile, overrides)
@@ -327,7 +351,6 @@ def build_specs(
     values = {
         "python": sys.executable,
         "robot": robot,
-        "zenoh_config": str(zenoh_config),
         "sessions_dir": str(sessions_dir),
         "profile": profile_name,
     }
@@ -335,7 +358,13 @@ def build_specs(
     for name, entry in profile.processes.items():
         if not entry.enabled or name in without:
             continue
-        env = {ZENOH_CONFIG_ENV: str(zenoh_config), **entry.env}
+        config = (
+            zenoh_config
+            if isinstance(zenoh_config, Path)
+            else zenoh_config.config(process_role(name, entry.cmd if not entry.argv else ()))
+        )
+        values["zenoh_config"] = str(config)
+        env = {ZENOH_CONFIG_ENV: str(config), **entry.env}
         niced = ("nice", "-n", str(entry.nice)) if entry.nice else ()
         if entry.argv:
             argv = (*niced, *_substitute(name, entry.argv, values))
@@ -354,7 +383,7 @@ def build_specs(
             *_substitute(name, entry.cmd, values),
             *(("--limits", str(profile.limits)) if takes_limits else ()),
             "--zenoh-config",
-            str(zenoh_config),
+            str(config),
             "--robot",
             robot,
             *(arg for kv in sets for arg in ("--set", kv)),

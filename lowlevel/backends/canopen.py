@@ -1140,6 +1140,6 @@ def open_canopen_backend(
         from core import topics
         from deploy.zenoh_session import open_session
 
-        session = open_session(zenoh_config)
+        session = open_session(zenoh_config, role="robot")
         mocap = ZenohMocapSource(session, robot_id or topics.DEFAULT_ROBOT_ID, owns_session=True)
     return CanopenBackend(robot, config=cfg, mocap=mocap, lockstep=lockstep, allow_sim_limits=allow_sim_limits)

@@ -1,0 +1,147 @@
+"""The authenticated default mesh against hostile peers, on a real ``archer up --profile sim``.
+
+The stack runs without ``--zenoh-config``: every process gets its role's generated config
+(deploy/credentials.py, a private port in a temporary credentials directory). A peer without
+credentials, a peer with the monitor's credentials and a rogue complete queryable on
+``cmd/estop`` try to change what the robot does; the lowlevel's own status says they did not.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from core import messages, topics
+from deploy import credentials
+from deploy.zenoh_session import free_loopback_port, loopback_config, open_session
+
+ROOT = Path(__file__).resolve().parent.parent
+ROBOT = "archer"
+
+
+def test_credentials_are_generated_once_and_private(tmp_path: Path) -> None:
+    made = credentials.ensure(tmp_path / "creds", port=free_loopback_port())
+    assert stat.S_IMODE(made.directory.stat().st_mode) == 0o700
+    files = sorted(made.directory.iterdir())
+    assert {p.name for p in files} >= {"ca.pem", "users.txt", "robot.key", "operator.json5", ".lock"}
+    assert not any(p.name.startswith("ca.key") or p.is_dir() for p in files)  # nobody can mint an identity
+    assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in files)
+    before = {p.name: p.read_bytes() for p in files}
+    again = credentials.ensure(tmp_path / "creds")
+    assert {p.name: p.read_bytes() for p in again.directory.iterdir()} == before
+    table = json.loads(again.config("operator").read_text())
+    assert table["access_control"]["enabled"] is True and table["access_control"]["policies"]
+    (tmp_path / "creds" / "users.txt").chmod(0o644)
+    with pytest.raises(credentials.DeployError, match="chmod"):
+        credentials.ensure(tmp_path / "creds")
+
+
+def _wait(condition: Callable[[], bool], what: str, timeout: float, proc: subprocess.Popen[str], log: Path) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return
+        if proc.poll() is not None:
+            pytest.fail(f"archer up exited waiting for {what}:\n{log.read_text()[-3000:]}")
+        time.sleep(0.05)
+    pytest.fail(f"timed out waiting for {what}:\n{log.read_text()[-3000:]}")
+
+
+@pytest.fixture
+def stack(tmp_path: Path) -> Iterator[tuple[credentials.Credentials, dict[str, str], Callable[..., None]]]:
+    port = free_loopback_port()
+    creds = credentials.ensure(tmp_path / "creds", port=port)
+    env = {k: v for k, v in os.environ.items() if k != topics.ZENOH_CONFIG_ENV}
+    env |= {credentials.CREDENTIALS_ENV: str(creds.directory), "PYTHONUNBUFFERED": "1"}
+    log = tmp_path / "up.log"
+    cmd = [sys.executable, "-m", "deploy.cli", "up", "--profile", "sim", "--duration", "120", "--no-dashboard",
+           "--sessions-dir", str(tmp_path / "sessions")]  # fmt: skip
+    with log.open("w") as out:
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, text=True)
+    try:
+        yield creds, env, lambda cond, what, timeout=60.0: _wait(cond, what, timeout, proc, log)
+    finally:
+        proc.send_signal(2)
+        try:
+            proc.wait(timeout=40)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+def test_hostile_peers_change_nothing_the_robot_does(
+    stack: tuple[credentials.Credentials, dict[str, str], Callable[..., None]], tmp_path: Path
+) -> None:
+    creds, env, wait = stack
+    lock = threading.Lock()
+    statuses: list[messages.LowlevelStatus] = []
+
+    def on_status(sample: zenoh.Sample) -> None:
+        with lock:
+            statuses.append(messages.decode(sample.payload.to_bytes(), messages.LowlevelStatus))
+
+    def latest() -> messages.LowlevelStatus | None:
+        with lock:
+            return statuses[-1] if statuses else None
+
+    with open_session(creds.config("monitor")) as monitor:
+        monitor.declare_subscriber(topics.key(ROBOT, "lowlevel_status"), on_status)
+        wait(lambda: (s := latest()) is not None and s.state == "RUNNING", "the robot RUNNING", 90.0)
+        endpoint = json.loads(creds.config("monitor").read_text())["listen"]["endpoints"][0]
+        port = endpoint.rsplit(":", 1)[1]
+
+        # No credentials: plain TCP and TLS without a certificate open no link to any archer process.
+        for anon_endpoint in (f"tcp/127.0.0.1:{port}", endpoint):
+            try:
+                anon = zenoh.open(loopback_config([], [anon_endpoint]) if anon_endpoint.startswith("tcp") else
+                                  zenoh.Config.from_json5(json.dumps({"mode": "peer", "connect": {"endpoints": [anon_endpoint]},
+                                  "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}})))  # fmt: skip
+            except zenoh.ZError:
+                continue
+            with anon:
+                time.sleep(1.0)
+                assert list(anon.info.peers_zid()) == []
+                anon.put(topics.key(ROBOT, "setpoint"), b'{"position": [5.0, 5.0, 0.5]}')
+                anon.put(topics.estop_key(ROBOT), b"{}")
+                token = anon.liveliness().declare_token(topics.alive_key(ROBOT, "service"))
+                token.undeclare()
+                assert list(anon.get(topics.cmd_key(ROBOT, "disarm"), timeout=1.0)) == []
+
+        # The monitor role (valid credentials) cannot command: its disarm reaches nobody, its setpoint is dropped.
+        assert list(monitor.get(topics.cmd_key(ROBOT, "disarm"), timeout=1.0)) == []
+        monitor.put(topics.key(ROBOT, "setpoint"), messages.encode(messages.Setpoint(position=(0.2, 0.0))))
+        token = monitor.liveliness().declare_token(topics.alive_key(ROBOT, "service"))
+        token.undeclare()
+        time.sleep(1.5)
+        now = latest()
+        assert now is not None and now.state == "RUNNING", now
+        assert now.decode_errors == 0  # nothing hostile reached the lowlevel, not even as a bad payload
+
+        # A rogue complete queryable with valid (monitor) credentials: the operator's E-STOP never reaches it.
+        hits: list[str] = []
+
+        def rogue(query: zenoh.Query) -> None:
+            hits.append(str(query.key_expr))
+            query.reply(query.key_expr, messages.encode(messages.CommandReply(ok=True, state="ESTOP-SWALLOWED")))
+
+        with open_session(creds.config("monitor")) as rogue_session:
+            rogue_session.declare_queryable(topics.cmd_keyexpr(ROBOT), rogue, complete=True)
+            time.sleep(1.0)
+            done = subprocess.run(
+                [sys.executable, "-m", "deploy.cli", "estop", "--robot", ROBOT], cwd=ROOT, env=env,
+                capture_output=True, text=True, timeout=60,
+            )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        assert "estop: ok (state FAULT)" in done.stdout
+        assert hits == []
+        wait(lambda: (s := latest()) is not None and s.state == "FAULT", "the robot stopped", 10.0)
