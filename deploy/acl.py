@@ -126,7 +126,9 @@ def access_control(roles: Iterable[str] = tuple(ROLES), *, usernames: bool = Fal
         role = ROLES[name]
         own: list[str] = []
 
-        def rule(suffix: str, flow: str, messages: Sequence[str], keys: Sequence[str], name: str = name) -> None:
+        def rule(
+            suffix: str, flow: str, messages: Sequence[str], keys: Sequence[str], name: str = name, own: list[str] = own
+        ) -> None:
             if keys:
                 rule_id = f"{name}-{suffix}"
                 rules.append(

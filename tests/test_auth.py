@@ -23,10 +23,11 @@ import zenoh
 
 from core import messages, topics
 from deploy import credentials
-from deploy.zenoh_session import free_loopback_port, loopback_config, open_session
+from deploy.zenoh_session import free_loopback_port, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 ROBOT = "archer"
+NO_SCOUTING = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
 
 
 def test_credentials_are_generated_once_and_private(tmp_path: Path) -> None:
@@ -102,10 +103,9 @@ def test_hostile_peers_change_nothing_the_robot_does(
 
         # No credentials: plain TCP and TLS without a certificate open no link to any archer process.
         for anon_endpoint in (f"tcp/127.0.0.1:{port}", endpoint):
+            bare = {"mode": "peer", "connect": {"endpoints": [anon_endpoint]}, "scouting": NO_SCOUTING}
             try:
-                anon = zenoh.open(loopback_config([], [anon_endpoint]) if anon_endpoint.startswith("tcp") else
-                                  zenoh.Config.from_json5(json.dumps({"mode": "peer", "connect": {"endpoints": [anon_endpoint]},
-                                  "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}})))  # fmt: skip
+                anon = zenoh.open(zenoh.Config.from_json5(json.dumps(bare)))
             except zenoh.ZError:
                 continue
             with anon:

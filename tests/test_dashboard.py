@@ -406,7 +406,7 @@ def test_viewer_cannot_publish_setpoints_or_arm(
         armed = app.send_command(operator, "arm")
         assert armed.ok and armed.reply is not None and armed.reply.state == "ARMED"
         assert len(arm.requests) == 1
-        assert arm.requests[0].operator == "tester" and arm.requests[0].token == TOKEN
+        assert arm.requests[0].operator == "tester" and arm.requests[0].token == ""  # never on the wire
     finally:
         arm.close()
         sub.close()

@@ -174,7 +174,7 @@ def test_operator_click_on_the_floor_sends_a_setpoint(page: Any, stack: dict[str
     page.get_by_text(f"setpoint #{sp.seq} sent").first.wait_for()
     click(page, page.get_by_role("button", name="arm", exact=True))
     assert stack["arm"].got.wait(WAIT_MS / 1000)
-    assert stack["arm"].requests[0].token == TOKEN
+    assert stack["arm"].requests[0].token == ""  # the operator token never travels in payloads
     page.get_by_text("arm: ok (state ARMED)").first.wait_for()
 
 
