@@ -31,6 +31,7 @@ COMMAND_MODULES = (
     "replay",
     "sim",
     "status",
+    "estop",
     "docs",
 )
 
