@@ -50,7 +50,8 @@ from deploy.mcap_can import default_can_output as default_can_output
 from deploy.mcap_can import export_can as export_can
 from deploy.mcap_stream import Scan, stream_messages
 from deploy.private_files import create_private
-from deploy.recorder import DEFAULT_CHUNK_BYTES, SESSION_END_METADATA, SESSION_METADATA, SupervisorTracker
+from deploy.recorder import DEFAULT_CHUNK_BYTES, SESSION_END_METADATA, SESSION_METADATA
+from deploy.recorder_channels import SupervisorTracker
 from lowlevel.supervisor import fault_key
 
 #: A gap is a silence longer than this many nominal periods of a topic.

@@ -62,8 +62,9 @@ from core.messages import LowlevelStatus, MpcStats, Setpoint, decode
 from core.topics import topic_for_key
 from core.trajectory import reference_positions
 from deploy.errors import McapToolError
-from deploy.mcap_tools import Scan, stream_messages
-from deploy.recorder import SESSION_METADATA, SupervisorTracker
+from deploy.mcap_stream import Scan, stream_messages
+from deploy.recorder import SESSION_METADATA
+from deploy.recorder_channels import SupervisorTracker
 from deploy.session_series import SessionSeries, load_session_series
 
 FloatArray = npt.NDArray[np.float64]

@@ -55,7 +55,7 @@ from core.params import LIMITS_PROFILES, Robot, load_robot, robot_from_table
 from core.topics import topic_for_key
 from core.trajectory import reference_positions, reference_quats_wxyz
 from deploy.errors import McapToolError
-from deploy.mcap_tools import Scan, stream_messages
+from deploy.mcap_stream import Scan, stream_messages
 from deploy.recorder import SESSION_METADATA
 from sim.metrics import PlanTrace, RunSeries
 

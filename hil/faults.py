@@ -35,9 +35,9 @@ kind                plant effect                                          superv
 ``imu_dropout``     no VN-100 packet for ``duration``                     > 20 ms: FAULT ``imu_lost``; else tolerated
 ``imu_garbage``     ``code`` random bytes (default 64) before the next    tolerated (the parser resynchronises)
                     packet
-``mocap_dropout``   each mocap sample dropped with ``probability`` (1:     p = 1 > 250 ms: FAULT ``mocap_lost`` (also when
-                    none) for ``duration``: the ``mocap`` topic and the   no sample came since arming; disarmed, a mocap
-                    NatNet frames                                         not yet up is a warning); > 100 ms
+``mocap_dropout``   each mocap sample dropped with ``probability`` (1:    p = 1 > 250 ms: FAULT ``mocap_lost`` (also
+                    none) for ``duration``: the ``mocap`` topic and the   when no sample came since arming; disarmed, a
+                    NatNet frames                                         mocap not yet up is a warning); > 100 ms
                                                                           (``mocap_timeout``) while RUNNING: SAFE first
                                                                           ("position invalid"); shorter: tolerated
                                                                           (position extrapolated); p = 0.2: tolerated

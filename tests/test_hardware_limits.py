@@ -37,7 +37,8 @@ from lowlevel.errors import LowlevelError
 
 DEADLINE = 10.0
 REPO = Path(__file__).resolve().parent.parent
-RELAXED = {"consumer_timeout_ms": 500, "drive_heartbeat_timeout_ms": 1000, "enable_timeout": 5.0}  # the configs' upper bounds
+#: The drives' timeouts at the configs' upper bounds (a loaded machine).
+RELAXED = {"consumer_timeout_ms": 500, "drive_heartbeat_timeout_ms": 1000, "enable_timeout": 5.0}
 #: 0x6072 of the hardware limits: 1.5 N·m of a wheel's 996 mN·m rated torque; the foot's 6 N·m of 6000 mN·m.
 HARDWARE_MAX_TORQUE = {1: 1506, 2: 1506, 3: 1506, 4: 1000}
 #: The first 4 bytes of an expedited 2-byte SDO download to 0x6072:00.
