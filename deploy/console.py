@@ -114,9 +114,10 @@ def watching(
 
 
 @contextmanager
-def watching_stack(zenoh_config: str | None, robot_id: str, say: Callable[[str], None]) -> Iterator[None]:
-    """:func:`watching` on a session of its own (the stack's Zenoh config), for ``archer up``."""
+def watching_stack(zenoh_config: str | None, robot_id: str, say: Callable[[str], None], *, role: str) -> Iterator[None]:
+    """:func:`watching` on a session of its own (the stack's Zenoh config, else ``role``'s credentials),
+    for ``archer up``."""
     from deploy.zenoh_session import open_session
 
-    with open_session(zenoh_config) as session, watching(session, robot_id, say):
+    with open_session(zenoh_config, role=role) as session, watching(session, robot_id, say):
         yield

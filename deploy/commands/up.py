@@ -242,7 +242,9 @@ def run(args: argparse.Namespace) -> int:
             manager.say(idle.describe())
         from deploy.console import watching_stack  # Zenoh: imported when the stack runs
 
-        with watching_stack(args.zenoh_config, args.robot, manager.say):  # state changes, health lines
+        with watching_stack(
+            args.zenoh_config, args.robot, manager.say, role=COMMAND_ROLES["up"]
+        ):  # state changes, health lines
             summary = manager.run(duration=args.duration)
     print(summary.format(), flush=True)
     manager.say(summary.reason)
