@@ -417,7 +417,8 @@ class MpcStats(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
     ``qp_failures`` cumulative failed QPs; ``flagged`` the published plan is a
     shifted previous one; ``state_seq`` the state's ``seq``; ``state_age_ms``
     age of that state when the plan was published, ms; ``setpoint_status`` the
-    service's word on the last setpoint ("accepted hold at (x, y)" or "refused: why").
+    service's word on the last setpoint ("accepted hold at (x, y)" or "refused: why");
+    ``setpoint_seq`` the ``seq`` of the setpoint that word is about (0: none, or unreadable).
     """
 
     solve_ms: NonNeg
@@ -433,6 +434,7 @@ class MpcStats(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
     state_seq: NonNegInt = 0
     state_age_ms: float = 0.0
     setpoint_status: Text = ""
+    setpoint_seq: NonNegInt = 0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -448,6 +450,7 @@ class MpcStats(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
         _int_range("$.qp_failures", self.qp_failures, 0)
         _int_range("$.state_seq", self.state_seq, 0)
         _finite("$.state_age_ms", self.state_age_ms)
+        _int_range("$.setpoint_seq", self.setpoint_seq, 0, COUNTER_MAX)
 
 
 class Fault(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True):

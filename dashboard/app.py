@@ -8,12 +8,18 @@ other processes, nor hog the CPU they share):
   once per frame; a decode-and-store callback for the slow ones);
 - one render thread wakes at ``rates.scene_hz`` (30 Hz): poses of the robot
   and its ghost from the latest ``state`` / ``truth`` (a few quaternion
-  products, :mod:`dashboard.kinematics`), the plan line when a new plan came,
-  one sample into the plot windows; every ``scene_hz / plots_hz`` frames
-  (10 Hz) the plots, the reference path and the text panels. Work per frame
-  is bounded whatever the input rates;
+  products, :mod:`dashboard.kinematics`), each client's follow camera, the plan
+  line when a new plan came, one sample into the plot windows; every
+  ``scene_hz / plots_hz`` frames (10 Hz) the plots, the reference path and the
+  text panels. Work per frame is bounded whatever the input rates;
 - Viser's own threads serve the browsers; GUI callbacks (buttons, clicks)
   publish setpoints and send commands.
+
+The parts: :mod:`dashboard.controls` (each browser's operator controls),
+:mod:`dashboard.fields` (validated inputs, the workspace box), :mod:`dashboard.decisions`
+(the service's verdicts), :mod:`dashboard.plots` (the plots), :mod:`dashboard.panels`
+(the text panels), :mod:`dashboard.views` (camera, token field, workspace drawing); this
+module wires them to Zenoh and renders.
 
 Who may do what: every browser starts as a read-only viewer. The operator
 controls (arm, disarm, reset, setpoints, presets, tuning) live in per-client
@@ -23,13 +29,18 @@ GUI elements, disabled until that client enters the operator token; the
 control to one client at a time, released on disconnect. E-STOP is for
 everyone.
 
-Setpoints and the service's answer: a setpoint is ``put`` on ``setpoint``
-(congestion BLOCK) and shown as "sent #seq"; the wire has no per-setpoint
-acknowledgement, so the panel shows the service's own view next to it: the
-latest ``mpc/stats`` status and its age. The reference drawn (and plotted) is
-the latest setpoint seen on the wire, from any client: what the service
-follows. Trajectories carry ``t0`` = the robot time of the newest state the
-dashboard has, so the service and the lowlevel start them at the same time.
+Setpoints and the service's answer: a setpoint is first checked here with the
+service's own rules that do not need the service (the workspace box of
+``configs/service.toml``, :func:`core.feasibility.trajectory_refusal`): one that
+fails is refused before sending, with the reason. Otherwise it is ``put`` on
+``setpoint`` (congestion BLOCK) and shown as "sent, waiting for the service" until
+the service's verdict on that ``seq`` arrives on ``mpc/stats``
+(``setpoint_status`` / ``setpoint_seq``, :mod:`dashboard.decisions`): accepted, or
+refused with the service's reason; no verdict within ``rates.verdict_timeout_s``
+says the service did not answer. The reference drawn (and plotted) is the
+setpoint the service last accepted, from any client: what it follows.
+Trajectories carry ``t0`` = the robot time of the newest state the dashboard
+has, so the service and the lowlevel start them at the same time.
 
 Flips: the "Flip" button (operator only) sends a flip setpoint at the target
 (axis, "flip at" s from now and the boost "flip height" m from the Trajectory
@@ -38,6 +49,8 @@ at a lift-off, not at a clock time (:class:`core.trajectory.FlipTimer`), so the
 attitude plot's reference runs its own timer on the states it plots: the turn
 shows where the robot's lift-off was (to the plot's sampling, ``scene_hz``), and
 the status panel shows the flip's phase (waiting, prepare, boost, turn, done).
+With ``confirm_motion`` (set by the hardware profile) Flip and trajectories ask
+for a confirmation first.
 
 Replays (``archer replay``, :mod:`deploy.replay`): when ``replay/status``
 messages arrive, a "REPLAY of <file>" badge appears under E-STOP (so nobody
@@ -63,20 +76,19 @@ import math
 import os
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import msgspec
 import numpy as np
 import viser
-import viser.uplot as uplot
 import zenoh
 
 from core import topics
 from core.errors import WireError
+from core.feasibility import trajectory_refusal
 from core.messages import (
-    TRAJECTORY_HEIGHT_MAX_M,
     CommandReply,
     CommandRequest,
     LowlevelStatus,
@@ -91,12 +103,14 @@ from core.messages import (
     encode,
 )
 from core.params import Robot
-from core.so3 import quat_to_rpy_wxyz
 from core.trajectory import FlipTimer, reference_positions, reference_quats_wxyz
+from dashboard import panels
 from dashboard.config import DashboardConfig, TuningBound
+from dashboard.controls import VIEWER_MESSAGE, ClientControls, build_controls, feedback_text, verdict_feedback
+from dashboard.decisions import Decisions, describe, first_seq
 from dashboard.errors import DashboardError
+from dashboard.fields import Workspace, operator_fields
 from dashboard.gate import OperatorGate, Unlock
-from dashboard.history import Window
 from dashboard.kinematics import (
     LinkPoses,
     RobotGeometry,
@@ -105,11 +119,16 @@ from dashboard.kinematics import (
     ray_ground_point,
     touchdown_indices,
 )
+from dashboard.panels import STALE_AFTER_S, replay_badge, wire
+from dashboard.plots import Attitude, Plots
 from dashboard.scene import GHOST_COLOR, GHOST_ROOT, ROBOT_ROOT, PlanVisual, ReferenceVisual, RobotVisual, add_floor
 from dashboard.server import start_viser
 from dashboard.telemetry import Telemetry
+from dashboard.views import add_workspace
 
 log = logging.getLogger(__name__)
+
+__all__ = ["STALE_AFTER_S", "ActionResult", "DashboardApp", "replay_badge", "setpoint_from_click"]
 
 #: Verbs only the operator may send (E-STOP is for everyone).
 OPERATOR_VERBS = ("arm", "disarm", "reset", "set_params", "inject_fault")
@@ -121,13 +140,10 @@ REPLAY_SPEEDS = ("0.25", "0.5", "1", "2", "4", "8", "16")
 REPLAY_STEP_S = 0.01
 #: After a client moves the replay slider, s during which the status does not move it.
 SCRUB_HOLD_S = 1.0
-#: Telemetry older than this is shown as stale, s.
-STALE_AFTER_S = 1.0
 #: Samples in the reference path drawn on the floor.
 REFERENCE_SAMPLES = 200
 #: How often the CPU share is re-measured, s.
 CPU_MEASURE_PERIOD_S = 2.0
-PRESET_KINDS = ("hold", "square", "lissajous", "flip")
 #: Defaults of the flip controls: armed this long (s) after it is sent, this much boost (m) on the hop before
 #: the turn (``Trajectory.height``; without it the turn does not fit in one flight, docs/decisions.md).
 FLIP_AT_S = 1.0
@@ -135,7 +151,6 @@ FLIP_HEIGHT_M = 0.3
 #: Where a new browser's camera starts (world m): behind-right of the origin, looking at hop height.
 CAMERA_POSITION = (1.3, -1.6, 1.0)
 CAMERA_LOOK_AT = (0.0, 0.0, 0.3)
-VIEWER_MESSAGE = "viewer: enter the operator token to unlock the controls"
 
 
 @dataclass(frozen=True)
@@ -172,30 +187,12 @@ def process_cpu_seconds() -> float:
     return t.user + t.system
 
 
-@dataclass
-class _ClientControls:
-    """One browser's own GUI elements (operator controls are disabled until it unlocks)."""
-
-    name: viser.GuiTextHandle
-    token: viser.GuiTextHandle
-    feedback: viser.GuiMarkdownHandle
-    gated: list[Any] = field(default_factory=list)
-    target_x: Any = None
-    target_y: Any = None
-    preset: Any = None
-    size: Any = None
-    period: Any = None
-    axis: Any = None
-    at: Any = None
-    height: Any = None
-    tuning: dict[str, Any] = field(default_factory=dict)
-
-
 class DashboardApp:
     """The dashboard on a Zenoh ``session``: :meth:`start` serves it, :meth:`stop` ends it.
 
     ``operator_token`` None means nobody can operate. ``tuning_values`` are the
     sliders' initial values (by weight name, see ``configs/dashboard.toml``).
+    ``workspace`` the setpoint box (default: ``configs/service.toml``'s, what the service enforces).
     """
 
     def __init__(
@@ -206,6 +203,7 @@ class DashboardApp:
         *,
         operator_token: str | None,
         tuning_values: Mapping[str, float] | None = None,
+        workspace: Workspace | None = None,
     ) -> None:
         self.cfg = cfg
         self.robot_id = cfg.robot_id
@@ -214,36 +212,39 @@ class DashboardApp:
         self.gate = OperatorGate(operator_token)
         self._token = operator_token or ""
         self.telemetry = Telemetry(cfg.robot_id)
-        self._tuning_bounds: dict[str, TuningBound] = dict(cfg.tuning)
+        self.workspace = workspace if workspace is not None else Workspace.from_service_settings()
+        self.field_specs = operator_fields(self.workspace)
+        self.confirm_motion = cfg.confirms_motion
+        self.tuning_bounds: dict[str, TuningBound] = dict(cfg.tuning)
         initial = dict(tuning_values or {})
-        self._tuning_values = {n: b.clamp(initial.get(n, b.min)) for n, b in self._tuning_bounds.items()}
+        self._tuning_values = {n: b.clamp(initial.get(n, b.min)) for n, b in self.tuning_bounds.items()}
         self._server: viser.ViserServer | None = None
         self._publisher: Any = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
-        self._setpoint_seq = 0
-        self._sent: tuple[Setpoint, float] | None = None
+        self._setpoint_seq = first_seq() - 1
+        self.decisions = Decisions(cfg.rates.verdict_timeout_s)
         self._last_command = "none yet"
-        self._clients: dict[int, _ClientControls] = {}
+        self._clients: dict[int, ClientControls] = {}
         self._frames = 0
         self._cpu_share = 0.0
         self._cpu_mark = (time.monotonic(), process_cpu_seconds())
+        self._followed_at = time.monotonic()
         self.last_poses: LinkPoses | None = None
         self._replay_shown = False
         self._scrubbed_at = -math.inf
         self._seen: dict[str, object] = {}
         self._flip: tuple[Setpoint, FlipTimer] | None = None  # the plotted flip's timer, for its setpoint
+        self._attitude = Attitude()
+        self._attitude_ref = Attitude()
         capacity = math.ceil(cfg.rates.window_s * cfg.rates.scene_hz) + 8
-        window = cfg.rates.window_s
-        self.windows = {
-            "position": Window(6, capacity, window),
-            "attitude": Window(6, capacity, window),
-            "wheel_speeds": Window(5, capacity, window),
-            "wheel_torques": Window(5, capacity, window),
-            "mpc": Window(1, capacity, window),
-            "loop": Window(3, capacity, window),
-        }
+        self.plots = Plots(self.geometry, capacity, cfg.rates.window_s)
+        self.windows = self.plots.windows
+
+    def tuning_value(self, name: str) -> float:
+        """The initial value of tuning slider ``name``."""
+        return self._tuning_values[name]
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -311,6 +312,7 @@ class DashboardApp:
         server.initial_camera.look_at = CAMERA_LOOK_AT
         scene = server.scene
         add_floor(scene)
+        add_workspace(scene, self.workspace)
         self.robot_visual = RobotVisual(scene, self.geometry, ROBOT_ROOT, visible=False)  # shown at the first state
         self.ghost_visual = RobotVisual(
             scene, self.geometry, GHOST_ROOT, opacity=0.25, color=GHOST_COLOR, visible=False
@@ -339,7 +341,8 @@ class DashboardApp:
         health_tab = tabs.add_tab("Health", viser.Icon.HEART_RATE_MONITOR)
         with self.operator_tab:
             self.control_md = gui.add_markdown(self._control_text(), order=0.0)
-        self._build_plots(gui)
+        self.plots_panel = self.plots.build(gui)
+        self.mpc_md = self.plots.notes["Timing"]
         with health_tab:
             self.alive_md = gui.add_markdown("**Processes**: none seen yet")
             self.supervisor_md = gui.add_markdown("**Supervisor**: no lowlevel status yet")
@@ -350,145 +353,12 @@ class DashboardApp:
         server.on_client_connect(self._on_client_connect)
         server.on_client_disconnect(self._on_client_disconnect)
 
-    def _build_plots(self, gui: viser.GuiApi) -> None:
-        """The tracking plots, in their own panel docked left (three tabs of two plots)."""
-        lim_tau = self.geometry.wheel_torque_max
-        lim_w = self.geometry.wheel_speed_max
-        red, green, blue, grey = "#d62728", "#2ca02c", "#1f77b4", "#888888"
-
-        def plot(title: str, labels: tuple[tuple[str, str, bool], ...]) -> viser.GuiUplotHandle:
-            series: list[uplot.Series] = [{"label": "t (s)"}]
-            for label, stroke, dashed in labels:
-                s: uplot.Series = {"label": label, "stroke": stroke, "width": 1.5}
-                if dashed:
-                    s["dash"] = (6.0, 4.0)
-                series.append(s)
-            empty = tuple(np.zeros(0) for _ in range(len(labels) + 1))
-            return gui.add_uplot(empty, tuple(series), title=title, scales={"x": {"time": False}}, aspect=1.6)
-
-        def actual_vs_ref(names: tuple[str, str, str], ref: tuple[str, str, str]) -> tuple[tuple[str, str, bool], ...]:
-            return tuple(
-                item
-                for name, r, color in zip(names, ref, (red, green, blue), strict=True)
-                for item in ((name, color, False), (r, color, True))
-            )
-
-        limits = (("+max", grey, True), ("−max", grey, True))
-        self.plots_panel = gui.add_panel()
-        self.plots = {}
-        with self.plots_panel.add_tab("Tracking", viser.Icon.CHART_LINE):
-            self.plots["position"] = plot(
-                "position (m): actual, reference dashed (= actual when none)",
-                actual_vs_ref(("x", "y", "z"), ("x ref", "y ref", "z plan")),
-            )
-            self.plots["attitude"] = plot(
-                "roll / pitch / yaw (deg)",
-                actual_vs_ref(("roll", "pitch", "yaw"), ("roll ref", "pitch ref", "yaw ref")),
-            )
-        with self.plots_panel.add_tab("Wheels", viser.Icon.STEERING_WHEEL):
-            self.plots["wheel_torques"] = plot(
-                f"wheel torques (N·m), limit ±{lim_tau:g}",
-                (("τ1", red, False), ("τ2", green, False), ("τ3", blue, False), *limits),
-            )
-            self.plots["wheel_speeds"] = plot(
-                f"wheel speeds (rad/s), limit ±{lim_w:g}",
-                (("ω1", red, False), ("ω2", green, False), ("ω3", blue, False), *limits),
-            )
-        with self.plots_panel.add_tab("Timing", viser.Icon.CLOCK):
-            self.mpc_md = gui.add_markdown("**QP**: —")
-            self.plots["mpc"] = plot("MPC solve time (ms)", (("solve", blue, False),))
-            self.plots["loop"] = plot(
-                "lowlevel loop period (ms)", (("p50", green, False), ("p99", red, False), ("max", grey, True))
-            )
-        self.plots_panel.dock_left()
-        self.plots_panel.set_width(430)
-
     def _on_client_connect(self, client: viser.ClientHandle) -> None:
-        cid = client.client_id
         client.camera.position = CAMERA_POSITION
         client.camera.look_at = CAMERA_LOOK_AT
-        g = client.gui
-        with self.operator_tab:
-            name = g.add_text("Your name", f"operator {cid}", order=1.0)
-            token = g.add_text("Operator token", "", order=2.0, hint="unlocks the operator controls")
-            # Enabled last: viser drops a click on a button whose callback is not registered yet.
-            unlock = g.add_button("Take control", icon=viser.Icon.LOCK_OPEN, order=3.0, disabled=True)
-            release = g.add_button("Release control", icon=viser.Icon.LOCK, order=4.0, disabled=True)
-            feedback = g.add_markdown(VIEWER_MESSAGE, order=5.0)
-            controls = _ClientControls(name=name, token=token, feedback=feedback)
-            controls.gated.append(release)
-            # Separate buttons, not a button group: Viser 1.1's client ignores a group's later `disabled` updates.
-            verbs = {
-                verb: g.add_button(verb, icon=icon, order=6.0 + 0.1 * i, disabled=True)
-                for i, (verb, icon) in enumerate(
-                    (("arm", viser.Icon.POWER), ("disarm", viser.Icon.PLAYER_PAUSE), ("reset", viser.Icon.REFRESH))
-                )
-            }
-            controls.gated += list(verbs.values())
-            with g.add_folder("Target", order=7.0):
-                controls.target_x = g.add_number("x (m)", 0.0, step=0.05, disabled=True)
-                controls.target_y = g.add_number("y (m)", 0.0, step=0.05, disabled=True)
-                send_target = g.add_button("Send target", disabled=True)
-                g.add_markdown("or click on the floor")
-            with g.add_folder("Trajectory", order=8.0):
-                controls.preset = g.add_dropdown("kind", PRESET_KINDS, initial_value="square", disabled=True)
-                controls.size = g.add_number("size (m)", 0.5, min=0.05, max=10.0, step=0.05, disabled=True)
-                controls.period = g.add_number("period (s)", 20.0, min=0.5, max=600.0, step=0.5, disabled=True)
-                controls.axis = g.add_dropdown("flip axis", ("pitch", "roll"), initial_value="pitch", disabled=True)
-                controls.at = g.add_number("flip at (s)", FLIP_AT_S, min=0.0, max=600.0, step=0.1, disabled=True)
-                controls.height = g.add_number(
-                    "flip height (m)", FLIP_HEIGHT_M, min=0.0, max=TRAJECTORY_HEIGHT_MAX_M, step=0.05, disabled=True
-                )
-                send_traj = g.add_button("Send trajectory", disabled=True)
-                send_flip = g.add_button("Flip", icon=viser.Icon.ROTATE_360, disabled=True)
-            with g.add_folder("MPC tuning", order=9.0, expand_by_default=False):
-                for wname, bound in self._tuning_bounds.items():
-                    controls.tuning[wname] = g.add_slider(
-                        wname, bound.min, bound.max, bound.step, self._tuning_values[wname], disabled=True
-                    )
-                apply = g.add_button("Apply tuning", disabled=True)
-        controls.gated += [controls.target_x, controls.target_y, send_target, controls.preset, controls.size]
-        controls.gated += [controls.period, controls.axis, controls.at, controls.height, send_traj, send_flip, apply]
-        controls.gated += list(controls.tuning.values())
+        controls = build_controls(self, client, self.field_specs)
         with self._lock:
-            self._clients[cid] = controls
-
-        unlock.on_click(lambda _: self._on_unlock(client, controls, unlock))
-        release.on_click(lambda _: self._on_release(client, controls, unlock))
-        for verb, button in verbs.items():
-            button.on_click(self._command_button(cid, controls, verb))
-        send_target.on_click(
-            lambda _: self._feedback(
-                controls, self.send_setpoint(cid, (float(controls.target_x.value), float(controls.target_y.value)))
-            )
-        )
-        send_traj.on_click(lambda _: self._feedback(controls, self._send_preset(cid, controls)))
-        send_flip.on_click(
-            lambda _: self._feedback(
-                controls,
-                self.send_flip(
-                    cid,
-                    (float(controls.target_x.value), float(controls.target_y.value)),
-                    axis=str(controls.axis.value),
-                    at=float(controls.at.value),
-                    height=float(controls.height.value),
-                ),
-            )
-        )
-        apply.on_click(
-            lambda _: self._feedback(
-                controls, self.send_tuning(cid, {n: float(h.value) for n, h in controls.tuning.items()})
-            )
-        )
-        unlock.disabled = False
-
-    def _command_button(
-        self, cid: int, controls: _ClientControls, verb: str
-    ) -> Callable[[viser.GuiEvent[viser.GuiButtonHandle]], None]:
-        def on_click(_: viser.GuiEvent[viser.GuiButtonHandle]) -> None:
-            self._feedback(controls, self.send_command(cid, verb))
-
-        return on_click
+            self._clients[client.client_id] = controls
 
     def _on_client_disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
@@ -497,48 +367,53 @@ class DashboardApp:
             log.info("operator %s disconnected: control released", client.client_id)
         self._refresh_control_text()
 
-    def _on_unlock(self, client: viser.ClientHandle, controls: _ClientControls, unlock: viser.GuiButtonHandle) -> None:
+    def on_unlock(self, client: viser.ClientHandle, controls: ClientControls, unlock: viser.GuiButtonHandle) -> None:
+        """The client's "Take control": its token checked, its controls enabled when granted."""
         outcome = self.unlock(client.client_id, str(controls.token.value), str(controls.name.value))
         controls.token.value = ""  # type: ignore[misc]  # viser types GuiTextHandle.value read-only; it has a setter
         if outcome in (Unlock.GRANTED, Unlock.ALREADY_HELD):
-            for handle in controls.gated:
-                handle.disabled = False
+            controls.set_enabled(True)
             unlock.disabled = True
             controls.feedback.content = f"**operator**: you hold control ({outcome.value})"
         else:
             controls.feedback.content = f"**refused**: {outcome.value}"
 
-    def _on_release(self, client: viser.ClientHandle, controls: _ClientControls, unlock: viser.GuiButtonHandle) -> None:
+    def on_release(self, client: viser.ClientHandle, controls: ClientControls, unlock: viser.GuiButtonHandle) -> None:
         self.release(client.client_id)
-        self._lock_controls(controls)
         unlock.disabled = False
 
     @staticmethod
-    def _lock_controls(controls: _ClientControls) -> None:
-        for handle in controls.gated:
-            handle.disabled = True
+    def _lock_controls(controls: ClientControls) -> None:
+        controls.set_enabled(False)
         controls.feedback.content = VIEWER_MESSAGE
 
-    def _feedback(self, controls: _ClientControls, result: ActionResult) -> None:
-        mark = "ok" if result.ok else "refused / failed"
-        controls.feedback.content = f"**{mark}**: {result.message}"
+    def show_result(self, controls: ClientControls, result: ActionResult) -> None:
+        """``result`` in the client's feedback line; for a setpoint sent, its verdict follows there."""
+        controls.feedback.content = feedback_text(result)
+        if result.ok and result.setpoint is not None:
+            controls.pending_seq = result.setpoint.seq
+            self._follow_verdict(controls)
+
+    def _follow_verdict(self, controls: ClientControls) -> None:
+        seq = controls.pending_seq
+        if seq is None:
+            return
+        kind, text = self.decisions.outcome(seq)
+        self._set_text(controls.feedback, verdict_feedback(kind, text))
+        if kind != "waiting":
+            controls.pending_seq = None
 
     def _on_estop(self, event: viser.GuiEvent[viser.GuiButtonHandle]) -> None:
-        result = self.send_command(event.client_id, "estop")
-        with self._lock:
-            controls = self._clients.get(event.client_id) if event.client_id is not None else None
-        if controls is not None:
-            self._feedback(controls, result)
+        self._client_feedback(event.client_id, self.send_command(event.client_id, "estop"))
 
     def _on_scene_click(self, event: viser.SceneClickEvent) -> None:
         result = self.click_setpoint(event.client_id, event.ray_origin, event.ray_direction)
         with self._lock:
             controls = self._clients.get(event.client_id)
         if controls is not None:
-            self._feedback(controls, result)
+            self.show_result(controls, result)
             if result.ok and result.setpoint is not None:
-                controls.target_x.value = round(result.setpoint.position[0], 3)
-                controls.target_y.value = round(result.setpoint.position[1], 3)
+                controls.set_target(*result.setpoint.position)
 
     # ------------------------------------------------------------------ operator API
 
@@ -580,7 +455,8 @@ class DashboardApp:
     def send_setpoint(
         self, client_id: int | None, position: Sequence[float], trajectory: Trajectory | None = None
     ) -> ActionResult:
-        """Publish a :class:`Setpoint` (congestion BLOCK) for the operator ``client_id``; viewers are refused."""
+        """Publish a :class:`Setpoint` (congestion BLOCK) for the operator ``client_id``; viewers are refused,
+        and so (before sending) is a setpoint outside the workspace or a trajectory the service would refuse."""
         refused = self._refused(client_id)
         if refused is not None:
             return refused
@@ -614,26 +490,43 @@ class DashboardApp:
             return ActionResult(False, "the click did not hit the floor")
         return self._publish_setpoint(sp)
 
+    def precheck(self, sp: Setpoint) -> str | None:
+        """Why the service would refuse ``sp`` on its own checks that need no service, or None: the
+        trajectory's parameters (:func:`core.feasibility.trajectory_refusal`) and the workspace box."""
+        traj = sp.trajectory
+        if traj is not None:
+            reason = trajectory_refusal(traj)
+            if reason is not None:
+                return reason
+        centre = traj.center if traj is not None else sp.position
+        reach = traj.size if traj is not None and traj.kind in ("square", "lissajous") else 0.0
+        reason = self.workspace.refusal(sp.position[0], sp.position[1])
+        return reason if reason is not None else self.workspace.refusal(centre[0], centre[1], reach)
+
     def _publish_setpoint(self, sp: Setpoint) -> ActionResult:
         if self._publisher is None:
             return ActionResult(False, "dashboard not started")
+        reason = self.precheck(sp)
+        if reason is not None:
+            log.info("setpoint #%d not sent: %s", sp.seq, reason)
+            return ActionResult(False, f"not sent: {reason}")
+        self.decisions.sent(sp)
         self._publisher.put(encode(sp))
-        with self._lock:
-            self._sent = (sp, time.time())
-        what = sp.trajectory.kind if sp.trajectory is not None else f"({sp.position[0]:.2f}, {sp.position[1]:.2f})"
-        log.info("setpoint #%d sent: %s", sp.seq, what)
-        return ActionResult(True, f"setpoint #{sp.seq} sent: {what}", setpoint=sp)
+        log.info("setpoint #%d sent: %s", sp.seq, describe(sp))
+        return ActionResult(True, f"setpoint #{sp.seq} {describe(sp)}: sent, waiting for the service", setpoint=sp)
 
-    def _send_preset(self, client_id: int, controls: _ClientControls) -> ActionResult:
+    def send_preset(self, client_id: int, kind: str, axis: str, values: Mapping[str, float]) -> ActionResult:
+        """A trajectory of ``kind`` from the validated field ``values`` (``x``, ``y``, ``size``, ``period``,
+        ``at``, ``height``), starting at the newest state's robot time."""
         try:
             traj = Trajectory(
-                kind=str(controls.preset.value),  # type: ignore[arg-type]
-                size=float(controls.size.value),
-                period=float(controls.period.value),
-                axis=str(controls.axis.value),  # type: ignore[arg-type]
-                at=float(controls.at.value),
-                center=(float(controls.target_x.value), float(controls.target_y.value)),
-                height=float(controls.height.value),
+                kind=kind,  # type: ignore[arg-type]
+                size=values["size"],
+                period=values["period"],
+                axis=axis,  # type: ignore[arg-type]
+                at=values["at"],
+                center=(values["x"], values["y"]),
+                height=values["height"],
                 t0=self._robot_time(),
             )
         except WireError as exc:
@@ -670,9 +563,9 @@ class DashboardApp:
     def send_tuning(self, client_id: int | None, values: Mapping[str, float]) -> ActionResult:
         """``cmd/set_params`` with ``weights.<name>`` for every known weight, each clamped to its bounds."""
         params = {
-            f"weights.{name}": self._tuning_bounds[name].clamp(float(v))
+            f"weights.{name}": self.tuning_bounds[name].clamp(float(v))
             for name, v in values.items()
-            if name in self._tuning_bounds
+            if name in self.tuning_bounds
         }
         if not params:
             return ActionResult(False, "no tunable parameter given")
@@ -745,7 +638,7 @@ class DashboardApp:
         with self._lock:
             controls = self._clients.get(client_id) if client_id is not None else None
         if controls is not None:
-            self._feedback(controls, result)
+            self.show_result(controls, result)
 
     def _record_command(self, verb: str, result: ActionResult) -> None:
         stamp = time.strftime("%H:%M:%S")
@@ -753,7 +646,7 @@ class DashboardApp:
             self._last_command = f"{stamp} {result.message}"
         log.info("command %s: %s", verb, result.message)
         if self._server is not None:
-            self.commands_md.content = f"**Last command**: {self._last_command}"
+            self.commands_md.content = f"**Last command**: {wire(self._last_command)}"
 
     @property
     def last_command(self) -> str:
@@ -764,7 +657,7 @@ class DashboardApp:
         if not self.gate.configured:
             return "**Control**: no operator token configured: everyone is a viewer (E-STOP still works)"
         holder = self.gate.holder
-        return "**Control**: free" if holder is None else f"**Control**: held by **{holder.name}**"
+        return "**Control**: free" if holder is None else f"**Control**: held by **{wire(holder.name)}**"
 
     def _refresh_control_text(self) -> None:
         if self._server is not None:
@@ -826,12 +719,18 @@ class DashboardApp:
             self._show_ghost()
             if plan is not None:
                 self._draw_plan(plan)
+        if state is not None:
+            self._follow(state)
         status: LowlevelStatus | None = self._new("lowlevel_status")
         if status is not None:
             self._sample_status(status)
+        wire_setpoint: Setpoint | None = self._new("setpoint")
+        if wire_setpoint is not None:
+            self.decisions.seen(wire_setpoint)
         stats: MpcStats | None = self._new("mpc_stats")
         if stats is not None:
             self.windows["mpc"].append(stats.t, (stats.solve_ms,))
+            self.decisions.observe(stats)
         every = max(1, round(self.cfg.rates.scene_hz / self.cfg.rates.plots_hz))
         if self._frames % every == 0:
             self._update_slow()
@@ -848,39 +747,43 @@ class DashboardApp:
         touchdowns = [plan.positions[i] for i in touchdown_indices(plan.modes)]
         self.plan_visual.update(positions, plan.quats_wxyz[-1], touchdowns)
 
-    def _active_setpoint(self) -> Setpoint | None:
-        wire: Setpoint | None = self.telemetry.message("setpoint")
-        if wire is not None:
-            return wire
+    def _follow(self, state: State) -> None:
+        """Each client's follow camera one step towards the torso's xy."""
+        now = time.monotonic()
+        dt, self._followed_at = now - self._followed_at, now
         with self._lock:
-            return None if self._sent is None else self._sent[0]
+            cameras = [c.camera for c in self._clients.values()]
+        for camera in cameras:
+            camera.follow(state.position[:2], dt)
+
+    def _active_setpoint(self) -> Setpoint | None:
+        """The reference: the setpoint the service last accepted (None before any verdict)."""
+        return self.decisions.accepted
 
     def _sample_state(self, state: State) -> None:
-        """One sample into the state plots. Where there is no reference (no setpoint seen, no plan covering
+        """One sample into the state plots. Where there is no reference (no setpoint accepted, no plan covering
         ``t``) the reference series repeats the actual value: uPlot draws nothing at all with NaNs."""
         t = state.t
         x, y, z = state.position
-        actual_rpy = quat_to_rpy_wxyz(np.asarray(state.quat_wxyz))
+        actual = self._attitude(state.quat_wxyz)
         sp = self._active_setpoint()
         if sp is not None:
             ref_x, ref_y = (float(v) for v in reference_positions(sp, t)[0])
             timer = self._flip_timer(sp, t)
             if timer is None:
-                ref_rpy = quat_to_rpy_wxyz(reference_quats_wxyz(sp, t)[0])
+                ref_quat = reference_quats_wxyz(sp, t)[0]
             else:
                 timer.observe(t, state.contact)
-                ref_rpy = quat_to_rpy_wxyz(timer.quats_wxyz(t)[0])
+                ref_quat = timer.quats_wxyz(t)[0]
+            ref = self._attitude_ref(ref_quat)
         else:
-            ref_x, ref_y, ref_rpy = x, y, actual_rpy
+            ref_x, ref_y, ref = x, y, actual
         plan: Plan | None = self.telemetry.message("plan")
         at_t = plan_position_at(plan, t) if plan is not None else None
         z_plan = z if at_t is None else at_t[2]
         self.windows["position"].append(t, (x, ref_x, y, ref_y, z, z_plan))
-        roll, pitch, yaw = (math.degrees(a) for a in actual_rpy)
-        rr, rp, ry = (math.degrees(a) for a in ref_rpy)
-        self.windows["attitude"].append(t, (roll, rr, pitch, rp, yaw, ry))
-        w_max = self.geometry.wheel_speed_max
-        self.windows["wheel_speeds"].append(t, (*state.wheel_speeds, w_max, -w_max))
+        self.windows["attitude"].append(t, (actual[0], ref[0], actual[1], ref[1]))
+        self.windows["wheel_speeds"].append(t, tuple(state.wheel_speeds))
 
     def _flip_timer(self, sp: Setpoint, t: float) -> FlipTimer | None:
         """The flip timer of setpoint ``sp`` (None unless it is a flip), started at its first state ``t`` (s);
@@ -915,26 +818,30 @@ class DashboardApp:
         )
 
     def _update_slow(self) -> None:
-        """Plots, reference path and text panels (at ``plots_hz``)."""
+        """Plots, reference path, text panels and the verdicts in the feedback lines (at ``plots_hz``)."""
         now = time.monotonic()
         mark_t, mark_cpu = self._cpu_mark
         if now - mark_t >= CPU_MEASURE_PERIOD_S:
             cpu = process_cpu_seconds()
             self._cpu_share = (cpu - mark_cpu) / (now - mark_t)
             self._cpu_mark = (now, cpu)
-        for name, handle in self.plots.items():
-            window = self.windows[name]
-            if len(window):
-                handle.data = window.columns()
+        self.plots.update()
         self._draw_reference()
         self._update_replay()
+        with self._lock:
+            waiting = [c for c in self._clients.values() if c.pending_seq is not None]
+        for controls in waiting:
+            self._follow_verdict(controls)
+        status: LowlevelStatus | None = self.telemetry.message("lowlevel_status")
         self._set_text(self.status_md, self._status_text())
-        self._set_text(self.mpc_md, self._mpc_text())
-        self._set_text(self.alive_md, self._alive_text())
-        self._set_text(self.supervisor_md, self._supervisor_text())
-        self._set_text(self.faults_md, self._faults_text())
-        self._set_text(self.drives_md, self._drives_text())
-        self._set_text(self.errors_md, self._errors_text())
+        self._set_text(self.mpc_md, panels.mpc_text(self.telemetry.message("mpc_stats")))
+        self._set_text(self.alive_md, panels.alive_text(self.telemetry.liveliness))
+        self._set_text(self.supervisor_md, panels.supervisor_text(status))
+        self._set_text(self.faults_md, panels.faults_text(status))
+        self._set_text(self.drives_md, panels.drives_text(status))
+        self._set_text(
+            self.errors_md, panels.errors_text(self.telemetry.decode_errors, self.telemetry.last_decode_error)
+        )
 
     @staticmethod
     def _set_text(handle: viser.GuiMarkdownHandle, text: str) -> None:
@@ -1001,8 +908,8 @@ class DashboardApp:
         if status is None:
             lines.append("**Supervisor**: — (no lowlevel/status)")
         else:
-            reason = f" — {status.reason}" if status.reason else ""
-            lines.append(f"**Supervisor**: `{status.state}`{reason}")
+            reason = f" — {wire(status.reason)}" if status.reason else ""
+            lines.append(f"**Supervisor**: `{wire(status.state)}`{reason}")
         state: State | None = self.telemetry.message("state")
         age = self._age("state")
         if state is None or age is None:
@@ -1012,87 +919,18 @@ class DashboardApp:
             contact = "**ground contact**" if state.contact else "flight"
             p = state.position
             lines.append(f"**State**: t = {state.t:.2f} s, ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m, {contact}{stale}")
-        with self._lock:
-            sent = self._sent
         stats: MpcStats | None = self.telemetry.message("mpc_stats")
         service = (
             "no mpc/stats"
             if stats is None
-            else f"mpc/stats `{stats.status}` ({(self._age('mpc_stats') or 0.0):.1f} s ago)"
+            else f"`{wire(stats.status)}` ({(self._age('mpc_stats') or 0.0):.1f} s ago)"
         )
-        if sent is None:
-            lines.append(f"**Setpoint**: none sent · service: {service}")
-        else:
-            sp, wall = sent
-            what = sp.trajectory.kind if sp.trajectory is not None else f"({sp.position[0]:.2f}, {sp.position[1]:.2f})"
-            sent_at = time.strftime("%H:%M:%S", time.localtime(wall))
-            lines.append(f"**Setpoint**: #{sp.seq} {what} sent {sent_at} · service: {service}")
+        accepted = self.decisions.accepted
+        following = "none accepted yet" if accepted is None else f"#{accepted.seq} {describe(accepted)}"
+        lines.append(f"**Setpoint**: {wire(self.decisions.text())}")
+        lines.append(f"**Service** follows: {following} · mpc/stats {service}")
         phase = self.flip_phase()
         if phase is not None:
             lines.append(f"**Flip**: {phase}")
         lines.append(f"{self._control_text()} · dashboard CPU {100.0 * self._cpu_share:.0f} %")
         return "  \n".join(lines)
-
-    def _mpc_text(self) -> str:
-        stats: MpcStats | None = self.telemetry.message("mpc_stats")
-        if stats is None:
-            return "**QP**: no mpc/stats"
-        flagged = " **flagged (shifted plan)**" if stats.flagged else ""
-        return (
-            f"**MPC**: `{stats.status}` · QP `{stats.qp_status or '—'}` · {stats.solve_ms:.2f} ms · "
-            f"{stats.iterations} it · {stats.qp_failures} QP failures{flagged}"
-        )
-
-    def _alive_text(self) -> str:
-        alive = self.telemetry.liveliness
-        if not alive:
-            return "**Processes**: none seen yet (liveliness tokens under alive/*)"
-        rows = ["**Processes**", "", "| process | state | since |", "|---|---|---|"]
-        for process, liveness in sorted(alive.items()):
-            mark = "alive" if liveness.alive else "**gone**"
-            rows.append(f"| {process} | {mark} | {time.strftime('%H:%M:%S', time.localtime(liveness.since))} |")
-        return "\n".join(rows)
-
-    def _supervisor_text(self) -> str:
-        status: LowlevelStatus | None = self.telemetry.message("lowlevel_status")
-        if status is None:
-            return "**Supervisor**: no lowlevel status yet"
-        plan_age = "—" if status.plan_age_ms is None else f"{status.plan_age_ms:.1f} ms"
-        return (
-            f"**Supervisor**: `{status.state}` — {status.reason or 'no reason given'}  \n"
-            f"backend `{status.backend}` · plan age {plan_age} · overruns {status.overruns} · "
-            f"recording {'yes' if status.recording else 'no'} · lowlevel decode errors {status.decode_errors}"
-        )
-
-    def _faults_text(self) -> str:
-        status: LowlevelStatus | None = self.telemetry.message("lowlevel_status")
-        if status is None or not status.faults:
-            return "**Faults**: none"
-        rows = ["**Faults**", "", "| t (s) | code | message |", "|---|---|---|"]
-        rows += [f"| {f.t:.3f} | `{f.code}` | {f.message} |" for f in status.faults[-12:]]
-        return "\n".join(rows)
-
-    def _drives_text(self) -> str:
-        status: LowlevelStatus | None = self.telemetry.message("lowlevel_status")
-        if status is None or not status.drives:
-            return ""
-        rows = ["**Drives (CiA 402)**", "", "| node | state | statusword | last EMCY |", "|---|---|---|---|"]
-        for d in status.drives:
-            emcy = "—" if d.last_emcy == 0 else f"0x{d.last_emcy:04X} at {d.last_emcy_t:.3f} s"
-            rows.append(f"| {d.node} | {d.state} | 0x{d.statusword:04X} | {emcy} |")
-        return "\n".join(rows)
-
-    def _errors_text(self) -> str:
-        errors = self.telemetry.decode_errors
-        total = sum(errors.values())
-        if total == 0:
-            return "**Decode errors**: 0"
-        counts = ", ".join(f"{k} {v}" for k, v in errors.items() if v)
-        return f"**Decode errors**: {total} ({counts})  \nlast: `{self.telemetry.last_decode_error[:200]}`"
-
-
-def replay_badge(status: ReplayStatus, age_s: float) -> str:
-    """The "REPLAY of <file>" badge for a replay status received ``age_s`` s ago."""
-    name = os.path.basename(status.source) or status.source
-    stopped = f" · **replay stopped** (no status for {age_s:.0f} s)" if age_s > STALE_AFTER_S else ""
-    return f"### REPLAY of `{name}`\nrecorded as robot `{status.robot_id}` · not live{stopped}"

@@ -44,6 +44,7 @@ class Rates(_Frozen, frozen=True, forbid_unknown_fields=True):
     plots_hz: Rate = 10.0
     window_s: PositiveS = 10.0
     command_timeout_s: PositiveS = 2.0
+    verdict_timeout_s: PositiveS = 2.0
     reference_lookahead_s: PositiveS = 20.0
 
 
@@ -73,6 +74,7 @@ class DashboardConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     robot_id: str = "archer"
     limits: str = "sim"
     operator_token: str = ""
+    confirm_motion: bool = False
     rates: Rates = Rates()
     tuning: dict[str, TuningBound] = {}
 
@@ -82,6 +84,11 @@ class DashboardConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
             raise ValueError(f"limits {self.limits!r} must be one of {LIMITS_PROFILES}")
         if not self.host:
             raise ValueError("host must not be empty")
+
+    @property
+    def confirms_motion(self) -> bool:
+        """Whether Flip and trajectories ask for a confirmation: ``confirm_motion``, or the hardware limits."""
+        return self.confirm_motion or self.limits == "hardware"
 
 
 #: Slider resolution when the bounds come from configs/service.toml: (max − min) / SLIDER_STEPS.

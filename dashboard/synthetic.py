@@ -5,7 +5,10 @@ For exercising the dashboard without the service, the lowlevel or the twin
 ballistic arc between stances of spring compression, drifting around a
 circle, wobbling slightly, with spinning wheels; a 21-knot plan that predicts
 the same motion (flight and ground knots, so touchdowns show). Pure functions
-of time, plus :class:`Feeder`, a thread that publishes them at given rates.
+of time, plus :class:`Feeder`, a thread that publishes them at given rates. With a
+``judge`` (the service's :class:`service.settings.SetpointSettings`) the feed also
+stands in for the service's verdict: each setpoint is judged by the service's own
+rules and the verdict rides in the feed's ``mpc/stats`` (``setpoint_status`` / ``setpoint_seq``).
 
 ``python -m dashboard.synthetic --seconds 30`` feeds a running dashboard over
 the default Zenoh config (200 Hz state and truth, 100 Hz plan and stats,
@@ -19,12 +22,16 @@ import math
 import threading
 import time
 from collections.abc import Sequence
+from typing import Any
 
+import msgspec
 import zenoh
 
 from core import topics
-from core.messages import LowlevelStatus, MpcStats, Plan, State, Truth, encode
+from core.errors import WireError
+from core.messages import TEXT_MAX, LowlevelStatus, MpcStats, Plan, Setpoint, State, Truth, decode, encode
 from core.params import Robot
+from service.settings import SetpointSettings
 
 G = 9.81
 APEX_HEIGHT_M = 0.17
@@ -144,8 +151,10 @@ class Feeder:
         plan_hz: float = 100.0,
         status_hz: float = 20.0,
         truth: bool = True,
+        judge: SetpointSettings | None = None,
     ) -> None:
         self.hopper = Hopper(robot)
+        self.robot = robot
         self._rates = {"state": state_hz, "plan": plan_hz, "lowlevel_status": status_hz, "mpc_stats": plan_hz}
         if truth:
             self._rates["truth"] = state_hz
@@ -161,6 +170,37 @@ class Feeder:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.published = 0
+        self._judge = judge
+        self._verdict = ("default hold at (0.00, 0.00)", 0)
+        self._verdict_lock = threading.Lock()
+        self._setpoints: Any = None
+        if judge is not None:
+            self._setpoints = session.declare_subscriber(topics.key(robot_id, "setpoint"), self._on_setpoint)
+
+    def _on_setpoint(self, sample: zenoh.Sample) -> None:
+        """Judge a setpoint as the service does (its own rules, no rate limit) and keep the verdict."""
+        assert self._judge is not None
+        try:
+            sp = decode(sample.payload.to_bytes(), Setpoint)
+        except WireError as exc:
+            verdict = (f"refused: invalid setpoint: {exc}"[:TEXT_MAX], 0)
+        else:
+            reason = self._judge.refusal(sp, robot=self.robot)
+            kind = sp.trajectory.kind if sp.trajectory is not None else "hold"
+            accepted = f"accepted {kind} at ({sp.position[0]:.2f}, {sp.position[1]:.2f})"
+            verdict = (accepted if reason is None else f"refused: {reason}", sp.seq)
+        with self._verdict_lock:
+            self._verdict = verdict
+
+    @property
+    def verdict(self) -> tuple[str, int]:
+        """The verdict the feed's ``mpc/stats`` carry: (setpoint_status, setpoint_seq)."""
+        with self._verdict_lock:
+            return self._verdict
+
+    def _stats(self, t: float, seq: int) -> MpcStats:
+        status, sp_seq = self.verdict
+        return msgspec.structs.replace(self.hopper.stats(t, seq), setpoint_status=status, setpoint_seq=sp_seq)
 
     def publish_at(self, t: float, names: Sequence[str] | None = None, seq: int = 0) -> None:
         """Publish one message of each topic in ``names`` (default: all) for robot time ``t``."""
@@ -169,7 +209,7 @@ class Feeder:
             "truth": lambda: self.hopper.state(t, seq, Truth),
             "plan": lambda: self.hopper.plan(t, seq),
             "lowlevel_status": lambda: self.hopper.status(t, seq),
-            "mpc_stats": lambda: self.hopper.stats(t, seq),
+            "mpc_stats": lambda: self._stats(t, seq),
         }
         for name in names if names is not None else self._rates:
             if name in self._pubs:
@@ -202,6 +242,8 @@ class Feeder:
             self._thread.join(timeout=5.0)
         for pub in self._pubs.values():
             pub.undeclare()
+        if self._setpoints is not None:
+            self._setpoints.undeclare()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -89,6 +89,7 @@ class ServiceNode:
         self._setpoint = messages.Setpoint(position=(0.0, 0.0), source="default")
         self._reference: SetpointReference | None = None
         self._setpoint_status = "default hold at (0.00, 0.00)"
+        self._setpoint_seq = 0  # the seq of the setpoint _setpoint_status is about
         self._last_setpoint_wall = -1e9
         self.counts = {
             "plans": 0,
@@ -129,7 +130,7 @@ class ServiceNode:
             return
         reason = self.settings.setpoints.refusal(setpoint, now - self._last_setpoint_wall, robot=self.robot)
         if reason is not None:
-            self._refuse(reason)
+            self._refuse(reason, setpoint.seq)
             return
         with self._lock:
             # a trajectory starts when it arrives (robot time), unless the sender said when; a flip
@@ -138,13 +139,15 @@ class ServiceNode:
             self._setpoint = setpoint
             kind = setpoint.trajectory.kind if setpoint.trajectory is not None else "hold"
             self._setpoint_status = f"accepted {kind} at ({setpoint.position[0]:.2f}, {setpoint.position[1]:.2f})"
+            self._setpoint_seq = setpoint.seq
         self._last_setpoint_wall = now
         _LOG.info("setpoint %s", self._setpoint_status)
 
-    def _refuse(self, reason: str) -> None:
+    def _refuse(self, reason: str, seq: int = 0) -> None:
         self.counts["setpoints_refused"] += 1
         with self._lock:
             self._setpoint_status = f"refused: {reason}"
+            self._setpoint_seq = seq
         _LOG.warning("setpoint refused: %s", reason)
 
     def _on_set_params(self, query: zenoh.Query) -> None:
@@ -188,7 +191,7 @@ class ServiceNode:
             next_t = max(next_t + period, now)
             with self._lock:
                 state, state_wall = self._state, self._state_wall
-                setpoint, setpoint_status = self._setpoint, self._setpoint_status
+                setpoint, setpoint_status = self._setpoint, (self._setpoint_status, self._setpoint_seq)
             if state is None or now - state_wall > self.settings.state.timeout_s:
                 if waiting_since is None:
                     waiting_since = now
@@ -207,9 +210,16 @@ class ServiceNode:
             self._update(state, state_wall, setpoint, setpoint_status, seq)
 
     def _update(
-        self, state: messages.State, state_wall: float, setpoint: messages.Setpoint, setpoint_status: str, seq: int
+        self,
+        state: messages.State,
+        state_wall: float,
+        setpoint: messages.Setpoint,
+        setpoint_status: tuple[str, int],
+        seq: int,
     ) -> None:
-        """Plan from ``state`` (received at monotonic ``state_wall``) and publish plan and stats."""
+        """Plan from ``state`` (received at monotonic ``state_wall``) and publish plan and stats;
+        ``setpoint_status`` is the verdict on the last setpoint and that setpoint's ``seq``."""
+        verdict, verdict_seq = setpoint_status
         # One reference per setpoint, fed every state: a flip turns at the lift-off it sees.
         if self._reference is None or self._reference.setpoint is not setpoint:
             self._reference = SetpointReference(setpoint, z=self.settings.state.initial_height)
@@ -232,7 +242,8 @@ class ServiceNode:
                 status=f"error: {type(exc).__name__}: {exc}"[:200],
                 qp_failures=self.counts["qp_failures"],
                 flagged=True,
-                setpoint_status=setpoint_status,
+                setpoint_status=verdict,
+                setpoint_seq=verdict_seq,
             )
             self._pub_stats.put(messages.encode(stats))
             return
@@ -258,7 +269,8 @@ class ServiceNode:
             seq=seq,
             state_seq=state.seq,
             qp_failures=self.counts["qp_failures"],
-            setpoint_status=setpoint_status,
+            setpoint_status=verdict,
+            setpoint_seq=verdict_seq,
             **result.stats_fields(),
         )
         self._pub_stats.put(messages.encode(stats))

@@ -29,6 +29,7 @@ from core.messages import (
     CommandRequest,
     DriveStatus,
     Fault,
+    MpcStats,
     Setpoint,
     State,
     Trajectory,
@@ -345,6 +346,12 @@ def test_link_poses_match_pinocchio_forward_kinematics(robot: Robot, pin_model: 
 # --------------------------------------------------------------------------- picking and setpoints
 
 
+def verdict(session: zenoh.Session, status: str, seq: int) -> None:
+    """The service's verdict on setpoint ``seq`` as it publishes it: an ``mpc/stats`` carrying it."""
+    stats = MpcStats(t=0.0, solve_ms=1.0, status="solved", setpoint_status=status, setpoint_seq=seq)
+    session.put(topics.key(ROBOT_ID, "mpc_stats"), encode(stats))
+
+
 def test_ray_meets_the_floor() -> None:
     assert ray_ground_point((0.0, 0.0, 2.0), (0.5, 0.25, -1.0)) == pytest.approx((1.0, 0.5))
     assert ray_ground_point((1.0, -1.0, 3.0), (0.0, 0.0, -1.0)) == pytest.approx((1.0, -1.0))
@@ -371,8 +378,14 @@ def test_operator_click_publishes_a_setpoint(
         assert result2.ok and result2.setpoint is not None
         assert wait_until(lambda: result2.setpoint.seq in sub.seqs())
         assert next(s for s in sub.received if s.seq == result2.setpoint.seq).trajectory == traj
-        # The reference drawn is the latest setpoint on the wire.
+        # The reference drawn is the setpoint the service accepted: none until its verdict on this seq.
         assert wait_until(lambda: app.telemetry.message("setpoint") == result2.setpoint)
+        for _ in range(4):
+            app.render_frame()
+        assert app.decisions.outcome(result2.setpoint.seq)[0] == "waiting"
+        assert not app.reference_visual.line.visible
+        verdict(sessions[1], "accepted lissajous at (0.10, 0.00)", result2.setpoint.seq)
+        assert wait_until(lambda: app.decisions.accepted == result2.setpoint, step=app.render_frame)
         for _ in range(4):
             app.render_frame()
         assert app.reference_visual.line.visible
@@ -431,12 +444,15 @@ def test_flip_button_sends_a_flip_and_the_preview_turns_at_the_lift_off(
         show(t0, True)
         assert not app.send_flip(777, (0.0, 0.0)).ok  # a viewer
         result = app.send_flip(operator, (0.1, -0.2), axis="pitch", at=0.2, height=0.3)
-        assert result.ok and result.setpoint is not None and "sent: flip" in result.message
+        assert result.ok and result.setpoint is not None
+        assert "flip at (0.10, -0.20): sent, waiting for the service" in result.message
         sp = result.setpoint
         assert wait_until(lambda: sp.seq in sub.seqs())
         traj = next(s for s in sub.received if s.seq == sp.seq).trajectory
         assert traj == Trajectory(kind="flip", axis="pitch", at=0.2, height=0.3, center=(0.1, -0.2), t0=t0)
         assert wait_until(lambda: app.telemetry.message("setpoint") == sp)
+        verdict(feed, "accepted flip at (0.10, -0.20)", sp.seq)  # the plotted reference is the accepted one
+        assert wait_until(lambda: app.decisions.accepted == sp, step=app.render_frame)
         # Stance until 50.3 s (armed at 50.2), the prepare flight, the boosted stance from 50.6 s, the lift-off
         # ending it at 50.8 s starts the turn (0.45 s); in the clock-time preview it would have run 50.2–50.65 s.
         phases = {}
@@ -448,10 +464,10 @@ def test_flip_button_sends_a_flip_and_the_preview_turns_at_the_lift_off(
             50.1: "idle", 50.25: "waiting", 50.3: "prepare", 50.45: "prepare", 50.6: "boost", 50.7: "boost",
             50.8: "turn", 50.9: "turn", 51.0: "turn", 51.3: "done",
         }  # fmt: skip
-        times, *series = app.windows["attitude"].columns()
-        pitch_ref = dict(zip(times.round(3).tolist(), series[3].tolist(), strict=True))
-        assert all(pitch_ref[t] == pytest.approx(0.0, abs=1e-9) for t in (50.25, 50.3, 50.45, 50.6, 50.7, 50.8))
-        assert abs(pitch_ref[50.9]) > 5.0 and abs(pitch_ref[51.0]) > abs(pitch_ref[50.9])
+        times, *series = app.windows["attitude"].columns()  # tilt, tilt ref, heading, heading ref (deg)
+        tilt_ref = dict(zip(times.round(3).tolist(), series[1].tolist(), strict=True))
+        assert all(tilt_ref[t] == pytest.approx(0.0, abs=1e-6) for t in (50.25, 50.3, 50.45, 50.6, 50.7, 50.8))
+        assert tilt_ref[50.9] > 5.0 and tilt_ref[51.0] > tilt_ref[50.9]
         for _ in range(4):
             app.render_frame()
         assert "**Flip**: done" in app.status_md.content

@@ -1,0 +1,94 @@
+"""The dashboard's text panels (markdown) from the latest messages: pure functions, no GUI.
+
+Viser renders markdown with raw HTML, so every string that came over the wire (reasons,
+fault messages, statuses, process names, file names, decode errors) goes through
+:func:`wire` (``html.escape``) before it is put into markdown, and backticks are
+replaced so a wire string cannot close a code span either.
+"""
+
+from __future__ import annotations
+
+import html
+import os
+import time
+from collections.abc import Mapping
+
+from core.messages import LowlevelStatus, MpcStats, ReplayStatus
+from dashboard.telemetry import Liveness
+
+#: Telemetry older than this is shown as stale, s.
+STALE_AFTER_S = 1.0
+#: Faults listed in Health (the newest).
+FAULTS_SHOWN = 12
+
+
+def wire(text: object) -> str:
+    """A wire string made safe for Viser's markdown: HTML-escaped, backticks replaced."""
+    return html.escape(str(text)).replace("`", "&#96;")
+
+
+def mpc_text(stats: MpcStats | None) -> str:
+    if stats is None:
+        return "**QP**: no mpc/stats"
+    flagged = " **flagged (shifted plan)**" if stats.flagged else ""
+    return (
+        f"**MPC**: `{wire(stats.status)}` · QP `{wire(stats.qp_status or '—')}` · {stats.solve_ms:.2f} ms · "
+        f"{stats.iterations} it · {stats.qp_failures} QP failures{flagged}"
+    )
+
+
+def alive_text(alive: Mapping[str, Liveness]) -> str:
+    if not alive:
+        return "**Processes**: none seen yet (liveliness tokens under alive/*)"
+    rows = ["**Processes**", "", "| process | state | since |", "|---|---|---|"]
+    for process, liveness in sorted(alive.items()):
+        mark = "alive" if liveness.alive else "**gone**"
+        rows.append(f"| {wire(process)} | {mark} | {time.strftime('%H:%M:%S', time.localtime(liveness.since))} |")
+    return "\n".join(rows)
+
+
+def supervisor_text(status: LowlevelStatus | None) -> str:
+    if status is None:
+        return "**Supervisor**: no lowlevel status yet"
+    plan_age = "—" if status.plan_age_ms is None else f"{status.plan_age_ms:.1f} ms"
+    return (
+        f"**Supervisor**: `{wire(status.state)}` — {wire(status.reason or 'no reason given')}  \n"
+        f"backend `{wire(status.backend)}` · plan age {plan_age} · overruns {status.overruns} · "
+        f"recording {'yes' if status.recording else 'no'} · lowlevel decode errors {status.decode_errors}"
+    )
+
+
+def faults_text(status: LowlevelStatus | None) -> str:
+    if status is None or not status.faults:
+        return "**Faults**: none"
+    rows = ["**Faults**", "", "| t (s) | code | message |", "|---|---|---|"]
+    rows += [
+        f"| {f.t:.3f} | `{wire(f.code)}` | {wire(f.message).replace('|', '&#124;')} |"
+        for f in status.faults[-FAULTS_SHOWN:]
+    ]
+    return "\n".join(rows)
+
+
+def drives_text(status: LowlevelStatus | None) -> str:
+    if status is None or not status.drives:
+        return ""
+    rows = ["**Drives (CiA 402)**", "", "| node | state | statusword | last EMCY |", "|---|---|---|---|"]
+    for d in status.drives:
+        emcy = "—" if d.last_emcy == 0 else f"0x{d.last_emcy:04X} at {d.last_emcy_t:.3f} s"
+        rows.append(f"| {d.node} | {wire(d.state)} | 0x{d.statusword:04X} | {emcy} |")
+    return "\n".join(rows)
+
+
+def errors_text(errors: Mapping[str, int], last_error: str) -> str:
+    total = sum(errors.values())
+    if total == 0:
+        return "**Decode errors**: 0"
+    counts = ", ".join(f"{wire(k)} {v}" for k, v in errors.items() if v)
+    return f"**Decode errors**: {total} ({counts})  \nlast: `{wire(last_error[:200])}`"
+
+
+def replay_badge(status: ReplayStatus, age_s: float) -> str:
+    """The "REPLAY of <file>" badge for a replay status received ``age_s`` s ago."""
+    name = os.path.basename(status.source) or status.source
+    stopped = f" · **replay stopped** (no status for {age_s:.0f} s)" if age_s > STALE_AFTER_S else ""
+    return f"### REPLAY of `{wire(name)}`\nrecorded as robot `{wire(status.robot_id)}` · not live{stopped}"
