@@ -133,7 +133,9 @@ class Decisions:
             return "none", "none sent"
         head = f"#{sp.seq} {describe(sp)}"
         if verdict is not None:
-            return ("accepted" if verdict.accepted else "refused"), f"{head}: {verdict.text}"
+            if verdict.accepted:  # the service's own words say what it follows
+                return "accepted", f"#{sp.seq} {verdict.text}"
+            return "refused", f"{head} {verdict.text}"
         waited = (time.monotonic() if now is None else now) - (sent_at if sent_at is not None else -math.inf)
         if waited <= self.timeout_s:
             return "waiting", f"{head}: {WAITING}"

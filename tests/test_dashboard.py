@@ -394,6 +394,54 @@ def test_operator_click_publishes_a_setpoint(
         sub.close()
 
 
+def test_a_setpoint_outside_the_workspace_is_refused_before_sending(
+    app: DashboardApp, sessions: tuple[zenoh.Session, zenoh.Session], operator: int
+) -> None:
+    """A click or target outside configs/service.toml's box, or a trajectory the service would refuse, is not
+    published; the reason names the value and the box."""
+    sub = Setpoints(app, sessions[1])
+    try:
+        far_click = app.click_setpoint(operator, (0.0, 0.0, 1.0), (50.0, -30.0, -1.0))  # meets the floor at (50, −30)
+        assert not far_click.ok and far_click.setpoint is None
+        assert far_click.message == "not sent: x = 50.00 m is outside the workspace [-5, 5] m (configs/service.toml)"
+        far = app.send_setpoint(operator, (0.0, -30.0))
+        assert not far.ok and "y = -30.00 m is outside the workspace" in far.message
+        wide = Trajectory(kind="square", size=1.0, period=20.0, center=(4.5, 0.0))
+        assert "x = 4.50 m ± 1 m is outside" in app.send_setpoint(operator, wide.center, wide).message
+        fast = Trajectory(kind="square", size=0.5, period=0.5, center=(0.0, 0.0))
+        assert "trajectory period = 0.5 s" in app.send_setpoint(operator, fast.center, fast).message
+        near = app.send_setpoint(operator, (0.25, 0.0))  # the wire carries only what was sent
+        assert near.ok and near.setpoint is not None
+        assert wait_until(lambda: near.setpoint.seq in sub.seqs())
+        assert [s.position for s in sub.received] == [(0.25, 0.0)]
+    finally:
+        sub.close()
+
+
+def test_a_refused_setpoint_shows_the_reason_and_the_reference_stays(
+    app: DashboardApp, sessions: tuple[zenoh.Session, zenoh.Session], operator: int
+) -> None:
+    accepted = app.send_setpoint(operator, (1.0, -0.5))
+    assert accepted.setpoint is not None
+    verdict(sessions[1], "accepted hold at (1.00, -0.50)", accepted.setpoint.seq)
+    assert wait_until(lambda: app.decisions.accepted == accepted.setpoint, step=app.render_frame)
+    for _ in range(4):
+        app.render_frame()
+    np.testing.assert_allclose(app.reference_visual.target.position[:2], (1.0, -0.5))
+    refused = app.send_setpoint(operator, (2.0, 2.0))
+    assert refused.setpoint is not None and "sent, waiting for the service" in refused.message
+    for _ in range(4):
+        app.render_frame()
+    assert "sent, waiting for the service" in app.status_md.content
+    verdict(sessions[1], "refused: <b>x</b> = 2.000 m outside the workspace", refused.setpoint.seq)
+    assert wait_until(lambda: app.decisions.outcome()[0] == "refused", step=app.render_frame)
+    for _ in range(4):
+        app.render_frame()
+    assert "refused: &lt;b&gt;x&lt;/b&gt; = 2.000 m outside the workspace" in app.status_md.content  # escaped
+    assert app.decisions.accepted == accepted.setpoint
+    np.testing.assert_allclose(app.reference_visual.target.position[:2], (1.0, -0.5))  # it did not move
+
+
 def test_viewer_cannot_publish_setpoints_or_arm(
     app: DashboardApp, sessions: tuple[zenoh.Session, zenoh.Session], operator: int
 ) -> None:

@@ -28,6 +28,7 @@ from dashboard.app import DashboardApp
 from dashboard.config import load_dashboard_config, tuning_defaults
 from dashboard.synthetic import Feeder
 from deploy.zenoh_session import open_session
+from service.settings import load_service_settings
 
 TOKEN = "browser-operator-token"
 ROBOT_ID = "browsertest"
@@ -67,7 +68,10 @@ def stack(robot: Robot) -> Iterator[dict[str, Any]]:
     cfg = load_dashboard_config(port=free_port(), robot_id=ROBOT_ID)
     app = DashboardApp(dash_session, cfg, robot, operator_token=TOKEN, tuning_values=tuning_defaults(cfg.tuning))
     app.start()
-    feeder = Feeder(test_session, robot, ROBOT_ID, state_hz=60.0, plan_hz=20.0, status_hz=10.0).start()
+    feeder = Feeder(
+        test_session, robot, ROBOT_ID, state_hz=60.0, plan_hz=20.0, status_hz=10.0,
+        judge=load_service_settings().setpoints,  # the service's verdicts, by its own rules
+    ).start()  # fmt: skip
     setpoints: list[Setpoint] = []
     got_setpoint = threading.Event()
 
@@ -171,7 +175,7 @@ def test_operator_click_on_the_floor_sends_a_setpoint(page: Any, stack: dict[str
     sp = stack["setpoints"][-1]
     assert sp.source.startswith("dashboard:") and sp.trajectory is None
     assert all(abs(c) < 20.0 for c in sp.position)
-    page.get_by_text(f"setpoint #{sp.seq} sent").first.wait_for()
+    page.get_by_text(f"#{sp.seq} accepted hold at").first.wait_for()  # the service's verdict on it
     click(page, page.get_by_role("button", name="arm", exact=True))
     assert stack["arm"].got.wait(WAIT_MS / 1000)
     assert stack["arm"].requests[0].token == TOKEN
@@ -192,7 +196,7 @@ def test_operator_flip_button_puts_a_flip_setpoint_on_zenoh(page: Any, stack: di
     assert traj is not None and (traj.kind, traj.axis, traj.at, traj.height) == ("flip", "pitch", 1.0, 0.3)
     assert sp.source.startswith("dashboard:") and traj.center == sp.position
     assert traj.t0 > 0.0  # the robot time of the feed's newest state: both processes start it there
-    page.get_by_text(f"setpoint #{sp.seq} sent: flip").first.wait_for()
+    page.get_by_text(f"#{sp.seq} accepted flip at").first.wait_for()
     # The status panel follows the flip's phase (its own timer on the feed's contact flag).
     page.get_by_text(re.compile(r"Flip: (idle|waiting|prepare|boost|turn|done)")).first.wait_for()
 
@@ -203,7 +207,7 @@ def test_screenshot_of_the_running_dashboard(page: Any, stack: dict[str, Any]) -
     click(page, page.get_by_role("button", name="Send trajectory"))
     assert stack["got_setpoint"].wait(WAIT_MS / 1000)
     assert stack["setpoints"][-1].trajectory is not None
-    page.get_by_text("square sent").first.wait_for()
+    page.get_by_text("accepted square at").first.wait_for()  # accepted: the reference path is drawn
     close_notice = page.locator(".mantine-Notification-closeButton")
     if close_notice.count():
         click(page, close_notice.first)

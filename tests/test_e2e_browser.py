@@ -75,15 +75,29 @@ class Wire(Inbox):
         return f"supervisor: {moves or 'no status'}; truth: {where}"
 
 
-def _floor_to_screen(point_xy: Sequence[float], box: dict[str, float]) -> tuple[float, float]:
-    """Page coordinates of the floor point ``point_xy`` seen by the dashboard's initial camera (pinhole,
-    +z up) in the canvas ``box``."""
-    forward = CAMERA_LOOK_AT - CAMERA_POSITION
+def _browser_camera(page: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The page's camera now: (position, look-at target), world m (the follow camera moves it with the robot)."""
+    position, target = page.evaluate(
+        """() => { const m = window.__viserMutable; const t = m.camera.position.clone();
+                   m.cameraControl.getTarget(t); const p = m.camera.position; return [[p.x, p.y, p.z], [t.x, t.y, t.z]]; }"""
+    )
+    return np.asarray(position, dtype=float), np.asarray(target, dtype=float)
+
+
+def _floor_to_screen(
+    point_xy: Sequence[float],
+    box: dict[str, float],
+    camera_position: np.ndarray = CAMERA_POSITION,
+    look_at: np.ndarray = CAMERA_LOOK_AT,
+) -> tuple[float, float]:
+    """Page coordinates of the floor point ``point_xy`` seen by a camera at ``camera_position`` looking at
+    ``look_at`` (pinhole, +z up, the dashboard's initial camera by default) in the canvas ``box``."""
+    forward = look_at - camera_position
     forward /= np.linalg.norm(forward)
     right = np.cross(forward, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right)
     up = np.cross(right, forward)
-    d = np.array([point_xy[0], point_xy[1], 0.0]) - CAMERA_POSITION
+    d = np.array([point_xy[0], point_xy[1], 0.0]) - camera_position
     depth = float(d @ forward)
     half_h = math.tan(CAMERA_FOV / 2.0) * depth
     half_w = half_h * box["width"] / box["height"]
@@ -207,16 +221,17 @@ def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
                 wire.wait(hopping, 30.0, "the twin hopping (RUNNING, torso above 0.3 m) before the click")
                 start = wire.xy()
                 box = _scene_canvas_box(operator)
-                operator.mouse.click(*_floor_to_screen(start + CLICK_OFFSET, box))
+                operator.mouse.click(*_floor_to_screen(start + CLICK_OFFSET, box, *_browser_camera(operator)))
                 wire.wait(lambda: len(wire.setpoints) >= 1, 60.0, "the operator's setpoint on Zenoh")
                 with wire.lock:
                     sent = list(wire.setpoints)
                 # One publisher, in order: had the viewer's earlier click gone out, it would have come first.
-                assert [(sp.seq, sp.source) for sp in sent] == [(1, f"dashboard:{OPERATOR}")], sent
+                assert [sp.source for sp in sent] == [f"dashboard:{OPERATOR}"], sent
                 goal = np.array(sent[0].position)
                 assert np.linalg.norm(goal - (start + CLICK_OFFSET)) < 0.15, (goal, start)  # it went where clicked
                 d0 = float(np.linalg.norm(goal - start))
-                operator.get_by_text(f"setpoint #{sent[0].seq} sent").first.wait_for()
+                # The service's verdict on this setpoint (MpcStats.setpoint_seq), not the dashboard's intention.
+                operator.get_by_text(f"#{sent[0].seq} accepted hold at").first.wait_for()
 
                 def closer() -> bool:
                     return float(np.linalg.norm(np.array(wire.truth[-1].position[:2]) - goal)) < 0.4 * d0

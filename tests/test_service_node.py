@@ -174,3 +174,47 @@ def test_callbacks_never_wait_for_a_running_update_and_set_params_applies_at_the
             node.stop()
             thread.join(timeout=10.0)
             node.close()
+
+
+def test_the_verdict_in_mpc_stats_names_the_setpoint_it_is_about(robot: Robot) -> None:
+    """``MpcStats.setpoint_seq`` is the ``seq`` of the setpoint ``setpoint_status`` judges: accepted or refused."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(endpoint=endpoint) as client, open_session(endpoint=endpoint) as service_session:
+        stats: list[messages.MpcStats] = []
+        client.declare_subscriber(
+            topics.key(ROBOT_ID, "mpc_stats"),
+            lambda s: stats.append(messages.decode(s.payload.to_bytes(), messages.MpcStats)),
+        )
+        node = ServiceNode(robot, load_mpc_config(), load_service_settings(), service_session, robot_id=ROBOT_ID)
+        thread = threading.Thread(target=node.run, kwargs={"duration": 60.0}, daemon=True)
+        thread.start()
+        try:
+            states = client.declare_publisher(topics.key(ROBOT_ID, "state"))
+            setpoints = client.declare_publisher(topics.key(ROBOT_ID, "setpoint"))
+            seq = 0
+
+            def until(verdict: tuple[str, int], send: messages.Setpoint) -> bool:
+                nonlocal seq
+                deadline = time.monotonic() + 30.0
+                sent_at = -1.0
+                while time.monotonic() < deadline:
+                    # Again until judged as expected (declarations propagate), slower than the rate limit (20 Hz).
+                    if time.monotonic() - sent_at > 0.2:
+                        setpoints.put(messages.encode(send))
+                        sent_at = time.monotonic()
+                    seq += 1
+                    states.put(messages.encode(_state(seq, 0.005 * seq)))
+                    time.sleep(0.02)
+                    if any((s.setpoint_status, s.setpoint_seq) == verdict for s in stats[-5:]):
+                        return True
+                return False
+
+            near = messages.Setpoint(seq=41, position=(0.5, 0.2))
+            assert until(("accepted hold at (0.50, 0.20)", 41), near), stats[-1:]
+            far = messages.Setpoint(seq=42, position=(50.0, -30.0))
+            reason = load_service_settings().setpoints.refusal(far)
+            assert until((f"refused: {reason}", 42), far), stats[-1:]
+        finally:
+            node.stop()
+            thread.join(timeout=10.0)
+            node.close()

@@ -1,0 +1,153 @@
+"""The dashboard's pure parts: field parsing, the workspace check, verdict matching, attitude unwrapping,
+the follow camera's step, the live legend and the escaping of wire text."""
+
+from __future__ import annotations
+
+import math
+
+import msgspec
+import numpy as np
+import pytest
+
+from core.feasibility import TRAJECTORY_PERIOD_MIN_S
+from core.messages import MpcStats, Setpoint
+from core.params import Robot
+from core.so3 import quat_from_rpy_wxyz
+from dashboard import panels
+from dashboard.decisions import WAITING, Decisions
+from dashboard.fields import FieldSpec, Workspace, operator_fields, parse_fields
+from dashboard.history import Window
+from dashboard.synthetic import Hopper
+from dashboard.plots import HEADING_TILT_MAX_DEG, Attitude, PlotSpec, Series, Unwrapper, heading_rad, legend_text, tilt_deg
+from dashboard.views import follow_step, workspace_segments
+from service.settings import load_service_settings
+
+BOX = Workspace(x=(-5.0, 5.0), y=(-4.0, 3.0))
+
+
+def test_a_field_parses_what_it_shows_and_names_the_field_text_and_range() -> None:
+    x = FieldSpec("x (m)", -5.0, 5.0)
+    assert x.parse("1e0") == (1.0, None) and x.parse(" -2.5 ") == (-2.5, None)
+    assert x.label == "x (m) [-5, 5]"
+    assert x.parse("abc") == (None, "x (m): 'abc' is not a number; enter a number in [-5, 5]")
+    assert x.parse("") == (None, "x (m): empty; enter a number in [-5, 5]")
+    assert x.parse("1e3") == (None, "x (m) = 1000 is outside [-5, 5]")  # not 13
+    assert x.parse("nan")[1] == "x (m): 'nan' is not finite; enter a number in [-5, 5]"
+    size = FieldSpec("size (m)", 0.0, 10.0, lo_open=True)
+    assert size.parse("0")[1] == "size (m) = 0 is outside (0, 10]" and size.parse("10") == (10.0, None)
+    period = FieldSpec("period (s)", 1.64, math.inf)
+    assert period.bounds == "≥ 1.64" and period.parse("0")[1] == "period (s) = 0 is outside ≥ 1.64"
+
+
+def test_every_bad_field_is_reported_not_only_the_first() -> None:
+    specs = operator_fields(BOX)
+    values, errors = parse_fields(specs, {"x": "abc", "y": "1", "size": "-1", "period": "0", "at": "", "height": "x"})
+    assert values == {"y": 1.0}
+    assert set(errors) == {"x", "size", "period", "at", "height"}
+    assert errors["size"] == "size (m) = -1 is outside (0, 10]"
+    assert errors["period"].startswith("period (s) = 0 is outside ≥ ")
+
+
+def test_field_bounds_are_the_services() -> None:
+    sp = load_service_settings().setpoints
+    specs = operator_fields(Workspace.from_service_settings())
+    assert (specs["x"].lo, specs["x"].hi) == tuple(sp.workspace_x)
+    assert (specs["y"].lo, specs["y"].hi) == tuple(sp.workspace_y)
+    assert specs["period"].lo == pytest.approx(TRAJECTORY_PERIOD_MIN_S, abs=0.005)
+
+
+def test_workspace_refuses_outside_the_box_with_the_reason() -> None:
+    assert BOX.refusal(4.9, -3.9) is None
+    assert BOX.refusal(50.0, -30.0) == "x = 50.00 m is outside the workspace [-5, 5] m (configs/service.toml)"
+    assert BOX.refusal(0.0, 3.5) == "y = 3.50 m is outside the workspace [-4, 3] m (configs/service.toml)"
+    assert BOX.refusal(4.0, 0.0, reach=1.5) is not None and BOX.refusal(3.0, 0.0, reach=1.5) is None
+    segments = workspace_segments(BOX, 0.3)
+    assert segments.shape == (12, 2, 3)
+    assert segments[..., 0].min() == -5.0 and segments[..., 1].max() == 3.0 and segments[..., 2].max() == 0.3
+
+
+def _stats(status: str, seq: int) -> MpcStats:
+    return MpcStats(solve_ms=1.0, status="solved", setpoint_status=status, setpoint_seq=seq)
+
+
+def test_verdicts_are_matched_to_their_setpoint_and_only_an_accepted_one_is_the_reference() -> None:
+    decisions = Decisions(timeout_s=2.0)
+    near = Setpoint(seq=7, position=(1.0, -0.5))
+    decisions.sent(near, now=100.0)
+    assert decisions.outcome(now=100.5) == ("waiting", f"#7 hold at (1.00, -0.50): {WAITING}")
+    assert decisions.observe(_stats("accepted hold at (0.00, 0.00)", 3)) is None  # another setpoint's
+    assert decisions.accepted is None
+    decisions.observe(_stats("accepted hold at (1.00, -0.50)", 7))
+    assert decisions.accepted == near and decisions.outcome()[0] == "accepted"
+    far = Setpoint(seq=8, position=(50.0, -30.0))
+    decisions.sent(far, now=101.0)
+    decisions.observe(_stats("accepted hold at (1.00, -0.50)", 7))  # stats still about #7: #8 waits
+    assert decisions.outcome(now=101.1)[0] == "waiting"
+    decisions.observe(_stats("refused: x = 50.000 m outside the workspace [-5.0, 5.0] m", 8))
+    kind, text = decisions.outcome()
+    assert kind == "refused" and "x = 50.000 m outside the workspace" in text
+    assert decisions.accepted == near  # the reference does not move
+    assert decisions.outcome(7)[0] == "accepted"
+    other = Setpoint(seq=900, position=(0.3, 0.3), source="dashboard:someone else")
+    decisions.seen(other)
+    decisions.observe(_stats("accepted hold at (0.30, 0.30)", 900))
+    assert decisions.accepted == other
+
+
+def test_no_verdict_within_the_timeout_says_the_service_did_not_answer() -> None:
+    decisions = Decisions(timeout_s=2.0)
+    decisions.sent(Setpoint(seq=1, position=(0.0, 0.0)), now=10.0)
+    assert decisions.outcome(now=11.9)[0] == "waiting"
+    kind, text = decisions.outcome(now=12.1)
+    assert kind == "unanswered" and "did not answer within 2 s" in text and "archer status" in text
+
+
+def test_tilt_and_heading_of_quaternions() -> None:
+    assert tilt_deg((1.0, 0.0, 0.0, 0.0)) == 0.0
+    assert tilt_deg(quat_from_rpy_wxyz(*np.radians([0.0, 30.0, 77.0]))) == pytest.approx(30.0)
+    assert tilt_deg(quat_from_rpy_wxyz(*np.radians([180.0, 0.0, 0.0]))) == pytest.approx(180.0)
+    assert math.degrees(heading_rad(quat_from_rpy_wxyz(*np.radians([0.0, 0.0, 170.0])))) == pytest.approx(170.0)
+
+
+def test_unwrapping_removes_the_360_jumps() -> None:
+    unwrap = Unwrapper()
+    wrapped = [math.remainder(a, 2 * math.pi) for a in np.linspace(0.0, 3 * 2 * math.pi, 200)]
+    assert max(abs(b - a) for a, b in zip(wrapped, wrapped[1:], strict=False)) > math.pi  # it jumps
+    out = [unwrap(a) for a in wrapped]
+    assert out[-1] == pytest.approx(3 * 2 * math.pi) and max(np.diff(out)) < 0.2
+
+
+def test_attitude_through_a_flip_has_no_jumps_and_holds_the_heading_upside_down() -> None:
+    """A full pitch flip: Euler roll / yaw jump by 180° at pitch 90°; tilt goes 0 → 180 → 0 smoothly, the
+    heading stays put (held while tilted past HEADING_TILT_MAX_DEG)."""
+    attitude = Attitude()
+    rows = [attitude(quat_from_rpy_wxyz(0.0, p, 0.3)) for p in np.linspace(0.0, 2 * math.pi, 181)]
+    tilts = np.array([r[0] for r in rows])
+    headings = np.array([r[1] for r in rows])
+    assert tilts.max() == pytest.approx(180.0, abs=1.5) and np.abs(np.diff(tilts)).max() < 3.0
+    assert np.abs(headings - math.degrees(0.3)).max() < 1e-6
+    assert HEADING_TILT_MAX_DEG < 180.0
+
+
+def test_follow_step_is_a_first_order_lag() -> None:
+    assert follow_step((0.0, 0.0), (1.0, -2.0), 0.0) == (0.0, 0.0)
+    x, y = follow_step((0.0, 0.0), (1.0, -2.0), 0.4)
+    assert x == pytest.approx(1.0 - math.exp(-1.0)) and y == pytest.approx(-2.0 * (1.0 - math.exp(-1.0)))
+    assert follow_step((0.0, 0.0), (1.0, -2.0), 100.0) == pytest.approx((1.0, -2.0))
+
+
+def test_live_legend_shows_the_newest_values_not_dashes() -> None:
+    spec = PlotSpec("w", "wheels", (Series("ω1", "#f00"), Series("ω2", "#0f0"), Series("+max", "#888", True, False)))
+    window = Window(3, 8, 10.0)
+    assert "—" in legend_text(spec, window)
+    window.append(0.0, (1.0, 2.0, 9.0))
+    window.append(0.1, (-31.0, 2.5, 9.0))
+    text = legend_text(spec, window)
+    assert "ω1 **-31.00**" in text and "ω2 **2.50**" in text and "+max" not in text
+
+
+def test_wire_text_is_escaped_before_markdown(robot: Robot) -> None:
+    status = msgspec.structs.replace(Hopper(robot).status(1.0), reason="<img src=x onerror=alert(1)> `x`")
+    text = panels.supervisor_text(status)
+    assert "<img" not in text and "&lt;img" in text and "`x`" not in text
+    assert "<b>" not in panels.mpc_text(MpcStats(solve_ms=1.0, status="<b>solved</b>"))
