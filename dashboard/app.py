@@ -903,34 +903,13 @@ class DashboardApp:
         return None if received is None else time.monotonic() - received.arrived
 
     def _status_text(self) -> str:
-        lines = []
-        status: LowlevelStatus | None = self.telemetry.message("lowlevel_status")
-        if status is None:
-            lines.append("**Supervisor**: — (no lowlevel/status)")
-        else:
-            reason = f" — {wire(status.reason)}" if status.reason else ""
-            lines.append(f"**Supervisor**: `{wire(status.state)}`{reason}")
-        state: State | None = self.telemetry.message("state")
-        age = self._age("state")
-        if state is None or age is None:
-            lines.append("**State**: none received")
-        else:
-            stale = " **STALE**" if age > STALE_AFTER_S else ""
-            contact = "**ground contact**" if state.contact else "flight"
-            p = state.position
-            lines.append(f"**State**: t = {state.t:.2f} s, ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m, {contact}{stale}")
-        stats: MpcStats | None = self.telemetry.message("mpc_stats")
-        service = (
-            "no mpc/stats"
-            if stats is None
-            else f"`{wire(stats.status)}` ({(self._age('mpc_stats') or 0.0):.1f} s ago)"
+        return panels.status_text(
+            self.telemetry.message("lowlevel_status"),
+            self.telemetry.message("state"),
+            self._age("state"),
+            self.telemetry.message("mpc_stats"),
+            self._age("mpc_stats"),
+            self.decisions,
+            self.flip_phase(),
+            f"{self._control_text()} · dashboard CPU {100.0 * self._cpu_share:.0f} %",
         )
-        accepted = self.decisions.accepted
-        following = "none accepted yet" if accepted is None else f"#{accepted.seq} {describe(accepted)}"
-        lines.append(f"**Setpoint**: {wire(self.decisions.text())}")
-        lines.append(f"**Service** follows: {following} · mpc/stats {service}")
-        phase = self.flip_phase()
-        if phase is not None:
-            lines.append(f"**Flip**: {phase}")
-        lines.append(f"{self._control_text()} · dashboard CPU {100.0 * self._cpu_share:.0f} %")
-        return "  \n".join(lines)

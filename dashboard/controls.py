@@ -191,8 +191,10 @@ def build_controls(app: DashboardApp, client: viser.ClientHandle, specs: dict[st
     send_target.on_click(act(target_set, lambda v: app.send_setpoint(cid, (v["x"], v["y"]))))
     send_traj.on_click(
         confirmed(
-            lambda v: f"{controls.preset.value} of size {v['size']:g} m, period {v['period']:g} s "
-            f"about ({v['x']:g}, {v['y']:g})",
+            lambda v: (
+                f"{controls.preset.value} of size {v['size']:g} m, period {v['period']:g} s "
+                f"about ({v['x']:g}, {v['y']:g})"
+            ),
             traj_set,
             lambda v: app.send_preset(cid, str(controls.preset.value), str(controls.axis.value), v),
         )
@@ -222,4 +224,3 @@ def _command(app: DashboardApp, cid: int, controls: ClientControls, verb: str) -
         app.show_result(controls, app.send_command(cid, verb))
 
     return on_click
-

@@ -111,9 +111,7 @@ def operator_fields(workspace: Workspace) -> dict[str, FieldSpec]:
     }
 
 
-def parse_fields(
-    specs: Mapping[str, FieldSpec], texts: Mapping[str, str]
-) -> tuple[dict[str, float], dict[str, str]]:
+def parse_fields(specs: Mapping[str, FieldSpec], texts: Mapping[str, str]) -> tuple[dict[str, float], dict[str, str]]:
     """Every field of ``texts`` parsed: ``(values, errors)`` by key; every bad field is in ``errors``."""
     values: dict[str, float] = {}
     errors: dict[str, str] = {}

@@ -13,7 +13,8 @@ import os
 import time
 from collections.abc import Mapping
 
-from core.messages import LowlevelStatus, MpcStats, ReplayStatus
+from core.messages import LowlevelStatus, MpcStats, ReplayStatus, State
+from dashboard.decisions import Decisions, describe
 from dashboard.telemetry import Liveness
 
 #: Telemetry older than this is shown as stale, s.
@@ -25,6 +26,42 @@ FAULTS_SHOWN = 12
 def wire(text: object) -> str:
     """A wire string made safe for Viser's markdown: HTML-escaped, backticks replaced."""
     return html.escape(str(text)).replace("`", "&#96;")
+
+
+def status_text(
+    status: LowlevelStatus | None,
+    state: State | None,
+    state_age_s: float | None,
+    stats: MpcStats | None,
+    stats_age_s: float | None,
+    decisions: Decisions,
+    flip_phase: str | None,
+    footer: str,
+) -> str:
+    """The status panel: supervisor, state (and whether stale), the last setpoint and the service's verdict on
+    it, what the service follows (the accepted setpoint), the flip's phase, then ``footer`` (markdown)."""
+    lines = []
+    if status is None:
+        lines.append("**Supervisor**: — (no lowlevel/status)")
+    else:
+        reason = f" — {wire(status.reason)}" if status.reason else ""
+        lines.append(f"**Supervisor**: `{wire(status.state)}`{reason}")
+    if state is None or state_age_s is None:
+        lines.append("**State**: none received")
+    else:
+        stale = " **STALE**" if state_age_s > STALE_AFTER_S else ""
+        contact = "**ground contact**" if state.contact else "flight"
+        p = state.position
+        lines.append(f"**State**: t = {state.t:.2f} s, ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m, {contact}{stale}")
+    service = "no mpc/stats" if stats is None else f"`{wire(stats.status)}` ({(stats_age_s or 0.0):.1f} s ago)"
+    accepted = decisions.accepted
+    following = "none accepted yet" if accepted is None else f"#{accepted.seq} {describe(accepted)}"
+    lines.append(f"**Setpoint**: {wire(decisions.text())}")
+    lines.append(f"**Service** follows: {following} · mpc/stats {service}")
+    if flip_phase is not None:
+        lines.append(f"**Flip**: {flip_phase}")
+    lines.append(footer)
+    return "  \n".join(lines)
 
 
 def mpc_text(stats: MpcStats | None) -> str:

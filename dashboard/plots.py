@@ -26,6 +26,7 @@ import numpy as np
 import viser
 import viser.uplot as uplot
 from numpy.typing import ArrayLike
+from viser._gui_handles import PanelHandle  # not re-exported by viser 1.1
 
 from dashboard.history import Window
 from dashboard.kinematics import RobotGeometry
@@ -189,7 +190,7 @@ class Plots:
         self.legends: dict[str, viser.GuiMarkdownHandle] = {}
         self.notes: dict[str, viser.GuiMarkdownHandle] = {}  # a text line atop each tab (the caller's)
 
-    def build(self, gui: viser.GuiApi) -> viser.GuiPanelHandle:
+    def build(self, gui: viser.GuiApi) -> PanelHandle:
         """The docked panel of the plots (each tab's :attr:`notes` line above its plots is the caller's to fill)."""
         panel = gui.add_panel()
         for tab, (icon, specs) in self.tabs.items():

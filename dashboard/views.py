@@ -53,7 +53,7 @@ class FollowCamera:
             return False
         camera = self.client.camera
         look = np.asarray(camera.look_at, dtype=float)
-        new_xy = follow_step(look[:2], torso_xy, dt_s)
+        new_xy = follow_step((float(look[0]), float(look[1])), torso_xy, dt_s)
         step = np.array([new_xy[0] - look[0], new_xy[1] - look[1], 0.0])
         if float(np.hypot(step[0], step[1])) < FOLLOW_DEADBAND_M:
             return False

@@ -144,7 +144,7 @@ def test_far_target_is_refused_with_the_reason_and_the_reference_stays(page: Any
     assert app.decisions.accepted == accepted
     page.get_by_text(f"follows: #{accepted.seq} hold at (1.00, -0.50)").first.wait_for()
     np.testing.assert_allclose(app.reference_visual.target.position[:2], (1.0, -0.5))
-    _, x, x_ref, *_ = app.windows["position"].columns()
+    x_ref = app.windows["position"].columns()[2]
     assert x_ref[-1] == pytest.approx(1.0)
 
 

@@ -3,6 +3,7 @@ the follow camera's step, the live legend and the escaping of wire text."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import msgspec
@@ -17,8 +18,17 @@ from dashboard import panels
 from dashboard.decisions import WAITING, Decisions
 from dashboard.fields import FieldSpec, Workspace, operator_fields, parse_fields
 from dashboard.history import Window
+from dashboard.plots import (
+    HEADING_TILT_MAX_DEG,
+    Attitude,
+    PlotSpec,
+    Series,
+    Unwrapper,
+    heading_rad,
+    legend_text,
+    tilt_deg,
+)
 from dashboard.synthetic import Hopper
-from dashboard.plots import HEADING_TILT_MAX_DEG, Attitude, PlotSpec, Series, Unwrapper, heading_rad, legend_text, tilt_deg
 from dashboard.views import follow_step, workspace_segments
 from service.settings import load_service_settings
 
@@ -112,7 +122,7 @@ def test_tilt_and_heading_of_quaternions() -> None:
 def test_unwrapping_removes_the_360_jumps() -> None:
     unwrap = Unwrapper()
     wrapped = [math.remainder(a, 2 * math.pi) for a in np.linspace(0.0, 3 * 2 * math.pi, 200)]
-    assert max(abs(b - a) for a, b in zip(wrapped, wrapped[1:], strict=False)) > math.pi  # it jumps
+    assert max(abs(b - a) for a, b in itertools.pairwise(wrapped)) > math.pi  # it jumps
     out = [unwrap(a) for a in wrapped]
     assert out[-1] == pytest.approx(3 * 2 * math.pi) and max(np.diff(out)) < 0.2
 

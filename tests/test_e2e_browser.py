@@ -79,7 +79,8 @@ def _browser_camera(page: Any) -> tuple[np.ndarray, np.ndarray]:
     """The page's camera now: (position, look-at target), world m (the follow camera moves it with the robot)."""
     position, target = page.evaluate(
         """() => { const m = window.__viserMutable; const t = m.camera.position.clone();
-                   m.cameraControl.getTarget(t); const p = m.camera.position; return [[p.x, p.y, p.z], [t.x, t.y, t.z]]; }"""
+                   m.cameraControl.getTarget(t); const p = m.camera.position;
+                   return [[p.x, p.y, p.z], [t.x, t.y, t.z]]; }"""
     )
     return np.asarray(position, dtype=float), np.asarray(target, dtype=float)
 
