@@ -5,7 +5,8 @@ service's own setpoint rules (``Feeder(judge=...)``: ``service.settings`` of
 ``configs/service.toml``, the workspace ±5 m). The dashboard is given a wider workspace
 (±60 m: a dashboard whose view of the box is not the service's), so the far target of the
 issue, (50, −30), passes its fields and is refused by the service: the reason must show and
-the reference must stay. Every check waits for an outcome in the page, never for a duration.
+the reference must stay. It confirms motion as on the hardware profile (``confirm_motion``). Every check
+waits for an outcome in the page, never for a duration.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def stack(robot: Robot) -> Iterator[dict[str, Any]]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     dash_session = open_session(endpoint=endpoint)
     feed_session = open_session(endpoint=endpoint)
-    cfg = load_dashboard_config(port=free_port(), robot_id=ROBOT_ID)
+    cfg = load_dashboard_config(port=free_port(), robot_id=ROBOT_ID, overrides=("confirm_motion=true",))
     app = DashboardApp(
         dash_session, cfg, robot, operator_token=TOKEN, tuning_values=tuning_defaults(cfg.tuning), workspace=WIDE
     )
@@ -66,6 +67,22 @@ def page(stack: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> Ite
     ) as pg:
         pg.get_by_text("synthetic feed").first.wait_for()
         yield pg
+
+
+#: The page's camera position and look-at target in the viser world frame (+z up): three.js's world is the
+#: viser world rotated by the scene root's quaternion (``set_up_direction``).
+CAMERA_JS = """() => {
+  const m = window.__viserMutable;
+  const [w, x, y, z] = window.__viserSceneTree.getState()[""].wxyz;  // three.js world <- viser world
+  const toWorld = (v) => {  // v rotated by the root's inverse rotation (w, -x, -y, -z)
+    const qx = -x, qy = -y, qz = -z;
+    const tx = 2 * (qy * v.z - qz * v.y), ty = 2 * (qz * v.x - qx * v.z), tz = 2 * (qx * v.y - qy * v.x);
+    return [v.x + w * tx + (qy * tz - qz * ty), v.y + w * ty + (qz * tx - qx * tz), v.z + w * tz + (qx * ty - qy * tx)];
+  };
+  const target = m.camera.position.clone();
+  m.cameraControl.getTarget(target);
+  return [toWorld(m.camera.position), toWorld(target)];
+}"""
 
 
 def field(page: Any, label: str) -> Any:
@@ -180,10 +197,7 @@ def test_camera_follows_the_robot(page: Any, stack: dict[str, Any]) -> None:
     app: DashboardApp = stack["app"]
 
     def target_xy() -> tuple[float, float]:
-        x, y = page.evaluate(
-            """() => { const m = window.__viserMutable; const v = m.camera.position.clone();
-                       m.cameraControl.getTarget(v); return [v.x, v.y]; }"""
-        )
+        _, (x, y, _z) = page.evaluate(CAMERA_JS)
         return float(x), float(y)
 
     def robot_xy() -> np.ndarray:
@@ -192,6 +206,8 @@ def test_camera_follows_the_robot(page: Any, stack: dict[str, Any]) -> None:
 
     # The synthetic torso drifts on a 0.3 m circle about the origin; the camera starts looking at the origin.
     page.wait_for_function("() => window.__viserMutable?.cameraControl != null")
+    position, target = page.evaluate(CAMERA_JS)
+    assert target[2] == pytest.approx(0.3, abs=0.05)  # world frame (+z up): it looks at hop height
     deadline_checks = 0
     while True:
         t = np.asarray(target_xy())
@@ -200,3 +216,22 @@ def test_camera_follows_the_robot(page: Any, stack: dict[str, Any]) -> None:
         deadline_checks += 1
         assert deadline_checks < 400, f"camera target {t} never followed the robot at {robot_xy()}"
         page.wait_for_timeout(50)
+
+
+def test_flip_asks_for_a_confirmation_when_the_dashboard_confirms_motion(page: Any, stack: dict[str, Any]) -> None:
+    app: DashboardApp = stack["app"]
+    assert app.confirm_motion
+    field(page, "x (m)").fill("0.5")
+    field(page, "y (m)").fill("0")
+    before = app.decisions.last
+    flip = page.get_by_role("button", name="Flip", exact=True)
+    click(page, flip)
+    page.get_by_text("pitch flip at (0.5, 0) in 1 s").first.wait_for()  # what will move, before it is sent
+    click(page, page.get_by_role("button", name="Cancel"))
+    page.get_by_text("not sent: cancelled").first.wait_for()
+    assert app.decisions.last == before  # nothing was published
+    click(page, flip)
+    click(page, page.get_by_role("button", name="Confirm"))
+    page.get_by_text("accepted flip at (0.50, 0.00)").first.wait_for()
+    sent = app.decisions.last
+    assert sent is not None and sent != before and sent.trajectory is not None and sent.trajectory.kind == "flip"

@@ -15,6 +15,7 @@ from core.messages import MpcStats, Setpoint
 from core.params import Robot
 from core.so3 import quat_from_rpy_wxyz
 from dashboard import panels
+from dashboard.config import load_dashboard_config
 from dashboard.decisions import WAITING, Decisions
 from dashboard.fields import FieldSpec, Workspace, operator_fields, parse_fields
 from dashboard.history import Window
@@ -161,3 +162,9 @@ def test_wire_text_is_escaped_before_markdown(robot: Robot) -> None:
     text = panels.supervisor_text(status)
     assert "<img" not in text and "&lt;img" in text and "`x`" not in text
     assert "<b>" not in panels.mpc_text(MpcStats(solve_ms=1.0, status="<b>solved</b>"))
+
+
+def test_motion_is_confirmed_on_the_hardware_limits_or_when_configured() -> None:
+    assert not load_dashboard_config().confirms_motion  # sim, as configs/dashboard.toml ships
+    assert load_dashboard_config(overrides=("limits=hardware",)).confirms_motion
+    assert load_dashboard_config(overrides=("confirm_motion=true",)).confirms_motion

@@ -75,13 +75,25 @@ class Wire(Inbox):
         return f"supervisor: {moves or 'no status'}; truth: {where}"
 
 
+#: The page's camera position and look-at target in the viser world frame (+z up): three.js's world is the
+#: viser world rotated by the scene root's quaternion (``set_up_direction``).
+CAMERA_JS = """() => {
+  const m = window.__viserMutable;
+  const [w, x, y, z] = window.__viserSceneTree.getState()[""].wxyz;  // three.js world <- viser world
+  const toWorld = (v) => {  // v rotated by the root's inverse rotation (w, -x, -y, -z)
+    const qx = -x, qy = -y, qz = -z;
+    const tx = 2 * (qy * v.z - qz * v.y), ty = 2 * (qz * v.x - qx * v.z), tz = 2 * (qx * v.y - qy * v.x);
+    return [v.x + w * tx + (qy * tz - qz * ty), v.y + w * ty + (qz * tx - qx * tz), v.z + w * tz + (qx * ty - qy * tx)];
+  };
+  const target = m.camera.position.clone();
+  m.cameraControl.getTarget(target);
+  return [toWorld(m.camera.position), toWorld(target)];
+}"""
+
+
 def _browser_camera(page: Any) -> tuple[np.ndarray, np.ndarray]:
     """The page's camera now: (position, look-at target), world m (the follow camera moves it with the robot)."""
-    position, target = page.evaluate(
-        """() => { const m = window.__viserMutable; const t = m.camera.position.clone();
-                   m.cameraControl.getTarget(t); const p = m.camera.position;
-                   return [[p.x, p.y, p.z], [t.x, t.y, t.z]]; }"""
-    )
+    position, target = page.evaluate(CAMERA_JS)
     return np.asarray(position, dtype=float), np.asarray(target, dtype=float)
 
 
