@@ -54,8 +54,11 @@ class ClientControls:
             fs.refresh()
 
     def set_target(self, x: float, y: float) -> None:
-        self.fieldsets[0].set_value("x", x)
-        self.fieldsets[0].set_value("y", y)
+        """Show a clicked target (m) in the x / y fields; every group using them is checked again."""
+        self.fields["x"].value = f"{x:.3f}"
+        self.fields["y"].value = f"{y:.3f}"
+        for fs in self.fieldsets:
+            fs.refresh()
 
 
 def feedback_text(result: ActionResult) -> str:

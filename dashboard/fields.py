@@ -180,8 +180,3 @@ class FieldSet:
             if button.disabled != disabled:
                 button.disabled = disabled
         return problems
-
-    def set_value(self, key: str, value: float) -> None:
-        """Show ``value`` in field ``key`` (e.g. a click's target) and re-check."""
-        self.handles[key].value = f"{value:.3f}"
-        self.refresh()
