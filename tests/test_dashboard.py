@@ -29,6 +29,7 @@ from core.messages import (
     CommandRequest,
     DriveStatus,
     Fault,
+    MpcStats,
     Setpoint,
     State,
     Trajectory,
@@ -345,6 +346,12 @@ def test_link_poses_match_pinocchio_forward_kinematics(robot: Robot, pin_model: 
 # --------------------------------------------------------------------------- picking and setpoints
 
 
+def verdict(session: zenoh.Session, status: str, seq: int) -> None:
+    """The service's verdict on setpoint ``seq`` as it publishes it: an ``mpc/stats`` carrying it."""
+    stats = MpcStats(t=0.0, solve_ms=1.0, status="solved", setpoint_status=status, setpoint_seq=seq)
+    session.put(topics.key(ROBOT_ID, "mpc_stats"), encode(stats))
+
+
 def test_ray_meets_the_floor() -> None:
     assert ray_ground_point((0.0, 0.0, 2.0), (0.5, 0.25, -1.0)) == pytest.approx((1.0, 0.5))
     assert ray_ground_point((1.0, -1.0, 3.0), (0.0, 0.0, -1.0)) == pytest.approx((1.0, -1.0))
@@ -371,14 +378,68 @@ def test_operator_click_publishes_a_setpoint(
         assert result2.ok and result2.setpoint is not None
         assert wait_until(lambda: result2.setpoint.seq in sub.seqs())
         assert next(s for s in sub.received if s.seq == result2.setpoint.seq).trajectory == traj
-        # The reference drawn is the latest setpoint on the wire.
+        # The reference drawn is the setpoint the service accepted: none until its verdict on this seq.
         assert wait_until(lambda: app.telemetry.message("setpoint") == result2.setpoint)
+        for _ in range(4):
+            app.render_frame()
+        assert app.decisions.outcome(result2.setpoint.seq)[0] == "waiting"
+        assert not app.reference_visual.line.visible
+        verdict(sessions[1], "accepted lissajous at (0.10, 0.00)", result2.setpoint.seq)
+        assert wait_until(lambda: app.decisions.accepted == result2.setpoint, step=app.render_frame)
         for _ in range(4):
             app.render_frame()
         assert app.reference_visual.line.visible
         np.testing.assert_allclose(app.reference_visual.target.position[:2], traj.center, atol=1e-6)
     finally:
         sub.close()
+
+
+def test_a_setpoint_outside_the_workspace_is_refused_before_sending(
+    app: DashboardApp, sessions: tuple[zenoh.Session, zenoh.Session], operator: int
+) -> None:
+    """A click or target outside configs/service.toml's box, or a trajectory the service would refuse, is not
+    published; the reason names the value and the box."""
+    sub = Setpoints(app, sessions[1])
+    try:
+        far_click = app.click_setpoint(operator, (0.0, 0.0, 1.0), (50.0, -30.0, -1.0))  # meets the floor at (50, −30)
+        assert not far_click.ok and far_click.setpoint is None
+        assert far_click.message == "not sent: x = 50.00 m is outside the workspace [-5, 5] m (configs/service.toml)"
+        far = app.send_setpoint(operator, (0.0, -30.0))
+        assert not far.ok and "y = -30.00 m is outside the workspace" in far.message
+        wide = Trajectory(kind="square", size=1.0, period=20.0, center=(4.5, 0.0))
+        assert "x = 4.50 m ± 1 m is outside" in app.send_setpoint(operator, wide.center, wide).message
+        fast = Trajectory(kind="square", size=0.5, period=0.5, center=(0.0, 0.0))
+        assert "trajectory period = 0.5 s" in app.send_setpoint(operator, fast.center, fast).message
+        near = app.send_setpoint(operator, (0.25, 0.0))  # the wire carries only what was sent
+        assert near.ok and near.setpoint is not None
+        assert wait_until(lambda: near.setpoint.seq in sub.seqs())
+        assert [s.position for s in sub.received] == [(0.25, 0.0)]
+    finally:
+        sub.close()
+
+
+def test_a_refused_setpoint_shows_the_reason_and_the_reference_stays(
+    app: DashboardApp, sessions: tuple[zenoh.Session, zenoh.Session], operator: int
+) -> None:
+    accepted = app.send_setpoint(operator, (1.0, -0.5))
+    assert accepted.setpoint is not None
+    verdict(sessions[1], "accepted hold at (1.00, -0.50)", accepted.setpoint.seq)
+    assert wait_until(lambda: app.decisions.accepted == accepted.setpoint, step=app.render_frame)
+    for _ in range(4):
+        app.render_frame()
+    np.testing.assert_allclose(app.reference_visual.target.position[:2], (1.0, -0.5))
+    refused = app.send_setpoint(operator, (2.0, 2.0))
+    assert refused.setpoint is not None and "sent, waiting for the service" in refused.message
+    for _ in range(4):
+        app.render_frame()
+    assert "sent, waiting for the service" in app.status_md.content
+    verdict(sessions[1], "refused: <b>x</b> = 2.000 m outside the workspace", refused.setpoint.seq)
+    assert wait_until(lambda: app.decisions.outcome()[0] == "refused", step=app.render_frame)
+    for _ in range(4):
+        app.render_frame()
+    assert "refused: &lt;b&gt;x&lt;/b&gt; = 2.000 m outside the workspace" in app.status_md.content  # escaped
+    assert app.decisions.accepted == accepted.setpoint
+    np.testing.assert_allclose(app.reference_visual.target.position[:2], (1.0, -0.5))  # it did not move
 
 
 def test_viewer_cannot_publish_setpoints_or_arm(
@@ -431,12 +492,15 @@ def test_flip_button_sends_a_flip_and_the_preview_turns_at_the_lift_off(
         show(t0, True)
         assert not app.send_flip(777, (0.0, 0.0)).ok  # a viewer
         result = app.send_flip(operator, (0.1, -0.2), axis="pitch", at=0.2, height=0.3)
-        assert result.ok and result.setpoint is not None and "sent: flip" in result.message
+        assert result.ok and result.setpoint is not None
+        assert "flip at (0.10, -0.20): sent, waiting for the service" in result.message
         sp = result.setpoint
         assert wait_until(lambda: sp.seq in sub.seqs())
         traj = next(s for s in sub.received if s.seq == sp.seq).trajectory
         assert traj == Trajectory(kind="flip", axis="pitch", at=0.2, height=0.3, center=(0.1, -0.2), t0=t0)
         assert wait_until(lambda: app.telemetry.message("setpoint") == sp)
+        verdict(feed, "accepted flip at (0.10, -0.20)", sp.seq)  # the plotted reference is the accepted one
+        assert wait_until(lambda: app.decisions.accepted == sp, step=app.render_frame)
         # Stance until 50.3 s (armed at 50.2), the prepare flight, the boosted stance from 50.6 s, the lift-off
         # ending it at 50.8 s starts the turn (0.45 s); in the clock-time preview it would have run 50.2–50.65 s.
         phases = {}
@@ -448,10 +512,10 @@ def test_flip_button_sends_a_flip_and_the_preview_turns_at_the_lift_off(
             50.1: "idle", 50.25: "waiting", 50.3: "prepare", 50.45: "prepare", 50.6: "boost", 50.7: "boost",
             50.8: "turn", 50.9: "turn", 51.0: "turn", 51.3: "done",
         }  # fmt: skip
-        times, *series = app.windows["attitude"].columns()
-        pitch_ref = dict(zip(times.round(3).tolist(), series[3].tolist(), strict=True))
-        assert all(pitch_ref[t] == pytest.approx(0.0, abs=1e-9) for t in (50.25, 50.3, 50.45, 50.6, 50.7, 50.8))
-        assert abs(pitch_ref[50.9]) > 5.0 and abs(pitch_ref[51.0]) > abs(pitch_ref[50.9])
+        times, *series = app.windows["attitude"].columns()  # tilt, tilt ref, heading, heading ref (deg)
+        tilt_ref = dict(zip(times.round(3).tolist(), series[1].tolist(), strict=True))
+        assert all(tilt_ref[t] == pytest.approx(0.0, abs=1e-6) for t in (50.25, 50.3, 50.45, 50.6, 50.7, 50.8))
+        assert tilt_ref[50.9] > 5.0 and tilt_ref[51.0] > tilt_ref[50.9]
         for _ in range(4):
             app.render_frame()
         assert "**Flip**: done" in app.status_md.content
