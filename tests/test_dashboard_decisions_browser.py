@@ -206,7 +206,7 @@ def test_camera_follows_the_robot(page: Any, stack: dict[str, Any]) -> None:
 
     # The synthetic torso drifts on a 0.3 m circle about the origin; the camera starts looking at the origin.
     page.wait_for_function("() => window.__viserMutable?.cameraControl != null")
-    position, target = page.evaluate(CAMERA_JS)
+    _position, target = page.evaluate(CAMERA_JS)
     assert target[2] == pytest.approx(0.3, abs=0.05)  # world frame (+z up): it looks at hop height
     deadline_checks = 0
     while True:
