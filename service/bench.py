@@ -41,7 +41,8 @@ from core.params import Robot, load_robot
 from service import dynamics
 from service.config import MpcConfig, load_mpc_config
 from service.model import FLIGHT, GROUND, TOUCHDOWN, RobotModel
-from service.mpc import STAGES, LinearizationPoint, Mpc
+from service.mpc import STAGES, Mpc
+from service.mpc_horizon import LinearizationPoint
 from service.reference import HoldReference
 
 #: Pre-compression the simulated low level holds in flight, m (the reference's 30 mm).

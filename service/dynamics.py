@@ -38,6 +38,7 @@ from typing import NamedTuple
 import numpy as np
 import pinocchio as pin
 
+from service import layout
 from service.chart import dexp_inv, qv_from_z
 from service.errors import ModelError
 from service.model import FLIGHT, GROUND, LIFTOFF, TOUCHDOWN, FloatArray, RobotModel, check_mode
@@ -78,7 +79,7 @@ def integrate_configuration(rm: RobotModel, q: FloatArray, v: FloatArray, dt: fl
     """Lie–Euler configuration update: ``p + R(q) v_lin dt``, ``q_torso ⊗ exp(ω dt)``,
     joints advanced by their rates × dt."""
     q_next = pin.integrate(rm.model, q, v * dt)
-    q_next[0:3] = q[0:3] + rm.rotation(q) @ v[0:3] * dt
+    q_next[layout.Q_POS] = q[layout.Q_POS] + rm.rotation(q) @ v[layout.V_LIN] * dt
     return q_next
 
 
@@ -88,7 +89,14 @@ def step(
     """One semi-implicit Lie–Euler step of ``dt`` seconds in ``mode`` (no guards checked)."""
     if not dt > 0.0:
         raise ModelError(f"step: dt must be > 0 s, got {dt}")
-    v_next = v + acceleration(rm, mode, q, v, u, foot_force_n) * dt
+    return advance(rm, q, v, acceleration(rm, mode, q, v, u, foot_force_n), dt)
+
+
+def advance(rm: RobotModel, q: FloatArray, v: FloatArray, a: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
+    """The Lie–Euler update of :func:`step` given the acceleration ``a`` (nv,): ``v⁺ = v + a dt``,
+    then :func:`integrate_configuration` with v⁺ (for callers that computed ``a`` themselves, e.g.
+    with its derivatives)."""
+    v_next = v + a * dt
     return integrate_configuration(rm, q, v_next, dt), v_next
 
 
@@ -139,11 +147,11 @@ def vector_field(
     ``[R(q) v_lin, Jr(ξ)⁻¹ ω, θ̇, ℓ̇, v̇]`` with v̇ from :func:`acceleration`."""
     q, v = qv_from_z(rm, z, quat_base_wxyz)
     a = acceleration(rm, mode, q, v, u, foot_force_n)
-    zdot = np.empty(20)
-    zdot[0:3] = rm.rotation(q) @ v[0:3]
-    zdot[3:6] = dexp_inv(z[3:6]) @ v[3:6]
-    zdot[6:10] = z[16:20]
-    zdot[10:20] = a[rm.perm]
+    zdot = np.empty(layout.NZ)
+    zdot[layout.P] = rm.rotation(q) @ v[layout.V_LIN]
+    zdot[layout.XI] = dexp_inv(z[layout.XI]) @ v[layout.V_OMEGA]
+    zdot[layout.JOINTS] = z[layout.CONFIG_RATES]
+    zdot[layout.VEL] = a[rm.perm]
     return zdot
 
 

@@ -36,8 +36,10 @@ from core.errors import WireError
 from core.params import Robot
 from service.config import MpcConfig
 from service.mpc import Mpc
+from service.qp_archive import QpArchive
 from service.reference import SetpointReference
 from service.settings import ServiceSettings, starting_at
+from service.status import QpStatus, update_error
 
 _LOG = logging.getLogger("archer.service")
 
@@ -75,12 +77,13 @@ class ServiceNode:
         session: zenoh.Session,
         *,
         robot_id: str = topics.DEFAULT_ROBOT_ID,
+        qp_archive: QpArchive | None = None,
     ) -> None:
         self.robot = robot
         self.settings = settings
         self.session = session
         self.robot_id = topics.validate_robot_id(robot_id)
-        self.mpc = Mpc(robot, config)
+        self.mpc = Mpc(robot, config, qp_archive=qp_archive)
         self._lock = threading.Lock()  # state, setpoint, staged config; never held during a solve
         self._pending_config: MpcConfig | None = None
         self._stop = threading.Event()
@@ -229,19 +232,21 @@ class ServiceNode:
                 seq=seq,
                 state_seq=state.seq,
                 solve_ms=0.0,
-                status=f"error: {type(exc).__name__}: {exc}"[:200],
+                status=update_error(exc),
                 qp_failures=self.counts["qp_failures"],
                 flagged=True,
                 setpoint_status=setpoint_status,
             )
             self._pub_stats.put(messages.encode(stats))
             return
-        if "interrupted" in result.qp_status:
+        if result.qp_status == QpStatus.INTERRUPTED:
             # OSQP swallows a SIGINT that lands inside a solve: honour it here.
             _LOG.info("solver interrupted: stopping")
             self.stop()
         if result.flagged:
             self.counts["qp_failures"] += 1
+        if result.qp_file:
+            _LOG.warning("QP %s at t = %.3f s saved to %s (archer log qp)", result.qp_status, state.t, result.qp_file)
         try:
             fields = result.plan_fields()
             fields["deadline"] = self.mpc.config.plan_deadline(state.t, time.monotonic() - state_wall)

@@ -18,8 +18,11 @@ from core.params import load_robot
 from service import chart, dynamics, linearize
 from service.config import MpcConfig, OsqpConfig, load_mpc_config
 from service.discretize import discretize
-from service.mpc import QP_STATE, Mpc, MpcError, MpcResult, shift_plan
-from service.qp import QpProblem, QpSolver, solve_once
+from service.layout import QP_STATE
+from service.mpc import Mpc, MpcError
+from service.mpc_result import MpcResult, shift_plan
+from service.qp_problem import QpProblem
+from service.qp_solver import QpSolver, solve_once
 from service.reference import FlipReference, HoldReference
 
 ROBOT = load_robot("sim")

@@ -17,8 +17,9 @@ from service import linearize, native
 from service.bench import HoppingPlant
 from service.config import load_mpc_config
 from service.discretize import discretize_expm
+from service.layout import QP_STATE
 from service.model import GROUND, RobotModel
-from service.mpc import QP_STATE, Mpc
+from service.mpc import Mpc
 from service.native import NativeError, NativeRollout, ScheduleCodes
 from service.reference import HoldReference
 

@@ -8,17 +8,9 @@ import numpy as np
 import pytest
 
 from service.config import OsqpConfig
-from service.qp import (
-    WHEEL_RATE_SLICE,
-    QpBuilder,
-    QpError,
-    QpProblem,
-    QpSolver,
-    RowSplit,
-    ScreenedQpSolver,
-    build_qp,
-    solve_once,
-)
+from service.qp import WHEEL_RATE_SLICE, QpBuilder, build_qp
+from service.qp_problem import QpError, QpProblem
+from service.qp_solver import QpSolver, RowSplit, ScreenedQpSolver, solve_once
 
 N, NZ, NU = 20, 20, 3
 WHEEL = 2.0

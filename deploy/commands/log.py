@@ -20,6 +20,11 @@ unreadable files with their error.
 ``can FILE [--out X.log] [--robot ID] [--time epoch|robot] [--json]`` exports the
 lowlevel's recorded CAN frames (``lowlevel/can``) to a candump ``.log`` (python-can's
 writer; ``can.LogReader``, ``canplayer`` and cantools read it), finished or not.
+
+``qp [DIR|FILE] [--resolve] [--json]`` lists the QPs the service saved because they did not
+solve (:mod:`service.qp_archive`; default ``$ARCHER_QP_DIR``, else ``./sessions/qp``): time,
+status, size, file; ``--resolve`` solves each again with OSQP (the saved settings and warm
+start) and prints the new status beside the saved one.
 """
 
 from __future__ import annotations
@@ -85,6 +90,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     prep.add_argument("--robot", default=None, help="robot id when the file holds several (default: the only one)")
     prep.add_argument("--json", action="store_true", help="print the report's numbers as one JSON object")
     prep.set_defaults(func=run_report)
+
+    pq = log_sub.add_parser("qp", help="list (and re-solve) the QPs the service saved because they did not solve")
+    pq.add_argument(
+        "path",
+        type=Path,
+        nargs="?",
+        default=None,
+        help="a saved QP or its directory (default: $ARCHER_QP_DIR, else ./sessions/qp)",
+    )
+    pq.add_argument("--resolve", action="store_true", help="solve each again with OSQP and print the new status")
+    pq.add_argument("--json", action="store_true", help="print one JSON list instead of text")
+    pq.set_defaults(func=run_qp)
 
     pl = log_sub.add_parser("list", help="list the sessions of a directory (start, duration, profile, hops, faults)")
     pl.add_argument("dir", type=Path, nargs="?", default=Path("sessions"), help="sessions directory (./sessions)")
@@ -210,4 +227,38 @@ def run_list(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
     else:
         sys.stdout.write(format_list(entries) or f"{args.dir}: no .mcap sessions\n")
+    return 0
+
+
+def run_qp(args: argparse.Namespace) -> int:
+    from service.qp_archive import list_saved, load_saved, qp_dir
+
+    path = qp_dir(args.path)
+    files = [path] if path.is_file() else list_saved(path)
+    rows = []
+    for file in files:
+        saved = load_saved(file)
+        row = {
+            "file": str(file),
+            "t": saved.t,
+            "status": saved.status.value,
+            "variables": saved.problem.P_csc.shape[0],
+            "constraints": saved.problem.A_csc.shape[0],
+        }
+        if args.resolve:
+            sol = saved.resolve()
+            row["resolved_status"] = sol.status.value
+            row["iterations"] = sol.iterations
+        rows.append(row)
+    if args.json:
+        json.dump(rows, sys.stdout)
+        sys.stdout.write("\n")
+        return 0
+    if not rows:
+        sys.stdout.write(f"{path}: no saved QPs\n")
+    for row in rows:
+        again = f" -> re-solved: {row['resolved_status']} ({row['iterations']} it)" if args.resolve else ""
+        sys.stdout.write(
+            f"t = {row['t']:.3f} s  {row['status']}{again}  {row['variables']} x {row['constraints']}  {row['file']}\n"
+        )
     return 0

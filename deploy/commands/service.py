@@ -28,6 +28,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         duration_help="stop after this many seconds",
         limits_help="robot.toml limits profile the MPC plans with: those of the lowlevel it serves (required)",
     )
+    p.add_argument(
+        "--qp-dir",
+        default=None,
+        metavar="DIR",
+        help="where QPs that do not solve are saved (default: $ARCHER_QP_DIR, else ./sessions/qp; archer log qp)",
+    )
     p.set_defaults(func=run)
 
 
@@ -35,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
     from core.params import load_robot
     from service.config import load_mpc_config
     from service.node import ServiceNode
+    from service.qp_archive import QpArchive, qp_dir
     from service.settings import load_service_settings
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -50,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
     settings = load_service_settings(overrides=service_overrides)
     with zenoh_session.open_session(args.zenoh_config, role="service") as session:
         ensure_robot_id_free(session, args.robot, ("service",))  # before this process's own token
-        node = ServiceNode(robot, config, settings, session, robot_id=args.robot)
+        archive = QpArchive(qp_dir(args.qp_dir))
+        node = ServiceNode(robot, config, settings, session, robot_id=args.robot, qp_archive=archive)
 
         def handler(signum: int, frame: Any) -> None:
             node.stop()
