@@ -26,6 +26,7 @@ import math
 
 import numpy as np
 
+from service import layout
 from service.errors import ModelError
 from service.model import FloatArray, RobotModel, quat_wxyz_to_xyzw, quat_xyzw_to_wxyz
 
@@ -261,12 +262,12 @@ def z_from_qv(rm: RobotModel, q: FloatArray, v: FloatArray, quat_base_wxyz: Floa
     ``ξ = log(q̄⁻¹ ⊗ q)``, velocities reordered by ``rm.perm``."""
     q, v = rm.check_qv(q, v, "z_from_qv")
     qb = _base(quat_base_wxyz, "z_from_qv")
-    z = np.empty(20)
-    z[0:3] = q[0:3]
-    z[3:6] = chart_xi(q[3:7], qb)
-    z[6:9] = np.arctan2(q[rm.wheel_q + 1], q[rm.wheel_q])
-    z[9] = q[rm.foot_q]
-    z[10:20] = v[rm.perm]
+    z = np.empty(layout.NZ)
+    z[layout.P] = q[layout.Q_POS]
+    z[layout.XI] = chart_xi(q[layout.Q_QUAT], qb)
+    z[layout.THETA] = np.arctan2(q[rm.wheel_q + 1], q[rm.wheel_q])
+    z[layout.ELL] = q[rm.foot_q]
+    z[layout.VEL] = v[rm.perm]
     return z
 
 
@@ -274,17 +275,17 @@ def qv_from_z(rm: RobotModel, z: FloatArray, quat_base_wxyz: FloatArray) -> tupl
     """The Pinocchio state ``(q (nq,), v (nv,))`` of the chart state z about q̄:
     ``q_torso = q̄ ⊗ exp(ξ)`` (any ξ, also |ξ| > π)."""
     z = np.asarray(z, dtype=float)
-    if z.shape != (20,):
-        raise ModelError(f"qv_from_z: z must have shape (20,), got {z.shape}")
+    if z.shape != (layout.NZ,):
+        raise ModelError(f"qv_from_z: z must have shape ({layout.NZ},), got {z.shape}")
     qb = _base(quat_base_wxyz, "qv_from_z")
     q = np.empty(rm.nq)
-    q[0:3] = z[0:3]
-    q[3:7] = quat_wxyz_to_xyzw(quat_mul_wxyz(qb, quat_exp_wxyz(z[3:6])))
-    q[rm.wheel_q] = np.cos(z[6:9])
-    q[rm.wheel_q + 1] = np.sin(z[6:9])
-    q[rm.foot_q] = z[9]
+    q[layout.Q_POS] = z[layout.P]
+    q[layout.Q_QUAT] = quat_wxyz_to_xyzw(quat_mul_wxyz(qb, quat_exp_wxyz(z[layout.XI])))
+    q[rm.wheel_q] = np.cos(z[layout.THETA])
+    q[rm.wheel_q + 1] = np.sin(z[layout.THETA])
+    q[rm.foot_q] = z[layout.ELL]
     v = np.empty(rm.nv)
-    v[rm.perm] = z[10:20]
+    v[rm.perm] = z[layout.VEL]
     return q, v
 
 
@@ -293,11 +294,11 @@ def rebase(z: FloatArray, old_base_wxyz: FloatArray, new_base_wxyz: FloatArray) 
     ``ξ' = log(q̄'⁻¹ ⊗ q̄ ⊗ exp(ξ))``; every other entry (including the body-frame
     velocities) is unchanged."""
     z = np.asarray(z, dtype=float)
-    if z.shape != (20,):
-        raise ModelError(f"rebase: z must have shape (20,), got {z.shape}")
+    if z.shape != (layout.NZ,):
+        raise ModelError(f"rebase: z must have shape ({layout.NZ},), got {z.shape}")
     q_old = _base(old_base_wxyz, "rebase")
     q_new = _base(new_base_wxyz, "rebase")
     out = z.copy()
-    quat = quat_mul_wxyz(q_old, quat_exp_wxyz(z[3:6]))
-    out[3:6] = quat_log_wxyz(quat_mul_wxyz(quat_conj_wxyz(q_new), quat))
+    quat = quat_mul_wxyz(q_old, quat_exp_wxyz(z[layout.XI]))
+    out[layout.XI] = quat_log_wxyz(quat_mul_wxyz(quat_conj_wxyz(q_new), quat))
     return out

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from service import layout
 from service.chart import (
     chart_jacobians,
     chart_xi_batch,
@@ -55,10 +56,10 @@ _EYE10 = np.eye(10)
 def _tangent_to_chart(rm: RobotModel, d_dq: FloatArray, rot: FloatArray, jr: FloatArray) -> FloatArray:
     """Chart columns ``d_dq · T`` (rows unchanged) of derivatives taken in Pinocchio's tangent
     at q (Pinocchio column order), for stacks (n, rows, 10): ``[· Rᵀ | · Jr(ξ) | wheels | ℓ]``."""
-    out = np.empty((d_dq.shape[0], d_dq.shape[1], 10))
-    np.matmul(d_dq[:, :, 0:3], rot.transpose(0, 2, 1), out=out[:, :, 0:3])
-    np.matmul(d_dq[:, :, 3:6], jr, out=out[:, :, 3:6])
-    out[:, :, 6:10] = d_dq[:, :, rm.perm[6:10]]
+    out = np.empty((d_dq.shape[0], d_dq.shape[1], layout.CONFIG.stop))
+    np.matmul(d_dq[:, :, layout.V_LIN], rot.transpose(0, 2, 1), out=out[:, :, layout.P])
+    np.matmul(d_dq[:, :, layout.V_OMEGA], jr, out=out[:, :, layout.XI])
+    out[:, :, layout.JOINTS] = d_dq[:, :, rm.perm[layout.VEL_JOINTS]]
     return out
 
 
@@ -97,7 +98,8 @@ def linearize_modes(
     tau = np.zeros((n, rm.nv))
     tau[:, rm.wheel_v] = u
     tau[:, rm.foot_v] = -rm.spring_stiffness * q[:, rm.foot_q] - rm.spring_damping * v[:, rm.foot_v] + ff
-    return linearize_nodes(rm, modes, q, v, tau, chart_xi_batch(q[:, 3:7], qb), rotation_batch(q[:, 3:7]))
+    quats = q[:, layout.Q_QUAT]
+    return linearize_nodes(rm, modes, q, v, tau, chart_xi_batch(quats, qb), rotation_batch(quats))
 
 
 @dataclass
@@ -199,33 +201,34 @@ def assemble_nodes(
     n = len(v)
     acc, da_dq, da_dv, da_dtau = d.acc, d.da_dq, d.da_dv, d.da_dtau
     perm = rm.perm
-    v_lin = v[:, 0:3]
-    omega = v[:, 3:6]
+    v_lin = v[:, layout.V_LIN]
+    omega = v[:, layout.V_OMEGA]
     jr, jinv, djinv = chart_jacobians(xi, omega)
     tau_foot_column = da_dtau[:, :, rm.foot_v]
 
-    A = np.zeros((n, 20, 20))
-    A[:, 0:3, 3:6] = -(rot @ skew_batch(v_lin) @ jr)
-    A[:, 0:3, 10:13] = rot
-    A[:, 3:6, 3:6] = djinv
-    A[:, 3:6, 13:16] = jinv
-    A[:, 6:10, 16:20] = _EYE4
+    P, XI, VEL, NZ = layout.P, layout.XI, layout.VEL, layout.NZ
+    A = np.zeros((n, NZ, NZ))
+    A[:, P, XI] = -(rot @ skew_batch(v_lin) @ jr)
+    A[:, P, layout.LIN_VEL] = rot
+    A[:, XI, XI] = djinv
+    A[:, XI, layout.OMEGA] = jinv
+    A[:, layout.JOINTS, layout.CONFIG_RATES] = _EYE4
     # Velocity rows in Pinocchio's row order, permuted once at the end.
-    rows = np.empty((n, 10, 20))
-    rows[:, :, 0:10] = _tangent_to_chart(rm, da_dq, rot, jr)
-    rows[:, :, 9] -= rm.spring_stiffness * tau_foot_column
-    rows[:, :, 10:20] = da_dv[:, :, perm]
-    rows[:, :, 19] -= rm.spring_damping * tau_foot_column
-    A[:, 10:20] = rows[:, perm]
+    rows = np.empty((n, VEL.stop - VEL.start, NZ))
+    rows[:, :, layout.CONFIG] = _tangent_to_chart(rm, da_dq, rot, jr)
+    rows[:, :, layout.ELL] -= rm.spring_stiffness * tau_foot_column
+    rows[:, :, VEL] = da_dv[:, :, perm]
+    rows[:, :, layout.ELL_DOT] -= rm.spring_damping * tau_foot_column
+    A[:, VEL] = rows[:, perm]
 
-    B = np.zeros((n, 20, 3))
-    B[:, 10:20] = da_dtau[:, perm][:, :, rm.wheel_v]
+    B = np.zeros((n, NZ, 3))
+    B[:, VEL] = da_dtau[:, perm][:, :, rm.wheel_v]
 
-    f = np.empty((n, 20))
-    f[:, 0:3] = np.matvec(rot, v_lin)
-    f[:, 3:6] = np.matvec(jinv, omega)
-    f[:, 6:10] = v[:, perm[6:10]]
-    f[:, 10:20] = acc[:, perm]
+    f = np.empty((n, NZ))
+    f[:, P] = np.matvec(rot, v_lin)
+    f[:, XI] = np.matvec(jinv, omega)
+    f[:, layout.JOINTS] = v[:, perm[layout.VEL_JOINTS]]
+    f[:, VEL] = acc[:, perm]
     return A, B, f
 
 
@@ -293,12 +296,12 @@ def linearize_impacts(
 def impact_configurations(rm: RobotModel, q: FloatArray, quat_base_wxyz: FloatArray) -> tuple[FloatArray, FloatArray]:
     """The chart coordinates z[0:10] (n, 10) of configurations ``q`` (n, nq) about unit bases
     (n, 4) and their rotations R(q) (n, 3, 3)."""
-    z_config = np.empty((len(q), 10))
-    z_config[:, 0:3] = q[:, 0:3]
-    z_config[:, 3:6] = chart_xi_batch(q[:, 3:7], quat_base_wxyz)
-    z_config[:, 6:9] = np.arctan2(q[:, rm.wheel_q + 1], q[:, rm.wheel_q])
-    z_config[:, 9] = q[:, rm.foot_q]
-    return z_config, rotation_batch(q[:, 3:7])
+    z_config = np.empty((len(q), layout.CONFIG.stop))
+    z_config[:, layout.P] = q[:, layout.Q_POS]
+    z_config[:, layout.XI] = chart_xi_batch(q[:, layout.Q_QUAT], quat_base_wxyz)
+    z_config[:, layout.THETA] = np.arctan2(q[:, rm.wheel_q + 1], q[:, rm.wheel_q])
+    z_config[:, layout.ELL] = q[:, rm.foot_q]
+    return z_config, rotation_batch(q[:, layout.Q_QUAT])
 
 
 def impact_maps(
@@ -310,14 +313,15 @@ def impact_maps(
     the identity on the configuration rows and :func:`impact_velocity_rows` below them."""
     n = len(kinds)
     rows, v_plus = impact_velocity_rows(rm, kinds, q, v, z_config, rot)
-    J = np.zeros((n, 20, 20))
-    J.reshape(n, 400)[:, :200:21] = 1.0  # the configuration rows: identity
-    J[:, 10:20] = rows
-    z0 = np.empty((n, 20))
-    z0[:, 0:10] = z_config
-    z0[:, 10:20] = v[:, rm.perm]
+    NZ, VEL = layout.NZ, layout.VEL
+    J = np.zeros((n, NZ, NZ))
+    J.reshape(n, NZ * NZ)[:, : layout.CONFIG.stop * NZ : NZ + 1] = 1.0  # the configuration rows: identity
+    J[:, VEL] = rows
+    z0 = np.empty((n, NZ))
+    z0[:, layout.CONFIG] = z_config
+    z0[:, VEL] = v[:, rm.perm]
     z_plus = z0.copy()
-    z_plus[:, 10:20] = v_plus
+    z_plus[:, VEL] = v_plus
     return J, z_plus, z0
 
 
@@ -354,10 +358,10 @@ def impact_velocity_rows(
             dvp_dq[i] = alpha * (y_over_s[:, None] * dy_dq[foot_v] - dy_dq) / y[foot_v]
             dvp_dv[i] = _EYE10
             dvp_dv[i, :, foot_v] -= y_over_s
-        jr[i] = pin.Jexp3(z_config[i, 3:6])
-    rows = np.empty((n, 10, 20))  # in z's order
-    rows[:, :, 0:10] = _tangent_to_chart(rm, dvp_dq, rot, jr)[:, perm]
-    rows[:, :, 10:20] = dvp_dv[:, perm][:, :, perm]
+        jr[i] = pin.Jexp3(z_config[i, layout.XI])
+    rows = np.empty((n, layout.VEL.stop - layout.VEL.start, layout.NZ))  # in z's order
+    rows[:, :, layout.CONFIG] = _tangent_to_chart(rm, dvp_dq, rot, jr)[:, perm]
+    rows[:, :, layout.VEL] = dvp_dv[:, perm][:, :, perm]
     return rows, v_plus[:, perm]
 
 

@@ -41,6 +41,7 @@ from numpy.typing import ArrayLike
 
 from core import modelgen
 from core.params import Robot
+from service import layout
 from service.errors import ModelError
 
 FloatArray = np.ndarray
@@ -115,7 +116,7 @@ class RobotModel:
     gravity: g, m/s² (along −z world).
     """
 
-    nz: Final[int] = 20
+    nz: Final[int] = layout.NZ
     nu: Final[int] = 3
 
     def __init__(self, robot: Robot) -> None:
@@ -182,8 +183,8 @@ class RobotModel:
         if not norm > 1e-9:
             raise ModelError(f"RobotModel.q_from: quat_wxyz {quat} has zero norm")
         q = np.empty(self.nq)
-        q[0:3] = p
-        q[3:7] = quat_wxyz_to_xyzw(quat / norm)
+        q[layout.Q_POS] = p
+        q[layout.Q_QUAT] = quat_wxyz_to_xyzw(quat / norm)
         q[self.foot_q] = float(foot_deflection)
         q[self.wheel_q] = np.cos(theta)
         q[self.wheel_q + 1] = np.sin(theta)
@@ -199,8 +200,8 @@ class RobotModel:
         """Pinocchio velocity (nv,) from the torso linear velocity (body frame, m/s), angular
         velocity (body frame, rad/s), wheel rates θ̇₁..₃ (rad/s) and ℓ̇ (m/s)."""
         v = np.empty(self.nv)
-        v[0:3] = _vector(velocity_body, 3, "velocity_body", "RobotModel.v_from")
-        v[3:6] = _vector(angular_velocity_body, 3, "angular_velocity_body", "RobotModel.v_from")
+        v[layout.V_LIN] = _vector(velocity_body, 3, "velocity_body", "RobotModel.v_from")
+        v[layout.V_OMEGA] = _vector(angular_velocity_body, 3, "angular_velocity_body", "RobotModel.v_from")
         v[self.wheel_v] = _vector(wheel_speeds, 3, "wheel_speeds", "RobotModel.v_from")
         v[self.foot_v] = float(foot_velocity)
         return v
@@ -211,7 +212,7 @@ class RobotModel:
 
     def rotation(self, q: FloatArray) -> FloatArray:
         """R(q) (3×3): torso orientation, body → world."""
-        return pin.Quaternion(q[3:7]).toRotationMatrix()
+        return pin.Quaternion(q[layout.Q_QUAT]).toRotationMatrix()
 
     def split(self, q: FloatArray, v: FloatArray) -> StateParts:
         """Named physical quantities of ``(q, v)``: ``position`` (world, m), ``quat_wxyz``,
@@ -221,11 +222,11 @@ class RobotModel:
         q, v = self.check_qv(q, v, "RobotModel.split")
         rot = self.rotation(q)
         return StateParts(
-            position=q[0:3].copy(),
-            quat_wxyz=quat_xyzw_to_wxyz(q[3:7]),
-            velocity_world=rot @ v[0:3],
-            velocity_body=v[0:3].copy(),
-            angular_velocity_body=v[3:6].copy(),
+            position=q[layout.Q_POS].copy(),
+            quat_wxyz=quat_xyzw_to_wxyz(q[layout.Q_QUAT]),
+            velocity_world=rot @ v[layout.V_LIN],
+            velocity_body=v[layout.V_LIN].copy(),
+            angular_velocity_body=v[layout.V_OMEGA].copy(),
             wheel_angles=np.arctan2(q[self.wheel_q + 1], q[self.wheel_q]),
             wheel_speeds=v[self.wheel_v].copy(),
             foot_deflection=float(q[self.foot_q]),
