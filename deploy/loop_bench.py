@@ -19,7 +19,7 @@ import numpy as np
 
 from core.params import load_robot
 from deploy.zenoh_session import free_loopback_port, open_session
-from lowlevel.backends import open_backend
+from lowlevel.backends.twin import TwinBackend
 from lowlevel.config import load_lowlevel_config
 from lowlevel.loop import LowlevelLoop
 from lowlevel.node import LowlevelNode
@@ -32,7 +32,7 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
     """Run the loop for ``args.seconds`` s of robot time; period percentiles (ms) and overrun fraction."""
     robot = load_robot(args.limits)
     config = load_lowlevel_config()
-    backend = open_backend("twin", robot, realtime=True)
+    backend = TwinBackend(robot, realtime=True)
     loop = LowlevelLoop(robot, config, backend, autostart=True)
     starts: list[float] = []
     cycle = loop.cycle
@@ -59,6 +59,6 @@ def run_loop(args: argparse.Namespace) -> dict[str, Any]:
         "overrun_fraction": round(float(np.mean(periods_ms > OVERRUN_FACTOR * nominal_ms)), 5),
         "nominal_ms": nominal_ms,
         "cycles": int(periods_ms.size + 1),
-        "late_physics_steps": int(getattr(backend, "late_steps", 0)),
+        "late_physics_steps": backend.late_steps,
         "handoff_dropped": node.handoff.dropped,
     }

@@ -42,8 +42,9 @@ from core.params import Robot
 from core.so3 import quat_from_rpy_wxyz, quat_to_rpy_wxyz
 from core.trajectory import FlipTimer
 from lowlevel.attitude import AttitudeController
+from lowlevel.backends.base import SensorReading
 from lowlevel.config import LowlevelConfig
-from lowlevel.estimator import Estimate, Estimator, SensorReadingLike
+from lowlevel.estimator import Estimate, Estimator
 from lowlevel.foot import FootController, FootPhase
 from lowlevel.plan_tracker import PlanLike, PlanTracker
 
@@ -92,17 +93,17 @@ class LoopStats:
     cycles: int
 
 
-def reading_fault(reading: SensorReadingLike, t: float) -> str | None:
+def reading_fault(reading: SensorReading, t: float) -> str | None:
     """Why ``reading`` at time ``t`` cannot be used (non-finite, wrong shape, zero quaternion), or ``None``."""
     try:
         if not math.isfinite(float(t)):
             return f"non-finite loop time {t!r}"
         fields: tuple[tuple[str, object, int], ...] = (
-            ("imu_quat_wxyz", reading.imu_quat_wxyz, 4),
-            ("imu_gyro_body", reading.imu_gyro_body, 3),
-            ("wheel_angles", reading.wheel_angles, 3),
-            ("wheel_speeds", reading.wheel_speeds, 3),
-            ("foot_deflection", reading.foot_deflection, 1),
+            ("quat_wxyz", reading.quat_wxyz, 4),
+            ("angular_velocity_body", reading.angular_velocity_body, 3),
+            ("wheel_angles_rad", reading.wheel_angles_rad, 3),
+            ("wheel_speeds_rad_s", reading.wheel_speeds_rad_s, 3),
+            ("foot_deflection_m", reading.foot_deflection_m, 1),
         )
         for name, value, n in fields:
             arr = np.asarray(value, dtype=np.float64).reshape(-1)
@@ -110,9 +111,9 @@ def reading_fault(reading: SensorReadingLike, t: float) -> str | None:
                 return f"{name} has shape {arr.shape}, expected ({n},)"
             if not np.all(np.isfinite(arr)):
                 return f"non-finite {name}: {arr.tolist()}"
-        norm = float(np.linalg.norm(np.asarray(reading.imu_quat_wxyz, dtype=np.float64)))
+        norm = float(np.linalg.norm(np.asarray(reading.quat_wxyz, dtype=np.float64)))
         if not 0.5 < norm < 1.5:
-            return f"imu_quat_wxyz is not a rotation (|q| = {norm:.3g})"
+            return f"quat_wxyz is not a rotation (|q| = {norm:.3g})"
     except (TypeError, ValueError, AttributeError) as exc:
         return f"unreadable sensor reading: {exc}"
     return None
@@ -226,7 +227,7 @@ class LowlevelController:
         self.last_command = command
         return command
 
-    def step(self, reading: SensorReadingLike, t: float, *, track_plan: bool = True) -> Command:
+    def step(self, reading: SensorReading, t: float, *, track_plan: bool = True) -> Command:
         """One loop at measured robot time ``t`` (s); never raises on bad input.
 
         ``track_plan=False`` (the supervisor's SAFE state) holds the attitude with no

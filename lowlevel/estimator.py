@@ -43,8 +43,8 @@ r"""State estimation from the robot's sensors (IMU, mocap, encoders); never from
   force along the leg, ``a = −g e_z + R e_z k̂ ε / m``, and the velocity pulled
   (time constant ``stance_velocity_tau``) towards the leg kinematics of a pinned
   foot, ``v_kin = −R (ω × d + ℓ̇ e_z)``, ``d = (0, 0, z_foot + ℓ − r_foot)``.
-  A mocap sample of the marker taken at ``t_s`` (``mocap_t``, or ``t −
-  mocap_latency`` when unstamped) is converted to the torso origin with the
+  A mocap sample of the marker taken at ``t_s`` (the reading's
+  :class:`~lowlevel.backends.base.MocapFix`, stamped by the backend) is converted to the torso origin with the
   orientation estimated at ``t_s``, ``p_s = p_marker − R(q(t_s)) r_marker``, and
   compared with the estimate kept in the history at ``t_s``:
   ``e = p_s − p̂(t_s)``. The correction ``δp = α e``, ``δv = β e / T_mocap`` is
@@ -58,7 +58,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -66,6 +65,7 @@ import numpy.typing as npt
 from core import messages
 from core.params import Robot
 from core.so3 import quat_normalize_wxyz, quat_rotate_wxyz
+from lowlevel.backends.base import SensorReading
 from lowlevel.config import EstimatorConfig
 
 FloatArray = npt.NDArray[np.float64]
@@ -86,25 +86,6 @@ STIFFNESS_GROUND_CLEARANCE_M = 0.02
 STIFFNESS_MAX_TILT_RATE = 2.0
 #: k̂ stays within these multiples of the model's stiffness.
 STIFFNESS_BOUNDS = (0.5, 2.0)
-
-
-class SensorReadingLike(Protocol):
-    """What a backend's sensors give each loop (``sim.sensors.SensorReading`` has these)."""
-
-    @property
-    def imu_quat_wxyz(self) -> FloatArray: ...
-    @property
-    def imu_gyro_body(self) -> FloatArray: ...
-    @property
-    def mocap_position(self) -> FloatArray | None: ...
-    @property
-    def mocap_t(self) -> float | None: ...
-    @property
-    def wheel_angles(self) -> FloatArray: ...
-    @property
-    def wheel_speeds(self) -> FloatArray: ...
-    @property
-    def foot_deflection(self) -> float: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -233,19 +214,19 @@ class Estimator:
         """Seconds from the last fused mocap sample to robot time ``t`` (inf before the first)."""
         return t - self._t_last_mocap if self._position_init else math.inf
 
-    def update(self, reading: SensorReadingLike, t: float, foot_force_n: float) -> Estimate:
+    def update(self, reading: SensorReading, t: float, foot_force_n: float) -> Estimate:
         """Fold in one reading at robot time ``t`` (s); ``foot_force_n`` the cable force in effect (N).
 
         The reading must be finite (the controller checks before calling).
         """
         cfg = self.config
         dt = 0.0 if self._t is None else t - self._t
-        self._q = quat_normalize_wxyz(np.asarray(reading.imu_quat_wxyz, dtype=np.float64))
-        self._omega = np.asarray(reading.imu_gyro_body, dtype=np.float64) - self.gyro_bias_body
-        self._wheel_angles = np.asarray(reading.wheel_angles, dtype=np.float64).copy()
-        self._wheel_speeds = np.asarray(reading.wheel_speeds, dtype=np.float64).copy()
+        self._q = quat_normalize_wxyz(np.asarray(reading.quat_wxyz, dtype=np.float64))
+        self._omega = np.asarray(reading.angular_velocity_body, dtype=np.float64) - self.gyro_bias_body
+        self._wheel_angles = np.asarray(reading.wheel_angles_rad, dtype=np.float64).copy()
+        self._wheel_speeds = np.asarray(reading.wheel_speeds_rad_s, dtype=np.float64).copy()
 
-        deflection = float(reading.foot_deflection)
+        deflection = float(reading.foot_deflection_m)
         if dt > 0.0:
             raw_rate = (deflection - self._deflection) / dt
             gain = dt / (cfg.foot_velocity_tau + dt)
@@ -267,9 +248,8 @@ class Estimator:
             self._propagate(dt)
         self._t = t
         self._push_history()
-        if reading.mocap_position is not None:
-            t_sample = reading.mocap_t if reading.mocap_t is not None else t - cfg.mocap_latency
-            self._fuse_mocap(np.asarray(reading.mocap_position, dtype=np.float64), float(t_sample), t)
+        if reading.mocap is not None:
+            self._fuse_mocap(np.asarray(reading.mocap.position_world_m, dtype=np.float64), reading.mocap.t_s, t)
         return self.estimate
 
     def _learn_stiffness(self, t: float, foot_force_n: float) -> None:

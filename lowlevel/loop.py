@@ -11,7 +11,7 @@ Per cycle (robot time ``t`` from the backend's clock):
    :meth:`lowlevel.supervisor.Supervisor.check_tilt`) and whether the estimated
    position is valid (:meth:`lowlevel.supervisor.Supervisor.position_check`: invalid
    → SAFE); an accepted ``reset`` also clears the backend's fault latches
-   (``reset_faults``, when it has one) at the next cycle;
+   (:meth:`~lowlevel.backends.base.Backend.reset_faults`) at the next cycle;
 3. read the sensors, run :class:`lowlevel.controller.LowlevelController` — tracking
    the plan in RUNNING, attitude hold without feed-forward in SAFE;
 4. write the command, or zero torque whenever the supervisor does not allow
@@ -157,9 +157,7 @@ class LowlevelLoop:
             sup = self.supervisor
             if self._reset_backend:
                 self._reset_backend = False
-                reset_faults = getattr(self.backend, "reset_faults", None)
-                if reset_faults is not None:
-                    reset_faults()
+                self.backend.reset_faults()
             self._check_position(t)
             if plan is not None:
                 self._take_plan(plan, t)
@@ -213,9 +211,7 @@ class LowlevelLoop:
             return
         self.supervisor.plan_received(t, plan_t=t, deadline=plan.deadline)
         if self.supervisor.state == RUNNING and not self._released:
-            release = getattr(self.backend, "release", None)
-            if release is not None:
-                release()
+            self.backend.release()
             self._released = True
 
     def _stale(self, plan: messages.Plan, t: float) -> bool:
@@ -277,5 +273,4 @@ class LowlevelLoop:
 
     def _drive_statuses(self) -> tuple[messages.DriveStatus, ...]:
         """The drives' CiA 402 states when the backend has drives (``canopen``), else none."""
-        statuses = getattr(self.backend, "drive_statuses", None)
-        return tuple(statuses()) if statuses is not None else ()
+        return tuple(self.backend.drive_statuses())

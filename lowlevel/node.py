@@ -266,8 +266,7 @@ class LowlevelNode:
         #: CAN frames published on ``lowlevel/can`` (and dropped by the tap when its buffer was full).
         self.can_frames = 0
         self.can_dropped = 0
-        tap = getattr(loop.backend, "can_tap", None)
-        self.can_tap: CanTap | None = tap if isinstance(tap, CanTap) else None
+        self.can_tap: CanTap | None = loop.backend.can_tap
         self._can_seq = 0
         self._recorder: tuple[bool, float] | None = None
         # Setpoints: the service's rules (configs/service.toml; the service's `--set service.*` overrides are

@@ -19,7 +19,8 @@ from core.errors import ConfigError
 from core.params import Robot
 from core.trajectory import FLIP_DURATION_S
 from lowlevel.attitude import limit_wheel_speed, saturate_keep_direction, wheel_torques_to_body_torque
-from lowlevel.backends.twin import TwinBackend
+from lowlevel.backends.base import MocapFix, SensorReading
+from lowlevel.backends.twin import TwinBackend, twin_reading
 from lowlevel.config import EstimatorConfig, FootConfig, LowlevelConfig, load_lowlevel_config
 from lowlevel.controller import LowlevelController
 from lowlevel.errors import LowlevelError, PlanError
@@ -28,7 +29,7 @@ from lowlevel.foot import FootController, smoothstep
 from lowlevel.loop import LowlevelLoop
 from lowlevel.plan_tracker import PlanTracker
 from lowlevel.supervisor import ARMED, RUNNING, SAFE, SupervisorConfig
-from sim.sensors import SensorConfig, SensorReading
+from sim.sensors import SensorConfig
 from sim.twin import Twin
 
 
@@ -40,14 +41,12 @@ def config() -> LowlevelConfig:
 def reading_at(t: float, **fields: object) -> SensorReading:
     """A sensor reading of a robot at rest, upright, with ``fields`` replaced."""
     base = SensorReading(
-        t=t,
-        imu_quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]),
-        imu_gyro_body=np.zeros(3),
-        mocap_position=None,
-        mocap_t=None,
-        wheel_angles=np.zeros(3),
-        wheel_speeds=np.zeros(3),
-        foot_deflection=0.0,
+        t_s=t,
+        quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]),
+        angular_velocity_body=np.zeros(3),
+        wheel_angles_rad=np.zeros(3),
+        wheel_speeds_rad_s=np.zeros(3),
+        foot_deflection_m=0.0,
     )
     return replace(base, **fields)  # type: ignore[arg-type]
 
@@ -203,7 +202,7 @@ def test_controller_without_plan_holds_upright_at_the_latched_heading(robot: Rob
     reading = twin.reset(position=(0.0, 0.0, 1.0), quat_wxyz=so3.quat_from_rpy_wxyz(0.2, -0.15, yaw))
     modes = set()
     for _ in range(2000):
-        command = controller.step(reading, twin.t)
+        command = controller.step(twin_reading(reading), twin.t)
         modes.add(command.info.mode)
         reading = twin.step(command.wheel_torques_nm, command.foot_force_n)
     quat = twin.truth().quat_wxyz
@@ -237,23 +236,23 @@ def test_plan_attitude_error_produces_the_restoring_torque(robot: Robot, config:
 @pytest.mark.parametrize(
     "bad",
     [
-        {"imu_gyro_body": np.array([np.nan, 0.0, 0.0])},
-        {"imu_quat_wxyz": np.zeros(4)},
-        {"imu_quat_wxyz": np.array([1.0, 0.0, np.inf, 0.0])},
-        {"wheel_speeds": np.array([0.0, np.nan, 0.0])},
-        {"foot_deflection": float("nan")},
-        {"wheel_angles": np.zeros(2)},
-        {"imu_gyro_body": None},
+        {"angular_velocity_body": np.array([np.nan, 0.0, 0.0])},
+        {"quat_wxyz": np.zeros(4)},
+        {"quat_wxyz": np.array([1.0, 0.0, np.inf, 0.0])},
+        {"wheel_speeds_rad_s": np.array([0.0, np.nan, 0.0])},
+        {"foot_deflection_m": float("nan")},
+        {"wheel_angles_rad": np.zeros(2)},
+        {"angular_velocity_body": None},
     ],
 )
 def test_bad_readings_give_zero_command_and_a_fault(robot: Robot, config: LowlevelConfig, bad: dict) -> None:
     controller = LowlevelController(robot, config)
-    controller.step(reading_at(0.0, imu_quat_wxyz=so3.quat_from_rpy_wxyz(0.3, 0.0, 0.0)), 0.0)
+    controller.step(reading_at(0.0, quat_wxyz=so3.quat_from_rpy_wxyz(0.3, 0.0, 0.0)), 0.0)
     command = controller.step(reading_at(0.001, **bad), 0.001)
     assert command.info.mode == "fault" and command.info.fault
     np.testing.assert_array_equal(command.wheel_torques_nm, 0.0)
     assert command.foot_force_n == 0.0 and controller.faults == 1
-    recovered = controller.step(reading_at(0.002, imu_quat_wxyz=so3.quat_from_rpy_wxyz(0.3, 0.0, 0.0)), 0.002)
+    recovered = controller.step(reading_at(0.002, quat_wxyz=so3.quat_from_rpy_wxyz(0.3, 0.0, 0.0)), 0.002)
     assert recovered.info.mode == "hold" and np.any(recovered.wheel_torques_nm != 0.0)
 
 
@@ -285,7 +284,7 @@ def test_contact_detection_has_hysteresis(robot: Robot) -> None:
     for deflection in (0.0, 0.002, 0.004, 0.002, 0.0015, 0.0005, 0.002):
         for _ in range(30):  # let the filtered ℓ̇ settle
             t += 0.001
-            estimate = estimator.update(reading_at(t, foot_deflection=deflection), t, 0.0)
+            estimate = estimator.update(reading_at(t, foot_deflection_m=deflection), t, 0.0)
         flags.append(estimate.contact)
     assert flags == [False, False, True, True, True, False, False]
 
@@ -297,12 +296,12 @@ def test_no_new_contact_right_after_liftoff(robot: Robot) -> None:
     for deflection, steps in ((0.01, 20), (0.0, 5)):
         for _ in range(steps):
             t += 0.001
-            estimate = estimator.update(reading_at(t, foot_deflection=deflection), t, 0.0)
+            estimate = estimator.update(reading_at(t, foot_deflection_m=deflection), t, 0.0)
     assert not estimate.contact
     rebound = []
     for _ in range(40):
         t += 0.001
-        rebound.append(estimator.update(reading_at(t, foot_deflection=0.005), t, 0.0).contact)
+        rebound.append(estimator.update(reading_at(t, foot_deflection_m=0.005), t, 0.0).contact)
     first = rebound.index(True)
     assert 20 <= first <= 30  # suppressed until 30 ms after the lift-off (which was ≈ 5 ms before the rebound)
 
@@ -312,9 +311,9 @@ def test_cable_preload_is_not_mistaken_for_contact(robot: Robot) -> None:
     k = robot.limits.spring_stiffness
     estimator = Estimator(robot, EstimatorConfig(), dt=0.001)
     for i in range(50):
-        held = estimator.update(reading_at(0.001 * i, foot_deflection=0.03), 0.001 * i, k * 0.03)
+        held = estimator.update(reading_at(0.001 * i, foot_deflection_m=0.03), 0.001 * i, k * 0.03)
     assert not held.contact
-    slack = estimator.update(reading_at(0.05, foot_deflection=0.03), 0.05, 0.0)
+    slack = estimator.update(reading_at(0.05, foot_deflection_m=0.03), 0.05, 0.0)
     assert slack.contact
 
 
@@ -332,7 +331,7 @@ def _held_preload(
         t = 0.001 * i
         force = k * 0.03 * smoothstep(i / 80.0)[0]
         reading = reading_at(
-            t, foot_deflection=force / (stiffness_scale * k), mocap_position=marker if mocap else None, mocap_t=t
+            t, foot_deflection_m=force / (stiffness_scale * k), mocap=MocapFix(marker, t, 0.0) if mocap else None
         )
         flags.append(estimator.update(reading, t, force).contact)
     return estimator, flags
@@ -350,7 +349,7 @@ def test_a_softer_spring_than_the_model_is_learned_in_flight_not_taken_for_conta
     assert estimator.stiffness_samples > 100
     assert abs(estimator.estimate.excess_deflection) < 0.0005
     t = 0.2
-    slack = estimator.update(reading_at(t, foot_deflection=0.0333), t, 0.0)
+    slack = estimator.update(reading_at(t, foot_deflection_m=0.0333), t, 0.0)
     assert slack.contact
     # the same force on a spring 10 % stiffer than the model: learned too (ε would read −3 mm)
     stiffer, flags = _held_preload(robot, stiffness_scale=1.1, torso_z=0.5)
@@ -449,7 +448,7 @@ def test_mocap_latency_is_compensated(robot: Robot, config: LowlevelConfig) -> N
     errors, delayed_errors = [], []
     last_sample: np.ndarray | None = None
     for i in range(3000):
-        command = controller.step(reading, twin.t)
+        command = controller.step(twin_reading(reading), twin.t)
         reading = twin.step(command.wheel_torques_nm, command.foot_force_n)
         if reading.mocap_position is not None:
             last_sample = reading.mocap_position - np.asarray(robot.sensors.mocap_marker_offset)
@@ -493,7 +492,7 @@ def hop(robot: Robot, config: LowlevelConfig, duration_s: float = 10.0) -> HopRu
     heights, contacts, tilts, speeds = [], [], [], []
     fell = False
     for _ in range(round(duration_s / twin.dt)):
-        command = controller.step(reading, twin.t)
+        command = controller.step(twin_reading(reading), twin.t)
         reading = twin.step(command.wheel_torques_nm, command.foot_force_n)
         truth = twin.truth()
         heights.append(truth.position[2])

@@ -3,9 +3,17 @@
 It refuses to start (before the backend starts) when a lowlevel or a replay is already alive
 under its robot id (:mod:`deploy.stack_guard`).
 
+The backend is chosen by name from :data:`lowlevel.backends.BACKENDS`; it adds its own options
+(:meth:`~lowlevel.backends.base.Backend.add_arguments`: the twin ``--seed``, the canopen
+``--allow-sim-limits``; only the chosen backend's module is imported, when the command line is
+parsed) and builds itself from them (:meth:`~lowlevel.backends.base.Backend.from_args`). This
+command owns the mocap source (:class:`~lowlevel.mocap_source.ZenohMocapSource` of the ``mocap``
+topic) and hands it to a backend that asks for one (:class:`~lowlevel.backends.base.BackendContext`).
+
 The limits: ``--limits``, else the backend's own (``twin`` → ``sim``, ``canopen`` → ``hardware``,
-:data:`BACKEND_LIMITS`); ``archer up`` always passes its profile's. The canopen backend refuses the
-``sim`` limits unless ``--allow-sim-limits`` (a HIL rehearsal of the simulation; logged as a warning).
+:attr:`~lowlevel.backends.base.Backend.default_limits`); ``archer up`` always passes its profile's.
+The canopen backend refuses the ``sim`` limits unless ``--allow-sim-limits`` (a HIL rehearsal of
+the simulation; logged as a warning).
 The loop runs at the backend's rate (the twin's physics step, the canopen cycle ``canopen.rate_hz``):
 a ``lowlevel.rate_hz`` that differs is refused, naming both.
 """
@@ -15,33 +23,58 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 from core.params import load_robot
 from deploy import zenoh_session
 from deploy.commands.common import add_process_arguments, describe_limits
 from deploy.errors import DeployError
 from deploy.stack_guard import RobotIdInUseError, ensure_robot_id_free
-from lowlevel.drive_limits import ALLOW_SIM_LIMITS_FLAG
 
-#: The limits profile of each backend when ``--limits`` is not given.
-BACKEND_LIMITS = {"twin": "sim", "canopen": "hardware"}
+if TYPE_CHECKING:
+    from lowlevel.mocap_source import MocapSource
+
+#: The backend when ``--backend`` is not given.
+DEFAULT_BACKEND = "twin"
+
+
+class BackendArgumentParser(argparse.ArgumentParser):
+    """The ``archer lowlevel`` parser: before parsing, it adds the options of the backend the command
+    line names (``--backend``, else :data:`DEFAULT_BACKEND`) — importing that backend's module only."""
+
+    def parse_known_args(  # type: ignore[override]
+        self, args: Sequence[str] | None = None, namespace: argparse.Namespace | None = None
+    ) -> tuple[argparse.Namespace, list[str]]:
+        from lowlevel.backends import BACKENDS, backend_class
+
+        chooser = argparse.ArgumentParser(add_help=False)
+        chooser.add_argument("--backend", default=DEFAULT_BACKEND)
+        name = chooser.parse_known_args(args)[0].backend
+        added: set[str] = self.__dict__.setdefault("_backends_added", set())
+        if name in BACKENDS and name not in added:
+            added.add(name)
+            backend_class(name).add_arguments(self)
+        return super().parse_known_args(args, namespace)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("lowlevel", help="run the lowlevel loop (estimator, PD + feed-forward, safety)")
-    p.add_argument("--backend", default="twin", help="twin (in-process MuJoCo) or canopen (default: twin)")
+    p.__class__ = BackendArgumentParser  # argparse builds a subcommand's parser itself; same layout, one override
+    from lowlevel.backends import BACKENDS  # the names only: no backend module is imported here
+
+    p.add_argument(
+        "--backend",
+        default=DEFAULT_BACKEND,
+        choices=sorted(BACKENDS),
+        help=f"twin (in-process MuJoCo) or canopen (default: {DEFAULT_BACKEND}); each adds its own options",
+    )
     p.add_argument("--autostart", action="store_true", help="arm at start (sim/hil profiles)")
     p.add_argument("--auto-resume", action="store_true", help="a fresh plan takes SAFE back to RUNNING")
     p.add_argument(
         "--lockstep",
         action="store_true",
         help="no real-time pacing (twin: one physics step per cycle; canopen: the plant's lockstep)",
-    )
-    p.add_argument("--seed", type=int, default=0, help="twin sensor-noise seed")
-    p.add_argument(
-        ALLOW_SIM_LIMITS_FLAG,
-        action="store_true",
-        help="canopen: run the drives with the sim limits (15 N·m; a HIL rehearsal only, never the robot)",
     )
     add_process_arguments(
         p,
@@ -53,8 +86,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def resolve_limits(args: argparse.Namespace) -> str:
-    """``--limits``, else the backend's (:data:`BACKEND_LIMITS`)."""
-    return str(args.limits) if args.limits is not None else BACKEND_LIMITS.get(args.backend, "sim")
+    """``--limits``, else the backend's (:attr:`~lowlevel.backends.base.Backend.default_limits`)."""
+    from lowlevel.backends import backend_class
+
+    return str(args.limits) if args.limits is not None else backend_class(args.backend).default_limits
 
 
 def split_overrides(overrides: list[str] | tuple[str, ...]) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -65,9 +100,11 @@ def split_overrides(overrides: list[str] | tuple[str, ...]) -> tuple[tuple[str, 
 
 def check_rate(config_rate_hz: float, backend_rate_hz: float, backend: str) -> None:
     """Refuse a ``lowlevel.rate_hz`` other than the rate the backend cycles at."""
+    from lowlevel.backends import backend_class
+
     if math.isclose(config_rate_hz, backend_rate_hz, rel_tol=1e-9):
         return
-    source = "canopen.rate_hz, configs/canopen.toml" if backend == "canopen" else "the twin's physics step"
+    source = backend_class(backend).rate_source
     raise DeployError(
         f"lowlevel.rate_hz is {config_rate_hz:g} Hz but the {backend} backend cycles at {backend_rate_hz:g} Hz "
         f"({source}): the loop's overrun and state rates would be wrong. Pass --set lowlevel.rate_hz="
@@ -75,8 +112,22 @@ def check_rate(config_rate_hz: float, backend_rate_hz: float, backend: str) -> N
     )
 
 
+def mocap_source_factory(args: argparse.Namespace) -> Callable[[], MocapSource]:
+    """What builds the ``mocap`` topic's source for a backend that asks: a
+    :class:`~lowlevel.mocap_source.ZenohMocapSource` of ``archer/<robot>/mocap`` on a session of its own
+    (``--zenoh-config``, role robot), closed with it."""
+
+    def build() -> MocapSource:
+        from lowlevel.mocap_source import ZenohMocapSource
+
+        session = zenoh_session.open_session(args.zenoh_config, role="robot")
+        return ZenohMocapSource(session, args.robot, owns_session=True)
+
+    return build
+
+
 def run(args: argparse.Namespace) -> int:
-    from lowlevel.backends import open_backend
+    from lowlevel.backends import BackendContext, backend_class
     from lowlevel.config import load_lowlevel_config
     from lowlevel.loop import LowlevelLoop
     from lowlevel.node import LowlevelNode, install_signal_handlers
@@ -84,20 +135,10 @@ def run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     robot = load_robot(resolve_limits(args))
-    lowlevel_overrides, canopen_overrides = split_overrides(args.overrides)
+    lowlevel_overrides, _ = split_overrides(args.overrides)
     config = load_lowlevel_config(overrides=lowlevel_overrides)
-    options: dict[str, object] = {}
-    if args.backend == "twin":
-        options = {"seed": args.seed, "realtime": not args.lockstep}
-    elif args.backend == "canopen":
-        options = {
-            "lockstep": args.lockstep,
-            "zenoh_config": args.zenoh_config,
-            "robot_id": args.robot,
-            "overrides": canopen_overrides,
-            "allow_sim_limits": args.allow_sim_limits,
-        }
-    backend = open_backend(args.backend, robot, **options)
+    context = BackendContext(robot_id=args.robot, mocap_source=mocap_source_factory(args))
+    backend = backend_class(args.backend).from_args(args, robot, context)
     rate_hz = 1.0 / backend.period_s
     try:
         check_rate(config.rate_hz, rate_hz, backend.name)

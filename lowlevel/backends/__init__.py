@@ -1,9 +1,12 @@
 """Backends of the lowlevel loop, chosen by name (``--backend twin|canopen``).
 
 A backend is where sensor readings come from and commands go to; the loop
-(:mod:`lowlevel.loop`) runs unchanged over any of them. Each lives in its own
-module, imported only when chosen, so the robot's computer never imports
-MuJoCo for the ``canopen`` backend.
+(:mod:`lowlevel.loop`) runs unchanged over any :class:`~lowlevel.backends.base.Backend`.
+Each lives in its own module, imported only when chosen (:func:`backend_class`), so the
+robot's computer never imports MuJoCo for the ``canopen`` backend. A backend class adds
+its own ``archer lowlevel`` options and builds itself from them
+(:meth:`~lowlevel.backends.base.Backend.add_arguments`,
+:meth:`~lowlevel.backends.base.Backend.from_args`).
 """
 
 from __future__ import annotations
@@ -11,24 +14,32 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from lowlevel.backends.base import Backend
+from lowlevel.backends.base import Backend, BackendContext, MocapFix, SensorReading
 from lowlevel.errors import LowlevelError
 
-#: Backend name → ``module:factory``; the factory takes (robot, **options).
+#: Backend name → ``module:class`` (a :class:`Backend` subclass).
 BACKENDS = {
     "twin": "lowlevel.backends.twin:TwinBackend",
-    "canopen": "lowlevel.backends.canopen:open_canopen_backend",
+    "canopen": "lowlevel.backends.canopen:CanopenBackend",
 }
 
 
-def open_backend(name: str, robot: Any, **options: Any) -> Backend:
-    """Instantiate backend ``name`` (see :data:`BACKENDS`) with ``options``."""
+def backend_class(name: str) -> type[Backend]:
+    """The class of backend ``name`` (see :data:`BACKENDS`), its module imported now."""
     if name not in BACKENDS:
         raise LowlevelError(f"unknown backend {name!r}; choose one of {sorted(BACKENDS)}")
-    module_name, factory_name = BACKENDS[name].split(":")
-    factory = getattr(importlib.import_module(module_name), factory_name)
+    module_name, class_name = BACKENDS[name].split(":")
+    cls = getattr(importlib.import_module(module_name), class_name)
+    if not (isinstance(cls, type) and issubclass(cls, Backend)):
+        raise LowlevelError(f"backend {name!r}: {BACKENDS[name]} is not a Backend")
+    return cls
+
+
+def open_backend(name: str, robot: Any, **options: Any) -> Backend:
+    """Instantiate backend ``name`` (see :data:`BACKENDS`) with its constructor's ``options``."""
+    factory: Any = backend_class(name)  # a concrete subclass; its constructor's signature is its own
     backend: Backend = factory(robot, **options)
     return backend
 
 
-__all__ = ["BACKENDS", "Backend", "open_backend"]
+__all__ = ["BACKENDS", "Backend", "BackendContext", "MocapFix", "SensorReading", "backend_class", "open_backend"]

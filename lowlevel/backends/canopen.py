@@ -45,18 +45,19 @@ SYNC time: the master heartbeat goes out every ``master_heartbeat_ms`` worth of 
 of the wall clock), the drives' heartbeats are timed by SYNCs sent, and
 while commissioning waits for heartbeats it sends SYNCs — the lockstep plant's drives tick only
 on SYNC, so no detector on either side depends on how the processes are scheduled. Mocap samples come from an
-injected :class:`~lowlevel.mocap_source.MocapSource` (:class:`~lowlevel.mocap_source.MocapBuffer`;
-:func:`open_canopen_backend` subscribes the ``mocap`` topic when configured): a sample published
-with ``latency`` L was taken L s before it arrived.
+injected :class:`~lowlevel.mocap_source.MocapSource` (a :class:`~lowlevel.mocap_source.MocapBuffer`;
+``archer lowlevel`` builds a :class:`~lowlevel.mocap_source.ZenohMocapSource` of the ``mocap`` topic
+and passes it in, :meth:`CanopenBackend.from_args`); the backend opens no session. A sample
+published with ``latency`` L was taken L s before it arrived. Without a source the config must say
+``mocap.source = "none"``.
 """
 
 from __future__ import annotations
 
+import argparse
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import can
@@ -65,12 +66,13 @@ import numpy as np
 
 from core import messages
 from core.params import Robot
+from lowlevel.backends.base import Backend, BackendContext, SensorReading
 from lowlevel.backends.canopen_commission import await_boot_ups, commission_drive, start_and_await_operational
 from lowlevel.backends.canopen_drives import CycleStats, DriveSet
 from lowlevel.backends.canopen_sensors import MocapWatch, Vn100Link
 from lowlevel.can_tap import CanTap
 from lowlevel.canopen_config import CanopenConfig, load_canopen_config
-from lowlevel.drive_limits import check_limits_profile
+from lowlevel.drive_limits import ALLOW_SIM_LIMITS_FLAG, check_limits_profile
 from lowlevel.drivers import cia301
 from lowlevel.drivers.cia301 import NmtCommand, NmtState
 from lowlevel.drivers.cia402 import (
@@ -87,7 +89,7 @@ from lowlevel.drivers.pdo import (
 )
 from lowlevel.drivers.socketcand import SocketcandBus, open_can_bus, send_frames
 from lowlevel.errors import LowlevelError
-from lowlevel.mocap_source import FloatArray, MocapSource, ZenohMocapSource
+from lowlevel.mocap_source import FloatArray, MocapSource
 
 _LOG = logging.getLogger("archer.lowlevel.canopen")
 
@@ -98,30 +100,48 @@ LOCKSTEP_TPDO_WAIT = 5.0
 CAN_ERR_BUSOFF = 0x040
 
 
-# --------------------------------------------------------------------------- reading
-
-
-@dataclass(frozen=True, slots=True)
-class CanopenReading:
-    """A cycle's sensors (:class:`lowlevel.estimator.SensorReadingLike`), robot time ``t`` s."""
-
-    t: float
-    imu_quat_wxyz: FloatArray
-    imu_gyro_body: FloatArray
-    mocap_position: FloatArray | None
-    mocap_t: float | None
-    wheel_angles: FloatArray
-    wheel_speeds: FloatArray
-    foot_deflection: float
-
-
 # --------------------------------------------------------------------------- backend
 
 
-class CanopenBackend:
+class CanopenBackend(Backend):
     """Sensors and commands over CANopen; see the module docstring."""
 
     name = "canopen"
+    default_limits = "hardware"
+    rate_source = "canopen.rate_hz, configs/canopen.toml"
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument(
+            ALLOW_SIM_LIMITS_FLAG,
+            action="store_true",
+            help="run the drives with the sim limits (15 N·m; a HIL rehearsal only, never the robot)",
+        )
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, robot: Robot, context: BackendContext) -> CanopenBackend:
+        """configs/canopen.toml (or ``$ARCHER_CANOPEN_CONFIG``) with the ``--set canopen.*`` overrides,
+        ``--lockstep``, ``--allow-sim-limits``; the mocap source from ``context`` when the config's
+        ``mocap.source`` is "zenoh". The limits are checked first, before anything is opened."""
+        allow_sim_limits = bool(args.allow_sim_limits)
+        if not allow_sim_limits:
+            check_limits_profile(robot, allow_sim_limits=False)  # before the mocap's session (the backend warns)
+        overrides = tuple(o for o in args.overrides if o.startswith("canopen."))
+        cfg = load_canopen_config(overrides=overrides)
+        mocap: MocapSource | None = None
+        if cfg.mocap.source == "zenoh":
+            if context.mocap_source is None:
+                raise LowlevelError(
+                    'canopen: mocap.source is "zenoh" but the command gave no mocap source; '
+                    'set canopen.mocap.source="none" to run without mocap'
+                )
+            mocap = context.mocap_source()
+        try:
+            return cls(robot, config=cfg, mocap=mocap, lockstep=bool(args.lockstep), allow_sim_limits=allow_sim_limits)
+        except LowlevelError:
+            if mocap is not None:
+                mocap.close()
+            raise
 
     def __init__(
         self,
@@ -134,6 +154,11 @@ class CanopenBackend:
         allow_sim_limits: bool = False,
     ) -> None:
         check_limits_profile(robot, allow_sim_limits=allow_sim_limits)
+        if mocap is None and config.mocap.source != "none":
+            raise LowlevelError(
+                f'canopen: mocap.source is "{config.mocap.source}" but no mocap source was given: pass mocap= '
+                '(a lowlevel.mocap_source.MocapSource, e.g. a MocapBuffer) or set canopen.mocap.source="none"'
+            )
         self.robot = robot
         self.allow_sim_limits = allow_sim_limits
         self.config = config
@@ -392,18 +417,17 @@ class CanopenBackend:
         _LOG.warning("fault %s: %s", code, message)
         self._faults.append((code, message))
 
-    def read(self) -> CanopenReading:
+    def read(self) -> SensorReading:
         """The sensors of the current cycle."""
         mocap = self._mocap.reading
-        return CanopenReading(
-            t=self._t,
-            imu_quat_wxyz=self._imu.quat_wxyz.copy(),
-            imu_gyro_body=self._imu.gyro_body.copy(),
-            mocap_position=None if mocap is None else mocap[0],
-            mocap_t=None if mocap is None else mocap[1],
-            wheel_angles=self._drives.wheel_angles(self._t),
-            wheel_speeds=self._drives.wheel_speeds(),
-            foot_deflection=self._drives.foot_deflection(),
+        return SensorReading(
+            t_s=self._t,
+            quat_wxyz=self._imu.quat_wxyz.copy(),
+            angular_velocity_body=self._imu.gyro_body.copy(),
+            wheel_angles_rad=self._drives.wheel_angles(self._t),
+            wheel_speeds_rad_s=self._drives.wheel_speeds(),
+            foot_deflection_m=self._drives.foot_deflection(),
+            mocap=None if mocap is None else SensorReading.mocap_fix(self._t, mocap[0], mocap[1]),
         )
 
     def write(self, wheel_torques_nm: FloatArray, foot_force_n: float) -> None:
@@ -508,10 +532,6 @@ class CanopenBackend:
         faults, self._faults = self._faults, []
         return faults
 
-    def truth(self) -> None:
-        """No ground truth on a bus."""
-        return None
-
     def drive_statuses(self) -> tuple[messages.DriveStatus, ...]:
         """Each drive's CiA 402 state, statusword and last EMCY, for ``LowlevelStatus.drives``."""
         return self._drives.statuses()
@@ -544,35 +564,3 @@ class CanopenBackend:
             self._bus = None
         self._imu.close()
         self._mocap.close()
-
-
-def open_canopen_backend(
-    robot: Robot,
-    *,
-    config: CanopenConfig | None = None,
-    config_path: str | Path | None = None,
-    overrides: tuple[str, ...] = (),
-    mocap: MocapSource | None = None,
-    lockstep: bool = False,
-    zenoh_config: str | Path | None = None,
-    robot_id: str | None = None,
-    allow_sim_limits: bool = False,
-) -> CanopenBackend:
-    """The ``canopen`` backend of :data:`lowlevel.backends.BACKENDS`.
-
-    ``config`` (else loaded from ``config_path`` / ``$ARCHER_CANOPEN_CONFIG`` /
-    ``configs/canopen.toml`` with ``overrides``); ``mocap`` a source, else — when the config's
-    ``mocap.source`` is "zenoh" — a subscriber of ``archer/<robot_id>/mocap`` on a session opened
-    with ``zenoh_config`` (``deploy.zenoh_session`` resolution). ``allow_sim_limits``: run a limits
-    profile other than ``hardware`` (refused otherwise, before anything is opened; :mod:`lowlevel.drive_limits`).
-    """
-    if not allow_sim_limits:
-        check_limits_profile(robot, allow_sim_limits=False)  # before the Zenoh session (the backend warns)
-    cfg = config if config is not None else load_canopen_config(config_path, overrides=overrides)
-    if mocap is None and cfg.mocap.source == "zenoh":
-        from core import topics
-        from deploy.zenoh_session import open_session
-
-        session = open_session(zenoh_config, role="robot")
-        mocap = ZenohMocapSource(session, robot_id or topics.DEFAULT_ROBOT_ID, owns_session=True)
-    return CanopenBackend(robot, config=cfg, mocap=mocap, lockstep=lockstep, allow_sim_limits=allow_sim_limits)

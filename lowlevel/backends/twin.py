@@ -21,6 +21,7 @@ Until the drives are first enabled the twin holds the torso in place (the robot
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import time
 from typing import Any
@@ -28,15 +29,40 @@ from typing import Any
 import numpy as np
 
 from core.params import Robot
-from lowlevel.backends.base import FloatArray
-from sim.sensors import SensorConfig, SensorReading
+from lowlevel.backends.base import Backend, BackendContext, FloatArray, SensorReading
+from sim import sensors as twin_sensors
+from sim.sensors import SensorConfig
 from sim.twin import ModelError, TruthSample, Twin
 
 
-class TwinBackend:
+def twin_reading(reading: twin_sensors.SensorReading) -> SensorReading:
+    """The twin's sensor model output (:class:`sim.sensors.SensorReading`) as a backend's reading."""
+    return SensorReading(
+        t_s=reading.t,
+        quat_wxyz=reading.imu_quat_wxyz,
+        angular_velocity_body=reading.imu_gyro_body,
+        wheel_angles_rad=reading.wheel_angles,
+        wheel_speeds_rad_s=reading.wheel_speeds,
+        foot_deflection_m=reading.foot_deflection,
+        mocap=SensorReading.mocap_fix(reading.t, reading.mocap_position, reading.mocap_t),
+    )
+
+
+class TwinBackend(Backend):
     """Sensors from and commands to an in-process :class:`sim.twin.Twin`."""
 
     name = "twin"
+    default_limits = "sim"
+    rate_source = "the twin's physics step"
+
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--seed", type=int, default=0, help="twin sensor-noise seed")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, robot: Robot, context: BackendContext) -> TwinBackend:
+        """``--seed``; real time unless ``--lockstep`` (one physics step per cycle)."""
+        return cls(robot, seed=int(args.seed), realtime=not args.lockstep)
 
     def __init__(
         self,
@@ -55,7 +81,7 @@ class TwinBackend:
         self.realtime = realtime
         self.max_catchup = max_catchup
         self._clock = clock
-        self._reading: SensorReading = self.twin.reset(position=initial_position)
+        self._reading: twin_sensors.SensorReading = self.twin.reset(position=initial_position)
         self.twin.hold(True)
         self._torques = np.zeros(3)
         self._foot_force = 0.0
@@ -121,9 +147,11 @@ class TwinBackend:
         return self.twin.t if self.realtime else self._steps * self.period_s
 
     def read(self) -> SensorReading:
-        if self.mocap_dropped and self._reading.mocap_fresh:
-            return dataclasses.replace(self._reading, mocap_position=None, mocap_t=None)
-        return self._reading
+        """The twin's sensors of this step (without its mocap sample while :attr:`mocap_dropped`)."""
+        reading = twin_reading(self._reading)
+        if self.mocap_dropped and reading.mocap is not None:
+            return dataclasses.replace(reading, mocap=None)
+        return reading
 
     def write(self, wheel_torques_nm: FloatArray, foot_force_n: float) -> None:
         """Command for the coming period(s); zero whenever the drives are not enabled."""
