@@ -53,6 +53,7 @@ from sim.metrics import (
     RunSeries,
     compute_metrics,
 )
+from sim.phases import PhaseDetector, PhaseTrigger
 from sim.scenario import Scenario, ScenarioReference
 from sim.sensors import SensorReading
 from sim.twin import Twin
@@ -295,8 +296,15 @@ class Harness:
         self.twin = Twin(
             self.robot, seed=scenario.scenario.seed, sensors=scenario.sensors, model_error=scenario.model_error
         )
+        self.triggers: list[PhaseTrigger] = []  # the hop-phase pushes, scheduled as their event happens
         for d in scenario.disturbances:
-            self.twin.add_disturbance(d.t_start, d.t_end, d.force)
+            if d.phase is None:
+                assert d.t_start is not None and d.t_end is not None  # DisturbanceSpec's validation
+                self.twin.add_disturbance(d.t_start, d.t_end, d.force)
+            else:
+                assert d.duration is not None
+                self.triggers.append(PhaseTrigger(d.phase, d.after, d.delay, d.duration, d.force))
+        self.phases = PhaseDetector()
         self.dt = self.twin.dt
         self.lowlevel = LowlevelController(self.robot, self.lowlevel_config)
         self.lowlevel.set_trajectory(self.flown.trajectory)
@@ -306,6 +314,14 @@ class Harness:
         if self.options.controller == "mpc":
             self.mpc = Mpc(self.robot, self.mpc_config)
             self.mpc_every = _divisor(self.mpc_config.rate_hz, self.dt, "MPC")
+
+    def _trigger(self, t: float, contact: bool, vz: float) -> None:
+        """Schedule the phase-triggered pushes whose hop event happened at ``t`` (s)."""
+        events = self.phases.observe(contact, vz)
+        for trigger in self.triggers:
+            window = trigger.window(t, events)
+            if window is not None:  # half a step early: exactly duration / dt steps however t rounds
+                self.twin.add_disturbance(window[0] - self.dt / 2, window[1] - self.dt / 2, trigger.force_world)
 
     def _fallen(self, t: float, z: float, quat_wxyz: FloatArray) -> bool:
         if z < FALL_HEIGHT_M:
@@ -420,6 +436,8 @@ class Harness:
                 break
             reading = self.twin.step(command.wheel_torques_nm, command.foot_force_n)
             applied = self.twin.truth()
+            if self.triggers:
+                self._trigger(applied.t, applied.contact, float(applied.velocity[2]))
             log.wheel_torques[k] = applied.wheel_torques_applied
             log.disturbance[k] = applied.disturbance_force_world
 

@@ -20,10 +20,12 @@ Tables, all optional except ``[scenario]``:
   "flip", ``size`` m, ``period`` s, ``axis``, ``at`` s, ``center`` [x, y] m,
   ``height`` m, ``t0`` s); giving both ``[[setpoints]]`` and ``[trajectory]`` is
   an error.
-- ``[[disturbances]]``: ``t_start`` < ``t_end`` (s), ``force`` (world N) on the
-  torso centre of mass.
+- ``[[disturbances]]``: ``force`` (world N) on the torso centre of mass, for
+  ``t_start`` < ``t_end`` (s), or ``phase`` (``"liftoff"`` | ``"apex"`` |
+  ``"touchdown"`` | ``"mid_stance"``) with ``duration`` (s) and optional ``after``
+  (s: the first event at or after it) and ``delay`` (s after the event).
 - ``[model_error]``: :class:`sim.twin.ModelError` (``torso_mass_scale``,
-  ``spring_stiffness_scale``).
+  ``torso_inertia_scale``, ``spring_stiffness_scale``, ``wheel_torque_scale``).
 - ``[sensors]``: :class:`sim.sensors.SensorConfig` (``imu_gyro_noise`` rad/s,
   ``imu_gyro_bias`` rad/s, ``imu_quat_noise`` rad, ``mocap_noise`` m,
   ``mocap_latency`` s, ``mocap_rate_hz``, ``wheel_speed_source``, ``quantize``).
@@ -51,6 +53,7 @@ from core.trajectory import (
     reference_quats_wxyz,
     reference_velocities_xy,
 )
+from sim.phases import Phase
 from sim.sensors import SensorConfig
 from sim.twin import ModelError
 
@@ -106,15 +109,33 @@ class SetpointEntry(_Frozen, frozen=True, forbid_unknown_fields=True):
 
 
 class DisturbanceSpec(_Frozen, frozen=True, forbid_unknown_fields=True):
-    """One ``[[disturbances]]`` entry: ``force`` (world N) on the torso CoM for ``t_start ≤ t < t_end`` (s)."""
+    """One ``[[disturbances]]`` entry: ``force`` (world N) on the torso CoM; on the clock:
+    ``t_start`` (s, the first instant), ``t_end`` (s, the end, excluded); or triggered by the hop:
+    ``phase`` ("liftoff" | "apex" | "touchdown" | "mid_stance": the hop event, sim/phases.py),
+    ``after`` (s: its first event at or after this time), ``delay`` (s from that event to the force),
+    ``duration`` (s the force acts; impulse = force × duration)."""
 
-    t_start: Time
-    t_end: Time
     force: Vec3
+    t_start: Time | None = None
+    t_end: Time | None = None
+    phase: Phase | None = None
+    after: Time = 0.0
+    delay: Annotated[float, msgspec.Meta(ge=0.0, le=60.0)] = 0.0
+    duration: Annotated[float, msgspec.Meta(gt=0.0, le=60.0)] | None = None
 
     def __post_init__(self) -> None:
-        if not self.t_end > self.t_start:
-            raise ValueError(f"t_end ({self.t_end!r} s) must be after t_start ({self.t_start!r} s)")
+        if self.phase is None:
+            if self.t_start is None or self.t_end is None:
+                raise ValueError("give t_start and t_end (s), or phase and duration (s)")
+            if self.duration is not None or self.after != 0.0 or self.delay != 0.0:
+                raise ValueError("duration, after and delay go with phase; a clock push has t_start and t_end")
+            if not self.t_end > self.t_start:
+                raise ValueError(f"t_end ({self.t_end!r} s) must be after t_start ({self.t_start!r} s)")
+            return
+        if self.t_start is not None or self.t_end is not None:
+            raise ValueError(f"phase = {self.phase!r} is triggered by the hop: give duration (s), not t_start/t_end")
+        if self.duration is None:
+            raise ValueError(f"phase = {self.phase!r} needs duration (s): how long the force acts")
 
 
 class Scenario(_Frozen, frozen=True, forbid_unknown_fields=True):

@@ -2,7 +2,8 @@
 
 The model is :func:`core.modelgen.mjcf` of the robot (1 ms step, implicit-fast
 integrator), optionally of a robot differing from the controller's model
-(:class:`ModelError`: the torso mass and the spring stiffness scaled). Per
+(:class:`ModelError`: the torso mass and inertia, the spring stiffness and the motors'
+torque constant scaled). Per
 :meth:`Twin.step`:
 
 1. wheel torques (N·m, wheel_1..3, about each wheel's spin axis; the torso
@@ -44,10 +45,18 @@ PositiveScale = Annotated[float, msgspec.Meta(gt=0.0, le=10.0)]
 
 
 class ModelError(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """How the twin's robot differs from the controller's: multiplicative scales (1 = none)."""
+    """How the twin's robot differs from the controller's: multiplicative scales (1 = none).
+
+    ``torso_mass_scale`` (torso mass), ``torso_inertia_scale`` (the torso's principal
+    inertias), ``spring_stiffness_scale`` (the foot spring), ``wheel_torque_scale`` (the
+    motors' torque constant: a wheel delivers ``scale`` × the torque it was commanded after
+    the ±``wheel_torque_max`` clamp, as a motor whose Kt differs from the drive's setting).
+    """
 
     torso_mass_scale: PositiveScale = 1.0
+    torso_inertia_scale: PositiveScale = 1.0
     spring_stiffness_scale: PositiveScale = 1.0
+    wheel_torque_scale: PositiveScale = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -107,8 +116,12 @@ class TruthSample:
 
 
 def robot_with_model_error(robot: Robot, model_error: ModelError) -> Robot:
-    """``robot`` with its torso mass and spring stiffness scaled by ``model_error``."""
-    torso = msgspec.structs.replace(robot.torso, mass=robot.torso.mass * model_error.torso_mass_scale)
+    """``robot`` with its torso mass, torso inertia and spring stiffness scaled by ``model_error``."""
+    torso = msgspec.structs.replace(
+        robot.torso,
+        mass=robot.torso.mass * model_error.torso_mass_scale,
+        inertia_diag=tuple(i * model_error.torso_inertia_scale for i in robot.torso.inertia_diag),
+    )
     limits = msgspec.structs.replace(
         robot.limits, spring_stiffness=robot.limits.spring_stiffness * model_error.spring_stiffness_scale
     )
@@ -251,9 +264,11 @@ class Twin:
         self.disturbances.clear()
 
     def limit_wheel_torques(self, wheel_torques_nm: FloatArray) -> FloatArray:
-        """The torques the motors deliver: clamp to ±``wheel_torque_max`` (N·m), none speeding up a
-        wheel at or beyond ``wheel_speed_max`` (rad/s)."""
+        """The torques the motors deliver: clamp to ±``wheel_torque_max`` (N·m), times the model error's
+        ``wheel_torque_scale``, none speeding up a wheel at or beyond ``wheel_speed_max`` (rad/s)."""
         tau = np.clip(wheel_torques_nm, -self.wheel_torque_max, self.wheel_torque_max)
+        if self.model_error.wheel_torque_scale != 1.0:
+            tau = tau * self.model_error.wheel_torque_scale
         speeds = self.data.qvel[self._vadr_wheels]
         over = (np.abs(speeds) >= self.wheel_speed_max) & (tau * speeds > 0.0)
         return np.where(over, 0.0, tau)
