@@ -20,6 +20,16 @@ Options:
 - ``--mpc-config`` / ``--lowlevel-config`` FILE and ``--mpc-set`` /
   ``--lowlevel-set`` KEY=VALUE: other configs, e.g. ``--mpc-set weights.position=20``.
 
+``archer sim sweep SWEEP.toml`` (:mod:`sim.sweep`): every point of a sweep file
+(``configs/sweeps/*.toml``, :mod:`sim.sweep_spec`) as one run, on a local Dask cluster of
+``--workers`` processes (default: one per core) or on the Dask scheduler at ``--cluster
+ADDRESS``; the table ``OUT/results.csv`` and the figures go to ``--out OUT`` (default
+``sweeps/NAME``). Points already in the table for the same sweep hash are skipped (an
+interrupted sweep resumes). A progress bar with ETA on stderr (``--quiet``: none); at the end
+the serial sum of the runs' wall times and the sweep's wall time; ``--json`` prints them as
+one JSON object on stdout instead. Exit 0 when every point has a row (a point whose run raised
+has its ``error``), 2 for a bad sweep file or point.
+
 Exit codes: 0 the run completed (also when the robot fell: that is a result,
 see ``fell``), 2 a bad scenario, config or option (the message names the key).
 """
@@ -32,6 +42,7 @@ import math
 import sys
 from pathlib import Path
 
+from deploy.commands.common import positive_count
 from lowlevel.config import load_lowlevel_config
 from service.config import load_mpc_config
 from sim.harness import CONTROLLERS, DelayModel, Progress, RunOptions, RunResult, flip_spec, run_scenario
@@ -69,6 +80,15 @@ def register(sub: argparse._SubParsersAction) -> None:
             help=f"override a {name} config value",
         )
     run.set_defaults(func=run_command)
+    sweep = sim_sub.add_parser("sweep", help="run a sweep file (configs/sweeps/*.toml) on all cores or a cluster")
+    sweep.add_argument("sweep", type=Path, help="sweep TOML file")
+    sweep.add_argument("--out", type=Path, default=None, metavar="DIR", help="default: sweeps/NAME")
+    sweep.add_argument("--cluster", default=None, metavar="ADDRESS", help="a Dask scheduler, e.g. tcp://host:8786")
+    sweep.add_argument("--workers", type=positive_count, default=None, metavar="N", help="local worker processes")
+    sweep.add_argument("--no-plots", action="store_true", help="write the table only")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+    sweep.add_argument("--json", action="store_true", help="print one JSON summary object on stdout")
+    sweep.set_defaults(func=sweep_command)
 
 
 def _progress(p: Progress) -> None:
@@ -105,4 +125,42 @@ def run_command(args: argparse.Namespace) -> int:
         sys.stdout.write(json.dumps(result.metrics) + "\n")
     else:
         print(_summary(result))
+    return 0
+
+
+def sweep_command(args: argparse.Namespace) -> int:
+    from sim.sweep import run_sweep
+    from sim.sweep_spec import load_sweep
+
+    sweep = load_sweep(args.sweep)
+    if args.cluster is not None and args.workers is not None:
+        print("archer sim sweep: error: --workers is for the local cluster; not with --cluster", file=sys.stderr)
+        return 2
+    out: Path = args.out if args.out is not None else Path("sweeps") / sweep.name
+    report = run_sweep(
+        sweep, out, cluster=args.cluster, workers=args.workers, progress=not args.quiet, figures=not args.no_plots
+    )
+    summary = {
+        "sweep": sweep.name,
+        "hash": sweep.hash,
+        "points": len(report.rows),
+        "ran": report.ran,
+        "skipped": report.skipped,
+        "failed": report.failed,
+        "fell": sum(1 for r in report.rows if r.get("fell")),
+        "serial_s": report.serial_s,
+        "wall_s": report.wall_s,
+        "speedup": report.speedup,
+        "table": str(report.table),
+        "figures": [str(p) for p in report.figures],
+    }
+    if args.json:
+        sys.stdout.write(json.dumps(summary) + "\n")
+        return 0
+    speedup = f"{report.speedup:.2f}x" if report.speedup is not None else "-"
+    print(f"sweep {sweep.name} ({sweep.hash}): {len(report.rows)} points, {report.ran} ran, {report.skipped} skipped")
+    print(f"  {report.failed} failed, {summary['fell']} fell; table {report.table}")
+    for p in report.figures:
+        print(f"  figure {p}")
+    print(f"  serial sum {report.serial_s:.1f} s, wall {report.wall_s:.1f} s, speed-up {speedup}")
     return 0

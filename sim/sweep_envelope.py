@@ -1,0 +1,191 @@
+"""The robustness envelope (``archer bench envelope``): the largest lateral push the closed loop survives.
+
+The fixed, published sweep (:data:`FULL`): hopping in place (``ci_hop``'s start and
+sensor noise, ``fixed:10`` plan delay), a push of ``push_duration_s`` (0.1 s) on the torso
+in each of 8 directions (0°, 45°, …, 315° in the world xy plane), at each of the 4 hop
+phases (:mod:`sim.phases`: lift-off + 20 ms, apex, touchdown, mid-stance; the first such
+event at or after 2 s), for each of 5 seeds. Seed ``s`` draws the twin's model error
+(torso mass, torso inertia, spring stiffness, wheel torque constant), each scale uniform in
+[0.9, 1.1] from ``numpy.random.default_rng(s)``, and seeds the sensor noise. A run lasts
+5 s (≥ 2.3 s after the push); it survives when it does not fall (:mod:`sim.metrics`).
+
+Per cell (direction, phase, seed), the largest survived impulse is found by bisection on
+[0, ``impulse_max_ns``]: ``lo`` = 0 survives by assumption, ``hi`` = max falls by
+assumption; each step runs the midpoint and moves ``lo`` (survived) or ``hi`` (fell, or the
+run raised) until ``hi − lo ≤ tolerance_ns``; the cell's figure is ``lo``. A direction's
+figure is the minimum over its phases and seeds; ``min`` is the minimum over directions.
+Every step of every cell runs at once through :mod:`sim.sweep_exec` (one Dask client).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lowlevel.config import load_lowlevel_config
+from service.config import load_mpc_config
+from sim.phases import PHASES, Phase
+from sim.scenario import parse_scenario
+from sim.sweep_exec import open_client, run_tasks
+from sim.sweep_plots import plot_largest_impulse
+from sim.sweep_spec import PointTask, push_force
+
+LIFTOFF_DELAY_S = 0.02
+
+
+@dataclass(frozen=True)
+class EnvelopeSpec:
+    """The envelope's sweep (see the module docstring); units deg, N·s, s."""
+
+    directions_deg: tuple[float, ...] = tuple(45.0 * i for i in range(8))
+    phases: tuple[Phase, ...] = PHASES
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    impulse_max_ns: float = 40.0
+    tolerance_ns: float = 1.0
+    model_error_fraction: float = 0.1
+    push_duration_s: float = 0.1
+    push_after_s: float = 2.0
+    duration_s: float = 5.0
+    limits: str = "sim"
+
+    @property
+    def steps(self) -> int:
+        """Bisection steps per cell: ⌈log2(impulse_max / tolerance)⌉."""
+        return max(1, math.ceil(math.log2(self.impulse_max_ns / self.tolerance_ns)))
+
+
+FULL = EnvelopeSpec()
+#: ``--quick``: 4 directions, 2 phases, 1 seed, 4 N·s resolution on [0, 32] (3 steps): 24 runs.
+QUICK = EnvelopeSpec(
+    directions_deg=(0.0, 90.0, 180.0, 270.0), phases=("apex", "touchdown"), seeds=(0,), impulse_max_ns=32.0,
+    tolerance_ns=4.0,
+)  # fmt: skip
+
+
+def model_error(seed: int, fraction: float) -> dict[str, float]:
+    """The seed's ``[model_error]`` table: four scales uniform in [1 − fraction, 1 + fraction]."""
+    rng = np.random.default_rng(seed)
+    keys = ("torso_mass_scale", "torso_inertia_scale", "spring_stiffness_scale", "wheel_torque_scale")
+    return {k: float(v) for k, v in zip(keys, 1.0 + fraction * rng.uniform(-1.0, 1.0, 4), strict=True)}
+
+
+@dataclass
+class Cell:
+    """One (direction, phase, seed) bisection: ``lo`` survived, ``hi`` fell (N·s), the runs it took."""
+
+    direction_deg: float
+    phase: Phase
+    seed: int
+    lo: float
+    hi: float
+    runs: int = 0
+    errors: list[str] = field(default_factory=list)
+
+
+def _task(spec: EnvelopeSpec, cell: Cell, index: int, impulse_ns: float) -> PointTask:
+    table: dict[str, Any] = {
+        "scenario": {"name": "envelope", "duration": spec.duration_s, "limits": spec.limits, "seed": cell.seed},
+        "initial": {"rpy": [0.02, -0.02, 0.0]},
+        "setpoints": [{"t": 0.0, "position": [0.0, 0.0]}],
+        "sensors": {"imu_gyro_noise": 0.005, "imu_quat_noise": 0.002, "mocap_noise": 0.0005},
+        "model_error": model_error(cell.seed, spec.model_error_fraction),
+        "disturbances": [
+            {
+                "phase": cell.phase,
+                "after": spec.push_after_s,
+                "delay": LIFTOFF_DELAY_S if cell.phase == "liftoff" else 0.0,
+                "duration": spec.push_duration_s,
+                "force": list(push_force(impulse_ns, spec.push_duration_s, cell.direction_deg)),
+            }
+        ],
+    }
+    params: dict[str, float | int | str] = {
+        "direction_deg": cell.direction_deg, "phase": cell.phase, "seed": cell.seed, "impulse_ns": impulse_ns,
+    }  # fmt: skip
+    return PointTask(
+        index, params, parse_scenario(table, source="envelope"), load_mpc_config(), load_lowlevel_config(),
+        "mpc", "fixed:10", impulse_ns / spec.push_duration_s,
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """The bisections' result: the cells, every run's row, the session's serial sum and wall time (s)."""
+
+    spec: EnvelopeSpec
+    cells: list[Cell]
+    rows: list[dict[str, Any]]
+    serial_s: float
+    wall_s: float
+
+    def by_direction(self) -> dict[float, float]:
+        """Per direction (deg): the minimum over phases and seeds of the cells' largest survived impulse."""
+        return {d: min(c.lo for c in self.cells if c.direction_deg == d) for d in self.spec.directions_deg}
+
+    def by_phase(self) -> dict[str, float]:
+        """Per phase: the minimum over directions and seeds."""
+        return {p: min(c.lo for c in self.cells if c.phase == p) for p in self.spec.phases}
+
+    def summary(self) -> dict[str, Any]:
+        """The benchmark's JSON object (docs/benchmarks.md, ``envelope``)."""
+        by_direction = self.by_direction()
+        return {
+            "largest_survived_impulse_ns": {
+                "min": min(by_direction.values()),
+                "by_direction": {f"{d:g}": v for d, v in by_direction.items()},
+                "by_phase": self.by_phase(),
+            },
+            "limits": self.spec.limits,
+            "points": len(self.rows),
+            "seeds": len(self.spec.seeds),
+            "phases": list(self.spec.phases),
+            "tolerance_ns": self.spec.tolerance_ns,
+            "impulse_max_ns": self.spec.impulse_max_ns,
+            "failed": sum(1 for r in self.rows if r.get("error") is not None),
+            "serial_s": self.serial_s,
+            "wall_s": self.wall_s,
+        }
+
+
+def run_envelope(spec: EnvelopeSpec, *, cluster: str | None = None, workers: int | None = None) -> Envelope:
+    """Bisect every cell (all cells' steps at once, :data:`~EnvelopeSpec.steps` rounds)."""
+    cells = [
+        Cell(d, p, s, 0.0, spec.impulse_max_ns) for d in spec.directions_deg for p in spec.phases for s in spec.seeds
+    ]
+    rows: list[dict[str, Any]] = []
+    serial = 0.0
+    start = time.monotonic()
+    with open_client(cluster, workers) as client:
+        while True:
+            open_cells = [c for c in cells if c.hi - c.lo > spec.tolerance_ns + 1e-9]
+            if not open_cells:
+                break
+            tasks = [_task(spec, c, len(rows) + i, 0.5 * (c.lo + c.hi)) for i, c in enumerate(open_cells)]
+            by_index = {t.index: c for t, c in zip(tasks, open_cells, strict=True)}
+            round_rows: list[dict[str, Any]] = []
+            run_tasks(client, tasks, round_rows.append)
+            for row in round_rows:
+                cell = by_index[row["point"]]
+                cell.runs += 1
+                serial += row["wall_s"] or 0.0
+                impulse = float(row["impulse_ns"])
+                if row["error"] is None and row["fell"] is False:
+                    cell.lo = impulse
+                else:
+                    cell.hi = impulse
+                    if row["error"] is not None:
+                        cell.errors.append(row["error"])
+            rows.extend(sorted(round_rows, key=lambda r: int(r["point"])))
+    return Envelope(spec, cells, rows, serial, time.monotonic() - start)
+
+
+def write_envelope_figure(envelope: Envelope, path: Path) -> Path:
+    """The per-direction figure (polar bars, N·s) of the envelope."""
+    s = envelope.spec
+    title = f"archer bench envelope ({s.limits} limits, {len(s.phases)} phases × {len(s.seeds)} seeds, min)"
+    return plot_largest_impulse(envelope.by_direction(), path, title)
