@@ -48,6 +48,7 @@ TARGETS: dict[str, str] = {
     "hil": "deploy.commands.bench:run_hil",
     "e2e": "deploy.e2e_bench:run_e2e",
     "loop": "deploy.loop_bench:run_loop",
+    "envelope": "deploy.commands.bench:run_envelope",
 }
 
 #: target → (profile, process): it runs under that profile's ``poll_idle_cpus`` and on that
@@ -93,6 +94,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="KEY=VALUE",
         help="override an mpc.toml value, e.g. --set formulation=sparse",
     )
+    p.add_argument("--quick", action="store_true", help="envelope: the reduced sweep (sim.sweep_envelope.QUICK)")
+    p.add_argument("--cluster", default=None, metavar="ADDRESS", help="envelope: run on this Dask scheduler")
     p.set_defaults(func=run)
 
 
@@ -243,6 +246,26 @@ def completed_fraction(before: CycleStats, after: CycleStats) -> float:
     return (after.complete - before.complete) / periods
 
 
+def run_envelope(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``envelope`` target: :func:`sim.sweep_envelope.run_envelope` of the published sweep (``--quick``:
+    the reduced one) on ``--limits``, on all cores or ``--cluster``; with ``--plot`` also its figure."""
+    from dataclasses import replace
+
+    from sim.sweep_envelope import FULL, QUICK, write_envelope_figure
+    from sim.sweep_envelope import run_envelope as bisect_envelope
+
+    spec = replace(QUICK if args.quick else FULL, limits=args.limits)
+    envelope = bisect_envelope(spec, cluster=args.cluster)
+    summary = envelope.summary()
+    if args.plot is None:
+        return summary
+    try:
+        write_envelope_figure(envelope, args.plot)
+    except OSError as exc:
+        raise DeployError(f"bench envelope: cannot write the figure {args.plot}: {exc}") from exc
+    return {**summary, "plot": str(args.plot)}
+
+
 def _resolve(spec: str) -> Callable[[argparse.Namespace], dict[str, Any]]:
     module, _, func = spec.partition(":")
     target: Callable[[argparse.Namespace], dict[str, Any]] = getattr(importlib.import_module(module), func)
@@ -280,6 +303,7 @@ _WORK: dict[str, Callable[[argparse.Namespace], str]] = {
     "hil": lambda a: f"{a.seconds:g} s of the canopen lowlevel against the HIL plant",
     "e2e": lambda a: "the sim stack as processes over Zenoh, state → plan latency",
     "loop": lambda a: f"{a.seconds:g} s of the 1 kHz loop on the twin",
+    "envelope": lambda a: f"the {'quick' if a.quick else 'full'} push envelope (bisections over impulse)",
 }
 
 
@@ -303,14 +327,18 @@ def _child_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--set", o]
     if args.plot is not None:
         argv += ["--plot", str(args.plot)]
+    if args.quick:
+        argv.append("--quick")
+    if args.cluster is not None:
+        argv += ["--cluster", args.cluster]
     if args.json:
         argv.append("--json")
     return argv
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.plot is not None and args.target not in ("mpc", "all"):
-        print(f"archer bench: error: --plot draws the mpc target's figure, not {args.target}'s", file=sys.stderr)
+    if args.plot is not None and args.target not in ("mpc", "envelope", "all"):
+        print(f"archer bench: error: --plot draws the mpc or envelope figure, not {args.target}'s", file=sys.stderr)
         return 2
     if os.environ.get(_THREADS_ENV) != "1":
         env = {**os.environ, _THREADS_ENV: "1"}
