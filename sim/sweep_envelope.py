@@ -19,6 +19,7 @@ Every step of every cell runs at once through :mod:`sim.sweep_exec` (one Dask cl
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -33,6 +34,7 @@ from sim.phases import PHASES, Phase
 from sim.scenario import parse_scenario
 from sim.sweep_exec import open_client, run_tasks
 from sim.sweep_plots import plot_largest_impulse
+from sim.sweep_progress import ProgressBar
 from sim.sweep_spec import PointTask, push_force
 
 LIFTOFF_DELAY_S = 0.02
@@ -152,13 +154,22 @@ class Envelope:
         }
 
 
-def run_envelope(spec: EnvelopeSpec, *, cluster: str | None = None, workers: int | None = None) -> Envelope:
-    """Bisect every cell (all cells' steps at once, :data:`~EnvelopeSpec.steps` rounds)."""
+def _collect(row: dict[str, Any], into: list[dict[str, Any]], bar: ProgressBar) -> None:
+    into.append(row)
+    bar.update(failed=row["error"] is not None)
+
+
+def run_envelope(
+    spec: EnvelopeSpec, *, cluster: str | None = None, workers: int | None = None, progress: bool = False
+) -> Envelope:
+    """Bisect every cell (all cells' steps at once, :data:`~EnvelopeSpec.steps` rounds); ``progress``: a
+    bar on stderr over the runs (cells × steps)."""
     cells = [
         Cell(d, p, s, 0.0, spec.impulse_max_ns) for d in spec.directions_deg for p in spec.phases for s in spec.seeds
     ]
     rows: list[dict[str, Any]] = []
     serial = 0.0
+    bar = ProgressBar(len(cells) * spec.steps, enabled=progress)
     start = time.monotonic()
     with open_client(cluster, workers) as client:
         while True:
@@ -168,7 +179,7 @@ def run_envelope(spec: EnvelopeSpec, *, cluster: str | None = None, workers: int
             tasks = [_task(spec, c, len(rows) + i, 0.5 * (c.lo + c.hi)) for i, c in enumerate(open_cells)]
             by_index = {t.index: c for t, c in zip(tasks, open_cells, strict=True)}
             round_rows: list[dict[str, Any]] = []
-            run_tasks(client, tasks, round_rows.append)
+            run_tasks(client, tasks, functools.partial(_collect, into=round_rows, bar=bar))
             for row in round_rows:
                 cell = by_index[row["point"]]
                 cell.runs += 1
@@ -181,6 +192,7 @@ def run_envelope(spec: EnvelopeSpec, *, cluster: str | None = None, workers: int
                     if row["error"] is not None:
                         cell.errors.append(row["error"])
             rows.extend(sorted(round_rows, key=lambda r: int(r["point"])))
+    bar.close()
     return Envelope(spec, cells, rows, serial, time.monotonic() - start)
 
 

@@ -185,3 +185,29 @@ def test_the_sweep_cli_refuses_a_bad_file_with_exit_2(tmp_path: Path, capsys: py
     bad = _write(tmp_path, "impulse_ns = 3.0")
     assert main(["sim", "sweep", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "impulse_ns" in capsys.readouterr().err
+
+
+def test_a_table_of_other_columns_is_refused_and_cells_read_back_as_written(tmp_path: Path) -> None:
+    from sim.sweep_table import Table, columns
+
+    path = tmp_path / "results.csv"
+    row = {"point": 0, "phase": "apex", "impulse_ns": 2.5, "fell": False, "error": None, "refused": "no: [1, 2]"}
+    with Table(path, columns(["phase", "impulse_ns"]), "0123456789012345") as table:
+        table.append(row)
+    back = read_rows(path)[0]
+    assert back["sweep_hash"] == "0123456789012345"  # text, not the number its digits spell
+    assert {k: back[k] for k in row} == row
+    with Table(path, columns(["phase", "impulse_ns"]), "0123456789012345") as again:
+        assert set(again.done) == {0}  # resumed: the point is done
+    with pytest.raises(SweepError, match="another --out"):
+        Table(path, columns(["seed"]), "0123456789012345")
+
+
+@pytest.mark.parametrize("path", sorted((config_dir() / "sweeps").glob("*.toml")), ids=lambda p: p.stem)
+def test_every_published_sweep_file_validates_every_point(path: Path) -> None:
+    from sim.sweep_spec import build_tasks
+
+    sweep = load_sweep(path)
+    tasks = build_tasks(sweep)
+    assert len(tasks) == len(sweep.points) >= 1 and sweep.name == path.stem
+    assert all(t.push_force_n is not None for t in tasks)

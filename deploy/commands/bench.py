@@ -255,7 +255,7 @@ def run_envelope(args: argparse.Namespace) -> dict[str, Any]:
     from sim.sweep_envelope import run_envelope as bisect_envelope
 
     spec = replace(QUICK if args.quick else FULL, limits=args.limits)
-    envelope = bisect_envelope(spec, cluster=args.cluster)
+    envelope = bisect_envelope(spec, cluster=args.cluster, progress=True)
     summary = envelope.summary()
     if args.plot is None:
         return summary
