@@ -66,6 +66,7 @@ from sim.metrics import (
     RunSeries,
     compute_metrics,
 )
+from sim.phases import PhaseDetector, PhaseTrigger
 from sim.scenario import Scenario, ScenarioReference
 
 FloatArray = npt.NDArray[np.float64]
@@ -312,8 +313,15 @@ class Harness:
             realtime=False,
         )
         self.twin = self.backend.twin
+        self.triggers: list[PhaseTrigger] = []  # the hop-phase pushes, scheduled as their event happens
         for d in scenario.disturbances:
-            self.twin.add_disturbance(d.t_start, d.t_end, d.force)
+            if d.phase is None:
+                assert d.t_start is not None and d.t_end is not None  # DisturbanceSpec's validation
+                self.twin.add_disturbance(d.t_start, d.t_end, d.force)
+            else:
+                assert d.duration is not None
+                self.triggers.append(PhaseTrigger(d.phase, d.after, d.delay, d.duration, d.force))
+        self.phases = PhaseDetector()
         self.dt = self.twin.dt
         if _divisor(self.lowlevel_config.rate_hz, self.dt, "lowlevel") != 1:
             raise SimError(
@@ -336,6 +344,14 @@ class Harness:
         if self.options.controller == "mpc":
             self.mpc = Mpc(self.robot, self.mpc_config)
             self.mpc_every = _divisor(self.mpc_config.rate_hz, self.dt, "MPC")
+
+    def _trigger(self, t: float, contact: bool, vz: float) -> None:
+        """Schedule the phase-triggered pushes whose hop event happened at ``t`` (s)."""
+        events = self.phases.observe(contact, vz)
+        for trigger in self.triggers:
+            window = trigger.window(t, events)
+            if window is not None:  # half a step early: exactly duration / dt steps however t rounds
+                self.twin.add_disturbance(window[0] - self.dt / 2, window[1] - self.dt / 2, trigger.force_world)
 
     def _fallen(self, t: float, z: float, quat_wxyz: FloatArray) -> bool:
         if z < FALL_HEIGHT_M:
@@ -440,6 +456,8 @@ class Harness:
                 next_mpc = max(k + self.mpc_every, k + steps)
 
             truth = self.twin.truth()
+            if self.triggers:  # hop-phase pushes: scheduled as their event happens
+                self._trigger(truth.t, truth.contact, float(truth.velocity[2]))
             est = self.lowlevel.estimate
             log.t[k] = t
             log.position[k] = truth.position
