@@ -104,6 +104,13 @@ SupervisorState = Literal["IDLE", "ARMED", "RUNNING", "SAFE", "FAULT"]
 Mode = Literal["flight", "ground"]
 TrajectoryKind = Literal["hold", "square", "lissajous", "flip"]
 FlipAxis = Literal["roll", "pitch"]
+#: A plan's flip phase (:attr:`Plan.flip_phase`): "none" without a flip, else the service's
+#: :class:`core.trajectory.FlipTimer` phase at the plan's ``t``.
+FLIP_PLAN_PHASES = ("none", "idle", "waiting", "prepare", "boost", "turn", "done")
+FlipPlanPhase = Literal["none", "idle", "waiting", "prepare", "boost", "turn", "done"]
+#: What the robot's next contact edge does in a flip (:attr:`Plan.flip_trigger`; "" nothing).
+FLIP_TRIGGERS = ("", "prepare_at_liftoff", "boost_at_touchdown", "turn_at_liftoff")
+FlipTrigger = Literal["", "prepare_at_liftoff", "boost_at_touchdown", "turn_at_liftoff"]
 
 NonNegInt = Annotated[int, msgspec.Meta(ge=0, le=COUNTER_MAX)]
 NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
@@ -302,6 +309,17 @@ class Plan(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
     "shifted"; ``flagged`` is True when this is the previous plan shifted in
     time after a failed solve; ``deadline`` robot time s after which the plan
     must not be used.
+
+    The flip (the service owns its phase; docs/decisions.md "Flips"): ``flip_phase``
+    the phase at ``t`` ("none" without a flip); ``flip_trigger`` what the robot's next
+    contact edge does: "prepare_at_liftoff" (the foot pre-loads ℓ_b in that flight),
+    "boost_at_touchdown" (the foot holds the cable in that stance until the boost's apex
+    height is paid), "turn_at_liftoff" (the turn, planned by the MPC), "" nothing;
+    ``flip_armed_at`` robot time s (t0 + at) from which a lift-off counts for the trigger;
+    ``flip_boost_height_m`` m of apex the boost stance adds; ``flip_axis`` "roll" | "pitch" ("" without a
+    flip); ``flip_t_start`` the turn's start (the lift-off the service counted, robot time s),
+    ``None`` before it. The lowlevel fires only what the newest fresh plan names, on its own
+    contact edges, and during the turn measures the tilt limit from the plan's attitude.
     """
 
     state_seq: NonNegInt = 0
@@ -315,6 +333,12 @@ class Plan(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
     status: Name
     flagged: bool = False
     deadline: float
+    flip_phase: FlipPlanPhase = "none"
+    flip_trigger: FlipTrigger = ""
+    flip_armed_at: float = 0.0
+    flip_boost_height_m: Annotated[float, msgspec.Meta(ge=0.0, le=TRAJECTORY_HEIGHT_MAX_M)] = 0.0
+    flip_axis: Literal["", "roll", "pitch"] = ""
+    flip_t_start: float | None = None
 
     @property
     def horizon(self) -> int:
@@ -347,6 +371,20 @@ class Plan(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
         _rows("$.angular_velocities_body", self.angular_velocities_body, knots, 3)
         _rows("$.inputs", self.inputs, knots - 1, 3)
         _finite("$.deadline", self.deadline)
+        _finite("$.flip_armed_at", self.flip_armed_at)
+        if self.flip_t_start is not None:
+            _finite("$.flip_t_start", self.flip_t_start)
+        if self.flip_phase not in FLIP_PLAN_PHASES:
+            raise _fail("$.flip_phase", f"must be one of {FLIP_PLAN_PHASES}, got {self.flip_phase!r}")
+        if self.flip_trigger not in FLIP_TRIGGERS:
+            raise _fail("$.flip_trigger", f"must be one of {FLIP_TRIGGERS}, got {self.flip_trigger!r}")
+        if (self.flip_phase == "none") != (self.flip_axis == ""):
+            raise _fail(
+                "$.flip_axis",
+                f"must be '' exactly when flip_phase is 'none' (phase {self.flip_phase!r}, axis {self.flip_axis!r})",
+            )
+        if self.flip_phase == "none" and self.flip_trigger:
+            raise _fail("$.flip_trigger", f"must be '' without a flip (flip_phase 'none'), got {self.flip_trigger!r}")
 
 
 # --------------------------------------------------------------------------- setpoint

@@ -40,12 +40,12 @@ rotation, but the MPC works on S³ and needs a reference without a jump from
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from core.messages import Setpoint, Trajectory
+from core.messages import FlipTrigger, Setpoint, Trajectory
 
 #: Duration of a flip's full turn, s. With the ``sim`` limits it is bounded below by the
 #: wheel torque: the minimum-jerk profile's peak acceleration 5.77·2π/T² needs a body
@@ -221,9 +221,10 @@ class FlipTimer:
     (``"turn"`` for :data:`FLIP_DURATION_S`, then ``"done"``). Before ``t0 + at`` the
     phase is ``"idle"``.
 
-    Call :meth:`observe` with the estimated contact in time order (every control step, or
-    every MPC update from the state); the lowlevel and the service run one each on the same
-    contact flag and find the same lift-off (to their sampling period). Pure logic, no I/O.
+    Call :meth:`observe` with the estimated contact in time order (every MPC update, from the
+    state planned from). One timer owns a flip: the service's (the scenario harness's in a
+    simulation); its plans carry the phase and the next trigger (:meth:`plan_fields`), which
+    the lowlevel fires on its own contact edges. Pure logic, no I/O.
     """
 
     def __init__(self, traj: Trajectory) -> None:
@@ -305,6 +306,31 @@ class FlipTimer:
         if self.t_prepare is not None and t >= self.t_prepare:
             return "prepare"
         return "waiting" if t >= self.armed_at else "idle"
+
+    def trigger(self, t: float) -> FlipTrigger:
+        """What the robot's next contact edge does at robot time ``t`` (s), after the edges observed so far:
+        before the first lift-off "prepare_at_liftoff" (boosted) or "turn_at_liftoff", in the prepare
+        flight "boost_at_touchdown", in the boost stance "turn_at_liftoff", from the turn on nothing."""
+        phase = self.phase(t)
+        if phase in ("idle", "waiting"):
+            return "prepare_at_liftoff" if self.boosted else "turn_at_liftoff"
+        if phase == "prepare":
+            return "boost_at_touchdown"
+        if phase == "boost":
+            return "turn_at_liftoff"
+        return ""
+
+    def plan_fields(self, t: float) -> dict[str, Any]:
+        """The flip fields of a :class:`~core.messages.Plan` made from the state at robot time ``t`` (s):
+        the phase and the next trigger at ``t``, the arming time, the boost height, the axis, the turn's start."""
+        return {
+            "flip_phase": self.phase(t),
+            "flip_trigger": self.trigger(t),
+            "flip_armed_at": self.armed_at,
+            "flip_boost_height_m": self.traj.height,
+            "flip_axis": self.traj.axis,
+            "flip_t_start": self.t_start,
+        }
 
     def quats_wxyz(self, times: ArrayLike) -> NDArray[np.float64]:
         """The reference orientations (n, 4) with the turn at the observed lift-off (upright before)."""

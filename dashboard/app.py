@@ -40,15 +40,15 @@ refused with the service's reason; no verdict within ``rates.verdict_timeout_s``
 says the service did not answer. The reference drawn (and plotted) is the
 setpoint the service last accepted, from any client: what it follows.
 Trajectories carry ``t0`` = the robot time of the newest state the dashboard
-has, so the service and the lowlevel start them at the same time.
+has, so the service starts them at that time.
 
 Flips: the "Flip" button (operator only) sends a flip setpoint at the target
 (axis, "flip at" s from now and the boost "flip height" m from the Trajectory
 folder; the flip kind of the trajectory selector sends the same). A flip turns
-at a lift-off, not at a clock time (:class:`core.trajectory.FlipTimer`), so the
-attitude plot's reference runs its own timer on the states it plots: the turn
-shows where the robot's lift-off was (to the plot's sampling, ``scene_hz``), and
-the status panel shows the flip's phase (waiting, prepare, boost, turn, done).
+at a lift-off, not at a clock time; the service owns its phase and every plan
+carries it (``Plan.flip_phase``, ``flip_t_start``): the attitude plot's reference
+turns at the plan's ``flip_t_start``, and the status panel shows the newest plan's
+phase (waiting, prepare, boost, turn, done).
 With ``confirm_motion`` (set by the hardware profile) Flip and trajectories ask
 for a confirmation first.
 
@@ -80,7 +80,6 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import msgspec
 import numpy as np
 import viser
 import zenoh
@@ -103,7 +102,7 @@ from core.messages import (
     encode,
 )
 from core.params import Robot
-from core.trajectory import FlipTimer, reference_positions, reference_quats_wxyz
+from core.trajectory import reference_positions, reference_quats_wxyz
 from dashboard import panels
 from dashboard.config import DashboardConfig, TuningBound
 from dashboard.controls import VIEWER_MESSAGE, ClientControls, build_controls, feedback_text, verdict_feedback
@@ -234,7 +233,6 @@ class DashboardApp:
         self._replay_shown = False
         self._scrubbed_at = -math.inf
         self._seen: dict[str, object] = {}
-        self._flip: tuple[Setpoint, FlipTimer] | None = None  # the plotted flip's timer, for its setpoint
         self._attitude = Attitude()
         self._attitude_ref = Attitude()
         capacity = math.ceil(cfg.rates.window_s * cfg.rates.scene_hz) + 8
@@ -767,12 +765,7 @@ class DashboardApp:
         sp = self._active_setpoint()
         if sp is not None:
             ref_x, ref_y = (float(v) for v in reference_positions(sp, t)[0])
-            timer = self._flip_timer(sp, t)
-            if timer is None:
-                ref_quat = reference_quats_wxyz(sp, t)[0]
-            else:
-                timer.observe(t, state.contact)
-                ref_quat = timer.quats_wxyz(t)[0]
+            ref_quat = reference_quats_wxyz(sp, t, self._flip_start(sp))[0]
             ref = self._attitude_ref(ref_quat)
         else:
             ref_x, ref_y, ref = x, y, actual
@@ -783,30 +776,18 @@ class DashboardApp:
         self.windows["attitude"].append(t, (actual[0], ref[0], actual[1], ref[1]))
         self.windows["wheel_speeds"].append(t, tuple(state.wheel_speeds))
 
-    def _flip_timer(self, sp: Setpoint, t: float) -> FlipTimer | None:
-        """The flip timer of setpoint ``sp`` (None unless it is a flip), started at its first state ``t`` (s);
-        a flip sent with ``t0 = 0`` starts there, as the service and the lowlevel start it on arrival."""
-        flip = self._flip
-        if flip is not None and flip[0] is sp:
-            return flip[1]
-        traj = sp.trajectory
-        if traj is None or traj.kind != "flip":
-            self._flip = None
-            return None
-        if traj.t0 == 0.0:
-            traj = msgspec.structs.replace(traj, t0=float(t))
-        timer = FlipTimer(traj)
-        self._flip = (sp, timer)
-        return timer
+    def _flip_start(self, sp: Setpoint) -> float:
+        """The turn's start (robot s) for the attitude reference of flip setpoint ``sp``: the service's, from the
+        newest plan (the service owns the flip's phase), ``inf`` before it (upright)."""
+        plan: Plan | None = self.telemetry.message("plan")
+        if sp.trajectory is None or sp.trajectory.kind != "flip" or plan is None or plan.flip_t_start is None:
+            return math.inf
+        return plan.flip_t_start
 
-    def flip_phase(self, t: float | None = None) -> str | None:
-        """The plotted flip's phase at robot time ``t`` (the newest state's by default), None without a flip."""
-        flip = self._flip
-        if flip is None:
-            return None
-        if t is None:
-            t = self._robot_time()
-        return flip[1].phase(t)
+    def flip_phase(self) -> str | None:
+        """The flip's phase as the newest plan says it (the service owns it), None without a flip."""
+        plan: Plan | None = self.telemetry.message("plan")
+        return None if plan is None or plan.flip_phase == "none" else plan.flip_phase
 
     def _sample_status(self, status: LowlevelStatus) -> None:
         tau = self.geometry.wheel_torque_max

@@ -15,10 +15,10 @@ r"""The lowlevel control step: estimate, track the plan (or hold), regulate the 
 4. ``τ = sat(−Aᵀ u_body + u_ff)`` with the wheel-speed limit
    (:mod:`lowlevel.attitude`), and the foot cable force (:mod:`lowlevel.foot`).
 
-The active trajectory (:meth:`LowlevelController.set_trajectory`, the setpoint's) matters
-only for a flip: a :class:`~core.trajectory.FlipTimer` on the estimated contact tells the
-foot when to boost the hop before the turn, and gives the reference orientation the
-tilt limit is measured from (:meth:`LowlevelController.reference_quat_wxyz`).
+A flip is the plan's (:mod:`lowlevel.flip_order`): the newest fresh plan names the next
+trigger, which the foot fires on this controller's own contact edges (the boosted hop before
+the turn); during the plan's turn the tilt limit is measured from the plan's attitude
+(:meth:`LowlevelController.reference_quat_wxyz`). The controller keeps no flip timer.
 
 Loop statistics: the periods between the measured times ``t`` passed to
 :meth:`step` (s), their p50/p99/max over the last ``stats_window`` periods (ms),
@@ -36,16 +36,15 @@ import numpy as np
 import numpy.typing as npt
 
 from core.errors import CoreError
-from core.feasibility import flip_refusal
-from core.messages import Trajectory
+from core.messages import Plan
 from core.params import Robot
 from core.so3 import quat_from_rpy_wxyz, quat_to_rpy_wxyz
-from core.trajectory import FlipTimer
 from lowlevel.attitude import AttitudeController
 from lowlevel.config import LowlevelConfig
 from lowlevel.estimator import Estimate, Estimator, SensorReadingLike
+from lowlevel.flip_order import FlipFollow
 from lowlevel.foot import FootController, FootPhase
-from lowlevel.plan_tracker import PlanLike, PlanTracker
+from lowlevel.plan_tracker import PlanTracker
 
 FloatArray = npt.NDArray[np.float64]
 ControlMode = Literal["plan", "hold", "fault"]
@@ -134,38 +133,25 @@ class LowlevelController:
         )
         self.foot = FootController(robot, config.foot)
         self._periods_s: deque[float] = deque(maxlen=config.stats_window)
-        self.trajectory: Trajectory | None = None
-        self.flip: FlipTimer | None = None
-        #: Why the active flip arms nothing (this robot's limits cannot fly it), else ``None``.
-        self.flip_refused: str | None = None
+        #: The held plan's flip order and what the foot fired of it (:mod:`lowlevel.flip_order`).
+        self.flip = FlipFollow()
         self.reset()
 
-    def set_trajectory(self, trajectory: Trajectory | None) -> None:
-        """The active setpoint's trajectory (``None``: a held position). A flip starts a new
-        :class:`~core.trajectory.FlipTimer`; any other kind (or ``None``) drops it. A flip this
-        robot's limits cannot fly (:func:`core.feasibility.flip_refusal`, which the service refuses)
-        arms nothing: no boost, and the tilt limit stays measured from upright
-        (:attr:`flip_refused` says why)."""
-        self.trajectory = trajectory
-        self.flip = None
-        self.flip_refused = None
-        if trajectory is not None and trajectory.kind == "flip":
-            self.flip_refused = flip_refusal(trajectory, self.robot)
-            if self.flip_refused is None:
-                self.flip = FlipTimer(trajectory)
-
     def reference_quat_wxyz(self, t: float) -> FloatArray:
-        """The reference orientation (w, x, y, z) at robot time ``t`` (s): upright, or the flip's
-        turn at the lift-off the timer saw."""
-        if self.flip is None:
-            return np.array([1.0, 0.0, 0.0, 0.0])
-        return self.flip.quats_wxyz(np.array([float(t)]))[0]
+        """The orientation (w, x, y, z) the tilt limit measures from at robot time ``t`` (s): upright,
+        or during the held plan's turn the plan's attitude at ``t``."""
+        if self.flip.measures_from_plan(float(t)):
+            quat = self.tracker.attitude_at(float(t))
+            if quat is not None:
+                return quat
+        return np.array([1.0, 0.0, 0.0, 0.0])
 
     def reset(self) -> None:
         """Forget the estimate, the plan, the foot phase and the statistics."""
         self.estimator.reset()
         self.tracker.clear()
         self.foot.reset()
+        self.flip.reset()
         self._periods_s.clear()
         self._t_prev: float | None = None
         self.overruns = 0
@@ -174,20 +160,19 @@ class LowlevelController:
         self._last_foot_force = 0.0
         self._hold_quat_wxyz: FloatArray | None = None
         self.last_command: Command | None = None
-        if self.trajectory is not None:
-            self.set_trajectory(self.trajectory)
 
     @property
     def estimate(self) -> Estimate:
         """The latest state estimate (wire ``State`` field names)."""
         return self.estimator.estimate
 
-    def set_plan(self, plan: PlanLike, received_t: float | None = None) -> None:
-        """Hand over a new plan taken at robot time ``received_t`` (default ``plan.t``).
+    def set_plan(self, plan: Plan, received_t: float | None = None) -> None:
+        """Hand over a new plan taken at robot time ``received_t`` (default ``plan.t``), with its flip order.
 
         A malformed one raises :class:`~lowlevel.errors.PlanError` and is not kept.
         """
         self.tracker.set_plan(plan, received_t)
+        self.flip.set_plan(plan)
 
     def loop_stats(self) -> LoopStats:
         """Period p50/p99/max (ms) over the window, overruns and cycles since reset."""
@@ -253,19 +238,15 @@ class LowlevelController:
             wheels = self.attitude.command(
                 quat_d, rate_d, est.quat_wxyz, est.angular_velocity_body, est.wheel_speeds, u_ff
             )
-            flip = self.flip
-            if flip is None:
-                foot = self.foot.update(float(t), est.contact, est.foot_deflection, est.foot_velocity)
-            else:
-                flip.observe(float(t), est.contact)
-                foot = self.foot.update(
-                    float(t),
-                    est.contact,
-                    est.foot_deflection,
-                    est.foot_velocity,
-                    boost=flip.phase(float(t)),
-                    boost_height_m=flip.traj.height,
-                )
+            boost, boost_height_m = self.flip.boost(float(t), est.contact, fresh=sample is not None)
+            foot = self.foot.update(
+                float(t),
+                est.contact,
+                est.foot_deflection,
+                est.foot_velocity,
+                boost=boost,
+                boost_height_m=boost_height_m,
+            )
         except (ValueError, ArithmeticError, CoreError) as exc:
             return self._zero(f"control step failed: {exc}")
         if not (np.all(np.isfinite(wheels.wheel_torques_nm)) and math.isfinite(foot.force_n)):

@@ -113,6 +113,14 @@ def _arrays(plan: PlanLike, received: float | None) -> _Arrays:
     return _Arrays(t, times, modes, quats / norms[:, None], rates, inputs, deadline, bool(plan.flagged), arrived)
 
 
+def _locate(times: FloatArray, tau: float) -> tuple[int, float]:
+    """The interval ``k`` holding τ and the fraction ``s`` ∈ [0, 1] into it (clamped at both ends)."""
+    if tau <= times[0]:
+        return 0, 0.0
+    k = min(int(np.searchsorted(times, tau, side="right")) - 1, times.shape[0] - 2)
+    return k, min(1.0, max(0.0, (tau - times[k]) / (times[k + 1] - times[k])))
+
+
 class PlanTracker:
     """Holds the latest plan; :meth:`sample` interpolates it at robot time τ (s).
 
@@ -152,6 +160,15 @@ class PlanTracker:
             self.plans_rejected += 1
             raise
 
+    def attitude_at(self, tau: float) -> FloatArray | None:
+        """The held plan's attitude (w, x, y, z) slerped at τ (s), fresh or not, held at its first and
+        last knots outside them; ``None`` without a plan."""
+        p = self._plan
+        if p is None:
+            return None
+        k, s = _locate(p.times, tau)
+        return quat_slerp_wxyz(p.quats_wxyz[k], p.quats_wxyz[k + 1], s)
+
     def age(self, tau: float) -> float | None:
         """τ − plan.t (s), or ``None`` without a plan."""
         return None if self._plan is None else tau - self._plan.t
@@ -166,12 +183,7 @@ class PlanTracker:
         p = self._plan
         if p is None or self.is_stale(tau):
             return None
-        times = p.times
-        if tau <= times[0]:
-            k, s = 0, 0.0
-        else:
-            k = min(int(np.searchsorted(times, tau, side="right")) - 1, times.shape[0] - 2)
-            s = min(1.0, max(0.0, (tau - times[k]) / (times[k + 1] - times[k])))
+        k, s = _locate(p.times, tau)
         quat = quat_slerp_wxyz(p.quats_wxyz[k], p.quats_wxyz[k + 1], s)
         rate = (1.0 - s) * p.angular_velocities_body[k] + s * p.angular_velocities_body[k + 1]
         return PlanSample(

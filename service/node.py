@@ -5,7 +5,10 @@
   can fly a flip (:mod:`core.feasibility`), and the workspace box of ``configs/service.toml``;
   refusals are counted, logged and reported in ``MpcStats.setpoint_status``);
 - replans at ``mpc.toml``'s ``rate_hz`` from the newest state, publishing
-  ``plan`` (BLOCK) and ``mpc/stats`` (DROP) every update; with no state, or a
+  ``plan`` (BLOCK) and ``mpc/stats`` (DROP) every update; a flip's phase is this process's
+  alone (one :class:`core.trajectory.FlipTimer` per setpoint, fed every state planned from)
+  and every plan carries it with the next trigger (``Plan.flip_*``): the lowlevel never sees
+  a setpoint; with no state, or a
   state older than ``state.timeout_s`` on the state's own clock, it publishes no
   plan (the lowlevel falls back to SAFE) and says so once per episode;
 - answers ``cmd/set_params`` for bounded live tuning of the MPC weights (each
@@ -261,6 +264,7 @@ class ServiceNode:
         try:
             fields = result.plan_fields()
             fields["deadline"] = self.mpc.config.plan_deadline(state.t, time.monotonic() - state_wall)
+            fields |= reference.plan_fields(state.t)  # the flip's phase and next trigger: the lowlevel fires them
             plan = messages.Plan(seq=seq, state_seq=state.seq, **fields)
             self._pub_plan.put(messages.encode(plan))
             self.counts["plans"] += 1

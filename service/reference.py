@@ -12,14 +12,16 @@ consecutive orientations (``ω_k = log(q_k⁻¹ ⊗ q_{k+1}) / Δt``).
 
 A reference may also watch the measured states (:meth:`SetpointReference.observe`): a
 flip setpoint turns at the robot's lift-off (:class:`core.trajectory.FlipTimer`), not at a
-clock time, so its reference must see every state it is planned from.
+clock time, so its reference must see every state it is planned from. That timer is the
+flip's one owner: every plan carries its phase and next trigger
+(:meth:`SetpointReference.plan_fields`), which the lowlevel fires on its own contact edges.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -108,6 +110,11 @@ class SetpointReference:
         """Fold in a measured state (its time and contact flag) for the flip timing."""
         if self.flip is not None:
             self.flip.observe(float(state.t), bool(state.contact))
+
+    def plan_fields(self, t: float) -> dict[str, Any]:
+        """The flip fields of the plan made from the state at robot time ``t`` (s): none without a flip
+        (the :class:`~core.messages.Plan` defaults), else :meth:`core.trajectory.FlipTimer.plan_fields`."""
+        return {} if self.flip is None else self.flip.plan_fields(t)
 
     def sample(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = len(times)

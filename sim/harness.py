@@ -80,6 +80,7 @@ _LOG_COLUMNS = {
     "t": ("f", 1),
     "quat_wxyz": ("f", 4),
     "est_quat_wxyz": ("f", 4),
+    "tilt_reference_quat_wxyz": ("f", 4),
     "foot_deflection": ("f", 1),
     "foot_velocity": ("f", 1),
     "est_foot_deflection": ("f", 1),
@@ -162,7 +163,9 @@ class RunLog:
     ``foot_velocity``, ``disturbance``; estimate: ``est_*``; commands (held over
     ``[t_k, t_k+1)``): ``wheel_torques_cmd``, ``wheel_torques`` (applied by the
     twin after its limits), ``foot_force``, ``saturated``, ``mode``
-    (:data:`MODE_CODES`); ``mpc`` every MPC update.
+    (:data:`MODE_CODES`); ``tilt_reference_quat_wxyz`` the orientation the supervisor's
+    tilt limit measured from (upright, or the plan's attitude during a flip's turn);
+    ``mpc`` every MPC update.
     """
 
     n: int
@@ -186,6 +189,7 @@ class RunLog:
     est_wheel_speeds: FloatArray = field(init=False)
     est_foot_deflection: FloatArray = field(init=False)
     est_foot_velocity: FloatArray = field(init=False)
+    tilt_reference_quat_wxyz: FloatArray = field(init=False)
     wheel_torques_cmd: FloatArray = field(init=False)
     wheel_torques: FloatArray = field(init=False)
     foot_force: FloatArray = field(init=False)
@@ -328,9 +332,9 @@ class Harness:
             supervisor_config=SupervisorConfig.from_lowlevel(self.lowlevel_config, auto_resume=True),
             autostart=True,
         )
-        #: The loop's controller (estimate, plan tracker, flip timer).
+        #: The loop's controller (estimate, plan tracker, the plan's flip order): it learns of a flip only
+        #: from the plans, as the lowlevel process does.
         self.lowlevel = self.loop.controller
-        self.lowlevel.set_trajectory(self.flown.trajectory)
         self.mpc: Mpc | None = None
         self.mpc_every = 0
         if self.options.controller == "mpc":
@@ -358,6 +362,7 @@ class Harness:
         fields = result.plan_fields()
         # As the service process does: usable until deadline_s after it is published.
         fields["deadline"] = self.mpc_config.plan_deadline(state.t, steps * self.dt)
+        fields |= self.reference.plan_fields(state.t)  # the flip's phase and next trigger, as the service's plans
         plan = messages.Plan(seq=seq, state_seq=seq, **fields)
         stats = messages.MpcStats(
             seq=seq,
@@ -460,6 +465,7 @@ class Harness:
             log.est_wheel_speeds[k] = est.wheel_speeds
             log.est_foot_deflection[k] = est.foot_deflection
             log.est_foot_velocity[k] = est.foot_velocity
+            log.tilt_reference_quat_wxyz[k] = self.lowlevel.reference_quat_wxyz(t)
             log.wheel_torques_cmd[k] = cycle.wheel_torques_nm
             log.foot_force[k] = cycle.foot_force_n
             log.saturated[k] = command.info.saturated

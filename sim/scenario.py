@@ -208,6 +208,8 @@ class ScenarioReference:
     time, through :mod:`core.trajectory`. A flip turns at the lift-off its
     :class:`~core.trajectory.FlipTimer` (:attr:`flip`) sees: :meth:`observe` every
     state the MPC plans from, as the service does (without observations it never turns).
+    That timer is the run's one flip owner: the plans carry its phase and next trigger
+    (:meth:`plan_fields`), which the lowlevel loop fires on its own contact edges.
     """
 
     def __init__(self, scenario: Scenario) -> None:
@@ -220,6 +222,11 @@ class ScenarioReference:
         """Fold in the estimated contact flag at robot time ``t`` (s) for the flip timing."""
         if self.flip is not None:
             self.flip.observe(t, contact)
+
+    def plan_fields(self, t: float) -> dict[str, Any]:
+        """The flip fields of the plan made from the state at robot time ``t`` (s): none without a flip,
+        else :meth:`core.trajectory.FlipTimer.plan_fields`, as the service's reference gives them."""
+        return {} if self.flip is None else self.flip.plan_fields(t)
 
     @property
     def flip_start(self) -> float | None:

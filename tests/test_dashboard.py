@@ -39,6 +39,7 @@ from core.messages import (
 )
 from core.params import Robot
 from core.so3 import quat_from_rpy_wxyz, quat_to_matrix_wxyz
+from core.trajectory import FlipTimer
 from dashboard.app import DashboardApp, setpoint_from_click
 from dashboard.config import (
     OPERATOR_TOKEN_ENV,
@@ -477,7 +478,8 @@ def test_flip_button_sends_a_flip_and_the_preview_turns_at_the_lift_off(
     app: DashboardApp, sessions: tuple[zenoh.Session, zenoh.Session], operator: int, robot: Robot
 ) -> None:
     """``send_flip`` (the Flip button) puts a flip at the target with ``t0`` = the newest state's time (viewers
-    are refused); the attitude plot's reference turns at the lift-off after the boosted hop, not at t0 + at."""
+    are refused); the phase shown is the newest plan's (the service owns it: here a real FlipTimer fed the states,
+    as the service's), and the attitude plot's reference turns at the plan's turn start, not at t0 + at."""
     feed = sessions[1]
     hopper = Hopper(robot)
     t0 = 50.0
@@ -504,10 +506,17 @@ def test_flip_button_sends_a_flip_and_the_preview_turns_at_the_lift_off(
         # Stance until 50.3 s (armed at 50.2), the prepare flight, the boosted stance from 50.6 s, the lift-off
         # ending it at 50.8 s starts the turn (0.45 s); in the clock-time preview it would have run 50.2–50.65 s.
         phases = {}
-        for t, contact in [(50.1, True), (50.25, True), (50.3, False), (50.45, False), (50.6, True), (50.7, True),
-                           (50.8, False), (50.9, False), (51.0, False), (51.3, False)]:  # fmt: skip
+        service = FlipTimer(traj)  # the service's timer; its plans carry the phase
+        for seq, (t, contact) in enumerate(
+            [(50.1, True), (50.25, True), (50.3, False), (50.45, False), (50.6, True), (50.7, True),
+             (50.8, False), (50.9, False), (51.0, False), (51.3, False)], start=1
+        ):  # fmt: skip
+            service.observe(t, contact)
+            plan = msgspec.structs.replace(hopper.plan(t, seq=seq), **service.plan_fields(t))
+            feed.put(topics.key(ROBOT_ID, "plan"), encode(plan))
+            assert wait_until(lambda p=plan: app.telemetry.message("plan") == p, step=app.render_frame), f"plan {t}"
             show(t, contact)
-            phases[t] = app.flip_phase(t)
+            phases[t] = app.flip_phase()
         assert phases == {
             50.1: "idle", 50.25: "waiting", 50.3: "prepare", 50.45: "prepare", 50.6: "boost", 50.7: "boost",
             50.8: "turn", 50.9: "turn", 51.0: "turn", 51.3: "done",

@@ -4,15 +4,16 @@ The test puts a flip setpoint on ``setpoint`` as any outside tool would (raw JSO
 starts when it arrives), and reads what happened from the twin's ground truth (``truth``) and the
 supervisor (``lowlevel/status``): the torso turned once about pitch (its z axis through a full circle in
 the robot's sagittal plane, never far out of it), landed upright, and a few seconds later is upright and
-hopping, not fallen; the supervisor never went to FAULT. Both processes must act on the setpoint: the
-service plans the turn, the lowlevel boosts the hop before it (without the boost the turn does not fit in
-one flight) and measures the tilt limit from the turning reference (without it the turn is a tilt FAULT).
+hopping, not fallen; the supervisor never went to FAULT. The service owns the flip: it plans
+the turn and its plans name the next trigger; the lowlevel boosts the hop before it on its own touchdown
+(without the boost the turn does not fit in one flight) and measures the tilt limit from the plan's turning
+attitude (without it the turn is a tilt FAULT).
 
 It needs the stack to get its CPU: 1 kHz lowlevel, MPC at 100 Hz (~5 ms an update). Measured on this 2-core
 machine shared with other work: all 24 runs whose MPC made ≥ 84 updates/s flipped (359.9–360.6° at the landing,
 landing tilt ≤ 0.6°, 9–10 hops in the next 5 s); of 20 runs starved to 12–82 updates/s (another stack or two
 simulations on the same cores) 3 flipped. Starved, the loop runs at 6–30 ms periods and the estimated contact
-flickers in the prepare flight (``lowlevel/node.py``, "Left"). A failure prints the stack's numbers.
+flickers in the prepare flight. A failure prints the stack's numbers.
 """
 
 from __future__ import annotations
@@ -78,9 +79,11 @@ def test_archer_up_flips_on_a_flip_setpoint(tmp_path: Path) -> None:
         up.stop()
     output = up.output()
     assert up.proc.returncode == 0, output[-3000:]
-    # Both processes took the setpoint (the lowlevel with the service's rules, module doc of lowlevel.node).
-    for process in ("service", "lowlevel"):
-        assert re.search(rf"\[{process}\]\s+INFO archer\.{process}: setpoint accepted flip", output), output[-3000:]
+    # The service took the setpoint and owns the flip; the lowlevel fired the boost its plans named, on its own
+    # touchdown (lowlevel/flip_order.py), and never saw the setpoint.
+    assert re.search(r"\[service\]\s+INFO archer\.service: setpoint accepted flip", output), output[-3000:]
+    assert re.search(r"\[lowlevel\]\s+INFO archer\.lowlevel: flip: boost from t = ", output), output[-3000:]
+    assert not re.search(r"\[lowlevel\][^\n]*setpoint", output), output[-3000:]
     with wire.lock:
         truth = [m for m in wire.truth if m.t >= t_sent]
         statuses = list(wire.status)

@@ -15,6 +15,7 @@ from core.messages import Setpoint, Trajectory
 from core.params import Robot, load_robot
 from lowlevel.config import load_lowlevel_config
 from lowlevel.controller import LowlevelController
+from service.reference import SetpointReference
 from service.settings import SetpointSettings, load_service_settings, starting_at
 
 SIM = load_robot("sim")
@@ -139,14 +140,22 @@ def test_the_default_flip_request_is_filled_in_to_one_that_flies() -> None:
     assert moved is not None and moved.t0 == 2.5 and moved.height == 0.0
 
 
-def test_the_lowlevel_controller_arms_nothing_for_a_flip_its_limits_cannot_fly() -> None:
-    """The lowlevel node checks setpoints without the robot; its controller, which has it, does not arm
-    a flip the service refuses (no foot boost, the tilt limit measured from upright)."""
+def test_a_flip_the_limits_cannot_fly_never_reaches_the_lowlevel() -> None:
+    """The service, which has the robot, refuses a flip the hardware limits cannot fly, so no plan names it
+    and the lowlevel (which fires only what the plans name) boosts nothing and measures the tilt from upright;
+    the sim limits accept it and its plans name the flip."""
+    settings = load_service_settings().setpoints
+    flip = Setpoint(position=(0.0, 0.0), trajectory=Trajectory(kind="flip", height=0.3, t0=1.0))
+    reason = settings.refusal(flip, robot=HARDWARE)
+    assert reason is not None and "the hardware limits allow 600" in reason
+    assert settings.refusal(flip, robot=SIM) is None
     controller = LowlevelController(HARDWARE, load_lowlevel_config())
-    controller.set_trajectory(Trajectory(kind="flip", height=0.3, t0=1.0))
-    assert controller.flip is None and controller.flip_refused is not None
-    assert "the hardware limits allow 600" in controller.flip_refused
+    hold = SetpointReference(Setpoint(position=(0.0, 0.0)))  # what the hardware service keeps flying
+    assert hold.plan_fields(5.0) == {} and controller.flip.order is None
     assert np.array_equal(controller.reference_quat_wxyz(5.0), [1.0, 0.0, 0.0, 0.0])
-    sim = LowlevelController(SIM, load_lowlevel_config())
-    sim.set_trajectory(Trajectory(kind="flip", height=0.3, t0=1.0))
-    assert sim.flip is not None and sim.flip_refused is None
+    fields = SetpointReference(flip).plan_fields(1.2)
+    assert (fields["flip_phase"], fields["flip_trigger"], fields["flip_boost_height_m"]) == (
+        "waiting",
+        "prepare_at_liftoff",
+        0.3,
+    )

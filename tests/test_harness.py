@@ -258,12 +258,14 @@ def test_ci_flip_turns_in_one_boosted_flight_started_at_a_liftoff(flip_run: tupl
 
 
 def test_the_supervisor_tilt_limit_lets_the_planned_flip_through(flip_run: tuple[RunResult, Harness]) -> None:
-    """Measured from the lowlevel's reference the tilt stays far inside the limit during the flip;
-    the absolute 60° test (the reference held upright) would have stopped it."""
+    """Measured from the lowlevel's reference (the plan's attitude during the turn the plans named) the tilt
+    stays far inside the limit during the flip; the absolute 60° test (the reference held upright) would have
+    stopped it. The lowlevel learnt of the flip only from the plans: it fired their boost at its touchdown."""
     result, harness = flip_run
-    assert harness.lowlevel.flip is not None and harness.lowlevel.flip.t_start is not None
+    assert [name for name, _ in harness.lowlevel.flip.events] == ["prepare", "boost"]
     log = result.log
-    reference = harness.lowlevel.flip.quats_wxyz(log.t)
+    reference = log.tilt_reference_quat_wxyz
+    assert float(np.max(tilt_deg(reference))) > 170.0  # the reference turned with the plan
     relative = [tilt_from_reference_rad(q, r) for q, r in zip(log.est_quat_wxyz, reference, strict=True)]
     assert max(relative) < np.radians(45.0)
     assert float(np.max(tilt_deg(log.est_quat_wxyz))) > 170.0

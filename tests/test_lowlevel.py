@@ -420,20 +420,29 @@ def test_foot_boost_preloads_harder_and_holds_the_cable_until_the_height_is_paid
     assert plain.update(0.3, True, 0.031, 1.0, boost="boost", boost_height_m=0.0).force_n == 0.0
 
 
-def test_controller_reference_is_upright_unless_a_flip_turns(robot: Robot, config: LowlevelConfig) -> None:
+def test_controller_reference_is_upright_unless_the_plan_turns(robot: Robot, config: LowlevelConfig) -> None:
+    """The tilt limit's reference: upright, and during the held plan's turn (``flip_phase`` "turn", until
+    ``flip_t_start`` + the turn's duration) the plan's own attitude at t; the controller keeps no flip timer."""
     controller = LowlevelController(robot, config)
     np.testing.assert_array_equal(controller.reference_quat_wxyz(5.0), [1.0, 0.0, 0.0, 0.0])
-    controller.set_trajectory(messages.Trajectory(kind="flip", at=0.0))
-    assert controller.flip is not None
-    controller.flip.observe(1.0, True)
-    controller.flip.observe(1.001, False)  # a lift-off: the turn starts
-    half = 1.001 + FLIP_DURATION_S / 2
-    np.testing.assert_allclose(controller.reference_quat_wxyz(half), [0.0, 0.0, 1.0, 0.0], atol=1e-12)
-    controller.reset()  # a new timer: the turn is forgotten
-    assert controller.flip is not None and controller.flip.t_start is None
-    controller.set_trajectory(messages.Trajectory(kind="square"))
-    assert controller.flip is None
-    np.testing.assert_array_equal(controller.reference_quat_wxyz(half), [1.0, 0.0, 0.0, 0.0])
+    t_start = 1.0
+    times = [t_start + 0.01 * k for k in range(11)]
+    turned = [so3.quat_from_rpy_wxyz(0.0, math.pi * k / 10, 0.0) for k in range(11)]  # pitch 0 → 180°
+    plan = make_plan(t_start, n=10, quats=turned, deadline=10.0)
+    flip = {"flip_axis": "pitch", "flip_armed_at": 0.5, "flip_boost_height_m": 0.3, "flip_t_start": t_start}
+    controller.set_plan(msgspec.structs.replace(plan, flip_phase="prepare", flip_trigger="boost_at_touchdown", **flip))
+    np.testing.assert_array_equal(controller.reference_quat_wxyz(times[5]), [1.0, 0.0, 0.0, 0.0])  # not turning
+    controller.set_plan(msgspec.structs.replace(plan, flip_phase="turn", **flip))
+    np.testing.assert_allclose(controller.reference_quat_wxyz(times[5]), turned[5], atol=1e-9)  # pitched 90°
+    mid = 0.5 * (times[2] + times[3])
+    np.testing.assert_allclose(controller.reference_quat_wxyz(mid), so3.quat_from_rpy_wxyz(0, 0.25 * math.pi, 0))
+    # past the plan's last knot: held there; past the turn's end: upright again
+    np.testing.assert_allclose(controller.reference_quat_wxyz(times[-1] + 0.2), turned[-1], atol=1e-9)
+    np.testing.assert_array_equal(controller.reference_quat_wxyz(t_start + FLIP_DURATION_S), [1.0, 0.0, 0.0, 0.0])
+    controller.reset()  # the plan and its order forgotten
+    np.testing.assert_array_equal(controller.reference_quat_wxyz(times[5]), [1.0, 0.0, 0.0, 0.0])
+    controller.set_plan(plan)  # a plan without a flip
+    np.testing.assert_array_equal(controller.reference_quat_wxyz(times[5]), [1.0, 0.0, 0.0, 0.0])
 
 
 def replace_foot(cfg: FootConfig, **changes: float) -> FootConfig:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import re
 import threading
 import time
@@ -15,16 +16,14 @@ import zenoh
 from support import free_port
 
 from core import messages, topics
-from core.feasibility import FLIP_HEIGHT_DEFAULT_M
 from core.params import Robot
-from core.trajectory import FlipTimer
 from deploy.recorder import Recorder, RecorderOptions, status_key
 from deploy.zenoh_session import open_session
 from lowlevel.backends import open_backend
 from lowlevel.config import load_lowlevel_config
 from lowlevel.errors import LowlevelError
 from lowlevel.loop import LowlevelLoop
-from lowlevel.node import FlipFollower, LowlevelNode
+from lowlevel.node import LowlevelNode
 
 ROBOT_ID = "llnode"
 DEADLINE = 20.0  # s: bound on waiting for an asynchronous event (never asserted as a duration)
@@ -251,7 +250,7 @@ def test_node_options_are_validated(robot: Robot) -> None:
 
 
 def test_setpoint_refusal_is_the_workspace_box_of_position_and_trajectory() -> None:
-    """SetpointSettings.refusal, the test both the service and the lowlevel apply: a setpoint is
+    """SetpointSettings.refusal, the service's test (the lowlevel never sees setpoints): a setpoint is
     accepted iff its position, and for a square or Lissajous the box of half-size ``size`` about
     the trajectory's centre, lie inside the workspace; a refusal names the offending axis."""
     from service.settings import load_service_settings
@@ -284,162 +283,101 @@ def test_setpoint_refusal_is_the_workspace_box_of_position_and_trajectory() -> N
     assert accepted > 10 and refused > 10
 
 
-def test_node_takes_setpoints_as_the_service_does_and_gives_the_controller_their_trajectory(robot: Robot) -> None:
-    """Over Zenoh: garbage is a decode error; the rate limit (on the node's clock) and the workspace box refuse;
-    an accepted flip with ``t0 = 0`` starts at the newest published state's time; a plain hold drops it."""
-    robot_id = "llsetpoint"
+class SessionSpy:
+    """A real Zenoh session that records the key of every subscriber declared on it (plain and liveliness)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self._session = session
+        self.subscribed: list[str] = []
+
+    def declare_subscriber(self, key: str, *args: object, **kwargs: object) -> zenoh.Subscriber:
+        self.subscribed.append(str(key))
+        return self._session.declare_subscriber(key, *args, **kwargs)  # type: ignore[arg-type]
+
+    def liveliness(self) -> SessionSpy:
+        return LivelinessSpy(self._session.liveliness(), self.subscribed)  # type: ignore[return-value]
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._session, name)
+
+
+class LivelinessSpy:
+    def __init__(self, liveliness: zenoh.Liveliness, subscribed: list[str]) -> None:
+        self._liveliness = liveliness
+        self._subscribed = subscribed
+
+    def declare_subscriber(self, key: str, *args: object, **kwargs: object) -> object:
+        self._subscribed.append(str(key))
+        return self._liveliness.declare_subscriber(key, *args, **kwargs)  # type: ignore[arg-type]
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._liveliness, name)
+
+
+def test_node_has_no_setpoint_subscription_and_learns_of_a_flip_only_from_the_plan(robot: Robot) -> None:
+    """The flip has one owner, the service: the node declares no ``setpoint`` subscriber, a flip setpoint put on
+    the wire changes nothing in the lowlevel, and the flip order the controller follows is the plan's."""
+    robot_id = "llplanonly"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    now = [100.0]  # the node's wall clock, s: moved by the test, so the rate limit is not a race
     with open_session(endpoint=endpoint) as client, open_session(endpoint=endpoint) as node_session:
         states: list[messages.State] = []
-        statuses: list[messages.LowlevelStatus] = []
         client.declare_subscriber(
             topics.key(robot_id, "state"),
             lambda s: states.append(messages.decode(s.payload.to_bytes(), messages.State)),
         )
-        client.declare_subscriber(
-            topics.key(robot_id, "lowlevel_status"),
-            lambda s: statuses.append(messages.decode(s.payload.to_bytes(), messages.LowlevelStatus)),
-        )
+        spy = SessionSpy(node_session)
         loop = LowlevelLoop(robot, load_lowlevel_config(), open_backend("twin", robot, realtime=True))
-        node = LowlevelNode(loop, node_session, robot_id=robot_id, clock=lambda: now[0])
+        node = LowlevelNode(loop, spy, robot_id=robot_id)  # type: ignore[arg-type]
+        assert topics.key(robot_id, "plan") in spy.subscribed  # the spy sees what the node declares
+        assert topics.key(robot_id, "setpoint") not in spy.subscribed, spy.subscribed
+        assert not any("setpoint" in key for key in spy.subscribed), spy.subscribed
         controller = loop.controller
         thread = threading.Thread(target=node.run, daemon=True)
         thread.start()
-        publisher = client.declare_publisher(
-            topics.key(robot_id, "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK
-        )
         try:
-            wait_until(lambda: len(states) >= 10 and len(statuses) >= 2, "the state stream")
-            publisher.put(b'{"position": [0.0, "a"]}')
-            wait_until(lambda: statuses[-1].decode_errors >= 1, "the bad setpoint counted as a decode error")
-            assert node.setpoints_refused == 1 and controller.trajectory is None
-
-            flip = b'{"position": [0, 0], "trajectory": {"kind": "flip", "axis": "pitch", "at": 1.0, "height": 0.3}}'
-            publisher.put(flip)
-            wait_until(lambda: controller.flip is not None, "the flip handed to the controller")
-            traj = controller.trajectory
-            assert traj is not None and traj.kind == "flip" and traj.height == 0.3 and traj.at == 1.0
-            # t0 = 0 means "when it arrives": the robot time of a state the node had published by then.
-            assert traj.t0 > 0.0
-            wait_until(lambda: traj.t0 in {s.t for s in states}, "t0 to be the time of a published state")
-            assert node.flip_follower.mirror is not None and node.flip_follower.mirror.traj is traj
-
-            publisher.put(b'{"position": [0.2, 0.0]}')  # same instant on the node's clock: over the rate limit
-            wait_until(lambda: node.setpoints_refused == 2, "the rate limit")
-            assert "rate limit" in node.setpoint_status and controller.trajectory is traj
-            now[0] += 1.0
-            publisher.put(b'{"position": [0.0, 0.0], "trajectory": {"kind": "square", "center": [4.8, 0.0]}}')
-            wait_until(lambda: node.setpoints_refused == 3, "the workspace box")
-            assert "outside the workspace" in node.setpoint_status and controller.trajectory is traj
-
-            explicit = messages.Trajectory(kind="flip", axis="roll", at=0.5, t0=1.25)
-            publisher.put(messages.encode(messages.Setpoint(position=(0.0, 0.0), trajectory=explicit)))
-            # its own t0 kept as sent; without height, the boost the turn needs (core.feasibility)
-            flown = msgspec.structs.replace(explicit, height=FLIP_HEIGHT_DEFAULT_M)
-            wait_until(lambda: controller.trajectory == flown, "a flip with its own t0, the default height filled in")
-            now[0] += 1.0
-            publisher.put(b'{"position": [0.3, -0.2]}')
-            wait_until(lambda: controller.trajectory is None, "a plain hold dropping the trajectory")
-            assert controller.flip is None and node.flip_follower.mirror is None
-            assert node.setpoints_accepted == 3 and node.active_setpoint is not None
-            assert node.active_setpoint.position == (0.3, -0.2)
+            wait_until(lambda: len(states) >= 10, "the state stream")
+            flip = b'{"position": [0, 0], "trajectory": {"kind": "flip", "axis": "pitch", "at": 0.1, "height": 0.3}}'
+            client.put(topics.key(robot_id, "setpoint"), flip)
+            t = states[-1].t
+            wait_until(lambda: states[-1].t > t + 0.3, "0.3 s of robot time after the setpoint")
+            assert controller.flip.order is None and node.decode_errors == 0
+            plan = msgspec.structs.replace(
+                _plan_at(loop, states[-1].t),
+                flip_phase="waiting",
+                flip_trigger="prepare_at_liftoff",
+                flip_armed_at=t,
+                flip_boost_height_m=0.3,
+                flip_axis="pitch",
+            )
+            client.put(topics.key(robot_id, "plan"), messages.encode(plan))
+            wait_until(lambda: controller.flip.order is not None, "the plan's flip order in the controller")
+            order = controller.flip.order
+            assert order is not None
+            assert (order.phase, order.trigger, order.armed_at, order.boost_height_m) == (
+                "waiting",
+                "prepare_at_liftoff",
+                t,
+                0.3,
+            )
             assert thread.is_alive()
         finally:
-            publisher.undeclare()
             node.stop()
             thread.join(timeout=10.0)
             node.close()
     assert not thread.is_alive()
 
 
-def _flip_traj(*, height: float) -> messages.Trajectory:
-    return messages.Trajectory(kind="flip", axis="pitch", at=0.5, t0=1.0, height=height)  # armed at 1.5 s
-
-
-def _run(ctrl: FlipTimer, follower: FlipFollower, contact: Callable[[int], bool], ms: range, every: int = 2) -> None:
-    """The loop at 1 kHz over ``ms`` (robot time in ms): the controller's timer observes every cycle, the
-    follower gets the edges and a published state every 5 ms, the service plans from every ``every``-th."""
-    previous = contact(ms.start - 1)
-    for k in ms:
-        t, c = k / 1000.0, contact(k)
-        ctrl.observe(t, c)
-        if c != previous:
-            follower.edge(t, c)
-        previous = c
-        if k % 5 == 0:
-            seq = k // 5
-            follower.published(seq, t, c)
-            if seq % every == 0:
-                follower.planned(seq)
-
-
-@pytest.mark.parametrize("height", [0.3, 0.0])
-def test_follower_moves_the_controllers_timer_to_the_lift_off_the_service_counted(height: float) -> None:
-    """A lift-off just before t0 + at: the controller (1 kHz) sees it at 1.499 s and ignores it; the service plans
-    from the 5 ms states and sees it at 1.500 s, counting it. Replaying the states its plans name, the follower
-    finds that out and moves the controller's timer to 1.499 s; after that both go through the same hops."""
-    traj = _flip_traj(height=height)
-    ctrl = FlipTimer(traj)
-    follower = FlipFollower()
-    follower.start(traj, from_seq=0)
-    # Stance until 1.499 s, flight until 1.800 s, stance until 1.900 s, then flight.
-    contact = lambda k: k < 1499 or 1800 <= k < 1900  # noqa: E731
-    _run(ctrl, follower, contact, range(1480, 1520))
-    assert ctrl.t_prepare is None and ctrl.t_start is None  # before t0 + at: ignored
-    assert follower.pending
-    change = follower.follow(ctrl)
-    assert change is not None and change.kind == "followed" and change.service_t == 1.5
-    assert change.events == (("t_prepare",) if height > 0.0 else ("t_start",))
-    assert not follower.pending
-    mirror = follower.mirror
-    assert mirror is not None
-    if height > 0.0:
-        assert (mirror.t_prepare, ctrl.t_prepare) == (1.5, 1.499)
-        _run(ctrl, follower, contact, range(1520, 2200))
-        assert follower.follow(ctrl) is None  # the same touchdown and lift-off for both: nothing to move
-        assert (ctrl.t_boost, ctrl.t_start) == (1.8, 1.9) and (mirror.t_boost, mirror.t_start) == (1.8, 1.9)
-        assert ctrl.phase(1.85) == "boost" and ctrl.phase(2.0) == "turn"
-    else:
-        assert (mirror.t_start, ctrl.t_start) == (1.5, 1.499)
-    assert follower.follow(ctrl) is None
-
-
-def test_a_contact_flicker_in_flight_moves_neither_timer() -> None:
-    """In the prepare flight the estimated contact flickers: a false touchdown at 1.641 s and lift-off at 1.648 s,
-    between two of the service's samples (every 10 ms). The controller's timer does not take it (a 41 ms flight
-    and a 7 ms stance are no hop's: :class:`core.trajectory.FlipTimer` debounces), so the follower has nothing to
-    correct, and the next real touchdown and lift-off are the boost and the turn for both."""
-    traj = _flip_traj(height=0.3)
-    ctrl = FlipTimer(traj)
-    follower = FlipFollower()
-    follower.start(traj, from_seq=0)
-    contact = lambda k: k < 1600 or 1641 <= k < 1648 or 1900 <= k < 1990  # noqa: E731
-    _run(ctrl, follower, contact, range(1590, 1661))
-    assert (ctrl.t_prepare, ctrl.t_boost, ctrl.t_start) == (1.6, None, None) and ctrl.phase(1.7) == "prepare"
-    assert follower.follow(ctrl) is None
-    _run(ctrl, follower, contact, range(1661, 2100))
-    assert follower.follow(ctrl) is None
-    mirror = follower.mirror
-    assert mirror is not None
-    assert (ctrl.t_boost, ctrl.t_start) == (1.9, 1.99) and (mirror.t_boost, mirror.t_start) == (1.9, 1.99)
-
-
-def test_follower_leaves_agreeing_timers_alone() -> None:
-    """A lift-off after t0 + at is the controller's first (at 1 kHz) and the service's a few ms later:
-    nothing to move; a trajectory the controller does not run is left alone too."""
-    traj = _flip_traj(height=0.3)
-    ctrl = FlipTimer(traj)
-    follower = FlipFollower()
-    follower.start(traj, from_seq=0)
-    contact = lambda k: k < 1523  # noqa: E731
-    _run(ctrl, follower, contact, range(1500, 1560), every=1)
-    assert follower.follow(ctrl) is None
-    mirror = follower.mirror
-    assert mirror is not None and (ctrl.t_prepare, mirror.t_prepare) == (1.523, 1.525)
-    other = FlipTimer(_flip_traj(height=0.3))  # equal values, another setpoint's timer
-    follower.start(traj, from_seq=0)
-    _run(other, FlipFollower(), contact, range(1500, 1560))
-    for seq in range(300, 312):
-        follower.planned(seq)
-    assert follower.follow(other) is None and other.t_prepare == 1.523
+def test_the_lowlevel_imports_nothing_from_the_service() -> None:
+    """No module of ``lowlevel/`` imports ``service`` (the setpoint acceptance was its only use: gone)."""
+    root = Path(__file__).resolve().parents[1] / "lowlevel"
+    offenders = []
+    for path in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module is not None:
+                names = [node.module]
+            offenders += [f"{path.name}:{node.lineno} {n}" for n in names if n == "service" or n.startswith("service.")]
+    assert len(list(root.rglob("*.py"))) > 10
+    assert not offenders, offenders

@@ -9,8 +9,7 @@ counted and reported where the wire contract says:
 
 - service ``state``: ``ServiceNode.counts["decode_errors"]``;
 - service ``setpoint``: ``counts["setpoints_refused"]`` and ``MpcStats.setpoint_status``
-  ``"refused: …"`` naming the problem; the lowlevel refuses it too (``setpoints_refused``;
-  the undecodable ones also in ``LowlevelStatus.decode_errors``);
+  ``"refused: …"`` naming the problem (the lowlevel never subscribes ``setpoint``);
 - service ``cmd/set_params``: a ``CommandReply`` with ``ok`` false and the error;
 - lowlevel ``plan``: ``LowlevelStatus.decode_errors``;
 - lowlevel ``cmd/arm|disarm|estop|reset``: a ``CommandReply`` error and ``decode_errors``.
@@ -252,12 +251,10 @@ def test_bad_setpoint_is_refused_and_reported_in_mpc_stats(stack: Stack, case: s
     )
     time.sleep(0.1)  # past the rate limit, so the refusal is for the payload itself
     refused = stack.service.counts["setpoints_refused"]
-    lowlevel_refused = stack.lowlevel.setpoints_refused
     stack.client.put(stack.key("setpoint"), payload)
     _wait(lambda: stack.service.counts["setpoints_refused"] == refused + 1, f"the refusal of {case}")
-    # The lowlevel (which takes a setpoint's trajectory) refuses it too, and its status counts what it could
-    # not decode (waited for, so the next test's count starts from a settled status).
-    _wait(lambda: stack.lowlevel.setpoints_refused == lowlevel_refused + 1, f"the lowlevel's refusal of {case}")
+    # The lowlevel never sees setpoints (the service owns them and the flip): its status counts only what it
+    # could not decode of its own inputs (waited for, so the next test's count starts from a settled status).
     node = stack.lowlevel
     _wait(lambda: stack.lowlevel_errors() == node.loop.plan_errors + node.command_errors, "the lowlevel status")
     _wait(
