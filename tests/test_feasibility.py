@@ -153,7 +153,7 @@ def test_a_flip_the_limits_cannot_fly_never_reaches_the_lowlevel() -> None:
     hold = SetpointReference(Setpoint(position=(0.0, 0.0)))  # what the hardware service keeps flying
     assert hold.plan_fields(5.0) == {} and controller.flip.order is None
     assert np.array_equal(controller.reference_quat_wxyz(5.0), [1.0, 0.0, 0.0, 0.0])
-    fields = SetpointReference(flip).plan_fields(1.2)
+    fields = SetpointReference(flip).plan_fields(4.2)  # armed at t0 + at = 4 s
     assert (fields["flip_phase"], fields["flip_trigger"], fields["flip_boost_height_m"]) == (
         "waiting",
         "prepare_at_liftoff",
