@@ -529,7 +529,8 @@ class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     ``faults`` recent faults; ``decode_errors`` count of rejected payloads;
     ``drives`` per-drive status (canopen backend); ``recording``; ``publish_dropped``
     payloads the lowlevel's publishing hand-off dropped (a full queue: a put waiting in Zenoh);
-    ``audit`` the newest operator commands (:class:`AuditEntry`, oldest first, at most :data:`AUDIT_MAX`).
+    ``audit`` the newest operator commands (:class:`AuditEntry`, oldest first, at most :data:`AUDIT_MAX`);
+    ``mocap_samples`` the ``mocap`` samples the backend accepted since it opened (canopen; 0 otherwise).
     """
 
     state: SupervisorState
@@ -548,6 +549,7 @@ class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     recording: bool = False
     publish_dropped: NonNegInt = 0
     audit: Annotated[tuple[AuditEntry, ...], msgspec.Meta(max_length=AUDIT_MAX)] = ()
+    mocap_samples: NonNegInt = 0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -562,6 +564,7 @@ class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
         _vec("$.wheel_torques", self.wheel_torques, 3)
         _nonneg("$.foot_force", self.foot_force)
         _int_range("$.decode_errors", self.decode_errors, 0)
+        _int_range("$.mocap_samples", self.mocap_samples, 0)
         for field, length, limit in (
             ("$.reason", len(self.reason), TEXT_MAX),
             ("$.backend", len(self.backend), NAME_MAX),

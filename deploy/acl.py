@@ -78,7 +78,7 @@ ROLES: Mapping[str, Role] = MappingProxyType(
             alive=("dashboard",),
         ),
         "monitor": Role(publishes=("recorder/status", ESTOP_KEY), queries=("estop",), alive=("recorder", "status")),
-        "mocap": Role(publishes=("mocap", ESTOP_KEY), queries=("estop",), alive=("mocap",)),
+        "mocap": Role(publishes=("mocap", "mocap/status", ESTOP_KEY), queries=("estop",), alive=("mocap",)),
         "hil": Role(
             publishes=("truth", "mocap", ESTOP_KEY), serves=("inject_fault",), queries=("estop",), alive=("hil",)
         ),

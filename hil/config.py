@@ -82,9 +82,12 @@ class MocapSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
     std per axis. Its position is the marker-set pivot, ``marker_offset_m`` (torso frame) from the
     torso origin — the plant's physical marker placement, which the bridge's body-to-torso offset
     undoes; the pose is published in a world with ``up_axis`` up ("y": OptiTrack's default,
-    ``(x, z, −y)`` of archer's Z-up world; "z": archer's own axes)."""
+    ``(x, z, −y)`` of archer's Z-up world; "z": archer's own axes). ``zenoh_topic``: the plant also puts its
+    sensor model's marker samples on the ``mocap`` Zenoh topic (:mod:`hil.mocap`); false where
+    ``archer mocap`` reads this server and is that topic's only publisher (the ``hil`` profile)."""
 
     enabled: bool = True
+    zenoh_topic: bool = True
     protocol: Literal["natnet"] = "natnet"
     host: str = "127.0.0.1"
     command_port: Annotated[int, msgspec.Meta(ge=0, le=65535)] = 1510

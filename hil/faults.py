@@ -60,9 +60,10 @@ kind                plant effect                                          superv
 
 The NatNet kinds (``mocap_occlusion`` … ``mocap_up_axis_flipped``) act on
 :class:`hil.natnet.NatNetStream` alone, for ``duration`` (0: until ``clear``); ``mocap_dropout``
-acts on it and on the ``mocap`` topic the plant publishes on Zenoh today. Their reactions are the bridge's
-(``archer mocap``) once the ``hil`` profile reads mocap through it; a plant without the NatNet
-stream (``hil.mocap.enabled = false``) refuses them.
+acts on it and on the plant's own ``mocap`` topic (``hil.mocap.zenoh_topic``, off in the ``hil``
+profile). Their reactions are the bridge's (``archer mocap``, which the ``hil`` profile reads mocap
+through: tests/test_hil_mocap.py); a plant without the NatNet stream (``hil.mocap.enabled = false``)
+refuses them.
 
 The IMU faults act above the VN-100's transport (:class:`hil.imu.ImuSimulator`), so they and their
 reactions are the same on the pty and over TCP (tests/test_hil_faults.py runs both).

@@ -10,8 +10,9 @@ Per 1 ms physics step (:meth:`Plant._step`, under the drive bus's lock):
    feedback (:meth:`~hil.drive.Drive.set_feedback`; the drives quantize to counts);
 4. the IMU sample (the twin's sensor model: VN-100 noise) is what the VN-100 writes next, a fresh
    mocap sample (the sensor model's rate and latency) goes to ``on_mocap(position, latency,
-   t)``, the torso pose to the NatNet stream (``mocap`` settings, :mod:`hil.natnet`: it samples
-   at ``mocap.rate_hz`` and queues the frames due), and ``on_truth(TruthSample)`` runs at
+   t)`` (unless ``mocap.zenoh_topic`` is false: then NatNet is the only mocap), the torso pose
+   to the NatNet stream (``mocap`` settings, :mod:`hil.natnet`: it samples at
+   ``mocap.rate_hz`` and queues the frames due), and ``on_truth(TruthSample)`` runs at
    ``truth_rate_hz``. The NatNet frames go out with the other publications, after the bus is
    served and outside its lock, through a non-blocking socket.
 
@@ -115,6 +116,8 @@ class Plant:
         :attr:`imu_path`).
     :param mocap_command_port: overrides ``config.mocap.command_port`` (0 = ephemeral: read
         ``natnet.server.command_port``).
+    :param on_mocap: the sensor model's marker samples (the ``mocap`` Zenoh topic); not called when
+        ``config.mocap.zenoh_topic`` is false.
     """
 
     def __init__(
@@ -136,7 +139,7 @@ class Plant:
         self.robot = robot
         self.config = config
         self.lockstep = lockstep
-        self.on_mocap = on_mocap
+        self.on_mocap = on_mocap if config.mocap.zenoh_topic else None
         self.on_truth = on_truth
         self._clock = clock
         seed = config.seed if seed is None else seed

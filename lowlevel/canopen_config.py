@@ -95,9 +95,12 @@ class ImuConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
 class MocapConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     """Motion capture: ``source`` "zenoh" (the ``mocap`` topic) or "none"; ``fault_timeout`` s
     without a sample (since the last one, or since the drives were enabled) → fault
-    ``mocap_lost`` (0 disables the check)."""
+    ``mocap_lost`` (0 disables the check); ``wait`` s the backend waits, when it opens, for a first
+    sample (0: not at all — a mocap that comes up later is a warning until arming; > 0: no sample
+    by then is an error, as for the VN-100: for a lowlevel that arms at start, ``--autostart``)."""
 
     source: Literal["zenoh", "none"] = "zenoh"
+    wait: Annotated[float, msgspec.Meta(ge=0.0, le=600.0)] = 0.0
     # ≤ 1 s: the position is extrapolated ballistically meanwhile (g t²/2 ≈ 5 m of error at 1 s
     # in free fall), longer is not a position at all.
     fault_timeout: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.25

@@ -20,7 +20,10 @@ FloatArray = npt.NDArray[np.float64]
 
 
 class MocapSource(Protocol):
-    """Where mocap samples come from: :meth:`take` the newest since the last call."""
+    """Where mocap samples come from: :meth:`take` the newest since the last call; ``received`` the
+    samples it accepted since it opened (valid ones, including any a newer one replaced before a take)."""
+
+    received: int
 
     def take(self) -> tuple[FloatArray, float, float] | None:
         """(marker position world m, latency s, arrival ``time.monotonic()``) or None."""

@@ -549,12 +549,12 @@ class LowlevelNode:
             _LOG.warning("state not published at t=%.3f: %s", t, exc)
 
     def _publish_status(self) -> None:
-        status = self.loop.status()
         status = msgspec.structs.replace(
-            status,
-            decode_errors=status.decode_errors + self.command_errors,
+            self.loop.status(),
+            decode_errors=self.loop.plan_errors + self.command_errors,
             recording=self.recording,
             publish_dropped=self.handoff.dropped_total,
+            mocap_samples=getattr(self.loop.backend, "mocap_samples", 0),
         )
         self.handoff.put("lowlevel_status", messages.encode(status))
         self.counts["lowlevel_status"] += 1

@@ -126,3 +126,6 @@ def test_bench_hil_reports_a_real_time_bus_within_its_bounds() -> None:
     assert result["rate_hz"] == 500.0 and result["realtime_factor"] > 0.0
     assert set(result["handoff_dropped"]) == {"state", "truth", "lowlevel_status", "lowlevel_can"}
     assert all(isinstance(n, int) and n >= 0 for n in result["handoff_dropped"].values())
+    # mocap over NatNet through the bridge, as in the hil profile: what the lowlevel accepted the bridge published
+    assert 0.0 < result["mocap_latency_ms"]["p50"] <= result["mocap_latency_ms"]["p99"]
+    assert 0 < result["mocap_samples"] <= result["mocap_published"]

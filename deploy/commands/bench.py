@@ -141,12 +141,24 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
     count as not completed);
     ``bus_load_fraction`` bits on the wire / (bitrate × duration); ``handoff_dropped`` payloads the
     node's publishing hand-off dropped, per key (:class:`lowlevel.publisher.Handoff`).
+
+    Mocap as in the ``hil`` profile: the plant's NatNet server (private ports, no ``mocap`` of its own),
+    the bridge (:class:`lowlevel.mocap_process.MocapBridge`, its ``motioncapture`` reader a child process)
+    and the lowlevel's :class:`~lowlevel.mocap_source.ZenohMocapSource` on the node's session.
+    ``mocap_latency_ms`` per sample received there, on CLOCK_MONOTONIC (one machine):
+    receipt − the bridge's publication (``Mocap.t``) + its ``latency`` (publication − the frame's
+    arrival at the reader, + ``rate.system_latency_s`` set to the plant's ``hil.mocap.latency_s``, the
+    exposure → transmit delay the plant holds each pose for and stamps in the frame: the binding does
+    not expose the stamp). Not measured: the plant's send after the frame is due (its next wake-up, ≤ one
+    SYNC) and the loopback UDP hop. ``mocap_samples`` the lowlevel's source accepted, of
+    ``mocap_published`` by the bridge.
     """
     import tempfile
     from dataclasses import replace
 
     import numpy as np
 
+    from core import topics
     from core.params import load_robot
     from deploy.zenoh_session import free_loopback_port, open_session
     from hil.config import load_hil_config
@@ -155,20 +167,51 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
     from lowlevel.canopen_config import load_canopen_config
     from lowlevel.config import load_lowlevel_config
     from lowlevel.loop import LowlevelLoop
+    from lowlevel.mocap_config import load_mocap_config
+    from lowlevel.mocap_process import MocapBridge
+    from lowlevel.mocap_source import ZenohMocapSource
     from lowlevel.node import LowlevelNode
 
     robot = load_robot(args.limits)
-    hil_config = load_hil_config(overrides=['hil.plant.stand="always"', f'hil.limits="{args.limits}"'])
+    command_port, data_port = _free_udp_ports()
+    hil_config = load_hil_config(
+        overrides=[
+            'hil.plant.stand="always"',
+            f'hil.limits="{args.limits}"',
+            f"hil.mocap.command_port={command_port}",
+            f"hil.mocap.data_port={data_port}",
+            "hil.mocap.zenoh_topic=false",
+        ]
+    )
+    mocap_config = load_mocap_config(
+        overrides=[
+            'mocap.system="optitrack"',
+            'mocap.hostname="127.0.0.1"',
+            f"mocap.rigid_body={json.dumps(hil_config.mocap.rigid_body_name)}",
+            f'mocap.frame.up_axis="{hil_config.mocap.up_axis}"',
+            f"mocap.frame.pivot_offset_torso_m={list(hil_config.mocap.marker_offset_m)}",
+            f"mocap.rate.system_latency_s={hil_config.mocap.latency_s!r}",
+            f'mocap.options={{port_command = "{command_port}"}}',
+        ]
+    )
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    latencies_s: list[float] = []
     with tempfile.TemporaryDirectory() as tmp, PlantProcess() as plant, open_session(endpoint=endpoint) as session:
         info = plant.open(hil_config, imu_link=f"{tmp}/imu")
         overrides = [
             f"canopen.bus.port={info.port}",
             f"canopen.imu.path={info.imu_link}",
-            'canopen.mocap.source="none"',
+            f"canopen.mocap.wait={_NODE_WAIT_S}",  # armed at start: with a position
         ]
+        bridge = MocapBridge(mocap_config, robot.sensors.mocap_marker_offset, session, robot_id="bench").start()
+        bridge_thread = threading.Thread(target=bridge.run, name="archer-bench-mocap", daemon=True)
+        bridge_thread.start()
+        mocap = ZenohMocapSource(session, "bench")
+        stamp = session.declare_subscriber(topics.key("bench", "mocap"), _mocap_latency(latencies_s))
         # a benchmark of the bus, on the limits it was asked for (the plant runs the same ones)
-        backend = CanopenBackend(robot, config=load_canopen_config(overrides=overrides), allow_sim_limits=True)
+        backend = CanopenBackend(
+            robot, config=load_canopen_config(overrides=overrides), mocap=mocap, allow_sim_limits=True
+        )
         loop = LowlevelLoop(robot, load_lowlevel_config(overrides=["lowlevel.rate_hz=500"]), backend, autostart=True)
         node = LowlevelNode(loop, session, robot_id="bench")
         thread = threading.Thread(target=node.run, name="archer-bench-lowlevel", daemon=True)
@@ -178,17 +221,24 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
             start = loop.controller.cycles
             _wait_for(thread, "50 more cycles", lambda: loop.controller.cycles >= start + 50)
             stats0, cycles0 = plant.stats(), replace(backend.stats)
+            del latencies_s[:]
             t0 = time.monotonic()
             time.sleep(args.seconds)
             wall = time.monotonic() - t0
             stats1 = plant.stats()
             supervisor = loop.supervisor.state
+            mocap_latency = np.array(latencies_s) * 1e3
         finally:
             node.stop()
             thread.join(_NODE_WAIT_S)
             node.close()
             backend.close()  # already closed by the node's shutdown unless it never started
+            stamp.undeclare()
+            bridge.stop()
+            bridge_thread.join(_NODE_WAIT_S)
+            bridge.close()
             plant.close_plant()
+    bridge_status = bridge.status()
     # one latency per complete cycle, newest last; the deque keeps the last 20000 (a long run's)
     recent = list(backend.stats.sync_to_tpdo)
     window = min(backend.stats.complete - cycles0.complete, len(recent))
@@ -205,7 +255,39 @@ def run_hil(args: argparse.Namespace) -> dict[str, Any]:
         "seconds": wall,
         "supervisor": supervisor,
         "handoff_dropped": node.handoff.dropped,
+        "mocap_latency_ms": {
+            "p50": float(np.percentile(mocap_latency, 50)) if mocap_latency.size else None,
+            "p99": float(np.percentile(mocap_latency, 99)) if mocap_latency.size else None,
+        },
+        "mocap_samples": mocap.received,
+        "mocap_published": bridge_status.published,
     }
+
+
+def _free_udp_ports() -> tuple[int, int]:
+    """Two distinct UDP ports free on 127.0.0.1 now (the NatNet command and data ports)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as a, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as b:
+        a.bind(("127.0.0.1", 0))
+        b.bind(("127.0.0.1", 0))
+        return int(a.getsockname()[1]), int(b.getsockname()[1])
+
+
+def _mocap_latency(out: list[float]) -> Callable[[Any], None]:
+    """A ``mocap`` subscriber's callback appending each sample's latency at receipt, s (:func:`run_hil`)."""
+    from core import messages
+    from core.errors import WireError
+
+    def on_sample(sample: Any) -> None:
+        now = time.monotonic()
+        try:
+            msg = messages.decode(sample.payload.to_bytes(), messages.Mocap)
+        except WireError:
+            return
+        out.append(now - msg.t + msg.latency)
+
+    return on_sample
 
 
 #: s the hil bench waits for the node to arm (commissioning four drives) or to stop.

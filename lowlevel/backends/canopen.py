@@ -211,6 +211,7 @@ class CanopenBackend:
         network.notifier.stop(1.0)
         network.notifier = None
         self._drain()
+        self._mocap.wait_first(self.config.mocap.wait, keep_alive=self._beat_if_due, wait_step=self._imu_wait_step)
         self._imu.open(keep_alive=self._beat_if_due, wait_step=self._imu_wait_step)
         self._t0 = self._clock()
         if self.can_tap is not None:
@@ -511,6 +512,11 @@ class CanopenBackend:
     def truth(self) -> None:
         """No ground truth on a bus."""
         return None
+
+    @property
+    def mocap_samples(self) -> int:
+        """Mocap samples the backend's source accepted (``LowlevelStatus.mocap_samples``; 0 without one)."""
+        return self._mocap.samples
 
     def drive_statuses(self) -> tuple[messages.DriveStatus, ...]:
         """Each drive's CiA 402 state, statusword and last EMCY, for ``LowlevelStatus.drives``."""

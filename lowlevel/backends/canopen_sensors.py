@@ -7,7 +7,8 @@ for ``imu.timeout`` s (or a port error) is the fault ``imu_lost``, once until th
 :class:`MocapWatch` takes the newest sample of a :class:`~lowlevel.mocap_source.MocapSource`
 each cycle and stamps it in robot time (arrival − latency); no sample for ``mocap.fault_timeout``
 s since the last one, or since the drives were enabled, is the fault ``mocap_lost``. Before arming,
-a mocap not yet up is a warning, once.
+a mocap not yet up is a warning, once; with ``mocap.wait`` > 0 the backend waits for a first sample
+as it opens (:meth:`MocapWatch.wait_first`).
 
 Faults go to the backend through a ``fault(code, message)`` callback; both raise
 :class:`~lowlevel.errors.LowlevelError` only while opening.
@@ -145,6 +146,29 @@ class MocapWatch:
         #: The ``mocap_lost`` latch (cleared by a sample or by the operator's reset).
         self.lost = False
         self._warned = False
+
+    @property
+    def samples(self) -> int:
+        """The samples the source accepted since it opened (0 without a source)."""
+        return 0 if self.source is None else self.source.received
+
+    def wait_first(self, wait: float, *, keep_alive: Callable[[], None], wait_step: Callable[[], None]) -> None:
+        """Wait up to ``wait`` s (0: return at once) for the source's first sample, running ``keep_alive``
+        (the master heartbeat) and ``wait_step`` meanwhile; :class:`LowlevelError` without one. The sample
+        seen is discarded (it predates robot time 0); the cycle takes the next."""
+        if self.source is None or wait <= 0.0:
+            return
+        deadline = time.monotonic() + wait
+        while self.source.received == 0:
+            if time.monotonic() > deadline:
+                raise LowlevelError(
+                    f"canopen: no mocap sample within canopen.mocap.wait = {wait:g} s (is `archer mocap` running "
+                    "and does it see the body? its status: archer/<robot>/mocap/status)"
+                )
+            keep_alive()
+            wait_step()
+            time.sleep(0.002)
+        self.source.take()
 
     def poll(self, t: float, *, t0: float, lockstep: bool, enabled: bool) -> None:
         """Take the newest sample at robot time ``t`` s (``t0``: robot time 0 on the monotonic clock).
