@@ -267,7 +267,7 @@ def test_hil_profile_hops_on_natnet_mocap_and_each_mocap_fault_has_its_reaction(
         stack.inject("clear")
         with seen.lock:
             during = seen.lowlevel[n_status:]
-        _assert_up(during, kind)
+        _assert_up(during, f"{kind}; bridge before {before_bridge}, now {seen.last_bridge()}")
         after = seen.last_bridge()
         assert after is not None and after.published > before_bridge.published + 120, kind  # still streaming
         if kind == "mocap_occlusion":
