@@ -177,3 +177,8 @@ class Backend(ABC):
     def truth(self) -> Any | None:
         """The true state, where there is one (a simulation); None by default."""
         return None
+
+    @property
+    def mocap_samples(self) -> int:
+        """Mocap samples taken from an outside source (``LowlevelStatus.mocap_samples``; 0 by default)."""
+        return 0
