@@ -140,12 +140,9 @@ class LowlevelController:
 
     def reference_quat_wxyz(self, t: float) -> FloatArray:
         """The orientation (w, x, y, z) the tilt limit measures from at robot time ``t`` (s): upright,
-        or during the held plan's turn the plan's attitude at ``t``."""
-        if self.flip.measures_from_plan(float(t)):
-            quat = self.tracker.attitude_at(float(t))
-            if quat is not None:
-                return quat
-        return np.array([1.0, 0.0, 0.0, 0.0])
+        or during the held plan's turn the planned turn at ``t`` (:meth:`FlipFollow.reference_quat_wxyz`)."""
+        quat = self.flip.reference_quat_wxyz(float(t))
+        return np.array([1.0, 0.0, 0.0, 0.0]) if quat is None else quat
 
     def reset(self) -> None:
         """Forget the estimate, the plan, the foot phase and the statistics."""

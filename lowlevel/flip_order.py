@@ -21,9 +21,12 @@ A contact flicker the service does not count (its timer debounces edges) can at 
 boost stance that the flicker's lift-off ends at once; the plan still names the boost, so the
 real touchdown fires it again.
 
-The tilt limit's reference (:meth:`FlipFollow.measures_from_plan`) is upright except during
+The tilt limit's reference (:meth:`FlipFollow.reference_quat_wxyz`) is upright except during
 the plan's turn (phase ``"turn"``, until ``flip_t_start`` + :data:`~core.trajectory.FLIP_DURATION_S`),
-when it is the plan's own attitude at ``t`` (its ``quats_wxyz`` slerped, held at its last knot).
+when it is the one flip profile (:func:`core.trajectory.flip_profile`) about the plan's
+``flip_axis`` from the plan's ``flip_t_start``: the turn the service planned, evaluated by a
+stateless function (no second timer), and independent of the robot's own estimate, so a torso
+that does not turn, or turns the wrong way, is caught during the turn and not only after it.
 """
 
 from __future__ import annotations
@@ -33,8 +36,11 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
+import numpy.typing as npt
+
 from core import messages
-from core.trajectory import FLIP_DURATION_S
+from core.trajectory import FLIP_DURATION_S, flip_profile, flip_quats_wxyz
 from lowlevel.foot import BoostPhase
 
 _LOG = logging.getLogger("archer.lowlevel")
@@ -51,13 +57,21 @@ class FlipOrder:
     armed_at: float
     boost_height_m: float
     t_start: float | None
+    axis: str = "pitch"
 
     @classmethod
     def of(cls, plan: messages.Plan) -> FlipOrder | None:
         """The plan's flip, ``None`` when it names none (``flip_phase == "none"``)."""
         if plan.flip_phase == "none":
             return None
-        return cls(plan.flip_phase, plan.flip_trigger, plan.flip_armed_at, plan.flip_boost_height_m, plan.flip_t_start)
+        return cls(
+            plan.flip_phase,
+            plan.flip_trigger,
+            plan.flip_armed_at,
+            plan.flip_boost_height_m,
+            plan.flip_t_start,
+            plan.flip_axis or "pitch",
+        )
 
     def turning(self, t: float) -> bool:
         """The plan's turn is on at robot time ``t`` (s)."""
@@ -112,6 +126,11 @@ class FlipFollow:
         self.events.append((event, t))
         _LOG.info("flip: %s from t = %.3f s (the plan's %s)", event, t, self.order.phase if self.order else "none")
 
-    def measures_from_plan(self, t: float) -> bool:
-        """Whether the tilt limit measures from the plan's attitude at ``t`` (the plan's turn) rather than upright."""
-        return self.order is not None and self.order.turning(t)
+    def reference_quat_wxyz(self, t: float) -> npt.NDArray[np.float64] | None:
+        """The planned turn's orientation (w, x, y, z) at robot time ``t`` (s) during the plan's turn, else
+        ``None`` (upright): the flip profile about the plan's axis from its ``flip_t_start`` (module doc)."""
+        order = self.order
+        if order is None or order.t_start is None or not order.turning(t):
+            return None
+        angle, _ = flip_profile([t], order.t_start)
+        return flip_quats_wxyz(angle, order.axis)[0]

@@ -160,15 +160,6 @@ class PlanTracker:
             self.plans_rejected += 1
             raise
 
-    def attitude_at(self, tau: float) -> FloatArray | None:
-        """The held plan's attitude (w, x, y, z) slerped at τ (s), fresh or not, held at its first and
-        last knots outside them; ``None`` without a plan."""
-        p = self._plan
-        if p is None:
-            return None
-        k, s = _locate(p.times, tau)
-        return quat_slerp_wxyz(p.quats_wxyz[k], p.quats_wxyz[k + 1], s)
-
     def age(self, tau: float) -> float | None:
         """τ − plan.t (s), or ``None`` without a plan."""
         return None if self._plan is None else tau - self._plan.t

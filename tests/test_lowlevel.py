@@ -421,27 +421,31 @@ def test_foot_boost_preloads_harder_and_holds_the_cable_until_the_height_is_paid
 
 def test_controller_reference_is_upright_unless_the_plan_turns(robot: Robot, config: LowlevelConfig) -> None:
     """The tilt limit's reference: upright, and during the held plan's turn (``flip_phase`` "turn", until
-    ``flip_t_start`` + the turn's duration) the plan's own attitude at t; the controller keeps no flip timer."""
+    ``flip_t_start`` + the turn's duration) the one flip profile about the plan's axis from its ``flip_t_start``
+    — not the plan's own attitude (which starts from the estimate); the controller keeps no flip timer."""
     controller = LowlevelController(robot, config)
     np.testing.assert_array_equal(controller.reference_quat_wxyz(5.0), [1.0, 0.0, 0.0, 0.0])
     t_start = 1.0
     times = [t_start + 0.01 * k for k in range(11)]
-    turned = [so3.quat_from_rpy_wxyz(0.0, math.pi * k / 10, 0.0) for k in range(11)]  # pitch 0 → 180°
-    plan = make_plan(t_start, n=10, quats=turned, deadline=10.0)
+    level = [np.array([1.0, 0.0, 0.0, 0.0]) for _ in range(11)]  # a plan that does not turn at all
+    plan = make_plan(t_start, n=10, quats=level, deadline=10.0)
     flip = {"flip_axis": "pitch", "flip_armed_at": 0.5, "flip_boost_height_m": 0.3, "flip_t_start": t_start}
     controller.set_plan(msgspec.structs.replace(plan, flip_phase="prepare", flip_trigger="boost_at_touchdown", **flip))
     np.testing.assert_array_equal(controller.reference_quat_wxyz(times[5]), [1.0, 0.0, 0.0, 0.0])  # not turning
     controller.set_plan(msgspec.structs.replace(plan, flip_phase="turn", **flip))
-    np.testing.assert_allclose(controller.reference_quat_wxyz(times[5]), turned[5], atol=1e-9)  # pitched 90°
-    mid = 0.5 * (times[2] + times[3])
-    np.testing.assert_allclose(controller.reference_quat_wxyz(mid), so3.quat_from_rpy_wxyz(0, 0.25 * math.pi, 0))
-    # past the plan's last knot: held there; past the turn's end: upright again
-    np.testing.assert_allclose(controller.reference_quat_wxyz(times[-1] + 0.2), turned[-1], atol=1e-9)
+    mid = t_start + 0.5 * FLIP_DURATION_S  # the minimum-jerk profile is half way: pitched 180°
+    np.testing.assert_allclose(controller.reference_quat_wxyz(mid), [0.0, 0.0, 1.0, 0.0], atol=1e-12)
+    quarter = t_start + 0.25 * FLIP_DURATION_S  # θ = 2π (10 s³ − 15 s⁴ + 6 s⁵) at s = 1/4
+    theta = 2.0 * math.pi * (10 * 0.25**3 - 15 * 0.25**4 + 6 * 0.25**5)
+    np.testing.assert_allclose(controller.reference_quat_wxyz(quarter), so3.quat_from_rpy_wxyz(0, theta, 0))
+    roll = msgspec.structs.replace(plan, flip_phase="turn", **{**flip, "flip_axis": "roll"})
+    controller.set_plan(roll)
+    np.testing.assert_allclose(controller.reference_quat_wxyz(mid), [0.0, 1.0, 0.0, 0.0], atol=1e-12)
     np.testing.assert_array_equal(controller.reference_quat_wxyz(t_start + FLIP_DURATION_S), [1.0, 0.0, 0.0, 0.0])
     controller.reset()  # the plan and its order forgotten
-    np.testing.assert_array_equal(controller.reference_quat_wxyz(times[5]), [1.0, 0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(controller.reference_quat_wxyz(mid), [1.0, 0.0, 0.0, 0.0])
     controller.set_plan(plan)  # a plan without a flip
-    np.testing.assert_array_equal(controller.reference_quat_wxyz(times[5]), [1.0, 0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(controller.reference_quat_wxyz(mid), [1.0, 0.0, 0.0, 0.0])
 
 
 def replace_foot(cfg: FootConfig, **changes: float) -> FootConfig:

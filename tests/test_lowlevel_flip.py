@@ -122,4 +122,4 @@ def test_a_plan_without_a_flip_fires_nothing() -> None:
     assert follow.order is None
     for k, c in enumerate([True, False, False, True, True, False]):
         assert follow.boost(1.0 + 0.1 * k, c, fresh=True) == ("idle", 0.0)
-    assert not follow.events and not follow.measures_from_plan(1.2)
+    assert not follow.events and follow.reference_quat_wxyz(1.2) is None
