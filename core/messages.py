@@ -724,7 +724,9 @@ class CommandRequest(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
 
     ``operator`` who asks; ``token`` an authorization token (hardware
     profile); ``reason`` free text recorded with the transition; ``params``
-    name → value for ``set_params``; ``fault`` for ``inject_fault``.
+    name → value for ``set_params``; ``fault`` for ``inject_fault``;
+    ``override_preflight`` (``arm`` on a lowlevel that requires a preflight): the operator's
+    written reason to arm without a passing one, recorded with the transition.
     """
 
     operator: Name = ""
@@ -732,6 +734,7 @@ class CommandRequest(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     reason: Text = ""
     params: Annotated[dict[Name, float], msgspec.Meta(max_length=ENTRIES_MAX)] = {}
     fault: FaultSpec | None = None
+    override_preflight: Text = ""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -802,6 +805,41 @@ class ReplayStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=Tru
     speed: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 1.0
 
 
+# --------------------------------------------------------------------------- preflight
+
+#: Most checks in one :class:`Preflight` result.
+PREFLIGHT_CHECKS_MAX = 64
+
+
+class PreflightCheck(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """One check of ``archer preflight``: ``name`` (``bus``, ``imu``, ``wheels`` ...), ``passed``,
+    the measured ``value`` and the ``expected`` range (text with units), and ``hint``: what to do
+    when it failed. ``skipped``: not run (no mocap configured: passed; a prerequisite failed: not passed)."""
+
+    name: NonEmptyStr
+    passed: bool
+    value: Text = ""
+    expected: Text = ""
+    hint: Text = ""
+    skipped: bool = False
+
+
+class Preflight(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """The result of ``archer preflight`` (topic ``preflight``): ``passed`` iff every check passed;
+    ``checks`` in the order run; ``profile`` the stack profile it ran for; ``duration`` s it took."""
+
+    passed: bool
+    checks: Annotated[tuple[PreflightCheck, ...], msgspec.Meta(max_length=PREFLIGHT_CHECKS_MAX)] = ()
+    profile: Name = ""
+    duration: NonNeg = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _nonneg("$.duration", self.duration)
+        if self.passed and not all(c.passed for c in self.checks):
+            raise _fail("$.passed", "passed is true but a check failed")
+
+
 #: Every top-level message type, by class name.
 MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
     {
@@ -819,12 +857,13 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
             RecorderStatus,
             ReplayStatus,
             CanFrames,
+            Preflight,
         )
     }
 )
 #: Nested (envelope-less) wire structs, by class name.
 NESTED_TYPES: Mapping[str, type[WireStruct]] = MappingProxyType(
-    {cls.__name__: cls for cls in (Trajectory, Fault, DriveStatus, FaultSpec)}
+    {cls.__name__: cls for cls in (Trajectory, Fault, DriveStatus, FaultSpec, PreflightCheck)}
 )
 
 
@@ -845,6 +884,7 @@ _DRIVE_BYTES = _E + 4 * _F + _text_bytes(NAME_MAX)
 _FAULT_SPEC_BYTES = _E + 4 * _F + _text_bytes(NAME_MAX)
 #: One plan knot at worst: 17 floats (time, position, quaternion, velocity, rate, input), a mode, 5 rows' brackets.
 _KNOT_BYTES = 17 * _F + _text_bytes(len("flight")) + 5 * 3
+_PREFLIGHT_CHECK_BYTES = _E + 2 * _F + _text_bytes(NAME_MAX) + 3 * _text_bytes(TEXT_MAX)
 _CAN_RECORDS_BYTES = 4 * ((CAN_FRAMES_MAX * CAN_RECORD_SIZE + 2) // 3)
 
 #: Largest accepted payload per wire type (by class name), bytes, checked before JSON parsing:
@@ -869,7 +909,8 @@ PAYLOAD_BYTES_MAX: Mapping[str, int] = MappingProxyType(
         + _text_bytes(PATH_MAX)
         + _text_bytes(TEXT_MAX)
         + _map_bytes(ENTRIES_MAX, _F)
-        + _FAULT_SPEC_BYTES,
+        + _FAULT_SPEC_BYTES
+        + _text_bytes(TEXT_MAX),
         "CommandReply": _E
         + _text_bytes(TEXT_MAX)
         + _text_bytes(NAME_MAX)
@@ -886,6 +927,8 @@ PAYLOAD_BYTES_MAX: Mapping[str, int] = MappingProxyType(
         "Fault": _FAULT_BYTES,
         "DriveStatus": _DRIVE_BYTES,
         "FaultSpec": _FAULT_SPEC_BYTES,
+        "Preflight": _E + 2 * _F + _text_bytes(NAME_MAX) + PREFLIGHT_CHECKS_MAX * _PREFLIGHT_CHECK_BYTES,
+        "PreflightCheck": _PREFLIGHT_CHECK_BYTES,
     }
 )
 #: Longest text of a decode error taken from the payload (msgspec's reason, a field name), chars.

@@ -25,6 +25,7 @@ from core.messages import (
     Mocap,
     MpcStats,
     Plan,
+    Preflight,
     RecorderStatus,
     ReplayStatus,
     Setpoint,
@@ -95,6 +96,7 @@ TOPICS: Mapping[str, Topic] = MappingProxyType(
             Topic("recorder_status", "recorder/status", RecorderStatus, "block", None),
             Topic("replay_status", "replay/status", ReplayStatus, "drop", None),
             Topic("lowlevel_can", "lowlevel/can", CanFrames, "drop", 20.0),
+            Topic("preflight", "preflight", Preflight, "block", None),
         )
     }
 )
@@ -114,6 +116,7 @@ DIRECTIONS: Mapping[str, tuple[str, str]] = MappingProxyType(
         "recorder_status": ("recorder (~1 Hz and on change)", "dashboard, `archer status`"),
         "replay_status": ("`archer replay` (~10 Hz and on change)", "dashboard"),
         "lowlevel_can": ("lowlevel's CANopen master (batched)", "recorder"),
+        "preflight": ("`archer preflight` (once per run)", "recorder, `archer log report`"),
     }
 )
 

@@ -31,6 +31,7 @@ COMMAND_MODULES = (
     "sim",
     "status",
     "docs",
+    "preflight",
 )
 
 

@@ -106,6 +106,35 @@ class MocapSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
             raise ValueError(f"mocap.rigid_body_name {self.rigid_body_name!r} must be printable (a NatNet C string)")
 
 
+class WiringSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
+    """``[hil.wiring]``: the robot miswired on purpose from the start (``archer preflight`` must catch each;
+    :mod:`hil.faults` ``WIRING_KINDS`` do the same at run time). Defaults: wired right.
+
+    ``swapped_wheel_nodes``: two wheel drives' node ids whose motors are swapped (node a drives
+    wheel b's motor and reads its encoder); ``reversed_wheel_nodes``: drives whose motor and
+    encoder polarity is reversed; ``imu_upside_down``: the VN-100 mounted rotated 180° about the
+    torso x axis; ``wrong_identity_node``: a drive reporting another product code in 0x1018:2
+    (``wrong_product_code``); ``supply_mv``: every drive's DC link voltage 0x6079 (mV);
+    ``mocap_up_axis_flipped``: the mocap pose (the ``mocap`` topic and NatNet) with the other up axis.
+    """
+
+    swapped_wheel_nodes: tuple[int, ...] = ()
+    reversed_wheel_nodes: tuple[int, ...] = ()
+    imu_upside_down: bool = False
+    wrong_identity_node: Annotated[int, msgspec.Meta(ge=0, le=127)] = 0
+    wrong_product_code: Annotated[int, msgspec.Meta(ge=0, le=0xFFFFFFFF)] = 0x00020000
+    supply_mv: Annotated[int, msgspec.Meta(ge=0, le=0xFFFFFFFF)] = 48000
+    mocap_up_axis_flipped: bool = False
+
+    def __post_init__(self) -> None:
+        if self.swapped_wheel_nodes and (
+            len(self.swapped_wheel_nodes) != 2 or self.swapped_wheel_nodes[0] == self.swapped_wheel_nodes[1]
+        ):
+            raise ValueError(
+                f"wiring.swapped_wheel_nodes must name two different nodes, got {self.swapped_wheel_nodes}"
+            )
+
+
 class HilConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     """``archer hil``: the robot ``limits`` profile (``hardware``: the robot the canopen lowlevel is
     configured for; ``archer up`` passes its profile's), the noise ``seed``, bus, IMU, plant, sensors, mocap."""
@@ -117,6 +146,7 @@ class HilConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     plant: PlantSettings = PlantSettings()
     sensors: SensorConfig = SensorConfig(mocap_latency=0.005)
     mocap: MocapSettings = MocapSettings()
+    wiring: WiringSettings = WiringSettings()
 
     def __post_init__(self) -> None:
         if self.limits not in LIMITS_PROFILES:

@@ -64,6 +64,17 @@ acts on it and on the ``mocap`` topic the plant publishes on Zenoh today. Their 
 (``archer mocap``) once the ``hil`` profile reads mocap through it; a plant without the NatNet
 stream (``hil.mocap.enabled = false``) refuses them.
 
+The miswiring kinds (:data:`WIRING_KINDS`; ``[hil.wiring]`` in ``configs/hil.toml`` sets them from
+the start, :class:`hil.config.WiringSettings`) change how the robot is wired, not the traffic, and are
+what ``archer preflight`` (:mod:`lowlevel.preflight`) must catch, each on one check:
+``wheel_nodes_swapped`` (``node`` and ``code`` = the other node: their motors and encoders
+exchanged) → ``wheels``; ``wheel_reversed`` (``node``: motor and encoder polarity reversed) →
+``wheels``; ``imu_upside_down`` (the VN-100 rotated 180° about the torso x axis) → ``imu``;
+``wrong_identity`` (``node`` reports product code ``code``, default 0x00020000, in 0x1018:2) →
+``bus``; ``low_supply`` (0x6079 of every drive = ``code`` mV, default 30000) → ``supply``; and
+``mocap_up_axis_flipped`` (above; with ``[hil.wiring]`` the ``mocap`` topic too) → ``mocap``.
+The lowlevel does not react to them: its commissioning checks the vendor id and rated data only.
+
 The IMU faults act above the VN-100's transport (:class:`hil.imu.ImuSimulator`), so they and their
 reactions are the same on the pty and over TCP (tests/test_hil_faults.py runs both).
 
@@ -104,11 +115,19 @@ KINDS = (
     "mocap_jump",
     "mocap_up_axis_flipped",
     "bus_off",
+    "wheel_nodes_swapped",
+    "wheel_reversed",
+    "imu_upside_down",
+    "wrong_identity",
+    "low_supply",
     "clear",
 )
+#: The miswiring kinds (``archer preflight`` catches each; ``[hil.wiring]`` sets them from the start):
+#: until ``clear`` or ``duration``.
+WIRING_KINDS = ("wheel_nodes_swapped", "wheel_reversed", "imu_upside_down", "wrong_identity", "low_supply")
 #: The kinds that act on the NatNet stream alone (undone after ``duration``, or by ``clear``).
 NATNET_KINDS = ("mocap_occlusion", "mocap_latency", "mocap_stop", "mocap_jump", "mocap_up_axis_flipped")
-_NODE_KINDS = ("heartbeat_stop", "drive_fault")
+_NODE_KINDS = ("heartbeat_stop", "drive_fault", "wheel_nodes_swapped", "wheel_reversed", "wrong_identity")
 _TIMED_KINDS = ("imu_dropout", "mocap_dropout", "bus_off")
 #: ELMO EMCY codes with their names (any other non-zero 16-bit code is accepted too).
 EMCY_CODES = {0x8311: "over-current", 0x3120: "under-voltage", 0x7300: "feedback error", 0xFF20: "STO"}
@@ -116,6 +135,8 @@ DEFAULT_DELAY_MS = 5
 DEFAULT_GARBAGE_BYTES = 64
 DEFAULT_MOCAP_LATENCY_MS = 50
 DEFAULT_MOCAP_JUMP_MM = 500
+DEFAULT_WRONG_PRODUCT_CODE = 0x00020000
+DEFAULT_LOW_SUPPLY_MV = 30000
 
 
 class FaultError(HilError, ValueError):
@@ -138,6 +159,10 @@ def validate_fault(spec: FaultSpec, nodes: set[int]) -> FaultSpec:
         raise FaultError(f"imu_garbage code is a byte count (≤ 4096), got {spec.code}")
     if spec.kind == "mocap_latency" and spec.code > 1000:
         raise FaultError(f"mocap_latency code is the extra delay in ms (≤ 1000), got {spec.code}")
+    if spec.kind == "wheel_nodes_swapped" and (spec.code not in nodes or spec.code == spec.node):
+        raise FaultError(f"wheel_nodes_swapped needs code = the other wheel node (not {spec.node}), got {spec.code}")
+    if spec.kind == "low_supply" and spec.code > 200_000:
+        raise FaultError(f"low_supply code is the DC link voltage in mV (≤ 200000), got {spec.code}")
     if spec.kind == "mocap_jump" and spec.code > 10_000:
         raise FaultError(f"mocap_jump code is the offset in mm (≤ 10000), got {spec.code}")
     return spec
@@ -157,6 +182,14 @@ def describe(spec: FaultSpec) -> str:
         return f"mocap_latency +{spec.code or DEFAULT_MOCAP_LATENCY_MS} ms{until}"
     if spec.kind == "mocap_jump":
         return f"mocap_jump {(spec.code or DEFAULT_MOCAP_JUMP_MM) / 1000.0:g} m{until}"
+    if spec.kind == "wheel_nodes_swapped":
+        return f"wheel drives {spec.node} and {spec.code} swapped{until}"
+    if spec.kind == "wheel_reversed":
+        return f"wheel drive {spec.node} direction reversed{until}"
+    if spec.kind == "wrong_identity":
+        return f"drive {spec.node} product code 0x{spec.code or DEFAULT_WRONG_PRODUCT_CODE:08X}{until}"
+    if spec.kind == "low_supply":
+        return f"DC link {(spec.code or DEFAULT_LOW_SUPPLY_MV) / 1000.0:g} V{until}"
     return f"{spec.kind}{until}"
 
 
@@ -226,6 +259,8 @@ class FaultInjector:
             return None
         if kind in NATNET_KINDS:
             return self._natnet_fault(spec)
+        if kind in WIRING_KINDS:
+            return self._wiring_fault(spec)
         bus.bus_off(spec.duration)
         return None
 
@@ -268,6 +303,26 @@ class FaultInjector:
             return lambda: setattr(faults, "jump_m", (0.0, 0.0, 0.0))
         faults.up_axis_flipped = True
         return lambda: setattr(faults, "up_axis_flipped", False)
+
+    def _wiring_fault(self, spec: FaultSpec) -> Callable[[], None]:
+        plant = self.plant
+        try:
+            if spec.kind == "wheel_nodes_swapped":
+                plant.swap_wheel_nodes(spec.node, spec.code)
+                return lambda: plant.swap_wheel_nodes(spec.node, spec.code)
+            if spec.kind == "wheel_reversed":
+                plant.reverse_wheel(spec.node)
+                return lambda: plant.reverse_wheel(spec.node, False)
+        except HilError as exc:
+            raise FaultError(f"fault {spec.kind}: {exc}") from exc
+        if spec.kind == "imu_upside_down":
+            plant.imu_upside_down = True
+            return lambda: setattr(plant, "imu_upside_down", False)
+        if spec.kind == "wrong_identity":
+            plant.set_product_code(spec.node, spec.code or DEFAULT_WRONG_PRODUCT_CODE)
+            return lambda: plant.set_product_code(spec.node, None)
+        plant.set_supply_mv(spec.code or DEFAULT_LOW_SUPPLY_MV)
+        return lambda: plant.set_supply_mv(plant.config.wiring.supply_mv)
 
     def _resume_heartbeat(self, node: int) -> None:
         with self.plant.bus.lock:

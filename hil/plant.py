@@ -66,7 +66,7 @@ import numpy.typing as npt
 from core import heap
 from core.params import Robot
 from hil.bus import DriveBus
-from hil.config import HilConfig
+from hil.config import HilConfig, WiringSettings
 from hil.drive import Drive, DriveConfig, drive_configs
 from hil.errors import HilError
 from hil.imu import ImuSimulator, open_transport
@@ -165,6 +165,7 @@ class Plant:
         self.drives = [Drive(c) for c in configs]
         self._wheel_drives = [d for d in self.drives if d.config.kind == "wheel"]
         self._foot_drive = next(d for d in self.drives if d.config.kind == "foot")
+        self._wheel_sign = np.ones(3)  # -1: a wheel's motor and encoder polarity reversed (miswiring)
         self.bus = DriveBus(
             self.server,
             self.drives,
@@ -189,6 +190,9 @@ class Plant:
             if config.mocap.enabled
             else None
         )
+        self.imu_upside_down = False
+        self.mocap_up_axis_flipped = False
+        self._wire(config.wiring)
         self._next_truth = 0.0
         self._truth_period = 1.0 / config.plant.truth_rate_hz
         self._mocap_seq = 0
@@ -318,16 +322,75 @@ class Plant:
             self.natnet.faults.dropout_probability = probability
             self.natnet.faults.dropout_until = until
 
+    # ------------------------------------------------------------------ miswiring (hil.faults WIRING_KINDS)
+
+    def _wire(self, wiring: WiringSettings) -> None:
+        """Apply ``[hil.wiring]`` (the robot miswired from the start)."""
+        if wiring.swapped_wheel_nodes:
+            self.swap_wheel_nodes(*wiring.swapped_wheel_nodes)
+        for node in wiring.reversed_wheel_nodes:
+            self.reverse_wheel(node)
+        self.imu_upside_down = wiring.imu_upside_down
+        self._imu_sample = self._imu_mounted(*self._imu_sample)
+        if wiring.wrong_identity_node:
+            self.set_product_code(wiring.wrong_identity_node, wiring.wrong_product_code)
+        self.set_supply_mv(wiring.supply_mv)
+        self.mocap_up_axis_flipped = wiring.mocap_up_axis_flipped
+        if self.natnet is not None and wiring.mocap_up_axis_flipped:
+            self.natnet.faults.up_axis_flipped = True
+
+    def _wheel_index(self, node: int) -> int:
+        for i, drive in enumerate(self._wheel_drives):
+            if drive.node_id == node:
+                return i
+        raise HilError(f"no wheel drive with node id {node}: have {[d.node_id for d in self._wheel_drives]}")
+
+    def swap_wheel_nodes(self, a: int, b: int) -> None:
+        """Drives ``a`` and ``b`` exchange motors and encoders (two wheels' cables swapped)."""
+        with self.bus.lock:
+            i, j = self._wheel_index(a), self._wheel_index(b)
+            wheels = self._wheel_drives
+            wheels[i], wheels[j] = wheels[j], wheels[i]
+
+    def reverse_wheel(self, node: int, reversed_: bool = True) -> None:
+        """Drive ``node`` with its motor and encoder polarity reversed (+torque turns the wheel −)."""
+        with self.bus.lock:
+            self._wheel_sign[self._wheel_index(node)] = -1.0 if reversed_ else 1.0
+
+    def set_product_code(self, node: int, code: int | None) -> None:
+        """Drive ``node`` reports ``code`` in 0x1018:2 (another product); None: its EDS value."""
+        with self.bus.lock:
+            providers = self.bus.drive(node).store.providers
+            if code is None:
+                providers.pop((0x1018, 2), None)
+            else:
+                providers[(0x1018, 2)] = lambda: code
+
+    def set_supply_mv(self, supply_mv: int) -> None:
+        """Every drive's DC link voltage 0x6079 (mV)."""
+        with self.bus.lock:
+            for drive in self.drives:
+                drive.store.providers[(0x6079, 0)] = lambda: supply_mv
+
+    def _imu_mounted(self, quat_wxyz: FloatArray, gyro_body: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The VN-100's sample as mounted: upside down = rotated 180° about the torso x axis,
+        ``q ⊗ (0, 1, 0, 0)`` and ``ω = (ωx, −ωy, −ωz)``."""
+        if not self.imu_upside_down:
+            return quat_wxyz, gyro_body
+        w, x, y, z = quat_wxyz
+        return np.array([-x, w, z, -y]), gyro_body * np.array([1.0, -1.0, -1.0])
+
     # ------------------------------------------------------------------ physics
 
     def _set_feedback(self, truth: TruthSample) -> None:
         for i, drive in enumerate(self._wheel_drives):
-            drive.set_feedback(float(truth.wheel_angles[i]), float(truth.wheel_speeds[i]))
+            sign = self._wheel_sign[i]
+            drive.set_feedback(sign * float(truth.wheel_angles[i]), sign * float(truth.wheel_speeds[i]))
         self._foot_drive.set_feedback(truth.foot_deflection, truth.foot_velocity)
 
     def _step(self) -> tuple[tuple[FloatArray, float, float] | None, TruthSample | None]:
         """One physics step; the caller holds the bus lock. Returns (mocap sample, truth) to publish."""
-        tau = np.array([d.torque_command() for d in self._wheel_drives])
+        tau = self._wheel_sign * np.array([d.torque_command() for d in self._wheel_drives])
         foot = self.robot.foot
         cable = max(self._foot_drive.torque_command(), 0.0) * foot.gear_ratio / foot.pulley_radius
         if not self.released and self.config.plant.stand == "until_commanded":
@@ -336,13 +399,16 @@ class Plant:
         self._steps += 1
         truth = self.twin.truth()
         self._set_feedback(truth)
-        self._imu_sample = (reading.imu_quat_wxyz, reading.imu_gyro_body)
+        self._imu_sample = self._imu_mounted(reading.imu_quat_wxyz, reading.imu_gyro_body)
         mocap = None
         if reading.mocap_position is not None and reading.mocap_t is not None:
             if self._clock() >= self._mocap_off_until or (
                 self._mocap_drop_probability < 1.0 and self._mocap_rng.random() >= self._mocap_drop_probability
             ):
-                mocap = (reading.mocap_position, reading.t - reading.mocap_t, reading.t)
+                p = reading.mocap_position
+                if self.mocap_up_axis_flipped:  # y-up pose taken as z-up: (x, z, −y)
+                    p = np.array([p[0], p[2], -p[1]])
+                mocap = (p, reading.t - reading.mocap_t, reading.t)
         if self.natnet is not None:
             self.natnet.sample(truth.t, truth.position, truth.quat_wxyz)
         due_truth = None

@@ -103,6 +103,15 @@ def _samples() -> list[m.Message]:
         m.RecorderStatus(recording=True, path="sessions/a.mcap", received=10, written=12, counts={"state": 10}),
         m.ReplayStatus(source="a.mcap", robot_id="archer", position=1.5, duration=10.0, playing=True, speed=2.0),
         m.CanFrames.pack(m.CAN_RECORD.pack(0.25, 0x181, m.CAN_FLAG_RX, 6, bytes(6)), seq=1, t=0.3, total=1),
+        m.Preflight(
+            passed=False,
+            checks=(
+                m.PreflightCheck(name="bus", passed=True, value="4 nodes", expected="nodes [1, 2, 3, 4]"),
+                m.PreflightCheck(name="supply", passed=False, value="30.0 V", expected="40..56 V", hint="charge"),
+            ),
+            profile="hil",
+            duration=12.5,
+        ),
     ]
 
 
