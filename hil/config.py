@@ -57,13 +57,14 @@ class PlantSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
     """The twin: ``initial_position`` world m (upright, at rest); ``stand`` "until_commanded" holds
     the torso (the robot on its stand) until every drive is enabled and a drive produces torque or
     they have all been enabled for ``release_after`` s of simulated time (0: only torque releases;
-    see :mod:`hil.plant`), "always" never lets go (bus tests), "none" drops it at once; ``max_catchup`` physics steps
+    see :mod:`hil.plant`), "always" never lets go (bus tests), "gimbal" holds its position only, never letting go (the
+    torso turns freely about its origin: the stand ``archer preflight`` needs), "none" drops it at once; ``max_catchup`` physics steps
     run per wake-up of the real-time loop after a stall (beyond, the plant loses time: realtime factor < 1);
     ``truth_rate_hz`` of the ``truth`` topic; ``lockstep_steps_per_sync`` physics steps per SYNC in
     lockstep (2 for a 500 Hz master)."""
 
     initial_position: tuple[float, float, float] = (0.0, 0.0, 0.55)
-    stand: Literal["until_commanded", "always", "none"] = "until_commanded"
+    stand: Literal["until_commanded", "always", "gimbal", "none"] = "until_commanded"
     release_after: Annotated[float, msgspec.Meta(ge=0.0, le=3600.0)] = 1.0
     max_catchup: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 50
     truth_rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 200.0

@@ -40,7 +40,9 @@ controller is commanding: tracking or correcting an attitude error), or (b) ever
 been enabled without interruption for ``release_after`` s of simulated time (an attitude hold
 of an exactly upright robot commands exactly zero and would otherwise never be released;
 0 disables (b)). A drive leaving OPERATION ENABLED restarts the (b) count. ``"always"`` never
-lets go (bus tests), ``"none"`` drops the robot at once. :attr:`Plant.release_reason` says which.
+lets go (bus tests), ``"gimbal"`` holds only the torso's position for good (it turns freely about its
+origin, a gimbal stand: ``archer preflight`` sees the wheels' reactions without the robot dropping
+onto its foot and hopping), ``"none"`` drops the robot at once. :attr:`Plant.release_reason` says which.
 
 **Drive time**: in real time the drives tick on the wall clock (``tick_hz``, from the loop) and
 stamp a monitored heartbeat with its arrival time; in lockstep they tick only on SYNC, on
@@ -153,7 +155,7 @@ class Plant:
         self.released_at: float | None = clock() if self.released else None
         self.release_reason = RELEASE_NONE if self.released else ""
         self._enabled_since: float | None = None
-        self.twin.hold(not self.released)
+        self.twin.hold(not self.released, rotate=config.plant.stand == "gimbal")
         bus_cfg = config.bus
         self.server = SocketcandServer(
             bus_cfg.host,

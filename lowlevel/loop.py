@@ -18,13 +18,21 @@ Per cycle (robot time ``t`` from the backend's clock):
    torque (IDLE, ARMED, FAULT). Drive enable / quick stop follow the supervisor's
    output on every change.
 
+``preflight_gate`` (``archer lowlevel --require-preflight``, the ``hardware`` profile): ``cmd/arm``
+(and autostart) is refused with the gate's reason — no passing ``archer preflight`` of this power
+cycle, :func:`lowlevel.preflight.marker.preflight_refusal` — unless the request carries
+``override_preflight``, the operator's written reason, which then goes into the transition's
+reason (``LowlevelStatus.reason``, the recorded transitions).
+
 No Zenoh here (see :mod:`lowlevel.node`); the same object runs in-process.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +45,7 @@ from lowlevel.controller import Command, LowlevelController
 from lowlevel.errors import PlanError
 from lowlevel.supervisor import RUNNING, CommandResult, Supervisor, SupervisorConfig
 
+_LOG = logging.getLogger("archer.lowlevel.loop")
 #: Verbs :meth:`LowlevelLoop.command` understands (the rest of ``cmd/*`` belongs to others).
 LOOP_VERBS = ("arm", "disarm", "estop", "reset")
 
@@ -65,6 +74,7 @@ class LowlevelLoop:
         autostart: bool = False,
         fault_tilt_rad: float = math.radians(60.0),
         sensor_fault_cycles: int = 10,
+        preflight_gate: Callable[[], str | None] | None = None,
     ) -> None:
         self.robot = robot
         self.config = config
@@ -74,6 +84,8 @@ class LowlevelLoop:
         self.autostart = autostart
         self.fault_tilt_rad = fault_tilt_rad
         self.sensor_fault_cycles = sensor_fault_cycles
+        #: ``--require-preflight``: None when arming is allowed, else why not (:mod:`lowlevel.preflight.marker`).
+        self.preflight_gate = preflight_gate
         self._lock = threading.Lock()
         self._pending_plan: messages.Plan | None = None
         self.plan_errors = 0
@@ -101,7 +113,11 @@ class LowlevelLoop:
         self.backend.start()
         heap.settle(collect=False)  # also keeps freed heap blocks in the process (core.heap)
         if self.autostart:
-            self.supervisor.arm(0.0, "autostart")
+            refusal = self.preflight_gate() if self.preflight_gate is not None else None
+            if refusal is None:
+                self.supervisor.arm(0.0, "autostart")
+            else:
+                _LOG.warning("autostart: %s", refusal)
 
     # Thread-safe hand-over -------------------------------------------------
     def submit_plan(self, plan: messages.Plan) -> None:
@@ -117,6 +133,16 @@ class LowlevelLoop:
         reason = request.reason if request is not None and request.reason else f"cmd/{verb}"
         if request is not None and request.operator:
             reason = f"{reason} (by {request.operator})"
+        if verb == "arm" and self.preflight_gate is not None:
+            refusal = self.preflight_gate()
+            override = request.override_preflight if request is not None else ""
+            if refusal is not None and not override:
+                with self._lock:
+                    state = self.supervisor.state
+                return messages.CommandReply(ok=False, error=refusal, state=state)
+            if refusal is not None:
+                _LOG.warning("arming without a passing preflight, overridden: %s (%s)", override, refusal)
+                reason = f"{reason}; preflight overridden: {override}"
         with self._lock:
             result: CommandResult = getattr(self.supervisor, verb)(self.t, reason)
             if verb == "reset" and result.ok:

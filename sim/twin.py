@@ -175,6 +175,7 @@ class Twin:
         self._applied_disturbance = np.zeros(3)
         self._contact = False
         self._held_root: FloatArray | None = None
+        self._hold_rotates = False
         self.reset()
 
     @property
@@ -230,15 +231,17 @@ class Twin:
         """True while the torso is held in place ("on the stand": see :meth:`hold`)."""
         return self._held_root is not None
 
-    def hold(self, held: bool = True) -> None:
+    def hold(self, held: bool = True, *, rotate: bool = False) -> None:
         """Hold the torso at its current pose with zero velocity (``True``) or let it go (``False``).
 
         While held, wheels and foot move freely but the floating base is restored after
         every step — the simulated counterpart of the robot on its stand before an
-        operator releases it.
+        operator releases it. ``rotate``: only the position (and linear velocity) is held, the
+        torso turns freely about its origin — a gimbal stand.
         """
         r = self._qadr_root
         self._held_root = self.data.qpos[r : r + 7].copy() if held else None
+        self._hold_rotates = rotate
 
     def add_disturbance(self, t_start: float, t_end: float, force_world: FloatArray | tuple[float, ...]) -> None:
         """Push the torso CoM with ``force_world`` (N, world frame) for ``t_start ≤ t < t_end`` (s)."""
@@ -284,8 +287,12 @@ class Twin:
         mujoco.mj_step(self.model, d)
         if self._held_root is not None:
             r, v = self._qadr_root, self._vadr_root
-            d.qpos[r : r + 7] = self._held_root
-            d.qvel[v : v + 6] = 0.0
+            if self._hold_rotates:  # position and linear velocity only
+                d.qpos[r : r + 3] = self._held_root[:3]
+                d.qvel[v : v + 3] = 0.0
+            else:
+                d.qpos[r : r + 7] = self._held_root
+                d.qvel[v : v + 6] = 0.0
         mujoco.mj_fwdPosition(self.model, d)
         self._contact = self._foot_touching()
         return self._measure()

@@ -1,7 +1,8 @@
 """``archer lowlevel --backend twin|canopen``: the real-time loop as a Zenoh process.
 
-It refuses to start (before the backend starts) when a lowlevel or a replay is already alive
-under its robot id (:mod:`deploy.stack_guard`).
+It refuses to start (before the backend starts) when a lowlevel, a preflight or a replay is already
+alive under its robot id (:mod:`deploy.stack_guard`). ``--require-preflight`` (the ``hardware``
+profile) refuses ``cmd/arm`` until ``archer preflight`` passed (:mod:`lowlevel.preflight.marker`).
 
 The limits: ``--limits``, else the backend's own (``twin`` → ``sim``, ``canopen`` → ``hardware``,
 :data:`BACKEND_LIMITS`); ``archer up`` always passes its profile's. The canopen backend refuses the
@@ -15,6 +16,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+from collections.abc import Callable
 
 from core.params import load_robot
 from deploy import zenoh_session
@@ -42,6 +44,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         ALLOW_SIM_LIMITS_FLAG,
         action="store_true",
         help="canopen: run the drives with the sim limits (15 N·m; a HIL rehearsal only, never the robot)",
+    )
+    p.add_argument(
+        "--require-preflight",
+        action="store_true",
+        help="canopen: refuse cmd/arm until `archer preflight` passed (hardware profile; override_preflight overrides)",
     )
     add_process_arguments(
         p,
@@ -75,6 +82,20 @@ def check_rate(config_rate_hz: float, backend_rate_hz: float, backend: str) -> N
     )
 
 
+def preflight_gate(args: argparse.Namespace, backend: object) -> Callable[[], str | None] | None:
+    """``--require-preflight``: the arming rule on the canopen backend's bus (None without the flag)."""
+    if not args.require_preflight:
+        return None
+    from lowlevel.backends.canopen import CanopenBackend
+    from lowlevel.preflight.config import load_preflight_config
+    from lowlevel.preflight.marker import bus_name, preflight_refusal
+
+    if not isinstance(backend, CanopenBackend):
+        raise DeployError("--require-preflight needs --backend canopen (the preflight checks the CAN bus)")
+    bus, max_age_s, robot_id = bus_name(backend.config.bus.bus_kwargs()), load_preflight_config().max_age_s, args.robot
+    return lambda: preflight_refusal(robot_id, bus, max_age_s)
+
+
 def run(args: argparse.Namespace) -> int:
     from lowlevel.backends import open_backend
     from lowlevel.config import load_lowlevel_config
@@ -104,16 +125,22 @@ def run(args: argparse.Namespace) -> int:
     except DeployError:
         backend.close()
         raise
+    try:
+        gate = preflight_gate(args, backend)
+    except DeployError:
+        backend.close()
+        raise
     loop = LowlevelLoop(
         robot,
         config,
         backend,
         supervisor_config=SupervisorConfig.from_lowlevel(config, auto_resume=args.auto_resume),
         autostart=args.autostart,
+        preflight_gate=gate,
     )
     with zenoh_session.open_session(args.zenoh_config) as session:
         try:  # before this process's token and before the backend starts (node.run commissions the drives)
-            ensure_robot_id_free(session, args.robot, ("lowlevel",))
+            ensure_robot_id_free(session, args.robot, ("lowlevel", "preflight"), what="archer lowlevel")
         except RobotIdInUseError:
             backend.close()  # the canopen backend's mocap session
             raise

@@ -27,7 +27,7 @@ class PreflightConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     imu_rate_hz: Range = (600.0, 1000.0)
     gravity_max_deg: Annotated[float, msgspec.Meta(gt=0.0, le=45.0)] = 5.0
     gyro_bias_max_rad_s: Positive = 0.02
-    settle_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 1.5
+    settle_s: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.3
     wheel_torque_nm: Positive = 0.3
     wheel_pulse_s: Annotated[float, msgspec.Meta(gt=0.0, le=0.5)] = 0.04
     wheel_gap_s: Annotated[float, msgspec.Meta(ge=0.0, le=5.0)] = 0.3

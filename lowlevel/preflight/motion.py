@@ -5,14 +5,16 @@ first packet) runs first; a refusal there fails every check of this module with 
 
 1. **at rest**, drives disabled, ``rest_s``: the VN-100's packet rate (``stats.imu_samples``), the
    orientations and rates → ``imu.*`` (:func:`lowlevel.preflight.checks.imu_checks`);
-2. drives enabled at zero torque for ``settle_s`` (the HIL's stand lets the torso go after its
-   ``release_after``; on the robot nothing moves);
-3. **wheels**, one at a time, the others at zero torque: ``+τ`` for ``wheel_pulse_s``, the torso's
+2. drives enabled at zero torque for ``settle_s``. The torso must be free to turn and not drop: on
+   a gimbal stand (the HIL: ``hil.plant.stand = "gimbal"``; a stand that lets go, the HIL's default
+   ``until_commanded``, drops the robot onto its foot, where it hops and the readings are noise);
+3. **foot** (first: upright and at rest): a cable pull of ``foot_force_n`` for ``foot_pull_s``; the
+   deflection change → ``foot``; then ``wheel_gap_s`` at zero;
+4. **wheels**, one at a time, the others at zero torque: ``+τ`` for ``wheel_pulse_s``, the torso's
    rate change Δω = mean of the last 3 cycles − mean of the 5 before the pulse, then ``−τ`` as long
    (the wheel and the torso end near rest), ``wheel_gap_s`` at zero → ``wheels``
    (:func:`~lowlevel.preflight.checks.wheel_check`); skipped when ``imu.gravity`` or ``imu.rate`` failed
    (the reaction is read in the IMU's frame);
-4. **foot**: a cable pull of ``foot_force_n`` for ``foot_pull_s``; the deflection change → ``foot``;
 5. **E-STOP**: wheel 0 pulsed, a quick stop (controlword 0x02) after half the pulse, then cycles until
    every drive reports a state other than OPERATION ENABLED → ``estop`` within ``estop_bound_s``
    (robot time, the SYNCs' clock).
@@ -103,6 +105,16 @@ def _checks(robot: Robot, pf: PreflightConfig, run: _Run) -> list[PreflightCheck
         gravity_max_deg=pf.gravity_max_deg,
         gyro_bias_max_rad_s=pf.gyro_bias_max_rad_s,
     )
+    lost = [m for c, m in run.faults if c == "imu_lost"]
+    run.faults = [(c, m) for c, m in run.faults if c != "imu_lost"]
+    if lost and out[0].passed:  # packets at the rate on average, but a gap past canopen.imu.timeout
+        out[0] = failed(
+            "imu.rate",
+            f"{out[0].value}, {lost[0]}",
+            f"{out[0].expected}, no gap > canopen.imu.timeout",
+            "the VN-100 stream stalls: check the serial link (baud rate, USB adapter latency timer), and that "
+            "canopen.imu.timeout suits it",
+        )
     imu_ok = all(c.passed for c in out if c.name in ("imu.rate", "imu.gravity"))
     backend.set_enabled(True)
     run.faults += backend.poll_faults()
@@ -111,6 +123,8 @@ def _checks(robot: Robot, pf: PreflightConfig, run: _Run) -> list[PreflightCheck
         why = f"the drives did not enable: {text}"
         return [*out, *(failed(n, "not run", "drives enable", why) for n in ("wheels", "foot", "estop"))]
     run.cycles(_n(pf.settle_s, period))
+    foot = _foot(pf, run)  # first, upright at rest: the wheel doublets leave the torso slowly tipping
+    run.cycles(_n(pf.wheel_gap_s, period))
     out.append(
         _wheels(robot, pf, run)
         if imu_ok
@@ -118,8 +132,7 @@ def _checks(robot: Robot, pf: PreflightConfig, run: _Run) -> list[PreflightCheck
             "wheels", "not run: fix the imu checks first (the wheel test reads the torso's reaction with the IMU)"
         )
     )
-    out.append(_foot(pf, run))
-    out.append(_estop(pf, run))
+    out += [foot, _estop(pf, run)]
     return out
 
 
