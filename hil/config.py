@@ -57,9 +57,10 @@ class PlantSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
     """The twin: ``initial_position`` world m (upright, at rest); ``stand`` "until_commanded" holds
     the torso (the robot on its stand) until every drive is enabled and a drive produces torque or
     they have all been enabled for ``release_after`` s of simulated time (0: only torque releases;
-    see :mod:`hil.plant`), "always" never lets go (bus tests), "gimbal" holds its position only, never letting go (the
-    torso turns freely about its origin: the stand ``archer preflight`` needs), "none" drops it at once; ``max_catchup`` physics steps
-    run per wake-up of the real-time loop after a stall (beyond, the plant loses time: realtime factor < 1);
+    see :mod:`hil.plant`), "always" never lets go (bus tests), "gimbal" holds its position only, never
+    letting go (the torso turns freely about its origin: the stand ``archer preflight`` needs), "none"
+    drops it at once; ``max_catchup`` physics steps run per wake-up of the real-time loop after a stall
+    (beyond, the plant loses time: realtime factor < 1);
     ``truth_rate_hz`` of the ``truth`` topic; ``lockstep_steps_per_sync`` physics steps per SYNC in
     lockstep (2 for a 500 Hz master)."""
 

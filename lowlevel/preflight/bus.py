@@ -182,7 +182,7 @@ def _identity(
 ) -> PreflightCheck:
     if not remotes:
         return not_run("bus.identity", "no node answered")
-    od = canopen.import_od(str(cfg.eds_path), 1)
+    od: Any = canopen.import_od(str(cfg.eds_path), 1)
     want = {
         (0x1000, 0): ("device type", int(od[0x1000].default)),
         (0x1018, 1): ("vendor id", cfg.vendor_id),

@@ -32,7 +32,7 @@ import numpy.typing as npt
 
 from core.messages import PreflightCheck
 from core.params import Robot
-from lowlevel.backends.canopen import CanopenBackend
+from lowlevel.backends.canopen import CanopenBackend, CanopenReading
 from lowlevel.canopen_config import CanopenConfig
 from lowlevel.drivers.cia402 import State402
 from lowlevel.errors import LowlevelError
@@ -52,7 +52,9 @@ class _Run:
         self.backend = backend
         self.faults: list[tuple[str, str]] = []
 
-    def cycles(self, n: int, wheel_nm: FloatArray | None = None, foot_n: float = 0.0) -> list[tuple[float, object]]:
+    def cycles(
+        self, n: int, wheel_nm: FloatArray | None = None, foot_n: float = 0.0
+    ) -> list[tuple[float, CanopenReading]]:
         """``n`` cycles commanding ``wheel_nm`` / ``foot_n`` (zero: None); the readings."""
         tau = np.zeros(3) if wheel_nm is None else wheel_nm
         out = []
@@ -99,8 +101,8 @@ def _checks(robot: Robot, pf: PreflightConfig, run: _Run) -> list[PreflightCheck
     rate = (backend.stats.imu_samples - imu0) / span
     out = imu_checks(
         rate,
-        [r.imu_quat_wxyz for _, r in readings],  # type: ignore[attr-defined]
-        [r.imu_gyro_body for _, r in readings],  # type: ignore[attr-defined]
+        [r.imu_quat_wxyz for _, r in readings],
+        [r.imu_gyro_body for _, r in readings],
         rate_range_hz=pf.imu_rate_hz,
         gravity_max_deg=pf.gravity_max_deg,
         gyro_bias_max_rad_s=pf.gyro_bias_max_rad_s,
@@ -145,8 +147,8 @@ def _fault_check(name: str, run: _Run, expected: str) -> PreflightCheck | None:
     return failed(name, f"fault {text}", expected, "the bus or a sensor faulted during the test: fix that fault first")
 
 
-def _gyro(readings: list[tuple[float, object]]) -> FloatArray:
-    return np.asarray(np.mean([r.imu_gyro_body for _, r in readings], axis=0), dtype=np.float64)  # type: ignore[attr-defined]
+def _gyro(readings: list[tuple[float, CanopenReading]]) -> FloatArray:
+    return np.asarray(np.mean([r.imu_gyro_body for _, r in readings], axis=0), dtype=np.float64)
 
 
 def _wheels(robot: Robot, pf: PreflightConfig, run: _Run) -> PreflightCheck:
@@ -176,9 +178,9 @@ def _wheels(robot: Robot, pf: PreflightConfig, run: _Run) -> PreflightCheck:
 
 def _foot(pf: PreflightConfig, run: _Run) -> PreflightCheck:
     period = run.backend.period_s
-    before = float(np.mean([r.foot_deflection for _, r in run.cycles(_BEFORE)]))  # type: ignore[attr-defined]
+    before = float(np.mean([r.foot_deflection for _, r in run.cycles(_BEFORE)]))
     pulled = run.cycles(_n(pf.foot_pull_s, period), foot_n=pf.foot_force_n)
-    after = float(np.mean([r.foot_deflection for _, r in pulled[-_AFTER:]]))  # type: ignore[attr-defined]
+    after = float(np.mean([r.foot_deflection for _, r in pulled[-_AFTER:]]))
     run.cycles(_n(pf.foot_pull_s, period))
     check = _fault_check("foot", run, "no fault")
     if check is not None:
