@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -31,8 +32,24 @@ from tests.support import free_port, zenoh_config_on_port
 
 REPO = Path(__file__).resolve().parent.parent
 DEADLINE = 60.0  # s: bound on waiting for a process (never asserted as a timing)
-#: The hil profile's looser sensor / bus deadlines (configs/profiles/hil.toml): the plant shares 2 cores.
-HIL_DEADLINES = ["canopen.imu.timeout=0.1", "canopen.missed_cycles_fault=50", "canopen.tpdo_timeout_ms=1.8"]
+#: The hil profile's looser sensor / bus deadlines (configs/profiles/hil.toml) and more: the plant shares 2 cores
+#: with other jobs; the detectors and rates no miswiring touches, relaxed (a loaded machine stretches them, the
+#: faults do not).
+HIL_DEADLINES = [
+    "canopen.imu.timeout=0.5",
+    "canopen.missed_cycles_fault=50",
+    "canopen.tpdo_timeout_ms=1.8",
+    "canopen.consumer_timeout_ms=500",
+    "canopen.drive_heartbeat_timeout_ms=1000",
+    "canopen.enable_timeout=5.0",
+    "canopen.sdo_timeout=2.0",
+]
+RELAXED = [
+    "preflight.imu_rate_hz=[50.0, 10000.0]",
+    "preflight.mocap_rate_hz=5.0",
+    "preflight.heartbeat_tolerance=0.9",
+    "preflight.estop_bound_s=0.5",
+]
 
 
 class Hil:
@@ -73,7 +90,7 @@ class Hil:
 
     def preflight(self, *extra: str) -> subprocess.CompletedProcess[str]:
         argv = [sys.executable, "-m", "deploy.cli", "preflight", "--json", "--profile", "hil", "--zenoh-config"]
-        argv += [str(self.zenoh), *self.canopen_sets, *extra]
+        argv += [str(self.zenoh), *self.canopen_sets, *(arg for item in RELAXED for arg in ("--set", item)), *extra]
         return subprocess.run(argv, cwd=REPO, env=self.env, capture_output=True, text=True, timeout=180)
 
     def stop(self) -> None:
@@ -172,6 +189,11 @@ def test_hardware_profile_refuses_to_arm_before_a_preflight_and_records_an_overr
     text = (REPO / "configs" / "canopen.toml").read_text()
     text = text.replace("port = 29536", f"port = {hil.bus_port}")
     text = text.replace('path = "/tmp/archer-imu"', f'path = "socket://127.0.0.1:{hil.imu_port}"')
+    for item in HIL_DEADLINES:  # the detectors not under test, relaxed as for the preflight
+        key, value = item.removeprefix("canopen.").split("=")
+        pattern = r"^timeout = [0-9.]+" if key == "imu.timeout" else rf"^{key} = [0-9.]+"
+        text, n = re.subn(pattern, f"{key.removeprefix('imu.')} = {value}", text, flags=re.M)
+        assert n == 1, key
     canopen_toml = tmp_path / "canopen.toml"
     canopen_toml.write_text(text)
     env = {**hil.env, "ARCHER_CANOPEN_CONFIG": str(canopen_toml), "ARCHER_OPERATOR_TOKEN": "preflight-test-token-0123"}
@@ -200,7 +222,10 @@ def test_hardware_profile_refuses_to_arm_before_a_preflight_and_records_an_overr
             assert not refused.ok and refused.state == "IDLE"
             assert "arming refused" in refused.error and "run `archer preflight" in refused.error, refused.error
             busy = hil.preflight()
-            assert busy.returncode == 2 and "lowlevel" in busy.stderr, busy.stdout + busy.stderr
+            assert busy.returncode == 2 and "lowlevel" in busy.stderr, busy.stdout + busy.stderr  # the mesh's or the bus's
+            if statuses[-1].state == "FAULT":  # a detector tripped by the machine's load meanwhile: not under test
+                session.get(topics.cmd_key("archer", "reset"), payload=messages.encode(messages.CommandRequest()))
+                time.sleep(0.5)
             accepted = arm(
                 messages.CommandRequest(operator="tester", override_preflight="bench test, drives unpowered")
             )

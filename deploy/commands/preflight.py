@@ -28,6 +28,9 @@ from deploy.stack_guard import ensure_robot_id_free
 
 #: Processes a preflight must not run next to (it would be a second master on the bus).
 CONFLICTS = ("lowlevel", "preflight")
+#: s to wait for the mesh's liveliness replies: longer than the stack guard's default, as a second master on the
+#: bus resets the drives under a running lowlevel (a loaded computer answered the default 0.5 s too late).
+GUARD_TIMEOUT_S = 2.0
 #: s the publication gets to reach the recorder before the session closes.
 PUBLISH_LINGER_S = 0.2
 
@@ -95,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
     pf.check_against(robot)
     robot_id = topics.validate_robot_id(args.robot)
     with zenoh_session.open_session(args.zenoh_config) as session:
-        ensure_robot_id_free(session, robot_id, CONFLICTS, what="archer preflight")
+        ensure_robot_id_free(session, robot_id, CONFLICTS, what="archer preflight", timeout_s=GUARD_TIMEOUT_S)
         token = session.liveliness().declare_token(topics.alive_key(robot_id, "preflight"))
         try:
             outcome = run_preflight(robot, cfg, pf, session=session, robot_id=robot_id, profile=args.profile)

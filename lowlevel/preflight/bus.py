@@ -126,6 +126,7 @@ def check_bus(cfg: CanopenConfig, pf: PreflightConfig) -> BusFindings:
     network.NOTIFIER_CYCLE = 0.05
     network.connect()
     try:
+        _refuse_if_mastered(network, cfg)
         for node in nodes:
             network.subscribe(cia301.HEARTBEAT_BASE + node, listener.heartbeat)
             network.subscribe(cia301.EMCY_BASE + node, listener.emergency)
@@ -175,6 +176,24 @@ def check_bus(cfg: CanopenConfig, pf: PreflightConfig) -> BusFindings:
     finally:
         network.disconnect()
     return findings
+
+
+def _refuse_if_mastered(network: canopen.Network, cfg: CanopenConfig) -> None:
+    """:class:`PreflightError` if another master drives the bus (its SYNC or its heartbeat seen within 3 of
+    its heartbeat periods): the stack guard asks the Zenoh mesh, this asks the bus itself."""
+    seen: list[int] = []
+    master = cia301.HEARTBEAT_BASE + cfg.master_node_id
+    for cob in (cia301.SYNC_COB_ID, master):
+        network.subscribe(cob, lambda can_id, data, timestamp: seen.append(can_id))
+    time.sleep(max(0.1, 3 * cfg.master_heartbeat_ms / 1000.0))
+    for cob in (cia301.SYNC_COB_ID, master):
+        network.unsubscribe(cob)
+    if seen:
+        what = "SYNC" if cia301.SYNC_COB_ID in seen else f"the heartbeat of node {cfg.master_node_id}"
+        raise PreflightError(
+            f"another CANopen master is active on the bus ({what} seen): a lowlevel is running — stop it first "
+            "(preflight is a master itself and would reset the drives under it)"
+        )
 
 
 def _identity(

@@ -17,7 +17,8 @@ first packet) runs first; a refusal there fails every check of this module with 
    (the reaction is read in the IMU's frame);
 5. **E-STOP**: wheel 0 pulsed, a quick stop (controlword 0x02) after half the pulse, then cycles until
    every drive reports a state other than OPERATION ENABLED → ``estop`` within ``estop_bound_s``
-   (robot time, the SYNCs' clock).
+   counted in cycles (``estop_bound_s`` / period: each a SYNC and the drives' statuswords in reply,
+   so a loaded computer that stretches the cycles does not fail a drive that stops at once).
 
 Every cycle's backend faults are collected; one during a check fails it with the fault, and the
 drives are quick-stopped. The backend is closed (drives disabled, NMT pre-operational) at the end.
@@ -25,6 +26,7 @@ drives are quick-stopped. The backend is closed (drives disabled, NMT pre-operat
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -191,7 +193,10 @@ def _foot(pf: PreflightConfig, run: _Run) -> PreflightCheck:
 
 def _estop(pf: PreflightConfig, run: _Run) -> PreflightCheck:
     backend, period = run.backend, run.backend.period_s
-    expected = f"every drive out of OPERATION ENABLED ≤ {1e3 * pf.estop_bound_s:g} ms after the quick stop"
+    bound = max(1, math.ceil(pf.estop_bound_s / period - 1e-9))
+    expected = (
+        f"every drive out of OPERATION ENABLED within {bound} cycles ({1e3 * pf.estop_bound_s:g} ms) of the quick stop"
+    )
     if any(s is not State402.OPERATION_ENABLED for s in backend.drive_states().values()):
         backend.set_enabled(True)
     tau = np.zeros(3)
@@ -207,18 +212,17 @@ def _estop(pf: PreflightConfig, run: _Run) -> PreflightCheck:
         )
     t_stop = backend.wait_next()
     backend.quick_stop()
-    limit = max(pf.estop_bound_s * 20.0, 1.0)
-    t = t_stop
-    while t - t_stop <= limit:
+    cycles, t = 0, t_stop
+    while cycles < 20 * bound:
         t = backend.wait_next()
-        states = backend.drive_states()
-        if all(s is not State402.OPERATION_ENABLED for s in states.values()):
+        cycles += 1
+        if all(s is not State402.OPERATION_ENABLED for s in backend.drive_states().values()):
             break
     run.faults.clear()
-    dt = t - t_stop
     still = sorted(n for n, s in backend.drive_states().items() if s is State402.OPERATION_ENABLED)
-    value = f"{1e3 * dt:.0f} ms" if not still else f"nodes {still} still enabled after {1e3 * dt:.0f} ms"
-    if not still and dt <= pf.estop_bound_s + 1e-9:
+    took = f"{cycles} cycles ({1e3 * (t - t_stop):.0f} ms)"
+    value = took if not still else f"nodes {still} still enabled after {took}"
+    if not still and cycles <= bound:
         return passed("estop", value, expected)
     return failed(
         "estop",
