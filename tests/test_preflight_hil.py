@@ -231,8 +231,8 @@ def test_hardware_profile_refuses_to_arm_before_a_preflight_and_records_an_overr
             )
             assert accepted.ok and accepted.state == "ARMED", accepted
             end = time.monotonic() + DEADLINE
-            while not any("preflight overridden: bench test, drives unpowered" in s.reason for s in statuses[-5:]):
-                assert time.monotonic() < end, [s.reason for s in statuses[-5:]]
+            while not any("preflight overridden: bench test, drives unpowered" in s.reason for s in list(statuses)):
+                assert time.monotonic() < end, sorted({s.reason for s in statuses})
                 time.sleep(0.05)
             sub.undeclare()
     finally:
