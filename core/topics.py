@@ -26,6 +26,7 @@ from core.messages import (
     MocapStatus,
     MpcStats,
     Plan,
+    Preflight,
     RecorderStatus,
     ReplayStatus,
     Setpoint,
@@ -97,6 +98,7 @@ TOPICS: Mapping[str, Topic] = MappingProxyType(
             Topic("replay_status", "replay/status", ReplayStatus, "drop", None),
             Topic("lowlevel_can", "lowlevel/can", CanFrames, "drop", 20.0),
             Topic("mocap_status", "mocap/status", MocapStatus, "block", 5.0),
+            Topic("preflight", "preflight", Preflight, "block", None),
         )
     }
 )
@@ -120,6 +122,7 @@ DIRECTIONS: Mapping[str, tuple[str, str]] = MappingProxyType(
             "mocap bridge (`archer mocap`)",
             "dashboard, recorder, `archer status`, `archer mocap --check`",
         ),
+        "preflight": ("`archer preflight` (once per run)", "recorder, `archer log report`"),
     }
 )
 

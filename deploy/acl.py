@@ -63,11 +63,11 @@ _ESTOP = Role(publishes=(ESTOP_KEY,), queries=("estop",))
 #: The roles. ``robot`` is the lowlevel (on the robot computer in a two-machine deployment).
 ROLES: Mapping[str, Role] = MappingProxyType(
     {
-        "robot": Role(
-            publishes=("state", "truth", "lowlevel/status", "lowlevel/can", ESTOP_KEY),
+        "robot": Role(  # the lowlevel, and `archer preflight` (a master of the same bus, never beside it)
+            publishes=("state", "truth", "lowlevel/status", "lowlevel/can", "preflight", ESTOP_KEY),
             serves=LOOP_VERBS,
             queries=("estop",),
-            alive=("lowlevel",),
+            alive=("lowlevel", "preflight"),
         ),
         "service": Role(
             publishes=("plan", "mpc/stats", ESTOP_KEY), serves=("set_params",), queries=("estop",), alive=("service",)
@@ -95,6 +95,7 @@ ROLES: Mapping[str, Role] = MappingProxyType(
 COMMAND_ROLES: Mapping[str, str] = MappingProxyType(
     {
         "lowlevel": "robot",
+        "preflight": "robot",
         "service": "service",
         "dashboard": "operator",
         "estop": "operator",

@@ -33,6 +33,7 @@ COMMAND_MODULES = (
     "status",
     "estop",
     "docs",
+    "preflight",
 )
 
 

@@ -1,7 +1,8 @@
 """``archer lowlevel --backend twin|canopen``: the real-time loop as a Zenoh process.
 
-It refuses to start (before the backend starts) when a lowlevel or a replay is already alive
-under its robot id (:mod:`deploy.stack_guard`).
+It refuses to start (before the backend starts) when a lowlevel, a preflight or a replay is already
+alive under its robot id (:mod:`deploy.stack_guard`). ``--require-preflight`` (the ``hardware``
+profile) refuses ``cmd/arm`` until ``archer preflight`` passed (:mod:`lowlevel.preflight.marker`).
 
 The backend is chosen by name from :data:`lowlevel.backends.BACKENDS`; it adds its own options
 (:meth:`~lowlevel.backends.base.Backend.add_arguments`: the twin ``--seed``, the canopen
@@ -76,6 +77,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="no real-time pacing (twin: one physics step per cycle; canopen: the plant's lockstep)",
     )
+    p.add_argument(
+        "--require-preflight",
+        action="store_true",
+        help="canopen: refuse cmd/arm until `archer preflight` passed (hardware profile; override_preflight overrides)",
+    )
     add_process_arguments(
         p,
         set_help="override lowlevel.toml (canopen.* keys: configs/canopen.toml)",
@@ -126,6 +132,20 @@ def mocap_source_factory(args: argparse.Namespace) -> Callable[[], MocapSource]:
     return build
 
 
+def preflight_gate(args: argparse.Namespace, backend: object) -> Callable[[], str | None] | None:
+    """``--require-preflight``: the arming rule on the canopen backend's bus (None without the flag)."""
+    if not args.require_preflight:
+        return None
+    from lowlevel.backends.canopen import CanopenBackend
+    from lowlevel.preflight.config import load_preflight_config
+    from lowlevel.preflight.marker import bus_name, preflight_refusal
+
+    if not isinstance(backend, CanopenBackend):
+        raise DeployError("--require-preflight needs --backend canopen (the preflight checks the CAN bus)")
+    bus, max_age_s, robot_id = bus_name(backend.config.bus.bus_kwargs()), load_preflight_config().max_age_s, args.robot
+    return lambda: preflight_refusal(robot_id, bus, max_age_s)
+
+
 def run(args: argparse.Namespace) -> int:
     from lowlevel.backends import BackendContext, backend_class
     from lowlevel.config import load_lowlevel_config
@@ -145,16 +165,22 @@ def run(args: argparse.Namespace) -> int:
     except DeployError:
         backend.close()
         raise
+    try:
+        gate = preflight_gate(args, backend)
+    except DeployError:
+        backend.close()
+        raise
     loop = LowlevelLoop(
         robot,
         config,
         backend,
         supervisor_config=SupervisorConfig.from_lowlevel(config, auto_resume=args.auto_resume),
         autostart=args.autostart,
+        preflight_gate=gate,
     )
     with zenoh_session.open_session(args.zenoh_config, role="robot") as session:
         try:  # before this process's token and before the backend starts (node.run commissions the drives)
-            ensure_robot_id_free(session, args.robot, ("lowlevel",))
+            ensure_robot_id_free(session, args.robot, ("lowlevel", "preflight"), what="archer lowlevel")
         except RobotIdInUseError:
             backend.close()  # the canopen backend's mocap session
             raise
