@@ -223,7 +223,7 @@ def test_hardware_profile_refuses_to_arm_before_a_preflight_and_records_an_overr
             assert "arming refused" in refused.error, refused.error
             assert "run `archer preflight" in refused.error, refused.error
             busy = hil.preflight()
-            assert busy.returncode == 2 and "lowlevel" in busy.stderr, busy.stdout + busy.stderr  # the mesh's or the bus's
+            assert busy.returncode == 2 and "lowlevel" in busy.stderr, busy.stdout + busy.stderr
             if statuses[-1].state == "FAULT":  # a detector tripped by the machine's load meanwhile: not under test
                 session.get(topics.cmd_key("archer", "reset"), payload=messages.encode(messages.CommandRequest()))
                 time.sleep(0.5)
