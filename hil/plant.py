@@ -67,12 +67,13 @@ import numpy.typing as npt
 from core import heap
 from core.params import Robot
 from hil.bus import DriveBus
+from hil.bus_stats import BusStatsSnapshot
 from hil.config import HilConfig
 from hil.drive import Drive, DriveConfig, drive_configs
 from hil.errors import HilError
 from hil.imu import ImuSimulator, open_transport
 from hil.natnet import NatNetStream
-from hil.socketcand import BusStatsSnapshot, SocketcandServer
+from hil.socketcand import SocketcandServer
 from lowlevel.drivers.cia402 import State402
 from sim.twin import TruthSample, Twin
 

@@ -16,21 +16,12 @@ from can.interfaces.socketcand.socketcand import (
     convert_can_message_to_ascii_message,
 )
 
+from hil.bus_stats import _data_frame_bits, _reference_frame_bits, frame_bits
 from hil.errors import ProtocolError
-from hil.socketcand import (
-    Echo,
-    LineSplitter,
-    Mode,
-    Open,
-    Send,
-    SocketcandServer,
-    _data_frame_bits,
-    _reference_frame_bits,
-    format_frame,
-    frame_bits,
-    parse_line,
-)
-from lowlevel.drivers.socketcand import SocketcandBus, format_send, parse_element
+from hil.socketcand import SocketcandServer
+from hil.socketcand_protocol import Echo, LineSplitter, Mode, Open, Send, format_frame, format_send, parse_line
+from lowlevel.drivers import socketcand as lowlevel_socketcand
+from lowlevel.drivers.socketcand import SocketcandBus, parse_element
 
 
 def _client(server: SocketcandServer) -> can.BusABC:
@@ -95,6 +86,47 @@ def test_error_frame_format_is_parsed_as_error() -> None:
     msg = can.Message(arbitration_id=0x40, is_error_frame=True, timestamp=5.5)
     parsed = convert_ascii_message_to_can_message(format_frame(msg).decode())
     assert parsed is not None and parsed.is_error_frame and parsed.arbitration_id == 0x40
+
+
+@pytest.mark.parametrize(
+    ("msg", "line"),
+    [
+        (
+            can.Message(arbitration_id=0x123, data=bytes.fromhex("11223344"), timestamp=1.0, is_extended_id=False),
+            b"< frame 123 1.000000 11223344 >",
+        ),
+        (can.Message(arbitration_id=0x7FF, data=b"", timestamp=2.5, is_extended_id=False), b"< frame 7FF 2.500000  >"),
+        (
+            can.Message(arbitration_id=0x1ABCDE01, is_extended_id=True, data=b"\xff\x00", timestamp=12.000034),
+            b"< frame 1ABCDE01 12.000034 FF00 >",
+        ),
+        (
+            can.Message(arbitration_id=0x005, data=b"\x0a", timestamp=3.9999999, is_extended_id=False),
+            b"< frame 005 4.000000 0A >",
+        ),
+        (can.Message(arbitration_id=0x040, is_error_frame=True, timestamp=5.5), b"< error 040 5.500000 >"),
+    ],
+)
+def test_format_frame_golden_bytes(msg: can.Message, line: bytes) -> None:
+    """The exact server → client element: 3 or 8 upper-case id digits, SEC.USEC with six digits
+    (a rounding carry goes into the seconds), upper-case data without separators."""
+    assert format_frame(msg) == line
+
+
+@pytest.mark.parametrize(
+    ("msg", "line"),
+    [
+        (can.Message(arbitration_id=0x201, data=b"\x0f\x00\x10\x00", is_extended_id=False), b"< send 201 4 f 0 10 0 >"),
+        (can.Message(arbitration_id=0x1ABCDE01, data=b"\xff", is_extended_id=True), b"< send 1ABCDE01 1 ff >"),
+        (can.Message(arbitration_id=0x080, data=b"", is_extended_id=False), b"< send 080 0  >"),
+    ],
+)
+def test_format_send_golden_bytes(msg: can.Message, line: bytes) -> None:
+    """The exact client → server element (python-can's socketcand client format), and it parses back."""
+    assert format_send(msg) == line
+    command = parse_line(line)
+    assert isinstance(command, Send) and bytes(command.message.data) == bytes(msg.data)
+    assert command.message.arbitration_id == msg.arbitration_id
 
 
 def test_parse_line_commands() -> None:
@@ -406,7 +438,9 @@ def test_lowlevel_client_parses_server_elements() -> None:
     assert ext is not None and ext.is_extended_id and ext.arbitration_id == 0x1ABCDE01
     for junk in (b"< ok >", b"< echo >", b"< frame zz 1.0 00 >", b"< frame 123 >"):
         assert parse_element(junk) is None
-    line = format_send(can.Message(arbitration_id=0x201, data=b"\x0f\x00\x10\x00", is_extended_id=False))
+    line = lowlevel_socketcand.format_send(
+        can.Message(arbitration_id=0x201, data=b"\x0f\x00\x10\x00", is_extended_id=False)
+    )
     command = parse_line(line)
     assert isinstance(command, Send)
     assert (command.message.arbitration_id, bytes(command.message.data)) == (0x201, b"\x0f\x00\x10\x00")
