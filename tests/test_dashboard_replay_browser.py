@@ -30,7 +30,8 @@ from dashboard.app import DashboardApp
 from dashboard.config import load_dashboard_config
 from dashboard.synthetic import Feeder
 from deploy.recorder import Recorder, RecorderOptions
-from deploy.replay import Replayer, ReplayOptions, SessionFile
+from deploy.replay import Replayer, ReplayOptions
+from deploy.replay_session import SessionFile
 from deploy.zenoh_session import open_session
 
 RECORDED_ID = "hopper"

@@ -1,8 +1,8 @@
 """``archer replay``: the pure timeline, the file index, and replays over real Zenoh of a recorded session.
 
-- :class:`deploy.replay.Timeline` with explicit wall times (no clocks): speed,
+- :class:`deploy.replay_session.Timeline` with explicit wall times (no clocks): speed,
   ``--from``, pause, seek, speed changes, the end (pause or loop), bad values;
-- :class:`deploy.replay.SessionFile` on a session written by the real recorder
+- :class:`deploy.replay_session.SessionFile` on a session written by the real recorder
   (fed by real Zenoh publishers of the synthetic hopper): which channels are
   replayed (wire keys only: no derived channels, no recorder/replay status),
   reading from a position, an unfinished (cut) copy of the file;
@@ -38,7 +38,8 @@ from core.params import Robot
 from dashboard.synthetic import Feeder
 from deploy import cli
 from deploy.recorder import Recorder, RecorderOptions
-from deploy.replay import Replayer, ReplayError, ReplayOptions, SessionFile, Timeline
+from deploy.replay import Replayer, ReplayOptions
+from deploy.replay_session import ReplayError, SessionFile, Timeline
 from deploy.zenoh_session import open_session
 
 DEADLINE = 30.0

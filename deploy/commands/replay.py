@@ -50,7 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from deploy.replay import Replayer, ReplayOptions, SessionFile, check_replay_id
+    from deploy.replay import Replayer, ReplayOptions, check_replay_id
+    from deploy.replay_session import SessionFile
 
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     source = SessionFile.open(args.file)
