@@ -19,10 +19,10 @@ import numpy as np
 
 from core.params import load_robot
 from deploy.zenoh_session import free_loopback_port, open_session
-from lowlevel.backends.twin import TwinBackend
 from lowlevel.config import load_lowlevel_config
 from lowlevel.loop import LowlevelLoop
 from lowlevel.node import LowlevelNode
+from sim.twin_backend import TwinBackend
 
 #: A period above this many nominal periods is an overrun.
 OVERRUN_FACTOR = 1.5

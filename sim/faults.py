@@ -8,7 +8,7 @@ Kinds (:data:`FAULT_KINDS`), each active for ``t_start ≤ t < t_end`` (s of sim
   SAFE, "plan stale") and, with auto-resume as in ``archer up --profile sim``, goes back to RUNNING
   on the first plan after the outage — unless ``safe_timeout`` disarmed it first (SAFE → IDLE).
 - ``"mocap_dropout"``: the twin backend's readings carry no mocap sample
-  (:attr:`lowlevel.backends.twin.TwinBackend.mocap_dropped`); after the estimator's
+  (:attr:`sim.twin_backend.TwinBackend.mocap_dropped`); after the estimator's
   ``mocap_timeout`` the position is invalid → SAFE ("position invalid"), and a fresh plan resumes
   RUNNING only once samples are fused again.
 

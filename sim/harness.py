@@ -2,7 +2,7 @@ r"""The closed loop in simulated time: the processes' lowlevel loop over the twi
 
 The lowlevel is the real :class:`~lowlevel.loop.LowlevelLoop` with its
 :class:`~lowlevel.supervisor.Supervisor`, over the ``twin`` backend in lockstep
-(:class:`~lowlevel.backends.twin.TwinBackend`, ``realtime=False``: one 1 ms physics step
+(:class:`~sim.twin_backend.TwinBackend`, ``realtime=False``: one 1 ms physics step
 per cycle, robot time ``t_k = k dt``), started as ``archer up --profile sim`` starts it
 (``--autostart --auto-resume``): ARMED at t = 0 (drives on, zero torque), RUNNING with the
 first fresh plan, SAFE on a stale or flagged plan or an invalid position, back to RUNNING on
@@ -49,7 +49,6 @@ import numpy.typing as npt
 
 from core import heap, messages
 from core.params import Robot, load_robot
-from lowlevel.backends.twin import TwinBackend
 from lowlevel.config import LowlevelConfig, load_lowlevel_config
 from lowlevel.loop import CycleResult, LowlevelLoop
 from lowlevel.supervisor import SupervisorConfig
@@ -68,6 +67,7 @@ from sim.metrics import (
 )
 from sim.phases import PhaseDetector, PhaseTrigger
 from sim.scenario import Scenario, ScenarioReference
+from sim.twin_backend import TwinBackend
 
 FloatArray = npt.NDArray[np.float64]
 ControllerKind = Literal["mpc", "lowlevel_only"]

@@ -20,7 +20,6 @@ from core.params import Robot
 from core.trajectory import FLIP_DURATION_S
 from lowlevel.attitude import limit_wheel_speed, saturate_keep_direction, wheel_torques_to_body_torque
 from lowlevel.backends.base import MocapFix, SensorReading
-from lowlevel.backends.twin import TwinBackend, twin_reading
 from lowlevel.config import EstimatorConfig, FootConfig, LowlevelConfig, load_lowlevel_config
 from lowlevel.controller import LowlevelController
 from lowlevel.errors import LowlevelError, PlanError
@@ -31,6 +30,7 @@ from lowlevel.plan_tracker import PlanTracker
 from lowlevel.supervisor import ARMED, RUNNING, SAFE, SupervisorConfig
 from sim.sensors import SensorConfig
 from sim.twin import Twin
+from sim.twin_backend import TwinBackend, twin_reading
 
 
 @pytest.fixture(scope="module")

@@ -20,12 +20,12 @@ from support import free_port
 from core import messages, topics
 from core.params import Robot
 from deploy.zenoh_session import open_session
-from lowlevel.backends.twin import TwinBackend
 from lowlevel.config import load_lowlevel_config
 from lowlevel.errors import LowlevelError
 from lowlevel.loop import LowlevelLoop
 from lowlevel.node import LowlevelNode
 from lowlevel.publisher import Handoff
+from sim.twin_backend import TwinBackend
 
 ROBOT_ID = "handoff"
 DEADLINE = 30.0  # s: bound on waiting for an asynchronous event (never asserted as a duration)

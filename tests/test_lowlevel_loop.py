@@ -179,7 +179,7 @@ def test_scripted_readings_are_restamped_at_the_cycle_time(robot: Robot) -> None
 
 
 def test_the_twin_reads_the_backend_reading_with_its_mocap_sample_stamped(robot: Robot) -> None:
-    from lowlevel.backends.twin import TwinBackend
+    from sim.twin_backend import TwinBackend
 
     backend = TwinBackend(robot, realtime=False)
     try:

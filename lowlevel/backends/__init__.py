@@ -7,6 +7,10 @@ robot's computer never imports MuJoCo for the ``canopen`` backend. A backend cla
 its own ``archer lowlevel`` options and builds itself from them
 (:meth:`~lowlevel.backends.base.Backend.add_arguments`,
 :meth:`~lowlevel.backends.base.Backend.from_args`).
+
+The ``twin`` backend lives with the twin it steps (:mod:`sim.twin_backend`): ``sim`` is the layer
+above the lowlevel (docs/ARCHITECTURE.md, "Layers"), so this package never imports it; the name is
+resolved only when a caller chooses it.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from lowlevel.errors import LowlevelError
 
 #: Backend name → ``module:class`` (a :class:`Backend` subclass).
 BACKENDS = {
-    "twin": "lowlevel.backends.twin:TwinBackend",
+    "twin": "sim.twin_backend:TwinBackend",
     "canopen": "lowlevel.backends.canopen:CanopenBackend",
 }
 
