@@ -10,14 +10,14 @@ of time, plus :class:`Feeder`, a thread that publishes them at given rates. With
 stands in for the service's verdict: each setpoint is judged by the service's own
 rules and the verdict rides in the feed's ``mpc/stats`` (``setpoint_status`` / ``setpoint_seq``).
 
-``python -m dashboard.synthetic --seconds 30`` feeds a running dashboard over
+``python -m deploy.synthetic_feed --seconds 30`` feeds a running dashboard over
 the default Zenoh config (200 Hz state and truth, 100 Hz plan and stats,
-20 Hz lowlevel status).
+20 Hz lowlevel status); the session is the caller's (the dashboard sits below ``deploy``, which
+opens Zenoh sessions: docs/ARCHITECTURE.md, "Layers").
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import threading
 import time
@@ -244,35 +244,3 @@ class Feeder:
             pub.undeclare()
         if self._setpoints is not None:
             self._setpoints.undeclare()
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    from core.params import load_robot
-    from deploy.zenoh_session import add_arguments, open_session
-
-    p = argparse.ArgumentParser(prog="python -m dashboard.synthetic", description="Feed synthetic hopping telemetry.")
-    add_arguments(p)
-    p.add_argument("--endpoint", default=None, help="strict loopback endpoint instead of the config (tests)")
-    p.add_argument("--robot", default=topics.DEFAULT_ROBOT_ID)
-    p.add_argument("--seconds", type=float, default=30.0)
-    p.add_argument("--state-hz", type=float, default=200.0)
-    p.add_argument("--plan-hz", type=float, default=100.0)
-    p.add_argument("--no-truth", action="store_true")
-    args = p.parse_args(argv)
-    with open_session(args.zenoh_config, endpoint=args.endpoint, role="replay") as session:
-        feeder = Feeder(
-            session,
-            load_robot("sim"),
-            args.robot,
-            state_hz=args.state_hz,
-            plan_hz=args.plan_hz,
-            truth=not args.no_truth,
-        ).start()
-        time.sleep(args.seconds)
-        feeder.stop()
-        print(f"published {feeder.published} messages in {args.seconds:g} s")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
