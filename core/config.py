@@ -39,6 +39,19 @@ def config_path(name: str) -> Path:
     return config_dir() / name
 
 
+def config_file(path: Path | str) -> Path:
+    """A config file named on a command line: ``path`` itself when it exists; else, for a relative
+    ``configs/...`` path, the same file in :func:`config_dir` (so ``archer sim run
+    configs/scenarios/ci_hop.toml`` runs outside the source tree, from an installed archer's
+    configs). Otherwise ``path`` unchanged (loading it then names it in the missing-file error).
+    """
+    path = Path(path)
+    if path.exists() or path.is_absolute() or not path.parts or path.parts[0] != "configs":
+        return path
+    shipped = config_dir().joinpath(*path.parts[1:])
+    return shipped if shipped.exists() else path
+
+
 def read_toml(path: Path | str) -> dict[str, Any]:
     """Parse a TOML file; a missing file or a syntax error is a :class:`ConfigError`."""
     path = Path(path)

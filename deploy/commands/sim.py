@@ -30,6 +30,9 @@ the serial sum of the runs' wall times and the sweep's wall time; ``--json`` pri
 one JSON object on stdout instead. Exit 0 when every point has a row (a point whose run raised
 has its ``error``), 2 for a bad sweep file or point.
 
+A relative ``configs/...`` path that does not exist from the working directory is read from the
+configs directory (:func:`core.config.config_file`: an installed archer's shipped configs).
+
 Exit codes: 0 the run completed (also when the robot fell: that is a result,
 see ``fell``), 2 a bad scenario, config or option (the message names the key).
 """
@@ -42,6 +45,7 @@ import math
 import sys
 from pathlib import Path
 
+from core.config import config_file
 from deploy.commands.common import positive_count
 from lowlevel.config import load_lowlevel_config
 from service.config import load_mpc_config
@@ -104,7 +108,7 @@ def _summary(result: RunResult) -> str:
 
 def run_command(args: argparse.Namespace) -> int:
     delay = DelayModel.parse(args.delay)
-    scenario = load_scenario(args.scenario).with_overrides(duration=args.duration, seed=args.seed)
+    scenario = load_scenario(config_file(args.scenario)).with_overrides(duration=args.duration, seed=args.seed)
     mpc_config = load_mpc_config(args.mpc_config, overrides=tuple(args.mpc_overrides))
     lowlevel_config = load_lowlevel_config(args.lowlevel_config, overrides=tuple(args.lowlevel_overrides))
     options = RunOptions(
@@ -132,7 +136,7 @@ def sweep_command(args: argparse.Namespace) -> int:
     from sim.sweep import run_sweep
     from sim.sweep_spec import load_sweep
 
-    sweep = load_sweep(args.sweep)
+    sweep = load_sweep(config_file(args.sweep))
     if args.cluster is not None and args.workers is not None:
         print("archer sim sweep: error: --workers is for the local cluster; not with --cluster", file=sys.stderr)
         return 2
