@@ -15,7 +15,6 @@ from core.params import Robot
 from hil.config import load_hil_config
 from hil.faults import FaultError, FaultInjector
 from hil.plant import Plant
-from lowlevel.backends.twin import TwinBackend
 from lowlevel.config import load_lowlevel_config
 from lowlevel.loop import LowlevelLoop
 from lowlevel.preflight.checks import gravity_angle_deg, wheel_check
@@ -23,6 +22,7 @@ from lowlevel.preflight.config import load_preflight_config
 from lowlevel.preflight.errors import PreflightError
 from lowlevel.preflight.marker import Marker, boot_id, make_marker, preflight_refusal, write_marker
 from lowlevel.supervisor import ARMED, IDLE
+from sim.twin_backend import TwinBackend
 
 BUS = "socketcand 127.0.0.1:29536 can0"
 
