@@ -18,6 +18,13 @@ Per cycle (robot time ``t`` from the backend's clock):
    torque (IDLE, ARMED, FAULT). Drive enable / quick stop follow the supervisor's
    output on every change.
 
+``respawn`` (a simulation's recovery after a fall) stands the robot up at ``params`` ``x_m``, ``y_m``
+(world m): the backend's ``respawn(position_xy)`` — upright, at rest, at the start height, held on its
+stand until tracking starts again — at the next cycle, with the estimate and the plan forgotten; the
+supervisor goes to IDLE at once (FAULT is reset, its faults cleared; ARMED / RUNNING / SAFE disarmed),
+so the operator can arm again. A backend without ``respawn`` (canopen) refuses it
+(:data:`RESPAWN_REFUSAL`).
+
 Every operator command (:meth:`LowlevelLoop.command`) is kept in a bounded audit trail — robot
 time, verb, operator, accepted or refused and why (the newest :data:`core.messages.AUDIT_MAX`,
 ``LowlevelStatus.audit``, so the recorder keeps it in the session).
@@ -40,10 +47,14 @@ from lowlevel.backends.base import Backend
 from lowlevel.config import LowlevelConfig
 from lowlevel.controller import Command, LowlevelController
 from lowlevel.errors import PlanError
-from lowlevel.supervisor import RUNNING, CommandResult, Supervisor, SupervisorConfig
+from lowlevel.supervisor import FAULT, IDLE, RUNNING, CommandResult, Supervisor, SupervisorConfig
 
 #: Verbs :meth:`LowlevelLoop.command` understands (the rest of ``cmd/*`` belongs to others).
-LOOP_VERBS = ("arm", "disarm", "estop", "reset")
+LOOP_VERBS = ("arm", "disarm", "estop", "reset", "respawn")
+#: Why ``respawn`` is refused over a backend without a ``respawn(position_xy)`` (the hardware's).
+RESPAWN_REFUSAL = "respawn moves a simulated robot; on hardware stand it up by hand"
+#: The ``CommandRequest.params`` keys of ``respawn``: where to stand the robot (world m; 0 when absent).
+RESPAWN_KEYS = ("x_m", "y_m")
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,6 +101,7 @@ class LowlevelLoop:
         self._enabled = False
         self._released = False
         self._reset_backend = False
+        self._pending_respawn: tuple[float, float] | None = None
         self.t = 0.0
         self.last: CycleResult | None = None
 
@@ -127,12 +139,35 @@ class LowlevelLoop:
         reason = request.reason if request is not None and request.reason else f"cmd/{verb}"
         if operator:
             reason = f"{reason} (by {operator})"
+        if verb == "respawn":
+            return self._respawn(request, operator, reason)
         with self._lock:
             result: CommandResult = getattr(self.supervisor, verb)(self.t, reason)
             if verb == "reset" and result.ok:
                 self._reset_backend = True  # on the loop's thread, at the next cycle
             self._audit_command(verb, operator, ok=result.ok, reason=result.reason)
         return messages.CommandReply(ok=result.ok, error="" if result.ok else result.reason, state=result.state)
+
+    def _respawn(self, request: messages.CommandRequest | None, operator: str, reason: str) -> messages.CommandReply:
+        """Accept ``respawn`` (the supervisor to IDLE now, the backend's respawn at the next cycle) or say why not."""
+        position_xy, error = respawn_position(request)
+        if getattr(self.backend, "respawn", None) is None:
+            error = RESPAWN_REFUSAL
+        with self._lock:
+            sup = self.supervisor
+            if error is not None:
+                self._audit_command("respawn", operator, ok=False, reason=error)
+                return messages.CommandReply(ok=False, error=error, state=sup.state)
+            if sup.state == FAULT:
+                sup.reset(self.t, f"respawn: {reason}")
+                self._reset_backend = True
+            elif sup.state != IDLE:
+                sup.disarm(self.t, f"respawn: {reason}")
+            self._pending_respawn = position_xy
+            self._released = False  # held on its stand again: no tilt check until tracking starts
+            x, y = position_xy
+            self._audit_command("respawn", operator, ok=True, reason=f"respawn at ({x:.3f}, {y:.3f}) m")
+            return messages.CommandReply(ok=True, state=sup.state, detail={"x_m": x, "y_m": y})
 
     def _audit_command(self, verb: str, operator: str, *, ok: bool, reason: str) -> None:
         """Keep one command in the audit trail (under the lock), texts cut to the wire's bounds."""
@@ -150,6 +185,11 @@ class LowlevelLoop:
     # The cycle -----------------------------------------------------------------
     def cycle(self) -> CycleResult:
         """Run one period; never raises on bad sensors or plans (the supervisor takes over)."""
+        with self._lock:
+            respawn, self._pending_respawn = self._pending_respawn, None
+            if respawn is not None:
+                self.backend.respawn(respawn)  # type: ignore[attr-defined]  # checked when accepted
+                self.controller.reset()  # the estimate and the plan were of the fallen robot
         t = self.backend.wait_next()
         with self._lock:
             self.t = t
@@ -279,3 +319,13 @@ class LowlevelLoop:
         """The drives' CiA 402 states when the backend has drives (``canopen``), else none."""
         statuses = getattr(self.backend, "drive_statuses", None)
         return tuple(statuses()) if statuses is not None else ()
+
+
+def respawn_position(request: messages.CommandRequest | None) -> tuple[tuple[float, float], str | None]:
+    """Where ``respawn`` stands the robot: ``params`` ``x_m``, ``y_m`` (world m, 0 when absent; the wire
+    checked they are finite), or why the request is refused (another key)."""
+    params = request.params if request is not None else {}
+    unknown = sorted(set(params) - set(RESPAWN_KEYS))
+    if unknown:
+        return (0.0, 0.0), f"respawn: unknown params {unknown}; have {list(RESPAWN_KEYS)} (world m)"
+    return (float(params.get("x_m", 0.0)), float(params.get("y_m", 0.0))), None

@@ -55,6 +55,7 @@ class TwinBackend:
         self.realtime = realtime
         self.max_catchup = max_catchup
         self._clock = clock
+        self.start_height_m = float(initial_position[2])
         self._reading: SensorReading = self.twin.reset(position=initial_position)
         self.twin.hold(True)
         self._torques = np.zeros(3)
@@ -91,6 +92,18 @@ class TwinBackend:
             self.twin.hold(True)
         self._steps = 0
         self._at_reset = not self.realtime
+
+    def respawn(self, position_xy: tuple[float, float]) -> None:
+        """Stand the robot up at ``position_xy`` (world m): upright, at rest, at the start height
+        (``initial_position``'s z), held on its stand until :meth:`release`; robot time goes on (the
+        twin's clock is kept, the sensors restart with an empty mocap delay line), so the next
+        :meth:`wait_next` steps from the new state."""
+        t = self.twin.t
+        x, y = position_xy
+        self.twin.reset(position=(float(x), float(y), self.start_height_m))
+        self.twin.data.time = t
+        self.twin.sensors.reset()
+        self.twin.hold(True)
 
     def release(self) -> None:
         """Let the torso go (tracking has started)."""
