@@ -20,7 +20,9 @@ message's ``log_time`` (the recorder's receive time) minus the first replayable
 message's. The position moves with wall time times the speed while playing
 (:class:`Timeline`, pure: every method takes the wall time, so it is tested
 without clocks). Seeking, pausing and speed changes re-anchor it; a seek (or
-the loop) restarts the file reader at the new position. Messages of
+the loop) restarts the file reader at the new position. A seek while paused shows the
+session there: the reader restarts :data:`PAUSED_SEEK_PREVIEW_S` s before the position and
+publishes at once what lies at or before it (the newest state there last), then waits. Messages of
 latest-wins topics (congestion "drop") more than ``late_skip_s`` behind their
 due time are skipped (counted) so a slow machine keeps the timeline honest;
 ``lossless`` publishes everything (BLOCK congestion on every key, no skipping).
@@ -88,6 +90,8 @@ DEFAULT_LATE_SKIP_S = 0.25
 LIVELINESS_CHECK_S = 0.5
 #: Command parameters of ``cmd/replay``.
 COMMAND_PARAMS = ("playing", "speed", "seek")
+#: How far before a paused replay's position its reader restarts, s: what it publishes at once after a seek.
+PAUSED_SEEK_PREVIEW_S = 0.25
 
 _LOG = logging.getLogger(__name__)
 _NS = 1_000_000_000
@@ -639,6 +643,8 @@ class Replayer:
             with self._cond:
                 generation = self.timeline.generation
                 position = self.timeline.origin
+                if not self.timeline.playing:  # paused: show the session at the position (module docstring)
+                    position = max(position - PAUSED_SEEK_PREVIEW_S, 0.0)
             restarted = False
             for msg in self._source.messages(position):
                 outcome = self._wait_due(msg.offset, generation)
@@ -662,6 +668,8 @@ class Replayer:
                 wall = self._clock()
                 due = self.timeline.wall_at(offset)
                 if due is not None and wall >= due:
+                    return "due"
+                if due is None and offset <= self.timeline.position(wall):  # paused past it (after a seek)
                     return "due"
                 timeout = self._status_timeout(wall)
                 if due is not None:

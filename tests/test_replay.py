@@ -408,3 +408,30 @@ def test_archer_replay_command_plays_to_the_end(
     source = SessionFile.open(cut)
     expected = sum(1 for _ in source.messages(0.2))
     assert f"total: {expected} published" in out
+
+
+def test_a_paused_seek_publishes_the_session_at_that_position(
+    recorded: Recorded, sessions: tuple[zenoh.Session, zenoh.Session]
+) -> None:
+    """Scrubbing a paused replay moves what is shown: the newest state at or before the position sought is
+    published at once (before the fix a paused replay published nothing after a seek: the view stayed put)."""
+    replay_session, test_session = sessions
+    source = SessionFile.open(recorded.path)
+    listener = Listener(test_session, "scrub")
+    state_key = topics.key("scrub", "state")
+    with Replayer(replay_session, source, ReplayOptions(robot_id="scrub", paused=True)):
+        listener.status_where(lambda s: not s.playing, "a paused status")
+        for target in (round(0.6 * source.duration, 3), round(0.3 * source.duration, 3)):
+            with listener.lock:
+                before = len(listener.received)
+            assert command(test_session, "scrub", seek=target).ok
+            states = [m for m in source.messages(0.0) if m.channel.topic.name == "state" and m.offset <= target]
+            expected = states[-1].payload
+
+            def shown(before: int = before, expected: bytes = expected) -> bool:
+                got = [p for k, p, _ in listener.received[before:] if k == state_key]
+                return bool(got) and got[-1] == expected
+
+            wait_for(shown, f"the recorded state at {target} s")
+        assert listener.last_status() is not None and not listener.last_status().playing
+    listener.close()
