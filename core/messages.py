@@ -916,6 +916,33 @@ class MocapStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=True
             _nonneg("$.tilt_deg", self.tilt_deg)
 
 
+#: Kinds of :class:`OperatorNote`: a free note, or a marker (a moment worth finding in the session).
+OPERATOR_NOTE_KINDS = ("note", "marker")
+OperatorNoteKind = Literal["note", "marker"]
+
+
+class OperatorNote(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """A note or marker an operator put into the session (key ``archer/<robot>/operator/notes``; recorded).
+
+    ``t`` the robot time (s) of the newest state the sender had; ``wall_time_utc`` ISO 8601 UTC time it
+    was sent; ``operator`` who (as the dashboard knows them: not authenticated); ``kind`` "note" |
+    "marker"; ``text`` free text (at most :data:`TEXT_MAX` characters; a note needs one, a marker may
+    be empty). Shown escaped, like every wire string.
+    """
+
+    wall_time_utc: Name
+    operator: Name = ""
+    kind: OperatorNoteKind
+    text: Text = ""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.kind not in OPERATOR_NOTE_KINDS:
+            raise _fail("$.kind", f"must be one of {list(OPERATOR_NOTE_KINDS)}, got {self.kind!r}")
+        if self.kind == "note" and not self.text.strip():
+            raise _fail("$.text", "a note must not be empty (a marker may be)")
+
+
 #: Every top-level message type, by class name.
 MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
     {
@@ -934,6 +961,7 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
             ReplayStatus,
             CanFrames,
             MocapStatus,
+            OperatorNote,
         )
     }
 )
@@ -1005,6 +1033,7 @@ PAYLOAD_BYTES_MAX: Mapping[str, int] = MappingProxyType(
         + 2 * _map_bytes(RECORDER_KEYS_MAX, _F, key_chars=KEY_MAX),
         "ReplayStatus": _E + 5 * _F + _text_bytes(PATH_MAX) + _text_bytes(NAME_MAX),
         "CanFrames": _E + 5 * _F + _text_bytes(NAME_MAX) + _CAN_RECORDS_BYTES,
+        "OperatorNote": _E + 3 * _text_bytes(NAME_MAX) + _text_bytes(TEXT_MAX),
         "Trajectory": _TRAJECTORY_BYTES,
         "Fault": _FAULT_BYTES,
         "AuditEntry": _AUDIT_BYTES,

@@ -25,6 +25,7 @@ from core.messages import (
     Mocap,
     MocapStatus,
     MpcStats,
+    OperatorNote,
     Plan,
     RecorderStatus,
     ReplayStatus,
@@ -50,7 +51,7 @@ DEFAULT_SOCKETCAND_PORT = 29536
 Congestion = Literal["drop", "block"]
 
 #: Command verbs (queryables at ``archer/<robot_id>/cmd/<verb>``).
-COMMAND_VERBS = ("arm", "disarm", "estop", "reset", "set_params", "inject_fault", "replay")
+COMMAND_VERBS = ("arm", "disarm", "estop", "reset", "respawn", "set_params", "inject_fault", "replay")
 #: Payload type of a command query and of its reply.
 COMMAND_REQUEST_TYPE = CommandRequest
 COMMAND_REPLY_TYPE = CommandReply
@@ -97,6 +98,7 @@ TOPICS: Mapping[str, Topic] = MappingProxyType(
             Topic("replay_status", "replay/status", ReplayStatus, "drop", None),
             Topic("lowlevel_can", "lowlevel/can", CanFrames, "drop", 20.0),
             Topic("mocap_status", "mocap/status", MocapStatus, "block", 5.0),
+            Topic("operator_notes", "operator/notes", OperatorNote, "block", None),
         )
     }
 )
@@ -120,6 +122,7 @@ DIRECTIONS: Mapping[str, tuple[str, str]] = MappingProxyType(
             "mocap bridge (`archer mocap`)",
             "dashboard, recorder, `archer status`, `archer mocap --check`",
         ),
+        "operator_notes": ("dashboard (Operator tab: Add note / Mark)", "recorder (`archer log report` lists them)"),
     }
 )
 

@@ -52,15 +52,8 @@ the status panel shows the flip's phase (waiting, prepare, boost, turn, done).
 With ``confirm_motion`` (set by the hardware profile) Flip and trajectories ask
 for a confirmation first.
 
-Replays (``archer replay``, :mod:`deploy.replay`): when ``replay/status``
-messages arrive, a "REPLAY of <file>" badge appears under E-STOP (so nobody
-takes the picture for the live robot; it says when the replay stopped
-answering) and a timeline: play / pause, speed, a position slider (dragging it
-seeks) and position / duration. They send ``cmd/replay`` queries, and viewers
-may use them as well as the operator: a replay moves a timeline, never a robot
-(the replayer refuses a robot id that has a lowlevel or a service). While a
-client drags the slider, the status does not move it back for
-:data:`SCRUB_HOLD_S`.
+Replays (``archer replay``, :mod:`deploy.replay`): a "REPLAY of <file>" badge, a timeline with
+the session's events, and no E-STOP nor operator controls (:mod:`dashboard.replay_view`).
 
 Commands: ``cmd/<verb>`` is a Zenoh ``get`` with a
 :class:`~core.messages.CommandRequest` payload; the first
@@ -94,7 +87,6 @@ from core.messages import (
     LowlevelStatus,
     MpcStats,
     Plan,
-    ReplayStatus,
     Setpoint,
     State,
     Trajectory,
@@ -119,8 +111,10 @@ from dashboard.kinematics import (
     ray_ground_point,
     touchdown_indices,
 )
+from dashboard.notes import build_note
 from dashboard.panels import STALE_AFTER_S, replay_badge, wire
 from dashboard.plots import Attitude, Plots
+from dashboard.replay_view import REPLAY_ROBOT_ID, ReplayView
 from dashboard.scene import GHOST_COLOR, GHOST_ROOT, ROBOT_ROOT, PlanVisual, ReferenceVisual, RobotVisual, add_floor
 from dashboard.server import start_viser
 from dashboard.telemetry import Telemetry
@@ -131,15 +125,9 @@ log = logging.getLogger(__name__)
 __all__ = ["STALE_AFTER_S", "ActionResult", "DashboardApp", "replay_badge", "setpoint_from_click"]
 
 #: Verbs only the operator may send (E-STOP is for everyone).
-OPERATOR_VERBS = ("arm", "disarm", "reset", "set_params", "inject_fault")
+OPERATOR_VERBS = ("arm", "disarm", "reset", "respawn", "set_params", "inject_fault")
 #: Verbs every client may send: E-STOP, and the replay timeline (it cannot move a robot).
 VIEWER_VERBS = ("estop", "replay")
-#: Playback speeds offered by the replay timeline.
-REPLAY_SPEEDS = ("0.25", "0.5", "1", "2", "4", "8", "16")
-#: Resolution of the replay position slider, s.
-REPLAY_STEP_S = 0.01
-#: After a client moves the replay slider, s during which the status does not move it.
-SCRUB_HOLD_S = 1.0
 #: Samples in the reference path drawn on the floor.
 REFERENCE_SAMPLES = 200
 #: How often the CPU share is re-measured, s.
@@ -219,6 +207,9 @@ class DashboardApp:
         self._tuning_values = {n: b.clamp(initial.get(n, b.min)) for n, b in self.tuning_bounds.items()}
         self._server: viser.ViserServer | None = None
         self._publisher: Any = None
+        self._token: Any = None  # alive/dashboard
+        self._notes_publisher: Any = None
+        self._note_seq = -1
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
@@ -231,9 +222,8 @@ class DashboardApp:
         self._cpu_mark = (time.monotonic(), process_cpu_seconds())
         self._followed_at = time.monotonic()
         self.last_poses: LinkPoses | None = None
-        self._replay_shown = False
-        self._scrubbed_at = -math.inf
         self._seen: dict[str, object] = {}
+        self._replaying = cfg.robot_id == REPLAY_ROBOT_ID
         self._flip: tuple[Setpoint, FlipTimer] | None = None  # the plotted flip's timer, for its setpoint
         self._attitude = Attitude()
         self._attitude_ref = Attitude()
@@ -273,6 +263,10 @@ class DashboardApp:
                 topics.key(self.robot_id, "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK
             )
             self.telemetry.subscribe(self.session)
+            self._notes_publisher = self.session.declare_publisher(
+                topics.key(self.robot_id, "operator_notes"), congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            self._token = self.session.liveliness().declare_token(topics.alive_key(self.robot_id, "dashboard"))
         except BaseException:
             self._server.stop()
             raise
@@ -290,6 +284,10 @@ class DashboardApp:
         if self._publisher is not None:
             self._publisher.undeclare()
             self._publisher = None
+        for handle in (self._token, self._notes_publisher):
+            if handle is not None:
+                handle.undeclare()
+        self._token = self._notes_publisher = None
         if self._server is not None:
             self._server.stop()
             self._server = None
@@ -324,22 +322,17 @@ class DashboardApp:
         gui = server.gui
         self.estop_button = gui.add_button("E-STOP", color="red", icon=viser.Icon.HAND_STOP, order=0.0)
         self.estop_button.on_click(self._on_estop)
-        self.replay_md = gui.add_markdown("", order=0.5, visible=False)
+        self.estop_button.visible = not self._replaying
         self.status_md = gui.add_markdown("waiting for telemetry…", order=1.0)
-        self.replay_folder = gui.add_folder("Replay timeline", order=1.5, visible=False)
-        with self.replay_folder:
-            self.replay_play = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
-            self.replay_speed = gui.add_dropdown("speed", REPLAY_SPEEDS, initial_value="1")
-            self.replay_slider = gui.add_slider("position (s)", 0.0, 1.0, REPLAY_STEP_S, 0.0)
-            self.replay_text = gui.add_markdown("")
-        self.replay_play.on_click(self._on_replay_play)
-        self.replay_speed.on_update(self._on_replay_speed)
-        self.replay_slider.on_update(self._on_replay_seek)
+        self.replay = ReplayView(
+            gui, self.telemetry, lambda cid, p: self.send_replay(cid, **p), self._client_feedback, self._hide_controls
+        )
         tabs = gui.add_tab_group(order=2.0)
         self.operator_tab = tabs.add_tab("Operator", viser.Icon.STEERING_WHEEL)
         health_tab = tabs.add_tab("Health", viser.Icon.HEART_RATE_MONITOR)
         with self.operator_tab:
             self.control_md = gui.add_markdown(self._control_text(), order=0.0)
+            self.hint_md = gui.add_markdown("", order=0.1)
         self.plots_panel = self.plots.build(gui)
         self.mpc_md = self.plots.notes["Timing"]
         with health_tab:
@@ -348,6 +341,7 @@ class DashboardApp:
             self.faults_md = gui.add_markdown("**Faults**: none")
             self.drives_md = gui.add_markdown("")
             self.commands_md = gui.add_markdown(f"**Last command**: {self._last_command}")
+            self.audit_md = gui.add_markdown(panels.audit_text(None))
             self.errors_md = gui.add_markdown("")
         server.on_client_connect(self._on_client_connect)
         server.on_client_disconnect(self._on_client_disconnect)
@@ -358,6 +352,24 @@ class DashboardApp:
         controls = build_controls(self, client, self.field_specs)
         with self._lock:
             self._clients[client.client_id] = controls
+            replaying = self._replaying
+        if replaying:
+            controls.set_visible(False)
+
+    @property
+    def replaying(self) -> bool:
+        """Showing a replay (``--robot replay``, or a ``replay/status`` arrived): no E-STOP, no operator controls."""
+        with self._lock:
+            return self._replaying
+
+    def _hide_controls(self) -> None:
+        """A replay is shown: hide the E-STOP and every client's operator controls (nothing to stop or command)."""
+        with self._lock:
+            self._replaying = True
+            clients = list(self._clients.values())
+        self.estop_button.visible = False
+        for controls in clients:
+            controls.set_visible(False)
 
     def _on_client_disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
@@ -611,26 +623,35 @@ class DashboardApp:
         self._record_command(verb, result)
         return result
 
+    def send_note(self, client_id: int | None, kind: str, text: str) -> ActionResult:
+        """Publish an :class:`OperatorNote` (``kind`` "note" | "marker") on ``operator/notes`` for the operator."""
+        refused = self._refused(client_id)
+        if refused is not None:
+            return refused
+        with self._lock:
+            seq = self._note_seq + 1
+        note = build_note(kind, text, operator=self._operator_name(client_id), robot_t=self._robot_time(), seq=seq)
+        if isinstance(note, str):
+            return ActionResult(False, f"{kind} not sent: {note}")
+        if self._notes_publisher is None:
+            return ActionResult(False, "dashboard not started")
+        with self._lock:
+            self._note_seq = seq
+        self._notes_publisher.put(encode(note))
+        log.info("%s #%d at t = %.3f s by %s: %r", kind, seq, note.t, note.operator, note.text)
+        return ActionResult(True, f"{kind} #{seq} recorded at t = {note.t:.2f} s")
+
+    def send_respawn(self, client_id: int | None, position_xy: tuple[float, float]) -> ActionResult:
+        """``cmd/respawn`` at ``position_xy`` (world m, inside the workspace): the twin stood up there, IDLE."""
+        x, y = position_xy
+        reason = self.workspace.refusal(x, y)
+        if reason is not None:
+            return ActionResult(False, f"respawn not sent: {reason}")
+        return self.send_command(client_id, "respawn", params={"x_m": x, "y_m": y})
+
     def send_replay(self, client_id: int | None, **params: float) -> ActionResult:
         """``cmd/replay`` with ``playing`` (0 | 1), ``speed`` and / or ``seek`` (s): for every client."""
         return self.send_command(client_id, "replay", params=params)
-
-    def _on_replay_play(self, event: viser.GuiEvent[viser.GuiButtonHandle]) -> None:
-        status: ReplayStatus | None = self.telemetry.message("replay_status")
-        playing = 0.0 if status is not None and status.playing else 1.0
-        self._client_feedback(event.client_id, self.send_replay(event.client_id, playing=playing))
-
-    def _on_replay_speed(self, event: viser.GuiEvent[Any]) -> None:
-        if event.client_id is None:  # the status setting it
-            return
-        self._client_feedback(event.client_id, self.send_replay(event.client_id, speed=float(self.replay_speed.value)))
-
-    def _on_replay_seek(self, event: viser.GuiEvent[Any]) -> None:
-        if event.client_id is None:  # the status moving it
-            return
-        with self._lock:
-            self._scrubbed_at = time.monotonic()
-        self._client_feedback(event.client_id, self.send_replay(event.client_id, seek=float(self.replay_slider.value)))
 
     def _client_feedback(self, client_id: int | None, result: ActionResult) -> None:
         with self._lock:
@@ -825,7 +846,7 @@ class DashboardApp:
             self._cpu_mark = (now, cpu)
         self.plots.update()
         self._draw_reference()
-        self._update_replay()
+        self.replay.update()
         with self._lock:
             waiting = [c for c in self._clients.values() if c.pending_seq is not None]
         for controls in waiting:
@@ -836,6 +857,8 @@ class DashboardApp:
         self._set_text(self.alive_md, panels.alive_text(self.telemetry.liveliness))
         self._set_text(self.supervisor_md, panels.supervisor_text(status))
         self._set_text(self.faults_md, panels.faults_text(status))
+        self._set_text(self.hint_md, panels.fall_hint(status))
+        self._set_text(self.audit_md, panels.audit_text(status))
         self._set_text(self.drives_md, panels.drives_text(status))
         self._set_text(
             self.errors_md, panels.errors_text(self.telemetry.decode_errors, self.telemetry.last_decode_error)
@@ -861,38 +884,6 @@ class DashboardApp:
             now_xy = path[0]
         target = sp.trajectory.center if sp.trajectory is not None else sp.position
         self.reference_visual.update(target, path, now_xy)
-
-    def _update_replay(self) -> None:
-        """The replay badge and timeline, once a ``replay/status`` has arrived."""
-        received = self.telemetry.latest("replay_status")
-        if received is None:
-            return
-        status: ReplayStatus = received.message
-        if not self._replay_shown:
-            self.replay_md.visible = True
-            self.replay_folder.visible = True
-            self._replay_shown = True
-        age = time.monotonic() - received.arrived
-        self._set_text(self.replay_md, replay_badge(status, age))
-        label, icon = ("Pause", viser.Icon.PLAYER_PAUSE) if status.playing else ("Play", viser.Icon.PLAYER_PLAY)
-        if self.replay_play.label != label:
-            self.replay_play.label = label
-            self.replay_play.icon = icon
-        top = max(math.floor(status.duration / REPLAY_STEP_S) * REPLAY_STEP_S, REPLAY_STEP_S)
-        if self.replay_slider.max != top:
-            self.replay_slider.max = top
-        with self._lock:
-            scrubbing = time.monotonic() - self._scrubbed_at < SCRUB_HOLD_S
-        if not scrubbing:
-            self.replay_slider.value = min(round(status.position / REPLAY_STEP_S) * REPLAY_STEP_S, top)  # type: ignore[misc]  # has a setter
-        speed = f"{status.speed:g}"
-        if speed in REPLAY_SPEEDS and self.replay_speed.value != speed:
-            self.replay_speed.value = speed  # type: ignore[misc]  # has a setter
-        state = "playing" if status.playing else "paused"
-        self._set_text(
-            self.replay_text,
-            f"**{status.position:.2f} / {status.duration:.2f} s** · {state} · x{status.speed:g}",
-        )
 
     # ------------------------------------------------------------------ text panels
 

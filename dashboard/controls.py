@@ -11,6 +11,7 @@ on Confirm. After each setpoint the feedback line follows the service's verdict 
 
 from __future__ import annotations
 
+import dataclasses
 import html
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -39,6 +40,7 @@ class ClientControls:
     feedback: viser.GuiMarkdownHandle
     camera: FollowCamera
     gated: list[Any] = field(default_factory=list)
+    operating: list[Any] = field(default_factory=list)  # what a replay hides (every operator control)
     fieldsets: list[FieldSet] = field(default_factory=list)
     fields: dict[str, Any] = field(default_factory=dict)
     preset: Any = None
@@ -52,6 +54,12 @@ class ClientControls:
         for fs in self.fieldsets:
             fs.enabled = enabled
             fs.refresh()
+
+    def set_visible(self, visible: bool) -> None:
+        """Show or hide the operator controls (hidden while the dashboard shows a replay)."""
+        for handle in self.operating:
+            if handle.visible != visible:
+                handle.visible = visible
 
     def set_target(self, x: float, y: float) -> None:
         """Show a clicked target (m) in the x / y fields; every group using them is checked again."""
@@ -81,7 +89,7 @@ def build_controls(app: DashboardApp, client: viser.ClientHandle, specs: dict[st
         follow = g.add_checkbox("Follow robot", True, order=0.5, hint="the camera target follows the torso")
         name = g.add_text("Your name", f"operator {cid}", order=1.0)
         token = g.add_text("Operator token", "", order=2.0, hint="unlocks the operator controls")
-        g.add_html(mask_token_html(token), order=2.05)
+        mask = g.add_html(mask_token_html(token), order=2.05)
         # Enabled last: viser drops a click on a button whose callback is not registered yet.
         unlock = g.add_button("Take control", icon=viser.Icon.LOCK_OPEN, order=3.0, disabled=True)
         release = g.add_button("Release control", icon=viser.Icon.LOCK, order=4.0, disabled=True)
@@ -104,13 +112,14 @@ def build_controls(app: DashboardApp, client: viser.ClientHandle, specs: dict[st
             controls.gated.append(handle)
             return handle
 
-        with g.add_folder("Target", order=7.0):
+        folders = [g.add_folder(label, order=order) for label, order in (("Target", 7.0), ("Trajectory", 8.0))]
+        with folders[0]:
             text_field("x")
             text_field("y")
             send_target = g.add_button("Send target", disabled=True)
             target_note = g.add_markdown("")
             g.add_markdown("or click on the floor (inside the orange workspace box)")
-        with g.add_folder("Trajectory", order=8.0):
+        with folders[1]:
             controls.preset = g.add_dropdown("kind", PRESET_KINDS, initial_value="square", disabled=True)
             text_field("size")
             text_field("period")
@@ -121,13 +130,32 @@ def build_controls(app: DashboardApp, client: viser.ClientHandle, specs: dict[st
             traj_note = g.add_markdown("")
             send_flip = g.add_button("Flip", icon=viser.Icon.ROTATE_360, disabled=True)
             flip_note = g.add_markdown("")
-        with g.add_folder("MPC tuning", order=9.0, expand_by_default=False):
+        folders.append(g.add_folder("Recovery (sim)", order=8.5))
+        with folders[-1]:
+            respawn_specs = {k: dataclasses.replace(specs[k], name=f"respawn {specs[k].name}") for k in ("x", "y")}
+            respawn_fields = {
+                k: g.add_text(spec.label, "0", disabled=True, hint=f"{spec.name}: {spec.bounds}")
+                for k, spec in respawn_specs.items()
+            }
+            respawn = g.add_button("Respawn", icon=viser.Icon.ARROW_BACK_UP, disabled=True)
+            respawn_note = g.add_markdown("")
+            g.add_markdown("stands the simulated robot up there (upright, at rest, IDLE); refused on hardware")
+        controls.gated += list(respawn_fields.values())
+        folders.append(g.add_folder("Notes", order=8.7))
+        with folders[-1]:
+            note_text = g.add_text("Note", "", disabled=True, hint="recorded in the session (archer log report)")
+            add_note = g.add_button("Add note", icon=viser.Icon.NOTE, disabled=True)
+            mark = g.add_button("Mark", icon=viser.Icon.BOOKMARK, disabled=True)
+        controls.gated += [note_text, add_note, mark]
+        folders.append(g.add_folder("MPC tuning", order=9.0, expand_by_default=False))
+        with folders[-1]:
             for wname, bound in app.tuning_bounds.items():
                 controls.tuning[wname] = g.add_slider(
                     wname, bound.min, bound.max, bound.step, app.tuning_value(wname), disabled=True
                 )
             apply = g.add_button("Apply tuning", disabled=True)
     controls.gated += [controls.preset, controls.axis, apply, *controls.tuning.values()]
+    controls.operating = [name, token, mask, unlock, release, *verbs.values(), *folders]
 
     def pick(*keys: str) -> dict[str, Any]:
         return {k: controls.fields[k] for k in keys}
@@ -144,7 +172,8 @@ def build_controls(app: DashboardApp, client: viser.ClientHandle, specs: dict[st
     target_set = FieldSet(specs, pick("x", "y"), [send_target], target_note, in_box)
     traj_set = FieldSet(specs, pick("x", "y", "size", "period", "at", "height"), [send_traj], traj_note, traj_box)
     flip_set = FieldSet(specs, pick("x", "y", "at", "height"), [send_flip], flip_note, in_box)
-    controls.fieldsets = [target_set, traj_set, flip_set]
+    respawn_set = FieldSet(respawn_specs, respawn_fields, [respawn], respawn_note, in_box)
+    controls.fieldsets = [target_set, traj_set, flip_set, respawn_set]
     controls.preset.on_update(lambda _: traj_set.refresh())
 
     def act(fs: FieldSet, send: Callable[[dict[str, float]], ActionResult]) -> Callable[[Any], None]:
@@ -191,6 +220,19 @@ def build_controls(app: DashboardApp, client: viser.ClientHandle, specs: dict[st
     release.on_click(lambda _: app.on_release(client, controls, unlock))
     for verb, button in verbs.items():
         button.on_click(_command(app, cid, controls, verb))
+
+    def note(kind: str) -> Callable[[Any], None]:
+        def on_click(_: Any) -> None:
+            result = app.send_note(cid, kind, str(note_text.value))
+            if result.ok:
+                note_text.value = ""  # type: ignore[misc]  # has a setter
+            app.show_result(controls, result)
+
+        return on_click
+
+    add_note.on_click(note("note"))
+    mark.on_click(note("marker"))
+    respawn.on_click(act(respawn_set, lambda v: app.send_respawn(cid, (v["x"], v["y"]))))
     send_target.on_click(act(target_set, lambda v: app.send_setpoint(cid, (v["x"], v["y"]))))
     send_traj.on_click(
         confirmed(

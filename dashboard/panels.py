@@ -16,11 +16,16 @@ from collections.abc import Mapping
 from core.messages import LowlevelStatus, MpcStats, ReplayStatus, State
 from dashboard.decisions import Decisions, describe
 from dashboard.telemetry import Liveness
+from lowlevel.supervisor import TILT_CODE
 
 #: Telemetry older than this is shown as stale, s.
 STALE_AFTER_S = 1.0
 #: Faults listed in Health (the newest).
 FAULTS_SHOWN = 12
+#: Commands of the lowlevel's audit trail listed in Health (the newest).
+AUDIT_SHOWN = 10
+#: The hint shown in the Operator tab after the twin fell.
+FALL_HINT = "the twin fell: Respawn to stand it up"
 
 
 def wire(text: object) -> str:
@@ -96,14 +101,43 @@ def supervisor_text(status: LowlevelStatus | None) -> str:
 
 
 def faults_text(status: LowlevelStatus | None) -> str:
+    """The faults table: each fault once (the supervisor counts its repeats), with its count and its first and
+    last robot time (s), the newest :data:`FAULTS_SHOWN`."""
     if status is None or not status.faults:
         return "**Faults**: none"
-    rows = ["**Faults**", "", "| t (s) | code | message |", "|---|---|---|"]
+    rows = ["**Faults**", "", "| code | count | first (s) | last (s) | message |", "|---|---|---|---|---|"]
     rows += [
-        f"| {f.t:.3f} | `{wire(f.code)}` | {wire(f.message).replace('|', '&#124;')} |"
+        f"| `{wire(f.code)}` | {f.count} | {f.first_t:.3f} | {f.last_t:.3f} | {_cell(f.message)} |"
         for f in status.faults[-FAULTS_SHOWN:]
     ]
     return "\n".join(rows)
+
+
+def audit_text(status: LowlevelStatus | None) -> str:
+    """The lowlevel's command audit trail (``LowlevelStatus.audit``): who did what, when, and the result, the
+    newest :data:`AUDIT_SHOWN` first."""
+    if status is None or not status.audit:
+        return "**Commands (lowlevel audit)**: none yet"
+    rows = ["**Commands (lowlevel audit)**", "", "| t (s) | command | by | result |", "|---|---|---|---|"]
+    for entry in reversed(status.audit[-AUDIT_SHOWN:]):
+        result = "ok" if entry.ok else "**refused**"
+        why = f": {_cell(entry.reason)}" if entry.reason else ""
+        rows.append(f"| {entry.t:.3f} | `{wire(entry.verb)}` | {_cell(entry.operator or '—')} | {result}{why} |")
+    return "\n".join(rows)
+
+
+def _cell(text: str) -> str:
+    """A wire string safe in a markdown table cell."""
+    return wire(text).replace("|", "&#124;")
+
+
+def fall_hint(status: LowlevelStatus | None) -> str:
+    """What to do after the twin fell (FAULT over the ``twin`` backend with a ``tilt_limit`` fault), else ""."""
+    if status is None or status.state != "FAULT" or status.backend != "twin":
+        return ""
+    if not any(f.code == TILT_CODE for f in status.faults):
+        return ""
+    return f"**{FALL_HINT}**"
 
 
 def drives_text(status: LowlevelStatus | None) -> str:

@@ -8,7 +8,7 @@ every other peer, what that peer's role may originate:
 
 - ``put``/``delete`` on the keys the role publishes (:data:`ROLES`);
 - ``declare_queryable``/``reply`` on the ``cmd/<verb>`` it serves (only the robot, i.e.
-  the lowlevel, serves ``arm``, ``disarm``, ``estop``, ``reset``): a queryable declared by
+  the lowlevel, serves ``arm``, ``disarm``, ``estop``, ``reset``, ``respawn``): a queryable declared by
   anybody else is dropped at every honest peer's ingress, so no query is routed to it,
   and an honest peer never sends it a query (egress) nor accepts its reply;
 - ``query`` on the verbs it may call; E-STOP (``cmd/estop`` and the ``estop`` put the
@@ -55,7 +55,7 @@ class Role:
 
 
 #: The verbs the lowlevel answers (the robot role only).
-LOOP_VERBS = ("arm", "disarm", "estop", "reset")
+LOOP_VERBS = ("arm", "disarm", "estop", "reset", "respawn")
 #: Key of the E-STOP put (a path no queryable can intercept), and the verb every role may call.
 ESTOP_KEY = "estop"
 _ESTOP = Role(publishes=(ESTOP_KEY,), queries=("estop",))
@@ -73,7 +73,7 @@ ROLES: Mapping[str, Role] = MappingProxyType(
             publishes=("plan", "mpc/stats", ESTOP_KEY), serves=("set_params",), queries=("estop",), alive=("service",)
         ),
         "operator": Role(
-            publishes=("setpoint", ESTOP_KEY),
+            publishes=("setpoint", "operator/notes", ESTOP_KEY),
             queries=(*LOOP_VERBS, "set_params", "inject_fault", "replay"),
             alive=("dashboard",),
         ),

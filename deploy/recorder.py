@@ -74,7 +74,7 @@ import msgspec
 import zenoh
 
 from core.messages import LowlevelStatus, Message, RecorderStatus, State, decode, encode
-from core.topics import alive_keyexpr
+from core.topics import alive_key, alive_keyexpr
 from deploy.errors import RecorderError
 from deploy.rate_limited_log import RateLimitedLog
 from deploy.recorder_channels import (
@@ -228,6 +228,8 @@ class Recorder:
                 alive_keyexpr(self._opt.robot_id), self._on_alive, history=True
             )
         )
+        # Its own token (`archer status` lists it), undeclared with the subscribers at finish.
+        self._subscribers.append(self._session.liveliness().declare_token(alive_key(self._opt.robot_id, "recorder")))
         self._thread = threading.Thread(target=self._run, name="archer-recorder", daemon=True)
         self._thread.start()
         self._publish_status()

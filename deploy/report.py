@@ -379,6 +379,8 @@ def _loop(read: _Read) -> dict[str, Any]:
 
 def _note(log_s: float, read: _Read, payload: Any) -> dict[str, Any]:
     note = dict(payload) if isinstance(payload, dict) else {"text": payload}
+    if "operator" in note:  # core.messages.OperatorNote names its sender `operator`
+        note.setdefault("name", note["operator"])
     note.setdefault("time_s", round(log_s - (read.first_ns or 0) / _NS, 6))
     return note
 

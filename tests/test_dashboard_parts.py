@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from core.feasibility import TRAJECTORY_PERIOD_MIN_S
-from core.messages import MpcStats, Setpoint
+from core.messages import AuditEntry, Fault, LowlevelStatus, MpcStats, ReplayStatus, Setpoint
 from core.params import Robot
 from core.so3 import quat_from_rpy_wxyz
 from dashboard import panels
@@ -29,6 +29,7 @@ from dashboard.plots import (
     legend_text,
     tilt_deg,
 )
+from dashboard.replay_view import ReplayEvents, session_position
 from dashboard.synthetic import Hopper
 from dashboard.views import follow_step, workspace_segments
 from service.settings import load_service_settings
@@ -168,3 +169,67 @@ def test_motion_is_confirmed_on_the_hardware_limits_or_when_configured() -> None
     assert not load_dashboard_config().confirms_motion  # sim, as configs/dashboard.toml ships
     assert load_dashboard_config(overrides=("limits=hardware",)).confirms_motion
     assert load_dashboard_config(overrides=("confirm_motion=true",)).confirms_motion
+
+
+def _status(**fields: object) -> LowlevelStatus:
+    base = {"t": 12.0, "state": "FAULT", "backend": "twin", "loop_period_ms_p50": 1.0, "loop_period_ms_p99": 1.0}
+    return LowlevelStatus(
+        **{**base, "loop_period_ms_max": 1.0, "wheel_torques": (0.0, 0.0, 0.0), "foot_force": 0.0, **fields}
+    )
+
+
+def test_health_lists_a_repeated_fault_once_with_its_count_and_first_and_last_time() -> None:
+    """A fault storm (the supervisor's one entry counting 1200 repeats) is one row of Health, not 1200."""
+    storm = Fault(t=3.5, code="tilt_limit", message="tilt 90° | beyond 60°", count=1200, first_t=3.5, last_t=9.75)
+    text = panels.faults_text(_status(faults=(storm, Fault(t=1.0, code="estop", message="<b>e</b>"))))
+    rows = [line for line in text.splitlines() if line.startswith("| `")]
+    assert len(rows) == 2
+    assert rows[0] == "| `tilt_limit` | 1200 | 3.500 | 9.750 | tilt 90° &#124; beyond 60° |"
+    assert "&lt;b&gt;e&lt;/b&gt;" in rows[1] and "<b>" not in text
+
+
+def test_the_audit_list_says_who_did_what_when_and_the_result_newest_first() -> None:
+    audit = (
+        AuditEntry(t=1.25, verb="arm", operator="ana", ok=True, reason="armed"),
+        AuditEntry(t=2.5, verb="respawn", operator="<script>", ok=False, reason="respawn moves a simulated robot"),
+    )
+    text = panels.audit_text(_status(audit=audit))
+    rows = [line for line in text.splitlines() if line.startswith("| ") and "---" not in line][1:]
+    assert rows == [
+        "| 2.500 | `respawn` | &lt;script&gt; | **refused**: respawn moves a simulated robot |",
+        "| 1.250 | `arm` | ana | ok: armed |",
+    ]
+    assert panels.audit_text(None).endswith("none yet")
+
+
+def test_the_fall_hint_shows_only_after_a_tilt_fault_of_the_twin() -> None:
+    tilt = (Fault(t=3.0, code="tilt_limit", message="tilt 90°"),)
+    assert panels.fall_hint(_status(faults=tilt)) == f"**{panels.FALL_HINT}**"
+    assert panels.fall_hint(_status(faults=tilt, backend="canopen")) == ""
+    assert panels.fall_hint(_status(faults=(Fault(t=3.0, code="estop"),))) == ""
+    assert panels.fall_hint(_status(faults=tilt, state="IDLE")) == ""
+    assert panels.fall_hint(None) == ""
+
+
+def test_replay_events_are_state_changes_and_new_setpoints_once_each_at_their_position() -> None:
+    events = ReplayEvents()
+    assert events.observe_status(_status(state="RUNNING", reason="fresh plan"), 1.0) is not None
+    assert events.observe_status(_status(state="RUNNING", reason="fresh plan"), 1.1) is None  # no change
+    assert events.observe_status(_status(state="FAULT", reason="estop: dashboard estop"), 7.25) is not None
+    sp = Setpoint(position=(0.5, -0.25), seq=3)
+    assert events.observe_setpoint(sp, 3.0) is not None and events.observe_setpoint(sp, 3.1) is None
+    # the loop comes round: the same events at the same positions are not listed twice
+    assert events.observe_status(_status(state="RUNNING", reason="fresh plan"), 1.05) is None
+    assert [(e.position_s, e.label) for e in events.newest()] == [
+        (1.0, "RUNNING — fresh plan"),
+        (3.0, "setpoint #3 hold (0.50, -0.25)"),
+        (7.25, "FAULT — estop: dashboard estop"),
+    ]
+
+
+def test_the_replay_position_advances_with_the_status_age_at_its_speed_and_stays_in_the_session() -> None:
+    playing = ReplayStatus(source="a.mcap", robot_id="r", position=2.0, duration=10.0, playing=True, speed=2.0)
+    assert session_position(playing, 0.5) == 3.0
+    assert session_position(playing, 100.0) == 10.0
+    paused = msgspec.structs.replace(playing, playing=False)
+    assert session_position(paused, 5.0) == 2.0

@@ -12,6 +12,7 @@ outcome (a status, a text, a changed pose), never asserted as a duration.
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -21,10 +22,11 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
+from playwright.sync_api import expect
 from support import CHROMIUM, browser_page, free_port
 
 from core import topics
-from core.messages import ReplayStatus, decode
+from core.messages import ReplayStatus, State, decode
 from core.params import Robot
 from dashboard.app import DashboardApp
 from dashboard.config import load_dashboard_config
@@ -132,6 +134,13 @@ def click(page: Any, locator: Any, fraction: float = 0.5) -> None:
     page.mouse.click(box["x"] + fraction * box["width"], box["y"] + box["height"] / 2)
 
 
+def recorded_state_at(path: Path, position_s: float) -> State:
+    """The newest recorded state at or before ``position_s`` s into the session (what a seek there shows)."""
+    source = SessionFile.open(path)
+    found = [m for m in source.messages(0.0) if m.channel.topic.name == "state" and m.offset <= position_s]
+    return decode(found[-1].payload, State)
+
+
 def robot_position(app: DashboardApp) -> np.ndarray:
     return np.array(app.robot_visual.frame.position, dtype=float)
 
@@ -156,6 +165,23 @@ def test_badge_and_timeline_appear(page: Any, stack: dict[str, Any]) -> None:
     page.get_by_text("Replay timeline").wait_for()
     page.get_by_role("button", name="Pause").wait_for()
     page.get_by_text("playing").first.wait_for()
+    # A replay has no robot to stop or command: E-STOP and the operator controls are hidden.
+    expect(page.get_by_role("button", name="E-STOP")).to_be_hidden()
+    expect(page.get_by_role("button", name="Take control")).to_be_hidden()
+    expect(page.get_by_role("button", name="arm", exact=True)).to_be_hidden()
+
+
+def test_the_sessions_events_are_listed_and_a_click_jumps_there(page: Any, stack: dict[str, Any]) -> None:
+    """The replayed supervisor state (the synthetic hopper is RUNNING) is an event button; a click seeks there."""
+    statuses: Statuses = stack["statuses"]
+    button = page.get_by_role("button", name=re.compile(r"^\d+\.\d s · RUNNING"))
+    button.first.wait_for()
+    position_s = float(button.first.inner_text().split(" s ·")[0])
+    replayer: Replayer = stack["replayer"]
+    seeks = replayer.counters.seeks
+    click(page, button.first)
+    wait_for(lambda: replayer.counters.seeks > seeks, "the seek of the event button")
+    statuses.wait(lambda s: abs(s.position - position_s) < 0.5, f"the replay near {position_s} s")
 
 
 def test_the_robot_moves_during_the_replay(page: Any, stack: dict[str, Any]) -> None:
@@ -196,8 +222,15 @@ def test_viewer_pauses_seeks_and_resumes(page: Any, stack: dict[str, Any]) -> No
         "the position the slider was clicked at",
     )
     page.get_by_text(f"{sought.position:.2f} / {sought.duration:.2f} s").first.wait_for()
+    # Scrubbed while paused, the robot is drawn where the recording has it at that position.
+    recorded = recorded_state_at(stack["path"], sought.position)
+    wait_for(
+        lambda: np.allclose(robot_position(app), recorded.position, atol=1e-9),
+        f"the robot drawn at the recorded {recorded.position} (t = {recorded.t:.3f} s)",
+    )
+    assert not np.allclose(recorded.position, held)
 
     click(page, page.get_by_role("button", name="Play"))
     statuses.wait(lambda s: s.playing and s.seq > sought.seq, "playing again")
     page.get_by_role("button", name="Pause").wait_for()
-    assert stack["replayer"].counters.seeks >= 1
+    assert stack["replayer"].counters.seeks >= 2

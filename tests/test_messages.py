@@ -119,6 +119,7 @@ def _samples() -> list[m.Message]:
         m.RecorderStatus(recording=True, path="sessions/a.mcap", received=10, written=12, counts={"state": 10}),
         m.ReplayStatus(source="a.mcap", robot_id="archer", position=1.5, duration=10.0, playing=True, speed=2.0),
         m.CanFrames.pack(m.CAN_RECORD.pack(0.25, 0x181, m.CAN_FLAG_RX, 6, bytes(6)), seq=1, t=0.3, total=1),
+        m.OperatorNote(t=12.5, wall_time_utc="2026-12-24T03:30:00.000+00:00", operator="ana", kind="note", text="ok"),
     ]
 
 
