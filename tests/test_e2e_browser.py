@@ -12,12 +12,20 @@ duration:
   that setpoint, and only that one, appears on Zenoh, and the twin's ground truth closes most of the distance;
 - a screenshot of the live dashboard goes to ``docs/dashboard-live.png`` with
   ``ARCHER_UPDATE_SCREENSHOTS=1`` (else to the temporary directory);
-- the E-STOP button puts the lowlevel in FAULT (``lowlevel/status`` over Zenoh); Ctrl-C stops the stack cleanly.
+- the E-STOP button puts the lowlevel in FAULT (``lowlevel/status`` over Zenoh), the released twin falls and
+  the Operator tab says "the twin fell: Respawn to stand it up";
+- Respawn (x, y typed into its fields) stands the twin up there (truth: upright at the start height, IDLE, no
+  faults), arm in the browser and it hops again (touchdowns counted from the truth's contact edges after the
+  arm, upright); Ctrl-C stops the stack cleanly.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -28,6 +36,8 @@ from support import CHROMIUM, CHROMIUM_ARGS, ArcherUp, Inbox, free_port, niced_c
 
 from core import messages
 from core.so3 import tilt_angle_wxyz
+from dashboard.fields import Workspace, operator_fields
+from deploy.status import collect
 from deploy.zenoh_session import open_session
 
 TOKEN = "e2e-browser-operator-token"
@@ -40,6 +50,10 @@ VIEWPORT = {"width": 1600, "height": 950}
 CAMERA_POSITION = np.array([1.3, -1.6, 1.0])
 CAMERA_LOOK_AT = np.array([0.0, 0.0, 0.3])
 CAMERA_FOV = math.radians(75.0)
+#: The operator's note (its markup is text, escaped when shown).
+NOTE = "respawned <ok> & hopping"
+#: Where Respawn stands the twin (world m).
+RESPAWN_XY = np.array([0.2, -0.1])
 #: Where the operator clicks, relative to the robot (m).
 CLICK_OFFSET = np.array([0.3, 0.0])
 
@@ -122,6 +136,7 @@ def _click(page: Any, locator: Any) -> None:
     """A real mouse click at the centre of ``locator`` (software WebGL starves the animation frames that
     Playwright's "stable" check waits for)."""
     locator.wait_for()
+    locator.evaluate("e => e.scrollIntoView({block: 'center'})")  # a control low in the panel (no stable check)
     box = locator.bounding_box()
     page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
 
@@ -186,14 +201,92 @@ def _open(browser: Any, url: str, viewport: dict[str, int]) -> tuple[Any, Any]:
     return context, page
 
 
+def _respawn_and_hop_again(page: Any, wire: Wire) -> None:
+    """After the E-STOP: the twin falls, the hint shows, Respawn at :data:`RESPAWN_XY` stands it up, arm, it hops."""
+    from playwright.sync_api import expect
+
+    wire.wait(lambda: tilt_angle_wxyz(np.asarray(wire.truth[-1].quat_wxyz)) > math.radians(60.0), 60.0, "a fall")
+    page.get_by_text("the twin fell: Respawn to stand it up").first.wait_for()
+    specs = operator_fields(Workspace.from_service_settings())
+    for key, value in zip(("x", "y"), RESPAWN_XY, strict=True):
+        _field(page, f"respawn {specs[key].label}").fill(f"{value:g}")
+    button = page.get_by_role("button", name="Respawn", exact=True)
+    expect(button).to_be_enabled()
+    with wire.lock:
+        seen = len(wire.truth)
+    _click(page, button)
+    page.get_by_text("respawn: ok (state IDLE)").first.wait_for()
+
+    def stood_up() -> bool:
+        last = wire.truth[-1]
+        where = np.asarray(last.position)
+        return (
+            len(wire.truth) > seen + 50
+            and float(np.linalg.norm(where[:2] - RESPAWN_XY)) < 1e-6
+            and (tilt_angle_wxyz(np.asarray(last.quat_wxyz)) < 1e-6 and wire.status[-1].state == "IDLE")
+        )
+
+    wire.wait(stood_up, 60.0, f"the twin standing at {RESPAWN_XY} (held, IDLE)")
+    assert wire.status[-1].faults == ()
+    expect(page.get_by_text("the twin fell: Respawn to stand it up")).to_have_count(0)
+    with wire.lock:
+        armed_from = len(wire.truth)
+    _click(page, page.get_by_role("button", name="arm", exact=True))
+    page.get_by_text("arm: ok").first.wait_for()
+
+    def touchdowns() -> int:
+        contact = np.array([m.contact for m in wire.truth[armed_from:]])
+        return int(np.count_nonzero(~contact[:-1] & contact[1:])) if contact.size > 1 else 0
+
+    wire.wait(lambda: touchdowns() >= 3, 90.0, "three hops after the respawn and the arm")
+    with wire.lock:
+        after = list(wire.truth[armed_from:])
+        states = {s.state for s in wire.status[-20:]}
+    assert max(tilt_angle_wxyz(np.asarray(m.quat_wxyz)) for m in after) < math.radians(60.0)
+    assert "RUNNING" in states, states
+
+
+def _wait_alive(session: Any, processes: set[str], timeout_s: float = 120.0) -> None:
+    """Until `archer status`'s collector lists ``processes`` alive (the recorder imports slowly on a loaded
+    machine); fails naming the missing ones."""
+    alive: set[str] = set()
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        alive = set(collect(session, "archer", window_s=0.2).alive)
+        if processes <= alive:
+            return
+    pytest.fail(f"not alive after {timeout_s:g} s: {sorted(processes - alive)} (alive: {sorted(alive)})")
+
+
+def _add_note(page: Any, attempts: int = 3) -> None:
+    """A note typed into the Operator tab and added (recorded: the report lists it, checked after the run).
+
+    Viser sends the field's text and the click as separate messages (see :func:`_take_control`): a click
+    that reaches the server first finds the note empty, is refused ("empty note") and is tried again."""
+    from playwright.sync_api import expect
+
+    done = page.get_by_text("note #0 recorded at t =").or_(page.get_by_text("note #1 recorded at t ="))
+    empty = page.get_by_text("empty note")
+    button = page.get_by_role("button", name="Add note", exact=True)
+    for _ in range(attempts):
+        _field(page, "Note").fill(NOTE)
+        expect(button).to_be_enabled()
+        _click(page, button)
+        done.or_(empty).first.wait_for()
+        if done.count():
+            return
+    pytest.fail(f"the note was refused as empty {attempts} times")
+
+
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # the stack's start, a fall, a respawn and hops again on a loaded machine
 def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
     from playwright.sync_api import expect, sync_playwright
 
     expect.set_options(timeout=WAIT_MS)
     dashboard_port = free_port()
     up = ArcherUp(
-        tmp_path, "--set", f"dashboard.port={dashboard_port}", duration_s=240.0, env={"ARCHER_OPERATOR_TOKEN": TOKEN}
+        tmp_path, "--set", f"dashboard.port={dashboard_port}", duration_s=600.0, env={"ARCHER_OPERATOR_TOKEN": TOKEN}
     )
     wire = Wire(up)
     url = f"http://127.0.0.1:{dashboard_port}"
@@ -208,6 +301,7 @@ def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
             wire.wait(lambda: any(s.state == "RUNNING" for s in wire.status), 90.0, "the lowlevel to reach RUNNING")
             wire.wait(lambda: f"serving {url}" in up.output(), 60.0, f"the dashboard serving {url}")
             wire.wait(lambda: len(wire.truth) > 200, 30.0, "1 s of hopping")
+            _wait_alive(session, {"service", "lowlevel", "dashboard", "recorder"})
             browser = pw.chromium.launch(executable_path=str(niced_chromium(tmp_path)), args=CHROMIUM_ARGS)
             try:
                 # A viewer (no token), on its own: controls disabled, its click on the floor refused by the server.
@@ -273,15 +367,31 @@ def test_dashboard_drives_the_live_stack(tmp_path: Path) -> None:
                 _click(operator, operator.get_by_role("button", name="E-STOP"))
                 wire.wait(estopped, 60.0, "lowlevel/status FAULT (estop) after the E-STOP click")
                 operator.get_by_text("estop: ok").first.wait_for()
+                _respawn_and_hop_again(operator, wire)
+                _add_note(operator)
             finally:
                 browser.close()
         with wire.lock:
             reasons = [s.reason for s in wire.status]
         # Nothing the viewer did reached the lowlevel: no arm / disarm request (the lowlevel names each one's
         # reason and sender in its transition), and the robot never fell before the E-STOP.
-        assert not [r for r in reasons if "dashboard arm" in r or "dashboard disarm" in r or "viewer" in r], reasons
+        by_viewer = [r for r in reasons if ("dashboard arm" in r or "dashboard disarm" in r) and OPERATOR not in r]
+        assert not by_viewer and not [r for r in reasons if "viewer" in r], reasons
         max_tilt = max(tilt_angle_wxyz(np.asarray(m.quat_wxyz)) for m in hopped)
         assert math.degrees(max_tilt) < 60.0
     finally:
         up.stop()
     assert up.proc.returncode == 0, up.tail()
+    notes = []
+    for session_file in sorted(up.sessions_dir.glob("*.mcap")):
+        report = subprocess.run(
+            [sys.executable, "-m", "deploy.cli", "log", "report", str(session_file), "--json"],
+            cwd=Path(__file__).resolve().parents[1],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            check=True,
+        )
+        notes += json.loads(report.stdout)["notes"]
+    # (a retried click may have added it twice, never anything else)
+    assert notes and {(n["kind"], n["text"], n["name"]) for n in notes} == {("note", NOTE, OPERATOR)}, notes
