@@ -340,7 +340,10 @@ class Recorder:
         return on_sample
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        self._enqueue((str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, self._clock()))
+        key = str(sample.key_expr)
+        if key == alive_key(self._opt.robot_id, "recorder"):  # its own token: the file is the proof of it
+            return
+        self._enqueue((key, sample.kind == zenoh.SampleKind.PUT, self._clock()))
 
     def _enqueue(self, item: _Sample | _Alive) -> None:
         if self._dead.is_set():
