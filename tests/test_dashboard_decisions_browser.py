@@ -86,9 +86,11 @@ CAMERA_JS = """() => {
 
 
 def field(page: Any, label: str) -> Any:
-    """The input next to the GUI label containing ``label`` (labels carry the field's range and invalid mark)."""
+    """The input next to the GUI label starting with ``label`` after the invalid mark if any (labels carry the
+    field's range; "respawn x (m)" is another field than "x (m)")."""
     return page.locator(
-        f"xpath=//label[contains(normalize-space(), '{label}')]"
+        f"xpath=//label[starts-with(normalize-space(), '{label}')"
+        f" or starts-with(normalize-space(), '{INVALID_MARK}{label}')]"
         "/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
     )
 
