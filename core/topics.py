@@ -25,6 +25,7 @@ from core.messages import (
     Mocap,
     MocapStatus,
     MpcStats,
+    OperatorNote,
     Plan,
     Preflight,
     RecorderStatus,
@@ -51,7 +52,7 @@ DEFAULT_SOCKETCAND_PORT = 29536
 Congestion = Literal["drop", "block"]
 
 #: Command verbs (queryables at ``archer/<robot_id>/cmd/<verb>``).
-COMMAND_VERBS = ("arm", "disarm", "estop", "reset", "set_params", "inject_fault", "replay")
+COMMAND_VERBS = ("arm", "disarm", "estop", "reset", "respawn", "set_params", "inject_fault", "replay")
 #: Payload type of a command query and of its reply.
 COMMAND_REQUEST_TYPE = CommandRequest
 COMMAND_REPLY_TYPE = CommandReply
@@ -99,6 +100,7 @@ TOPICS: Mapping[str, Topic] = MappingProxyType(
             Topic("lowlevel_can", "lowlevel/can", CanFrames, "drop", 20.0),
             Topic("mocap_status", "mocap/status", MocapStatus, "block", 5.0),
             Topic("preflight", "preflight", Preflight, "block", None),
+            Topic("operator_notes", "operator/notes", OperatorNote, "block", None),
         )
     }
 )
@@ -123,6 +125,7 @@ DIRECTIONS: Mapping[str, tuple[str, str]] = MappingProxyType(
             "dashboard, recorder, `archer status`, `archer mocap --check`",
         ),
         "preflight": ("`archer preflight` (once per run)", "recorder, `archer log report`"),
+        "operator_notes": ("dashboard (Operator tab: Add note / Mark)", "recorder (`archer log report` lists them)"),
     }
 )
 

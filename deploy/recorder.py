@@ -74,7 +74,7 @@ import msgspec
 import zenoh
 
 from core.messages import LowlevelStatus, Message, RecorderStatus, State, decode, encode
-from core.topics import alive_keyexpr
+from core.topics import alive_key, alive_keyexpr
 from deploy.errors import RecorderError
 from deploy.rate_limited_log import RateLimitedLog
 from deploy.recorder_channels import (
@@ -228,6 +228,8 @@ class Recorder:
                 alive_keyexpr(self._opt.robot_id), self._on_alive, history=True
             )
         )
+        # Its own token (`archer status` lists it), undeclared with the subscribers at finish.
+        self._subscribers.append(self._session.liveliness().declare_token(alive_key(self._opt.robot_id, "recorder")))
         self._thread = threading.Thread(target=self._run, name="archer-recorder", daemon=True)
         self._thread.start()
         self._publish_status()
@@ -338,7 +340,10 @@ class Recorder:
         return on_sample
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        self._enqueue((str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, self._clock()))
+        key = str(sample.key_expr)
+        if key == alive_key(self._opt.robot_id, "recorder"):  # its own token: the file is the proof of it
+            return
+        self._enqueue((key, sample.kind == zenoh.SampleKind.PUT, self._clock()))
 
     def _enqueue(self, item: _Sample | _Alive) -> None:
         if self._dead.is_set():

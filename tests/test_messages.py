@@ -128,6 +128,7 @@ def _samples() -> list[m.Message]:
             profile="hil",
             duration=12.5,
         ),
+        m.OperatorNote(t=12.5, wall_time_utc="2026-12-24T03:30:00.000+00:00", operator="ana", kind="note", text="ok"),
     ]
 
 

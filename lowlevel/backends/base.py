@@ -37,6 +37,7 @@ import numpy as np
 import numpy.typing as npt
 
 from core.params import Robot
+from lowlevel.errors import LowlevelError
 
 if TYPE_CHECKING:
     from core import messages
@@ -107,6 +108,8 @@ class Backend(ABC):
     name: ClassVar[str]
     #: The robot.toml limits profile ``archer lowlevel`` runs it with when ``--limits`` is not given.
     default_limits: ClassVar[str] = "sim"
+    #: Whether :meth:`respawn` can stand the robot up (a simulation's; a real robot is stood up by hand).
+    can_respawn: ClassVar[bool] = False
     #: Where its cycle rate comes from, for an error naming it.
     rate_source: ClassVar[str] = "the backend"
     #: Loop period, s.
@@ -177,6 +180,10 @@ class Backend(ABC):
     def truth(self) -> Any | None:
         """The true state, where there is one (a simulation); None by default."""
         return None
+
+    def respawn(self, position_xy: tuple[float, float]) -> None:
+        """Stand the robot up at ``position_xy`` (world m); only where :attr:`can_respawn` (the loop asks first)."""
+        raise LowlevelError(f"the {self.name} backend cannot respawn its robot (stand a real robot up by hand)")
 
     @property
     def mocap_samples(self) -> int:
