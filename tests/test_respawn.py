@@ -6,13 +6,14 @@ import math
 
 import numpy as np
 import pytest
-from lowlevel.backends.twin import TwinBackend
 
 from core import messages, so3
 from core.params import Robot
+from lowlevel.backends.mock import MockBackend
 from lowlevel.config import load_lowlevel_config
 from lowlevel.loop import RESPAWN_REFUSAL, LowlevelLoop
 from lowlevel.supervisor import FAULT, IDLE, RUNNING, SupervisorConfig
+from sim.twin_backend import TwinBackend
 from tests.test_lowlevel import make_plan
 
 
@@ -72,22 +73,8 @@ def test_respawn_with_an_unknown_key_is_refused_naming_it(robot: Robot, params: 
     assert loop.supervisor.state == FAULT  # nothing changed
 
 
-class _HardwareLike:
-    """A backend without ``respawn`` (as canopen): the real twin underneath, the method hidden."""
-
-    def __init__(self, backend: TwinBackend) -> None:
-        self._backend = backend
-        self.name = "canopen"
-
-    def __getattr__(self, name: str) -> object:
-        if name == "respawn":
-            raise AttributeError(name)
-        return getattr(self._backend, name)
-
-
 def test_respawn_is_refused_with_the_reason_over_a_backend_without_one(robot: Robot) -> None:
-    backend = TwinBackend(robot, realtime=False)
-    loop = LowlevelLoop(robot, load_lowlevel_config(), _HardwareLike(backend))  # type: ignore[arg-type]
+    loop = LowlevelLoop(robot, load_lowlevel_config(), MockBackend(robot))  # no can_respawn, as canopen
     loop.start()
     loop.command("estop")
     loop.cycle()
