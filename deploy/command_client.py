@@ -17,6 +17,7 @@ import zenoh
 from core import topics
 from core.errors import WireError
 from core.messages import CommandReply, CommandRequest, decode, encode
+from deploy import acl
 from deploy.errors import DeployError
 
 
@@ -53,4 +54,8 @@ def call(
             problems.append(f"unreadable reply: {exc}")
     if problems:
         raise CommandError(f"{verb}: no valid reply on {key}: {'; '.join(problems)}")
-    raise CommandError(f"{verb}: nobody answered on {key} within {timeout_s:g} s (is the lowlevel running?)")
+    owners = [role.alive[0] for role in acl.ROLES.values() if verb in role.serves and role.alive]
+    raise CommandError(
+        f"{verb}: no authentic reply on {key} within {timeout_s:g} s: nobody answered"
+        f" (is the {' or '.join(owners) or 'owner'} running?)"
+    )

@@ -490,7 +490,9 @@ class Replayer:
             liveliness.declare_subscriber(topics.alive_keyexpr(self.robot_id), self._on_alive, history=True)
         )
         self._declared.append(liveliness.declare_token(topics.alive_key(self.robot_id, PROCESS)))
-        self._declared.append(self._session.declare_queryable(topics.cmd_key(self.robot_id, PROCESS), self._on_query))
+        self._declared.append(
+            self._session.declare_queryable(topics.cmd_key(self.robot_id, PROCESS), self._on_query, complete=True)
+        )
         with self._cond:
             self.timeline = self._new_timeline()  # the session starts now, not when the replayer was made
         self._thread = threading.Thread(target=self._run, name="archer-replay", daemon=True)

@@ -78,7 +78,9 @@ class HilProcess:
     def start(self) -> HilProcess:
         """Start the plant, the queryable, the liveliness token and the schedule."""
         self.plant.start()
-        self._queryable = self.session.declare_queryable(topics.cmd_key(self.robot_id, "inject_fault"), self._on_inject)
+        self._queryable = self.session.declare_queryable(
+            topics.cmd_key(self.robot_id, "inject_fault"), self._on_inject, complete=True
+        )
         self._token = self.session.liveliness().declare_token(topics.alive_key(self.robot_id, "hil"))
         self.runner.start()
         return self

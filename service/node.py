@@ -104,7 +104,7 @@ class ServiceNode:
         self._entities: list[Any] = [
             session.declare_subscriber(key("state"), self._on_state),
             session.declare_subscriber(key("setpoint"), self._on_setpoint),
-            session.declare_queryable(topics.cmd_key(self.robot_id, "set_params"), self._on_set_params),
+            session.declare_queryable(topics.cmd_key(self.robot_id, "set_params"), self._on_set_params, complete=True),
             session.liveliness().declare_token(topics.alive_key(self.robot_id, "service")),
         ]
 

@@ -22,7 +22,7 @@ import pytest
 import zenoh
 
 from core import messages, topics
-from deploy import credentials
+from deploy import command_client, credentials
 from deploy.zenoh_session import free_loopback_port, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -127,7 +127,9 @@ def test_hostile_peers_change_nothing_the_robot_does(
         assert now is not None and now.state == "RUNNING", now
         assert now.decode_errors == 0  # nothing hostile reached the lowlevel, not even as a bad payload
 
-        # A rogue complete queryable with valid (monitor) credentials: the operator's E-STOP never reaches it.
+        # A rogue complete queryable with valid (monitor) credentials: the operator's E-STOP never reaches it,
+        # nor any other verb; set_params is answered by the service's complete queryable, a verb nobody
+        # authentic serves here (no hil, no replay) is an error, never the rogue's "ok".
         hits: list[str] = []
 
         def rogue(query: zenoh.Query) -> None:
@@ -137,6 +139,15 @@ def test_hostile_peers_change_nothing_the_robot_does(
         with open_session(creds.config("monitor")) as rogue_session:
             rogue_session.declare_queryable(topics.cmd_keyexpr(ROBOT), rogue, complete=True)
             time.sleep(1.0)
+            with open_session(creds.config("operator")) as operator:
+                assert command_client.wait_alive(operator, ROBOT, "service", timeout_s=20.0)
+                reply = command_client.call(
+                    operator, ROBOT, "set_params", messages.CommandRequest(operator="test"), timeout_s=5.0
+                )
+                assert reply.ok and reply.state != "ESTOP-SWALLOWED", reply
+                for verb in ("inject_fault", "replay"):
+                    with pytest.raises(command_client.CommandError, match="nobody answered"):
+                        command_client.call(operator, ROBOT, verb, messages.CommandRequest(), timeout_s=1.0)
             done = subprocess.run(
                 [sys.executable, "-m", "deploy.cli", "estop", "--robot", ROBOT], cwd=ROOT, env=env,
                 capture_output=True, text=True, timeout=60,
