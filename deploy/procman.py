@@ -20,8 +20,11 @@ line, extra environment, whether it is optional, an optional readiness probe):
 - the run ends on SIGINT / SIGTERM, after ``duration`` seconds, when a required
   child exits (any exit of a long-running process is a failure: the rest are
   stopped and the result is non-zero) or when every child has exited; an optional
-  child that exits only gives a warning. A child's exit is reported with its
-  name, exit code / signal, runtime and the last lines of its output;
+  child that exits only gives a warning, and is started again (the same command line)
+  when its spec allows ``restarts``: at most that many times per run, the k-th after
+  ``restart_backoff_s · 2^(k−1)`` s (its downtime is counted in the summary). A
+  child's exit is reported with its name, exit code / signal, runtime and the last
+  lines of its output;
 - stopping is an escalation, every step bounded: SIGINT to every child's process
   group, wait ``grace`` s; SIGTERM, wait ``term_timeout`` s; SIGKILL, wait
   ``kill_timeout`` s. Children marked ``stop_last`` (a simulated bus that the others
@@ -43,7 +46,6 @@ from __future__ import annotations
 import os
 import queue
 import re
-import shlex
 import signal
 import socket
 import subprocess
@@ -53,10 +55,10 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from types import FrameType
-from typing import IO, Literal, TextIO
+from typing import Literal, TextIO
 
+from deploy.child_process import describe_exit, isatty, read_lines, set_autogroup_nice, show_command
 from deploy.errors import DeployError
 
 #: How a child ended: it exited by itself, or after the supervisor's SIGINT / SIGTERM / SIGKILL;
@@ -71,6 +73,8 @@ POLL_S = 0.05
 TCP_PROBE_PERIOD_S = 0.25
 #: Seconds waited for the rest of an exited child's output before reporting it.
 TAIL_WAIT_S = 1.0
+#: Most restarts a :class:`ProcessSpec` may ask for.
+RESTARTS_MAX = 10
 #: Seconds waited for a reader thread after its child's pipe closed.
 READER_JOIN_S = 1.0
 
@@ -97,7 +101,8 @@ class ProcessSpec:
     ``optional`` (may exit with a warning), ``cwd``, ``ready`` probe, ``nice`` (−20–19) of its
     session's autogroup (see the module docstring; the process's own nice is the ``argv``'s
     business, e.g. ``nice -n``), ``stop_last``: stopped once the others have exited (see the
-    module docstring)."""
+    module docstring); ``restarts``: how many times an ``optional`` child that exits is started
+    again, the k-th after ``restart_backoff_s · 2^(k−1)`` s."""
 
     name: str
     argv: tuple[str, ...]
@@ -107,6 +112,8 @@ class ProcessSpec:
     ready: ReadyProbe | None = None
     nice: int = 0
     stop_last: bool = False
+    restarts: int = 0
+    restart_backoff_s: float = 1.0
 
     def __post_init__(self) -> None:
         if not _NAME.match(self.name):
@@ -115,6 +122,12 @@ class ProcessSpec:
             raise DeployError(f"process {self.name}: empty command line")
         if not -20 <= self.nice <= 19:
             raise DeployError(f"process {self.name}: nice {self.nice} outside -20..19")
+        if not 0 <= self.restarts <= RESTARTS_MAX or (self.restarts and not self.optional):
+            raise DeployError(
+                f"process {self.name}: restarts {self.restarts}: 0-{RESTARTS_MAX}, and only for an optional process"
+            )
+        if not 0.0 < self.restart_backoff_s <= 600.0:
+            raise DeployError(f"process {self.name}: restart_backoff_s {self.restart_backoff_s}: must be in (0, 600]")
 
 
 @dataclass(frozen=True, slots=True)
@@ -134,7 +147,8 @@ class StopPolicy:
 @dataclass(frozen=True, slots=True)
 class ChildResult:
     """How one child ended: ``returncode`` (negative: killed by that signal; None: not started / unreaped),
-    ``runtime`` s, ``ended`` (see :data:`Ending`), the ``last_lines`` of its output."""
+    ``runtime`` s, ``ended`` (see :data:`Ending`), the ``last_lines`` of its output; ``restarts`` how often
+    it was started again and ``downtime`` the seconds it was not running in between."""
 
     name: str
     argv: tuple[str, ...]
@@ -143,10 +157,12 @@ class ChildResult:
     runtime: float
     ended: Ending
     last_lines: tuple[str, ...]
+    restarts: int = 0
+    downtime: float = 0.0
 
     @property
     def exit_description(self) -> str:
-        return _describe_exit(self.returncode)
+        return describe_exit(self.returncode)
 
 
 @dataclass(frozen=True, slots=True)
@@ -169,24 +185,9 @@ class RunSummary:
         rows = [f"{'process':<{width}}  {'result':<22}  {'runtime':>9}  ended"]
         for c in self.children:
             kind = " (optional)" if c.optional else ""
-            rows.append(f"{c.name:<{width}}  {c.exit_description:<22}  {c.runtime:>8.1f}s  {c.ended}{kind}")
+            again = f", restarted {c.restarts}× ({c.downtime:.1f} s not running)" if c.restarts else ""
+            rows.append(f"{c.name:<{width}}  {c.exit_description:<22}  {c.runtime:>8.1f}s  {c.ended}{kind}{again}")
         return "\n".join(rows)
-
-
-def show_command(argv: Sequence[str]) -> str:
-    """``argv`` as one shell-quoted line; multi-line arguments (``-c`` scripts) are abbreviated."""
-    return shlex.join(a if "\n" not in a else f"<{len(a.splitlines())}-line script>" for a in argv)
-
-
-def _describe_exit(returncode: int | None) -> str:
-    if returncode is None:
-        return "no exit code"
-    if returncode < 0:
-        try:
-            return f"killed by {signal.Signals(-returncode).name}"
-        except ValueError:
-            return f"killed by signal {-returncode}"
-    return f"exit code {returncode}"
 
 
 class _Child:
@@ -205,6 +206,10 @@ class _Child:
         self.next_tcp_probe = 0.0
         self.tail: deque[str] = deque(maxlen=tail_lines)
         self.pattern = re.compile(spec.ready.pattern) if spec.ready and spec.ready.pattern else None
+        self.first_started_at: float | None = None
+        self.restarts = 0
+        self.downtime = 0.0
+        self.restart_at: float | None = None
 
     @property
     def running(self) -> bool:
@@ -240,7 +245,7 @@ class ProcessManager:
             raise DeployError(f"process name {LABEL!r} is reserved for the supervisor's own messages")
         self._out = out if out is not None else sys.stdout
         if color is None:
-            color = _isatty(self._out) and not os.environ.get("NO_COLOR")
+            color = isatty(self._out) and not os.environ.get("NO_COLOR")
         self._color = color
         self._stop = stop if stop is not None else StopPolicy()
         self._on_ready = on_ready
@@ -287,42 +292,62 @@ class ProcessManager:
     # ------------------------------------------------------------------ phases
 
     def _start_all(self) -> tuple[int, str]:
-        env_base = {**os.environ, "PYTHONUNBUFFERED": "1"}
         for index, child in enumerate(self._children):
             if self._signals:
                 return 0, f"{signal.Signals(self._signals[0]).name} received while starting"
-            spec = child.spec
-            try:
-                child.popen = subprocess.Popen(
-                    list(spec.argv),
-                    stdin=subprocess.DEVNULL,
-                    stdout=subprocess.PIPE,
-                    stderr=subprocess.STDOUT,
-                    env={**env_base, **spec.env},
-                    cwd=spec.cwd,
-                    start_new_session=True,
-                )
-            except OSError as exc:
-                self._say(f"could not start {spec.name} ({show_command(spec.argv)}): {exc}")
-                return 1, f"could not start {spec.name}: {exc}"
-            child.started_at = self._clock()
-            child.next_tcp_probe = child.started_at
-            if spec.nice:
-                problem = set_autogroup_nice(child.popen.pid, spec.nice)
-                if problem:
-                    hint = " (a negative nice needs CAP_SYS_NICE or `ulimit -e`)" if spec.nice < 0 else ""
-                    self._say(f"warning: {spec.name}: its session's nice stays 0, not {spec.nice}: {problem}{hint}")
-            assert child.popen.stdout is not None
-            child.reader = threading.Thread(
-                target=_read_lines,
-                args=(index, child.popen.stdout, self._lines),
-                name=f"procman-{spec.name}",
-                daemon=True,
-            )
-            child.reader.start()
-            kind = " (optional)" if spec.optional else ""
-            self._say(f"started {spec.name}{kind} pid {child.popen.pid}: {show_command(spec.argv)}")
+            problem = self._launch(index, child)
+            if problem:
+                return 1, problem
         return 0, ""
+
+    def _launch(self, index: int, child: _Child) -> str:
+        """Start ``child`` (again); "" when started, else what went wrong."""
+        spec = child.spec
+        try:
+            child.popen = subprocess.Popen(
+                list(spec.argv),
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                env={**os.environ, "PYTHONUNBUFFERED": "1", **spec.env},
+                cwd=spec.cwd,
+                start_new_session=True,
+            )
+        except OSError as exc:
+            self._say(f"could not start {spec.name} ({show_command(spec.argv)}): {exc}")
+            return f"could not start {spec.name}: {exc}"
+        child.started_at = self._clock()
+        if child.first_started_at is None:
+            child.first_started_at = child.started_at
+        child.returncode, child.ended_at, child.eof, child.ready = None, None, False, False
+        child.next_tcp_probe = child.started_at
+        if spec.nice:
+            problem = set_autogroup_nice(child.popen.pid, spec.nice)
+            if problem:
+                hint = " (a negative nice needs CAP_SYS_NICE or `ulimit -e`)" if spec.nice < 0 else ""
+                self._say(f"warning: {spec.name}: its session's nice stays 0, not {spec.nice}: {problem}{hint}")
+        assert child.popen.stdout is not None
+        child.reader = threading.Thread(
+            target=read_lines,
+            args=(index, child.popen.stdout, self._lines),
+            name=f"procman-{spec.name}",
+            daemon=True,
+        )
+        child.reader.start()
+        kind = " (optional)" if spec.optional else ""
+        again = f" again ({child.restarts} of {spec.restarts})" if child.restarts else ""
+        self._say(f"started {spec.name}{kind}{again} pid {child.popen.pid}: {show_command(spec.argv)}")
+        return ""
+
+    def _restart_due(self) -> None:
+        """Start again every child whose restart time has come (:meth:`_report_exit` schedules it)."""
+        now = self._clock()
+        for index, child in enumerate(self._children):
+            if child.restart_at is not None and now >= child.restart_at:
+                child.restart_at = None
+                child.restarts += 1
+                child.downtime += now - (child.ended_at if child.ended_at is not None else now)
+                self._launch(index, child)
 
     def _supervise(self, duration: float | None) -> tuple[int, str]:
         started = self._clock()
@@ -334,13 +359,14 @@ class ProcessManager:
                     failure = self._report_exit(child)
                     if failure:
                         return 1, failure
+            self._restart_due()
             if self._signals:
                 return 0, f"{signal.Signals(self._signals[0]).name} received"
             if self._stop_reason:
                 return 0, self._stop_reason
             if duration is not None and self._clock() - started >= duration:
                 return 0, f"duration {duration:g} s reached"
-            if not any(c.running for c in self._children):
+            if not any(c.running or c.restart_at is not None for c in self._children):
                 return 0, "every process exited"
 
     def _stop_all(self, baseline: int) -> None:
@@ -433,8 +459,15 @@ class ProcessManager:
             self._pump(POLL_S)
         spec = child.spec
         runtime = (child.ended_at or self._clock()) - child.started_at
-        what = _describe_exit(child.returncode)
-        if spec.optional:
+        what = describe_exit(child.returncode)
+        if spec.optional and child.restarts < spec.restarts:
+            delay = spec.restart_backoff_s * 2.0**child.restarts
+            child.restart_at = self._clock() + delay
+            self._say(
+                f"warning: optional process {spec.name} ended ({what}) after {runtime:.1f} s; "
+                f"starting it again in {delay:g} s ({child.restarts + 1} of {spec.restarts})"
+            )
+        elif spec.optional:
             self._say(f"warning: optional process {spec.name} ended ({what}) after {runtime:.1f} s; continuing")
         else:
             self._say(f"required process {spec.name} ended ({what}) after {runtime:.1f} s")
@@ -517,9 +550,11 @@ class ProcessManager:
                     argv=child.spec.argv,
                     optional=child.spec.optional,
                     returncode=child.returncode,
-                    runtime=end - child.started_at,
+                    runtime=end - (child.first_started_at or child.started_at),
                     ended=child.stop_signal,
                     last_lines=tuple(child.tail),
+                    restarts=child.restarts,
+                    downtime=child.downtime,
                 )
             )
         return RunSummary(exit_code=exit_code, reason=reason, children=tuple(results))
@@ -540,60 +575,3 @@ class ProcessManager:
 
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
         self._signals.append(signum)
-
-
-def autogroup_nice(pid: int) -> int | None:
-    """The nice value of ``pid``'s autogroup, or None without autogroup scheduling."""
-    try:
-        text = Path(f"/proc/{pid}/autogroup").read_text()
-    except OSError:
-        return None
-    match = re.search(r"nice\s+(-?\d+)", text)
-    return int(match.group(1)) if match else None
-
-
-def set_autogroup_nice(pid: int, nice: int, *, attempts: int = 6) -> str:
-    """Give ``pid``'s autogroup (its session's) the nice value ``nice``; "" when done or when there is
-    no autogroup to set (no ``/proc``, autogroup scheduling off), else what went wrong.
-
-    Without ``CAP_SYS_ADMIN`` the kernel takes one autogroup change per 100 ms (``EAGAIN``
-    otherwise): retried ``attempts`` times, 0.11 s apart."""
-    path = Path(f"/proc/{pid}/autogroup")
-    if not path.exists() or not _autogroup_enabled():
-        return ""
-    for attempt in range(attempts):
-        try:
-            path.write_text(f"{nice}\n")
-        except BlockingIOError as exc:  # EAGAIN: the rate limit
-            if attempt == attempts - 1:
-                return str(exc)
-            time.sleep(0.11)
-        except OSError as exc:
-            return str(exc)
-        else:
-            return ""
-    return ""
-
-
-def _autogroup_enabled() -> bool:
-    try:
-        return Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1"
-    except OSError:
-        return False
-
-
-def _read_lines(index: int, pipe: IO[bytes], lines: queue.Queue[tuple[int, str | None]]) -> None:
-    """Reader thread: queue each line of ``pipe`` (decoded, without its newline), then ``None`` at EOF."""
-    try:
-        for raw in iter(pipe.readline, b""):
-            lines.put((index, raw.decode("utf-8", errors="replace").rstrip("\r\n")))
-    finally:
-        pipe.close()
-        lines.put((index, None))
-
-
-def _isatty(stream: TextIO) -> bool:
-    try:
-        return stream.isatty()
-    except (AttributeError, ValueError):
-        return False

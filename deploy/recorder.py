@@ -141,6 +141,9 @@ class RecorderOptions:
     retry_period: float = DEFAULT_RETRY_PERIOD
     queue_size: int = DEFAULT_QUEUE_SIZE
     publish_status: bool = True
+    #: The session's stamp (``archer up`` passes its own: a restarted recorder writes the next part,
+    #: ``<robot>-<stamp>-1.mcap``); None: the time each file is opened.
+    session_stamp: str | None = None
 
 
 @dataclass
@@ -520,6 +523,7 @@ class Recorder:
                     overrides=self._opt.overrides,
                 ),
                 chunk_bytes=self._opt.chunk_bytes,
+                stamp=self._opt.session_stamp,
             )
         except SessionFileError as exc:
             self._report_failure(str(exc))

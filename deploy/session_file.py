@@ -35,9 +35,19 @@ class SessionFileError(RecorderError):
     """A session file could not be created (the message names the path and the OS error)."""
 
 
-def new_path(sessions_dir: Path, robot_id: str) -> Path:
-    """``<sessions_dir>/<robot_id>-<UTC now>.mcap``, with ``-1``, ``-2``... when that exists."""
-    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+#: A session stamp: the UTC time a session started, ``YYYYmmddTHHMMSSZ``.
+STAMP_FORMAT = "%Y%m%dT%H%M%SZ"
+
+
+def new_stamp() -> str:
+    """The session stamp of now (:data:`STAMP_FORMAT`)."""
+    return datetime.now(UTC).strftime(STAMP_FORMAT)
+
+
+def new_path(sessions_dir: Path, robot_id: str, stamp: str | None = None) -> Path:
+    """``<sessions_dir>/<robot_id>-<stamp>.mcap`` (``stamp`` default: :func:`new_stamp`), with ``-1``, ``-2``...
+    when that exists: the next part of the same session (a restarted recorder given the session's stamp)."""
+    stamp = new_stamp() if stamp is None else stamp
     base = sessions_dir / f"{robot_id}-{stamp}"
     path = base.with_suffix(".mcap")
     n = 1
@@ -73,13 +83,14 @@ class SessionFile:
         metadata: Callable[[], dict[str, str]],
         *,
         chunk_bytes: int,
+        stamp: str | None = None,
     ) -> SessionFile:
         """Create and start a new session file (see the module docstring); raises :class:`SessionFileError`."""
         stream: IO[bytes] | None = None
         path: Path | None = None
         try:
             make_private_dirs(sessions_dir)
-            path = new_path(sessions_dir, robot_id)
+            path = new_path(sessions_dir, robot_id, stamp)
             stream = create_private(path)
             writer = Writer(stream, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
             writer.start(profile="", library=f"archer-recorder {software_version()}")

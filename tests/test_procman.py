@@ -24,10 +24,11 @@ import pytest
 
 from core.errors import ConfigError
 from core.topics import DEFAULT_DASHBOARD_URL
+from deploy.child_process import autogroup_nice
 from deploy.cli import main
 from deploy.commands import up
 from deploy.errors import DeployError
-from deploy.procman import ProcessManager, ProcessSpec, ReadyProbe, RunSummary, StopPolicy, autogroup_nice
+from deploy.procman import ProcessManager, ProcessSpec, ReadyProbe, RunSummary, StopPolicy
 
 FAST_STOP = StopPolicy(grace=5.0, term_timeout=5.0, kill_timeout=5.0)
 

@@ -60,6 +60,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help=f"s between attempts to open a new file after a failure (default: {DEFAULT_RETRY_PERIOD:g})",
     )
     p.add_argument(
+        "--session-stamp",
+        default=None,
+        metavar="YYYYmmddTHHMMSSZ",
+        help="the session's UTC start stamp in file names (archer up passes its own: a restarted recorder "
+        "writes the session's next part, <robot>-<stamp>-1.mcap); default: when each file opens",
+    )
+    p.add_argument(
         "--set",
         dest="overrides",
         action="append",
@@ -87,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
         chunk_bytes=args.chunk_kib * 1024,
         flush_interval=args.flush_interval,
         retry_period=args.retry_period,
+        session_stamp=_stamp(args.session_stamp),
     )
     stop = threading.Event()
 
@@ -118,3 +126,18 @@ def run(args: argparse.Namespace) -> int:
     for error in summary.errors:
         print(f"  error: {error}", file=sys.stderr)
     return 0 if writer_alive else 1
+
+
+def _stamp(text: str | None) -> str | None:
+    """``--session-stamp`` checked against :data:`deploy.session_file.STAMP_FORMAT`."""
+    from datetime import datetime
+
+    from deploy.session_file import STAMP_FORMAT
+
+    if text is None:
+        return None
+    try:
+        datetime.strptime(text, STAMP_FORMAT)
+    except ValueError:
+        raise DeployError(f"--session-stamp {text!r}: expected UTC YYYYmmddTHHMMSSZ, e.g. 20261224T031727Z") from None
+    return text

@@ -80,7 +80,7 @@ from core.topics import DEFAULT_DASHBOARD_URL, DEFAULT_ROBOT_ID, ZENOH_CONFIG_EN
 from deploy.acl import COMMAND_ROLES
 from deploy.cli import cpus_argv
 from deploy.errors import DeployError
-from deploy.procman import ProcessManager, ProcessSpec, ReadyProbe, StopPolicy
+from deploy.procman import RESTARTS_MAX, ProcessManager, ProcessSpec, ReadyProbe, StopPolicy
 from deploy.stack_limits import LIMITS_COMMANDS, check_operator_credential, refuse_own_limits, stack_banner
 
 if TYPE_CHECKING:
@@ -121,7 +121,10 @@ class ProcessEntry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     ``ulimit -e``, else the process runs at 0 with a warning. ``stop_last``: stopped
     after the others have exited (the ``hil`` bus outlives the lowlevel, which
     disables the drives on it as it stops). ``cpus``: the CPUs it runs on (``cmd`` only,
-    passed as ``archer --cpus``; empty: wherever the scheduler puts it).
+    passed as ``archer --cpus``; empty: wherever the scheduler puts it). ``restarts``: how
+    often an ``optional`` process that dies is started again (the k-th after
+    ``restart_backoff_s · 2^(k−1)`` s, :mod:`deploy.procman`); ``${session_stamp}`` in its
+    command is the stack's session stamp, so a restarted recorder writes the session's next part.
     """
 
     cmd: tuple[str, ...] = ()
@@ -133,6 +136,8 @@ class ProcessEntry(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     env: dict[str, str] = {}
     nice: Annotated[int, msgspec.Meta(ge=-20, le=19)] = 0
     stop_last: bool = False
+    restarts: Annotated[int, msgspec.Meta(ge=0, le=RESTARTS_MAX)] = 0
+    restart_backoff_s: Annotated[float, msgspec.Meta(gt=0.0, le=600.0)] = 1.0
     cpus: tuple[Annotated[int, msgspec.Meta(ge=0, le=affinity.MAX_CPU)], ...] = ()
 
     def __post_init__(self) -> None:
@@ -351,6 +356,8 @@ def build_specs(
     (:func:`process_role`).
     ``available_cpus`` (default: the online CPUs) bounds each entry's ``cpus``
     (:func:`placement`)."""
+    from deploy.session_file import new_stamp  # imports mcap: only when a stack is built
+
     routed = _route_overrides(profile, overrides)
     have = affinity.available_cpus() if available_cpus is None else available_cpus
     values = {
@@ -358,6 +365,7 @@ def build_specs(
         "robot": robot,
         "sessions_dir": str(sessions_dir),
         "profile": profile_name,
+        "session_stamp": new_stamp(),
     }
     out: list[tuple[ProcessSpec, tuple[str, ...]]] = []
     for name, entry in profile.processes.items():
@@ -373,7 +381,7 @@ def build_specs(
         niced = ("nice", "-n", str(entry.nice)) if entry.nice else ()
         if entry.argv:
             argv = (*niced, *_substitute(name, entry.argv, values))
-            spec = ProcessSpec(name, argv, env=env, optional=entry.optional, nice=entry.nice, stop_last=entry.stop_last)
+            spec = _spec(name, argv, env, entry)
             out.append((spec, ()))
             continue
         sets = [*entry.set, *routed.get(name, ())]
@@ -395,7 +403,7 @@ def build_specs(
             *(_substitute(name, entry.autostart_args, values) if autostart else ()),
         )
         argv = (*niced, sys.executable, "-m", "deploy.cli", *cpus_argv(placement(entry, have)), *command)
-        spec = ProcessSpec(name, argv, env=env, optional=entry.optional, nice=entry.nice, stop_last=entry.stop_last)
+        spec = _spec(name, argv, env, entry)
         out.append((spec, command))
     if not out:
         raise DeployError(f"profile {profile_name!r}: every process is disabled or left out")
@@ -450,6 +458,13 @@ def _route_overrides(profile: Profile, overrides: Sequence[str]) -> dict[str, li
             raise DeployError(f"--set {text!r}: process {name} is not an archer command (it takes no --set)")
         routed.setdefault(name, []).append(text.split(".", 1)[1])
     return routed
+
+
+def _spec(name: str, argv: tuple[str, ...], env: Mapping[str, str], entry: ProcessEntry) -> ProcessSpec:
+    return ProcessSpec(
+        name, argv, env=env, optional=entry.optional, nice=entry.nice, stop_last=entry.stop_last,
+        restarts=entry.restarts, restart_backoff_s=entry.restart_backoff_s,
+    )  # fmt: skip
 
 
 def _substitute(name: str, args: Sequence[str], values: Mapping[str, str]) -> tuple[str, ...]:
