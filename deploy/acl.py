@@ -54,6 +54,8 @@ class Role:
     alive: tuple[str, ...] = ()
 
 
+#: The lowlevel's role.
+ROBOT_ROLE = "robot"
 #: The verbs the lowlevel answers (the robot role only).
 LOOP_VERBS = ("arm", "disarm", "estop", "reset")
 #: Key of the E-STOP put (a path no queryable can intercept), and the verb every role may call.

@@ -7,11 +7,15 @@
 - ``OUT/robot/``: what the robot computer needs: ``ca.pem``, ``robot.pem`` /
   ``robot.key`` (its TLS server certificate, naming ``ADDR``), ``users.txt`` (the
   user/password dictionary) and ``zenoh.json5`` (``configs/zenoh/robot.json5`` with
-  the address, paths and ``configs/zenoh/acl/policy.json5`` filled in);
-- ``OUT/desktop/``: per role (service, operator, monitor, mocap) a client
-  certificate whose common name is ``archer-<role>``, and ``<role>.json5``
-  (``configs/zenoh/desktop.json5`` with the robot's endpoint, the role's
-  certificate, user name and password).
+  the address, paths and the access-control table of :func:`deploy.acl.access_control`
+  filled in, subjects by certificate *and* user name: the robot only listens);
+- ``OUT/desktop/``: per role (service, operator, monitor, mocap) a certificate whose
+  common name is ``archer-<role>`` (also naming 127.0.0.1: the desktop's loopback mesh
+  is mutual TLS too, as on one host), and ``<role>.json5`` (``configs/zenoh/desktop.json5``
+  with the robot's endpoint, the role's certificate, user name and password, and the same
+  role table's access control, so every desktop peer enforces it on every other one).
+
+One source for the policy on one host and on two: :mod:`deploy.acl`.
 
 Certificates are made with the ``openssl`` command (ECDSA P-256 keys in PKCS#8,
 X.509 v3 with subject alternative names; the ``cryptography`` package is not a
@@ -33,7 +37,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,9 +45,10 @@ from typing import Any
 import zenoh
 
 from core import config as core_config
+from deploy import acl
 from deploy.errors import DeployError
 
-#: Roles that connect to the robot (ACL subjects of ``configs/zenoh/acl/policy.json5``).
+#: Roles that connect to the robot (desktop processes; :data:`deploy.acl.ROLES` says what each may do).
 ROLES = ("service", "operator", "monitor", "mocap")
 #: The robot's own user name (it authenticates to the desktop peers that dial it).
 ROBOT_USER = "robot"
@@ -55,10 +60,11 @@ DEFAULT_DAYS = 825
 CN_PREFIX = "archer-"
 #: Timeout of one openssl invocation, s.
 OPENSSL_TIMEOUT_S = 30.0
+#: The desktop's loopback host (its processes' mesh).
+LOOPBACK = "127.0.0.1"
 
 ROBOT_TEMPLATE = "zenoh/robot.json5"
 DESKTOP_TEMPLATE = "zenoh/desktop.json5"
-POLICY_FILE = "zenoh/acl/policy.json5"
 
 
 @dataclass(frozen=True)
@@ -93,15 +99,19 @@ class Bundle:
             raise DeployError(f"role {role!r}: not in this bundle (have {sorted(r for r in self.passwords)})")
         desktop = self.root / "desktop"
         where = self.install_dir if self.install_dir is not None else desktop
+        loopback = tls_endpoint(LOOPBACK, self.local_port)
         values = {
-            "connect/endpoints": [f"tcp/127.0.0.1:{self.local_port}", self.robot_endpoint],
-            "listen/endpoints": [f"tcp/127.0.0.1:{self.local_port}"],
+            "connect/endpoints": [loopback, self.robot_endpoint],
+            "listen/endpoints": [loopback],
             "transport/auth/usrpwd/user": role,
             "transport/auth/usrpwd/password": self.passwords[role] if password is None else password,
             "transport/auth/usrpwd/dictionary_file": str(where / "users.txt"),
             "transport/link/tls/root_ca_certificate": str(where / "ca.pem"),
             "transport/link/tls/connect_certificate": str(where / f"{role}.pem"),
             "transport/link/tls/connect_private_key": str(where / f"{role}.key"),
+            "transport/link/tls/listen_certificate": str(where / f"{role}.pem"),
+            "transport/link/tls/listen_private_key": str(where / f"{role}.key"),
+            "access_control": mesh_access_control(r for r in self.passwords if r != ROBOT_USER),
         }
         return filled(core_config.config_path(DESKTOP_TEMPLATE), values)
 
@@ -109,6 +119,12 @@ class Bundle:
         """Write :meth:`role_config` to ``path`` (mode 0600) and return it."""
         write_secret(path, json.dumps(self.role_config(role, password=password), indent=2) + "\n")
         return path
+
+
+def mesh_access_control(desktop_roles: Iterable[str], *, usernames: bool = False) -> dict[str, Any]:
+    """The access control of a two-machine mesh: :func:`deploy.acl.access_control` for the robot (the
+    lowlevel, role ``robot``) and ``desktop_roles``; ``usernames`` for the robot, which only listens."""
+    return acl.access_control((acl.ROBOT_ROLE, *desktop_roles), usernames=usernames)
 
 
 def tls_endpoint(address: str, port: int) -> str:
@@ -217,7 +233,8 @@ def make_bundle(
         ip_addresses, dns_names = [], [robot_address]
     issue(ca, robot_dir, "robot", f"{CN_PREFIX}robot", ip_addresses=ip_addresses, dns_names=dns_names, days=days)
     for role in roles:
-        issue(ca, desktop_dir, role, f"{CN_PREFIX}{role}", dns_names=[f"{CN_PREFIX}{role}"], days=days)
+        issue(ca, desktop_dir, role, f"{CN_PREFIX}{role}", ip_addresses=[LOOPBACK], dns_names=[f"{CN_PREFIX}{role}"],
+              days=days)  # fmt: skip
     for directory in (robot_dir, desktop_dir):
         shutil.copyfile(ca.cert, directory / "ca.pem")
     passwords = {role: secrets.token_urlsafe(18) for role in (*roles, ROBOT_USER)}
@@ -235,7 +252,7 @@ def make_bundle(
         "transport/link/tls/root_ca_certificate": str(where / "ca.pem"),
         "transport/link/tls/listen_certificate": str(where / "robot.pem"),
         "transport/link/tls/listen_private_key": str(where / "robot.key"),
-        "access_control": json.loads(_load(core_config.config_path(POLICY_FILE)).get_json("access_control")),
+        "access_control": mesh_access_control(roles, usernames=True),
     }
     robot_config = robot_dir / "zenoh.json5"
     robot_table = filled(core_config.config_path(ROBOT_TEMPLATE), robot_values)

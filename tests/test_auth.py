@@ -156,3 +156,31 @@ def test_hostile_peers_change_nothing_the_robot_does(
         assert "estop: ok (state FAULT)" in done.stdout
         assert hits == []
         wait(lambda: (s := latest()) is not None and s.state == "FAULT", "the robot stopped", 10.0)
+
+
+def test_the_two_machine_bundle_gets_its_policy_from_the_one_role_table(tmp_path: Path) -> None:
+    from deploy import acl, certs
+
+    bundle = certs.make_bundle(tmp_path / "bundle", "192.0.2.7", local_port=free_loopback_port(), days=2)
+    robot = json.loads(bundle.robot_config.read_text())
+    robot["access_control"] = _without_nulls(robot["access_control"])  # Zenoh fills in every subject field
+    assert robot["access_control"] == acl.access_control(("robot", *certs.ROLES), usernames=True)
+    assert {s["id"]: s["usernames"] for s in robot["access_control"]["subjects"]}["operator"] == ["operator"]
+    for role, path in bundle.role_configs.items():
+        table = json.loads(path.read_text())
+        assert _without_nulls(table["access_control"]) == acl.access_control(("robot", *certs.ROLES)), role
+        # the desktop's loopback mesh is mutual TLS with the role's certificate, like one host's
+        assert all(e.startswith("tls/") for e in table["listen"]["endpoints"] + table["connect"]["endpoints"])
+        assert table["transport"]["link"]["tls"]["listen_certificate"].endswith(f"{role}.pem")
+    assert not (ROOT / "configs" / "zenoh" / "acl" / "policy.json5").exists()  # no second copy of the policy
+
+
+def _without_nulls(value: object) -> object:
+    """A generated config's table as the builder made it: Zenoh's defaults (null fields, a deny default) put back."""
+    if isinstance(value, dict) and "policies" in value:
+        value = {"default_permission": "deny", **value}
+    if isinstance(value, dict):
+        return {k: _without_nulls(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list):
+        return [_without_nulls(v) for v in value]
+    return value

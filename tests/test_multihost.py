@@ -3,7 +3,7 @@
 The namespaces are joined by a veth pair with addresses in a private /30
 (:data:`ROBOT_ADDRESS` / :data:`DESKTOP_ADDRESS`); nothing else is reachable from
 either. A deployment bundle (:mod:`deploy.certs`: CA, certificates, passwords, the
-ACL of ``configs/zenoh/acl/policy.json5``) configures Zenoh: the robot listens on
+ACL of :mod:`deploy.acl`) configures Zenoh: the robot listens on
 ``tls/ROBOT_ADDRESS:7447`` with mutual TLS, user/password and access control; the
 desktop processes connect with their role's certificate and password.
 
