@@ -17,7 +17,8 @@ from types import FrameType
 from core.params import LIMITS_PROFILES, load_robot
 from dashboard.app import DashboardApp
 from dashboard.config import OPERATOR_TOKEN_ENV, load_dashboard_config, resolve_operator_token, tuning_defaults
-from dashboard.server import check_port_free
+from dashboard.server import LOOPBACK_HOSTS, check_port_free
+from deploy.errors import DeployError
 from deploy.zenoh_session import add_arguments, open_session
 
 log = logging.getLogger(__name__)
@@ -55,8 +56,12 @@ def run(args: argparse.Namespace) -> int:
     robot = load_robot(args.limits or cfg.limits, args.robot_config)
     if token is None:
         log.warning("no operator token (set $%s): every browser is a read-only viewer", OPERATOR_TOKEN_ENV)
-    if cfg.host not in ("127.0.0.1", "localhost", "::1"):
-        log.warning("dashboard bound to %s: reachable from other machines; there is no TLS", cfg.host)
+    if cfg.host not in LOOPBACK_HOSTS:
+        raise DeployError(
+            f"dashboard: host {cfg.host}: refusing to serve beyond loopback without TLS (the operator's gate "
+            "and setpoints would cross the network in clear); bind 127.0.0.1 and put a TLS reverse proxy or "
+            "an SSH tunnel in front of it (docs/deployment.md, 'The dashboard from another machine')"
+        )
     check_port_free(cfg.host, cfg.port)  # fail before touching Zenoh; start() checks again
     stop = threading.Event()
 
