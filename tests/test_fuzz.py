@@ -11,7 +11,8 @@ of the key's type. Every payload is checked to be rejected by :func:`core.messag
 before it is sent (nothing valid is sent: a valid ``disarm`` would stop the hopping by
 design). The E-STOP put and ``cmd/estop`` are left out: any message there stops the robot,
 by design (tests/test_auth.py). Afterwards every process of the stack is alive
-(``alive/*`` tokens, ``archer status``), the supervisor is RUNNING, the twin's ``truth``
+(``alive/*`` tokens; the recorder, which has none, by a fresh ``recorder/status``; ``archer status``),
+the supervisor is RUNNING, the twin's ``truth``
 shows new touchdowns, and the lowlevel and the recorder counted the rejections.
 """
 
@@ -41,8 +42,10 @@ from deploy.zenoh_session import free_loopback_port, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 ROBOT = "archer"
-#: Processes of ``archer up --profile sim --no-dashboard`` and their liveliness names.
-STACK_PROCESSES = ("lowlevel", "service", "recorder")
+#: Processes of ``archer up --profile sim --no-dashboard``: those with a liveliness token, and the recorder
+#: (no token: its ``recorder/status`` is its sign of life).
+TOKENS = ("lowlevel", "service")
+STACK_PROCESSES = (*TOKENS, "recorder")
 #: Upper bounds of the fuzzing: payloads per (role, key) and seconds for all roles together.
 PAYLOADS_PER_KEY = 260
 FUZZ_SECONDS = 10.0
@@ -243,20 +246,19 @@ def test_hostile_authenticated_clients_of_every_role_leave_the_robot_hopping(
             and r.decode_errors > recorder_before,
             "the recorder counting the rejected payloads", 15.0,
         )  # fmt: skip
-    # A new client sees every process: its liveliness token, and ``archer status``.
+    # A new client sees every process: the liveliness tokens, and in ``archer status`` the recorder writing.
     with open_session(creds.config("monitor")) as fresh:
-        gone = [p for p in STACK_PROCESSES if not wait_alive(fresh, ROBOT, p, timeout_s=20.0)]
-    assert set(gone) <= {"recorder"}, f"alive/{gone} gone after the fuzzing"
+        for process in TOKENS:
+            assert wait_alive(fresh, ROBOT, process, timeout_s=20.0), f"alive/{process} gone after the fuzzing"
     done = subprocess.run(
         [sys.executable, "-m", "deploy.cli", "status", "--robot", ROBOT, "--json", "--window", "1", "--discover", "15"],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
-    report = json.dumps(json.loads(done.stdout.splitlines()[-1]))
-    for process in STACK_PROCESSES:
-        assert process in gone or f'"{process}"' in report, report
-    if gone:  # known (docs/decisions.md): the recorder's liveliness is lost under the flood, its process runs on
-        pytest.xfail("alive/recorder lost after the flood (the recorder process runs; its token is not seen again)")
+    report = json.loads(done.stdout.splitlines()[-1])
+    assert set(report["alive"]) >= set(TOKENS), report["alive"]
+    assert report["supervisor"]["state"] in {"RUNNING", "SAFE"}, report["supervisor"]  # SAFE: a stale plan, resumed
+    assert report["supervisor"]["recording"], "the lowlevel sees no recorder writing after the fuzzing"
 
 
 def main(credentials_directory: str, samples_file: str) -> None:
@@ -267,7 +269,7 @@ def main(credentials_directory: str, samples_file: str) -> None:
         sessions = {role: stack.enter_context(open_session(creds.config(role))) for role in acl.ROLES}
         # A peer reaches only the peers it has a link to (gossip dials them): wait for every link, the
         # archer up process, the stack's processes and the other fuzzers, or the payloads miss some.
-        links = 1 + len(STACK_PROCESSES) + len(sessions) - 1
+        links = 1 + len(STACK_PROCESSES) + len(sessions) - 1  # archer up's own session too
         wait_until = time.monotonic() + LINK_WAIT_S
         while min(len(list(s.info.peers_zid())) for s in sessions.values()) < links:
             if time.monotonic() > wait_until:
