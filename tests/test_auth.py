@@ -22,7 +22,7 @@ import pytest
 import zenoh
 
 from core import messages, topics
-from deploy import credentials
+from deploy import command_client, credentials
 from deploy.zenoh_session import free_loopback_port, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -127,7 +127,9 @@ def test_hostile_peers_change_nothing_the_robot_does(
         assert now is not None and now.state == "RUNNING", now
         assert now.decode_errors == 0  # nothing hostile reached the lowlevel, not even as a bad payload
 
-        # A rogue complete queryable with valid (monitor) credentials: the operator's E-STOP never reaches it.
+        # A rogue complete queryable with valid (monitor) credentials: the operator's E-STOP never reaches it,
+        # nor any other verb; set_params is answered by the service's complete queryable, a verb nobody
+        # authentic serves here (no hil, no replay) is an error, never the rogue's "ok".
         hits: list[str] = []
 
         def rogue(query: zenoh.Query) -> None:
@@ -137,6 +139,15 @@ def test_hostile_peers_change_nothing_the_robot_does(
         with open_session(creds.config("monitor")) as rogue_session:
             rogue_session.declare_queryable(topics.cmd_keyexpr(ROBOT), rogue, complete=True)
             time.sleep(1.0)
+            with open_session(creds.config("operator")) as operator:
+                assert command_client.wait_alive(operator, ROBOT, "service", timeout_s=20.0)
+                reply = command_client.call(
+                    operator, ROBOT, "set_params", messages.CommandRequest(operator="test"), timeout_s=5.0
+                )
+                assert reply.ok and reply.state != "ESTOP-SWALLOWED", reply
+                for verb in ("inject_fault", "replay"):
+                    with pytest.raises(command_client.CommandError, match="nobody answered"):
+                        command_client.call(operator, ROBOT, verb, messages.CommandRequest(), timeout_s=1.0)
             done = subprocess.run(
                 [sys.executable, "-m", "deploy.cli", "estop", "--robot", ROBOT], cwd=ROOT, env=env,
                 capture_output=True, text=True, timeout=60,
@@ -145,3 +156,31 @@ def test_hostile_peers_change_nothing_the_robot_does(
         assert "estop: ok (state FAULT)" in done.stdout
         assert hits == []
         wait(lambda: (s := latest()) is not None and s.state == "FAULT", "the robot stopped", 10.0)
+
+
+def test_the_two_machine_bundle_gets_its_policy_from_the_one_role_table(tmp_path: Path) -> None:
+    from deploy import acl, certs
+
+    bundle = certs.make_bundle(tmp_path / "bundle", "192.0.2.7", local_port=free_loopback_port(), days=2)
+    robot = json.loads(bundle.robot_config.read_text())
+    robot["access_control"] = _without_nulls(robot["access_control"])  # Zenoh fills in every subject field
+    assert robot["access_control"] == acl.access_control(("robot", *certs.ROLES), usernames=True)
+    assert {s["id"]: s["usernames"] for s in robot["access_control"]["subjects"]}["operator"] == ["operator"]
+    for role, path in bundle.role_configs.items():
+        table = json.loads(path.read_text())
+        assert _without_nulls(table["access_control"]) == acl.access_control(("robot", *certs.ROLES)), role
+        # the desktop's loopback mesh is mutual TLS with the role's certificate, like one host's
+        assert all(e.startswith("tls/") for e in table["listen"]["endpoints"] + table["connect"]["endpoints"])
+        assert table["transport"]["link"]["tls"]["listen_certificate"].endswith(f"{role}.pem")
+    assert not (ROOT / "configs" / "zenoh" / "acl" / "policy.json5").exists()  # no second copy of the policy
+
+
+def _without_nulls(value: object) -> object:
+    """A generated config's table as the builder made it: Zenoh's defaults (null fields, a deny default) put back."""
+    if isinstance(value, dict) and "policies" in value:
+        value = {"default_permission": "deny", **value}
+    if isinstance(value, dict):
+        return {k: _without_nulls(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list):
+        return [_without_nulls(v) for v in value]
+    return value
