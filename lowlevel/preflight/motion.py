@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import msgspec
 import numpy as np
 import numpy.typing as npt
 
@@ -81,7 +82,9 @@ def run_motion_checks(
     backend_factory: Callable[[], CanopenBackend] | None = None,
 ) -> list[PreflightCheck]:
     """The module docstring's checks; never raises for what it finds (a refused commissioning is a result)."""
-    backend = (backend_factory or (lambda: CanopenBackend(robot, config=cfg, mocap=None)))()
+    # The mocap check reads the topic on its own (lowlevel.preflight.checks): the motion checks' master needs none.
+    no_mocap = msgspec.structs.replace(cfg, mocap=msgspec.structs.replace(cfg.mocap, source="none"))
+    backend = (backend_factory or (lambda: CanopenBackend(robot, config=no_mocap, mocap=None)))()
     try:
         backend.start()
     except LowlevelError as exc:
