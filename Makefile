@@ -17,11 +17,11 @@ $(STAMP): requirements.lock pyproject.toml
 # The MPC's compiled kernels (service/native.py): C++ against the venv's Pinocchio (headers,
 # libraries and Eigen from its cmeel wheels). Each object is rebuilt when its source or the venv
 # changes. The Pinocchio part is compiled for the wheels' baseline ISA (its Eigen types are
-# shared with libpinocchio); the discretization, which includes neither, for this machine's
-# vector units.
+# shared with libpinocchio); the discretization and the QP condensing, which include neither,
+# for this machine's vector units.
 NATIVE_DIR := build/native
 NATIVE := $(NATIVE_DIR)/libarcher_native.so
-NATIVE_OBJECTS := $(NATIVE_DIR)/native_rollout.o $(NATIVE_DIR)/native_expm.o
+NATIVE_OBJECTS := $(NATIVE_DIR)/native_rollout.o $(NATIVE_DIR)/native_expm.o $(NATIVE_DIR)/native_condense.o
 CXX ?= g++
 CXXFLAGS_NATIVE := -std=c++17 -fPIC -Wall -Wextra
 NATIVE_DEFINES := -DNDEBUG -DPINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION -DBOOST_MPL_LIMIT_LIST_SIZE=30 \

@@ -182,7 +182,8 @@ class Mpc:
         self._config = config
         self.n = config.horizon
         layout = (config.horizon, config.formulation, config.wheel_speed_constraints)
-        if old is None or layout != (old.horizon, old.formulation, old.wheel_speed_constraints):
+        new_layout = old is None or layout != (old.horizon, old.formulation, old.wheel_speed_constraints)
+        if new_layout or old is None or old.rollout != config.rollout:
             self.builder = QpBuilder(
                 config.formulation,
                 self.n,
@@ -191,6 +192,7 @@ class Mpc:
                 wheel_speed_constraints=config.wheel_speed_constraints,
                 q_mask=Q_MASK,
                 wheel_rates=QP_WHEEL_RATES,
+                native_condensing=config.rollout == "native",
             )
             if old is not None and old.horizon != config.horizon:
                 self.previous = None

@@ -19,6 +19,10 @@ alternating on one core in the same minutes): update p50 2.18 ms native vs 2.98 
 "rollout" 0.22 vs 0.42 ms. Alone, hot: a 20-node rollout with derivatives 0.10 vs 0.22 ms,
 without 0.04 vs 0.12 ms; the discretization 0.10 vs 0.20 ms.
 
+The same library holds the condensed QP's products (service/native_condense.cpp, plain loops:
+the prediction, the Hessian and the gradient of :class:`service.qp.QpBuilder`'s ``"condensed"``
+formulation; :mod:`service.native_qp`), used by the builder with ``rollout = "native"``.
+
 The library is built by ``make native`` (``make up``, ``make test`` and ``make bench``
 depend on it) into ``build/native/libarcher_native.so``; ``ARCHER_NATIVE_LIB`` names
 another file.
@@ -40,7 +44,7 @@ from service.linearize import ChartModel, ImpactRows, NodeDerivatives
 from service.model import FLIGHT, GROUND, LIFTOFF, TOUCHDOWN, RobotModel
 
 #: The C interface version this module speaks (``archer_native_abi`` in native_rollout.cpp).
-ABI: Final = 5
+ABI: Final = 6
 #: Where ``make native`` puts the library (repository root / build / native).
 DEFAULT_LIBRARY: Final = Path(__file__).resolve().parents[1] / "build" / "native" / "libarcher_native.so"
 #: Environment variable naming another library file.
@@ -94,6 +98,8 @@ def load_library(path: Path | None = None) -> ctypes.CDLL:
     ]
     lib.archer_discretize.restype = ctypes.c_int
     lib.archer_discretize.argtypes = [ctypes.c_int] * 3 + [ctypes.c_void_p] * 10
+    lib.archer_condense.restype = ctypes.c_int
+    lib.archer_condense.argtypes = [ctypes.c_int] * 4 + [ctypes.c_void_p] + [ctypes.c_int] * 2 + [ctypes.c_void_p] * 11
     lib.archer_rollout_free.restype = None
     lib.archer_rollout_free.argtypes = [ctypes.c_void_p]
     lib.archer_rollout_run.restype = ctypes.c_int

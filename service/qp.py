@@ -37,10 +37,15 @@ OSQP 1.1.3, matrix values changing every solve as in the SQP):
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from service import layout
 from service.qp_problem import CscArrays, Formulation, QpError, QpProblem
+
+if TYPE_CHECKING:
+    from service.native_qp import NativeCondenser
 
 #: Index of the wheel rates θ̇ in the model's chart state z (docs/mpc-interface.md); the
 #: default of :class:`QpBuilder`'s ``wheel_rates``.
@@ -84,10 +89,13 @@ class QpBuilder:
         wheel_speed_constraints: bool = True,
         q_mask: np.ndarray | None = None,
         wheel_rates: slice = WHEEL_RATE_SLICE,
+        native_condensing: bool = False,
     ):
         """``q_mask`` (nz, nz) bool: where Q may be nonzero (default everywhere); entries of Q
         outside it are ignored. Rows/columns of z without any weight are left out of the
-        condensed Hessian products. ``wheel_rates``: where θ̇ sits in z (the bounded rows)."""
+        condensed Hessian products. ``wheel_rates``: where θ̇ sits in z (the bounded rows).
+        ``native_condensing``: the condensed products (prediction, Hessian, gradient, wheel rows)
+        by the C++ kernel (:mod:`service.native_qp`) instead of NumPy, the same formulas."""
         if formulation not in ("condensed", "sparse"):
             raise QpError(f"QpBuilder: unknown formulation {formulation!r} (expected 'condensed' or 'sparse')")
         self.formulation: Formulation = formulation
@@ -126,6 +134,13 @@ class QpBuilder:
             self._layout_condensed()
         else:
             self._layout_sparse()
+        self.condenser: NativeCondenser | None = None
+        if native_condensing and formulation == "condensed":
+            from service.native_qp import NativeCondenser  # the kernel library; NumPy-only users never load it
+
+            self.condenser = NativeCondenser(
+                horizon, nz, nu, self.cost_rows, wheel_rates if wheel_speed_constraints else None
+            )
 
     # ------------------------------------------------------------------ layouts
 
@@ -252,6 +267,32 @@ class QpBuilder:
             np.matmul(abc[k], Y[k], out=Y[k + 1, :nz])
         return Y[1:, :nz, :-1], Y[1:, :nz, -1]
 
+    def _condense(
+        self,
+        z0: np.ndarray,
+        Ad: np.ndarray,
+        Bd: np.ndarray,
+        cd: np.ndarray,
+        Q: np.ndarray,
+        r: np.ndarray,
+        rdiag: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The condensed products (the reference of :class:`service.native_qp.NativeCondenser`):
+        ``H = 2 (Σ G_kᵀ Q_k G_k + R̄)`` (nv, nv), ``q = 2 Σ G_kᵀ Q_k (g_k − r_k)``, and the wheel-rate
+        rows of G (N, nw, nv) and g (N, nw) (views into the builder's buffer)."""
+        n, nu = self.n, self.nu
+        nv = nu * n
+        G, g = self._predict_stacked(z0, Ad, Bd, cd)
+        rows = self.cost_rows
+        nc = len(rows)
+        Gc = G[:, rows, :]  # (N, nc, nv): the weighted rows only
+        QG = np.matmul(Q[:, rows[:, None], rows], Gc)
+        H = Gc.reshape(n * nc, nv).T @ QG.reshape(n * nc, nv)
+        H.reshape(-1)[:: nv + 1] += rdiag[self._input_index]  # the diagonal (a view)
+        H *= 2.0
+        qvec = 2.0 * (QG.reshape(n * nc, nv).T @ (g - r)[:, rows].ravel())
+        return H, qvec, G[:, self.wheel_rates, :], g[:, self.wheel_rates]
+
     def _build_condensed(
         self,
         z0: np.ndarray,
@@ -266,23 +307,16 @@ class QpBuilder:
         wheel_lo: np.ndarray | None,
         wheel_hi: np.ndarray | None,
     ) -> QpProblem:
-        n, nu = self.n, self.nu
-        nv = nu * n
-        G, g = self._predict_stacked(z0, Ad, Bd, cd)
-        rows = self.cost_rows
-        nc = len(rows)
-        Gc = G[:, rows, :]  # (N, nc, nv): the weighted rows only
-        QG = np.matmul(Q[:, rows[:, None], rows], Gc)
-        H = Gc.reshape(n * nc, nv).T @ QG.reshape(n * nc, nv)
-        H.reshape(-1)[:: nv + 1] += rdiag[self._input_index]  # the diagonal (a view)
-        H *= 2.0
-        qvec = 2.0 * (QG.reshape(n * nc, nv).T @ (g - r)[:, rows].ravel())
+        if self.condenser is not None:
+            H, qvec, wheel_G, wheel_g = self.condenser.condense(z0, Ad, Bd, cd, Q, r, rdiag)
+        else:
+            H, qvec, wheel_G, wheel_g = self._condense(z0, Ad, Bd, cd, Q, r, rdiag)
         P = self.P_pattern.matrix(H.ravel())  # OSQP reads the upper triangle only
         if self.nw:
             assert wheel_lo is not None and wheel_hi is not None
             src = self._a_source
-            src[1:] = G[:, self.wheel_rates, :].ravel()
-            off = g[:, self.wheel_rates].ravel()
+            src[1:] = wheel_G.ravel()
+            off = wheel_g.ravel()
             lo = np.concatenate([u_lo, np.asarray(wheel_lo, dtype=float).ravel() - off])
             hi = np.concatenate([u_hi, np.asarray(wheel_hi, dtype=float).ravel() - off])
         else:
