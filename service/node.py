@@ -4,7 +4,9 @@
   checks, then a rate limit, the trajectory's parameters and whether this robot's limits
   can fly a flip (:mod:`core.feasibility`), and the workspace box of ``configs/service.toml``;
   refusals are counted, logged and reported in ``MpcStats.setpoint_status``);
-- replans at ``mpc.toml``'s ``rate_hz`` from the newest state, publishing
+- replans at ``mpc.toml``'s ``rate_hz`` from the newest state — at a tick it waits for the
+  state about to arrive rather than plan from one that waited in the slot (``_next_state``), and
+  the ticks lock to the stream's phase — publishing
   ``plan`` (BLOCK) and ``mpc/stats`` (DROP) every update; with no state, or a
   state older than ``state.timeout_s`` on the state's own clock, it publishes no
   plan (the lowlevel falls back to SAFE) and says so once per episode;
@@ -24,6 +26,7 @@ large numpy temporaries back in (240 faults, ≈ 1.2 ms of an update).
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from typing import Any
@@ -42,6 +45,12 @@ from service.settings import ServiceSettings, starting_at
 from service.status import QpStatus, update_error
 
 _LOG = logging.getLogger("archer.service")
+#: The loop wakes this long (s) before the state it expects one period after the last planned one,
+#: then waits for it (shorter than the lowlevel's state interval, 5 ms at 200 Hz).
+WAKE_LEAD_S = 0.0005
+#: The service's own entries of ``MpcStats.stages_ms`` beside the MPC's (ms): the state's decode in
+#: the subscriber, its wait from arrival to the update's start, the plan's fields and encoding, its ``put``.
+SERVICE_STAGES = ("state_decode", "state_wait", "plan_encode", "plan_put")
 
 
 def apply_params(
@@ -85,10 +94,13 @@ class ServiceNode:
         self.robot_id = topics.validate_robot_id(robot_id)
         self.mpc = Mpc(robot, config, qp_archive=qp_archive)
         self._lock = threading.Lock()  # state, setpoint, staged config; never held during a solve
+        self._state_arrived = threading.Condition(self._lock)  # notified by every new state
         self._pending_config: MpcConfig | None = None
         self._stop = threading.Event()
         self._state: messages.State | None = None
         self._state_wall = 0.0
+        self._state_decode_ms = 0.0  # the decode time of the stored state
+        self._state_interval: float | None = None  # running mean of the states' arrival intervals, s
         self._setpoint = messages.Setpoint(position=(0.0, 0.0), source="default")
         self._reference: SetpointReference | None = None
         self._setpoint_status = "default hold at (0.00, 0.00)"
@@ -114,6 +126,7 @@ class ServiceNode:
 
     # Callbacks ---------------------------------------------------------------------------
     def _on_state(self, sample: zenoh.Sample) -> None:
+        received = time.monotonic()
         try:
             state = messages.decode(sample.payload.to_bytes(), messages.State, key=str(sample.key_expr))
         except WireError as exc:
@@ -121,8 +134,14 @@ class ServiceNode:
             _LOG.warning("rejected state: %s", exc)
             return
         with self._lock:
+            now = time.monotonic()
+            if self._state is not None:
+                gap = now - self._state_wall
+                self._state_interval = gap if self._state_interval is None else 0.9 * self._state_interval + 0.1 * gap
             self._state = state
-            self._state_wall = time.monotonic()
+            self._state_wall = now
+            self._state_decode_ms = (now - received) * 1e3
+            self._state_arrived.notify_all()
 
     def _on_setpoint(self, sample: zenoh.Sample) -> None:
         now = time.monotonic()
@@ -191,10 +210,8 @@ class ServiceNode:
             if now < next_t:
                 time.sleep(min(next_t - now, 0.05))
                 continue
-            next_t = max(next_t + period, now)
-            with self._lock:
-                state, state_wall = self._state, self._state_wall
-                setpoint, setpoint_status = self._setpoint, (self._setpoint_status, self._setpoint_seq)
+            state, state_wall, decode_ms, setpoint, setpoint_status = self._next_state(last_state_seq, period)
+            now = time.monotonic()
             if state is None or now - state_wall > self.settings.state.timeout_s:
                 if waiting_since is None:
                     waiting_since = now
@@ -209,8 +226,36 @@ class ServiceNode:
             if state.seq == last_state_seq:
                 continue  # nothing new to plan from
             last_state_seq = state.seq
+            next_t = state_wall + period - WAKE_LEAD_S  # just before the state one period on (phase lock)
             seq += 1
-            self._update(state, state_wall, setpoint, setpoint_status, seq)
+            waited = {"state_decode": decode_ms, "state_wait": max(time.monotonic() - state_wall, 0.0) * 1e3}
+            self._update(state, state_wall, setpoint, setpoint_status, seq, waited)
+
+    def _next_state(
+        self, last_seq: int, period: float
+    ) -> tuple[messages.State | None, float, float, messages.Setpoint, tuple[str, int]]:
+        """The state to plan from at a tick, its receive time, its decode ms, the setpoint and its
+        verdict: a state that arrives within ``period`` if none is unplanned, or if the next one is
+        due within half a period (the lowlevel publishes faster than the MPC plans: planning from
+        the one waiting in the slot would add its age, up to a state interval, to the plan's
+        latency); else the one waiting."""
+        with self._lock:
+            wall = self._state_wall
+            if self._state is None or self._state.seq == last_seq:
+                timeout = period
+            else:
+                interval = self._state_interval if self._state_interval is not None else math.inf
+                due_s = wall + interval - time.monotonic()  # until the next state is expected
+                timeout = min(period, due_s + 0.5 * interval) if due_s <= 0.5 * period else 0.0
+            if timeout > 0.0:
+                self._state_arrived.wait_for(lambda: self._state_wall > wall, timeout=timeout)
+            return (
+                self._state,
+                self._state_wall,
+                self._state_decode_ms,
+                self._setpoint,
+                (self._setpoint_status, self._setpoint_seq),
+            )
 
     def _update(
         self,
@@ -219,9 +264,13 @@ class ServiceNode:
         setpoint: messages.Setpoint,
         setpoint_status: tuple[str, int],
         seq: int,
+        service_ms: dict[str, float] | None = None,
     ) -> None:
         """Plan from ``state`` (received at monotonic ``state_wall``) and publish plan and stats;
-        ``setpoint_status`` is the verdict on the last setpoint and that setpoint's ``seq``."""
+        ``setpoint_status`` is the verdict on the last setpoint and that setpoint's ``seq``.
+        ``service_ms``: the service's own stages before the update (``state_decode``, ``state_wait``),
+        sent with the MPC's in ``MpcStats.stages_ms`` together with ``plan_encode`` and ``plan_put``
+        (:data:`SERVICE_STAGES`)."""
         verdict, verdict_seq = setpoint_status
         # One reference per setpoint, fed every state: a flip turns at the lift-off it sees.
         if self._reference is None or self._reference.setpoint is not setpoint:
@@ -258,14 +307,25 @@ class ServiceNode:
             self.counts["qp_failures"] += 1
         if result.qp_file:
             _LOG.warning("QP %s at t = %.3f s saved to %s (archer log qp)", result.qp_status, state.t, result.qp_file)
+        publish_start = time.monotonic()
         try:
             fields = result.plan_fields()
-            fields["deadline"] = self.mpc.config.plan_deadline(state.t, time.monotonic() - state_wall)
-            plan = messages.Plan(seq=seq, state_seq=state.seq, **fields)
-            self._pub_plan.put(messages.encode(plan))
+            fields["deadline"] = self.mpc.config.plan_deadline(state.t, publish_start - state_wall)
+            payload = messages.encode(messages.Plan(seq=seq, state_seq=state.seq, **fields))
+            put_start = time.monotonic()
+            self._pub_plan.put(payload)
             self.counts["plans"] += 1
         except WireError as exc:
             _LOG.error("plan not published (seq %d): %s", seq, exc)
+            put_start = time.monotonic()
+        put_end = time.monotonic()
+        stats_fields = result.stats_fields()
+        stats_fields["stages_ms"] = {
+            **stats_fields["stages_ms"],
+            **(service_ms or {}),
+            "plan_encode": (put_start - publish_start) * 1e3,
+            "plan_put": (put_end - put_start) * 1e3,
+        }
         stats = messages.MpcStats(
             t=state.t,
             seq=seq,
@@ -273,7 +333,7 @@ class ServiceNode:
             qp_failures=self.counts["qp_failures"],
             setpoint_status=verdict,
             setpoint_seq=verdict_seq,
-            **result.stats_fields(),
+            **stats_fields,
         )
         self._pub_stats.put(messages.encode(stats))
         self.counts["stats"] += 1
