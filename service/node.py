@@ -210,6 +210,7 @@ class ServiceNode:
             if now < next_t:
                 time.sleep(min(next_t - now, 0.05))
                 continue
+            tick = next_t
             state, state_wall, decode_ms, setpoint, setpoint_status = self._next_state(last_state_seq, period)
             now = time.monotonic()
             if state is None or now - state_wall > self.settings.state.timeout_s:
@@ -226,7 +227,10 @@ class ServiceNode:
             if state.seq == last_state_seq:
                 continue  # nothing new to plan from
             last_state_seq = state.seq
-            next_t = state_wall + period - WAKE_LEAD_S  # just before the state one period on (phase lock)
+            # the next tick just before the state one period on (locked to the stream's phase), never
+            # later than the rate's own grid (a stream slower or more irregular than 2× the rate would
+            # otherwise stretch the period by the waits)
+            next_t = min(tick + period, state_wall + period - WAKE_LEAD_S)
             seq += 1
             waited = {"state_decode": decode_ms, "state_wait": max(time.monotonic() - state_wall, 0.0) * 1e3}
             self._update(state, state_wall, setpoint, setpoint_status, seq, waited)
