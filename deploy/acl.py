@@ -96,6 +96,8 @@ COMMAND_ROLES: Mapping[str, str] = MappingProxyType(
     {
         "lowlevel": "robot",
         "preflight": "robot",
+        "calibrate": "robot",
+        "drives": "robot",
         "service": "service",
         "dashboard": "operator",
         "estop": "operator",

@@ -34,6 +34,8 @@ COMMAND_MODULES = (
     "estop",
     "docs",
     "preflight",
+    "calibrate",
+    "drives",
 )
 
 

@@ -89,6 +89,7 @@ from deploy.session_file import SessionFile, SessionFileError
 from deploy.session_metadata import SESSION_END_METADATA as SESSION_END_METADATA
 from deploy.session_metadata import SESSION_METADATA as SESSION_METADATA
 from deploy.session_metadata import config_files, session_metadata
+from lowlevel.calibration import calibration_path
 
 #: Uncompressed bytes after which a chunk is closed (platform notes: 16–64 KiB lose almost nothing on a crash).
 DEFAULT_CHUNK_BYTES = 32 * 1024
@@ -515,7 +516,9 @@ class Recorder:
                 lambda: session_metadata(
                     robot_id=self._opt.robot_id,
                     profile=self._opt.profile,
-                    files=config_files(self._opt.profile, self._opt.extra_config_files),
+                    files=config_files(
+                        self._opt.profile, (*self._opt.extra_config_files, calibration_path(self._opt.robot_id))
+                    ),
                     start=datetime.now(UTC),
                     overrides=self._opt.overrides,
                 ),

@@ -140,9 +140,26 @@ class WiringSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
             )
 
 
+SmallAngle = Annotated[float, msgspec.Meta(ge=-0.5, le=0.5)]
+
+
+class SensorErrorSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
+    """``[hil.sensor_errors]``: the sensors' errors ``archer calibrate`` measures back (:mod:`lowlevel.calibration`).
+    Defaults: none.
+
+    ``gyro_bias_rad_s`` added to the VN-100's rate (its own axes, rad/s); ``imu_tilt_rad`` (roll, pitch)
+    the VN-100's mounting rotation from the torso, ``R_m = Ry(pitch) Rx(roll)``: it reports
+    ``q_torso ⊗ q_m`` and ``R_mᵀ ω``; ``foot_offset_m`` added to the foot encoder's deflection (m)."""
+
+    gyro_bias_rad_s: tuple[SmallAngle, SmallAngle, SmallAngle] = (0.0, 0.0, 0.0)
+    imu_tilt_rad: tuple[SmallAngle, SmallAngle] = (0.0, 0.0)
+    foot_offset_m: Annotated[float, msgspec.Meta(ge=-0.05, le=0.05)] = 0.0
+
+
 class HilConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     """``archer hil``: the robot ``limits`` profile (``hardware``: the robot the canopen lowlevel is
-    configured for; ``archer up`` passes its profile's), the noise ``seed``, bus, IMU, plant, sensors, mocap."""
+    configured for; ``archer up`` passes its profile's), the noise ``seed``, bus, IMU, plant, sensors, mocap,
+    wiring, sensor errors."""
 
     limits: str = "hardware"
     seed: int = 0
@@ -152,6 +169,7 @@ class HilConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     sensors: SensorConfig = SensorConfig(mocap_latency=0.005)
     mocap: MocapSettings = MocapSettings()
     wiring: WiringSettings = WiringSettings()
+    sensor_errors: SensorErrorSettings = SensorErrorSettings()
 
     def __post_init__(self) -> None:
         if self.limits not in LIMITS_PROFILES:

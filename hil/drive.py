@@ -242,6 +242,8 @@ class Drive:
         self.consumer_expiries: list[ConsumerExpiry] = []
         self.emcy_sent: list[int] = []
         self.rpdo_errors = 0
+        #: Times the parameters were stored (0x1010:1 written with the "save" signature).
+        self.parameter_saves = 0
         self._t = 0.0
         self._t_prev = 0.0
         self._out: list[can.Message] = []
@@ -671,6 +673,8 @@ class Drive:
             self._validate_pdo_comm(index, sub, int(value))
         elif 0x1600 <= index <= 0x1603 or 0x1A00 <= index <= 0x1A03:
             self._validate_pdo_map(index, sub, int(value))
+        elif index == 0x1010 and value != cia301.SAVE_SIGNATURE:
+            raise SdoAbort(SdoAbortCode.GENERAL, index, sub, f"0x{value:08X} is not the save signature 0x65766173")
         elif index == 0x6060 and value not in (0, MODE_CST):
             raise SdoAbort(SdoAbortCode.VALUE_RANGE, index, sub, f"mode {value} unsupported (0 or 10)")
         elif index == 0x605A and value not in (0, 1, 2, 5, 6):
@@ -733,6 +737,9 @@ class Drive:
             self._hb_next = self._t
         elif index == 0x1005:
             self._rx_cobs = None
+        elif index == 0x1010:
+            self.parameter_saves += 1
+            self.store.set(0x1010, sub, 1)  # reads back its capability: saves on command
 
     # --- PDOs --------------------------------------------------------------------------------
 

@@ -68,6 +68,7 @@ import numpy.typing as npt
 
 from core import heap
 from core.params import Robot
+from core.so3 import quat_conj_wxyz, quat_from_rpy_wxyz, quat_mul_wxyz, quat_rotate_wxyz
 from hil.bus import DriveBus
 from hil.bus_stats import BusStatsSnapshot
 from hil.config import HilConfig, WiringSettings
@@ -337,6 +338,8 @@ class Plant:
         for node in wiring.reversed_wheel_nodes:
             self.reverse_wheel(node)
         self.imu_upside_down = wiring.imu_upside_down
+        errors = self.config.sensor_errors
+        self._imu_tilt_wxyz = quat_from_rpy_wxyz(errors.imu_tilt_rad[0], errors.imu_tilt_rad[1], 0.0)
         self._imu_sample = self._imu_mounted(*self._imu_sample)
         if wiring.wrong_identity_node:
             self.set_product_code(wiring.wrong_identity_node, wiring.wrong_product_code)
@@ -381,10 +384,13 @@ class Plant:
     def _imu_mounted(self, quat_wxyz: FloatArray, gyro_body: FloatArray) -> tuple[FloatArray, FloatArray]:
         """The VN-100's sample as mounted: upside down = rotated 180° about the torso x axis,
         ``q ⊗ (0, 1, 0, 0)`` and ``ω = (ωx, −ωy, −ωz)``."""
-        if not self.imu_upside_down:
-            return quat_wxyz, gyro_body
-        w, x, y, z = quat_wxyz
-        return np.array([-x, w, z, -y]), gyro_body * np.array([1.0, -1.0, -1.0])
+        if self.imu_upside_down:
+            w, x, y, z = quat_wxyz
+            quat_wxyz, gyro_body = np.array([-x, w, z, -y]), gyro_body * np.array([1.0, -1.0, -1.0])
+        errors = self.config.sensor_errors  # [hil.sensor_errors]: mounted tilted by q_m, the gyro biased
+        quat_wxyz = quat_mul_wxyz(quat_wxyz, self._imu_tilt_wxyz)
+        gyro_body = quat_rotate_wxyz(quat_conj_wxyz(self._imu_tilt_wxyz), gyro_body) + errors.gyro_bias_rad_s
+        return quat_wxyz, gyro_body
 
     # ------------------------------------------------------------------ physics
 
@@ -392,7 +398,8 @@ class Plant:
         for i, drive in enumerate(self._wheel_drives):
             sign = self._wheel_sign[i]
             drive.set_feedback(sign * float(truth.wheel_angles[i]), sign * float(truth.wheel_speeds[i]))
-        self._foot_drive.set_feedback(truth.foot_deflection, truth.foot_velocity)
+        offset_m = self.config.sensor_errors.foot_offset_m
+        self._foot_drive.set_feedback(truth.foot_deflection + offset_m, truth.foot_velocity)
 
     def _step(self) -> tuple[tuple[FloatArray, float, float] | None, TruthSample | None]:
         """One physics step; the caller holds the bus lock. Returns (mocap sample, truth) to publish."""

@@ -41,6 +41,7 @@ from core.params import Robot
 from core.so3 import quat_from_rpy_wxyz, quat_to_rpy_wxyz
 from lowlevel.attitude import AttitudeController
 from lowlevel.backends.base import SensorReading
+from lowlevel.calibration import Calibration
 from lowlevel.config import LowlevelConfig
 from lowlevel.estimator import Estimate, Estimator
 from lowlevel.flip_order import FlipFollow
@@ -121,10 +122,10 @@ def reading_fault(reading: SensorReading, t: float) -> str | None:
 class LowlevelController:
     """Estimator + plan tracker + attitude law + foot regulator for one robot."""
 
-    def __init__(self, robot: Robot, config: LowlevelConfig) -> None:
+    def __init__(self, robot: Robot, config: LowlevelConfig, *, calibration: Calibration | None = None) -> None:
         self.robot = robot
         self.config = config
-        self.estimator = Estimator(robot, config.estimator, dt=config.dt)
+        self.estimator = Estimator(robot, config.estimator, dt=config.dt, calibration=calibration)
         self.tracker = PlanTracker(config.plan_deadline)
         self.attitude = AttitudeController(
             config.attitude,

@@ -1,7 +1,8 @@
 r"""State estimation from the robot's sensors (IMU, mocap, encoders); never from the twin's truth.
 
 - **Orientation, rate**: the IMU quaternion (normalized, wxyz) and the gyro minus
-  the configured bias ``gyro_bias_body`` (rad/s).
+  the configured bias ``gyro_bias_body`` (rad/s), after the robot's calibration (when given:
+  :meth:`lowlevel.calibration.Calibration.correct_imu`, its bias and mounting alignment).
 - **Foot**: ℓ from the encoder; ℓ̇ by differencing ℓ over the loop period and a
   first-order low-pass of time constant ``foot_velocity_tau`` s.
 - **Contact** from the foot deflection, with hysteresis. The cable may hold the
@@ -66,6 +67,7 @@ from core import messages
 from core.params import Robot
 from core.so3 import quat_normalize_wxyz, quat_rotate_wxyz
 from lowlevel.backends.base import SensorReading
+from lowlevel.calibration import Calibration
 from lowlevel.config import EstimatorConfig
 
 FloatArray = npt.NDArray[np.float64]
@@ -135,8 +137,12 @@ class Estimate:
 class Estimator:
     """The lowlevel's estimator; :meth:`update` once per loop with the sensor reading."""
 
-    def __init__(self, robot: Robot, config: EstimatorConfig, *, dt: float) -> None:
+    def __init__(
+        self, robot: Robot, config: EstimatorConfig, *, dt: float, calibration: Calibration | None = None
+    ) -> None:
         self.config = config
+        #: The IMU's bias and mounting alignment (:mod:`lowlevel.calibration`), applied before ``gyro_bias_body``.
+        self.calibration = calibration
         self.gravity = float(robot.gravity)
         self.mass = float(robot.total_mass)
         self.model_stiffness = float(robot.limits.spring_stiffness)
@@ -221,8 +227,12 @@ class Estimator:
         """
         cfg = self.config
         dt = 0.0 if self._t is None else t - self._t
-        self._q = quat_normalize_wxyz(np.asarray(reading.quat_wxyz, dtype=np.float64))
-        self._omega = np.asarray(reading.angular_velocity_body, dtype=np.float64) - self.gyro_bias_body
+        quat_wxyz = np.asarray(reading.quat_wxyz, dtype=np.float64)
+        omega = np.asarray(reading.angular_velocity_body, dtype=np.float64)
+        if self.calibration is not None:
+            quat_wxyz, omega = self.calibration.correct_imu(quat_wxyz, omega)
+        self._q = quat_normalize_wxyz(quat_wxyz)
+        self._omega = omega - self.gyro_bias_body
         self._wheel_angles = np.asarray(reading.wheel_angles_rad, dtype=np.float64).copy()
         self._wheel_speeds = np.asarray(reading.wheel_speeds_rad_s, dtype=np.float64).copy()
 

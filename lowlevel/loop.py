@@ -45,6 +45,7 @@ import numpy as np
 from core import heap, messages
 from core.params import Robot
 from lowlevel.backends.base import Backend
+from lowlevel.calibration import Calibration
 from lowlevel.config import LowlevelConfig
 from lowlevel.controller import Command, LowlevelController
 from lowlevel.errors import PlanError
@@ -80,11 +81,12 @@ class LowlevelLoop:
         fault_tilt_rad: float = math.radians(60.0),
         sensor_fault_cycles: int = 10,
         preflight_gate: Callable[[], str | None] | None = None,
+        calibration: Calibration | None = None,
     ) -> None:
         self.robot = robot
         self.config = config
         self.backend = backend
-        self.controller = LowlevelController(robot, config)
+        self.controller = LowlevelController(robot, config, calibration=calibration)
         self.supervisor = Supervisor(supervisor_config or SupervisorConfig.from_lowlevel(config))
         self.autostart = autostart
         self.fault_tilt_rad = fault_tilt_rad

@@ -34,6 +34,7 @@ from deploy.errors import DeployError
 from deploy.stack_guard import RobotIdInUseError, ensure_robot_id_free
 
 if TYPE_CHECKING:
+    from lowlevel.calibration import Calibration
     from lowlevel.mocap_source import MocapSource
 
 #: The backend when ``--backend`` is not given.
@@ -132,6 +133,16 @@ def mocap_source_factory(args: argparse.Namespace) -> Callable[[], MocapSource]:
     return build
 
 
+def calibration_for(args: argparse.Namespace) -> Calibration | None:
+    """The robot's calibration file (:mod:`lowlevel.calibration`) on the canopen backend (real sensors); the
+    twin's sensors are the model's, uncorrected (None)."""
+    if args.backend != "canopen":
+        return None
+    from lowlevel.calibration import load_calibration
+
+    return load_calibration(robot_id=args.robot)
+
+
 def preflight_gate(args: argparse.Namespace, backend: object) -> Callable[[], str | None] | None:
     """``--require-preflight``: the arming rule on the canopen backend's bus (None without the flag)."""
     if not args.require_preflight:
@@ -177,6 +188,7 @@ def run(args: argparse.Namespace) -> int:
         supervisor_config=SupervisorConfig.from_lowlevel(config, auto_resume=args.auto_resume),
         autostart=args.autostart,
         preflight_gate=gate,
+        calibration=calibration_for(args),
     )
     with zenoh_session.open_session(args.zenoh_config, role="robot") as session:
         try:  # before this process's token and before the backend starts (node.run commissions the drives)

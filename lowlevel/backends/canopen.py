@@ -70,6 +70,7 @@ from lowlevel.backends.base import Backend, BackendContext, SensorReading
 from lowlevel.backends.canopen_commission import await_boot_ups, commission_drive, start_and_await_operational
 from lowlevel.backends.canopen_drives import CycleStats, DriveSet
 from lowlevel.backends.canopen_sensors import MocapWatch, Vn100Link
+from lowlevel.calibration import load_calibration
 from lowlevel.can_tap import CanTap
 from lowlevel.canopen_config import CanopenConfig, load_canopen_config
 from lowlevel.drive_limits import ALLOW_SIM_LIMITS_FLAG, check_limits_profile
@@ -137,7 +138,15 @@ class CanopenBackend(Backend):
                 )
             mocap = context.mocap_source()
         try:
-            return cls(robot, config=cfg, mocap=mocap, lockstep=bool(args.lockstep), allow_sim_limits=allow_sim_limits)
+            foot_zero_m = load_calibration(robot_id=args.robot).foot_zero_m
+            return cls(
+                robot,
+                config=cfg,
+                mocap=mocap,
+                lockstep=bool(args.lockstep),
+                allow_sim_limits=allow_sim_limits,
+                foot_zero_m=foot_zero_m,
+            )
         except LowlevelError:
             if mocap is not None:
                 mocap.close()
@@ -152,6 +161,7 @@ class CanopenBackend(Backend):
         lockstep: bool = False,
         clock: Callable[[], float] = time.monotonic,
         allow_sim_limits: bool = False,
+        foot_zero_m: float = 0.0,
     ) -> None:
         check_limits_profile(robot, allow_sim_limits=allow_sim_limits)
         if mocap is None and config.mocap.source != "none":
@@ -163,6 +173,8 @@ class CanopenBackend(Backend):
         self.allow_sim_limits = allow_sim_limits
         self.config = config
         self.period_s = config.period_s
+        #: m: the foot encoder's reading at its hard stop (:mod:`lowlevel.calibration`), subtracted from it.
+        self.foot_zero_m = float(foot_zero_m)
         self.lockstep = lockstep
         self.mocap = mocap
         self._clock = clock
@@ -427,7 +439,7 @@ class CanopenBackend(Backend):
             angular_velocity_body=self._imu.gyro_body.copy(),
             wheel_angles_rad=self._drives.wheel_angles(self._t),
             wheel_speeds_rad_s=self._drives.wheel_speeds(),
-            foot_deflection_m=self._drives.foot_deflection(),
+            foot_deflection_m=self._drives.foot_deflection() - self.foot_zero_m,
             mocap=None if mocap is None else SensorReading.mocap_fix(self._t, mocap[0], mocap[1]),
         )
 

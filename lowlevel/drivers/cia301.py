@@ -58,6 +58,10 @@ class NmtState(IntEnum):
     PRE_OPERATIONAL = 0x7F
 
 
+#: 0x1010 "store parameters": the ASCII "save" written little-endian (CiA 301 §7.5.2.13).
+SAVE_SIGNATURE = 0x65766173
+
+
 class SdoAbortCode(IntEnum):
     """SDO abort codes (CiA 301 table 22) this project produces or understands."""
 
