@@ -10,7 +10,8 @@ own tool), mode of operation 0x6060 = CST, max torque 0x6072 from the robot's li
 (:func:`~lowlevel.backends.canopen_commission.sdo_write`, :func:`~lowlevel.backends.canopen_commission.map_pdos`);
 :func:`store_drives` writes the "save" signature to 0x1010:1, which keeps them over a power cycle
 (CiA 301 store parameters). Everything over SDO, without an NMT command: a reset communication would
-restore the stored communication parameters and hide what the drive holds now.
+restore the stored communication parameters and hide what the drive holds now. Refused when another
+master's SYNC or heartbeat is on the bus (a lowlevel runs), as ``archer preflight`` refuses.
 """
 
 from __future__ import annotations
@@ -31,7 +32,9 @@ from lowlevel.drivers import cia301
 from lowlevel.drivers.cia402 import MODE_CST
 from lowlevel.drivers.socketcand import open_can_bus
 from lowlevel.errors import LowlevelError
+from lowlevel.preflight.bus import _refuse_if_mastered as refuse_if_mastered
 from lowlevel.preflight.bus import expected_pdos
+from lowlevel.preflight.errors import PreflightError
 
 _SDO_ERRORS = (SdoAbortedError, SdoCommunicationError, canopen.ObjectDictionaryError, KeyError)
 #: Objects a drive exposes read only (set in the vendor's tool): checked, never written.
@@ -107,6 +110,10 @@ def drive_network(cfg: CanopenConfig) -> Iterator[dict[int, tuple[DriveEntry, ca
     network.NOTIFIER_CYCLE = 0.05
     network.connect()
     try:
+        try:  # another master's SYNC or heartbeat on the bus: a lowlevel runs (this also lets the bus settle)
+            refuse_if_mastered(network, cfg)
+        except PreflightError as exc:
+            raise DriveSetupError(str(exc).replace("preflight is", "archer drives is")) from exc
         remotes = {}
         for entry in cfg.drives:
             remote = canopen.RemoteNode(entry.node, str(cfg.eds_path))

@@ -18,10 +18,13 @@ from typing import Any
 import can
 import pytest
 
+from core import topics
+from deploy.zenoh_session import open_session
 from lowlevel.canopen_config import load_canopen_config
 from lowlevel.drive_setup import drive_network
 from lowlevel.drivers import cia301
 from lowlevel.drivers.socketcand import open_can_bus
+from tests.support import free_port, zenoh_config_on_port
 from tests.test_preflight_hil import HIL_DEADLINES, REPO, Hil
 
 WRONG = {(0x1017, 0): 7, (0x6007, 0): 0, (0x6072, 0): 5}
@@ -97,7 +100,7 @@ def test_check_reports_wrong_values_apply_fixes_them_and_store_saves(frames: Any
     code, result = _drives(hil, "--check")  # drives at their factory values: much differs
     assert code == 1 and {m["node"] for m in result["mismatches"]} == nodes
     code, result = _drives(hil)
-    assert code == 0 and result["passed"], result
+    assert code == 0 and result["passed"], (result["error"], result["mismatches"][:3])
     _set_wrong(hil, 2)
 
     code, result = _drives(hil, "--check")
@@ -120,3 +123,19 @@ def test_check_reports_wrong_values_apply_fixes_them_and_store_saves(frames: Any
     code, result = _drives(hil, "--store")
     assert code == 0 and result["stored"], result
     assert _saves(seen) == (nodes, nodes)
+
+
+def test_drives_and_calibrate_refuse_while_a_lowlevel_is_alive(frames: Any, tmp_path: Path) -> None:
+    hil, seen = frames
+    port = free_port()  # a mesh of its own, the lowlevel's token in the session that listens on it
+    with open_session(endpoint=f"tcp/127.0.0.1:{port}") as session:
+        token = session.liveliness().declare_token(topics.alive_key("archer", "lowlevel"))
+        try:
+            for command in ("drives", "calibrate"):
+                argv = [sys.executable, "-m", "deploy.cli", command, "--zenoh-config"]
+                argv += [str(zenoh_config_on_port(tmp_path, port)), *hil.canopen_sets]
+                run = subprocess.run(argv, cwd=REPO, env=hil.env, capture_output=True, text=True)
+                assert run.returncode != 0 and "live processes on the mesh: lowlevel" in run.stderr, (command, run)
+        finally:
+            token.undeclare()
+    assert not [m for m in seen if cia301.SDO_RX_BASE < m.arbitration_id < cia301.SDO_RX_BASE + 128]  # no SDO sent

@@ -62,6 +62,7 @@ from deploy.zenoh_session import ephemeral_endpoint, open_session, resolve_confi
 from hil.config import load_hil_config
 from hil.remote import PlantProcess
 from lowlevel.backends.canopen import CanopenBackend
+from lowlevel.calibration import CALIBRATION_DIR_ENV, Calibration, calibration_path, write_calibration
 from lowlevel.canopen_config import load_canopen_config
 from lowlevel.config import load_lowlevel_config
 from lowlevel.loop import LowlevelLoop
@@ -197,8 +198,12 @@ class Publishers:
 # --------------------------------------------------------------------------- in-process
 
 
-def test_session_recorded_completely_and_valid(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_session_recorded_completely_and_valid(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     robot = "r1"
+    monkeypatch.setenv(CALIBRATION_DIR_ENV, str(tmp_path / "calibration"))
+    write_calibration(Calibration(robot_id=robot, foot_zero_m=0.001), calibration_path(robot))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     statuses: list[RecorderStatus] = []
     payloads = session_messages()
@@ -303,6 +308,7 @@ def test_session_recorded_completely_and_valid(tmp_path: Path, capsys: pytest.Ca
     assert session["robot_id"] == robot and session["profile"] == "sim"
     assert session["config:robot.toml"] == (ROOT / "configs" / "robot.toml").read_text()
     assert session["config:profiles/sim.toml"] == (ROOT / "configs" / "profiles" / "sim.toml").read_text()
+    assert session[f"config:{calibration_path(robot)}"] == calibration_path(robot).read_text()  # archer calibrate's
     assert session["software_version"] and session["git_revision"] and session["host"]
     assert session["start_time_utc"].endswith("Z")
 
