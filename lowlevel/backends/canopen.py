@@ -123,7 +123,8 @@ class CanopenBackend(Backend):
     def from_args(cls, args: argparse.Namespace, robot: Robot, context: BackendContext) -> CanopenBackend:
         """configs/canopen.toml (or ``$ARCHER_CANOPEN_CONFIG``) with the ``--set canopen.*`` overrides,
         ``--lockstep``, ``--allow-sim-limits``; the mocap source from ``context`` when the config's
-        ``mocap.source`` is "zenoh". The limits are checked first, before anything is opened."""
+        ``mocap.source`` is "zenoh"; the foot zero of the robot's calibration file (:mod:`lowlevel.calibration`,
+        by ``context.robot_id``). The limits are checked first, before anything is opened."""
         allow_sim_limits = bool(args.allow_sim_limits)
         if not allow_sim_limits:
             check_limits_profile(robot, allow_sim_limits=False)  # before the mocap's session (the backend warns)
@@ -138,7 +139,7 @@ class CanopenBackend(Backend):
                 )
             mocap = context.mocap_source()
         try:
-            foot_zero_m = load_calibration(robot_id=args.robot).foot_zero_m
+            foot_zero_m = load_calibration(robot_id=context.robot_id).foot_zero_m
             return cls(
                 robot,
                 config=cfg,
