@@ -106,6 +106,8 @@ class Drive(PowerStage, Communication, ObjectDictionaryServer):
         self.consumer_expiries: list[ConsumerExpiry] = []
         self.emcy_sent: list[int] = []
         self.rpdo_errors = 0
+        #: Times the parameters were stored (0x1010:1 written with the "save" signature).
+        self.parameter_saves = 0
         self._t = 0.0
         self._t_prev = 0.0
         self._out: list[can.Message] = []

@@ -64,6 +64,7 @@ class ObjectDictionaryServer:
     _sdo_session: _SdoSession | None
     _hb_next: float
     _rx_cobs: frozenset[int] | None
+    parameter_saves: int
 
     if TYPE_CHECKING:
 
@@ -181,6 +182,8 @@ class ObjectDictionaryServer:
             self._validate_pdo_comm(index, sub, int(value))
         elif 0x1600 <= index <= 0x1603 or 0x1A00 <= index <= 0x1A03:
             self._validate_pdo_map(index, sub, int(value))
+        elif index == 0x1010 and value != cia301.SAVE_SIGNATURE:
+            raise SdoAbort(SdoAbortCode.GENERAL, index, sub, f"0x{value:08X} is not the save signature 0x65766173")
         elif index == 0x6060 and value not in (0, MODE_CST):
             raise SdoAbort(SdoAbortCode.VALUE_RANGE, index, sub, f"mode {value} unsupported (0 or 10)")
         elif index == 0x605A and value not in (0, 1, 2, 5, 6):
@@ -243,3 +246,6 @@ class ObjectDictionaryServer:
             self._hb_next = self._t
         elif index == 0x1005:
             self._rx_cobs = None
+        elif index == 0x1010:
+            self.parameter_saves += 1
+            self.store.set(0x1010, sub, 1)  # reads back its capability: saves on command

@@ -70,6 +70,7 @@ from lowlevel.backends.base import Backend, BackendContext, SensorReading
 from lowlevel.backends.canopen_commission import await_boot_ups, commission_drive, start_and_await_operational
 from lowlevel.backends.canopen_drives import CycleStats, DriveSet
 from lowlevel.backends.canopen_sensors import MocapWatch, Vn100Link
+from lowlevel.calibration import load_calibration
 from lowlevel.can_tap import CanTap
 from lowlevel.canopen_config import CanopenConfig, load_canopen_config
 from lowlevel.drive_limits import ALLOW_SIM_LIMITS_FLAG, check_limits_profile
@@ -122,7 +123,8 @@ class CanopenBackend(Backend):
     def from_args(cls, args: argparse.Namespace, robot: Robot, context: BackendContext) -> CanopenBackend:
         """configs/canopen.toml (or ``$ARCHER_CANOPEN_CONFIG``) with the ``--set canopen.*`` overrides,
         ``--lockstep``, ``--allow-sim-limits``; the mocap source from ``context`` when the config's
-        ``mocap.source`` is "zenoh". The limits are checked first, before anything is opened."""
+        ``mocap.source`` is "zenoh"; the foot zero of the robot's calibration file (:mod:`lowlevel.calibration`,
+        by ``context.robot_id``). The limits are checked first, before anything is opened."""
         allow_sim_limits = bool(args.allow_sim_limits)
         if not allow_sim_limits:
             check_limits_profile(robot, allow_sim_limits=False)  # before the mocap's session (the backend warns)
@@ -137,7 +139,15 @@ class CanopenBackend(Backend):
                 )
             mocap = context.mocap_source()
         try:
-            return cls(robot, config=cfg, mocap=mocap, lockstep=bool(args.lockstep), allow_sim_limits=allow_sim_limits)
+            foot_zero_m = load_calibration(robot_id=context.robot_id).foot_zero_m
+            return cls(
+                robot,
+                config=cfg,
+                mocap=mocap,
+                lockstep=bool(args.lockstep),
+                allow_sim_limits=allow_sim_limits,
+                foot_zero_m=foot_zero_m,
+            )
         except LowlevelError:
             if mocap is not None:
                 mocap.close()
@@ -152,6 +162,7 @@ class CanopenBackend(Backend):
         lockstep: bool = False,
         clock: Callable[[], float] = time.monotonic,
         allow_sim_limits: bool = False,
+        foot_zero_m: float = 0.0,
     ) -> None:
         check_limits_profile(robot, allow_sim_limits=allow_sim_limits)
         if mocap is None and config.mocap.source != "none":
@@ -163,6 +174,8 @@ class CanopenBackend(Backend):
         self.allow_sim_limits = allow_sim_limits
         self.config = config
         self.period_s = config.period_s
+        #: m: the foot encoder's reading at its hard stop (:mod:`lowlevel.calibration`), subtracted from it.
+        self.foot_zero_m = float(foot_zero_m)
         self.lockstep = lockstep
         self.mocap = mocap
         self._clock = clock
@@ -427,7 +440,7 @@ class CanopenBackend(Backend):
             angular_velocity_body=self._imu.gyro_body.copy(),
             wheel_angles_rad=self._drives.wheel_angles(self._t),
             wheel_speeds_rad_s=self._drives.wheel_speeds(),
-            foot_deflection_m=self._drives.foot_deflection(),
+            foot_deflection_m=self._drives.foot_deflection() - self.foot_zero_m,
             mocap=None if mocap is None else SensorReading.mocap_fix(self._t, mocap[0], mocap[1]),
         )
 
