@@ -25,10 +25,10 @@ from core import messages, topics
 from core.params import load_robot
 from core.so3 import quat_from_rpy_wxyz
 from deploy.zenoh_session import open_session
-from lowlevel.backends.canopen import ZenohMocapSource
 from lowlevel.mocap_config import MocapBridgeConfig, load_mocap_config
 from lowlevel.mocap_frames import axis_angle_quat_wxyz, marker_point
 from lowlevel.mocap_process import MocapBridge
+from lowlevel.mocap_source import ZenohMocapSource
 from tests.support import ROOT, free_port, zenoh_config_on_port
 
 MARKER = np.asarray(load_robot("hardware").sensors.mocap_marker_offset, dtype=np.float64)
