@@ -50,6 +50,9 @@ TARGETS: dict[str, str] = {
     "loop": "deploy.loop_bench:run_loop",
     "envelope": "deploy.commands.bench:run_envelope",
 }
+#: What ``all`` (``make bench``) runs: the speed targets. The envelope is a ~45 min sweep on 2 cores,
+#: run on its own (``archer bench envelope``, ``--quick`` for the reduced one).
+ALL_TARGETS = ("mpc", "hil", "e2e", "loop")
 
 #: target → (profile, process): it runs under that profile's ``poll_idle_cpus`` and on that
 #: process's ``cpus`` (e2e, process None, places its children itself).
@@ -69,7 +72,11 @@ DEFAULT_UPDATES = 1000
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="run a benchmark and print its JSON summary")
-    p.add_argument("target", choices=(*TARGETS, "all"), help="what to measure ('all' runs every available target)")
+    p.add_argument(
+        "target",
+        choices=(*TARGETS, "all"),
+        help=f"what to measure ('all': {', '.join(ALL_TARGETS)}; the envelope on its own)",
+    )
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     p.add_argument(
         "--updates",
@@ -428,9 +435,9 @@ def run(args: argparse.Namespace) -> int:
     if args.target == "all":
         out: dict[str, Any] = {}
         unavailable: dict[str, str] = {}
-        for name, spec in TARGETS.items():
+        for name in ALL_TARGETS:
             try:
-                func = _resolve(spec)
+                func = _resolve(TARGETS[name])
             except ImportError as exc:
                 unavailable[name] = str(exc)
                 continue
