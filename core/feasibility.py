@@ -4,7 +4,8 @@ The wire (:class:`core.messages.Trajectory`) bounds each field on its own; this 
 decides whether the request as a whole can be flown, and fills in the one default that
 depends on the physics (the flip's boost ``height``). One function answers for the
 service, the lowlevel and the scenario harness: :func:`trajectory_refusal` (a reason, or
-``None``), and :func:`resolve_trajectory` (the request as flown).
+``None``), and :func:`resolve_trajectory` (the request as flown); :func:`sequence_refusal` judges
+a request against the trajectory being flown (no flip during a square or Lissajous).
 
 **The hop.** A steady hop flies :data:`HOP_FLIGHT_S` (0.34 s, apex 0.50 m) and stands
 :data:`HOP_STANCE_S` (≈ 0.07 s): the robot can change its horizontal velocity only in
@@ -235,6 +236,25 @@ def trajectory_refusal(traj: Trajectory, robot: Robot | None = None) -> str | No
         if robot is not None:
             return flip_refusal(traj, robot)
     return None
+
+
+#: The trajectory kinds that move the robot along a path; periodic, they repeat until a setpoint replaces them.
+MOVING_KINDS = ("square", "lissajous")
+
+
+def sequence_refusal(active: Trajectory | None, requested: Trajectory | None) -> str | None:
+    """Why ``requested`` may not replace ``active`` (the trajectory of the accepted setpoint being
+    flown, ``None`` for a hold), or ``None``. A flip while a square or Lissajous runs is refused: the
+    flip would silently drop the path mid-way (its reference holds the flip's centre), and a moving
+    trajectory never ends by itself (:func:`core.trajectory.trajectory_positions` repeats it every
+    ``period``), so the operator stops it first with a hold. The one rule of the service
+    (``service.settings.SetpointSettings.refusal``) and of the synthetic feed's judge."""
+    if requested is None or requested.kind != "flip" or active is None or active.kind not in MOVING_KINDS:
+        return None
+    return (
+        f"a flip during a {active.kind} trajectory is refused: send a hold (the {active.kind} repeats "
+        "until a setpoint replaces it), then the flip"
+    )
 
 
 def resolve_trajectory(traj: Trajectory) -> Trajectory:

@@ -172,6 +172,7 @@ class Feeder:
         self.published = 0
         self._judge = judge
         self._verdict = ("default hold at (0.00, 0.00)", 0)
+        self._accepted: Setpoint | None = None  # the setpoint the judge last accepted (the one "flown")
         self._verdict_lock = threading.Lock()
         self._setpoints: Any = None
         if judge is not None:
@@ -185,7 +186,9 @@ class Feeder:
         except WireError as exc:
             verdict = (f"refused: invalid setpoint: {exc}"[:TEXT_MAX], 0)
         else:
-            reason = self._judge.refusal(sp, robot=self.robot)
+            reason = self._judge.refusal(sp, robot=self.robot, active=self._accepted)
+            if reason is None:
+                self._accepted = sp
             kind = sp.trajectory.kind if sp.trajectory is not None else "hold"
             accepted = f"accepted {kind} at ({sp.position[0]:.2f}, {sp.position[1]:.2f})"
             verdict = (accepted if reason is None else f"refused: {reason}", sp.seq)

@@ -2,7 +2,8 @@
 
 - subscribes ``state`` (latest wins) and ``setpoint`` (validated: the wire's
   checks, then a rate limit, the trajectory's parameters and whether this robot's limits
-  can fly a flip (:mod:`core.feasibility`), and the workspace box of ``configs/service.toml``;
+  can fly a flip, no flip while a square or Lissajous is flown (:mod:`core.feasibility`),
+  and the workspace box of ``configs/service.toml``;
   refusals are counted, logged and reported in ``MpcStats.setpoint_status``);
 - replans at ``mpc.toml``'s ``rate_hz`` from the newest state — at a tick it waits for the
   state about to arrive rather than plan from one that waited in the slot (``_next_state``), and
@@ -153,7 +154,11 @@ class ServiceNode:
         except WireError as exc:
             self._refuse(f"invalid setpoint: {exc}")
             return
-        reason = self.settings.setpoints.refusal(setpoint, now - self._last_setpoint_wall, robot=self.robot)
+        with self._lock:
+            active = self._setpoint
+        reason = self.settings.setpoints.refusal(
+            setpoint, now - self._last_setpoint_wall, robot=self.robot, active=active
+        )
         if reason is not None:
             self._refuse(reason, setpoint.seq)
             return

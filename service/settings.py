@@ -33,21 +33,29 @@ class SetpointSettings(_Frozen, frozen=True, forbid_unknown_fields=True):
                 raise ValueError(f"{name} = [{lo}, {hi}] must have lower < upper")
 
     def refusal(
-        self, setpoint: messages.Setpoint, since_last_s: float = math.inf, *, robot: Robot | None = None
+        self,
+        setpoint: messages.Setpoint,
+        since_last_s: float = math.inf,
+        *,
+        robot: Robot | None = None,
+        active: messages.Setpoint | None = None,
     ) -> str | None:
         """Why ``setpoint`` is refused, or None: first the rate limit (``since_last_s``, s since the
         last accepted setpoint, below ``1 / max_rate_hz``), then the trajectory's own parameters
         (:func:`core.feasibility.trajectory_refusal`: finite, a period a hopping robot can follow, a
-        flip's ``at`` and ``height``; with ``robot``, whether its limits can fly the flip), then the
-        workspace box: its position, and for a square or Lissajous trajectory the box of half-size
-        ``size`` about its centre. The service's and the lowlevel's acceptance test (this module
-        imports no MPC, so the lowlevel can use it)."""
+        flip's ``at`` and ``height``; with ``robot``, whether its limits can fly the flip), then whether
+        it may replace ``active``, the accepted setpoint being flown (:func:`core.feasibility.sequence_refusal`:
+        no flip during a square or Lissajous), then the workspace box: its position, and for a square or
+        Lissajous trajectory the box of half-size ``size`` about its centre. The service's and the
+        lowlevel's acceptance test (this module imports no MPC, so the lowlevel can use it)."""
         if since_last_s < 1.0 / self.max_rate_hz:
             return f"rate limit: more than {self.max_rate_hz:g} setpoints/s"
         x, y = setpoint.position
         traj = setpoint.trajectory
         if traj is not None:
             reason = feasibility.trajectory_refusal(traj, robot)
+            if reason is None and active is not None:
+                reason = feasibility.sequence_refusal(active.trajectory, traj)
             if reason is not None:
                 return reason
         centre = traj.center if traj is not None else (x, y)

@@ -159,3 +159,19 @@ def test_a_flip_the_limits_cannot_fly_never_reaches_the_lowlevel() -> None:
         "prepare_at_liftoff",
         0.3,
     )
+
+
+@pytest.mark.parametrize("kind", feasibility.MOVING_KINDS)
+def test_a_flip_may_not_replace_a_moving_trajectory(kind: str) -> None:
+    """The rule the service judges a setpoint by against the one it flies: no flip during a square or
+    Lissajous (it would drop the path); a flip after a hold, a hold or another path after a path, are fine."""
+    settings = load_service_settings().setpoints
+    moving = Setpoint(position=(0.0, 0.0), trajectory=Trajectory(kind=kind, size=0.5))  # type: ignore[arg-type]
+    flip = Setpoint(position=(0.0, 0.0), trajectory=Trajectory(kind="flip"))
+    reason = settings.refusal(flip, robot=SIM, active=moving)
+    assert reason is not None and reason.startswith(f"a flip during a {kind} trajectory is refused: send a hold")
+    assert settings.refusal(flip, robot=SIM, active=Setpoint(position=(0.0, 0.0))) is None
+    assert settings.refusal(flip, robot=SIM, active=flip) is None
+    assert settings.refusal(Setpoint(position=(0.2, 0.0)), active=moving) is None
+    assert settings.refusal(moving, active=moving) is None
+    assert feasibility.sequence_refusal(None, flip.trajectory) is None

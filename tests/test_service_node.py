@@ -218,3 +218,64 @@ def test_the_verdict_in_mpc_stats_names_the_setpoint_it_is_about(robot: Robot) -
             node.stop()
             thread.join(timeout=10.0)
             node.close()
+
+
+def test_a_flip_during_a_square_is_refused_with_a_reason_and_the_square_keeps_flying(robot: Robot) -> None:
+    """Issue 23 item 6: a flip sent while a square runs is refused (the verdict in ``MpcStats``) and the
+    square stays the reference; after a hold the same flip is accepted."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(endpoint=endpoint) as client, open_session(endpoint=endpoint) as service_session:
+        stats: list[messages.MpcStats] = []
+        client.declare_subscriber(
+            topics.key(ROBOT_ID, "mpc_stats"),
+            lambda s: stats.append(messages.decode(s.payload.to_bytes(), messages.MpcStats)),
+        )
+        node = ServiceNode(robot, load_mpc_config(), load_service_settings(), service_session, robot_id=ROBOT_ID)
+        thread = threading.Thread(target=node.run, kwargs={"duration": 60.0}, daemon=True)
+        thread.start()
+        try:
+            states = client.declare_publisher(topics.key(ROBOT_ID, "state"))
+            setpoints = client.declare_publisher(topics.key(ROBOT_ID, "setpoint"))
+            seq = 0
+
+            def until(verdict: tuple[str, int], send: messages.Setpoint) -> bool:
+                nonlocal seq
+                deadline = time.monotonic() + 30.0
+                sent_at = -1.0
+                while time.monotonic() < deadline:
+                    if time.monotonic() - sent_at > 0.2:  # again until judged (slower than the 20 Hz rate limit)
+                        setpoints.put(messages.encode(send))
+                        sent_at = time.monotonic()
+                    seq += 1
+                    states.put(messages.encode(_state(seq, 0.005 * seq)))
+                    time.sleep(0.02)
+                    if any((s.setpoint_status, s.setpoint_seq) == verdict for s in stats[-5:]):
+                        return True
+                return False
+
+            square = messages.Setpoint(
+                seq=1, position=(0.0, 0.0), trajectory=messages.Trajectory(kind="square", size=0.5, period=8.0)
+            )
+            assert until(("accepted square at (0.00, 0.00)", 1), square), stats[-1:]
+            flip = messages.Setpoint(seq=2, position=(0.0, 0.0), trajectory=messages.Trajectory(kind="flip"))
+            reason = (
+                "a flip during a square trajectory is refused: send a hold (the square repeats until a setpoint "
+                "replaces it), then the flip"
+            )
+            assert until((f"refused: {reason}", 2), flip), stats[-1:]
+            assert node._setpoint.seq == 1 and node._setpoint.trajectory is not None
+            assert node._setpoint.trajectory.kind == "square"
+            n_stats, deadline = len(stats), time.monotonic() + 30.0
+            while len(stats) < n_stats + 3 and time.monotonic() < deadline:  # the square is what the MPC plans for
+                seq += 1
+                states.put(messages.encode(_state(seq, 0.005 * seq)))
+                time.sleep(0.02)
+            assert node._reference is not None and node._reference.setpoint.seq == 1
+            assert until(("accepted hold at (0.00, 0.00)", 3), messages.Setpoint(seq=3, position=(0.0, 0.0)))
+            flip = msgspec.structs.replace(flip, seq=4)
+            assert until(("accepted flip at (0.00, 0.00)", 4), flip), stats[-1:]
+            assert node.counts["setpoints_refused"] >= 1
+        finally:
+            node.stop()
+            thread.join(timeout=10.0)
+            node.close()
