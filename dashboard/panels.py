@@ -3,7 +3,8 @@
 Viser renders markdown with raw HTML, so every string that came over the wire (reasons,
 fault messages, statuses, process names, file names, decode errors) goes through
 :func:`wire` (``html.escape``) before it is put into markdown, and backticks are
-replaced so a wire string cannot close a code span either.
+replaced so a wire string cannot close a code span either; inline code of a wire string is
+:func:`code` (an HTML ``<code>``: in a markdown code span the escapes would show as typed).
 """
 
 from __future__ import annotations
@@ -33,6 +34,12 @@ def wire(text: object) -> str:
     return html.escape(str(text)).replace("`", "&#96;")
 
 
+def code(text: object) -> str:
+    """A wire string as inline code: an HTML ``<code>`` of :func:`wire`'s text (a markdown code span would
+    show the escapes themselves, ``&lt;b&gt;``, instead of the characters)."""
+    return f"<code>{wire(text)}</code>"
+
+
 def status_text(
     status: LowlevelStatus | None,
     state: State | None,
@@ -50,7 +57,7 @@ def status_text(
         lines.append("**Supervisor**: — (no lowlevel/status)")
     else:
         reason = f" — {wire(status.reason)}" if status.reason else ""
-        lines.append(f"**Supervisor**: `{wire(status.state)}`{reason}")
+        lines.append(f"**Supervisor**: {code(status.state)}{reason}")
     if state is None or state_age_s is None:
         lines.append("**State**: none received")
     else:
@@ -58,7 +65,7 @@ def status_text(
         contact = "**ground contact**" if state.contact else "flight"
         p = state.position
         lines.append(f"**State**: t = {state.t:.2f} s, ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m, {contact}{stale}")
-    service = "no mpc/stats" if stats is None else f"`{wire(stats.status)}` ({(stats_age_s or 0.0):.1f} s ago)"
+    service = "no mpc/stats" if stats is None else f"{code(stats.status)} ({(stats_age_s or 0.0):.1f} s ago)"
     accepted = decisions.accepted
     following = "none accepted yet" if accepted is None else f"#{accepted.seq} {describe(accepted)}"
     lines.append(f"**Setpoint**: {wire(decisions.text())}")
@@ -74,7 +81,7 @@ def mpc_text(stats: MpcStats | None) -> str:
         return "**QP**: no mpc/stats"
     flagged = " **flagged (shifted plan)**" if stats.flagged else ""
     return (
-        f"**MPC**: `{wire(stats.status)}` · QP `{wire(stats.qp_status or '—')}` · {stats.solve_ms:.2f} ms · "
+        f"**MPC**: {code(stats.status)} · QP {code(stats.qp_status or '—')} · {stats.solve_ms:.2f} ms · "
         f"{stats.iterations} it · {stats.qp_failures} QP failures{flagged}"
     )
 
@@ -94,8 +101,8 @@ def supervisor_text(status: LowlevelStatus | None) -> str:
         return "**Supervisor**: no lowlevel status yet"
     plan_age = "—" if status.plan_age_ms is None else f"{status.plan_age_ms:.1f} ms"
     return (
-        f"**Supervisor**: `{wire(status.state)}` — {wire(status.reason or 'no reason given')}  \n"
-        f"backend `{wire(status.backend)}` · plan age {plan_age} · overruns {status.overruns} · "
+        f"**Supervisor**: {code(status.state)} — {wire(status.reason or 'no reason given')}  \n"
+        f"backend {code(status.backend)} · plan age {plan_age} · overruns {status.overruns} · "
         f"recording {'yes' if status.recording else 'no'} · lowlevel decode errors {status.decode_errors}"
     )
 
@@ -107,7 +114,7 @@ def faults_text(status: LowlevelStatus | None) -> str:
         return "**Faults**: none"
     rows = ["**Faults**", "", "| code | count | first (s) | last (s) | message |", "|---|---|---|---|---|"]
     rows += [
-        f"| `{wire(f.code)}` | {f.count} | {f.first_t:.3f} | {f.last_t:.3f} | {_cell(f.message)} |"
+        f"| {code(f.code)} | {f.count} | {f.first_t:.3f} | {f.last_t:.3f} | {_cell(f.message)} |"
         for f in status.faults[-FAULTS_SHOWN:]
     ]
     return "\n".join(rows)
@@ -122,7 +129,7 @@ def audit_text(status: LowlevelStatus | None) -> str:
     for entry in reversed(status.audit[-AUDIT_SHOWN:]):
         result = "ok" if entry.ok else "**refused**"
         why = f": {_cell(entry.reason)}" if entry.reason else ""
-        rows.append(f"| {entry.t:.3f} | `{wire(entry.verb)}` | {_cell(entry.operator or '—')} | {result}{why} |")
+        rows.append(f"| {entry.t:.3f} | {code(entry.verb)} | {_cell(entry.operator or '—')} | {result}{why} |")
     return "\n".join(rows)
 
 
@@ -155,11 +162,11 @@ def errors_text(errors: Mapping[str, int], last_error: str) -> str:
     if total == 0:
         return "**Decode errors**: 0"
     counts = ", ".join(f"{wire(k)} {v}" for k, v in errors.items() if v)
-    return f"**Decode errors**: {total} ({counts})  \nlast: `{wire(last_error[:200])}`"
+    return f"**Decode errors**: {total} ({counts})  \nlast: {code(last_error[:200])}"
 
 
 def replay_badge(status: ReplayStatus, age_s: float) -> str:
     """The "REPLAY of <file>" badge for a replay status received ``age_s`` s ago."""
     name = os.path.basename(status.source) or status.source
     stopped = f" · **replay stopped** (no status for {age_s:.0f} s)" if age_s > STALE_AFTER_S else ""
-    return f"### REPLAY of `{wire(name)}`\nrecorded as robot `{wire(status.robot_id)}` · not live{stopped}"
+    return f"### REPLAY of {code(name)}\nrecorded as robot {code(status.robot_id)} · not live{stopped}"

@@ -248,7 +248,7 @@ def test_model_follows_state_plan_and_status(
     # Panels (updated at the plot rate) show the supervisor state and its reason.
     for _ in range(4):
         app.render_frame()
-    assert "`RUNNING`" in app.status_md.content and status.reason in app.status_md.content
+    assert "<code>RUNNING</code>" in app.status_md.content and status.reason in app.status_md.content
     assert len(app.windows["position"]) >= 1 and len(app.windows["wheel_torques"]) >= 1
 
 

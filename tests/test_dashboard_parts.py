@@ -163,6 +163,8 @@ def test_wire_text_is_escaped_before_markdown(robot: Robot) -> None:
     text = panels.supervisor_text(status)
     assert "<img" not in text and "&lt;img" in text and "`x`" not in text
     assert "<b>" not in panels.mpc_text(MpcStats(solve_ms=1.0, status="<b>solved</b>"))
+    # inline code of a wire string is HTML <code> (a markdown code span would show "&lt;b&gt;" as typed)
+    assert "<code>&lt;b&gt;solved&lt;/b&gt;</code>" in panels.mpc_text(MpcStats(solve_ms=1.0, status="<b>solved</b>"))
 
 
 def test_motion_is_confirmed_on_the_hardware_limits_or_when_configured() -> None:
@@ -182,9 +184,9 @@ def test_health_lists_a_repeated_fault_once_with_its_count_and_first_and_last_ti
     """A fault storm (the supervisor's one entry counting 1200 repeats) is one row of Health, not 1200."""
     storm = Fault(t=3.5, code="tilt_limit", message="tilt 90° | beyond 60°", count=1200, first_t=3.5, last_t=9.75)
     text = panels.faults_text(_status(faults=(storm, Fault(t=1.0, code="estop", message="<b>e</b>"))))
-    rows = [line for line in text.splitlines() if line.startswith("| `")]
+    rows = [line for line in text.splitlines() if line.startswith("| <code>")]
     assert len(rows) == 2
-    assert rows[0] == "| `tilt_limit` | 1200 | 3.500 | 9.750 | tilt 90° &#124; beyond 60° |"
+    assert rows[0] == "| <code>tilt_limit</code> | 1200 | 3.500 | 9.750 | tilt 90° &#124; beyond 60° |"
     assert "&lt;b&gt;e&lt;/b&gt;" in rows[1] and "<b>" not in text
 
 
@@ -196,8 +198,8 @@ def test_the_audit_list_says_who_did_what_when_and_the_result_newest_first() -> 
     text = panels.audit_text(_status(audit=audit))
     rows = [line for line in text.splitlines() if line.startswith("| ") and "---" not in line][1:]
     assert rows == [
-        "| 2.500 | `respawn` | &lt;script&gt; | **refused**: respawn moves a simulated robot |",
-        "| 1.250 | `arm` | ana | ok: armed |",
+        "| 2.500 | <code>respawn</code> | &lt;script&gt; | **refused**: respawn moves a simulated robot |",
+        "| 1.250 | <code>arm</code> | ana | ok: armed |",
     ]
     assert panels.audit_text(None).endswith("none yet")
 
