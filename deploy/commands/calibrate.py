@@ -21,9 +21,10 @@ from pathlib import Path
 import msgspec
 
 from core import topics
-from core.params import LIMITS_PROFILES, load_robot
+from core.params import load_robot
 from deploy import zenoh_session
 from deploy.acl import COMMAND_ROLES
+from deploy.commands.common import add_stand_tool_arguments
 from deploy.stack_guard import ensure_robot_id_free
 
 #: Processes calibrate must not run next to (it would be a second master on the bus).
@@ -34,22 +35,10 @@ GUARD_TIMEOUT_S = 2.0
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("calibrate", help="measure IMU bias / alignment and the foot zero at rest; write the file")
-    p.add_argument("--robot", default=topics.DEFAULT_ROBOT_ID, help="robot id (key prefix archer/<id>/)")
     p.add_argument("--rest", type=float, default=3.0, metavar="S", help="seconds at rest to average (default 3)")
     p.add_argument("--out", default=None, metavar="FILE", help="write here (default: the robot's calibration file)")
     p.add_argument("--json", action="store_true", help="print the calibration as one JSON object")
-    p.add_argument(
-        "--limits", choices=LIMITS_PROFILES, default="hardware", help="robot.toml limits profile (default: hardware)"
-    )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override canopen.* (configs/canopen.toml)",
-    )
-    zenoh_session.add_arguments(p)
+    add_stand_tool_arguments(p, set_help="override canopen.* (configs/canopen.toml)")
     p.set_defaults(func=run)
 
 

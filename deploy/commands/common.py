@@ -32,6 +32,18 @@ def positive_count(text: str) -> int:
     return value
 
 
+def add_stand_tool_arguments(p: argparse.ArgumentParser, *, set_help: str) -> None:
+    """``--robot``, ``--limits`` (default ``hardware``: these tools talk to the drives), ``--set KEY=VALUE``
+    (repeatable) and ``--zenoh-config``: the options of the tools a lab runs with the robot on its stand
+    (``archer preflight``, ``calibrate``, ``drives``)."""
+    p.add_argument("--robot", default=topics.DEFAULT_ROBOT_ID, help="robot id (key prefix archer/<id>/)")
+    p.add_argument(
+        "--limits", choices=LIMITS_PROFILES, default="hardware", help="robot.toml limits profile (default: hardware)"
+    )
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=set_help)
+    zenoh_session.add_arguments(p)
+
+
 def add_process_arguments(p: argparse.ArgumentParser, *, set_help: str, duration_help: str, limits_help: str) -> None:
     """``--limits`` (no default here: each command says what its absence means), ``--robot``,
     ``--duration``, ``--set KEY=VALUE`` (repeatable) and ``--zenoh-config``."""

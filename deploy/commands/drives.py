@@ -16,9 +16,10 @@ import logging
 import sys
 
 from core import topics
-from core.params import LIMITS_PROFILES, load_robot
+from core.params import load_robot
 from deploy import zenoh_session
 from deploy.acl import COMMAND_ROLES
+from deploy.commands.common import add_stand_tool_arguments
 from deploy.stack_guard import ensure_robot_id_free
 
 #: Processes this must not run next to (a second master on the bus).
@@ -29,18 +30,11 @@ GUARD_TIMEOUT_S = 2.0
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("drives", help="check / apply / store the drives' PDO mapping and parameters")
-    p.add_argument("--robot", default=topics.DEFAULT_ROBOT_ID, help="robot id (key prefix archer/<id>/)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--check", action="store_true", help="only read and report what differs")
     mode.add_argument("--store", action="store_true", help="apply, check back, then store (0x1010) in the drives")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    p.add_argument(
-        "--limits", choices=LIMITS_PROFILES, default="hardware", help="robot.toml limits profile (default: hardware)"
-    )
-    p.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="override canopen.*"
-    )
-    zenoh_session.add_arguments(p)
+    add_stand_tool_arguments(p, set_help="override canopen.*")
     p.set_defaults(func=run)
 
 

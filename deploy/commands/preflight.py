@@ -22,9 +22,10 @@ import time
 import msgspec
 
 from core import messages, topics
-from core.params import LIMITS_PROFILES, load_robot
+from core.params import load_robot
 from deploy import zenoh_session
 from deploy.acl import COMMAND_ROLES
+from deploy.commands.common import add_stand_tool_arguments
 from deploy.stack_guard import ensure_robot_id_free
 
 #: Processes a preflight must not run next to (it would be a second master on the bus).
@@ -38,22 +39,12 @@ PUBLISH_LINGER_S = 0.2
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("preflight", help="check the robot on its stand (bus, IMU, mocap, wheels, foot, E-STOP, supply)")
-    p.add_argument("--robot", default=topics.DEFAULT_ROBOT_ID, help="robot id (key prefix archer/<id>/)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--config", default=None, metavar="FILE", help="preflight bounds (default: configs/preflight.toml)")
     p.add_argument("--profile", default="", help="the stack profile it runs for (recorded in the result)")
-    p.add_argument(
-        "--limits", choices=LIMITS_PROFILES, default="hardware", help="robot.toml limits profile (default: hardware)"
+    add_stand_tool_arguments(
+        p, set_help="override preflight.* (configs/preflight.toml) or canopen.* (configs/canopen.toml)"
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override preflight.* (configs/preflight.toml) or canopen.* (configs/canopen.toml)",
-    )
-    zenoh_session.add_arguments(p)
     p.set_defaults(func=run)
 
 
