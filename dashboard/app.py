@@ -259,6 +259,7 @@ class DashboardApp(OperatorActions):
         with self.operator_tab:
             self.control_md = gui.add_markdown(self._control_text(), order=0.0)
             self.hint_md = gui.add_markdown("", order=0.1)
+            self.preflight_md = gui.add_markdown(self._preflight_text(), order=0.2)
         self.plots_panel = self.plots.build(gui)
         self.mpc_md = self.plots.notes["Timing"]
         with health_tab:
@@ -544,6 +545,7 @@ class DashboardApp(OperatorActions):
         self._set_text(self.supervisor_md, panels.supervisor_text(status))
         self._set_text(self.faults_md, panels.faults_text(status))
         self._set_text(self.hint_md, panels.fall_hint(status))
+        self._set_text(self.preflight_md, self._preflight_text())
         self._set_text(self.audit_md, panels.audit_text(status))
         self._set_text(self.drives_md, panels.drives_text(status))
         self._set_text(
@@ -576,6 +578,9 @@ class DashboardApp(OperatorActions):
     def _age(self, name: str) -> float | None:
         received = self.telemetry.latest(name)
         return None if received is None else time.monotonic() - received.arrived
+
+    def _preflight_text(self) -> str:
+        return panels.preflight_text(self.telemetry.message("preflight"), hardware=self.cfg.limits == "hardware")
 
     def _status_text(self) -> str:
         return panels.status_text(

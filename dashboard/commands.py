@@ -47,7 +47,7 @@ import zenoh
 from core import topics
 from core.errors import WireError
 from core.feasibility import trajectory_refusal
-from core.messages import CommandReply, CommandRequest, Setpoint, Trajectory, decode, encode
+from core.messages import TEXT_MAX, CommandReply, CommandRequest, Setpoint, Trajectory, decode, encode
 from dashboard.config import DashboardConfig, TuningBound
 from dashboard.decisions import Decisions, describe
 from dashboard.fields import Workspace
@@ -258,9 +258,15 @@ class OperatorActions:
         return self.send_command(client_id, "set_params", params=params)
 
     def send_command(
-        self, client_id: int | None, verb: str, *, params: Mapping[str, float] | None = None
+        self,
+        client_id: int | None,
+        verb: str,
+        *,
+        params: Mapping[str, float] | None = None,
+        override_preflight: str = "",
     ) -> ActionResult:
-        """Query ``cmd/<verb>`` and wait for the reply (``rates.command_timeout_s``); E-STOP for everyone."""
+        """Query ``cmd/<verb>`` and wait for the reply (``rates.command_timeout_s``); E-STOP for everyone.
+        ``override_preflight`` (``arm``): the operator's written reason to arm without a passing preflight."""
         if verb not in topics.COMMAND_VERBS:
             return ActionResult(False, f"unknown command {verb!r}")
         if verb not in VIEWER_VERBS:
@@ -268,12 +274,23 @@ class OperatorActions:
             if refused is not None:
                 self._record_command(verb, refused)
                 return refused
+        if len(override_preflight) > TEXT_MAX:
+            chars = len(override_preflight)
+            result = ActionResult(False, f"{verb} not sent: override reason of {chars} characters, at most {TEXT_MAX}")
+            self._record_command(verb, result)
+            return result
         operator = self._operator_name(client_id)
-        request = CommandRequest(
-            operator=operator or f"viewer {client_id}",
-            reason=f"dashboard {verb}",
-            params=dict(params or {}),
-        )
+        try:
+            request = CommandRequest(
+                operator=operator or f"viewer {client_id}",
+                reason=f"dashboard {verb}",
+                params=dict(params or {}),
+                override_preflight=override_preflight,
+            )
+        except WireError as exc:
+            result = ActionResult(False, f"{verb} not sent: {exc}")
+            self._record_command(verb, result)
+            return result
         key = topics.cmd_key(self.robot_id, verb)
         timeout = self.cfg.rates.command_timeout_s
         result: ActionResult | None = None

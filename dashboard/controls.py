@@ -46,6 +46,7 @@ class ClientControls:
     preset: Any = None
     axis: Any = None
     tuning: dict[str, Any] = field(default_factory=dict)
+    override: Any = None  # the "override preflight: reason" text of Arm
     pending_seq: int | None = None  # the setpoint whose verdict the feedback line waits for
 
     def set_enabled(self, enabled: bool) -> None:
@@ -103,7 +104,15 @@ def build_controls(app: DashboardApp, client: viser.ClientHandle, specs: dict[st
                 (("arm", viser.Icon.POWER), ("disarm", viser.Icon.PLAYER_PAUSE), ("reset", viser.Icon.REFRESH))
             )
         }
-        controls.gated += list(verbs.values())
+        override = g.add_text(
+            "override preflight: reason",
+            "",
+            order=6.05,
+            disabled=True,
+            hint="arm without a passing preflight (hardware): your written reason, recorded with the arming",
+        )
+        controls.override = override
+        controls.gated += [*verbs.values(), override]
 
         def text_field(key: str) -> viser.GuiTextHandle:
             spec = specs[key]
@@ -155,7 +164,7 @@ def build_controls(app: DashboardApp, client: viser.ClientHandle, specs: dict[st
                 )
             apply = g.add_button("Apply tuning", disabled=True)
     controls.gated += [controls.preset, controls.axis, apply, *controls.tuning.values()]
-    controls.operating = [name, token, mask, unlock, release, *verbs.values(), *folders]
+    controls.operating = [name, token, mask, unlock, release, *verbs.values(), override, *folders]
 
     def pick(*keys: str) -> dict[str, Any]:
         return {k: controls.fields[k] for k in keys}
@@ -218,8 +227,17 @@ def build_controls(app: DashboardApp, client: viser.ClientHandle, specs: dict[st
 
     unlock.on_click(lambda _: app.on_unlock(client, controls, unlock))
     release.on_click(lambda _: app.on_release(client, controls, unlock))
-    for verb, button in verbs.items():
-        button.on_click(_command(app, cid, controls, verb))
+    for verb in ("disarm", "reset"):
+        verbs[verb].on_click(_command(app, cid, controls, verb))
+
+    def arm(_: Any) -> None:
+        reason = str(override.value).strip()
+        result = app.send_command(cid, "arm", override_preflight=reason)
+        if result.ok and reason:
+            override.value = ""  # type: ignore[misc]  # has a setter; an override is for one arming
+        app.show_result(controls, result)
+
+    verbs["arm"].on_click(arm)
 
     def note(kind: str) -> Callable[[Any], None]:
         def on_click(_: Any) -> None:

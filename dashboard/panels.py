@@ -13,7 +13,7 @@ import os
 import time
 from collections.abc import Mapping
 
-from core.messages import LowlevelStatus, MpcStats, ReplayStatus, State
+from core.messages import LowlevelStatus, MpcStats, Preflight, ReplayStatus, State
 from dashboard.decisions import Decisions, describe
 from dashboard.telemetry import Liveness
 from lowlevel.supervisor import TILT_CODE
@@ -26,6 +26,11 @@ FAULTS_SHOWN = 12
 AUDIT_SHOWN = 10
 #: The hint shown in the Operator tab after the twin fell.
 FALL_HINT = "the twin fell: Respawn to stand it up"
+#: What the Operator tab says on the hardware profile about arming (the lowlevel's ``--require-preflight``).
+PREFLIGHT_RULE = (
+    "arming the hardware needs a passing preflight (`archer preflight`), or an override with a written reason "
+    '(the "override preflight: reason" field by Arm)'
+)
 
 
 def wire(text: object) -> str:
@@ -163,3 +168,29 @@ def replay_badge(status: ReplayStatus, age_s: float) -> str:
     name = os.path.basename(status.source) or status.source
     stopped = f" · **replay stopped** (no status for {age_s:.0f} s)" if age_s > STALE_AFTER_S else ""
     return f"### REPLAY of `{wire(name)}`\nrecorded as robot `{wire(status.robot_id)}` · not live{stopped}"
+
+
+def _cell(text: object) -> str:
+    """A wire string for a markdown table cell: :func:`wire`, and ``|`` escaped so it cannot split the cell."""
+    return wire(text).replace("|", "&#124;") or "—"
+
+
+def preflight_text(preflight: Preflight | None, *, hardware: bool) -> str:
+    """The Preflight panel: the newest ``archer preflight`` result as a table (✓ / ✗ per check, value, expected),
+    then the hint of each failed check; on the ``hardware`` profile, the arming rule (:data:`PREFLIGHT_RULE`)."""
+    rule = f"\n\n*{PREFLIGHT_RULE}*" if hardware else ""
+    if preflight is None:
+        return f"**Preflight**: no preflight this session{rule}"
+    verdict = "passed ✓" if preflight.passed else "FAILED ✗"
+    profile = f"profile {wire(preflight.profile)}, " if preflight.profile else ""
+    lines = [f"**Preflight**: {verdict} ({profile}{preflight.duration:.1f} s)", ""]
+    if preflight.checks:
+        lines += ["| | check | value | expected |", "|---|---|---|---|"]
+        for c in preflight.checks:
+            mark = "✓" if c.passed else "✗"
+            value = f"{_cell(c.value)} (skipped)" if c.skipped else _cell(c.value)
+            lines.append(f"| {mark} | {_cell(c.name)} | {value} | {_cell(c.expected)} |")
+    failed = [c for c in preflight.checks if not c.passed and c.hint]
+    if failed:
+        lines += ["", *(f"- ✗ **{wire(c.name)}**: {wire(c.hint)}" for c in failed)]
+    return "\n".join(lines) + rule

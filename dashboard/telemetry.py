@@ -13,7 +13,7 @@ never raised):
   600 messages/s here before doing anything. Decode errors on these topics
   are therefore counted among the samples the dashboard looks at;
 - low-rate streams where every message matters (:data:`EVERY_TOPICS`:
-  ``lowlevel/status``, ``setpoint``, ``replay/status`` of ``archer replay``) use
+  ``lowlevel/status``, ``setpoint``, ``replay/status`` of ``archer replay``, ``preflight``) use
   a callback that decodes and stores each one.
 
 Liveliness tokens under ``archer/<robot>/alive/*`` (subscribed with history,
@@ -38,7 +38,7 @@ from core.messages import decode
 #: Latest-wins topics, sampled by :meth:`Telemetry.poll` (names of :data:`core.topics.TOPICS`).
 SAMPLED_TOPICS = ("state", "truth", "plan", "mpc_stats")
 #: Topics of which every message is decoded in a callback.
-EVERY_TOPICS = ("lowlevel_status", "setpoint", "replay_status")
+EVERY_TOPICS = ("lowlevel_status", "setpoint", "replay_status", "preflight")
 SUBSCRIBED_TOPICS = SAMPLED_TOPICS + EVERY_TOPICS
 
 

@@ -30,6 +30,8 @@ from core.messages import (
     DriveStatus,
     Fault,
     MpcStats,
+    Preflight,
+    PreflightCheck,
     Setpoint,
     State,
     Trajectory,
@@ -53,6 +55,7 @@ from dashboard.errors import DashboardError
 from dashboard.gate import OperatorGate, Unlock
 from dashboard.history import Window
 from dashboard.kinematics import RobotGeometry, link_poses, ray_ground_point, touchdown_indices
+from dashboard.panels import PREFLIGHT_RULE, preflight_text
 from dashboard.server import check_port_free, start_viser
 from dashboard.synthetic import Hopper
 from deploy.cli import COMMAND_MODULES
@@ -590,6 +593,67 @@ def test_tuning_sends_bounded_weights(
         assert q.requests[0].params == {"weights.position": bound.max, "weights.orientation": 0.0}
     finally:
         q.close()
+
+
+def test_preflight_panel_shows_the_newest_result_escaped(
+    app: DashboardApp, sessions: tuple[zenoh.Session, zenoh.Session]
+) -> None:
+    assert "no preflight this session" in app.preflight_md.content
+    failed = Preflight(
+        passed=False,
+        profile="hardware",
+        duration=2.5,
+        checks=(
+            PreflightCheck(name="bus", passed=True, value="4 drives", expected="4 drives"),
+            PreflightCheck(
+                name="imu<b>",
+                passed=False,
+                value="0 Hz | none",
+                expected=">= 200 Hz",
+                hint="<script>x</script> check the VN-100 cable",
+            ),
+            PreflightCheck(name="mocap", passed=True, skipped=True),
+        ),
+    )
+    publisher = sessions[1].declare_publisher(topics.key(ROBOT_ID, "preflight"))
+    try:
+        subscribed_key = topics.key(ROBOT_ID, "preflight")
+        assert wait_until(
+            lambda: "FAILED" in app.preflight_md.content,
+            step=lambda: (publisher.put(encode(failed)), app.render_frame()),
+        ), f"{subscribed_key}: the panel never showed the preflight: {app.preflight_md.content}"
+        text = app.preflight_md.content
+        assert "| ✓ | bus | 4 drives | 4 drives |" in text
+        assert "| ✗ | imu&lt;b&gt; | 0 Hz &#124; none | &gt;= 200 Hz |" in text
+        assert "(skipped)" in text and "profile hardware, 2.5 s" in text
+        assert "- ✗ **imu&lt;b&gt;**: &lt;script&gt;x&lt;/script&gt; check the VN-100 cable" in text
+        assert "<script>" not in text and "<b>" not in text
+        assert "bus**:" not in text  # a passed check has no hint line
+        assert PREFLIGHT_RULE not in text  # the default limits profile is not the hardware one
+    finally:
+        publisher.undeclare()
+
+
+def test_preflight_panel_on_hardware_states_the_arming_rule() -> None:
+    assert preflight_text(None, hardware=True).endswith(f"*{PREFLIGHT_RULE}*")
+    assert preflight_text(None, hardware=False) == "**Preflight**: no preflight this session"
+    passed = preflight_text(Preflight(passed=True, checks=(PreflightCheck(name="bus", passed=True),)), hardware=True)
+    assert passed.startswith("**Preflight**: passed ✓") and PREFLIGHT_RULE in passed
+    assert "| ✓ | bus | — | — |" in passed
+
+
+def test_arm_carries_the_preflight_override(
+    app: DashboardApp, sessions: tuple[zenoh.Session, zenoh.Session], operator: int
+) -> None:
+    arm = Queryable(app, sessions[1], "arm", CommandReply(ok=True, state="ARMED"))
+    try:
+        assert app.send_command(operator, "arm", override_preflight="bus checked by hand, IMU replaced").ok
+        assert app.send_command(operator, "arm").ok
+        assert [r.override_preflight for r in arm.requests] == ["bus checked by hand, IMU replaced", ""]
+        too_long = app.send_command(operator, "arm", override_preflight="x" * 2000)
+        assert not too_long.ok and "at most 1024" in too_long.message and len(arm.requests) == 2
+    finally:
+        arm.close()
 
 
 # --------------------------------------------------------------------------- config, windows, CLI
