@@ -276,9 +276,9 @@ class OperatorActions:
                 return refused
         if len(override_preflight) > TEXT_MAX:
             chars = len(override_preflight)
-            result = ActionResult(False, f"{verb} not sent: override reason of {chars} characters, at most {TEXT_MAX}")
-            self._record_command(verb, result)
-            return result
+            too_long = ActionResult(False, f"{verb} not sent: override reason has {chars} chars, at most {TEXT_MAX}")
+            self._record_command(verb, too_long)
+            return too_long
         operator = self._operator_name(client_id)
         try:
             request = CommandRequest(
@@ -288,9 +288,9 @@ class OperatorActions:
                 override_preflight=override_preflight,
             )
         except WireError as exc:
-            result = ActionResult(False, f"{verb} not sent: {exc}")
-            self._record_command(verb, result)
-            return result
+            invalid = ActionResult(False, f"{verb} not sent: {exc}")
+            self._record_command(verb, invalid)
+            return invalid
         key = topics.cmd_key(self.robot_id, verb)
         timeout = self.cfg.rates.command_timeout_s
         result: ActionResult | None = None

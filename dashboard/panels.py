@@ -170,11 +170,6 @@ def replay_badge(status: ReplayStatus, age_s: float) -> str:
     return f"### REPLAY of `{wire(name)}`\nrecorded as robot `{wire(status.robot_id)}` · not live{stopped}"
 
 
-def _cell(text: object) -> str:
-    """A wire string for a markdown table cell: :func:`wire`, and ``|`` escaped so it cannot split the cell."""
-    return wire(text).replace("|", "&#124;") or "—"
-
-
 def preflight_text(preflight: Preflight | None, *, hardware: bool) -> str:
     """The Preflight panel: the newest ``archer preflight`` result as a table (✓ / ✗ per check, value, expected),
     then the hint of each failed check; on the ``hardware`` profile, the arming rule (:data:`PREFLIGHT_RULE`)."""
@@ -188,8 +183,9 @@ def preflight_text(preflight: Preflight | None, *, hardware: bool) -> str:
         lines += ["| | check | value | expected |", "|---|---|---|---|"]
         for c in preflight.checks:
             mark = "✓" if c.passed else "✗"
-            value = f"{_cell(c.value)} (skipped)" if c.skipped else _cell(c.value)
-            lines.append(f"| {mark} | {_cell(c.name)} | {value} | {_cell(c.expected)} |")
+            value = _cell(c.value) or "—"
+            value = f"{value} (skipped)" if c.skipped else value
+            lines.append(f"| {mark} | {_cell(c.name)} | {value} | {_cell(c.expected) or '—'} |")
     failed = [c for c in preflight.checks if not c.passed and c.hint]
     if failed:
         lines += ["", *(f"- ✗ **{wire(c.name)}**: {wire(c.hint)}" for c in failed)]

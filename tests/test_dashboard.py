@@ -618,9 +618,14 @@ def test_preflight_panel_shows_the_newest_result_escaped(
     publisher = sessions[1].declare_publisher(topics.key(ROBOT_ID, "preflight"))
     try:
         subscribed_key = topics.key(ROBOT_ID, "preflight")
+
+        def publish_and_render() -> None:
+            publisher.put(encode(failed))
+            app.render_frame()
+
         assert wait_until(
             lambda: "FAILED" in app.preflight_md.content,
-            step=lambda: (publisher.put(encode(failed)), app.render_frame()),
+            step=publish_and_render,
         ), f"{subscribed_key}: the panel never showed the preflight: {app.preflight_md.content}"
         text = app.preflight_md.content
         assert "| ✓ | bus | 4 drives | 4 drives |" in text
