@@ -43,6 +43,7 @@ import os
 import threading
 import time
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -108,6 +109,7 @@ class DashboardApp(OperatorActions):
     ``operator_token`` None means nobody can operate. ``tuning_values`` are the
     sliders' initial values (by weight name, see ``configs/dashboard.toml``).
     ``workspace`` the setpoint box (default: ``configs/service.toml``'s, what the service enforces).
+    ``tls`` (certificate, key) PEM files: served over https / wss (:func:`dashboard.server.start_viser`).
     """
 
     def __init__(
@@ -119,8 +121,10 @@ class DashboardApp(OperatorActions):
         operator_token: str | None,
         tuning_values: Mapping[str, float] | None = None,
         workspace: Workspace | None = None,
+        tls: tuple[Path, Path] | None = None,
     ) -> None:
         self.cfg = cfg
+        self.tls = tls
         self.robot_id = cfg.robot_id
         self.session = session
         self.geometry = RobotGeometry.from_robot(robot)
@@ -175,14 +179,14 @@ class DashboardApp(OperatorActions):
 
     @property
     def url(self) -> str:
-        return f"http://{self.cfg.host}:{self.port}"
+        return f"{'https' if self.tls is not None else 'http'}://{self.cfg.host}:{self.port}"
 
     def start(self, *, render_thread: bool = True) -> None:
         """Serve on ``cfg.host:cfg.port`` (refusing a taken port), subscribe, start rendering.
 
         ``render_thread=False`` leaves frames to :meth:`render_frame` (deterministic tests).
         """
-        self._server = start_viser(self.cfg.host, self.cfg.port, label=f"ARCHER · {self.robot_id}")
+        self._server = start_viser(self.cfg.host, self.cfg.port, label=f"ARCHER · {self.robot_id}", tls=self.tls)
         try:
             self._build()
             self._publisher = self.session.declare_publisher(

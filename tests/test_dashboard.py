@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import socket
+import ssl
 import threading
 import time
 import urllib.request
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import msgspec
@@ -58,8 +61,10 @@ from dashboard.kinematics import RobotGeometry, link_poses, ray_ground_point, to
 from dashboard.panels import PREFLIGHT_RULE, preflight_text
 from dashboard.server import check_port_free, start_viser
 from dashboard.synthetic import Hopper
+from deploy import certs
 from deploy.cli import COMMAND_MODULES
 from deploy.commands import dashboard as dashboard_command
+from deploy.errors import DeployError
 from deploy.zenoh_session import open_session
 from service.config import load_mpc_config
 
@@ -705,3 +710,46 @@ def test_cli_registers_dashboard_and_refuses_a_taken_port() -> None:
         args = parser.parse_args(["dashboard", "--port", str(port), "--endpoint", f"tcp/127.0.0.1:{free_port()}"])
         with pytest.raises(DashboardError, match=f"port {port} on 127.0.0.1 is already in use"):
             args.func(args)
+
+
+def test_cli_tls_flags_allow_beyond_loopback_only_with_both(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    parser = argparse.ArgumentParser(prog="archer")
+    dashboard_command.register(parser.add_subparsers(dest="command"))
+    cert, key = tmp_path / "d.crt", tmp_path / "d.key"
+    endpoint = ["--endpoint", f"tcp/127.0.0.1:{free_port()}", "--port", str(free_port())]
+    args = parser.parse_args(["dashboard", "--host", "192.0.2.7", *endpoint])
+    with pytest.raises(DeployError, match=r"host 192\.0\.2\.7: refusing to serve beyond loopback without TLS"):
+        args.func(args)
+    args = parser.parse_args(["dashboard", "--host", "192.0.2.7", "--tls-cert", str(cert), *endpoint])
+    with pytest.raises(DeployError, match="--tls-cert without --tls-key"):
+        args.func(args)
+    args = parser.parse_args(["dashboard", "--tls-key", str(key), *endpoint])
+    with pytest.raises(DeployError, match="--tls-key without --tls-cert"):
+        args.func(args)
+    args = parser.parse_args(["dashboard", "--tls-cert", str(cert), "--tls-key", str(key), *endpoint])
+    assert (args.tls_cert, args.tls_key) == (cert, key)
+    # files that do not exist: refused before Zenoh, naming them
+    with pytest.raises(DashboardError, match=re.escape(f"TLS certificate {cert}")):
+        args.func(args)
+    with caplog.at_level("WARNING", logger="deploy.commands.dashboard"):
+        assert dashboard_command.serving_tls("192.0.2.7", cert, key) == (cert, key)
+    assert "beyond loopback, over TLS" in caplog.text
+    assert dashboard_command.serving_tls("127.0.0.1", None, None) is None
+    assert dashboard_command.serving_tls("localhost", cert, key) == (cert, key)
+
+
+def test_dashboard_serves_https_with_a_certificate(
+    tmp_path: Path, sessions: tuple[zenoh.Session, zenoh.Session], robot: Robot
+) -> None:
+    ca = certs.make_ca(tmp_path / "ca", days=2)
+    served = certs.issue(ca, tmp_path, "dashboard", "archer-dashboard", ip_addresses=["127.0.0.1"], days=2)
+    cfg = load_dashboard_config(port=free_port(), robot_id="tlstest")
+    dash = DashboardApp(sessions[0], cfg, robot, operator_token=None, tls=(served.cert, served.key))
+    dash.start(render_thread=False)
+    try:
+        assert dash.url == f"https://127.0.0.1:{cfg.port}"
+        context = ssl.create_default_context(cafile=str(ca.cert))
+        with urllib.request.urlopen(f"{dash.url}/", timeout=10, context=context) as page:
+            assert page.status == 200
+    finally:
+        dash.stop()
