@@ -14,7 +14,7 @@ import os
 import time
 from collections.abc import Mapping
 
-from core.messages import LowlevelStatus, MpcStats, ReplayStatus, State
+from core.messages import LowlevelStatus, MpcStats, Preflight, ReplayStatus, State
 from dashboard.decisions import Decisions, describe
 from dashboard.telemetry import Liveness
 from lowlevel.supervisor import TILT_CODE
@@ -27,6 +27,11 @@ FAULTS_SHOWN = 12
 AUDIT_SHOWN = 10
 #: The hint shown in the Operator tab after the twin fell.
 FALL_HINT = "the twin fell: Respawn to stand it up"
+#: What the Operator tab says on the hardware profile about arming (the lowlevel's ``--require-preflight``).
+PREFLIGHT_RULE = (
+    "arming the hardware needs a passing preflight (`archer preflight`), or an override with a written reason "
+    '(the "override preflight: reason" field by Arm)'
+)
 
 
 def wire(text: object) -> str:
@@ -170,3 +175,25 @@ def replay_badge(status: ReplayStatus, age_s: float) -> str:
     name = os.path.basename(status.source) or status.source
     stopped = f" · **replay stopped** (no status for {age_s:.0f} s)" if age_s > STALE_AFTER_S else ""
     return f"### REPLAY of {code(name)}\nrecorded as robot {code(status.robot_id)} · not live{stopped}"
+
+
+def preflight_text(preflight: Preflight | None, *, hardware: bool) -> str:
+    """The Preflight panel: the newest ``archer preflight`` result as a table (✓ / ✗ per check, value, expected),
+    then the hint of each failed check; on the ``hardware`` profile, the arming rule (:data:`PREFLIGHT_RULE`)."""
+    rule = f"\n\n*{PREFLIGHT_RULE}*" if hardware else ""
+    if preflight is None:
+        return f"**Preflight**: no preflight this session{rule}"
+    verdict = "passed ✓" if preflight.passed else "FAILED ✗"
+    profile = f"profile {wire(preflight.profile)}, " if preflight.profile else ""
+    lines = [f"**Preflight**: {verdict} ({profile}{preflight.duration:.1f} s)", ""]
+    if preflight.checks:
+        lines += ["| | check | value | expected |", "|---|---|---|---|"]
+        for c in preflight.checks:
+            mark = "✓" if c.passed else "✗"
+            value = _cell(c.value) or "—"
+            value = f"{value} (skipped)" if c.skipped else value
+            lines.append(f"| {mark} | {_cell(c.name)} | {value} | {_cell(c.expected) or '—'} |")
+    failed = [c for c in preflight.checks if not c.passed and c.hint]
+    if failed:
+        lines += ["", *(f"- ✗ **{wire(c.name)}**: {wire(c.hint)}" for c in failed)]
+    return "\n".join(lines) + rule
