@@ -107,6 +107,9 @@ class MpcConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     formulation: Literal["condensed", "sparse"] = "condensed"
     rollout: Literal["native", "python"] = "native"
     wheel_speed_constraints: bool = True
+    #: m; > 0: each node's horizontal position target is at most this far from the measured
+    #: position (:func:`service.reference.clamp_horizontal`); 0: the reference as sampled.
+    position_error_max_m: NonNegative = 0.0
     schedule: ScheduleConfig = msgspec.field(default_factory=ScheduleConfig)
     weights: Weights = msgspec.field(default_factory=Weights)
     osqp: OsqpConfig = msgspec.field(default_factory=OsqpConfig)

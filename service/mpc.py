@@ -112,7 +112,7 @@ from service.qp import QpBuilder
 from service.qp_archive import QpArchive
 from service.qp_problem import QpProblem, QpSolution
 from service.qp_solver import QpSolver, ScreenedQpSolver, solver_settings
-from service.reference import ReferenceLike
+from service.reference import ReferenceLike, clamp_horizontal
 from service.schedule import Schedule, StateLike, build_schedule
 from service.status import PlanStatus, QpStatus
 
@@ -299,7 +299,7 @@ class Mpc:
         pos_ref, vel_ref, quat_ref = reference.sample(sched.times)
         quat_ref = np.asarray(quat_ref, dtype=float)
         wheel_bound = np.maximum(float(self.robot.limits.wheel_speed_max), np.abs(v0[self.rm.wheel_v]))
-        pos_ref = np.asarray(pos_ref, dtype=float)
+        pos_ref = clamp_horizontal(np.asarray(pos_ref, dtype=float), q0[layout.Q_POS], self.config.position_error_max_m)
         if (quat_ref == quat_ref[0]).all():  # a constant orientation (hold, setpoints): ω_ref = 0
             quat_ref = (quat_ref[:1] / np.linalg.norm(quat_ref[0])).repeat(n + 1, axis=0)
             omega_ref = np.zeros((n + 1, 3))

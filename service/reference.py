@@ -35,6 +35,22 @@ class ReferenceLike(Protocol):
     def sample(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
 
 
+def clamp_horizontal(positions: np.ndarray, position: np.ndarray, max_m: float) -> np.ndarray:
+    """``positions`` (n, 3) world targets (m) with each one's horizontal offset from ``position``
+    (3,) (the measured torso position) scaled to at most ``max_m`` m along the same direction
+    (z untouched); ``max_m`` = 0: unchanged. A saturated position error: far from its target the
+    MPC is pulled as if the target were ``max_m`` away, so the lean it asks for to return stays
+    that of a ``max_m`` step while a velocity error is braked as before."""
+    if max_m <= 0.0:
+        return positions
+    offset = positions[:, :2] - position[None, :2]
+    norm = np.linalg.norm(offset, axis=1)
+    scale = np.minimum(1.0, max_m / np.maximum(norm, 1e-12))
+    out = positions.copy()
+    out[:, :2] = position[None, :2] + offset * scale[:, None]
+    return out
+
+
 def _yaw_quat_wxyz(yaw: float) -> np.ndarray:
     """Rotation by ``yaw`` (rad) about world z, (w, x, y, z)."""
     return np.array([math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)])

@@ -161,6 +161,20 @@ def test_ci_push_survives_and_returns(push_run: RunResult) -> None:
     assert abs(len(disturbed) - 100) <= 1  # 100 N for 0.1 s
 
 
+def test_a_20_ns_push_at_touchdown_on_a_diagonal_is_survived() -> None:
+    """Issue 21 item 4: 20 N·s (3.4 m/s) at the touchdown, 45° (between two wheels), seed 0's model
+    error. Before the saturated position error and the weights of 2026-12-24 it fell (tilt 60°)."""
+    result = run_scenario(load_scenario(SCENARIOS / "diag_touchdown_20_45.toml"), FIXED)
+    m = result.metrics
+    assert m["fell"] is False and m["qp_failures"] == 0, m
+    disturbed = np.flatnonzero(np.linalg.norm(result.log.disturbance, axis=1) > 0.0)
+    impulse_ns = np.linalg.norm(result.log.disturbance[disturbed], axis=1).sum() * 1e-3
+    assert impulse_ns == pytest.approx(20.0, rel=0.02)
+    distance_m = np.linalg.norm(result.log.position[:, :2], axis=1)  # from the setpoint (0, 0)
+    assert distance_m.max() > 0.5  # the push carried it away ...
+    assert float(m["xy_final_error"]) < distance_m.max() - 0.2  # type: ignore[arg-type]  # ... and it is coming back
+
+
 @pytest.fixture(scope="module")
 def flip_run() -> tuple[RunResult, Harness]:
     harness = Harness(load_scenario(SCENARIOS / "ci_flip.toml"), FIXED)

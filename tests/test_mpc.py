@@ -61,13 +61,18 @@ def test_config_rejects_unknown_and_out_of_range_keys() -> None:
         load_mpc_config(overrides=["horizon=0"])
     with pytest.raises(ConfigError, match=r"\$\.chart"):
         load_mpc_config(overrides=['chart="polar"'])
-    # the file states the Table I defaults but for its three measured deviations
+    # the file states the Table I defaults but for its measured deviations (mpc.toml says why)
     paper = MpcConfig()
     assert CONFIG == msgspec.structs.replace(
         paper,
+        position_error_max_m=0.2,
         schedule=msgspec.structs.replace(paper.schedule, dt_ground=0.005),
-        weights=msgspec.structs.replace(paper.weights, position=100.0, angular_momentum=30.0),
+        weights=msgspec.structs.replace(
+            paper.weights, position=500.0, orientation=70.0, velocity=5.0, angular_momentum=30.0
+        ),
     )
+    with pytest.raises(ConfigError, match=r"\$\.position_error_max_m"):
+        load_mpc_config(overrides=["position_error_max_m=-0.1"])
 
 
 def test_batched_charts_equal_the_model_layer(mpc: Mpc) -> None:
@@ -181,10 +186,14 @@ def test_flip_reference_gives_bounded_inputs_and_a_continuous_plan_per_node(
         assert res.status == "solved"
         assert np.all(np.isfinite(res.inputs)) and np.all(np.isfinite(res.quats_wxyz))
         assert np.max(np.abs(res.inputs)) <= ROBOT.limits.wheel_torque_max + 1e-9
-        # continuous planned orientation: consecutive knots at most |ω| dt apart (no chart jumps)
+        # continuous planned orientation: consecutive flight knots at most |ω| dt apart (no chart jumps).
+        # The horizon's tail reaches the touchdown in the last updates; across the impact and in stance
+        # the knots are the QP's linear prediction (measured: up to 3 mrad beyond |ω| dt), not flight.
         steps = np.array([so3.quat_distance_wxyz(a, b) for a, b in itertools.pairwise(res.quats_wxyz)])
         rates = np.linalg.norm(res.angular_velocities_body[1:], axis=1)
-        assert np.all(steps <= rates * np.diff(res.times) + 1e-6)
+        flight = np.array([a == b == "flight" for a, b in itertools.pairwise(res.modes)])
+        assert flight[:10].all()
+        assert np.all((steps <= rates * np.diff(res.times) + 1e-6)[flight])
     turned = sum(so3.quat_distance_wxyz(a.quats_wxyz[0], b.quats_wxyz[0]) for a, b in itertools.pairwise(results))
     assert turned > 1.9 * np.pi  # the whole flip was executed, not skipped
     assert errors.max() < 0.6 and errors[-1] < 0.2  # lags by < 0.6 rad, settling after the flip
@@ -323,6 +332,21 @@ def test_momentum_map_gives_the_angular_momentum_about_the_com_conserved_in_flig
         q, v = dynamics.step(rm, "flight", q, v, u, rm.spring_stiffness * q[rm.foot_q], 1e-4)
     assert np.linalg.norm(h_world(q, v) - start) < 1e-3 * np.linalg.norm(start)
     assert np.linalg.norm(v[rm.wheel_v]) > 0.0
+
+
+def test_position_targets_are_held_within_the_error_bound_of_the_measured_position() -> None:
+    """``position_error_max_m``: a far setpoint's horizontal targets sit 0.2 m from the torso along
+    the setpoint's direction, z as sampled; 0 leaves the reference as sampled."""
+    state = State(position=(1.0, 2.0, 0.8))
+    far = HoldReference((4.0, 6.0))  # 5 m away along (0.6, 0.8)
+    sampled = np.asarray(far.sample(np.zeros(CONFIG.horizon + 1))[0])
+    h = Mpc(ROBOT, CONFIG).prepare(state, far)
+    np.testing.assert_allclose(h.pos_ref[:, :2], np.tile([1.0 + 0.12, 2.0 + 0.16], (CONFIG.horizon + 1, 1)), atol=1e-12)
+    np.testing.assert_allclose(h.pos_ref[:, 2], sampled[:, 2], atol=0.0)
+    near = Mpc(ROBOT, CONFIG).prepare(state, HoldReference((1.1, 2.0)))
+    np.testing.assert_allclose(near.pos_ref[:, :2], np.tile([1.1, 2.0], (CONFIG.horizon + 1, 1)), atol=1e-12)
+    off = Mpc(ROBOT, msgspec.structs.replace(CONFIG, position_error_max_m=0.0)).prepare(state, far)
+    np.testing.assert_allclose(off.pos_ref, sampled, atol=0.0)
 
 
 def test_momentum_wheel_and_foot_weights_enter_the_stage_cost() -> None:

@@ -115,7 +115,8 @@ def _comparable(rows: list[dict]) -> list[dict]:
     return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in sorted(rows, key=lambda r: r["point"])]
 
 
-AXES = 'impulse_ns = [4.0, 30.0]\ndirection_deg = [0.0, 90.0]\n"mpc.rate_hz" = [100.0]'
+# 40 N·s falls in both directions (30 N·s at 90° survives since issue 21 item 4's weights)
+AXES = 'impulse_ns = [4.0, 40.0]\ndirection_deg = [0.0, 90.0]\n"mpc.rate_hz" = [100.0]'
 
 
 def test_sweep_cli_writes_the_table_and_figures_resumes_and_keeps_a_failed_point(
