@@ -31,7 +31,8 @@ from core import topics
 from core.errors import WireError
 from core.messages import TEXT_MAX, LowlevelStatus, MpcStats, Plan, Setpoint, State, Truth, decode, encode
 from core.params import Robot
-from service.settings import SetpointSettings
+from core.trajectory import FlipTimer
+from service.settings import SetpointSettings, starting_at
 
 G = 9.81
 APEX_HEIGHT_M = 0.17
@@ -173,6 +174,9 @@ class Feeder:
         self._judge = judge
         self._verdict = ("default hold at (0.00, 0.00)", 0)
         self._accepted: Setpoint | None = None  # the setpoint the judge last accepted (the one "flown")
+        #: An accepted flip's timer, fed the feed's contact flag as the service's is fed its states: the
+        #: feed's plans carry its phase (``Plan.flip_*``) as the service's do.
+        self._flip: FlipTimer | None = None
         self._verdict_lock = threading.Lock()
         self._setpoints: Any = None
         if judge is not None:
@@ -189,6 +193,8 @@ class Feeder:
             reason = self._judge.refusal(sp, robot=self.robot, active=self._accepted)
             if reason is None:
                 self._accepted = sp
+                flown = starting_at(sp, 0.0).trajectory  # the height default as the service resolves it
+                self._flip = FlipTimer(flown) if flown is not None and flown.kind == "flip" else None
             kind = sp.trajectory.kind if sp.trajectory is not None else "hold"
             accepted = f"accepted {kind} at ({sp.position[0]:.2f}, {sp.position[1]:.2f})"
             verdict = (accepted if reason is None else f"refused: {reason}", sp.seq)
@@ -205,12 +211,20 @@ class Feeder:
         status, sp_seq = self.verdict
         return msgspec.structs.replace(self.hopper.stats(t, seq), setpoint_status=status, setpoint_seq=sp_seq)
 
+    def _plan(self, t: float, seq: int) -> Plan:
+        plan = self.hopper.plan(t, seq)
+        flip = self._flip
+        return plan if flip is None else msgspec.structs.replace(plan, **flip.plan_fields(t))
+
     def publish_at(self, t: float, names: Sequence[str] | None = None, seq: int = 0) -> None:
         """Publish one message of each topic in ``names`` (default: all) for robot time ``t``."""
+        flip = self._flip
+        if flip is not None:
+            flip.observe(t, self.hopper.state(t).contact)
         makers = {
             "state": lambda: self.hopper.state(t, seq),
             "truth": lambda: self.hopper.state(t, seq, Truth),
-            "plan": lambda: self.hopper.plan(t, seq),
+            "plan": lambda: self._plan(t, seq),
             "lowlevel_status": lambda: self.hopper.status(t, seq),
             "mpc_stats": lambda: self._stats(t, seq),
         }
