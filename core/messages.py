@@ -293,7 +293,7 @@ _F, _E = FLOAT_JSON_BYTES_MAX, ENVELOPE_JSON_BYTES_MAX
 _TRAJECTORY_BYTES = _E + 8 * _F
 _FAULT_BYTES = _E + 4 * _F + _text_bytes(NAME_MAX) + _text_bytes(TEXT_MAX)
 _AUDIT_BYTES = _E + 2 * _F + 2 * _text_bytes(NAME_MAX) + _text_bytes(TEXT_MAX)
-_DRIVE_BYTES = _E + 4 * _F + _text_bytes(NAME_MAX)
+_DRIVE_BYTES = _E + 8 * _F + _text_bytes(NAME_MAX)
 _FAULT_SPEC_BYTES = _E + 4 * _F + _text_bytes(NAME_MAX)
 #: One plan knot at worst: 17 floats (time, position, quaternion, velocity, rate, input), a mode, 5 rows' brackets.
 _KNOT_BYTES = 17 * _F + _text_bytes(len("flight")) + 5 * 3

@@ -37,6 +37,7 @@ from core.wire_base import (
     _finite,
     _int_range,
     _nonneg,
+    _range,
     _vec,
 )
 
@@ -135,12 +136,24 @@ class AuditEntry(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=Tr
             raise _fail("$.verb", "must not be empty")
 
 
+#: Bound of :attr:`DriveStatus.current_a` (A): beyond any drive archer uses; the master clamps into it.
+DRIVE_CURRENT_A_MAX = 1000.0
+#: Bound of :attr:`DriveStatus.dc_bus_v` (V).
+DRIVE_DC_BUS_V_MAX = 1000.0
+#: Range of :attr:`DriveStatus.temperature_c` (°C).
+DRIVE_TEMPERATURE_C_RANGE = (-273.0, 1000.0)
+
+
 class DriveStatus(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True):
     """One CiA 402 drive as the master sees it.
 
     ``node`` CANopen node id 1..127; ``state`` CiA 402 state name; ``statusword``
     0x6041 value; ``last_emcy`` last EMCY error code (0 = none); ``last_emcy_t``
-    robot time s of that EMCY.
+    robot time s of that EMCY. Telemetry of the drive's TPDO4 (0 until the first one):
+    ``current_a`` actual current A (0x6078 ‰ × rated current 0x6075, within ±:data:`DRIVE_CURRENT_A_MAX`);
+    ``dc_bus_v`` DC link voltage V (0x6079 mV / 1000, within [0, :data:`DRIVE_DC_BUS_V_MAX`]);
+    ``temperature_c`` drive temperature °C (ELMO 0x22A2, 0.1 °C, within :data:`DRIVE_TEMPERATURE_C_RANGE`);
+    ``following_error`` 0x60F4 following error actual (counts, i32; 0 while not mapped).
     """
 
     node: NodeId
@@ -148,12 +161,25 @@ class DriveStatus(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=T
     statusword: Annotated[int, msgspec.Meta(ge=0, le=UINT16_MAX)]
     last_emcy: Annotated[int, msgspec.Meta(ge=0, le=UINT16_MAX)] = 0
     last_emcy_t: float = 0.0
+    current_a: Annotated[float, msgspec.Meta(ge=-DRIVE_CURRENT_A_MAX, le=DRIVE_CURRENT_A_MAX)] = 0.0
+    dc_bus_v: Annotated[float, msgspec.Meta(ge=0.0, le=DRIVE_DC_BUS_V_MAX)] = 0.0
+    temperature_c: Annotated[float, msgspec.Meta(ge=DRIVE_TEMPERATURE_C_RANGE[0], le=DRIVE_TEMPERATURE_C_RANGE[1])] = (
+        0.0
+    )
+    following_error: Annotated[int, msgspec.Meta(ge=-(2**31), le=2**31 - 1)] = 0
 
     def __post_init__(self) -> None:
         _int_range("$.node", self.node, 1, 127)
         _int_range("$.statusword", self.statusword, 0, UINT16_MAX)
         _int_range("$.last_emcy", self.last_emcy, 0, UINT16_MAX)
         _finite("$.last_emcy_t", self.last_emcy_t)
+        _finite("$.current_a", self.current_a)
+        _range("$.current_a", self.current_a, -DRIVE_CURRENT_A_MAX, DRIVE_CURRENT_A_MAX)
+        _finite("$.dc_bus_v", self.dc_bus_v)
+        _range("$.dc_bus_v", self.dc_bus_v, 0.0, DRIVE_DC_BUS_V_MAX)
+        _finite("$.temperature_c", self.temperature_c)
+        _range("$.temperature_c", self.temperature_c, *DRIVE_TEMPERATURE_C_RANGE)
+        _int_range("$.following_error", self.following_error, -(2**31), 2**31 - 1)
 
 
 class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=True):

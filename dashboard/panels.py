@@ -141,12 +141,22 @@ def fall_hint(status: LowlevelStatus | None) -> str:
 
 
 def drives_text(status: LowlevelStatus | None) -> str:
+    """A row per drive: CiA 402 state, statusword, the telemetry of its TPDO4 (current A, temperature °C,
+    DC link V; following error counts) and the last EMCY."""
     if status is None or not status.drives:
         return ""
-    rows = ["**Drives (CiA 402)**", "", "| node | state | statusword | last EMCY |", "|---|---|---|---|"]
+    rows = [
+        "**Drives (CiA 402)**",
+        "",
+        "| node | state | statusword | current (A) | temperature (°C) | DC bus (V) | following error | last EMCY |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for d in status.drives:
         emcy = "—" if d.last_emcy == 0 else f"0x{d.last_emcy:04X} at {d.last_emcy_t:.3f} s"
-        rows.append(f"| {d.node} | {wire(d.state)} | 0x{d.statusword:04X} | {emcy} |")
+        rows.append(
+            f"| {d.node} | {wire(d.state)} | 0x{d.statusword:04X} | {d.current_a:.2f} | {d.temperature_c:.1f} | "
+            f"{d.dc_bus_v:.1f} | {d.following_error} | {emcy} |"
+        )
     return "\n".join(rows)
 
 

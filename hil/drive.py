@@ -18,7 +18,9 @@ CiA 402 (modes 0x6060: 10 = cyclic synchronous torque): controlword 0x6040 / sta
 target torque 0x6071 (‰ of rated torque 0x6076, mN·m) saturated at max torque 0x6072 (‰,
 statusword bit 11 while limiting), a first-order current-loop lag, torque actual 0x6077 and
 current actual 0x6078 (‰), position actual 0x6064 (counts) and velocity actual 0x606C
-(counts/s) from :meth:`Drive.set_feedback`. At SYNC the TPDOs sample first, then the latched
+(counts/s) from :meth:`Drive.set_feedback`, following error actual 0x60F4 (velocity × a small lag,
+counts) and the drive temperature 0x22A2 (ELMO manufacturer object, 0.1 °C, an i²t thermal model);
+DC link voltage 0x6079 (mV) is the plant's supply. At SYNC the TPDOs sample first, then the latched
 RPDOs are applied (as a drive samples its inputs at the SYNC instant).
 
 This module holds :class:`Drive` (the frame / SYNC / time entry points, NMT and the public API)
@@ -114,6 +116,7 @@ class Drive(PowerStage, Communication, ObjectDictionaryServer):
         self._limited = False
         self._position = 0.0
         self._velocity = 0.0
+        self._temperature_c = config.ambient_c
         self._fault_persistent = False
         self._heartbeat_on = True
         self._hb_next = 0.0
@@ -132,6 +135,8 @@ class Drive(PowerStage, Communication, ObjectDictionaryServer):
                 (0x606C, 0): lambda: _clamp(round(self._velocity * self.config.counts_per_unit), -_INT32, _INT32 - 1),
                 (0x6077, 0): self._torque_permille,
                 (0x6078, 0): self._torque_permille,
+                (0x60F4, 0): self._following_error,
+                (0x22A2, 0): self._temperature_decidegrees,
             }
         )
         self._load_pdos()
@@ -212,6 +217,7 @@ class Drive(PowerStage, Communication, ObjectDictionaryServer):
         if not self.powered:
             return []
         self._update_torque(dt)
+        self._update_temperature(dt)
         if self.state is State402.FAULT_REACTION_ACTIVE:
             self._transition(State402.FAULT, "fault reaction complete")
         elif self.state is State402.QUICK_STOP_ACTIVE and self.store.get(0x605A) in (0, 1, 2):
@@ -230,6 +236,15 @@ class Drive(PowerStage, Communication, ObjectDictionaryServer):
         """Encoder feedback: wheel angle (rad) and rate (rad/s), or foot deflection ℓ (m) and rate (m/s)."""
         self._position = position
         self._velocity = velocity
+
+    def temperature_c(self) -> float:
+        """Drive temperature (°C) of the thermal model (0x22A2 carries it in 0.1 °C)."""
+        return self._temperature_c
+
+    def _following_error(self) -> int:
+        """0x60F4 (counts): the velocity (counts/s) × the modelled position-loop lag ``following_lag`` s."""
+        counts = self._velocity * self.config.counts_per_unit * self.config.following_lag
+        return _clamp(round(counts), -_INT32, _INT32 - 1)
 
     def torque_command(self) -> float:
         """Motor torque the drive produces now (N·m at the motor shaft); 0 unless Operation Enabled."""

@@ -9,7 +9,9 @@ clears the error with an EMCY 0x0000, and a communication loss takes the 0x6007 
 torque 0x6076, mN·m) saturated at max torque 0x6072 (‰, statusword bit 11 while limiting) in
 mode 10 (cyclic synchronous torque), through a first-order current-loop lag of time constant
 ``torque_time_constant`` (s): τ += (τ_target − τ)(1 − e^(−dt/T)); torque actual 0x6077 and current
-actual 0x6078 in ‰ of rated.
+actual 0x6078 in ‰ of rated. The thermal model (drive temperature 0x22A2, 0.1 °C): with
+i = τ / k_t the current and the rated current i_r, dT/dt = ``heating_c_per_s``·(i / i_r)² − (T − T_a) /
+``thermal_time_constant``, integrated exactly over each tick for the current held constant.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ class PowerStage:
 
     config: DriveConfig
     store: ObjectStore
+    _temperature_c: float
     state: State402
     transitions: list[Transition]
     _t: float
@@ -119,6 +122,17 @@ class PowerStage:
         tau = self.config.torque_time_constant
         alpha = 1.0 if tau <= 0 else 1.0 - math.exp(-max(dt, 0.0) / tau)
         self._torque += (target - self._torque) * alpha
+
+    def _update_temperature(self, dt: float) -> None:
+        """T → T_eq + (T − T_eq)·e^(−dt/T_th), T_eq = T_a + heating·T_th·(i / i_r)² (the i²t model)."""
+        cfg = self.config
+        ratio = self.torque_command() * 1e3 / cfg.rated_torque_mnm  # i / i_r = τ / τ_r
+        equilibrium = cfg.ambient_c + cfg.heating_c_per_s * cfg.thermal_time_constant * ratio * ratio
+        decay = math.exp(-max(dt, 0.0) / cfg.thermal_time_constant)
+        self._temperature_c = equilibrium + (self._temperature_c - equilibrium) * decay
+
+    def _temperature_decidegrees(self) -> int:
+        return _clamp(round(self._temperature_c * 10.0), -32768, 32767)
 
     def _torque_permille(self) -> int:
         rated = self.store.get(0x6076)

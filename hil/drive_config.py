@@ -55,6 +55,12 @@ class DriveConfig:
     :param counts_per_unit: encoder counts per rad (wheel) or per m (foot).
     :param torque_time_constant: current-loop lag (s); 0 for none.
     :param sdo_timeout: s without a segment before a segmented SDO transfer is aborted.
+    :param ambient_c: drive temperature (°C) at power on and the thermal model's sink.
+    :param heating_c_per_s: temperature rise rate (°C/s) at rated current from ambient (i²t:
+        dT/dt = heating·(i / i_rated)² − (T − ambient) / thermal_time_constant).
+    :param thermal_time_constant: s of the drive's cooling toward ambient.
+    :param following_lag: s of the position loop's lag the following error 0x60F4 models
+        (following error counts = velocity counts/s × lag).
     """
 
     node_id: int
@@ -67,6 +73,10 @@ class DriveConfig:
     device_name: str = "Gold Solo Twitter (archer HIL)"
     eds_path: Path = EDS_PATH
     sdo_timeout: float = 1.0
+    ambient_c: float = 25.0
+    heating_c_per_s: float = 2.0
+    thermal_time_constant: float = 120.0
+    following_lag: float = 1e-3
 
     def __post_init__(self) -> None:
         if not 1 <= self.node_id <= 127:
@@ -77,6 +87,8 @@ class DriveConfig:
             raise ValueError("rated current, rated torque and max torque must be positive (max torque ≤ 65535 ‰)")
         if self.counts_per_unit <= 0 or self.torque_time_constant < 0:
             raise ValueError("counts_per_unit must be > 0 and torque_time_constant ≥ 0")
+        if self.heating_c_per_s < 0 or self.thermal_time_constant <= 0 or self.following_lag < 0:
+            raise ValueError("heating_c_per_s and following_lag must be ≥ 0, thermal_time_constant > 0")
 
 
 def wheel_drive_config(robot: Robot, node_id: int) -> DriveConfig:

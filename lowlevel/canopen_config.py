@@ -118,6 +118,7 @@ class CanopenConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     consecutive cycles without a drive's TPDO → fault ``tpdo_timeout``; ``enable_timeout`` s
     for the CiA 402 bring-up; ``sdo_timeout`` s per SDO; ``boot_timeout`` s for boot-ups and
     NMT state changes; ``wheel_position_every`` SYNCs between wheel position TPDOs (TPDO3);
+    ``telemetry_every`` SYNCs between a drive's telemetry TPDOs (TPDO4: current, DC link, temperature);
     ``wheel_counts_per_rev`` and ``foot_counts_per_mm`` encoder scaling; ``vendor_id``
     expected in 0x1018:1 (ELMO 0x9A); ``eds`` the drives' EDS (relative to the repository);
     ``record_can`` every frame the master sends and receives is kept for the ``lowlevel/can``
@@ -148,6 +149,7 @@ class CanopenConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     sdo_timeout: Positive = 0.3
     boot_timeout: Positive = 3.0
     wheel_position_every: Annotated[int, msgspec.Meta(ge=1, le=240)] = 10
+    telemetry_every: Annotated[int, msgspec.Meta(ge=1, le=240)] = 50
     wheel_counts_per_rev: Annotated[int, msgspec.Meta(gt=0)] = 102400
     foot_counts_per_mm: Positive = 512.0
     vendor_id: Annotated[int, msgspec.Meta(ge=0, le=0xFFFFFFFF)] = 0x9A

@@ -28,6 +28,7 @@ import numpy as np
 import pytest
 
 from core.errors import ConfigError
+from core.messages import FaultSpec
 from core.params import Robot
 from hil.config import load_hil_config
 from hil.drive import DriveConfig, drive_configs
@@ -337,3 +338,36 @@ def test_a_safety_timeout_beyond_its_bound_is_rejected_naming_the_key(key: str, 
 def test_a_tpdo_wait_past_the_cycle_is_rejected_naming_the_key() -> None:
     with pytest.raises(ConfigError, match=r"tpdo_timeout_ms 2\.0 must be shorter than the cycle \(2 ms"):
         load_canopen_config(overrides=["canopen.tpdo_timeout_ms=2.0"])
+
+
+def test_drive_telemetry_reaches_the_drive_statuses_and_follows_the_supply(robot: Robot, plant: PlantProcess) -> None:
+    """TPDO4 (every ``telemetry_every`` SYNCs): current ≈ τ / k_t, DC link = the HIL's supply, the
+    temperature rising above ambient under torque (and not without), a ``low_supply`` fault lowering the DC link."""
+    backend = CanopenBackend(robot, config=canopen_config(plant, telemetry_every=5))
+    configs = {c.node_id: c for c in drive_configs(robot)}
+    ambient = configs[1].ambient_c
+    try:
+        backend.start()
+        assert all(plant.od_get(n, 0x1803, 2) == 5 for n in configs)
+        assert cycle_until(backend, lambda: set(backend.drive_states().values()) == {State402.SWITCH_ON_DISABLED})
+        backend.set_enabled(True)
+        torques, foot = np.array([0.5, -0.25, 0.0]), 100.0  # 100 N of cable = 1.25 N·m at the foot motor
+        motor_nm = {1: 0.5, 2: -0.25, 3: 0.0, 4: 1.25}
+        k_t = {n: c.rated_torque_mnm / c.rated_current_ma for n, c in configs.items()}  # N·m/A
+
+        def settled() -> bool:
+            statuses = {d.node: d for d in backend.drive_statuses()}
+            return all(abs(statuses[n].current_a - motor_nm[n] / k_t[n]) < 0.05 for n in configs) and all(
+                statuses[n].temperature_c > ambient for n in (1, 2, 4)
+            )
+
+        assert cycle_until(backend, settled, torques, foot)
+        statuses = {d.node: d for d in backend.drive_statuses()}
+        supply_v = plant.od_get(1, 0x6079) / 1000.0
+        assert supply_v == 48.0 and {d.dc_bus_v for d in statuses.values()} == {supply_v}
+        assert statuses[3].current_a == 0.0 and statuses[3].temperature_c == ambient  # no current, no heating
+        assert all(d.temperature_c < ambient + 5.0 for d in statuses.values())  # ≤ 2 °C/s at rated current
+        plant.inject(FaultSpec(kind="low_supply", code=30000))
+        assert cycle_until(backend, lambda: {d.dc_bus_v for d in backend.drive_statuses()} == {30.0}, torques, foot)
+    finally:
+        backend.close()

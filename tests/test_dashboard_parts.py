@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from core.feasibility import TRAJECTORY_PERIOD_MIN_S
-from core.messages import AuditEntry, Fault, LowlevelStatus, MpcStats, ReplayStatus, Setpoint
+from core.messages import AuditEntry, DriveStatus, Fault, LowlevelStatus, MpcStats, ReplayStatus, Setpoint
 from core.params import Robot
 from core.so3 import quat_from_rpy_wxyz
 from dashboard import panels
@@ -176,6 +176,33 @@ def _status(**fields: object) -> LowlevelStatus:
     return LowlevelStatus(
         **{**base, "loop_period_ms_max": 1.0, "wheel_torques": (0.0, 0.0, 0.0), "foot_force": 0.0, **fields}
     )
+
+
+def test_health_shows_a_row_per_drive_with_its_telemetry() -> None:
+    drives = (
+        DriveStatus(
+            node=1,
+            state="OPERATION_ENABLED",
+            statusword=0x0637,
+            current_a=6.024,
+            dc_bus_v=48.0,
+            temperature_c=25.3,
+            following_error=-102,
+        ),
+        DriveStatus(
+            node=4,
+            state="<b>FAULT</b>",
+            statusword=0x0008,
+            last_emcy=0x3120,
+            last_emcy_t=2.5,
+            dc_bus_v=30.0,
+            temperature_c=41.25,
+        ),
+    )
+    rows = [line for line in panels.drives_text(_status(drives=drives)).splitlines() if line.startswith("| ")]
+    assert rows[0].startswith("| node | state | statusword | current (A) | temperature (°C) | DC bus (V) |")
+    assert rows[1] == "| 1 | OPERATION_ENABLED | 0x0637 | 6.02 | 25.3 | 48.0 | -102 | — |"
+    assert rows[2] == "| 4 | &lt;b&gt;FAULT&lt;/b&gt; | 0x0008 | 0.00 | 41.2 | 30.0 | 0 | 0x3120 at 2.500 s |"
 
 
 def test_health_lists_a_repeated_fault_once_with_its_count_and_first_and_last_time() -> None:

@@ -273,6 +273,23 @@ def test_torque_scaling_saturation_and_lag(bench: Bench) -> None:
     assert bench.drive.torque_command() == 0.0
 
 
+def test_temperature_rises_with_i2t_and_following_error_follows_the_velocity(bench: Bench) -> None:
+    cfg = bench.drive.config
+    bench.tick(100)  # no current: the drive stays at ambient
+    assert struct.unpack("<h", bench.read(0x22A2, 0))[0] == round(cfg.ambient_c * 10)
+    bench.enable()
+    assert bench.write(0x6071, 0, struct.pack("<h", 600)) is None
+    bench.tick(1000)
+    t_s = 1000 * DT
+    equilibrium = cfg.ambient_c + cfg.heating_c_per_s * cfg.thermal_time_constant * 0.6**2
+    expected = equilibrium + (cfg.ambient_c - equilibrium) * math.exp(-t_s / cfg.thermal_time_constant)
+    assert bench.drive.temperature_c() == pytest.approx(expected, abs=1e-3)  # ≈ 25 + 0.72 °C after 1 s
+    assert struct.unpack("<h", bench.read(0x22A2, 0))[0] == round(expected * 10)
+    bench.drive.set_feedback(0.0, 10.0)  # 10 rad/s
+    following = struct.unpack("<i", bench.read(0x60F4, 0))[0]
+    assert following == round(10.0 * cfg.counts_per_unit * cfg.following_lag) != 0
+
+
 def test_heartbeat_consumer_timeout_leaves_operation_enabled_within_150_ms(bench: Bench) -> None:
     assert bench.write(0x1016, 1, _u32((0x7F << 16) | 100)) is None
     bench.enable()

@@ -1,6 +1,7 @@
 """The PDO codecs of lowlevel.drivers.pdo against golden bytes, hand-computed from the mapping of
 its docstring (little endian: RPDO1 = controlword u16 + target torque i16, TPDO1 = statusword u16 +
-velocity / position i32, TPDO3 = position i32), and the bus-load bit counts."""
+velocity / position i32, TPDO3 = position i32, TPDO4 = current i16 + DC link u32 + temperature i16),
+and the bus-load bit counts."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from lowlevel.drivers.pdo import (
     frame_bits_range,
     parse_tpdo1,
     parse_tpdo3,
+    parse_tpdo4,
     rpdo_frame,
     torque_permille,
 )
@@ -61,6 +63,24 @@ def test_tpdo3_golden_bytes() -> None:
     assert parse_tpdo3(b"\xff\xff\xff\x7f") == 2**31 - 1
 
 
+@pytest.mark.parametrize(
+    ("data", "current", "dc_mv", "temperature"),
+    [
+        (b"\xf6\x01\x80\xbb\x00\x00\xfd\x00", 502, 48000, 253),  # +502 ‰, 48.000 V = 0xBB80, 25.3 °C
+        (b"\x06\xff\x30\x75\x00\x00\x9a\x01", -250, 30000, 410),  # -250 ‰ = 0xFF06, 30 V = 0x7530, 41.0 °C
+        (b"\x00\x80\xff\xff\xff\xff\xce\xff", -32768, 2**32 - 1, -50),  # i16 minimum, u32 maximum, -5.0 °C
+    ],
+)
+def test_tpdo4_golden_bytes(data: bytes, current: int, dc_mv: int, temperature: int) -> None:
+    assert parse_tpdo4(data) == (current, dc_mv, temperature)
+
+
+@pytest.mark.parametrize("data", [b"", b"\x00" * 4, b"\x00" * 6, b"\x00" * 7])
+def test_a_tpdo4_of_the_wrong_length_is_a_frame_error(data: bytes) -> None:
+    with pytest.raises(FrameError, match="TPDO4 must carry 8 bytes"):
+        parse_tpdo4(data)
+
+
 @pytest.mark.parametrize("data", [b"", b"\x00\x01", b"\x00" * 5, b"\x00" * 7, b"\x00" * 8])
 def test_a_tpdo1_of_the_wrong_length_is_a_frame_error(data: bytes) -> None:
     with pytest.raises(FrameError, match="TPDO1 must carry 6 bytes"):
@@ -83,15 +103,22 @@ def test_frame_bits_of_the_mapped_frames() -> None:
 
 def test_cycle_bits_of_the_compact_mapping() -> None:
     lo, hi = cycle_bits()
-    assert lo == pytest.approx(47 + 4 * 79 + 4 * 95 + 0.3 * 79)  # 766.7
-    assert hi == pytest.approx(55 + 4 * 95 + 4 * 115 + 0.3 * 95)  # 923.5
+    assert lo == pytest.approx(47 + 4 * 79 + 4 * 95 + 0.3 * 79 + 0.08 * 111)  # 775.6
+    assert hi == pytest.approx(55 + 4 * 95 + 4 * 115 + 0.3 * 95 + 0.08 * 135)  # 934.3
+
+
+def test_the_telemetry_tpdo4_adds_under_one_percent_of_the_bus_at_500_hz() -> None:
+    base_lo, base_hi = bus_load(500.0, telemetry_every=2**62)
+    lo, hi = bus_load(500.0)  # TPDO4 of 4 drives every 50th SYNC
+    assert lo - base_lo == pytest.approx(4 / 50 * 111 * 500 / 1e6)  # 0.44 %
+    assert hi - base_hi == pytest.approx(4 / 50 * 135 * 500 / 1e6)  # 0.54 %
 
 
 def test_bus_load_of_the_compact_mapping() -> None:
     lo500, hi500 = bus_load(500.0)
     lo1k, hi1k = bus_load(1000.0)
-    assert 0.38 <= lo500 < hi500 <= 0.47
-    assert 0.76 <= lo1k < hi1k <= 0.93
+    assert 0.38 <= lo500 < hi500 <= 0.47  # 38.8–46.7 %
+    assert 0.77 <= lo1k < hi1k <= 0.94  # TPDO4 adds 0.9–1.1 % at 1 kHz
 
 
 def test_torque_scaling_and_pull_only_cable() -> None:

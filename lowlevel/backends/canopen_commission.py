@@ -106,7 +106,7 @@ def commission_drive(
         consumer = (config.master_node_id << 16) | config.consumer_timeout_ms
         sdo_write(node, 0x1016, 1, consumer, "consumer heartbeat time", check=True)
         sdo_write(node, 0x1017, 0, config.drive_heartbeat_ms, "producer heartbeat time", check=True)
-        map_pdos(node, entry, wheel_position_every=config.wheel_position_every)
+        map_pdos(node, entry, wheel_position_every=config.wheel_position_every, telemetry_every=config.telemetry_every)
     except (SdoAbortedError, SdoCommunicationError, canopen.ObjectDictionaryError, KeyError) as exc:
         raise LowlevelError(f"canopen: drive node {entry.node} ({entry.kind}) commissioning failed: {exc}") from exc
 
@@ -146,9 +146,10 @@ def sdo_write(node: canopen.RemoteNode, index: int, sub: int, value: int, what: 
         sdo_expect(node, index, sub, value, what)
 
 
-def map_pdos(node: canopen.RemoteNode, entry: DriveEntry, *, wheel_position_every: int) -> None:
+def map_pdos(node: canopen.RemoteNode, entry: DriveEntry, *, wheel_position_every: int, telemetry_every: int) -> None:
     """RPDO1 (controlword + target torque, synchronous), TPDO1 (statusword + velocity for a wheel,
-    position for the foot, every SYNC) and, for a wheel, TPDO3 (position every ``wheel_position_every`` SYNCs)."""
+    position for the foot, every SYNC), for a wheel TPDO3 (position every ``wheel_position_every`` SYNCs)
+    and TPDO4 (current 0x6078 + DC link 0x6079 + drive temperature 0x22A2 every ``telemetry_every`` SYNCs)."""
     rpdo = node.rpdo[1]
     rpdo.cob_id = cia301.RPDO_BASES[0] + entry.node
     rpdo.clear()
@@ -173,3 +174,11 @@ def map_pdos(node: canopen.RemoteNode, entry: DriveEntry, *, wheel_position_ever
         tpdo3.trans_type = wheel_position_every
         tpdo3.enabled = True
         tpdo3.save()
+    tpdo4 = node.tpdo[4]
+    tpdo4.cob_id = cia301.TPDO_BASES[3] + entry.node
+    tpdo4.clear()
+    for index in (0x6078, 0x6079, 0x22A2):
+        tpdo4.add_variable(index)
+    tpdo4.trans_type = telemetry_every
+    tpdo4.enabled = True
+    tpdo4.save()

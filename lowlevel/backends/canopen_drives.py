@@ -2,11 +2,12 @@
 
 :class:`DriveSet` keeps one :class:`DriveView` per configured drive and updates it from the
 frames of that node: TPDO1 (statusword → CiA 402 state, wheel velocity or foot position), TPDO3
-(wheel position, stamped in robot time), EMCY (fault ``emcy_0x<code>`` naming the node) and
-heartbeat (fault ``nmt_state`` when a drive leaves OPERATIONAL). Once per cycle it counts the
-missing TPDO1s (fault ``tpdo_timeout`` after ``missed_cycles_fault`` in a row) and checks the
-heartbeats (``heartbeat_lost`` after ``drive_heartbeat_timeout_ms``) and, while enabled, the CiA 402
-states (``drive_state``). Each fault is latched once per occurrence until :meth:`DriveSet.reset_latches`.
+(wheel position, stamped in robot time), TPDO4 (current, DC link voltage, temperature), EMCY
+(fault ``emcy_0x<code>`` naming the node) and heartbeat (fault ``nmt_state`` when a drive leaves
+OPERATIONAL). Once per cycle it counts the missing TPDO1s (fault ``tpdo_timeout`` after
+``missed_cycles_fault`` in a row) and checks the heartbeats (``heartbeat_lost`` after
+``drive_heartbeat_timeout_ms``) and, while enabled, the CiA 402 states (``drive_state``). Each
+fault is latched once per occurrence until :meth:`DriveSet.reset_latches`.
 
 Counts convert with ``wheel_counts_per_rev`` (counts per 2π rad) and ``foot_counts_per_mm``
 (counts per mm of foot travel, 1000× per m). Times come from the backend's clocks.
@@ -24,12 +25,13 @@ import can
 import numpy as np
 
 from core import messages
+from core.wire_status import DRIVE_CURRENT_A_MAX, DRIVE_DC_BUS_V_MAX, DRIVE_TEMPERATURE_C_RANGE
 from lowlevel.canopen_config import CanopenConfig, DriveEntry
 from lowlevel.drivers import cia301
 from lowlevel.drivers.cia301 import NmtState
 from lowlevel.drivers.cia402 import CW_DISABLE_VOLTAGE, State402, decode_statusword
 from lowlevel.drivers.errors import FrameError
-from lowlevel.drivers.pdo import EMCY_NAMES, parse_tpdo1, parse_tpdo3
+from lowlevel.drivers.pdo import EMCY_NAMES, parse_tpdo1, parse_tpdo3, parse_tpdo4
 from lowlevel.mocap_source import FloatArray
 
 _LOG = logging.getLogger("archer.lowlevel.canopen")
@@ -56,6 +58,9 @@ class DriveView:
     controlword: int = CW_DISABLE_VOLTAGE
     last_emcy: int = 0
     last_emcy_t: float = 0.0
+    current_permille: int = 0
+    dc_bus_mv: int = 0
+    temperature_dc: int = 0
 
     @property
     def node(self) -> int:
@@ -126,6 +131,8 @@ class DriveSet:
             if base == cia301.TPDO_BASES[2] and drive.entry.kind == "wheel":
                 drive.position = parse_tpdo3(data)
                 drive.t_position = self._robot_time()
+            elif base == cia301.TPDO_BASES[3]:
+                drive.current_permille, drive.dc_bus_mv, drive.temperature_dc = parse_tpdo4(data)
             elif base == cia301.EMCY_BASE:
                 self._on_emcy(cia301.parse_emcy(msg))
             elif base == cia301.HEARTBEAT_BASE:
@@ -218,14 +225,32 @@ class DriveSet:
         return self._foot.value / self._foot.counts_per_unit
 
     def statuses(self) -> tuple[messages.DriveStatus, ...]:
-        """Each drive's CiA 402 state, statusword and last EMCY, for ``LowlevelStatus.drives``."""
-        return tuple(
-            messages.DriveStatus(
-                node=d.node,
-                state=d.state.name,
-                statusword=d.statusword & 0xFFFF,
-                last_emcy=d.last_emcy,
-                last_emcy_t=d.last_emcy_t,
+        """Each drive's CiA 402 state, statusword, last EMCY and TPDO4 telemetry, for ``LowlevelStatus.drives``."""
+        out = []
+        for d in self.drives:
+            current_a, dc_bus_v, temperature_c = _telemetry(d)
+            out.append(
+                messages.DriveStatus(
+                    node=d.node,
+                    state=d.state.name,
+                    statusword=d.statusword & 0xFFFF,
+                    last_emcy=d.last_emcy,
+                    last_emcy_t=d.last_emcy_t,
+                    current_a=current_a,
+                    dc_bus_v=dc_bus_v,
+                    temperature_c=temperature_c,
+                )
             )
-            for d in self.drives
-        )
+        return tuple(out)
+
+
+def _telemetry(d: DriveView) -> tuple[float, float, float]:
+    """(current A, DC link V, temperature °C) of the TPDO4 of ``d``, clamped into the wire bounds:
+    current = ‰ × rated mA / 10⁶, DC link = mV / 1000, temperature = (0.1 °C) / 10."""
+    current_a = d.current_permille * d.entry.rated_current_ma / 1e6
+    lo, hi = DRIVE_TEMPERATURE_C_RANGE
+    return (
+        max(-DRIVE_CURRENT_A_MAX, min(DRIVE_CURRENT_A_MAX, current_a)),
+        min(DRIVE_DC_BUS_V_MAX, d.dc_bus_mv / 1000.0),
+        max(lo, min(hi, d.temperature_dc / 10.0)),
+    )
