@@ -149,11 +149,11 @@ class DriveStatus(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=T
 
     ``node`` CANopen node id 1..127; ``state`` CiA 402 state name; ``statusword``
     0x6041 value; ``last_emcy`` last EMCY error code (0 = none); ``last_emcy_t``
-    robot time s of that EMCY. Telemetry of the drive's TPDO4 (0 until the first one):
+    robot time s of that EMCY. Telemetry (0 until the drive's first TPDO4 / TPDO3):
     ``current_a`` actual current A (0x6078 ‰ × rated current 0x6075, within ±:data:`DRIVE_CURRENT_A_MAX`);
     ``dc_bus_v`` DC link voltage V (0x6079 mV / 1000, within [0, :data:`DRIVE_DC_BUS_V_MAX`]);
     ``temperature_c`` drive temperature °C (ELMO 0x22A2, 0.1 °C, within :data:`DRIVE_TEMPERATURE_C_RANGE`);
-    ``following_error`` 0x60F4 following error actual (counts, i32; 0 while not mapped).
+    ``following_error`` 0x60F4 following error actual (counts, i32, of the drive's TPDO3).
     """
 
     node: NodeId

@@ -367,7 +367,20 @@ def test_drive_telemetry_reaches_the_drive_statuses_and_follows_the_supply(robot
         assert supply_v == 48.0 and {d.dc_bus_v for d in statuses.values()} == {supply_v}
         assert statuses[3].current_a == 0.0 and statuses[3].temperature_c == ambient  # no current, no heating
         assert all(d.temperature_c < ambient + 5.0 for d in statuses.values())  # ≤ 2 °C/s at rated current
+        # The following error (TPDO3, counts): velocity × the drive's lag, with the sign of the wheel's spin.
+        lag = {n: c.following_lag * c.counts_per_unit for n, c in configs.items()}  # counts per (rad/s or m/s)
+        assert cycle_until(
+            backend, lambda: _following_errors(backend)[1] > 0 > _following_errors(backend)[2], torques, foot
+        )
+        speeds = backend.read().wheel_speeds_rad_s
+        errors = _following_errors(backend)
+        assert errors[1] == pytest.approx(speeds[0] * lag[1], rel=0.5)
+        assert abs(errors[3]) <= abs(errors[1]) / 10  # no torque on wheel 3
         plant.inject(FaultSpec(kind="low_supply", code=30000))
         assert cycle_until(backend, lambda: {d.dc_bus_v for d in backend.drive_statuses()} == {30.0}, torques, foot)
     finally:
         backend.close()
+
+
+def _following_errors(backend: CanopenBackend) -> dict[int, int]:
+    return {d.node: d.following_error for d in backend.drive_statuses()}

@@ -1,7 +1,7 @@
 """The PDO codecs of lowlevel.drivers.pdo against golden bytes, hand-computed from the mapping of
 its docstring (little endian: RPDO1 = controlword u16 + target torque i16, TPDO1 = statusword u16 +
-velocity / position i32, TPDO3 = position i32, TPDO4 = current i16 + DC link u32 + temperature i16),
-and the bus-load bit counts."""
+velocity / position i32, TPDO3 = position i32 + following error i32, TPDO4 = current i16 + DC link
+u32 + temperature i16), and the bus-load bit counts."""
 
 from __future__ import annotations
 
@@ -58,9 +58,9 @@ def test_tpdo1_statuswords_decode_to_their_states() -> None:
 
 
 def test_tpdo3_golden_bytes() -> None:
-    assert parse_tpdo3(b"\x00\x00\x01\x00") == 65536
-    assert parse_tpdo3(b"\xff\xff\xff\xff") == -1
-    assert parse_tpdo3(b"\xff\xff\xff\x7f") == 2**31 - 1
+    assert parse_tpdo3(b"\x00\x00\x01\x00\x66\x00\x00\x00") == (65536, 102)
+    assert parse_tpdo3(b"\xff\xff\xff\xff\x9a\xff\xff\xff") == (-1, -102)
+    assert parse_tpdo3(b"\xff\xff\xff\x7f\x00\x00\x00\x80") == (2**31 - 1, -(2**31))
 
 
 @pytest.mark.parametrize(
@@ -87,9 +87,9 @@ def test_a_tpdo1_of_the_wrong_length_is_a_frame_error(data: bytes) -> None:
         parse_tpdo1(data)
 
 
-@pytest.mark.parametrize("data", [b"", b"\x00" * 3, b"\x00" * 5, b"\x00" * 6])
+@pytest.mark.parametrize("data", [b"", b"\x00" * 3, b"\x00" * 4, b"\x00" * 6, b"\x00" * 7])
 def test_a_tpdo3_of_the_wrong_length_is_a_frame_error(data: bytes) -> None:
-    with pytest.raises(FrameError, match="TPDO3 must carry 4 bytes"):
+    with pytest.raises(FrameError, match="TPDO3 must carry 8 bytes"):
         parse_tpdo3(data)
 
 
@@ -103,22 +103,24 @@ def test_frame_bits_of_the_mapped_frames() -> None:
 
 def test_cycle_bits_of_the_compact_mapping() -> None:
     lo, hi = cycle_bits()
-    assert lo == pytest.approx(47 + 4 * 79 + 4 * 95 + 0.3 * 79 + 0.08 * 111)  # 775.6
-    assert hi == pytest.approx(55 + 4 * 95 + 4 * 115 + 0.3 * 95 + 0.08 * 135)  # 934.3
+    # SYNC, 4 RPDO1, 4 TPDO1, 3 wheel TPDO3 every 10th, the foot's TPDO3 and 4 TPDO4 every 50th SYNC
+    assert lo == pytest.approx(47 + 4 * 79 + 4 * 95 + 0.3 * 111 + 0.02 * 111 + 0.08 * 111)  # 787.4
+    assert hi == pytest.approx(55 + 4 * 95 + 4 * 115 + 0.3 * 135 + 0.02 * 135 + 0.08 * 135)  # 949.0
 
 
-def test_the_telemetry_tpdo4_adds_under_one_percent_of_the_bus_at_500_hz() -> None:
-    base_lo, base_hi = bus_load(500.0, telemetry_every=2**62)
-    lo, hi = bus_load(500.0)  # TPDO4 of 4 drives every 50th SYNC
-    assert lo - base_lo == pytest.approx(4 / 50 * 111 * 500 / 1e6)  # 0.44 %
-    assert hi - base_hi == pytest.approx(4 / 50 * 135 * 500 / 1e6)  # 0.54 %
+def test_the_telemetry_adds_about_one_percent_of_the_bus_at_500_hz() -> None:
+    lo, hi = bus_load(500.0)
+    # Before the telemetry: wheel TPDO3 of 4 bytes (79–95 bits), no foot TPDO3, no TPDO4.
+    before_lo, before_hi = (47 + 4 * 79 + 4 * 95 + 0.3 * 79) * 500 / 1e6, (55 + 4 * 95 + 4 * 115 + 0.3 * 95) * 500 / 1e6
+    assert lo - before_lo == pytest.approx((0.3 * 32 + 0.02 * 111 + 0.08 * 111) * 500 / 1e6)  # 1.04 %
+    assert hi - before_hi == pytest.approx((0.3 * 40 + 0.02 * 135 + 0.08 * 135) * 500 / 1e6)  # 1.28 %
 
 
 def test_bus_load_of_the_compact_mapping() -> None:
     lo500, hi500 = bus_load(500.0)
     lo1k, hi1k = bus_load(1000.0)
-    assert 0.38 <= lo500 < hi500 <= 0.47  # 38.8–46.7 %
-    assert 0.77 <= lo1k < hi1k <= 0.94  # TPDO4 adds 0.9–1.1 % at 1 kHz
+    assert 0.39 <= lo500 < hi500 <= 0.48  # 39.3–47.5 %
+    assert 0.78 <= lo1k < hi1k <= 0.95  # the telemetry adds 2.1–2.6 % at 1 kHz
 
 
 def test_torque_scaling_and_pull_only_cable() -> None:

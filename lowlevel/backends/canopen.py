@@ -14,7 +14,7 @@ then the master heartbeat starts (0x700 + id, sent by the cycle's own thread whe
 heartbeat; last the VN-100's first packet. Any refusal raises :class:`~lowlevel.errors.LowlevelError`
 naming the node and the object, after closing the backend.
 
-The default loop is 500 Hz: the cyclic traffic is 38–46 % of 1 Mbit/s there, 77–92 % at 1 kHz
+The default loop is 500 Hz: the cyclic traffic is 39–48 % of 1 Mbit/s there, 79–95 % at 1 kHz
 (:func:`lowlevel.drivers.pdo.bus_load`).
 
 **Cycle** (raw python-can frames, struct pack/unpack, :mod:`lowlevel.drivers.cia301` /

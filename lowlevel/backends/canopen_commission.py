@@ -148,8 +148,9 @@ def sdo_write(node: canopen.RemoteNode, index: int, sub: int, value: int, what: 
 
 def map_pdos(node: canopen.RemoteNode, entry: DriveEntry, *, wheel_position_every: int, telemetry_every: int) -> None:
     """RPDO1 (controlword + target torque, synchronous), TPDO1 (statusword + velocity for a wheel,
-    position for the foot, every SYNC), for a wheel TPDO3 (position every ``wheel_position_every`` SYNCs)
-    and TPDO4 (current 0x6078 + DC link 0x6079 + drive temperature 0x22A2 every ``telemetry_every`` SYNCs)."""
+    position for the foot, every SYNC), TPDO3 (position + following error 0x60F4, a wheel's every
+    ``wheel_position_every`` SYNCs, the foot's every ``telemetry_every``) and TPDO4 (current 0x6078 +
+    DC link 0x6079 + drive temperature 0x22A2 every ``telemetry_every`` SYNCs)."""
     rpdo = node.rpdo[1]
     rpdo.cob_id = cia301.RPDO_BASES[0] + entry.node
     rpdo.clear()
@@ -166,14 +167,14 @@ def map_pdos(node: canopen.RemoteNode, entry: DriveEntry, *, wheel_position_ever
     tpdo.trans_type = 1
     tpdo.enabled = True
     tpdo.save()
-    if entry.kind == "wheel":
-        tpdo3 = node.tpdo[3]
-        tpdo3.cob_id = cia301.TPDO_BASES[2] + entry.node
-        tpdo3.clear()
-        tpdo3.add_variable(0x6064)
-        tpdo3.trans_type = wheel_position_every
-        tpdo3.enabled = True
-        tpdo3.save()
+    tpdo3 = node.tpdo[3]
+    tpdo3.cob_id = cia301.TPDO_BASES[2] + entry.node
+    tpdo3.clear()
+    tpdo3.add_variable(0x6064)
+    tpdo3.add_variable(0x60F4)
+    tpdo3.trans_type = wheel_position_every if entry.kind == "wheel" else telemetry_every
+    tpdo3.enabled = True
+    tpdo3.save()
     tpdo4 = node.tpdo[4]
     tpdo4.cob_id = cia301.TPDO_BASES[3] + entry.node
     tpdo4.clear()

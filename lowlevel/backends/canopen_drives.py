@@ -2,7 +2,7 @@
 
 :class:`DriveSet` keeps one :class:`DriveView` per configured drive and updates it from the
 frames of that node: TPDO1 (statusword → CiA 402 state, wheel velocity or foot position), TPDO3
-(wheel position, stamped in robot time), TPDO4 (current, DC link voltage, temperature), EMCY
+(wheel position, stamped in robot time, and the following error), TPDO4 (current, DC link voltage, temperature), EMCY
 (fault ``emcy_0x<code>`` naming the node) and heartbeat (fault ``nmt_state`` when a drive leaves
 OPERATIONAL). Once per cycle it counts the missing TPDO1s (fault ``tpdo_timeout`` after
 ``missed_cycles_fault`` in a row) and checks the heartbeats (``heartbeat_lost`` after
@@ -61,6 +61,7 @@ class DriveView:
     current_permille: int = 0
     dc_bus_mv: int = 0
     temperature_dc: int = 0
+    following_error: int = 0
 
     @property
     def node(self) -> int:
@@ -128,9 +129,10 @@ class DriveSet:
                 statusword, value = parse_tpdo1(data)
                 self._on_tpdo1(drive, statusword, value)
                 return node
-            if base == cia301.TPDO_BASES[2] and drive.entry.kind == "wheel":
-                drive.position = parse_tpdo3(data)
-                drive.t_position = self._robot_time()
+            if base == cia301.TPDO_BASES[2]:
+                position, drive.following_error = parse_tpdo3(data)
+                if drive.entry.kind == "wheel":
+                    drive.position, drive.t_position = position, self._robot_time()
             elif base == cia301.TPDO_BASES[3]:
                 drive.current_permille, drive.dc_bus_mv, drive.temperature_dc = parse_tpdo4(data)
             elif base == cia301.EMCY_BASE:
@@ -239,6 +241,7 @@ class DriveSet:
                     current_a=current_a,
                     dc_bus_v=dc_bus_v,
                     temperature_c=temperature_c,
+                    following_error=d.following_error,
                 )
             )
         return tuple(out)

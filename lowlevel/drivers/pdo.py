@@ -7,17 +7,21 @@ binary-interpreter channel and is left alone), all fields little endian:
   torque 0x6071 (i16, ‰ of rated torque) — 4 bytes;
 - TPDO1 0x180+n, every SYNC: statusword 0x6041 (u16) + velocity actual 0x606C (i32, counts/s)
   for a wheel, position actual 0x6064 (i32, counts of foot travel) for the foot — 6 bytes;
-- TPDO3 0x380+n (wheels only), every ``wheel_position_every`` SYNCs: position actual (i32) —
-  4 bytes; between two, the wheel angle is extrapolated with the velocity;
-- TPDO4 0x480+n (every drive), every ``telemetry_every`` SYNCs: current actual 0x6078 (i16, ‰ of
-  rated current 0x6075) + DC link voltage 0x6079 (u32, mV) + drive temperature 0x22A2 (i16,
-  0.1 °C; ELMO manufacturer object as modelled in ``hil/eds``) — 8 bytes, the most a frame holds,
-  so the following error 0x60F4 (i32) has no room in it.
+- TPDO3 0x380+n: position actual 0x6064 (i32) + following error actual 0x60F4 (i32, counts) —
+  8 bytes; a wheel's every ``wheel_position_every`` SYNCs (between two, the wheel angle is
+  extrapolated with the velocity), the foot's every ``telemetry_every`` SYNCs (its position is in
+  TPDO1: only the following error is used);
+- TPDO4 0x480+n, every ``telemetry_every`` SYNCs: current actual 0x6078 (i16, ‰ of rated
+  current 0x6075) + DC link voltage 0x6079 (u32, mV) + drive temperature 0x22A2 (i16, 0.1 °C;
+  the ELMO manufacturer object as modelled in ``hil/eds``) — 8 bytes, the most a frame holds,
+  which is why the following error rides on TPDO3.
 
 Bus load at 1 Mbit/s (bits per frame from 47 + 8·bytes to that plus the worst-case stuff
 bits; heartbeats ≈ 0.6 %): per cycle SYNC 47–55, 4 RPDOs 4 × 79–95, 4 TPDO1 4 × 95–115,
-TPDO3 3/10 × 79–95 ≈ 24–29, TPDO4 4/50 × 111–135 ≈ 9–11 → 776–935 bits: **39–47 % at 500 Hz,
-78–94 % at 1 kHz** (:func:`cycle_bits`; TPDO4 alone adds 0.4–0.5 % at 500 Hz).
+wheel TPDO3 3/10 × 111–135 ≈ 33–41, foot TPDO3 1/50 × 111–135 ≈ 2–3, TPDO4 4/50 × 111–135 ≈
+9–11 → 787–950 bits: **39–48 % at 500 Hz, 79–95 % at 1 kHz** (:func:`cycle_bits`; the telemetry
+— TPDO4, the foot's TPDO3 and the wheels' 4 following-error bytes — adds 21–26 bits a cycle,
+1.0–1.3 % at 500 Hz).
 
 Also the CiA 402 bring-up step (:func:`bring_up_controlword`) and the names of the EMCY codes
 the drives send. No I/O: parsers raise :class:`~lowlevel.drivers.errors.FrameError` on a frame
@@ -44,7 +48,7 @@ from lowlevel.drivers.errors import FrameError
 
 _RPDO = struct.Struct("<Hh")
 _TPDO1 = struct.Struct("<Hi")
-_TPDO3 = struct.Struct("<i")
+_TPDO3 = struct.Struct("<ii")
 _TPDO4 = struct.Struct("<hIh")
 _INT16 = 32767
 #: Names of the EMCY error codes (CiA 301 / ELMO) the fault messages quote.
@@ -69,9 +73,13 @@ def frame_bits_range(data_bytes: int) -> tuple[int, int]:
 def cycle_bits(
     n_drives: int = 4, wheel_position_every: int = 10, n_wheels: int = 3, telemetry_every: int = 50
 ) -> tuple[float, float]:
-    """(min, max) bits per cycle of the mapping above: SYNC + RPDO1s + TPDO1s + the TPDO3 and TPDO4 shares."""
+    """(min, max) bits per cycle of the mapping above: SYNC + RPDO1s + TPDO1s + the TPDO3s' and TPDO4s' shares."""
     lo = hi = 0.0
-    shares = ((4, n_wheels / wheel_position_every), (_TPDO4.size, n_drives / telemetry_every))
+    shares = (
+        (_TPDO3.size, n_wheels / wheel_position_every),
+        (_TPDO3.size, (n_drives - n_wheels) / telemetry_every),
+        (_TPDO4.size, n_drives / telemetry_every),
+    )
     for size, count in ((0, 1), (4, n_drives), (6, n_drives), *shares):
         a, b = frame_bits_range(size)
         lo, hi = lo + a * count, hi + b * count
@@ -108,11 +116,12 @@ def parse_tpdo1(data: bytes) -> tuple[int, int]:
     return int(statusword), int(value)
 
 
-def parse_tpdo3(data: bytes) -> int:
-    """Wheel position (counts) of a TPDO3; :class:`FrameError` if not 4 bytes."""
+def parse_tpdo3(data: bytes) -> tuple[int, int]:
+    """(position, following error) counts of a TPDO3; :class:`FrameError` if not 8 bytes."""
     if len(data) != _TPDO3.size:
         raise FrameError(f"TPDO3 must carry {_TPDO3.size} bytes, got {len(data)}")
-    return int(_TPDO3.unpack(data)[0])
+    position, following_error = _TPDO3.unpack(data)
+    return int(position), int(following_error)
 
 
 def parse_tpdo4(data: bytes) -> tuple[int, int, int]:

@@ -45,7 +45,7 @@ class BusFindings:
     checks: list[PreflightCheck] = field(default_factory=list)
 
 
-def expected_pdos(entry: DriveEntry, wheel_position_every: int) -> dict[tuple[int, int], int]:
+def expected_pdos(entry: DriveEntry, wheel_position_every: int, telemetry_every: int) -> dict[tuple[int, int], int]:
     """(index, sub) → value of the archer mapping of a drive: communication cob-id / type, mapping entries."""
     n = entry.node
     feedback = 0x606C0020 if entry.kind == "wheel" else 0x60640020
@@ -61,19 +61,24 @@ def expected_pdos(entry: DriveEntry, wheel_position_every: int) -> dict[tuple[in
         (0x1A00, 1): 0x60410010,
         (0x1A00, 2): feedback,
     }
-    if entry.kind == "wheel":
-        out.update({(0x1802, 1): 0x380 + n, (0x1802, 2): wheel_position_every, (0x1A02, 0): 1, (0x1A02, 1): 0x60640020})
+    out.update(
+        {(0x1802, 1): 0x380 + n, (0x1802, 2): wheel_position_every if entry.kind == "wheel" else telemetry_every}
+    )
+    out.update({(0x1A02, 0): 2, (0x1A02, 1): 0x60640020, (0x1A02, 2): 0x60F40020})
+    out.update({(0x1803, 1): 0x480 + n, (0x1803, 2): telemetry_every, (0x1A03, 0): 3})
+    out.update({(0x1A03, 1): 0x60780010, (0x1A03, 2): 0x60790020, (0x1A03, 3): 0x22A20010})
     return out
 
 
-def _map(node: canopen.RemoteNode, entry: DriveEntry, wheel_position_every: int) -> None:
+def _map(node: canopen.RemoteNode, entry: DriveEntry, wheel_position_every: int, telemetry_every: int) -> None:
     """Write the archer mapping (as the lowlevel's commissioning does)."""
+    position_every = wheel_position_every if entry.kind == "wheel" else telemetry_every
     channels: list[tuple[Any, int, tuple[int, ...], int]] = [
         (node.rpdo[1], cia301.RPDO_BASES[0], (0x6040, 0x6071), 1),
         (node.tpdo[1], cia301.TPDO_BASES[0], (0x6041, 0x606C if entry.kind == "wheel" else 0x6064), 1),
+        (node.tpdo[3], cia301.TPDO_BASES[2], (0x6064, 0x60F4), position_every),
+        (node.tpdo[4], cia301.TPDO_BASES[3], (0x6078, 0x6079, 0x22A2), telemetry_every),
     ]
-    if entry.kind == "wheel":
-        channels.append((node.tpdo[3], cia301.TPDO_BASES[2], (0x6064,), wheel_position_every))
     for pdo, base, variables, trans in channels:
         pdo.cob_id = base + entry.node
         pdo.clear()
@@ -239,8 +244,8 @@ def _pdo(cfg: CanopenConfig, remotes: dict[int, tuple[DriveEntry, canopen.Remote
     problems = []
     for node, (entry, remote) in sorted(remotes.items()):
         try:
-            _map(remote, entry, cfg.wheel_position_every)
-            for (index, sub), expected in expected_pdos(entry, cfg.wheel_position_every).items():
+            _map(remote, entry, cfg.wheel_position_every, cfg.telemetry_every)
+            for (index, sub), expected in expected_pdos(entry, cfg.wheel_position_every, cfg.telemetry_every).items():
                 value = _raw(remote, index, sub)
                 if index in (0x1400, 0x1800, 0x1802) and sub == 1:  # cob-id: valid (bit 31 clear), RTR bit ignored
                     value &= ~cia301.COB_ID_NO_RTR
