@@ -93,7 +93,7 @@ def drive_settings(robot: Robot, cfg: CanopenConfig, entry: DriveEntry) -> list[
         Setting(0x1016, 1, consumer, "consumer heartbeat time"),
         Setting(0x1017, 0, cfg.drive_heartbeat_ms, "producer heartbeat time (ms)"),
     ]
-    for (index, sub), value in expected_pdos(entry, cfg.wheel_position_every).items():
+    for (index, sub), value in expected_pdos(entry, cfg.wheel_position_every, cfg.telemetry_every).items():
         settings.append(Setting(index, sub, value, "PDO mapping"))
     return settings
 
@@ -156,7 +156,7 @@ def apply_drives(robot: Robot, cfg: CanopenConfig, remotes: dict[int, tuple[Driv
             for s in drive_settings(robot, cfg, entry):
                 if (s.index, s.sub) not in READ_ONLY and s.what != "PDO mapping":
                     sdo_write(remote, s.index, s.sub, s.value, s.what, check=True)
-            map_pdos(remote, entry, wheel_position_every=cfg.wheel_position_every)
+            map_pdos(remote, entry, wheel_position_every=cfg.wheel_position_every, telemetry_every=cfg.telemetry_every)
         except LowlevelError as exc:
             raise DriveSetupError(f"drive node {node}: {exc}") from exc
         except _SDO_ERRORS as exc:
