@@ -85,7 +85,7 @@ def test_bench_refuses_a_figure_it_could_not_write(tmp_path: Path) -> None:
         [sys.executable, "-m", "deploy.cli", "bench", "loop", "--plot", str(figure), "--json"],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
-    assert out.returncode == 2 and "--plot draws the mpc target's figure, not loop's" in out.stderr, out.stderr
+    assert out.returncode == 2 and "--plot draws the mpc or envelope figure, not loop's" in out.stderr, out.stderr
     assert out.stdout == "" and not figure.exists()
 
 
