@@ -66,3 +66,24 @@ def test_the_correction_undoes_the_hils_imu_model() -> None:
     assert roll == pytest.approx(CAL.imu_alignment_rad[0], abs=1e-12)
     assert pitch == pytest.approx(CAL.imu_alignment_rad[1], abs=1e-12)
     assert math.isclose(float(np.linalg.norm(q)), 1.0)
+
+
+def test_the_mocap_bridge_takes_the_calibrated_body_to_torso_offset(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``archer mocap`` loads the robot's file too: its ``mocap_body_to_torso_m`` replaces configs/mocap.toml's
+    pivot offset; without one (or without a file) the config's stays."""
+    import msgspec
+
+    from deploy.commands.mocap import with_calibrated_offset
+    from lowlevel.mocap_config import load_mocap_config
+
+    monkeypatch.setenv(CALIBRATION_DIR_ENV, str(tmp_path))
+    config = load_mocap_config()
+    assert with_calibrated_offset(config, "r2") == config  # no file: the config's offset
+    write_calibration(CAL, calibration_path("r2"))
+    assert with_calibrated_offset(config, "r2") == config  # a file without a mocap offset
+    measured = msgspec.structs.replace(CAL, mocap_body_to_torso_m=(0.01, -0.02, 0.11))
+    write_calibration(measured, calibration_path("r2"))
+    assert with_calibrated_offset(config, "r2").frame.pivot_offset_torso_m == (0.01, -0.02, 0.11)
+    assert with_calibrated_offset(config, "r2").frame.up_axis == config.frame.up_axis  # nothing else changes

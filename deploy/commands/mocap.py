@@ -11,11 +11,17 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+import msgspec
 
 from core import topics
 from deploy import zenoh_session
+from deploy.acl import COMMAND_ROLES
 from deploy.commands.common import positive_seconds
+
+if TYPE_CHECKING:
+    from lowlevel.mocap_config import MocapBridgeConfig
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -40,6 +46,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def with_calibrated_offset(config: MocapBridgeConfig, robot_id: str) -> MocapBridgeConfig:
+    """``config`` with the robot's calibration file's body-to-torso offset (``archer calibrate``,
+    ``mocap_body_to_torso_m``) when it has one: the per-robot file decides, as for the IMU and the foot."""
+    from lowlevel.calibration import load_calibration
+
+    offset = load_calibration(robot_id=robot_id).mocap_body_to_torso_m
+    if offset is None:
+        return config
+    return msgspec.structs.replace(config, frame=msgspec.structs.replace(config.frame, pivot_offset_torso_m=offset))
+
+
 def run(args: argparse.Namespace) -> int:
     from core.params import load_robot
     from lowlevel.mocap_config import load_mocap_config
@@ -50,9 +67,9 @@ def run(args: argparse.Namespace) -> int:
     for key, value in (("system", args.system), ("hostname", args.host), ("rigid_body", args.rigid_body)):
         if value is not None:
             overrides.append(f'mocap.{key}="{value}"')
-    config = load_mocap_config(args.config, overrides=overrides)
+    config = with_calibrated_offset(load_mocap_config(args.config, overrides=overrides), args.robot)
     marker = load_robot("hardware").sensors.mocap_marker_offset
-    with zenoh_session.open_session(args.zenoh_config) as session:
+    with zenoh_session.open_session(args.zenoh_config, role=COMMAND_ROLES["mocap"]) as session:
         if args.check:
             report = run_check(
                 config, marker, session, seconds=args.check_seconds, robot_id=args.robot, require_imu=args.require_imu
