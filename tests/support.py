@@ -195,3 +195,44 @@ class Inbox:
                     out.append(msg)
 
             session.declare_subscriber(topics.key("archer", topic), on_sample)
+
+
+#: A running authenticated ``archer up --profile sim``: its credentials, the environment of its children,
+#: and ``wait(condition, what, timeout=60)`` that fails with the stack's log when it exits or times out.
+AuthenticatedStack = tuple[Any, dict[str, str], Callable[..., None]]
+
+
+@contextmanager
+def authenticated_sim_stack(tmp_path: Path) -> Iterator[AuthenticatedStack]:
+    """``archer up --profile sim`` (120 s, no dashboard) on the authenticated default: credentials made in
+    ``tmp_path`` on a private port, the children's ``$ARCHER_ZENOH_CONFIG`` removed; stopped with SIGINT."""
+    from deploy import credentials
+
+    creds = credentials.ensure(tmp_path / "creds", port=free_loopback_port())
+    env = {k: v for k, v in os.environ.items() if k != topics.ZENOH_CONFIG_ENV}
+    env |= {credentials.CREDENTIALS_ENV: str(creds.directory), "PYTHONUNBUFFERED": "1"}
+    log = tmp_path / "up.log"
+    cmd = [sys.executable, "-m", "deploy.cli", "up", "--profile", "sim", "--duration", "120", "--no-dashboard",
+           "--sessions-dir", str(tmp_path / "sessions")]  # fmt: skip
+    with log.open("w") as out:
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, text=True)
+
+    def wait(condition: Callable[[], bool], what: str, timeout: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if condition():
+                return
+            if proc.poll() is not None:
+                pytest.fail(f"archer up exited waiting for {what}:\n{log.read_text()[-3000:]}")
+            time.sleep(0.05)
+        pytest.fail(f"timed out waiting for {what}:\n{log.read_text()[-3000:]}")
+
+    try:
+        yield creds, env, wait
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=40)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)

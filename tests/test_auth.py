@@ -9,17 +9,17 @@ credentials, a peer with the monitor's credentials and a rogue complete queryabl
 from __future__ import annotations
 
 import json
-import os
 import stat
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
+from support import AuthenticatedStack, authenticated_sim_stack
 
 from core import messages, topics
 from deploy import command_client, credentials
@@ -47,42 +47,13 @@ def test_credentials_are_generated_once_and_private(tmp_path: Path) -> None:
         credentials.ensure(tmp_path / "creds")
 
 
-def _wait(condition: Callable[[], bool], what: str, timeout: float, proc: subprocess.Popen[str], log: Path) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return
-        if proc.poll() is not None:
-            pytest.fail(f"archer up exited waiting for {what}:\n{log.read_text()[-3000:]}")
-        time.sleep(0.05)
-    pytest.fail(f"timed out waiting for {what}:\n{log.read_text()[-3000:]}")
-
-
 @pytest.fixture
-def stack(tmp_path: Path) -> Iterator[tuple[credentials.Credentials, dict[str, str], Callable[..., None]]]:
-    port = free_loopback_port()
-    creds = credentials.ensure(tmp_path / "creds", port=port)
-    env = {k: v for k, v in os.environ.items() if k != topics.ZENOH_CONFIG_ENV}
-    env |= {credentials.CREDENTIALS_ENV: str(creds.directory), "PYTHONUNBUFFERED": "1"}
-    log = tmp_path / "up.log"
-    cmd = [sys.executable, "-m", "deploy.cli", "up", "--profile", "sim", "--duration", "120", "--no-dashboard",
-           "--sessions-dir", str(tmp_path / "sessions")]  # fmt: skip
-    with log.open("w") as out:
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, text=True)
-    try:
-        yield creds, env, lambda cond, what, timeout=60.0: _wait(cond, what, timeout, proc, log)
-    finally:
-        proc.send_signal(2)
-        try:
-            proc.wait(timeout=40)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+def stack(tmp_path: Path) -> Iterator[AuthenticatedStack]:
+    with authenticated_sim_stack(tmp_path) as running:
+        yield running
 
 
-def test_hostile_peers_change_nothing_the_robot_does(
-    stack: tuple[credentials.Credentials, dict[str, str], Callable[..., None]], tmp_path: Path
-) -> None:
+def test_hostile_peers_change_nothing_the_robot_does(stack: AuthenticatedStack, tmp_path: Path) -> None:
     creds, env, wait = stack
     lock = threading.Lock()
     statuses: list[messages.LowlevelStatus] = []
