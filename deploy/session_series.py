@@ -22,9 +22,10 @@ What becomes what (all times are robot time ``t``, s):
   torques, 20 Hz), held until the next status; NaN where there is none (a
   ``sim`` log has no lowlevel status). ``saturated``: a torque at its limit;
 - limits: the ``robot.toml`` recorded in the session metadata when there is
-  one (else ``configs/robot.toml``), with the limits profile ``hardware`` for a
-  session recorded under the ``hardware`` profile (or a sim log with
-  ``limits = "hardware"``), else ``sim``; ``limits=`` overrides the profile;
+  one (else ``configs/robot.toml``), with the limits profile of the stack profile
+  the session recorded (its embedded ``profiles/<name>.toml``'s ``limits``: hil and
+  hardware run ``hardware``), or of a sim log's ``limits``, else ``sim``;
+  ``limits=`` overrides it;
 - plans: every ``plan`` as a :class:`PlanTrace` delivered at its receive
   time (mapped to robot time); only those computed within ``plan_window`` are
   kept (default: the last :data:`PLAN_WINDOW_S` s of the session, what
@@ -40,7 +41,7 @@ from __future__ import annotations
 import tomllib
 from array import array
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -220,11 +221,26 @@ def _ingest(acc: _Robot, name: str, data: bytes, log_s: float, plan_window: tupl
 
 def _inferred_limits(scan: Scan) -> str:
     for meta in scan.metadata:
+        if meta.name == SESSION_METADATA and (recorded := _profile_limits(meta.metadata)) is not None:
+            return recorded
         if meta.name == SESSION_METADATA and meta.metadata.get("profile") == "hardware":
             return "hardware"
         if meta.name == SIM_METADATA and meta.metadata.get("limits") in LIMITS_PROFILES:
             return meta.metadata["limits"]
     return "sim"
+
+
+def _profile_limits(metadata: Mapping[str, str]) -> str | None:
+    """The ``limits`` of the stack profile the session recorded (its embedded ``profiles/<name>.toml``: the
+    profile decides every process's limits), or None when the session did not record one."""
+    text = metadata.get(f"config:profiles/{metadata.get('profile', '')}.toml")
+    if not text:
+        return None
+    try:
+        limits = tomllib.loads(text).get("limits")
+    except tomllib.TOMLDecodeError:
+        return None
+    return limits if limits in LIMITS_PROFILES else None
 
 
 def _session_robot(scan: Scan, profile: str) -> Robot:
