@@ -236,3 +236,27 @@ def authenticated_sim_stack(tmp_path: Path) -> Iterator[AuthenticatedStack]:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(timeout=10)
+
+
+def still_state(
+    t: float,
+    seq: int = 0,
+    *,
+    position: tuple[float, float, float] = (0.0, 0.0, 0.55),
+    foot_deflection: float = 0.03,
+) -> messages.State:
+    """A ``State`` of the torso at rest at ``position`` (upright, in flight, wheels still), robot time ``t``."""
+    zero = (0.0, 0.0, 0.0)
+    return messages.State(
+        seq=seq,
+        t=t,
+        position=position,
+        quat_wxyz=(1.0, 0.0, 0.0, 0.0),
+        velocity=zero,
+        angular_velocity_body=zero,
+        contact=False,
+        wheel_angles=zero,
+        wheel_speeds=zero,
+        foot_deflection=foot_deflection,
+        foot_velocity=0.0,
+    )

@@ -12,7 +12,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-from support import free_port
+from support import free_port, still_state
 
 from core import topics
 from core.messages import TEXT_MAX, OperatorNote, State, encode
@@ -40,18 +40,7 @@ def wait_until(condition: Callable[[], bool], timeout_s: float = 30.0) -> bool:
 
 
 def _state(t: float) -> State:
-    return State(
-        t=t,
-        position=(0.1, 0.2, 0.5),
-        quat_wxyz=(1.0, 0.0, 0.0, 0.0),
-        velocity=(0.0, 0.0, 0.0),
-        angular_velocity_body=(0.0, 0.0, 0.0),
-        contact=False,
-        wheel_angles=(0.0, 0.0, 0.0),
-        wheel_speeds=(0.0, 0.0, 0.0),
-        foot_deflection=0.0,
-        foot_velocity=0.0,
-    )
+    return still_state(t, position=(0.1, 0.2, 0.5), foot_deflection=0.0)
 
 
 def test_a_note_and_a_marker_from_the_dashboard_are_recorded_and_in_the_report(tmp_path: Path, robot: Robot) -> None:

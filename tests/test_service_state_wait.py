@@ -8,7 +8,7 @@ import threading
 import time
 
 import msgspec
-from support import free_port
+from support import free_port, still_state
 
 from core import messages, topics
 from core.params import Robot
@@ -24,19 +24,7 @@ STATE_INTERVAL_S = 0.45
 
 
 def _state(seq: int, t: float) -> messages.State:
-    return messages.State(
-        seq=seq,
-        t=t,
-        position=(0.0, 0.0, 0.55),
-        quat_wxyz=(1.0, 0.0, 0.0, 0.0),
-        velocity=(0.0, 0.0, 0.0),
-        angular_velocity_body=(0.0, 0.0, 0.0),
-        contact=False,
-        wheel_angles=(0.0, 0.0, 0.0),
-        wheel_speeds=(0.0, 0.0, 0.0),
-        foot_deflection=0.03,
-        foot_velocity=0.0,
-    )
+    return still_state(t, seq)
 
 
 def _run_service(
