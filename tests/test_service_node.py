@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import msgspec
 import pytest
+import zenoh
 from support import free_port, still_state
 
 from core import messages, topics
@@ -164,106 +167,90 @@ def test_callbacks_never_wait_for_a_running_update_and_set_params_applies_at_the
             node.close()
 
 
-def test_the_verdict_in_mpc_stats_names_the_setpoint_it_is_about(robot: Robot) -> None:
-    """``MpcStats.setpoint_seq`` is the ``seq`` of the setpoint ``setpoint_status`` judges: accepted or refused."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with open_session(endpoint=endpoint) as client, open_session(endpoint=endpoint) as service_session:
-        stats: list[messages.MpcStats] = []
+class _Judged:
+    """A running :class:`ServiceNode` fed still states by a client, with its ``mpc/stats`` collected."""
+
+    def __init__(self, node: ServiceNode, client: zenoh.Session) -> None:
+        self.node = node
+        self.stats: list[messages.MpcStats] = []
         client.declare_subscriber(
             topics.key(ROBOT_ID, "mpc_stats"),
-            lambda s: stats.append(messages.decode(s.payload.to_bytes(), messages.MpcStats)),
+            lambda s: self.stats.append(messages.decode(s.payload.to_bytes(), messages.MpcStats)),
         )
+        self._states = client.declare_publisher(topics.key(ROBOT_ID, "state"))
+        self._setpoints = client.declare_publisher(topics.key(ROBOT_ID, "setpoint"))
+        self._seq = 0
+
+    def tick(self) -> None:
+        """One state, 5 ms of robot time after the last."""
+        self._seq += 1
+        self._states.put(messages.encode(_state(self._seq, 0.005 * self._seq)))
+        time.sleep(0.02)
+
+    def until(self, verdict: tuple[str, int], send: messages.Setpoint) -> bool:
+        """Send ``send`` (again every 0.2 s: slower than the 20 Hz rate limit, until the declarations have
+        propagated) while ticking, until ``mpc/stats`` carries ``verdict`` (setpoint_status, setpoint_seq)."""
+        deadline = time.monotonic() + 30.0
+        sent_at = -1.0
+        while time.monotonic() < deadline:
+            if time.monotonic() - sent_at > 0.2:
+                self._setpoints.put(messages.encode(send))
+                sent_at = time.monotonic()
+            self.tick()
+            if any((s.setpoint_status, s.setpoint_seq) == verdict for s in self.stats[-5:]):
+                return True
+        return False
+
+
+@contextmanager
+def _judging_service(robot: Robot) -> Iterator[_Judged]:
+    """A service node on a private loopback port, run on a thread for up to 60 s, and its client."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(endpoint=endpoint) as client, open_session(endpoint=endpoint) as service_session:
         node = ServiceNode(robot, load_mpc_config(), load_service_settings(), service_session, robot_id=ROBOT_ID)
+        judged = _Judged(node, client)
         thread = threading.Thread(target=node.run, kwargs={"duration": 60.0}, daemon=True)
         thread.start()
         try:
-            states = client.declare_publisher(topics.key(ROBOT_ID, "state"))
-            setpoints = client.declare_publisher(topics.key(ROBOT_ID, "setpoint"))
-            seq = 0
-
-            def until(verdict: tuple[str, int], send: messages.Setpoint) -> bool:
-                nonlocal seq
-                deadline = time.monotonic() + 30.0
-                sent_at = -1.0
-                while time.monotonic() < deadline:
-                    # Again until judged as expected (declarations propagate), slower than the rate limit (20 Hz).
-                    if time.monotonic() - sent_at > 0.2:
-                        setpoints.put(messages.encode(send))
-                        sent_at = time.monotonic()
-                    seq += 1
-                    states.put(messages.encode(_state(seq, 0.005 * seq)))
-                    time.sleep(0.02)
-                    if any((s.setpoint_status, s.setpoint_seq) == verdict for s in stats[-5:]):
-                        return True
-                return False
-
-            near = messages.Setpoint(seq=41, position=(0.5, 0.2))
-            assert until(("accepted hold at (0.50, 0.20)", 41), near), stats[-1:]
-            far = messages.Setpoint(seq=42, position=(50.0, -30.0))
-            reason = load_service_settings().setpoints.refusal(far)
-            assert until((f"refused: {reason}", 42), far), stats[-1:]
+            yield judged
         finally:
             node.stop()
             thread.join(timeout=10.0)
             node.close()
+
+
+def test_the_verdict_in_mpc_stats_names_the_setpoint_it_is_about(robot: Robot) -> None:
+    """``MpcStats.setpoint_seq`` is the ``seq`` of the setpoint ``setpoint_status`` judges: accepted or refused."""
+    with _judging_service(robot) as service:
+        near = messages.Setpoint(seq=41, position=(0.5, 0.2))
+        assert service.until(("accepted hold at (0.50, 0.20)", 41), near), service.stats[-1:]
+        far = messages.Setpoint(seq=42, position=(50.0, -30.0))
+        reason = load_service_settings().setpoints.refusal(far)
+        assert service.until((f"refused: {reason}", 42), far), service.stats[-1:]
 
 
 def test_a_flip_during_a_square_is_refused_with_a_reason_and_the_square_keeps_flying(robot: Robot) -> None:
     """Issue 23 item 6: a flip sent while a square runs is refused (the verdict in ``MpcStats``) and the
     square stays the reference; after a hold the same flip is accepted."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with open_session(endpoint=endpoint) as client, open_session(endpoint=endpoint) as service_session:
-        stats: list[messages.MpcStats] = []
-        client.declare_subscriber(
-            topics.key(ROBOT_ID, "mpc_stats"),
-            lambda s: stats.append(messages.decode(s.payload.to_bytes(), messages.MpcStats)),
+    with _judging_service(robot) as service:
+        node, stats = service.node, service.stats
+        square = messages.Setpoint(
+            seq=1, position=(0.0, 0.0), trajectory=messages.Trajectory(kind="square", size=0.5, period=8.0)
         )
-        node = ServiceNode(robot, load_mpc_config(), load_service_settings(), service_session, robot_id=ROBOT_ID)
-        thread = threading.Thread(target=node.run, kwargs={"duration": 60.0}, daemon=True)
-        thread.start()
-        try:
-            states = client.declare_publisher(topics.key(ROBOT_ID, "state"))
-            setpoints = client.declare_publisher(topics.key(ROBOT_ID, "setpoint"))
-            seq = 0
-
-            def until(verdict: tuple[str, int], send: messages.Setpoint) -> bool:
-                nonlocal seq
-                deadline = time.monotonic() + 30.0
-                sent_at = -1.0
-                while time.monotonic() < deadline:
-                    if time.monotonic() - sent_at > 0.2:  # again until judged (slower than the 20 Hz rate limit)
-                        setpoints.put(messages.encode(send))
-                        sent_at = time.monotonic()
-                    seq += 1
-                    states.put(messages.encode(_state(seq, 0.005 * seq)))
-                    time.sleep(0.02)
-                    if any((s.setpoint_status, s.setpoint_seq) == verdict for s in stats[-5:]):
-                        return True
-                return False
-
-            square = messages.Setpoint(
-                seq=1, position=(0.0, 0.0), trajectory=messages.Trajectory(kind="square", size=0.5, period=8.0)
-            )
-            assert until(("accepted square at (0.00, 0.00)", 1), square), stats[-1:]
-            flip = messages.Setpoint(seq=2, position=(0.0, 0.0), trajectory=messages.Trajectory(kind="flip"))
-            reason = (
-                "a flip during a square trajectory is refused: send a hold (the square repeats until a setpoint "
-                "replaces it), then the flip"
-            )
-            assert until((f"refused: {reason}", 2), flip), stats[-1:]
-            assert node._setpoint.seq == 1 and node._setpoint.trajectory is not None
-            assert node._setpoint.trajectory.kind == "square"
-            n_stats, deadline = len(stats), time.monotonic() + 30.0
-            while len(stats) < n_stats + 3 and time.monotonic() < deadline:  # the square is what the MPC plans for
-                seq += 1
-                states.put(messages.encode(_state(seq, 0.005 * seq)))
-                time.sleep(0.02)
-            assert node._reference is not None and node._reference.setpoint.seq == 1
-            assert until(("accepted hold at (0.00, 0.00)", 3), messages.Setpoint(seq=3, position=(0.0, 0.0)))
-            flip = msgspec.structs.replace(flip, seq=4)
-            assert until(("accepted flip at (0.00, 0.00)", 4), flip), stats[-1:]
-            assert node.counts["setpoints_refused"] >= 1
-        finally:
-            node.stop()
-            thread.join(timeout=10.0)
-            node.close()
+        assert service.until(("accepted square at (0.00, 0.00)", 1), square), stats[-1:]
+        flip = messages.Setpoint(seq=2, position=(0.0, 0.0), trajectory=messages.Trajectory(kind="flip"))
+        reason = (
+            "a flip during a square trajectory is refused: send a hold (the square repeats until a setpoint "
+            "replaces it), then the flip"
+        )
+        assert service.until((f"refused: {reason}", 2), flip), stats[-1:]
+        assert node._setpoint.seq == 1 and node._setpoint.trajectory is not None
+        assert node._setpoint.trajectory.kind == "square"
+        n_stats, deadline = len(stats), time.monotonic() + 30.0
+        while len(stats) < n_stats + 3 and time.monotonic() < deadline:  # the square is what the MPC plans for
+            service.tick()
+        assert node._reference is not None and node._reference.setpoint.seq == 1
+        assert service.until(("accepted hold at (0.00, 0.00)", 3), messages.Setpoint(seq=3, position=(0.0, 0.0)))
+        flip = msgspec.structs.replace(flip, seq=4)
+        assert service.until(("accepted flip at (0.00, 0.00)", 4), flip), stats[-1:]
+        assert node.counts["setpoints_refused"] >= 1
