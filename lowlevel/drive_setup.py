@@ -20,7 +20,6 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-import can
 import canopen
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
@@ -30,10 +29,8 @@ from lowlevel.canopen_config import CanopenConfig, DriveEntry
 from lowlevel.drive_limits import max_torque_permille
 from lowlevel.drivers import cia301
 from lowlevel.drivers.cia402 import MODE_CST
-from lowlevel.drivers.socketcand import open_can_bus
 from lowlevel.errors import LowlevelError
-from lowlevel.preflight.bus import _refuse_if_mastered as refuse_if_mastered
-from lowlevel.preflight.bus import expected_pdos
+from lowlevel.preflight.bus import expected_pdos, open_stand_network
 from lowlevel.preflight.errors import PreflightError
 
 _SDO_ERRORS = (SdoAbortedError, SdoCommunicationError, canopen.ObjectDictionaryError, KeyError)
@@ -101,19 +98,11 @@ def drive_settings(robot: Robot, cfg: CanopenConfig, entry: DriveEntry) -> list[
 @contextmanager
 def drive_network(cfg: CanopenConfig) -> Iterator[dict[int, tuple[DriveEntry, canopen.RemoteNode]]]:
     """A master on the configured bus and each configured drive as a :class:`canopen.RemoteNode` (by node id)."""
+    try:  # refused while another master (a lowlevel) drives the bus
+        network = open_stand_network(cfg, "archer drives")
+    except PreflightError as exc:
+        raise DriveSetupError(str(exc)) from exc
     try:
-        network = canopen.Network(open_can_bus(cfg.bus.bus_kwargs()))
-    except (can.CanError, OSError) as exc:
-        raise DriveSetupError(
-            f"cannot open the CAN bus {cfg.bus.bus_kwargs()}: {exc} (is `archer hil` running?)"
-        ) from exc
-    network.NOTIFIER_CYCLE = 0.05
-    network.connect()
-    try:
-        try:  # another master's SYNC or heartbeat on the bus: a lowlevel runs (this also lets the bus settle)
-            refuse_if_mastered(network, cfg)
-        except PreflightError as exc:
-            raise DriveSetupError(str(exc).replace("preflight is", "archer drives is")) from exc
         remotes = {}
         for entry in cfg.drives:
             remote = canopen.RemoteNode(entry.node, str(cfg.eds_path))

@@ -123,16 +123,8 @@ def check_bus(cfg: CanopenConfig, pf: PreflightConfig) -> BusFindings:
     findings = BusFindings()
     nodes = {d.node for d in cfg.drives}
     listener = _Listener(nodes)
+    network = open_stand_network(cfg, "preflight")
     try:
-        network = canopen.Network(open_can_bus(cfg.bus.bus_kwargs()))
-    except (can.CanError, OSError) as exc:
-        raise PreflightError(
-            f"cannot open the CAN bus {cfg.bus.bus_kwargs()}: {exc} (is `archer hil` running?)"
-        ) from exc
-    network.NOTIFIER_CYCLE = 0.05
-    network.connect()
-    try:
-        _refuse_if_mastered(network, cfg)
         for node in nodes:
             network.subscribe(cia301.HEARTBEAT_BASE + node, listener.heartbeat)
             network.subscribe(cia301.EMCY_BASE + node, listener.emergency)
@@ -184,7 +176,28 @@ def check_bus(cfg: CanopenConfig, pf: PreflightConfig) -> BusFindings:
     return findings
 
 
-def _refuse_if_mastered(network: canopen.Network, cfg: CanopenConfig) -> None:
+def open_stand_network(cfg: CanopenConfig, tool: str) -> canopen.Network:
+    """A connected CANopen master of the configured bus for a stand tool (``archer preflight``, ``drives``,
+    ``calibrate``: ``tool`` names it in the errors), once no other master drives the bus (waiting for that
+    also lets a new socketcand client settle). :class:`PreflightError` when the bus cannot be opened or is
+    mastered (the network is then disconnected)."""
+    try:
+        network = canopen.Network(open_can_bus(cfg.bus.bus_kwargs()))
+    except (can.CanError, OSError) as exc:
+        raise PreflightError(
+            f"cannot open the CAN bus {cfg.bus.bus_kwargs()}: {exc} (is `archer hil` running?)"
+        ) from exc
+    network.NOTIFIER_CYCLE = 0.05
+    network.connect()
+    try:
+        _refuse_if_mastered(network, cfg, tool)
+    except PreflightError:
+        network.disconnect()
+        raise
+    return network
+
+
+def _refuse_if_mastered(network: canopen.Network, cfg: CanopenConfig, tool: str) -> None:
     """:class:`PreflightError` if another master drives the bus (its SYNC or its heartbeat seen within 3 of
     its heartbeat periods): the stack guard asks the Zenoh mesh, this asks the bus itself."""
     seen: list[int] = []
@@ -198,7 +211,7 @@ def _refuse_if_mastered(network: canopen.Network, cfg: CanopenConfig) -> None:
         what = "SYNC" if cia301.SYNC_COB_ID in seen else f"the heartbeat of node {cfg.master_node_id}"
         raise PreflightError(
             f"another CANopen master is active on the bus ({what} seen): a lowlevel is running — stop it first "
-            "(preflight is a master itself and would reset the drives under it)"
+            f"({tool} is a master itself and would reset the drives under it)"
         )
 
 
