@@ -232,7 +232,10 @@ def test_hardware_profile_refuses_to_arm_before_a_preflight_and_records_an_overr
             )
             assert accepted.ok and accepted.state == "ARMED", accepted
             end = time.monotonic() + DEADLINE
-            while not any("preflight overridden: bench test, drives unpowered" in s.reason for s in list(statuses)):
+            # Recorded: in the transition's reason, or (when the first plan's RUNNING follows within the same
+            # status period, so no status carries ARMED) in the command's audit entry, which the session keeps.
+            override = "preflight overridden: bench test, drives unpowered"
+            while not any(override in s.reason or any(override in a.reason for a in s.audit) for s in list(statuses)):
                 assert time.monotonic() < end, sorted({s.reason for s in statuses})
                 time.sleep(0.05)
             sub.undeclare()
