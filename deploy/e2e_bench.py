@@ -157,7 +157,12 @@ def loopback_mesh_config(port: int) -> dict[str, Any]:
         "connect": {"endpoints": [endpoint]},
         "scouting": {
             "multicast": {"enabled": False},
-            "gossip": {"enabled": True, "multihop": False, "autoconnect": {"peer": ["router", "peer"]}},
+            "gossip": {
+                "enabled": True,
+                "multihop": False,
+                "autoconnect": {"peer": ["router", "peer"]},
+                "autoconnect_strategy": {"peer": {"to_router": "always", "to_peer": "greater-zid"}},
+            },
         },
     }
 
