@@ -68,8 +68,8 @@ class EstimatorConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     ``foot_velocity_tau`` s: time constant of the low-pass on the differenced
     deflection; ``mocap_alpha`` / ``mocap_beta`` the position / velocity gains of
     the α-β filter on mocap (dimensionless, per sample); ``mocap_period`` s the
-    nominal time between mocap samples; ``mocap_latency`` s assumed when a sample
-    has no time stamp; ``mocap_timeout`` s after which the position is flagged
+    nominal time between mocap samples (every backend stamps each sample with the
+    time it was taken, :class:`~lowlevel.backends.base.MocapFix`); ``mocap_timeout`` s after which the position is flagged
     stale; ``stance_velocity_tau`` s the time constant pulling the velocity towards
     the leg kinematics in stance (0 disables it); ``history`` s of past estimates
     kept for latency compensation.
@@ -83,7 +83,6 @@ class EstimatorConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     mocap_alpha: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.4
     mocap_beta: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.1
     mocap_period: Positive = 1.0 / 120.0
-    mocap_latency: NonNegative = 0.0
     # ≤ 0.5 s: the position is propagated without mocap meanwhile (≈ 1.2 m of free-fall error at
     # 0.5 s); beyond that the supervisor would let the robot track plans made from a guess.
     mocap_timeout: Annotated[float, msgspec.Meta(gt=0.0, le=0.5)] = 0.1
