@@ -62,6 +62,7 @@ from core.wire_base import (
     TRAJECTORY_HEIGHT_MAX_M,
     TRAJECTORY_KINDS,
     TRAJECTORY_SIZE_MAX_M,
+    TRANSITIONS_MAX,
     UINT16_MAX,
     UINT32_MAX,
     Coord,
@@ -144,6 +145,7 @@ from core.wire_status import (
     PreflightCheck,
     RecorderStatus,
     ReplayStatus,
+    SupervisorTransition,
 )
 
 __all__ = [
@@ -191,6 +193,7 @@ __all__ = [
     "TRAJECTORY_HEIGHT_MAX_M",
     "TRAJECTORY_KINDS",
     "TRAJECTORY_SIZE_MAX_M",
+    "TRANSITIONS_MAX",
     "UINT16_MAX",
     "UINT32_MAX",
     "AuditEntry",
@@ -235,6 +238,7 @@ __all__ = [
     "Setpoint",
     "State",
     "SupervisorState",
+    "SupervisorTransition",
     "Text",
     "Trajectory",
     "TrajectoryKind",
@@ -275,7 +279,10 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
 )
 #: Nested (envelope-less) wire structs, by class name.
 NESTED_TYPES: Mapping[str, type[WireStruct]] = MappingProxyType(
-    {cls.__name__: cls for cls in (Trajectory, Fault, AuditEntry, DriveStatus, FaultSpec, PreflightCheck)}
+    {
+        cls.__name__: cls
+        for cls in (Trajectory, Fault, AuditEntry, SupervisorTransition, DriveStatus, FaultSpec, PreflightCheck)
+    }
 )
 
 
@@ -293,6 +300,7 @@ _F, _E = FLOAT_JSON_BYTES_MAX, ENVELOPE_JSON_BYTES_MAX
 _TRAJECTORY_BYTES = _E + 8 * _F
 _FAULT_BYTES = _E + 4 * _F + _text_bytes(NAME_MAX) + _text_bytes(TEXT_MAX)
 _AUDIT_BYTES = _E + 2 * _F + 2 * _text_bytes(NAME_MAX) + _text_bytes(TEXT_MAX)
+_TRANSITION_BYTES = _E + _F + 2 * _text_bytes(len("RUNNING")) + _text_bytes(TEXT_MAX)
 _DRIVE_BYTES = _E + 8 * _F + _text_bytes(NAME_MAX)
 _FAULT_SPEC_BYTES = _E + 4 * _F + _text_bytes(NAME_MAX)
 #: One plan knot at worst: 17 floats (time, position, quaternion, velocity, rate, input), a mode, 5 rows' brackets.
@@ -316,7 +324,8 @@ PAYLOAD_BYTES_MAX: Mapping[str, int] = MappingProxyType(
         + _text_bytes(NAME_MAX)
         + FAULTS_MAX * _FAULT_BYTES
         + DRIVES_MAX * _DRIVE_BYTES
-        + AUDIT_MAX * _AUDIT_BYTES,
+        + AUDIT_MAX * _AUDIT_BYTES
+        + TRANSITIONS_MAX * _TRANSITION_BYTES,
         "Mocap": _E + 5 * _F,
         "MocapStatus": _E
         + 12 * _F
@@ -347,6 +356,7 @@ PAYLOAD_BYTES_MAX: Mapping[str, int] = MappingProxyType(
         "Trajectory": _TRAJECTORY_BYTES,
         "Fault": _FAULT_BYTES,
         "AuditEntry": _AUDIT_BYTES,
+        "SupervisorTransition": _TRANSITION_BYTES,
         "DriveStatus": _DRIVE_BYTES,
         "FaultSpec": _FAULT_SPEC_BYTES,
         "Preflight": _E + 2 * _F + _text_bytes(NAME_MAX) + PREFLIGHT_CHECKS_MAX * _PREFLIGHT_CHECK_BYTES,

@@ -61,6 +61,8 @@ RECORDER_KEYS_MAX = 64
 FAULTS_MAX = 32
 #: Most operator commands a :class:`LowlevelStatus` carries in its audit trail (the newest).
 AUDIT_MAX = 32
+#: Most supervisor transitions a :class:`LowlevelStatus` carries (the newest).
+TRANSITIONS_MAX = 16
 #: Most drives a :class:`LowlevelStatus` carries (one per CANopen node id).
 DRIVES_MAX = 127
 

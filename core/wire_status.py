@@ -19,6 +19,7 @@ from core.wire_base import (
     RECORDER_KEYS_MAX,
     SUPERVISOR_STATES,
     TEXT_MAX,
+    TRANSITIONS_MAX,
     UINT16_MAX,
     Message,
     Name,
@@ -136,6 +137,22 @@ class AuditEntry(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=Tr
             raise _fail("$.verb", "must not be empty")
 
 
+class SupervisorTransition(WireStruct, kw_only=True, frozen=True, forbid_unknown_fields=True):
+    """One change of the lowlevel supervisor's state: ``t`` robot time s; ``from_state`` the state
+    left; ``to_state`` the state entered; ``reason`` why."""
+
+    t: float
+    from_state: SupervisorState
+    to_state: SupervisorState
+    reason: Text = ""
+
+    def __post_init__(self) -> None:
+        _finite("$.t", self.t)
+        for field, value in (("$.from_state", self.from_state), ("$.to_state", self.to_state)):
+            if value not in SUPERVISOR_STATES:
+                raise _fail(field, f"must be one of {SUPERVISOR_STATES}, got {value!r}")
+
+
 #: Bound of :attr:`DriveStatus.current_a` (A): beyond any drive archer uses; the master clamps into it.
 DRIVE_CURRENT_A_MAX = 1000.0
 #: Bound of :attr:`DriveStatus.dc_bus_v` (V).
@@ -194,7 +211,9 @@ class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     ``drives`` per-drive status (canopen backend); ``recording``; ``publish_dropped``
     payloads the lowlevel's publishing hand-off dropped (a full queue: a put waiting in Zenoh);
     ``audit`` the newest operator commands (:class:`AuditEntry`, oldest first, at most :data:`AUDIT_MAX`);
-    ``mocap_samples`` the ``mocap`` samples the backend accepted since it opened (canopen; 0 otherwise).
+    ``mocap_samples`` the ``mocap`` samples the backend accepted since it opened (canopen; 0 otherwise);
+    ``transitions`` the supervisor's newest transitions, oldest first, at most :data:`TRANSITIONS_MAX`:
+    all of them, also two within one status period, of which ``state`` shows only the last.
     """
 
     state: SupervisorState
@@ -214,6 +233,7 @@ class LowlevelStatus(Message, kw_only=True, frozen=True, forbid_unknown_fields=T
     publish_dropped: NonNegInt = 0
     audit: Annotated[tuple[AuditEntry, ...], msgspec.Meta(max_length=AUDIT_MAX)] = ()
     mocap_samples: NonNegInt = 0
+    transitions: Annotated[tuple[SupervisorTransition, ...], msgspec.Meta(max_length=TRANSITIONS_MAX)] = ()
 
     def __post_init__(self) -> None:
         super().__post_init__()

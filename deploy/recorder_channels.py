@@ -118,20 +118,35 @@ def pose_in_frame(state: State) -> dict[str, Any]:
 class SupervisorTracker:
     """Turns a stream of :class:`LowlevelStatus` into :class:`SupervisorEvent` (also used by ``archer log info``).
 
-    A transition when ``state`` differs from the previous status's (and for the
-    first status); a fault for every entry of ``faults`` not seen before
-    (identified by its time and code; the last ``memory`` are remembered).
+    A transition for every entry of the status's ``transitions`` not seen before (identified by
+    its time and states), and when ``state`` differs from the last one known (a status without
+    ``transitions``, and the first status); a fault for every entry of ``faults`` not seen before
+    (identified by its time and code). The last ``memory`` of each are remembered.
     """
 
     def __init__(self, memory: int = 4096) -> None:
         self._state = ""
         self._seen: set[tuple[float, str]] = set()
         self._order: deque[tuple[float, str]] = deque()
+        self._seen_transitions: set[tuple[float, str, str]] = set()
+        self._transition_order: deque[tuple[float, str, str]] = deque()
         self._memory = memory
 
     def update(self, status: LowlevelStatus) -> list[SupervisorEvent]:
-        """The events ``status`` reveals, transition first."""
+        """The events ``status`` reveals, transitions first (oldest first)."""
         events: list[SupervisorEvent] = []
+        for tr in status.transitions:
+            ident = (tr.t, tr.from_state, tr.to_state)
+            if ident in self._seen_transitions:
+                continue
+            self._seen_transitions.add(ident)
+            self._transition_order.append(ident)
+            if len(self._transition_order) > self._memory:
+                self._seen_transitions.discard(self._transition_order.popleft())
+            events.append(
+                SupervisorEvent(t=tr.t, kind="transition", state=tr.to_state, previous=tr.from_state, reason=tr.reason)
+            )
+            self._state = tr.to_state
         if status.state != self._state:
             events.append(
                 SupervisorEvent(

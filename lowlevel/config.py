@@ -69,8 +69,8 @@ class EstimatorConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     deflection; ``mocap_alpha`` / ``mocap_beta`` the position / velocity gains of
     the α-β filter on mocap (dimensionless, per sample); ``mocap_period`` s the
     nominal time between mocap samples (every backend stamps each sample with the
-    time it was taken, :class:`~lowlevel.backends.base.MocapFix`); ``mocap_timeout`` s after which the position is flagged
-    stale; ``stance_velocity_tau`` s the time constant pulling the velocity towards
+    time it was taken, :class:`~lowlevel.backends.base.MocapFix`); ``mocap_timeout`` s
+    after which the position is flagged stale; ``stance_velocity_tau`` s the time constant pulling the velocity towards
     the leg kinematics in stance (0 disables it); ``history`` s of past estimates
     kept for latency compensation.
     """

@@ -338,6 +338,12 @@ class LowlevelLoop:
                 decode_errors=self.plan_errors,
                 drives=self._drive_statuses(),
                 audit=tuple(self._audit),
+                transitions=tuple(
+                    messages.SupervisorTransition(
+                        t=tr.t, from_state=tr.from_state, to_state=tr.to_state, reason=tr.reason[: messages.TEXT_MAX]
+                    )
+                    for tr in self.supervisor.transitions[-messages.TRANSITIONS_MAX :]
+                ),
             )
 
     def _drive_statuses(self) -> tuple[messages.DriveStatus, ...]:

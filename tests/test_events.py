@@ -190,3 +190,38 @@ def test_console_writes_one_line_per_state_change_and_counts_repeats() -> None:
     ]
     (health,) = flushed[2:]
     assert health.startswith("health: FAULT, state — Hz, plan — Hz, MPC p99 — ms, loop p99 1.20 ms, faults none")
+
+
+def test_two_transitions_within_one_status_period_both_reach_the_session(robot: Robot, tmp_path: Path) -> None:
+    """Arm, then E-STOP before the next status: the status's ``state`` shows only the last change, its
+    ``transitions`` both, and the session summary (``archer log info``) lists both, in order."""
+    loop = LowlevelLoop(robot, load_lowlevel_config(), open_backend("twin", robot, realtime=False))
+    loop.start()
+    loop.cycle()
+    before = loop.status()
+    assert loop.command("arm", m.CommandRequest(operator="alice")).ok
+    assert loop.command("estop", m.CommandRequest(operator="bob", reason="hand on the button")).ok
+    after = loop.status()
+    assert (before.state, after.state) == ("IDLE", "FAULT")
+    assert [(tr.from_state, tr.to_state) for tr in after.transitions[-2:]] == [("IDLE", "ARMED"), ("ARMED", "FAULT")]
+    assert "hand on the button (by bob)" in after.transitions[-1].reason
+    assert m.decode(m.encode(after), m.LowlevelStatus) == after
+
+    path = tmp_path / "two.mcap"
+    _write(path, [before, after])
+    changes = [(e["previous"], e["state"]) for e in mcap_tools.info(path)["supervisor"]["transitions"]]
+    assert changes[-2:] == [("IDLE", "ARMED"), ("ARMED", "FAULT")]
+    assert changes.count(("ARMED", "FAULT")) == 1  # the status's own state change is not a second event
+
+
+def test_a_status_with_more_than_transitions_max_transitions_is_refused() -> None:
+    table = json.loads(m.encode(_status(0.0, "SAFE")))
+    transition = {"t": 1.0, "from_state": "RUNNING", "to_state": "SAFE", "reason": "plan stale"}
+    table["transitions"] = [transition] * m.TRANSITIONS_MAX
+    assert len(m.decode(json.dumps(table).encode(), m.LowlevelStatus).transitions) == m.TRANSITIONS_MAX
+    table["transitions"] = [transition] * (m.TRANSITIONS_MAX + 1)
+    with pytest.raises(m.WireError, match="transitions"):
+        m.decode(json.dumps(table).encode(), m.LowlevelStatus)
+    table["transitions"] = [{**transition, "to_state": "HOPPING"}]
+    with pytest.raises(m.WireError, match="to_state"):
+        m.decode(json.dumps(table).encode(), m.LowlevelStatus)
