@@ -136,11 +136,11 @@ class SupervisorTracker:
         """The events ``status`` reveals, transitions first (oldest first)."""
         events: list[SupervisorEvent] = []
         for tr in status.transitions:
-            ident = (tr.t, tr.from_state, tr.to_state)
-            if ident in self._seen_transitions:
+            change = (tr.t, tr.from_state, tr.to_state)
+            if change in self._seen_transitions:
                 continue
-            self._seen_transitions.add(ident)
-            self._transition_order.append(ident)
+            self._seen_transitions.add(change)
+            self._transition_order.append(change)
             if len(self._transition_order) > self._memory:
                 self._seen_transitions.discard(self._transition_order.popleft())
             events.append(
