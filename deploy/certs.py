@@ -45,6 +45,7 @@ from typing import Any
 import zenoh
 
 from core import config as core_config
+from core.module_names import qualified
 from deploy import acl
 from deploy.errors import DeployError
 
@@ -343,7 +344,8 @@ _SAME: Any = object()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m deploy.certs", description=__doc__.split("\n\n")[0])
+    prog = f"python -m {qualified('deploy.certs')}"
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("bundle", help="write a CA, certificates, passwords and Zenoh configs for robot + desktop")
     p.add_argument("out", type=Path, help="new directory for the bundle")

@@ -15,6 +15,7 @@ from collections.abc import Iterable, Sequence
 
 from core import affinity
 from core.errors import CoreError
+from core.module_names import qualified
 
 #: Command modules under ``deploy.commands``, in help order.
 COMMAND_MODULES = (
@@ -54,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMAND_MODULES:
-        importlib.import_module(f"deploy.commands.{name}").register(sub)
+        importlib.import_module(qualified(f"deploy.commands.{name}")).register(sub)
     return parser
 
 

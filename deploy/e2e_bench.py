@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from core import affinity
+from core.module_names import qualified
 from deploy.cli import cpus_argv
 from deploy.errors import DeployError
 from deploy.zenoh_session import free_loopback_port
@@ -170,7 +171,7 @@ class Child:
         self.log_path = log_dir / f"{name}.log"
         self._log: IO[bytes] = self.log_path.open("wb")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", *cpus_argv(cpus), *argv],
+            [sys.executable, "-m", qualified("deploy.cli"), *cpus_argv(cpus), *argv],
             stdout=self._log,
             stderr=subprocess.STDOUT,
             start_new_session=True,

@@ -11,13 +11,15 @@ import time
 from collections.abc import Sequence
 
 from core import topics
+from core.module_names import qualified
 from core.params import load_robot
 from dashboard.synthetic import Feeder
 from deploy.zenoh_session import add_arguments, open_session
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m deploy.synthetic_feed", description="Feed synthetic hopping telemetry.")
+    prog = f"python -m {qualified('deploy.synthetic_feed')}"
+    p = argparse.ArgumentParser(prog=prog, description="Feed synthetic hopping telemetry.")
     add_arguments(p)
     p.add_argument("--endpoint", default=None, help="strict loopback endpoint instead of the config (tests)")
     p.add_argument("--robot", default=topics.DEFAULT_ROBOT_ID)

@@ -29,7 +29,6 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -37,6 +36,7 @@ import zenoh
 
 from core import messages, topics
 from core.errors import WireError
+from core.module_names import import_root, qualified
 from lowlevel.mocap_bridge import BodyObservation, ImuReference, SamplePipeline
 from lowlevel.mocap_config import MocapBridgeConfig
 from lowlevel.mocap_frames import heading_rad
@@ -48,8 +48,6 @@ _LOG = logging.getLogger(__name__)
 RECONNECT_S = 1.0
 #: s :meth:`MocapBridge.close` waits for the reader child and thread to end.
 JOIN_TIMEOUT_S = 1.0
-#: The directory holding the ``lowlevel`` package (the reader child runs ``-m lowlevel.mocap_reader`` there).
-_PACKAGE_ROOT = Path(__file__).resolve().parent.parent
 #: ``--check`` passes with at least this fraction of ``rate.expected_hz`` measured.
 CHECK_RATE_FRACTION = 0.5
 
@@ -126,7 +124,7 @@ class MocapBridge:
         argv = [
             sys.executable,
             "-m",
-            "lowlevel.mocap_reader",
+            qualified("lowlevel.mocap_reader"),
             self.config.system,
             json.dumps(self.config.connect_options()),
             self.config.rigid_body,
@@ -135,7 +133,7 @@ class MocapBridge:
             try:
                 child = subprocess.Popen(
                     argv,
-                    cwd=_PACKAGE_ROOT,
+                    cwd=import_root(),  # where the packages are importable from
                     env={**os.environ, PARENT_PID_ENV: str(os.getpid())},
                     stdin=subprocess.DEVNULL,
                     stdout=subprocess.PIPE,

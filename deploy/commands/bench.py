@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from core import affinity
+from core.module_names import qualified
 from deploy.cli import cpus_argv
 from deploy.commands.common import positive_count, positive_seconds
 from deploy.errors import DeployError
@@ -42,7 +43,8 @@ from deploy.errors import DeployError
 if TYPE_CHECKING:
     from lowlevel.backends.canopen_drives import CycleStats
 
-#: Benchmark targets: name → "module:function(args) -> dict".
+#: Benchmark targets: name → "module:function(args) -> dict", the module relative to the packages' root
+#: (:func:`core.module_names.qualified` when resolved).
 TARGETS: dict[str, str] = {
     "mpc": "deploy.commands.bench:run_mpc",
     "hil": "deploy.commands.bench:run_hil",
@@ -356,7 +358,7 @@ def run_envelope(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _resolve(spec: str) -> Callable[[argparse.Namespace], dict[str, Any]]:
-    module, _, func = spec.partition(":")
+    module, _, func = qualified(spec).partition(":")
     target: Callable[[argparse.Namespace], dict[str, Any]] = getattr(importlib.import_module(module), func)
     return target
 
@@ -410,7 +412,8 @@ def _run_target(name: str, func: Callable[[argparse.Namespace], dict[str, Any]],
 
 
 def _child_argv(args: argparse.Namespace) -> list[str]:
-    argv = [sys.executable, "-m", "deploy.cli", *cpus_argv(getattr(args, "cpus", None)), "bench", args.target]
+    child = qualified("deploy.cli")
+    argv = [sys.executable, "-m", child, *cpus_argv(getattr(args, "cpus", None)), "bench", args.target]
     argv += ["--updates", str(args.updates), "--limits", args.limits, "--seconds", str(args.seconds)]
     for o in args.overrides:
         argv += ["--set", o]

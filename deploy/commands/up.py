@@ -75,6 +75,7 @@ import msgspec
 from core import affinity
 from core import config as core_config
 from core.errors import ConfigError
+from core.module_names import qualified
 from core.params import LIMITS_PROFILES
 from core.topics import DEFAULT_DASHBOARD_URL, DEFAULT_ROBOT_ID, ZENOH_CONFIG_ENV, validate_robot_id
 from deploy.acl import COMMAND_ROLES
@@ -402,7 +403,7 @@ def build_specs(
             *(arg for kv in sets for arg in ("--set", kv)),
             *(_substitute(name, entry.autostart_args, values) if autostart else ()),
         )
-        argv = (*niced, sys.executable, "-m", "deploy.cli", *cpus_argv(placement(entry, have)), *command)
+        argv = (*niced, sys.executable, "-m", qualified("deploy.cli"), *cpus_argv(placement(entry, have)), *command)
         spec = _spec(name, argv, env, entry)
         out.append((spec, command))
     if not out:

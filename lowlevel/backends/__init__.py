@@ -18,10 +18,12 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+from core.module_names import qualified
 from lowlevel.backends.base import Backend, BackendContext, MocapFix, SensorReading
 from lowlevel.errors import LowlevelError
 
-#: Backend name → ``module:class`` (a :class:`Backend` subclass).
+#: Backend name → ``module:class`` (a :class:`Backend` subclass), relative to the packages' root
+#: (:func:`core.module_names.qualified` when imported).
 BACKENDS = {
     "twin": "sim.twin_backend:TwinBackend",
     "canopen": "lowlevel.backends.canopen:CanopenBackend",
@@ -32,7 +34,7 @@ def backend_class(name: str) -> type[Backend]:
     """The class of backend ``name`` (see :data:`BACKENDS`), its module imported now."""
     if name not in BACKENDS:
         raise LowlevelError(f"unknown backend {name!r}; choose one of {sorted(BACKENDS)}")
-    module_name, class_name = BACKENDS[name].split(":")
+    module_name, class_name = qualified(BACKENDS[name]).split(":")
     cls = getattr(importlib.import_module(module_name), class_name)
     if not (isinstance(cls, type) and issubclass(cls, Backend)):
         raise LowlevelError(f"backend {name!r}: {BACKENDS[name]} is not a Backend")
