@@ -230,28 +230,34 @@ def _can_set_idle(cpu: int) -> bool:
     return _latency_file(cpu).is_file() and os.access(_latency_file(cpu), os.W_OK)
 
 
-def _poll_state_usage(cpu: int) -> int | None:
-    """Entries into cpuidle's POLL state on ``cpu`` so far (None without such a state)."""
+def _idle_usage(cpu: int) -> tuple[int, int] | None:
+    """Entries into cpuidle's POLL state and into every deeper state on ``cpu`` so far (None without POLL)."""
+    poll: int | None = None
+    deeper = 0
     for state in sorted((affinity.CPU_SYSFS / f"cpu{cpu}" / "cpuidle").glob("state*")):
+        usage = int((state / "usage").read_text())
         if (state / "name").read_text().strip() == "POLL":
-            return int((state / "usage").read_text())
-    return None
+            poll = usage
+        else:
+            deeper += usage
+    return None if poll is None else (poll, deeper)
 
 
 @pytest.mark.skipif(not _can_set_idle(0), reason="needs root and a PM QoS resume latency file for CPU 0")
 def test_poll_when_idle_makes_the_cpu_poll_and_puts_the_setting_back() -> None:
     before = _latency_file(0).read_text()
-    polls_before = _poll_state_usage(0)
     with affinity.poll_when_idle({0}) as idle:
         assert _latency_file(0).read_text().strip() == affinity.NO_IDLE_LATENCY
         assert idle.polling == {0} and idle.refused == {}
         assert idle.describe().startswith("idle polling on CPU 0")
-        # idle for a while on CPU 0: cpuidle must now enter its POLL state there
+        # idle for a while on CPU 0: whenever it idles now, cpuidle polls there and enters no deeper
+        # state (on a loaded machine CPU 0 may not idle at all: then neither count moves)
+        usage_before = _idle_usage(0)
         subprocess.run(["taskset", "-c", "0", sys.executable, "-c", "import time; time.sleep(0.3)"], check=True)
-        polls_inside = _poll_state_usage(0)
+        usage_inside = _idle_usage(0)
     assert _latency_file(0).read_text() == before
-    if polls_before is not None and polls_inside is not None:
-        assert polls_inside > polls_before
+    if usage_before is not None and usage_inside is not None:
+        assert usage_inside[1] == usage_before[1], "CPU 0 entered a deeper idle state while set to poll"
 
 
 def test_poll_when_idle_reports_cpus_it_cannot_set_and_still_runs_the_block(tmp_path: Path) -> None:
