@@ -15,17 +15,30 @@ assumption; each step runs the midpoint and moves ``lo`` (survived) or ``hi`` (f
 run raised) until ``hi − lo ≤ tolerance_ns``; the cell's figure is ``lo``. A direction's
 figure is the minimum over its phases and seeds; ``min`` is the minimum over directions.
 Every step of every cell runs at once through :mod:`sim.sweep_exec` (one Dask client).
+
+**Resume** (``table``, :mod:`sim.sweep_table`): every finished run's row is appended and flushed
+to the CSV table, keyed by :func:`spec_hash` (the spec and the loaded MPC and lowlevel configs;
+not the code: remove the table after changing it) and by its point, ``cell index × steps + step``.
+A cell's bisection depends only on its own earlier steps' outcomes, so a re-run replays each
+cell's cached steps in order (the same midpoints, the same moves) and runs only the steps after
+the last cached one: the summary equals an uninterrupted run's (``serial_s`` counts this
+session's runs only).
 """
 
 from __future__ import annotations
 
-import functools
+import contextlib
+import dataclasses
+import hashlib
+import json
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from lowlevel.config import load_lowlevel_config
@@ -36,8 +49,11 @@ from sim.sweep_exec import open_client, run_tasks
 from sim.sweep_plots import plot_largest_impulse
 from sim.sweep_progress import ProgressBar
 from sim.sweep_spec import PointTask, push_force
+from sim.sweep_table import Table, columns
 
 LIFTOFF_DELAY_S = 0.02
+#: The table's parameter columns (:func:`sim.sweep_table.columns`).
+ENVELOPE_AXES = ("direction_deg", "phase", "seed", "impulse_ns")
 
 
 @dataclass(frozen=True)
@@ -117,13 +133,15 @@ def _task(spec: EnvelopeSpec, cell: Cell, index: int, impulse_ns: float) -> Poin
 
 @dataclass(frozen=True)
 class Envelope:
-    """The bisections' result: the cells, every run's row, the session's serial sum and wall time (s)."""
+    """The bisections' result: the cells, every run's row, the session's serial sum and wall time (s), and how
+    many of the rows came from the table (not run again)."""
 
     spec: EnvelopeSpec
     cells: list[Cell]
     rows: list[dict[str, Any]]
     serial_s: float
     wall_s: float
+    from_table: int = 0
 
     def by_direction(self) -> dict[float, float]:
         """Per direction (deg): the minimum over phases and seeds of the cells' largest survived impulse."""
@@ -149,51 +167,105 @@ class Envelope:
             "tolerance_ns": self.spec.tolerance_ns,
             "impulse_max_ns": self.spec.impulse_max_ns,
             "failed": sum(1 for r in self.rows if r.get("error") is not None),
+            "from_table": self.from_table,
             "serial_s": self.serial_s,
             "wall_s": self.wall_s,
         }
 
 
-def _collect(row: dict[str, Any], into: list[dict[str, Any]], bar: ProgressBar) -> None:
-    into.append(row)
-    bar.update(failed=row["error"] is not None)
+def spec_hash(spec: EnvelopeSpec) -> str:
+    """The table key of ``spec``'s runs: the first 16 hex digits of the SHA-256 of the spec and of the
+    MPC and lowlevel configs every run loads (a tuning change is a new key, a code change is not)."""
+    h = hashlib.sha256(json.dumps(dataclasses.asdict(spec), sort_keys=True).encode())
+    h.update(msgspec.json.encode(load_mpc_config()))
+    h.update(msgspec.json.encode(load_lowlevel_config()))
+    return h.hexdigest()[:16]
+
+
+def _point(spec: EnvelopeSpec, cell_index: int, cell: Cell) -> int:
+    """The table's point of ``cell``'s next step: ``cell index × steps + step``."""
+    return cell_index * spec.steps + cell.runs
+
+
+def _open(spec: EnvelopeSpec, cell: Cell) -> bool:
+    return cell.hi - cell.lo > spec.tolerance_ns + 1e-9
+
+
+def _apply(cell: Cell, row: dict[str, Any]) -> None:
+    """Move ``cell``'s bracket by one step's row: ``lo`` up when it survived, ``hi`` down otherwise."""
+    cell.runs += 1
+    impulse = float(row["impulse_ns"])
+    if row["error"] is None and row["fell"] is False:
+        cell.lo = impulse
+    else:
+        cell.hi = impulse
+        if row["error"] is not None:
+            cell.errors.append(str(row["error"]))
+
+
+def _replay(spec: EnvelopeSpec, cells: list[Cell], done: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:
+    """Advance every cell through its cached steps, in order; the rows used."""
+    used: list[dict[str, Any]] = []
+    for i, cell in enumerate(cells):
+        while _open(spec, cell) and (row := done.get(_point(spec, i, cell))) is not None:
+            if float(row["impulse_ns"]) != 0.5 * (cell.lo + cell.hi):
+                break  # not this bisection's step (cannot happen with the same hash): run it again
+            _apply(cell, row)
+            used.append(row)
+    return used
 
 
 def run_envelope(
-    spec: EnvelopeSpec, *, cluster: str | None = None, workers: int | None = None, progress: bool = False
+    spec: EnvelopeSpec,
+    *,
+    cluster: str | None = None,
+    workers: int | None = None,
+    progress: bool = False,
+    table: Path | None = None,
 ) -> Envelope:
-    """Bisect every cell (all cells' steps at once, :data:`~EnvelopeSpec.steps` rounds); ``progress``: a
-    bar on stderr over the runs (cells × steps)."""
+    """Bisect every cell (all open cells' next steps at once, :data:`~EnvelopeSpec.steps` rounds at most);
+    ``table``: the resume table (see the module docstring; ``None``: nothing kept); ``progress``: a line
+    saying how many runs came from the table, then a bar on stderr over the runs (cells × steps)."""
     cells = [
         Cell(d, p, s, 0.0, spec.impulse_max_ns) for d in spec.directions_deg for p in spec.phases for s in spec.seeds
     ]
-    rows: list[dict[str, Any]] = []
-    serial = 0.0
-    bar = ProgressBar(len(cells) * spec.steps, enabled=progress)
-    start = time.monotonic()
-    with open_client(cluster, workers) as client:
-        while True:
-            open_cells = [c for c in cells if c.hi - c.lo > spec.tolerance_ns + 1e-9]
-            if not open_cells:
-                break
-            tasks = [_task(spec, c, len(rows) + i, 0.5 * (c.lo + c.hi)) for i, c in enumerate(open_cells)]
-            by_index = {t.index: c for t, c in zip(tasks, open_cells, strict=True)}
-            round_rows: list[dict[str, Any]] = []
-            run_tasks(client, tasks, functools.partial(_collect, into=round_rows, bar=bar))
-            for row in round_rows:
-                cell = by_index[row["point"]]
-                cell.runs += 1
-                serial += row["wall_s"] or 0.0
-                impulse = float(row["impulse_ns"])
-                if row["error"] is None and row["fell"] is False:
-                    cell.lo = impulse
-                else:
-                    cell.hi = impulse
-                    if row["error"] is not None:
-                        cell.errors.append(row["error"])
-            rows.extend(sorted(round_rows, key=lambda r: int(r["point"])))
-    bar.close()
-    return Envelope(spec, cells, rows, serial, time.monotonic() - start)
+    key = spec_hash(spec)
+    with contextlib.ExitStack() as stack:
+        store = stack.enter_context(Table(table, columns(ENVELOPE_AXES), key)) if table is not None else None
+        rows = _replay(spec, cells, store.done if store is not None else {})
+        cached = len(rows)
+        total = len(cells) * spec.steps
+        if progress and table is not None:
+            print(
+                f"envelope: {cached} of {total} runs from the table {table} (spec {key}); {total - cached} to run",
+                file=sys.stderr, flush=True,
+            )  # fmt: skip
+        bar = ProgressBar(total, skipped=cached, enabled=progress)
+        serial = 0.0
+        start = time.monotonic()
+        round_rows: list[dict[str, Any]] = []
+
+        def on_row(row: dict[str, Any]) -> None:
+            nonlocal serial
+            if store is not None:
+                store.append({"sweep": "envelope", **row})
+            serial += row["wall_s"] or 0.0
+            bar.update(failed=row["error"] is not None)
+            round_rows.append(row)
+
+        if any(_open(spec, c) for c in cells):
+            client = stack.enter_context(open_client(cluster, workers))
+            while open_cells := [(i, c) for i, c in enumerate(cells) if _open(spec, c)]:
+                tasks = [_task(spec, c, _point(spec, i, c), 0.5 * (c.lo + c.hi)) for i, c in open_cells]
+                by_point = {t.index: c for t, (_, c) in zip(tasks, open_cells, strict=True)}
+                round_rows.clear()
+                run_tasks(client, tasks, on_row)
+                for row in round_rows:
+                    _apply(by_point[int(row["point"])], row)
+                rows.extend(round_rows)
+        bar.close()
+    rows.sort(key=lambda r: int(r["point"]))
+    return Envelope(spec, cells, rows, serial, time.monotonic() - start, cached)
 
 
 def write_envelope_figure(envelope: Envelope, path: Path) -> Path:
