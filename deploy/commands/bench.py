@@ -49,9 +49,11 @@ TARGETS: dict[str, str] = {
     "e2e": "deploy.e2e_bench:run_e2e",
     "loop": "deploy.loop_bench:run_loop",
     "envelope": "deploy.commands.bench:run_envelope",
+    "flips": "deploy.commands.bench:run_flips",
 }
 #: What ``all`` (``make bench``) runs: the speed targets. The envelope is a ~45 min sweep on 2 cores,
-#: run on its own (``archer bench envelope``, ``--quick`` for the reduced one).
+#: run on its own (``archer bench envelope``, ``--quick`` for the reduced one); ``flips`` (10 flight runs,
+#: a few minutes on 2 cores) too.
 ALL_TARGETS = ("mpc", "hil", "e2e", "loop")
 
 #: target → (profile, process): it runs under that profile's ``poll_idle_cpus`` and on that
@@ -68,6 +70,8 @@ _THREADS_ENV = "OPENBLAS_NUM_THREADS"
 FIGURE_SUFFIXES = (".png", ".svg", ".pdf")
 #: ``--updates`` by default: 10 s of hopping (~20 hops) at 100 Hz, so p99 is the 10th slowest update.
 DEFAULT_UPDATES = 1000
+#: ``--table`` by default: the envelope's resume table (one file for every spec, rows keyed by its hash).
+DEFAULT_ENVELOPE_TABLE = Path("build") / "envelope" / "results.csv"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -75,7 +79,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "target",
         choices=(*TARGETS, "all"),
-        help=f"what to measure ('all': {', '.join(ALL_TARGETS)}; the envelope on its own)",
+        help=f"what to measure ('all': {', '.join(ALL_TARGETS)}; the envelope and flips on their own)",
     )
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     p.add_argument(
@@ -102,7 +106,21 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="override an mpc.toml value, e.g. --set formulation=sparse",
     )
     p.add_argument("--quick", action="store_true", help="envelope: the reduced sweep (sim.sweep_envelope.QUICK)")
-    p.add_argument("--cluster", default=None, metavar="ADDRESS", help="envelope: run on this Dask scheduler")
+    p.add_argument("--cluster", default=None, metavar="ADDRESS", help="envelope, flips: run on this Dask scheduler")
+    p.add_argument(
+        "--table",
+        type=Path,
+        default=DEFAULT_ENVELOPE_TABLE,
+        metavar="FILE",
+        help=f"envelope: every run's row is appended here; a re-run reuses them (default {DEFAULT_ENVELOPE_TABLE})",
+    )
+    p.add_argument(
+        "--model-error",
+        type=model_error_fraction,
+        default=None,
+        metavar="FRACTION",
+        help="flips: each seed's model errors uniform in ±FRACTION (default 0.1, the envelope's; 0: noise only)",
+    )
     p.set_defaults(func=run)
 
 
@@ -114,6 +132,17 @@ def figure_path(text: str) -> Path:
     if not path.parent.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r}: directory {str(path.parent)!r} does not exist")
     return path
+
+
+def model_error_fraction(text: str) -> float:
+    """argparse type: a model-error fraction in [0, 0.5] (a scale of 1 ± 0.5 at most)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number (e.g. 0.1 for ±10 %)") from None
+    if not 0.0 <= value <= 0.5:
+        raise argparse.ArgumentTypeError(f"{text!r}: the model-error fraction must be in [0, 0.5] (e.g. 0.1)")
+    return value
 
 
 def run_mpc(args: argparse.Namespace) -> dict[str, Any]:
@@ -344,7 +373,7 @@ def run_envelope(args: argparse.Namespace) -> dict[str, Any]:
     from sim.sweep_envelope import run_envelope as bisect_envelope
 
     spec = replace(QUICK if args.quick else FULL, limits=args.limits)
-    envelope = bisect_envelope(spec, cluster=args.cluster, progress=True)
+    envelope = bisect_envelope(spec, cluster=args.cluster, progress=True, table=args.table)
     summary = envelope.summary()
     if args.plot is None:
         return summary
@@ -353,6 +382,20 @@ def run_envelope(args: argparse.Namespace) -> dict[str, Any]:
     except OSError as exc:
         raise DeployError(f"bench envelope: cannot write the figure {args.plot}: {exc}") from exc
     return {**summary, "plot": str(args.plot)}
+
+
+def run_flips(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``flips`` target: :func:`sim.flip_bench.run_flip_bench` of the default pitch and roll flip
+    requests over 5 seeds on ``--limits`` (``--model-error``: the seeds' model-error fraction), on all
+    cores or ``--cluster``."""
+    from dataclasses import replace
+
+    from sim.flip_bench import DEFAULT, run_flip_bench
+
+    spec = replace(DEFAULT, limits=args.limits)
+    if args.model_error is not None:
+        spec = replace(spec, model_error_fraction=args.model_error)
+    return run_flip_bench(spec, cluster=args.cluster, progress=True).summary()
 
 
 def _resolve(spec: str) -> Callable[[argparse.Namespace], dict[str, Any]]:
@@ -393,6 +436,7 @@ _WORK: dict[str, Callable[[argparse.Namespace], str]] = {
     "e2e": lambda a: "the sim stack as processes over Zenoh, state → plan latency",
     "loop": lambda a: f"{a.seconds:g} s of the 1 kHz loop on the twin",
     "envelope": lambda a: f"the {'quick' if a.quick else 'full'} push envelope (bisections over impulse)",
+    "flips": lambda a: "the default pitch and roll flip requests over 5 seeds",
 }
 
 
@@ -420,6 +464,9 @@ def _child_argv(args: argparse.Namespace) -> list[str]:
         argv.append("--quick")
     if args.cluster is not None:
         argv += ["--cluster", args.cluster]
+    argv += ["--table", str(args.table)]
+    if args.model_error is not None:
+        argv += ["--model-error", repr(args.model_error)]
     if args.json:
         argv.append("--json")
     return argv
