@@ -21,8 +21,8 @@ to the CSV table, keyed by :func:`spec_hash` (the spec and the loaded MPC and lo
 not the code: remove the table after changing it) and by its point, ``cell index × steps + step``.
 A cell's bisection depends only on its own earlier steps' outcomes, so a re-run replays each
 cell's cached steps in order (the same midpoints, the same moves) and runs only the steps after
-the last cached one: the summary equals an uninterrupted run's (``serial_s`` counts this
-session's runs only).
+the last cached one (a step whose worker died is run again): the summary equals an uninterrupted
+run's (``serial_s`` counts this session's runs only).
 """
 
 from __future__ import annotations
@@ -52,6 +52,8 @@ from sim.sweep_spec import PointTask, push_force
 from sim.sweep_table import Table, columns
 
 LIFTOFF_DELAY_S = 0.02
+#: How a lost worker's row's ``error`` begins (:mod:`sim.sweep_exec`): such a row is run again on resume.
+LOST_PREFIX = "worker lost:"
 #: The table's parameter columns (:func:`sim.sweep_table.columns`).
 ENVELOPE_AXES = ("direction_deg", "phase", "seed", "impulse_ns")
 
@@ -203,13 +205,15 @@ def _apply(cell: Cell, row: dict[str, Any]) -> None:
             cell.errors.append(str(row["error"]))
 
 
-def _replay(spec: EnvelopeSpec, cells: list[Cell], done: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:
+def replay_cached(spec: EnvelopeSpec, cells: list[Cell], done: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:
     """Advance every cell through its cached steps, in order; the rows used."""
     used: list[dict[str, Any]] = []
     for i, cell in enumerate(cells):
         while _open(spec, cell) and (row := done.get(_point(spec, i, cell))) is not None:
             if float(row["impulse_ns"]) != 0.5 * (cell.lo + cell.hi):
                 break  # not this bisection's step (cannot happen with the same hash): run it again
+            if str(row["error"] or "").startswith(LOST_PREFIX):
+                break  # the worker died, not the run (not deterministic): run it again
             _apply(cell, row)
             used.append(row)
     return used
@@ -232,7 +236,7 @@ def run_envelope(
     key = spec_hash(spec)
     with contextlib.ExitStack() as stack:
         store = stack.enter_context(Table(table, columns(ENVELOPE_AXES), key)) if table is not None else None
-        rows = _replay(spec, cells, store.done if store is not None else {})
+        rows = replay_cached(spec, cells, store.done if store is not None else {})
         cached = len(rows)
         total = len(cells) * spec.steps
         if progress and table is not None:

@@ -11,8 +11,10 @@ import pytest
 from sim.sweep_envelope import (
     FULL,
     QUICK,
+    Cell,
     EnvelopeSpec,
     model_error,
+    replay_cached,
     run_envelope,
     spec_hash,
     write_envelope_figure,
@@ -102,3 +104,18 @@ def test_an_interrupted_envelope_resumes_from_its_table_and_gives_the_uninterrup
 def test_another_spec_does_not_reuse_the_rows() -> None:
     keys = {spec_hash(s) for s in (TINY, replace(TINY, seeds=(1,)), replace(TINY, limits="hardware"), FULL, QUICK)}
     assert len(keys) == 5 and spec_hash(TINY) == spec_hash(replace(TINY))
+
+
+def test_a_cached_step_whose_worker_died_is_run_again_and_a_run_that_raised_is_not() -> None:
+    def cell() -> Cell:
+        return Cell(45.0, "apex", 0, 0.0, 48.0)
+
+    survived = {"impulse_ns": 24.0, "fell": False, "error": None}
+    lost = {"impulse_ns": 24.0, "fell": None, "error": "worker lost: KilledWorker: ..."}
+    raised = {"impulse_ns": 24.0, "fell": None, "error": "SimError: the QP diverged"}
+    ahead = cell()
+    assert replay_cached(TINY, [ahead], {0: survived}) == [survived] and (ahead.lo, ahead.runs) == (24.0, 1)
+    again = cell()
+    assert replay_cached(TINY, [again], {0: lost}) == [] and (again.lo, again.hi, again.runs) == (0.0, 48.0, 0)
+    fell = cell()
+    assert replay_cached(TINY, [fell], {0: raised}) == [raised] and (fell.hi, fell.errors) == (24.0, [raised["error"]])
