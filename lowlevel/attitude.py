@@ -65,7 +65,7 @@ def wheel_torques_to_body_torque(wheel_torques_nm: FloatArray, axes_matrix: Floa
 def saturate_keep_direction(wheel_torques_nm: FloatArray, torque_max_nm: float) -> tuple[FloatArray, bool]:
     """Scale ``τ`` by ``min(1, τ_max / max|τ_i|)``; returns the torques and whether they were scaled."""
     tau = np.asarray(wheel_torques_nm, dtype=np.float64)
-    peak = float(np.max(np.abs(tau)))
+    peak = float(np.abs(tau).max())
     if peak <= torque_max_nm:
         return tau.copy(), False
     return tau * (torque_max_nm / peak), True
@@ -78,7 +78,7 @@ def limit_wheel_speed(
     tau = np.asarray(wheel_torques_nm, dtype=np.float64)
     speeds = np.asarray(wheel_speeds_rad_s, dtype=np.float64)
     over = (np.abs(speeds) >= speed_max_rad_s) & (tau * speeds > 0.0)
-    if not np.any(over):
+    if not over.any():
         return tau.copy(), False
     return np.where(over, 0.0, tau), True
 

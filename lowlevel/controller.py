@@ -105,13 +105,14 @@ def reading_fault(reading: SensorReading, t: float) -> str | None:
             ("wheel_speeds_rad_s", reading.wheel_speeds_rad_s, 3),
             ("foot_deflection_m", reading.foot_deflection_m, 1),
         )
+        quat = np.asarray(reading.quat_wxyz, dtype=np.float64).reshape(-1)
         for name, value, n in fields:
             arr = np.asarray(value, dtype=np.float64).reshape(-1)
             if arr.shape != (n,):
                 return f"{name} has shape {arr.shape}, expected ({n},)"
-            if not np.all(np.isfinite(arr)):
+            if not all(map(math.isfinite, arr.tolist())):
                 return f"non-finite {name}: {arr.tolist()}"
-        norm = float(np.linalg.norm(np.asarray(reading.quat_wxyz, dtype=np.float64)))
+        norm = math.sqrt(float(quat.dot(quat)))  # what np.linalg.norm computes for a 1-D vector
         if not 0.5 < norm < 1.5:
             return f"quat_wxyz is not a rotation (|q| = {norm:.3g})"
     except (TypeError, ValueError, AttributeError) as exc:
@@ -248,7 +249,7 @@ class LowlevelController:
             )
         except (ValueError, ArithmeticError, CoreError) as exc:
             return self._zero(f"control step failed: {exc}")
-        if not (np.all(np.isfinite(wheels.wheel_torques_nm)) and math.isfinite(foot.force_n)):
+        if not (all(map(math.isfinite, wheels.wheel_torques_nm.tolist())) and math.isfinite(foot.force_n)):
             return self._zero("non-finite command computed")
         self._last_foot_force = foot.force_n
         command = Command(

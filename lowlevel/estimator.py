@@ -134,6 +134,21 @@ class Estimate:
         )
 
 
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a × b`` of two 3-vectors, the products and differences of ``np.cross`` (same bits) without
+    its ~20 µs of argument handling."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), dtype=np.float64)
+
+
+def _frozen(values: FloatArray) -> FloatArray:
+    """A read-only copy of ``values``: an :class:`Estimate` is shared by all who ask for it."""
+    out = values.copy()
+    out.flags.writeable = False
+    return out
+
+
 class Estimator:
     """The lowlevel's estimator; :meth:`update` once per loop with the sensor reading."""
 
@@ -168,6 +183,7 @@ class Estimator:
 
     def reset(self) -> None:
         """Forget everything: no position until the next mocap sample, no contact."""
+        self._estimate: Estimate | None = None
         self._t: float | None = None
         self._p = np.zeros(3)
         self._v = np.zeros(3)
@@ -193,23 +209,26 @@ class Estimator:
 
     @property
     def estimate(self) -> Estimate:
-        """The latest estimate (copies)."""
-        t = self._t if self._t is not None else 0.0
-        return Estimate(
-            t=t,
-            position=self._p.copy(),
-            quat_wxyz=self._q.copy(),
-            velocity=self._v.copy(),
-            angular_velocity_body=self._omega.copy(),
-            contact=self._contact,
-            wheel_angles=self._wheel_angles.copy(),
-            wheel_speeds=self._wheel_speeds.copy(),
-            foot_deflection=self._deflection,
-            foot_velocity=self._deflection_rate,
-            position_valid=self.position_valid(t),
-            excess_deflection=self._excess,
-            spring_stiffness=self.stiffness,
-        )
+        """The latest estimate: read-only copies of the state, built once per :meth:`update` / :meth:`reset`
+        (the loop, its supervisor and the publisher each ask for it every cycle)."""
+        if self._estimate is None:
+            t = self._t if self._t is not None else 0.0
+            self._estimate = Estimate(
+                t=t,
+                position=_frozen(self._p),
+                quat_wxyz=_frozen(self._q),
+                velocity=_frozen(self._v),
+                angular_velocity_body=_frozen(self._omega),
+                contact=self._contact,
+                wheel_angles=_frozen(self._wheel_angles),
+                wheel_speeds=_frozen(self._wheel_speeds),
+                foot_deflection=self._deflection,
+                foot_velocity=self._deflection_rate,
+                position_valid=self.position_valid(t),
+                excess_deflection=self._excess,
+                spring_stiffness=self.stiffness,
+            )
+        return self._estimate
 
     def position_valid(self, t: float) -> bool:
         """Whether the position is valid at robot time ``t`` s: a mocap sample was fused, the last
@@ -226,6 +245,7 @@ class Estimator:
         The reading must be finite (the controller checks before calling).
         """
         cfg = self.config
+        self._estimate = None
         dt = 0.0 if self._t is None else t - self._t
         quat_wxyz = np.asarray(reading.quat_wxyz, dtype=np.float64)
         omega = np.asarray(reading.angular_velocity_body, dtype=np.float64)
@@ -290,7 +310,7 @@ class Estimator:
         self._v = self._v + acc * dt
         if self._contact and self.config.stance_velocity_tau > 0.0:
             d = np.array([0.0, 0.0, self.foot_offset_z + self._deflection])
-            v_leg = -quat_rotate_wxyz(self._q, np.cross(self._omega, d) + np.array([0.0, 0.0, self._deflection_rate]))
+            v_leg = -quat_rotate_wxyz(self._q, _cross(self._omega, d) + np.array([0.0, 0.0, self._deflection_rate]))
             gain = dt / (self.config.stance_velocity_tau + dt)
             self._v = self._v + gain * (v_leg - self._v)
 
@@ -305,11 +325,11 @@ class Estimator:
     def _fuse_mocap(self, marker_world: FloatArray, t_sample: float, t_now: float) -> None:
         """α-β correction from a marker sample taken at ``t_sample`` (s), carried forward to ``t_now``."""
         cfg = self.config
-        if not (np.all(np.isfinite(marker_world)) and math.isfinite(t_sample)) or t_sample > t_now + 1e-9:
+        if not (np.isfinite(marker_world).all() and math.isfinite(t_sample)) or t_sample > t_now + 1e-9:
             self.mocap_rejected += 1
             return
         valid = np.isfinite(self._hist_t) & (self._hist_t <= t_sample + 1e-9)
-        if not np.any(valid):
+        if not valid.any():
             if self._position_init:
                 self.mocap_rejected += 1
                 return

@@ -117,7 +117,7 @@ def _locate(times: FloatArray, tau: float) -> tuple[int, float]:
     """The interval ``k`` holding τ and the fraction ``s`` ∈ [0, 1] into it (clamped at both ends)."""
     if tau <= times[0]:
         return 0, 0.0
-    k = min(int(np.searchsorted(times, tau, side="right")) - 1, times.shape[0] - 2)
+    k = min(int(times.searchsorted(tau, side="right")) - 1, times.shape[0] - 2)
     return k, min(1.0, max(0.0, (tau - times[k]) / (times[k + 1] - times[k])))
 
 

@@ -448,10 +448,10 @@ class Harness:
                 plans_rejected += 1
             transitions.collect(self.loop.supervisor)
             command = cycle.command
+            truth = self.twin.truth()  # the MPC update below does not touch the twin: one sample serves the row
             if k > 0:  # the step this cycle's clock made applied the previous row's command
-                applied = self.twin.truth()
-                log.wheel_torques[k - 1] = applied.wheel_torques_applied
-                log.disturbance[k - 1] = applied.disturbance_force_world
+                log.wheel_torques[k - 1] = truth.wheel_torques_applied
+                log.disturbance[k - 1] = truth.disturbance_force_world
             if self.mpc is not None and k >= next_mpc:
                 record, steps = self._mpc_update(k, t, seq, qp_failures)
                 qp_failures = record.stats.qp_failures
@@ -460,7 +460,6 @@ class Harness:
                 pending.append((k + steps, record))
                 next_mpc = max(k + self.mpc_every, k + steps)
 
-            truth = self.twin.truth()
             if self.triggers:  # hop-phase pushes: scheduled as their event happens
                 self._trigger(truth.t, truth.contact, float(truth.velocity[2]))
             est = self.lowlevel.estimate

@@ -92,7 +92,7 @@ class SensorReading:
 
 def quantize(value: FloatArray | float, step: float) -> FloatArray:
     """``step · round(value / step)``: the reading of an encoder of resolution ``step``."""
-    return step * np.round(np.asarray(value, dtype=np.float64) / step)
+    return step * np.rint(np.asarray(value, dtype=np.float64) / step)  # np.round(x) is np.rint(x), half to even
 
 
 class SensorModel:

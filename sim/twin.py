@@ -131,7 +131,7 @@ def robot_with_model_error(robot: Robot, model_error: ModelError) -> Robot:
 def _vector(name: str, value: object, n: int) -> FloatArray:
     """``value`` as a finite float array of shape (n,), else :class:`TwinError` naming ``name``."""
     arr = np.asarray(value, dtype=np.float64).reshape(-1)
-    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+    if arr.shape != (n,) or not all(map(math.isfinite, arr.tolist())):
         raise TwinError(f"Twin: {name} must be {n} finite numbers, got {value!r}")
     return arr
 
@@ -269,7 +269,8 @@ class Twin:
     def limit_wheel_torques(self, wheel_torques_nm: FloatArray) -> FloatArray:
         """The torques the motors deliver: clamp to ±``wheel_torque_max`` (N·m), times the model error's
         ``wheel_torque_scale``, none speeding up a wheel at or beyond ``wheel_speed_max`` (rad/s)."""
-        tau = np.clip(wheel_torques_nm, -self.wheel_torque_max, self.wheel_torque_max)
+        # minimum/maximum: np.clip's result for these finite torques, without its Python wrapper.
+        tau = np.minimum(np.maximum(wheel_torques_nm, -self.wheel_torque_max), self.wheel_torque_max)
         if self.model_error.wheel_torque_scale != 1.0:
             tau = tau * self.model_error.wheel_torque_scale
         speeds = self.data.qvel[self._vadr_wheels]
