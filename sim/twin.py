@@ -171,6 +171,7 @@ class Twin:
         self._vadr_root = int(root.dofadr[0])
         self._qadr_wheels = np.array([int(m.joint(n).qposadr[0]) for n in modelgen.WHEEL_JOINTS])
         self._vadr_wheels = np.array([int(m.joint(n).dofadr[0]) for n in modelgen.WHEEL_JOINTS])
+        self._wheel_dofs = tuple(int(a) for a in self._vadr_wheels)
         self._qadr_foot = int(m.joint(modelgen.FOOT_JOINT).qposadr[0])
         self._vadr_foot = int(m.joint(modelgen.FOOT_JOINT).dofadr[0])
         self._act_wheels = np.array([int(m.actuator(n).id) for n in modelgen.WHEEL_MOTORS])
@@ -269,13 +270,17 @@ class Twin:
     def limit_wheel_torques(self, wheel_torques_nm: FloatArray) -> FloatArray:
         """The torques the motors deliver: clamp to ±``wheel_torque_max`` (N·m), times the model error's
         ``wheel_torque_scale``, none speeding up a wheel at or beyond ``wheel_speed_max`` (rad/s)."""
-        # minimum/maximum: np.clip's result for these finite torques, without its Python wrapper.
-        tau = np.minimum(np.maximum(wheel_torques_nm, -self.wheel_torque_max), self.wheel_torque_max)
-        if self.model_error.wheel_torque_scale != 1.0:
-            tau = tau * self.model_error.wheel_torque_scale
-        speeds = self.data.qvel[self._vadr_wheels]
-        over = (np.abs(speeds) >= self.wheel_speed_max) & (tau * speeds > 0.0)
-        return np.where(over, 0.0, tau)
+        # Per wheel in floats: np.clip / np.where's bits for finite torques, without their wrappers.
+        lim, scale, speed_max = self.wheel_torque_max, self.model_error.wheel_torque_scale, self.wheel_speed_max
+        qvel = self.data.qvel
+        out = []
+        for value, adr in zip(np.asarray(wheel_torques_nm, dtype=np.float64).tolist(), self._wheel_dofs, strict=True):
+            tau = min(max(value, -lim), lim)
+            if scale != 1.0:
+                tau = tau * scale
+            speed = float(qvel[adr])
+            out.append(0.0 if abs(speed) >= speed_max and tau * speed > 0.0 else tau)
+        return np.array(out, dtype=np.float64)
 
     def step(self, wheel_torques_nm: FloatArray | tuple[float, ...], foot_force_n: float) -> SensorReading:
         """Apply the (limited) actuation and disturbances for one step of ``dt`` s; the new sensor reading.

@@ -16,6 +16,7 @@ from lowlevel.config import EstimatorConfig
 from lowlevel.controller import reading_fault
 from lowlevel.estimator import Estimator, _cross
 from sim.sensors import quantize
+from sim.twin import ModelError, Twin
 
 
 def _reading(t: float, **fields: object) -> SensorReading:
@@ -98,3 +99,18 @@ def test_the_reading_check_names_each_fault(fields: dict[str, object], t: float,
         assert got is None
     else:
         assert got is not None and got.startswith(fault), got
+
+
+def test_the_twins_motor_limits_per_wheel_give_the_array_formulas_bits(robot: Robot) -> None:
+    """``Twin.limit_wheel_torques`` (floats per wheel) against the array form it replaced:
+    clip to ±τ_max, the torque-constant scale, no torque speeding up a wheel at or past ω_max."""
+    twin = Twin(robot, model_error=ModelError(wheel_torque_scale=0.9))
+    rng = np.random.default_rng(5)
+    lim, speed_max = twin.wheel_torque_max, twin.wheel_speed_max
+    for _ in range(300):
+        speeds = rng.choice([-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5], 3) * speed_max
+        twin.data.qvel[twin._vadr_wheels] = speeds
+        tau = rng.normal(0.0, lim, 3)
+        expected = 0.9 * np.clip(tau, -lim, lim)
+        expected = np.where((np.abs(speeds) >= speed_max) & (expected * speeds > 0.0), 0.0, expected)
+        assert twin.limit_wheel_torques(tau).tobytes() == expected.tobytes()
