@@ -51,6 +51,18 @@ CHROMIUM_ARGS = [
 ]
 
 
+def documented_bench_keys(target: str) -> tuple[set[str], set[str]]:
+    """(keys always emitted, optional keys) of ``target``'s section of docs/benchmarks.md, with the
+    keys every target gets from ``archer bench`` itself (``cpus``, ``idle``)."""
+    text = (ROOT / "docs" / "benchmarks.md").read_text(encoding="utf-8")
+    common = re.search(r"added by `archer bench` itself:\n\n(.*?)\n\n", text, re.S)
+    section = re.search(rf"### `{target}`.*?\n\n(\|.*?)(?:\n\n|\Z)", text, re.S)
+    assert common and section, target
+    rows = re.findall(r"^\| `([^`]+)` \| (.*) \|$", common.group(1) + "\n" + section.group(1), re.M)
+    always = {k for k, meaning in rows if not meaning.startswith("(only with")}
+    return always, {k for k, _ in rows} - always
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that is free now (see :func:`deploy.zenoh_session.free_loopback_port`)."""
     return free_loopback_port()

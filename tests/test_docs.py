@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Annotated
 
 import msgspec
-from support import ROOT
+from support import ROOT, documented_bench_keys
 
 from core import docgen, messages, topics
 from hil.faults import KINDS
@@ -96,17 +96,6 @@ def test_docs_check_names_the_command_when_stale(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- benchmarks
 
 
-def _documented_keys(target: str) -> tuple[set[str], set[str]]:
-    """(keys always emitted, optional keys) of ``target``'s section of docs/benchmarks.md, plus the common keys."""
-    text = _read("benchmarks.md")
-    common = re.search(r"added by `archer bench` itself:\n\n(.*?)\n\n", text, re.S)
-    section = re.search(rf"### `{target}`.*?\n\n(\|.*?)(?:\n\n|\Z)", text, re.S)
-    assert common and section, target
-    rows = re.findall(r"^\| `([^`]+)` \| (.*) \|$", common.group(1) + "\n" + section.group(1), re.M)
-    always = {k for k, meaning in rows if not meaning.startswith("(only with")}
-    return always, {k for k, _ in rows} - always
-
-
 def _bench(*args: str) -> dict:
     out = subprocess.run(
         [sys.executable, "-m", "deploy.cli", "bench", *args, "--json"],
@@ -118,7 +107,7 @@ def _bench(*args: str) -> dict:
 
 def test_bench_mpc_and_loop_emit_the_documented_keys() -> None:
     for target, args in (("mpc", ("--updates", "5")), ("loop", ("--seconds", "0.5"))):
-        always, _ = _documented_keys(target)
+        always, _ = documented_bench_keys(target)
         assert set(_bench(target, *args)) == always, target
 
 
@@ -138,7 +127,7 @@ def test_bench_hil_and_e2e_documented_keys_are_the_returned_ones() -> None:
         ("hil", ROOT / "deploy" / "commands" / "bench.py", "run_hil"),
         ("e2e", ROOT / "deploy" / "e2e_bench.py", "bench_e2e"),
     ):
-        always, _ = _documented_keys(target)
+        always, _ = documented_bench_keys(target)
         assert _returned_keys(path, func) | {"cpus", "idle"} == always, target
 
 

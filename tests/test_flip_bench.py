@@ -5,23 +5,17 @@ The 5-seed bench is measured (docs/decisions.md), not run here: one seed with th
 
 from __future__ import annotations
 
-import re
 import subprocess
 import sys
 from pathlib import Path
+
+from support import documented_bench_keys
 
 from deploy.commands.bench import ALL_TARGETS, TARGETS
 from sim.flip_bench import DEFAULT, FlipBenchSpec, flip_task, run_flip_bench, stayed_running
 from sim.sweep_envelope import model_error
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _documented_keys() -> set[str]:
-    text = (ROOT / "docs" / "benchmarks.md").read_text(encoding="utf-8")
-    section = re.search(r"### `flips`.*?\n\n(\|.*?)(?:\n\n|\Z)", text, re.S)
-    assert section
-    return set(re.findall(r"^\| `([^`]+)` \| .* \|$", section.group(1), re.M))
 
 
 def test_the_bench_is_the_default_request_over_five_seeds_with_the_envelopes_model_error() -> None:
@@ -50,7 +44,7 @@ def test_stayed_running_means_no_state_after_the_first_running() -> None:
 def test_a_default_roll_flip_with_a_seeds_model_error_flies_and_the_summary_is_documented() -> None:
     bench = run_flip_bench(FlipBenchSpec(axes=("roll",), seeds=(1,)), workers=1)
     summary = bench.summary()
-    assert set(summary) | {"cpus", "idle"} == _documented_keys() | {"cpus", "idle"}
+    assert set(summary) | {"cpus", "idle"} == set().union(*documented_bench_keys("flips"))
     roll = summary["axes"]["roll"]
     assert (roll["flown"], roll["total"], summary["flown"], summary["total"]) == (1, 1, 1, 1), roll
     (seed,) = roll["seeds"]

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import re
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
+from support import documented_bench_keys
 
 from sim.sweep_envelope import (
     FULL,
@@ -22,13 +22,6 @@ from sim.sweep_envelope import (
 from sim.sweep_table import read_rows
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _documented_envelope_keys() -> set[str]:
-    text = (ROOT / "docs" / "benchmarks.md").read_text(encoding="utf-8")
-    section = re.search(r"### `envelope`.*?\n\n(\|.*?)(?:\n\n|\Z)", text, re.S)
-    assert section
-    return set(re.findall(r"^\| `([^`]+)` \| .* \|$", section.group(1), re.M))
 
 
 def test_the_published_sweep_is_the_issues() -> None:
@@ -52,7 +45,7 @@ def test_two_points_bisect_and_the_summary_has_the_documented_shape(tmp_path: Pa
     assert summary["points"] == 2 and summary["seeds"] == 1 and summary["limits"] == "sim" and summary["failed"] == 0
     largest = summary["largest_survived_impulse_ns"]
     assert largest == {"min": 24.0, "by_direction": {"45": 24.0}, "by_phase": {"apex": 24.0}}
-    assert set(summary) == _documented_envelope_keys() - {"plot"}  # cpus, idle: added by archer bench
+    assert set(summary) | {"cpus", "idle"} == set().union(*documented_bench_keys("envelope")) - {"plot"}
     png = write_envelope_figure(envelope, tmp_path / "envelope.png")
     assert png.stat().st_size > 10_000
 
