@@ -21,7 +21,7 @@ $(STAMP): requirements.lock pyproject.toml
 # for this machine's vector units.
 NATIVE_DIR := build/native
 NATIVE := $(NATIVE_DIR)/libarcher_native.so
-NATIVE_OBJECTS := $(NATIVE_DIR)/native_rollout.o $(NATIVE_DIR)/native_expm.o $(NATIVE_DIR)/native_condense.o
+NATIVE_OBJECTS := $(NATIVE_DIR)/native_rollout.o $(NATIVE_DIR)/native_expm.o $(NATIVE_DIR)/native_condense.o $(NATIVE_DIR)/native_pass.o
 CXX ?= g++
 CXXFLAGS_NATIVE := -std=c++17 -fPIC -Wall -Wextra
 NATIVE_DEFINES := -DNDEBUG -DPINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION -DBOOST_MPL_LIMIT_LIST_SIZE=30 \

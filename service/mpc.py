@@ -95,7 +95,6 @@ import math
 import time
 
 import numpy as np
-import pinocchio as pin
 
 from core.params import Robot
 from service import chart, layout, linearize
@@ -104,10 +103,12 @@ from service.discretize import discretize, discretize_expm
 from service.errors import ServiceError
 from service.model import FLIGHT, RobotModel, quat_xyzw_to_wxyz
 from service.mpc_cost import Q_MASK, StageCost, momentum_map
-from service.mpc_horizon import Horizon, LinearizationPoint, body_rates, continuous, nearest_branch
+from service.mpc_horizon import Horizon, LinearizationPoint, body_rates, continuous
+from service.mpc_model import compose_impacts_and_charts
 from service.mpc_result import MpcResult, shift_plan
 from service.mpc_rollout import NativeRolloutRunner, Rollout, add_rollout_time, charts, python_rollout
 from service.native import NativeRollout
+from service.native_pass import NativeQpPass, PassInputs
 from service.qp import QpBuilder
 from service.qp_archive import QpArchive
 from service.qp_problem import QpProblem, QpSolution
@@ -167,6 +168,7 @@ class Mpc:
         self._config: MpcConfig | None = None
         self._runner: NativeRolloutRunner | None = None
         self._native: NativeRollout | None = None  # the runner's kernel
+        self._pass: NativeQpPass | None = None  # the fused QP of a pass (service.native_pass)
         self._qp_state = np.ascontiguousarray(QP_STATE, dtype=np.int32)  # for the native discretization
         self.config = config
 
@@ -207,6 +209,8 @@ class Mpc:
             settings = solver_settings(config.formulation, config.osqp.settings())
             self.solver: QpSolver | ScreenedQpSolver = ScreenedQpSolver(settings, self.builder.wheel_rows_start)
         self.cost = StageCost(config.weights, self.n, config.chart)
+        fused = self._native is not None and config.discretization == "expm" and self.builder.condenser is not None
+        self._pass = NativeQpPass(self.builder, self.rm.perm, np.diag(self.cost.r)) if fused else None
 
     # ------------------------------------------------------------------ pieces
 
@@ -348,11 +352,42 @@ class Mpc:
                 Ad, Bd, cd = discretize_expm(A, B, f, x0s[: self.n], inputs, h.sched.dts)
             else:
                 Ad, Bd, cd = discretize(A, B, f, x0s[: self.n], inputs, h.sched.dts, method=method)
-        self._compose_impacts_and_charts(Ad, Bd, cd, roll, point, z0s, rots, h.bases, h.chart_steps)
+        compose_impacts_and_charts(
+            self.rm, self.config.chart, Ad, Bd, cd, roll, point, z0s, rots, h.bases, h.chart_steps
+        )
         if stages is not None:
             stages["linearize"] += (toc - tic) * 1e3
             stages["discretize"] += (time.perf_counter() - toc) * 1e3
         return Ad, Bd, cd, x0s, rots, point
+
+    def pass_qp(
+        self, h: Horizon, roll: Rollout, inputs: np.ndarray, stages: dict[str, float]
+    ) -> tuple[QpProblem, np.ndarray, LinearizationPoint]:
+        """One SQP pass's QP about ``roll`` and its primal warm start: by one native call
+        (:mod:`service.native_pass`) when the pass has no chart change and a native chart model,
+        else :meth:`affine_model`, :meth:`_cost` and the builder (the reference)."""
+        fused, model = self._pass, roll.chart_model
+        if fused is not None and model is not None and roll.pre_v is not None and h.chart_steps.size == 0:
+            tic = time.perf_counter()
+            point = self._point(roll, h.sched)
+            steps = list(point.impacts)
+            cost = self.cost
+            args = PassInputs(
+                inputs, h.sched.dts, roll.pre_v, steps, h.cost_q, h.cost_ref, h.vel_ref, cost.w_vel,
+                self.u_max, -h.wheel_hi, h.wheel_hi,
+            )  # fmt: skip
+            res = fused.run(model, args)
+            elapsed_ms = (time.perf_counter() - tic) * 1e3
+            stages["discretize"] += res.model_ms
+            stages["qp_build"] += elapsed_ms - res.model_ms
+            return res.problem, self.builder.primal_guess(inputs, None), point
+        Ad, Bd, cd, z0s, rots, point = self.affine_model(h, roll, inputs, stages)
+        tic = time.perf_counter()
+        Q, z_ref = self._cost(rots, h)
+        prob = self.builder.build(z0s[0], Ad, Bd, cd, Q, z_ref, self.cost.r, self.u_max, -h.wheel_hi, h.wheel_hi)
+        x0 = self.builder.primal_guess(inputs, z0s[1:])
+        stages["qp_build"] += (time.perf_counter() - tic) * 1e3
+        return prob, x0, point
 
     def update(self, state: StateLike, reference: ReferenceLike) -> MpcResult:
         """One MPC update (see the module docstring); never raises on a failed solve."""
@@ -384,14 +419,8 @@ class Mpc:
             if not roll.finite():
                 qp_status = QpStatus.ROLLOUT_NON_FINITE
                 break
-            Ad, Bd, cd, z0s, rots, point = self.affine_model(h, roll, inputs, stages)
+            prob, x0, point = self.pass_qp(h, roll, inputs, stages)
             self.last_points.append(point)
-
-            tic = time.perf_counter()
-            Q, z_ref = self._cost(rots, h)
-            prob = self.builder.build(z0s[0], Ad, Bd, cd, Q, z_ref, self.cost.r, self.u_max, -h.wheel_hi, h.wheel_hi)
-            x0 = self.builder.primal_guess(inputs, z0s[1:])
-            stages["qp_build"] += (time.perf_counter() - tic) * 1e3
 
             tic = time.perf_counter()
             self.last_qp_problems.append(prob)
@@ -443,6 +472,12 @@ class Mpc:
         """Chart states z (n, 20) of stacked Pinocchio states about stacked bases, and R(q) (n, 3, 3)."""
         return charts(self.rm, qs, vs, bases)
 
+    @staticmethod
+    def _point(roll: Rollout, sched: Schedule) -> LinearizationPoint:
+        """What a pass linearizes about: the rollout's knots and impacts (a rollout is never modified)."""
+        impacts = {k: (str(sched.impacts[k]), qv[0], qv[1]) for k, qv in roll.pre.items()}
+        return LinearizationPoint(sched.modes, roll.qs, roll.vs, roll.taus, impacts)
+
     def _linearize(
         self, roll: Rollout, sched: Schedule, bases: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, LinearizationPoint]:
@@ -450,8 +485,7 @@ class Mpc:
         rm, n = self.rm, self.n
         modes = sched.modes[:n]
         taus = roll.taus
-        impacts = {k: (str(sched.impacts[k]), qv[0], qv[1]) for k, qv in roll.pre.items()}
-        point = LinearizationPoint(sched.modes, roll.qs, roll.vs, taus, impacts)  # a rollout is never modified
+        point = self._point(roll, sched)
         model = roll.chart_model
         if model is not None:  # assembled by the native rollout
             return model.A, model.B, model.f, model.z, model.rot, point
@@ -462,59 +496,6 @@ class Mpc:
             xi = z0s[:n, layout.XI]
             A, B, f = linearize.linearize_nodes(rm, modes, roll.qs[:n], roll.vs[:n], taus, xi, rots[:n])
         return A, B, f, z0s, rots, point
-
-    def _compose_impacts_and_charts(
-        self,
-        Ad: np.ndarray,
-        Bd: np.ndarray,
-        cd: np.ndarray,
-        roll: Rollout,
-        point: LinearizationPoint,
-        z0s: np.ndarray,
-        rots: np.ndarray,
-        bases: np.ndarray,
-        sel: np.ndarray,
-    ) -> None:
-        """Fold the impact maps and the chart changes k → k+1 (at the steps ``sel`` whose two
-        charts differ) into the QP-state model (Ad, Bd, cd), in place (``z0s``, ``rots``: the
-        knots' full chart states and rotations)."""
-        rm = self.rm
-        if point.impacts:
-            steps = list(point.impacts)
-            q_pre = np.array([point.impacts[k][1] for k in steps])
-            v_pre = np.array([point.impacts[k][2] for k in steps])
-            done = roll.chart_model.impacts if roll.chart_model is not None else None
-            if done is not None:  # the native rollout computed them
-                rows, v_plus, z_config = done.rows[steps], done.v_plus[steps], done.z_config[steps]
-            else:
-                kinds = [point.impacts[k][0] for k in steps]
-                if sel.size == 0:  # one chart: an impact at step k has knot k+1's configuration
-                    after = np.array(steps) + 1
-                    z_config, rot = z0s[after, layout.CONFIG], rots[after]
-                else:
-                    z_config, rot = linearize.impact_configurations(rm, q_pre, bases[steps])
-                rows, v_plus = linearize.impact_velocity_rows(rm, kinds, q_pre, v_pre, z_config, rot)
-            # x⁺ = x_pre + J (x − x_pre) with J = [I; rows]: only the velocity rows QP_VEL change
-            jv = rows[:, :, QP_STATE]
-            vel = layout.QP_VEL
-            x_pre = np.empty((len(steps), layout.NX))
-            x_pre[:, layout.QP_CONFIG] = z_config[:, QP_STATE[layout.QP_CONFIG]]
-            x_pre[:, vel] = v_pre[:, rm.perm]
-            Ad[steps, vel] = jv @ Ad[steps]
-            Bd[steps, vel] = jv @ Bd[steps]
-            cd[steps, vel] = np.matvec(jv, cd[steps] - x_pre) + v_plus
-        if self.config.chart == "single" or sel.size == 0:
-            return
-        # knot k+1 in chart k, on the branch continuous with knot k's coordinate z0s[k] (the
-        # linear model's prediction is continuous; log alone wraps at |ξ| = π)
-        xi, qxi = layout.XI, layout.QP_XI
-        xi_a = nearest_branch(chart.chart_xi_batch(roll.qs[sel + 1, layout.Q_QUAT], bases[sel]), z0s[sel, xi])
-        xi_b = z0s[sel + 1, xi]  # knot k+1 in its own chart
-        jinv_b, _ = chart.dexp_inv_and_derivative(xi_b, np.zeros_like(xi_b))
-        T = jinv_b @ np.array([pin.Jexp3(x) for x in xi_a])
-        Ad[sel, qxi] = T @ Ad[sel, qxi]
-        Bd[sel, qxi] = T @ Bd[sel, qxi]
-        cd[sel, qxi] = np.matvec(T, cd[sel, qxi] - xi_a) + xi_b
 
     def stage_cost_static(
         self, pos_ref: np.ndarray, quat_ref: np.ndarray, omega_ref: np.ndarray, bases: np.ndarray, k: np.ndarray

@@ -16,6 +16,101 @@
 #include <cstring>
 #include <vector>
 
+namespace {
+
+// Four doubles as one value (GCC/Clang vector extension: AVX registers with -march=native, pairs of
+// SSE registers without); `V4u` loads and stores at any double's address.
+typedef double V4 __attribute__((vector_size(32)));
+typedef double V4u __attribute__((vector_size(32), aligned(8)));
+
+inline V4 load(const double* p) { return *reinterpret_cast<const V4u*>(p); }
+inline void store(double* p, V4 v) { *reinterpret_cast<V4u*>(p) = v; }
+
+// Register tiles of R rows x 8 columns: out[r][c0..c0+7] = sum_m a[r][m] in[m][c0..c0+7] (the
+// prediction, R rows of Ad times G_{k-1}; terms in m's order, starting from 0), and
+// h[r][c0..c0+7] += sum_a g[a][i0 + r] qg[a][c0..c0+7] (the Hessian; terms in a's order).
+template <int R>
+inline void predict_tile(const double* a, int lda, const double* in, int nx, int nv, int c0, double* out) {
+  V4 acc[R][2] = {};
+  for (int m = 0; m < nx; ++m) {
+    const V4 x0 = load(in + static_cast<size_t>(m) * nv + c0), x1 = load(in + static_cast<size_t>(m) * nv + c0 + 4);
+    for (int r = 0; r < R; ++r) {
+      const double arm = a[r * lda + m];
+      acc[r][0] += arm * x0;
+      acc[r][1] += arm * x1;
+    }
+  }
+  for (int r = 0; r < R; ++r) {
+    store(out + static_cast<size_t>(r) * nv + c0, acc[r][0]);
+    store(out + static_cast<size_t>(r) * nv + c0 + 4, acc[r][1]);
+  }
+}
+
+inline void hessian_tile(const double* const* g, const double* const* qg, int nc, int i0, int c0, int nv, double* h) {
+  V4 acc[4][2];
+  for (int r = 0; r < 4; ++r) {
+    acc[r][0] = load(h + static_cast<size_t>(i0 + r) * nv + c0);
+    acc[r][1] = load(h + static_cast<size_t>(i0 + r) * nv + c0 + 4);
+  }
+  for (int a = 0; a < nc; ++a) {
+    const V4 x0 = load(qg[a] + c0), x1 = load(qg[a] + c0 + 4);
+    const double* ga = g[a] + i0;
+    for (int r = 0; r < 4; ++r) {
+      acc[r][0] += ga[r] * x0;
+      acc[r][1] += ga[r] * x1;
+    }
+  }
+  for (int r = 0; r < 4; ++r) {
+    store(h + static_cast<size_t>(i0 + r) * nv + c0, acc[r][0]);
+    store(h + static_cast<size_t>(i0 + r) * nv + c0 + 4, acc[r][1]);
+  }
+}
+
+// out (nx rows of width nv) = A G_{k-1} on the columns c < np (in: G_{k-1}, zero from column np
+// on): tiles of 8 columns while they fit in nv (the columns past np they reach get zeros), then
+// one column at a time.
+void predict(const double* A, const double* in, int nx, int nv, int np, double* out) {
+  int c0 = 0;
+  for (; c0 < np && c0 + 8 <= nv; c0 += 8) {
+    int i = 0;
+    for (; i + 4 <= nx; i += 4) predict_tile<4>(A + i * nx, nx, in, nx, nv, c0, out + static_cast<size_t>(i) * nv);
+    for (; i < nx; ++i) predict_tile<1>(A + i * nx, nx, in, nx, nv, c0, out + static_cast<size_t>(i) * nv);
+  }
+  for (; c0 < np; ++c0) {
+    for (int i = 0; i < nx; ++i) {
+      double acc = 0.0;
+      for (int m = 0; m < nx; ++m) acc += A[i * nx + m] * in[static_cast<size_t>(m) * nv + c0];
+      out[static_cast<size_t>(i) * nv + c0] = acc;
+    }
+  }
+}
+
+// h[:nk, :nk]'s upper triangle += G^T QG (g[a], qg[a]: row a of G_k[rows] and of QG, width nv,
+// zero from column nk on): tiles of 4 rows x 8 columns from the diagonal's tile on (they also
+// reach entries below the diagonal, which the caller overwrites, and columns past nk, adding
+// zeros), the rest one entry at a time.
+void update_hessian(const double* const* g, const double* const* qg, int nc, int nk, int nv, double* h) {
+  int i0 = 0;
+  for (; i0 < nk && i0 + 4 <= nv; i0 += 4) {
+    int c0 = i0;
+    for (; c0 < nk && c0 + 8 <= nv; c0 += 8) hessian_tile(g, qg, nc, i0, c0, nv, h);
+    for (int i = i0; i < i0 + 4; ++i)
+      for (int c = c0; c < nk; ++c) {
+        double acc = h[static_cast<size_t>(i) * nv + c];
+        for (int a = 0; a < nc; ++a) acc += g[a][i] * qg[a][c];
+        h[static_cast<size_t>(i) * nv + c] = acc;
+      }
+  }
+  for (int i = i0; i < nk; ++i)
+    for (int c = i; c < nk; ++c) {
+      double acc = h[static_cast<size_t>(i) * nv + c];
+      for (int a = 0; a < nc; ++a) acc += g[a][i] * qg[a][c];
+      h[static_cast<size_t>(i) * nv + c] = acc;
+    }
+}
+
+}  // namespace
+
 extern "C" {
 
 // Shapes (row-major): z0 (nx), Ad (n, nx, nx), Bd (n, nx, nu), cd (n, nx), Q (n, nx, nx),
@@ -34,6 +129,7 @@ int archer_condense(int n, int nx, int nu, int nc, const int32_t* rows, int w0, 
   std::vector<double> g(2 * static_cast<size_t>(nx), 0.0);
   std::vector<double> QG(static_cast<size_t>(nc) * nv);
   std::vector<double> e(nc);
+  std::vector<const double*> grow(nc), qrow(nc);
   double* prev = G.data();
   double* cur = G.data() + static_cast<size_t>(nx) * nv;
   double* gprev = g.data();
@@ -46,18 +142,14 @@ int archer_condense(int n, int nx, int nu, int nc, const int32_t* rows, int w0, 
     const double* B = Bd + static_cast<size_t>(k) * nx * nu;
     const int nk = nu * (k + 1);  // nonzero columns of G_k
     const int np = nu * k;        // of G_{k-1}
+    predict(A, prev, nx, nv, np, cur);
     for (int i = 0; i < nx; ++i) {
-      double* __restrict__ out = cur + static_cast<size_t>(i) * nv;
-      for (int c = 0; c < np; ++c) out[c] = 0.0;
       double gi = cd[static_cast<size_t>(k) * nx + i];
       for (int m = 0; m < nx; ++m) {
         const double aim = A[i * nx + m];
-        if (aim == 0.0) continue;  // structural zeros (the positions' columns): the same sum
-        const double* __restrict__ in = prev + static_cast<size_t>(m) * nv;
-        for (int c = 0; c < np; ++c) out[c] += aim * in[c];
-        gi += aim * gprev[m];
+        if (aim != 0.0) gi += aim * gprev[m];
       }
-      for (int c = 0; c < nu; ++c) out[np + c] = B[i * nu + c];
+      for (int c = 0; c < nu; ++c) cur[static_cast<size_t>(i) * nv + np + c] = B[i * nu + c];
       gcur[i] = gi;
     }
     // QG = Q_k[rows, rows] G_k[rows, :nk]; e = (g_k - r_k)[rows]
@@ -75,14 +167,12 @@ int archer_condense(int n, int nx, int nu, int nc, const int32_t* rows, int w0, 
     }
     // H[:nk, :nk] upper triangle += G_k[rows]^T QG; q[:nk] += QG^T e
     for (int a = 0; a < nc; ++a) {
-      const double* __restrict__ ga = cur + static_cast<size_t>(rows[a]) * nv;
-      const double* __restrict__ qg = QG.data() + static_cast<size_t>(a) * nv;
-      for (int i = 0; i < nk; ++i) {
-        const double gai = ga[i];
-        if (gai == 0.0) continue;
-        double* __restrict__ h = H + static_cast<size_t>(i) * nv;
-        for (int j = i; j < nk; ++j) h[j] += gai * qg[j];
-      }
+      grow[a] = cur + static_cast<size_t>(rows[a]) * nv;
+      qrow[a] = QG.data() + static_cast<size_t>(a) * nv;
+    }
+    update_hessian(grow.data(), qrow.data(), nc, nk, nv, H);
+    for (int a = 0; a < nc; ++a) {
+      const double* __restrict__ qg = qrow[a];
       for (int c = 0; c < nk; ++c) q[c] += qg[c] * e[a];
     }
     for (int rr = 0; rr < nw; ++rr) {

@@ -39,25 +39,45 @@ struct Aug {
   double d;
 };
 
+// Four doubles as one value (GCC/Clang vector extension: AVX registers with -march=native).
+typedef double V4 __attribute__((vector_size(32)));
+constexpr int kVecs = kPad / 4;
+
+// Rows i0 .. i0 + R - 1 of out = a b (see multiply), in registers: each row's kPad columns
+// accumulated over k in a's order, b's row k read once for the R rows.
+template <int R>
+inline void multiply_rows(const Aug& a, const Aug& b, Aug& out, int i0, int first, bool a_eye) {
+  V4 acc[R][kVecs];
+  for (int r = 0; r < R; ++r) {
+    for (int v = 0; v < kVecs; ++v) acc[r][v] = V4{} ;
+    for (int j = kNx; j < kPad; ++j) acc[r][j / 4][j % 4] = b.d * a.top[i0 + r][j];
+  }
+  for (int k = first; k < kNx; ++k) {
+    const V4* bk = reinterpret_cast<const V4*>(b.top[k]);
+    for (int r = 0; r < R; ++r) {
+      const double aik = a.top[i0 + r][k];
+      for (int v = 0; v < kVecs; ++v) acc[r][v] += aik * bk[v];
+    }
+  }
+  for (int r = 0; r < R; ++r) {
+    if (a_eye && i0 + r < first) {
+      const V4* bi = reinterpret_cast<const V4*>(b.top[i0 + r]);
+      for (int v = 0; v < kVecs; ++v) acc[r][v] += bi[v];
+    }
+    V4* o = reinterpret_cast<V4*>(out.top[i0 + r]);
+    for (int v = 0; v < kVecs; ++v) o[v] = acc[r][v];
+  }
+}
+
 // out = a b: top = [a1 b1 | a1 b2 + d_b a2], d = d_a d_b, with the products over a's columns
 // `first`..16 only. Columns 0..2 of the QP state are the positions, on which nothing depends:
 // when they are zero in X, they are zero in every power of X (a product with a power of X on
 // the left starts at k = 3, `a_eye` false) and [I; 0] in any polynomial with constant term I
-// (`a_eye` true: row i < 3 of b is added instead).
+// (`a_eye` true: row i < 3 of b is added instead). `out` may not be `a` or `b`.
 void multiply(const Aug& a, const Aug& b, Aug& out, int first, bool a_eye) {
-  for (int i = 0; i < kNx; ++i) {
-    alignas(64) double row[kPad];
-    for (int j = 0; j < kNx; ++j) row[j] = 0.0;
-    for (int j = kNx; j < kPad; ++j) row[j] = b.d * a.top[i][j];
-    for (int k = first; k < kNx; ++k) {
-      const double aik = a.top[i][k];
-      for (int j = 0; j < kPad; ++j) row[j] += aik * b.top[k][j];
-    }
-    if (a_eye && i < first) {
-      for (int j = 0; j < kPad; ++j) row[j] += b.top[i][j];
-    }
-    std::memcpy(out.top[i], row, sizeof(row));
-  }
+  int i = 0;
+  for (; i + 2 <= kNx; i += 2) multiply_rows<2>(a, b, out, i, first, a_eye);
+  for (; i < kNx; ++i) multiply_rows<1>(a, b, out, i, first, a_eye);
   out.d = a.d * b.d;
 }
 

@@ -51,6 +51,7 @@ def test_the_native_condensing_builds_the_numpy_qps_of_150_closed_loop_updates()
     linearization: P, q, A and the bounds to 1e-12 relative."""
     mpc = Mpc(ROBOT, CONFIG)
     assert mpc.builder.condenser is not None
+    mpc._pass = None  # the builder's path (the fused pass calls the same kernel: tests/test_native_pass.py)
     reference_builder = QpBuilder(
         "condensed",
         mpc.n,
