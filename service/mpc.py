@@ -108,7 +108,7 @@ from service.mpc_model import compose_impacts_and_charts
 from service.mpc_result import MpcResult, shift_plan
 from service.mpc_rollout import NativeRolloutRunner, Rollout, add_rollout_time, charts, python_rollout
 from service.native import NativeRollout
-from service.native_pass import NativeQpPass, PassInputs
+from service.native_pass import NativeQpPass, PassHorizon
 from service.qp import QpBuilder
 from service.qp_archive import QpArchive
 from service.qp_problem import QpProblem, QpSolution
@@ -210,7 +210,10 @@ class Mpc:
             self.solver: QpSolver | ScreenedQpSolver = ScreenedQpSolver(settings, self.builder.wheel_rows_start)
         self.cost = StageCost(config.weights, self.n, config.chart)
         fused = self._native is not None and config.discretization == "expm" and self.builder.condenser is not None
-        self._pass = NativeQpPass(self.builder, self.rm.perm, np.diag(self.cost.r)) if fused else None
+        self._pass = None
+        if fused:
+            assert self._native is not None
+            self._pass = NativeQpPass(self.builder, self.rm.perm, np.diag(self.cost.r), self._native.layout(self.n))
 
     # ------------------------------------------------------------------ pieces
 
@@ -366,17 +369,15 @@ class Mpc:
         """One SQP pass's QP about ``roll`` and its primal warm start: by one native call
         (:mod:`service.native_pass`) when the pass has no chart change and a native chart model,
         else :meth:`affine_model`, :meth:`_cost` and the builder (the reference)."""
-        fused, model = self._pass, roll.chart_model
-        if fused is not None and model is not None and roll.pre_v is not None and h.chart_steps.size == 0:
+        fused, arrays = self._pass, roll.native
+        if fused is not None and arrays is not None and arrays.chart_model is not None and h.chart_steps.size == 0:
             tic = time.perf_counter()
+            if fused.horizon is None or fused.horizon.cost_q is not h.cost_q:  # the first pass of an update
+                fused.set_horizon(
+                    PassHorizon(h.cost_q, h.cost_ref, h.vel_ref, self.cost.w_vel, self.u_max, -h.wheel_hi, h.wheel_hi)
+                )
             point = self._point(roll, h.sched)
-            steps = list(point.impacts)
-            cost = self.cost
-            args = PassInputs(
-                inputs, h.sched.dts, roll.pre_v, steps, h.cost_q, h.cost_ref, h.vel_ref, cost.w_vel,
-                self.u_max, -h.wheel_hi, h.wheel_hi,
-            )  # fmt: skip
-            res = fused.run(model, args)
+            res = fused.run(arrays, np.ascontiguousarray(inputs, dtype=float), list(point.impacts))
             elapsed_ms = (time.perf_counter() - tic) * 1e3
             stages["discretize"] += res.model_ms
             stages["qp_build"] += elapsed_ms - res.model_ms

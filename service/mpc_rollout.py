@@ -32,7 +32,7 @@ class Rollout:
     derivatives: linearize.NodeDerivatives | None = None  # at knots 0..N−1, if the rollout computed them
     chart_model: linearize.ChartModel | None = None  # the linearization about it, if the rollout assembled it
     linearize_s: float = 0.0  # wall time of that work (s), a part of the linearization
-    pre_v: np.ndarray | None = None  # (N, nv) the native rollout's pre-impact velocities (rows of impact steps)
+    native: native.NativeRolloutArrays | None = None  # the native kernel's outputs, its buffer
 
     def finite(self) -> bool:
         return bool(np.isfinite(self.qs).all() and np.isfinite(self.vs).all())
@@ -120,7 +120,7 @@ class NativeRolloutRunner:
             derivatives=arr.derivatives,
             chart_model=arr.chart_model,
             linearize_s=arr.linearize_s,
-            pre_v=arr.pre_v,
+            native=arr,
         )
         for k in codes[1].impact_steps:
             out.pre[k] = (arr.pre_q[k], arr.pre_v[k])

@@ -172,7 +172,8 @@ class NativeRolloutArrays:
     """The outputs of one :meth:`NativeRollout.run` (views into its buffer; see
     :class:`Layout`): knots ``qs``/``vs``, generalized forces ``taus``, the pre-impact states
     ``pre_q``/``pre_v`` (only the impact steps' rows are written), Pinocchio's derivatives and
-    the chart model if asked for, and the wall time of that work (s)."""
+    the chart model if asked for, the wall time of that work (s), and the buffer itself (its
+    address and :class:`Layout`, for kernels that read it in place: :mod:`service.native_pass`)."""
 
     qs: np.ndarray
     vs: np.ndarray
@@ -182,6 +183,9 @@ class NativeRolloutArrays:
     derivatives: NodeDerivatives | None
     chart_model: ChartModel | None
     linearize_s: float
+    buffer: np.ndarray
+    address: int
+    layout: Layout
 
 
 class ScheduleCodes:
@@ -271,11 +275,12 @@ class NativeRollout:
         buffer[sl["dts"]] = dts
         if bases is not None:
             buffer[sl["bases"]] = np.ravel(bases)
+        address = buffer.ctypes.data
         status = self._run(
             self._handle,
             n,
             (2 if bases is not None else 1) if derivatives else 0,
-            buffer.ctypes.data,
+            address,
             codes.modes_address,
             codes.impacts_address,
             self._error,
@@ -307,6 +312,9 @@ class NativeRollout:
             derivatives=derivs,
             chart_model=chart_model,
             linearize_s=float(buffer[-1]) if derivatives else 0.0,
+            buffer=buffer,
+            address=address,
+            layout=layout,
         )
 
     def discretize(

@@ -20,8 +20,7 @@ from typing import Final
 import numpy as np
 
 from service import layout
-from service.linearize import ChartModel
-from service.native import NativeError
+from service.native import Layout, NativeError, NativeRolloutArrays
 from service.qp import QpBuilder
 from service.qp_problem import CscArrays, QpProblem
 
@@ -86,17 +85,12 @@ class _Args(ctypes.Structure):
 
 
 @dataclass
-class PassInputs:
-    """What one pass reads besides the rollout's chart model: the rollout's inputs (n, 3) N·m,
-    steps (n,) s, pre-impact velocities ``pre_v`` (n, nv; Pinocchio order, the impact steps' rows)
-    and impact steps; the static stage cost ``cost_q`` (n, 17, 17), ``cost_ref`` (n, 17), the world
-    velocity targets ``vel_ref`` (n+1, 3) m/s and weight ``w_vel`` (3, 3); the torque bound
-    ``u_max`` (3,) N·m and the wheel-rate bounds ``wheel_lo``/``wheel_hi`` (n, 3) rad/s."""
+class PassHorizon:
+    """What every pass of one update reads besides its rollout: the static stage cost ``cost_q``
+    (n, 17, 17) and ``cost_ref`` (n, 17), the world velocity targets ``vel_ref`` (n+1, 3) m/s and
+    their weight ``w_vel`` (3, 3), the torque bound ``u_max`` (3,) N·m and the wheel-rate bounds
+    ``wheel_lo``/``wheel_hi`` (n, 3) rad/s."""
 
-    inputs: np.ndarray
-    dts: np.ndarray
-    pre_v: np.ndarray
-    impact_steps: list[int]
     cost_q: np.ndarray
     cost_ref: np.ndarray
     vel_ref: np.ndarray
@@ -124,18 +118,25 @@ class PassResult:
 
 class NativeQpPass:
     """The fused pass for one :class:`service.qp.QpBuilder` layout (``"condensed"``, with its
-    native condenser, so the library is loaded) and a model with ``nv`` velocities (``perm``:
-    z[VEL] = v[perm])."""
+    native condenser, so the library is loaded), reading the chart model in place from the
+    buffer of an n-node native rollout (``layout``: :meth:`service.native.NativeRollout.layout`),
+    ``perm`` the model's velocity order (z[VEL] = v[perm]), ``rdiag`` (3,) the input weights.
 
-    def __init__(self, builder: QpBuilder, perm: np.ndarray, rdiag: np.ndarray):
+    :meth:`set_horizon` once per update, then :meth:`run` per pass. The arrays' addresses are
+    taken once (a NumPy address costs ≈ 1 µs, and a pass reads 25 arrays)."""
+
+    def __init__(self, builder: QpBuilder, perm: np.ndarray, rdiag: np.ndarray, layout_n: Layout):
         if builder.formulation != "condensed" or builder.condenser is None:
             raise NativeError("native QP pass: needs the condensed builder with the native condenser")
+        n, nx, nu, nw = builder.n, builder.nz, builder.nu, builder.nw
+        if layout_n.shapes["dts"] != (n,) or layout_n.shapes["A"] != (n, layout.NZ, layout.NZ):
+            raise NativeError(f"native QP pass: a rollout layout of {layout_n.shapes['dts']} nodes for a {n}-node QP")
         self.builder = builder
+        self.layout = layout_n
         self._lib = builder.condenser._lib
         self._fn = self._lib.archer_qp_pass
         self._fn.restype = ctypes.c_int
         self._fn.argtypes = [ctypes.POINTER(_Args)]
-        n, nx, nu, nw = builder.n, builder.nz, builder.nu, builder.nw
         nv = nu * n
         self._keep = np.ascontiguousarray(layout.QP_STATE, dtype=np.int32)
         self._rows = np.ascontiguousarray(builder.cost_rows, dtype=np.int32)
@@ -147,7 +148,7 @@ class NativeQpPass:
         self._wheel_g = np.empty((n, max(nw, 1), nv))
         self._wheel_off = np.empty((n, max(nw, 1)))
         self._seconds = np.zeros(2)
-        self._no_steps = np.zeros(1, dtype=np.int32)
+        self._steps = np.zeros(n, dtype=np.int32)
         a = _Args()
         a.n, a.nz, a.nx, a.nu, a.nc, a.nw = n, layout.NZ, nx, nu, len(self._rows), nw
         a.w0 = builder.wheel_rates.start if nw else 0
@@ -164,88 +165,87 @@ class NativeQpPass:
             ("wheel_g_mat", self._wheel_g),
             ("wheel_g_vec", self._wheel_off),
             ("seconds", self._seconds),
+            ("impact_steps", self._steps),
         ):
             setattr(a, name, arr.ctypes.data)
         self._args = a
-        sizes = (
-            n * nx * nx,
-            n * nx * nu,
-            n * nx,
-            n * nx * nx,
-            n * nx,
-            a.p_nnz,
-            nv,
-            a.a_nnz,
-            builder.n_con,
-            builder.n_con,
-        )
+        m = builder.n_con
+        sizes = (n * nx * nx, n * nx * nu, n * nx, n * nx * nx, n * nx, a.p_nnz, nv, a.a_nnz, m, m)
         #: where ad, bd, cd, Q, z_ref, P data, q, A data, l, u start in the output buffer (doubles), and its size
         self._out_offsets = [0, *np.cumsum(sizes).tolist()]
         self._out_size = self._out_offsets[-1]
-        self._nvm = layout.NZ // 2
+        #: the rollout buffer's arrays the pass reads: (Args field, layout name), byte offsets
+        self._in_offsets = [
+            (field, 8 * layout_n.slices[name].start)
+            for field, name in (
+                ("a_mat", "A"),
+                ("b_mat", "B"),
+                ("f_vec", "f"),
+                ("z", "z"),
+                ("rot", "rot"),
+                ("dts", "dts"),
+                ("impact_rows", "impact_rows"),
+                ("impact_v_plus", "impact_v_plus"),
+                ("impact_z", "impact_z"),
+                ("pre_v", "pre_v"),
+            )
+        ]
+        self.horizon: PassHorizon | None = None
 
-    def run(self, model: ChartModel, x: PassInputs) -> PassResult:
-        """The QP of one pass about a native rollout's chart model ``model``
-        (:class:`service.linearize.ChartModel` with its impact rows), in fresh arrays. Raises
-        :class:`NativeError` for arrays of another shape or a refused call."""
-        if model.impacts is None:
-            raise NativeError("native QP pass: needs the native rollout's chart model with its impact rows")
+    def set_horizon(self, h: PassHorizon) -> None:
+        """Take the arrays of one update (kept referenced until the next call). Raises
+        :class:`NativeError` for arrays of another shape."""
         b = self.builder
         n, nx, nu, nw = b.n, b.nz, b.nu, b.nw
-        nz, nvm = layout.NZ, self._nvm
         checked = (
-            ("A", model.A, (n, nz, nz)),
-            ("B", model.B, (n, nz, nu)),
-            ("f", model.f, (n, nz)),
-            ("z", model.z, (n + 1, nz)),
-            ("rot", model.rot, (n + 1, 3, 3)),
-            ("impact rows", model.impacts.rows, (n, nvm, nz)),
-            ("impact v_plus", model.impacts.v_plus, (n, nvm)),
-            ("impact z", model.impacts.z_config, (n, nz - nvm)),
+            ("cost_q", h.cost_q, (n, nx, nx)),
+            ("cost_ref", h.cost_ref, (n, nx)),
+            ("vel_ref", h.vel_ref, (n + 1, 3)),
+            ("w_vel", h.w_vel, (3, 3)),
+            ("u_max", h.u_max, (nu,)),
+            ("wheel_lo", h.wheel_lo, (n, nw) if nw else h.wheel_lo.shape),
+            ("wheel_hi", h.wheel_hi, (n, nw) if nw else h.wheel_hi.shape),
         )
-        inputs = np.ascontiguousarray(x.inputs, dtype=float)
-        dts = np.ascontiguousarray(x.dts, dtype=float)
-        wheel_lo = np.ascontiguousarray(x.wheel_lo, dtype=float)
-        wheel_hi = np.ascontiguousarray(x.wheel_hi, dtype=float)
-        u_max = np.ascontiguousarray(x.u_max, dtype=float)
-        w_vel = np.ascontiguousarray(x.w_vel, dtype=float)
-        more = (
-            ("inputs", inputs, (n, nu)),
-            ("dts", dts, (n,)),
-            ("pre_v", x.pre_v, (n, nvm)),
-            ("cost_q", x.cost_q, (n, nx, nx)),
-            ("cost_ref", x.cost_ref, (n, nx)),
-            ("vel_ref", x.vel_ref, (n + 1, 3)),
-            ("w_vel", w_vel, (3, 3)),
-            ("u_max", u_max, (nu,)),
-            ("wheel_lo", wheel_lo, (n, nw) if nw else wheel_lo.shape),
-            ("wheel_hi", wheel_hi, (n, nw) if nw else wheel_hi.shape),
-        )
-        for name, arr, shape in checked + more:
+        a = self._args
+        for name, arr, shape in checked:
             if arr.shape != shape or arr.dtype != np.float64 or not arr.flags.c_contiguous:
                 raise NativeError(f"native QP pass: {name} must be C-contiguous float64 {shape}, got {arr.shape}")
-        steps = np.ascontiguousarray(x.impact_steps, dtype=np.int32) if x.impact_steps else self._no_steps
+            setattr(a, name, arr.ctypes.data)
+        self.horizon = h
+
+    def run(self, rollout: NativeRolloutArrays, inputs: np.ndarray, impact_steps: list[int]) -> PassResult:
+        """The QP of one pass about a native rollout with its chart model (``rollout``, of this
+        pass's layout), its inputs (n, 3) N·m and impact steps, in fresh arrays. Raises
+        :class:`NativeError` without a horizon, for another rollout layout, inputs of another
+        shape or a refused call."""
+        b = self.builder
+        n, nx, nu = b.n, b.nz, b.nu
+        if self.horizon is None:
+            raise NativeError("native QP pass: set_horizon first")
+        if rollout.layout is not self.layout or rollout.chart_model is None:
+            raise NativeError("native QP pass: needs a rollout of this layout with its chart model")
+        if inputs.shape != (n, nu) or inputs.dtype != np.float64 or not inputs.flags.c_contiguous:
+            raise NativeError(f"native QP pass: inputs must be C-contiguous float64 ({n}, {nu}), got {inputs.shape}")
+        if len(impact_steps) > n:
+            raise NativeError(f"native QP pass: {len(impact_steps)} impact steps in {n} nodes")
+        a = self._args
+        self._steps[: len(impact_steps)] = impact_steps
+        a.n_impacts = len(impact_steps)
+        base = rollout.address
+        for field, offset in self._in_offsets:
+            setattr(a, field, base + offset)
+        a.inputs = inputs.ctypes.data
         out = np.empty(self._out_size)  # every output in one fresh buffer
         base = out.ctypes.data
-        a = self._args
-        a.n_impacts = len(x.impact_steps)
-        a.impact_steps = steps.ctypes.data
-        chart_arrays = (model.A, model.B, model.f, model.z, model.rot)
-        a.a_mat, a.b_mat, a.f_vec, a.z, a.rot = (arr.ctypes.data for arr in chart_arrays)
-        a.impact_rows = model.impacts.rows.ctypes.data
-        a.impact_v_plus = model.impacts.v_plus.ctypes.data
-        a.impact_z = model.impacts.z_config.ctypes.data
-        a.inputs, a.dts, a.pre_v = inputs.ctypes.data, dts.ctypes.data, x.pre_v.ctypes.data
-        a.cost_q, a.cost_ref, a.vel_ref = x.cost_q.ctypes.data, x.cost_ref.ctypes.data, x.vel_ref.ctypes.data
-        a.w_vel, a.u_max = w_vel.ctypes.data, u_max.ctypes.data
-        a.wheel_lo, a.wheel_hi = wheel_lo.ctypes.data, wheel_hi.ctypes.data
         offsets = self._out_offsets
         a.ad, a.bd, a.cd, a.q_stage, a.r_stage, a.p_data, a.q_vec, a.a_data, a.l_vec, a.u_vec = (
             base + 8 * offset for offset in offsets[:-1]
         )
         status = self._fn(ctypes.byref(a))
+        a.inputs = a.a_mat = None  # nothing dangling
         if status != 0:
-            raise NativeError(f"native QP pass: refused ({_REFUSALS.get(status, status)}; steps {dts.tolist()})")
+            dts = rollout.layout.view(rollout.buffer, "dts").tolist()
+            raise NativeError(f"native QP pass: refused ({_REFUSALS.get(status, status)}; steps {dts})")
         ad, bd, cd, q_stage, r_stage, p_data, q_vec, a_data, l_vec, u_vec = (
             out[start:stop] for start, stop in itertools.pairwise(offsets)
         )

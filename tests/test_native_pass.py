@@ -18,7 +18,7 @@ from service.mpc import STAGES, Mpc
 from service.mpc_horizon import Horizon
 from service.mpc_rollout import Rollout
 from service.native import NativeError
-from service.native_pass import PassInputs
+from service.native_pass import PassHorizon
 from service.qp_problem import QpProblem
 from service.reference import FlipReference, HoldReference
 
@@ -114,24 +114,29 @@ def test_the_fused_pass_follows_the_config() -> None:
 
 def test_the_fused_pass_refuses_bad_arguments() -> None:
     m = Mpc(ROBOT, CONFIG)
-    assert m._pass is not None
+    fused = m._pass
+    assert fused is not None
     plant = HoppingPlant(m.rm)
-    reference = HoldReference((0.0, 0.0))
     state = plant.state()
-    h = m.prepare(state, reference)
+    h = m.prepare(state, HoldReference((0.0, 0.0)))
     inputs = np.zeros((m.n, 3))
     roll = m.rollout(h.q0, h.v0, inputs, h.forces, h.sched, True, h.bases)
-    assert roll.chart_model is not None and roll.pre_v is not None
-    good = PassInputs(
-        inputs, h.sched.dts, roll.pre_v, [], h.cost_q, h.cost_ref, h.vel_ref, m.cost.w_vel, m.u_max, -h.wheel_hi,
-        h.wheel_hi,
-    )  # fmt: skip
-    m._pass.run(roll.chart_model, good)
+    assert roll.native is not None
+    with pytest.raises(NativeError, match=r"set_horizon first"):
+        fused.run(roll.native, inputs, [])
+    horizon = PassHorizon(h.cost_q, h.cost_ref, h.vel_ref, m.cost.w_vel, m.u_max, -h.wheel_hi, h.wheel_hi)
+    with pytest.raises(NativeError, match=r"cost_q must be C-contiguous float64 \(20, 17, 17\), got \(19, 17, 17\)"):
+        fused.set_horizon(replace(horizon, cost_q=h.cost_q[1:]))
+    fused.set_horizon(horizon)
+    fused.run(roll.native, inputs, [])
     with pytest.raises(NativeError, match=r"inputs must be C-contiguous float64 \(20, 3\), got \(19, 3\)"):
-        m._pass.run(roll.chart_model, replace(good, inputs=inputs[1:]))
-    with pytest.raises(NativeError, match=r"step that is not > 0 s"):
-        m._pass.run(roll.chart_model, replace(good, dts=np.where(np.arange(m.n) == 3, 0.0, h.sched.dts)))
+        fused.run(roll.native, inputs[1:], [])
     with pytest.raises(NativeError, match=r"index out of range"):
-        m._pass.run(roll.chart_model, replace(good, impact_steps=[m.n]))
-    with pytest.raises(NativeError, match=r"chart model with its impact rows"):
-        m._pass.run(replace(roll.chart_model, impacts=None), good)
+        fused.run(roll.native, inputs, [m.n])
+    without_model = m.rollout(h.q0, h.v0, inputs, h.forces, h.sched)
+    assert without_model.native is not None
+    with pytest.raises(NativeError, match=r"with its chart model"):
+        fused.run(without_model.native, inputs, [])
+    roll.native.layout.view(roll.native.buffer, "dts")[3] = 0.0
+    with pytest.raises(NativeError, match=r"step that is not > 0 s"):
+        fused.run(roll.native, inputs, [])
