@@ -75,7 +75,11 @@ runs in C++ (:mod:`service.native`), which with the derivatives also assembles t
 0.22 ms with derivatives, 0.04 instead of 0.12 without. The kernel also discretizes that model
 over the QP state (``"expm"``: the same exponential per node, ``NativeRollout.discretize``,
 0.10 instead of 0.20 ms for 20 nodes). Update p50 2.0–2.2 ms vs 3.0 ms with
-``rollout = "python"``. The QP's state is z without the wheel angles (``QP_STATE``, 17 of 20:
+``rollout = "python"``. A pass without chart changes (a constant reference orientation, or
+``"single"``) goes from that chart model to OSQP's arrays in one native call
+(:mod:`service.native_pass`: discretization, impact maps, the velocity cost, condensing, CSC
+data and bounds; :meth:`Mpc.pass_qp`); :meth:`affine_model`, :meth:`_cost` and the builder stay
+its reference and take the passes with chart changes (:mod:`service.mpc_model`). The QP's state is z without the wheel angles (``QP_STATE``, 17 of 20:
 nothing depends on them, tested exact), so each node's exponential is 21- instead of
 24-dimensional; an impact rewrites only the velocity rows. The QP is solved without its
 wheel-rate rows first (:class:`service.qp_solver.ScreenedQpSolver`), and again with them only if the

@@ -21,7 +21,8 @@ without 0.04 vs 0.12 ms; the discretization 0.10 vs 0.20 ms.
 
 The same library holds the condensed QP's products (service/native_condense.cpp, plain loops:
 the prediction, the Hessian and the gradient of :class:`service.qp.QpBuilder`'s ``"condensed"``
-formulation; :mod:`service.native_qp`), used by the builder with ``rollout = "native"``.
+formulation; :mod:`service.native_qp`), used by the builder with ``rollout = "native"``, and one
+SQP pass's whole QP from a rollout's buffer (service/native_pass.cpp, :mod:`service.native_pass`).
 
 The library is built by ``make native`` (``make up``, ``make test`` and ``make bench``
 depend on it) into ``build/native/libarcher_native.so``; ``ARCHER_NATIVE_LIB`` names
