@@ -79,11 +79,11 @@ over the QP state (``"expm"``: the same exponential per node, ``NativeRollout.di
 ``"single"``) goes from that chart model to OSQP's arrays in one native call
 (:mod:`service.native_pass`: discretization, impact maps, the velocity cost, condensing, CSC
 data and bounds; :meth:`Mpc.pass_qp`); :meth:`affine_model`, :meth:`_cost` and the builder stay
-its reference and take the passes with chart changes (:mod:`service.mpc_model`). The QP's state is z without the wheel angles (``QP_STATE``, 17 of 20:
-nothing depends on them, tested exact), so each node's exponential is 21- instead of
-24-dimensional; an impact rewrites only the velocity rows. The QP is solved without its
-wheel-rate rows first (:class:`service.qp_solver.ScreenedQpSolver`), and again with them only if the
-solution violates one.
+its reference and take the passes with chart changes (:mod:`service.mpc_model`). The QP's state
+is z without the wheel angles (``QP_STATE``, 17 of 20: nothing depends on them, tested exact), so
+each node's exponential is 21- instead of 24-dimensional; an impact rewrites only the velocity rows.
+The QP is solved without its wheel-rate rows first (:class:`service.qp_solver.ScreenedQpSolver`),
+and again with them only if the solution violates one.
 
 Failures are data: a QP that is not ``"solved"`` in the first SQP pass (or a
 non-finite rollout) makes :meth:`Mpc.update` return the previous plan shifted in

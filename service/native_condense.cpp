@@ -18,52 +18,38 @@
 
 namespace {
 
-// Four doubles as one value (GCC/Clang vector extension: AVX registers with -march=native, pairs of
-// SSE registers without); `V4u` loads and stores at any double's address.
-typedef double V4 __attribute__((vector_size(32)));
-typedef double V4u __attribute__((vector_size(32), aligned(8)));
+// Eight doubles as one value (GCC/Clang vector extension: one AVX-512 register with
+// -march=native where the machine has them, else two AVX or four SSE registers); `V8u` loads and
+// stores at any double's address.
+typedef double V8 __attribute__((vector_size(64)));
+typedef double V8u __attribute__((vector_size(64), aligned(8)));
 
-inline V4 load(const double* p) { return *reinterpret_cast<const V4u*>(p); }
-inline void store(double* p, V4 v) { *reinterpret_cast<V4u*>(p) = v; }
+inline V8 load(const double* p) { return *reinterpret_cast<const V8u*>(p); }
+inline void store(double* p, V8 v) { *reinterpret_cast<V8u*>(p) = v; }
 
 // Register tiles of R rows x 8 columns: out[r][c0..c0+7] = sum_m a[r][m] in[m][c0..c0+7] (the
 // prediction, R rows of Ad times G_{k-1}; terms in m's order, starting from 0), and
-// h[r][c0..c0+7] += sum_a g[a][i0 + r] qg[a][c0..c0+7] (the Hessian; terms in a's order).
+// h[i0 + r][c0..c0+7] += sum_a g[a][i0 + r] qg[a][c0..c0+7] (the Hessian; terms in a's order).
 template <int R>
 inline void predict_tile(const double* a, int lda, const double* in, int nx, int nv, int c0, double* out) {
-  V4 acc[R][2] = {};
+  V8 acc[R] = {};
   for (int m = 0; m < nx; ++m) {
-    const V4 x0 = load(in + static_cast<size_t>(m) * nv + c0), x1 = load(in + static_cast<size_t>(m) * nv + c0 + 4);
-    for (int r = 0; r < R; ++r) {
-      const double arm = a[r * lda + m];
-      acc[r][0] += arm * x0;
-      acc[r][1] += arm * x1;
-    }
+    const V8 x = load(in + static_cast<size_t>(m) * nv + c0);
+    for (int r = 0; r < R; ++r) acc[r] += a[r * lda + m] * x;
   }
-  for (int r = 0; r < R; ++r) {
-    store(out + static_cast<size_t>(r) * nv + c0, acc[r][0]);
-    store(out + static_cast<size_t>(r) * nv + c0 + 4, acc[r][1]);
-  }
+  for (int r = 0; r < R; ++r) store(out + static_cast<size_t>(r) * nv + c0, acc[r]);
 }
 
+template <int R>
 inline void hessian_tile(const double* const* g, const double* const* qg, int nc, int i0, int c0, int nv, double* h) {
-  V4 acc[4][2];
-  for (int r = 0; r < 4; ++r) {
-    acc[r][0] = load(h + static_cast<size_t>(i0 + r) * nv + c0);
-    acc[r][1] = load(h + static_cast<size_t>(i0 + r) * nv + c0 + 4);
-  }
+  V8 acc[R];
+  for (int r = 0; r < R; ++r) acc[r] = load(h + static_cast<size_t>(i0 + r) * nv + c0);
   for (int a = 0; a < nc; ++a) {
-    const V4 x0 = load(qg[a] + c0), x1 = load(qg[a] + c0 + 4);
+    const V8 x = load(qg[a] + c0);
     const double* ga = g[a] + i0;
-    for (int r = 0; r < 4; ++r) {
-      acc[r][0] += ga[r] * x0;
-      acc[r][1] += ga[r] * x1;
-    }
+    for (int r = 0; r < R; ++r) acc[r] += ga[r] * x;
   }
-  for (int r = 0; r < 4; ++r) {
-    store(h + static_cast<size_t>(i0 + r) * nv + c0, acc[r][0]);
-    store(h + static_cast<size_t>(i0 + r) * nv + c0 + 4, acc[r][1]);
-  }
+  for (int r = 0; r < R; ++r) store(h + static_cast<size_t>(i0 + r) * nv + c0, acc[r]);
 }
 
 // out (nx rows of width nv) = A G_{k-1} on the columns c < np (in: G_{k-1}, zero from column np
@@ -73,7 +59,7 @@ void predict(const double* A, const double* in, int nx, int nv, int np, double* 
   int c0 = 0;
   for (; c0 < np && c0 + 8 <= nv; c0 += 8) {
     int i = 0;
-    for (; i + 4 <= nx; i += 4) predict_tile<4>(A + i * nx, nx, in, nx, nv, c0, out + static_cast<size_t>(i) * nv);
+    for (; i + 8 <= nx; i += 8) predict_tile<8>(A + i * nx, nx, in, nx, nv, c0, out + static_cast<size_t>(i) * nv);
     for (; i < nx; ++i) predict_tile<1>(A + i * nx, nx, in, nx, nv, c0, out + static_cast<size_t>(i) * nv);
   }
   for (; c0 < np; ++c0) {
@@ -86,15 +72,15 @@ void predict(const double* A, const double* in, int nx, int nv, int np, double* 
 }
 
 // h[:nk, :nk]'s upper triangle += G^T QG (g[a], qg[a]: row a of G_k[rows] and of QG, width nv,
-// zero from column nk on): tiles of 4 rows x 8 columns from the diagonal's tile on (they also
+// zero from column nk on): tiles of 8 rows x 8 columns from the diagonal's tile on (they also
 // reach entries below the diagonal, which the caller overwrites, and columns past nk, adding
 // zeros), the rest one entry at a time.
 void update_hessian(const double* const* g, const double* const* qg, int nc, int nk, int nv, double* h) {
   int i0 = 0;
-  for (; i0 < nk && i0 + 4 <= nv; i0 += 4) {
+  for (; i0 < nk && i0 + 8 <= nv; i0 += 8) {
     int c0 = i0;
-    for (; c0 < nk && c0 + 8 <= nv; c0 += 8) hessian_tile(g, qg, nc, i0, c0, nv, h);
-    for (int i = i0; i < i0 + 4; ++i)
+    for (; c0 < nk && c0 + 8 <= nv; c0 += 8) hessian_tile<8>(g, qg, nc, i0, c0, nv, h);
+    for (int i = i0; i < i0 + 8; ++i)
       for (int c = c0; c < nk; ++c) {
         double acc = h[static_cast<size_t>(i) * nv + c];
         for (int a = 0; a < nc; ++a) acc += g[a][i] * qg[a][c];

@@ -39,9 +39,11 @@ struct Aug {
   double d;
 };
 
-// Four doubles as one value (GCC/Clang vector extension: AVX registers with -march=native).
-typedef double V4 __attribute__((vector_size(32)));
-constexpr int kVecs = kPad / 4;
+// Eight doubles as one value (GCC/Clang vector extension: one AVX-512 register with
+// -march=native where the machine has them, else two AVX or four SSE registers).
+typedef double V4 __attribute__((vector_size(64)));
+constexpr int kLanes = 8;
+constexpr int kVecs = kPad / kLanes;
 
 // Rows i0 .. i0 + R - 1 of out = a b (see multiply), in registers: each row's kPad columns
 // accumulated over k in a's order, b's row k read once for the R rows.
@@ -50,7 +52,7 @@ inline void multiply_rows(const Aug& a, const Aug& b, Aug& out, int i0, int firs
   V4 acc[R][kVecs];
   for (int r = 0; r < R; ++r) {
     for (int v = 0; v < kVecs; ++v) acc[r][v] = V4{} ;
-    for (int j = kNx; j < kPad; ++j) acc[r][j / 4][j % 4] = b.d * a.top[i0 + r][j];
+    for (int j = kNx; j < kPad; ++j) acc[r][j / kLanes][j % kLanes] = b.d * a.top[i0 + r][j];
   }
   for (int k = first; k < kNx; ++k) {
     const V4* bk = reinterpret_cast<const V4*>(b.top[k]);
@@ -76,7 +78,7 @@ inline void multiply_rows(const Aug& a, const Aug& b, Aug& out, int i0, int firs
 // (`a_eye` true: row i < 3 of b is added instead). `out` may not be `a` or `b`.
 void multiply(const Aug& a, const Aug& b, Aug& out, int first, bool a_eye) {
   int i = 0;
-  for (; i + 2 <= kNx; i += 2) multiply_rows<2>(a, b, out, i, first, a_eye);
+  for (; i + 4 <= kNx; i += 4) multiply_rows<4>(a, b, out, i, first, a_eye);
   for (; i < kNx; ++i) multiply_rows<1>(a, b, out, i, first, a_eye);
   out.d = a.d * b.d;
 }
