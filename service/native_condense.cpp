@@ -18,38 +18,61 @@
 
 namespace {
 
-// Eight doubles as one value (GCC/Clang vector extension: one AVX-512 register with
-// -march=native where the machine has them, else two AVX or four SSE registers); `V8u` loads and
-// stores at any double's address.
-typedef double V8 __attribute__((vector_size(64)));
-typedef double V8u __attribute__((vector_size(64), aligned(8)));
-
-inline V8 load(const double* p) { return *reinterpret_cast<const V8u*>(p); }
-inline void store(double* p, V8 v) { *reinterpret_cast<V8u*>(p) = v; }
+// A vector of doubles (GCC/Clang vector extension): eight in one AVX-512 register where the build
+// machine has them (-march=native), four otherwise (one AVX or two SSE registers); `VecU` loads
+// and stores at any double's address. A tile's 8 columns are kSub vectors; the tiles take as many
+// rows as keep their accumulators in the register file.
+#if defined(__AVX512F__)
+constexpr int kLanes = 8;
+constexpr int kTileRows = 8;
+#else
+constexpr int kLanes = 4;
+constexpr int kTileRows = 4;
+#endif
+constexpr int kSub = 8 / kLanes;
+typedef double Vec __attribute__((vector_size(8 * kLanes)));
+typedef double VecU __attribute__((vector_size(8 * kLanes), aligned(8)));
 
 // Register tiles of R rows x 8 columns: out[r][c0..c0+7] = sum_m a[r][m] in[m][c0..c0+7] (the
 // prediction, R rows of Ad times G_{k-1}; terms in m's order, starting from 0), and
 // h[i0 + r][c0..c0+7] += sum_a g[a][i0 + r] qg[a][c0..c0+7] (the Hessian; terms in a's order).
 template <int R>
 inline void predict_tile(const double* a, int lda, const double* in, int nx, int nv, int c0, double* out) {
-  V8 acc[R] = {};
+  Vec acc[R][kSub] = {};
   for (int m = 0; m < nx; ++m) {
-    const V8 x = load(in + static_cast<size_t>(m) * nv + c0);
-    for (int r = 0; r < R; ++r) acc[r] += a[r * lda + m] * x;
+    const VecU* x = reinterpret_cast<const VecU*>(in + static_cast<size_t>(m) * nv + c0);
+    Vec xv[kSub];
+    for (int v = 0; v < kSub; ++v) xv[v] = x[v];
+    for (int r = 0; r < R; ++r) {
+      const double arm = a[r * lda + m];
+      for (int v = 0; v < kSub; ++v) acc[r][v] += arm * xv[v];
+    }
   }
-  for (int r = 0; r < R; ++r) store(out + static_cast<size_t>(r) * nv + c0, acc[r]);
+  for (int r = 0; r < R; ++r) {
+    VecU* o = reinterpret_cast<VecU*>(out + static_cast<size_t>(r) * nv + c0);
+    for (int v = 0; v < kSub; ++v) o[v] = acc[r][v];
+  }
 }
 
 template <int R>
 inline void hessian_tile(const double* const* g, const double* const* qg, int nc, int i0, int c0, int nv, double* h) {
-  V8 acc[R];
-  for (int r = 0; r < R; ++r) acc[r] = load(h + static_cast<size_t>(i0 + r) * nv + c0);
-  for (int a = 0; a < nc; ++a) {
-    const V8 x = load(qg[a] + c0);
-    const double* ga = g[a] + i0;
-    for (int r = 0; r < R; ++r) acc[r] += ga[r] * x;
+  Vec acc[R][kSub];
+  for (int r = 0; r < R; ++r) {
+    const VecU* hr = reinterpret_cast<const VecU*>(h + static_cast<size_t>(i0 + r) * nv + c0);
+    for (int v = 0; v < kSub; ++v) acc[r][v] = hr[v];
   }
-  for (int r = 0; r < R; ++r) store(h + static_cast<size_t>(i0 + r) * nv + c0, acc[r]);
+  for (int a = 0; a < nc; ++a) {
+    const VecU* x = reinterpret_cast<const VecU*>(qg[a] + c0);
+    Vec xv[kSub];
+    for (int v = 0; v < kSub; ++v) xv[v] = x[v];
+    const double* ga = g[a] + i0;
+    for (int r = 0; r < R; ++r)
+      for (int v = 0; v < kSub; ++v) acc[r][v] += ga[r] * xv[v];
+  }
+  for (int r = 0; r < R; ++r) {
+    VecU* hr = reinterpret_cast<VecU*>(h + static_cast<size_t>(i0 + r) * nv + c0);
+    for (int v = 0; v < kSub; ++v) hr[v] = acc[r][v];
+  }
 }
 
 // out (nx rows of width nv) = A G_{k-1} on the columns c < np (in: G_{k-1}, zero from column np
@@ -59,7 +82,8 @@ void predict(const double* A, const double* in, int nx, int nv, int np, double* 
   int c0 = 0;
   for (; c0 < np && c0 + 8 <= nv; c0 += 8) {
     int i = 0;
-    for (; i + 8 <= nx; i += 8) predict_tile<8>(A + i * nx, nx, in, nx, nv, c0, out + static_cast<size_t>(i) * nv);
+    for (; i + kTileRows <= nx; i += kTileRows)
+      predict_tile<kTileRows>(A + i * nx, nx, in, nx, nv, c0, out + static_cast<size_t>(i) * nv);
     for (; i < nx; ++i) predict_tile<1>(A + i * nx, nx, in, nx, nv, c0, out + static_cast<size_t>(i) * nv);
   }
   for (; c0 < np; ++c0) {
@@ -72,15 +96,15 @@ void predict(const double* A, const double* in, int nx, int nv, int np, double* 
 }
 
 // h[:nk, :nk]'s upper triangle += G^T QG (g[a], qg[a]: row a of G_k[rows] and of QG, width nv,
-// zero from column nk on): tiles of 8 rows x 8 columns from the diagonal's tile on (they also
-// reach entries below the diagonal, which the caller overwrites, and columns past nk, adding
+// zero from column nk on): tiles of kTileRows rows x 8 columns from the diagonal's tile on (they
+// also reach entries below the diagonal, which the caller overwrites, and columns past nk, adding
 // zeros), the rest one entry at a time.
 void update_hessian(const double* const* g, const double* const* qg, int nc, int nk, int nv, double* h) {
   int i0 = 0;
-  for (; i0 < nk && i0 + 8 <= nv; i0 += 8) {
-    int c0 = i0;
-    for (; c0 < nk && c0 + 8 <= nv; c0 += 8) hessian_tile<8>(g, qg, nc, i0, c0, nv, h);
-    for (int i = i0; i < i0 + 8; ++i)
+  for (; i0 < nk && i0 + kTileRows <= nv; i0 += kTileRows) {
+    int c0 = i0 - i0 % 8;
+    for (; c0 < nk && c0 + 8 <= nv; c0 += 8) hessian_tile<kTileRows>(g, qg, nc, i0, c0, nv, h);
+    for (int i = i0; i < i0 + kTileRows; ++i)
       for (int c = c0; c < nk; ++c) {
         double acc = h[static_cast<size_t>(i) * nv + c];
         for (int a = 0; a < nc; ++a) acc += g[a][i] * qg[a][c];

@@ -39,23 +39,31 @@ struct Aug {
   double d;
 };
 
-// Eight doubles as one value (GCC/Clang vector extension: one AVX-512 register with
-// -march=native where the machine has them, else two AVX or four SSE registers).
-typedef double V4 __attribute__((vector_size(64)));
+// A vector of doubles (GCC/Clang vector extension): eight in one AVX-512 register where the build
+// machine has them (-march=native), four otherwise (one AVX or two SSE registers); the tiles of
+// `multiply` take as many rows as keep their accumulators in the register file.
+#if defined(__AVX512F__)
 constexpr int kLanes = 8;
+constexpr int kTileRows = 4;
+typedef double Vec __attribute__((vector_size(64)));
+#else
+constexpr int kLanes = 4;
+constexpr int kTileRows = 2;
+typedef double Vec __attribute__((vector_size(32)));
+#endif
 constexpr int kVecs = kPad / kLanes;
 
 // Rows i0 .. i0 + R - 1 of out = a b (see multiply), in registers: each row's kPad columns
 // accumulated over k in a's order, b's row k read once for the R rows.
 template <int R>
 inline void multiply_rows(const Aug& a, const Aug& b, Aug& out, int i0, int first, bool a_eye) {
-  V4 acc[R][kVecs];
+  Vec acc[R][kVecs];
   for (int r = 0; r < R; ++r) {
-    for (int v = 0; v < kVecs; ++v) acc[r][v] = V4{} ;
+    for (int v = 0; v < kVecs; ++v) acc[r][v] = Vec{} ;
     for (int j = kNx; j < kPad; ++j) acc[r][j / kLanes][j % kLanes] = b.d * a.top[i0 + r][j];
   }
   for (int k = first; k < kNx; ++k) {
-    const V4* bk = reinterpret_cast<const V4*>(b.top[k]);
+    const Vec* bk = reinterpret_cast<const Vec*>(b.top[k]);
     for (int r = 0; r < R; ++r) {
       const double aik = a.top[i0 + r][k];
       for (int v = 0; v < kVecs; ++v) acc[r][v] += aik * bk[v];
@@ -63,10 +71,10 @@ inline void multiply_rows(const Aug& a, const Aug& b, Aug& out, int i0, int firs
   }
   for (int r = 0; r < R; ++r) {
     if (a_eye && i0 + r < first) {
-      const V4* bi = reinterpret_cast<const V4*>(b.top[i0 + r]);
+      const Vec* bi = reinterpret_cast<const Vec*>(b.top[i0 + r]);
       for (int v = 0; v < kVecs; ++v) acc[r][v] += bi[v];
     }
-    V4* o = reinterpret_cast<V4*>(out.top[i0 + r]);
+    Vec* o = reinterpret_cast<Vec*>(out.top[i0 + r]);
     for (int v = 0; v < kVecs; ++v) o[v] = acc[r][v];
   }
 }
@@ -78,7 +86,7 @@ inline void multiply_rows(const Aug& a, const Aug& b, Aug& out, int i0, int firs
 // (`a_eye` true: row i < 3 of b is added instead). `out` may not be `a` or `b`.
 void multiply(const Aug& a, const Aug& b, Aug& out, int first, bool a_eye) {
   int i = 0;
-  for (; i + 4 <= kNx; i += 4) multiply_rows<4>(a, b, out, i, first, a_eye);
+  for (; i + kTileRows <= kNx; i += kTileRows) multiply_rows<kTileRows>(a, b, out, i, first, a_eye);
   for (; i < kNx; ++i) multiply_rows<1>(a, b, out, i, first, a_eye);
   out.d = a.d * b.d;
 }
