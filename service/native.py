@@ -21,7 +21,8 @@ without 0.04 vs 0.12 ms; the discretization 0.10 vs 0.20 ms.
 
 The same library holds the condensed QP's products (service/native_condense.cpp, plain loops:
 the prediction, the Hessian and the gradient of :class:`service.qp.QpBuilder`'s ``"condensed"``
-formulation; :mod:`service.native_qp`), used by the builder with ``rollout = "native"``.
+formulation; :mod:`service.native_qp`), used by the builder with ``rollout = "native"``, and one
+SQP pass's whole QP from a rollout's buffer (service/native_pass.cpp, :mod:`service.native_pass`).
 
 The library is built by ``make native`` (``make up``, ``make test`` and ``make bench``
 depend on it) into ``build/native/libarcher_native.so``; ``ARCHER_NATIVE_LIB`` names
@@ -44,7 +45,7 @@ from service.linearize import ChartModel, ImpactRows, NodeDerivatives
 from service.model import FLIGHT, GROUND, LIFTOFF, TOUCHDOWN, RobotModel
 
 #: The C interface version this module speaks (``archer_native_abi`` in native_rollout.cpp).
-ABI: Final = 6
+ABI: Final = 7
 #: Where ``make native`` puts the library (repository root / build / native).
 DEFAULT_LIBRARY: Final = Path(__file__).resolve().parents[1] / "build" / "native" / "libarcher_native.so"
 #: Environment variable naming another library file.
@@ -172,7 +173,8 @@ class NativeRolloutArrays:
     """The outputs of one :meth:`NativeRollout.run` (views into its buffer; see
     :class:`Layout`): knots ``qs``/``vs``, generalized forces ``taus``, the pre-impact states
     ``pre_q``/``pre_v`` (only the impact steps' rows are written), Pinocchio's derivatives and
-    the chart model if asked for, and the wall time of that work (s)."""
+    the chart model if asked for, the wall time of that work (s), and the buffer itself (its
+    address and :class:`Layout`, for kernels that read it in place: :mod:`service.native_pass`)."""
 
     qs: np.ndarray
     vs: np.ndarray
@@ -182,6 +184,9 @@ class NativeRolloutArrays:
     derivatives: NodeDerivatives | None
     chart_model: ChartModel | None
     linearize_s: float
+    buffer: np.ndarray
+    address: int
+    layout: Layout
 
 
 class ScheduleCodes:
@@ -271,11 +276,12 @@ class NativeRollout:
         buffer[sl["dts"]] = dts
         if bases is not None:
             buffer[sl["bases"]] = np.ravel(bases)
+        address = buffer.ctypes.data
         status = self._run(
             self._handle,
             n,
             (2 if bases is not None else 1) if derivatives else 0,
-            buffer.ctypes.data,
+            address,
             codes.modes_address,
             codes.impacts_address,
             self._error,
@@ -307,6 +313,9 @@ class NativeRollout:
             derivatives=derivs,
             chart_model=chart_model,
             linearize_s=float(buffer[-1]) if derivatives else 0.0,
+            buffer=buffer,
+            address=address,
+            layout=layout,
         )
 
     def discretize(

@@ -16,6 +16,111 @@
 #include <cstring>
 #include <vector>
 
+namespace {
+
+// A vector of doubles (GCC/Clang vector extension): eight in one AVX-512 register where the build
+// machine has them (-march=native), four otherwise (one AVX or two SSE registers); `VecU` loads
+// and stores at any double's address. A tile's 8 columns are kSub vectors; the tiles take as many
+// rows as keep their accumulators in the register file.
+#if defined(__AVX512F__)
+constexpr int kLanes = 8;
+constexpr int kTileRows = 8;
+#else
+constexpr int kLanes = 4;
+constexpr int kTileRows = 4;
+#endif
+constexpr int kSub = 8 / kLanes;
+typedef double Vec __attribute__((vector_size(8 * kLanes)));
+typedef double VecU __attribute__((vector_size(8 * kLanes), aligned(8)));
+
+// Register tiles of R rows x 8 columns: out[r][c0..c0+7] = sum_m a[r][m] in[m][c0..c0+7] (the
+// prediction, R rows of Ad times G_{k-1}; terms in m's order, starting from 0), and
+// h[i0 + r][c0..c0+7] += sum_a g[a][i0 + r] qg[a][c0..c0+7] (the Hessian; terms in a's order).
+template <int R>
+inline void predict_tile(const double* a, int lda, const double* in, int nx, int nv, int c0, double* out) {
+  Vec acc[R][kSub] = {};
+  for (int m = 0; m < nx; ++m) {
+    const VecU* x = reinterpret_cast<const VecU*>(in + static_cast<size_t>(m) * nv + c0);
+    Vec xv[kSub];
+    for (int v = 0; v < kSub; ++v) xv[v] = x[v];
+    for (int r = 0; r < R; ++r) {
+      const double arm = a[r * lda + m];
+      for (int v = 0; v < kSub; ++v) acc[r][v] += arm * xv[v];
+    }
+  }
+  for (int r = 0; r < R; ++r) {
+    VecU* o = reinterpret_cast<VecU*>(out + static_cast<size_t>(r) * nv + c0);
+    for (int v = 0; v < kSub; ++v) o[v] = acc[r][v];
+  }
+}
+
+template <int R>
+inline void hessian_tile(const double* const* g, const double* const* qg, int nc, int i0, int c0, int nv, double* h) {
+  Vec acc[R][kSub];
+  for (int r = 0; r < R; ++r) {
+    const VecU* hr = reinterpret_cast<const VecU*>(h + static_cast<size_t>(i0 + r) * nv + c0);
+    for (int v = 0; v < kSub; ++v) acc[r][v] = hr[v];
+  }
+  for (int a = 0; a < nc; ++a) {
+    const VecU* x = reinterpret_cast<const VecU*>(qg[a] + c0);
+    Vec xv[kSub];
+    for (int v = 0; v < kSub; ++v) xv[v] = x[v];
+    const double* ga = g[a] + i0;
+    for (int r = 0; r < R; ++r)
+      for (int v = 0; v < kSub; ++v) acc[r][v] += ga[r] * xv[v];
+  }
+  for (int r = 0; r < R; ++r) {
+    VecU* hr = reinterpret_cast<VecU*>(h + static_cast<size_t>(i0 + r) * nv + c0);
+    for (int v = 0; v < kSub; ++v) hr[v] = acc[r][v];
+  }
+}
+
+// out (nx rows of width nv) = A G_{k-1} on the columns c < np (in: G_{k-1}, zero from column np
+// on): tiles of 8 columns while they fit in nv (the columns past np they reach get zeros), then
+// one column at a time.
+void predict(const double* A, const double* in, int nx, int nv, int np, double* out) {
+  int c0 = 0;
+  for (; c0 < np && c0 + 8 <= nv; c0 += 8) {
+    int i = 0;
+    for (; i + kTileRows <= nx; i += kTileRows)
+      predict_tile<kTileRows>(A + i * nx, nx, in, nx, nv, c0, out + static_cast<size_t>(i) * nv);
+    for (; i < nx; ++i) predict_tile<1>(A + i * nx, nx, in, nx, nv, c0, out + static_cast<size_t>(i) * nv);
+  }
+  for (; c0 < np; ++c0) {
+    for (int i = 0; i < nx; ++i) {
+      double acc = 0.0;
+      for (int m = 0; m < nx; ++m) acc += A[i * nx + m] * in[static_cast<size_t>(m) * nv + c0];
+      out[static_cast<size_t>(i) * nv + c0] = acc;
+    }
+  }
+}
+
+// h[:nk, :nk]'s upper triangle += G^T QG (g[a], qg[a]: row a of G_k[rows] and of QG, width nv,
+// zero from column nk on): tiles of kTileRows rows x 8 columns from the diagonal's tile on (they
+// also reach entries below the diagonal, which the caller overwrites, and columns past nk, adding
+// zeros), the rest one entry at a time.
+void update_hessian(const double* const* g, const double* const* qg, int nc, int nk, int nv, double* h) {
+  int i0 = 0;
+  for (; i0 < nk && i0 + kTileRows <= nv; i0 += kTileRows) {
+    int c0 = i0 - i0 % 8;
+    for (; c0 < nk && c0 + 8 <= nv; c0 += 8) hessian_tile<kTileRows>(g, qg, nc, i0, c0, nv, h);
+    for (int i = i0; i < i0 + kTileRows; ++i)
+      for (int c = c0; c < nk; ++c) {
+        double acc = h[static_cast<size_t>(i) * nv + c];
+        for (int a = 0; a < nc; ++a) acc += g[a][i] * qg[a][c];
+        h[static_cast<size_t>(i) * nv + c] = acc;
+      }
+  }
+  for (int i = i0; i < nk; ++i)
+    for (int c = i; c < nk; ++c) {
+      double acc = h[static_cast<size_t>(i) * nv + c];
+      for (int a = 0; a < nc; ++a) acc += g[a][i] * qg[a][c];
+      h[static_cast<size_t>(i) * nv + c] = acc;
+    }
+}
+
+}  // namespace
+
 extern "C" {
 
 // Shapes (row-major): z0 (nx), Ad (n, nx, nx), Bd (n, nx, nu), cd (n, nx), Q (n, nx, nx),
@@ -34,6 +139,7 @@ int archer_condense(int n, int nx, int nu, int nc, const int32_t* rows, int w0, 
   std::vector<double> g(2 * static_cast<size_t>(nx), 0.0);
   std::vector<double> QG(static_cast<size_t>(nc) * nv);
   std::vector<double> e(nc);
+  std::vector<const double*> grow(nc), qrow(nc);
   double* prev = G.data();
   double* cur = G.data() + static_cast<size_t>(nx) * nv;
   double* gprev = g.data();
@@ -46,18 +152,14 @@ int archer_condense(int n, int nx, int nu, int nc, const int32_t* rows, int w0, 
     const double* B = Bd + static_cast<size_t>(k) * nx * nu;
     const int nk = nu * (k + 1);  // nonzero columns of G_k
     const int np = nu * k;        // of G_{k-1}
+    predict(A, prev, nx, nv, np, cur);
     for (int i = 0; i < nx; ++i) {
-      double* __restrict__ out = cur + static_cast<size_t>(i) * nv;
-      for (int c = 0; c < np; ++c) out[c] = 0.0;
       double gi = cd[static_cast<size_t>(k) * nx + i];
       for (int m = 0; m < nx; ++m) {
         const double aim = A[i * nx + m];
-        if (aim == 0.0) continue;  // structural zeros (the positions' columns): the same sum
-        const double* __restrict__ in = prev + static_cast<size_t>(m) * nv;
-        for (int c = 0; c < np; ++c) out[c] += aim * in[c];
-        gi += aim * gprev[m];
+        if (aim != 0.0) gi += aim * gprev[m];
       }
-      for (int c = 0; c < nu; ++c) out[np + c] = B[i * nu + c];
+      for (int c = 0; c < nu; ++c) cur[static_cast<size_t>(i) * nv + np + c] = B[i * nu + c];
       gcur[i] = gi;
     }
     // QG = Q_k[rows, rows] G_k[rows, :nk]; e = (g_k - r_k)[rows]
@@ -75,14 +177,12 @@ int archer_condense(int n, int nx, int nu, int nc, const int32_t* rows, int w0, 
     }
     // H[:nk, :nk] upper triangle += G_k[rows]^T QG; q[:nk] += QG^T e
     for (int a = 0; a < nc; ++a) {
-      const double* __restrict__ ga = cur + static_cast<size_t>(rows[a]) * nv;
-      const double* __restrict__ qg = QG.data() + static_cast<size_t>(a) * nv;
-      for (int i = 0; i < nk; ++i) {
-        const double gai = ga[i];
-        if (gai == 0.0) continue;
-        double* __restrict__ h = H + static_cast<size_t>(i) * nv;
-        for (int j = i; j < nk; ++j) h[j] += gai * qg[j];
-      }
+      grow[a] = cur + static_cast<size_t>(rows[a]) * nv;
+      qrow[a] = QG.data() + static_cast<size_t>(a) * nv;
+    }
+    update_hessian(grow.data(), qrow.data(), nc, nk, nv, H);
+    for (int a = 0; a < nc; ++a) {
+      const double* __restrict__ qg = qrow[a];
       for (int c = 0; c < nk; ++c) q[c] += qg[c] * e[a];
     }
     for (int rr = 0; rr < nw; ++rr) {
