@@ -446,8 +446,25 @@ def quat_slerp_wxyz(q0: FloatArray, q1: FloatArray, s: float) -> FloatArray:
     """
     if not 0.0 <= s <= 1.0:
         raise So3Error(f"quat_slerp_wxyz: interpolation parameter s = {s} is outside [0, 1]")
+    return quat_slerp_at_wxyz(quat_slerp_arc_wxyz(q0, q1), s)
+
+
+def quat_slerp_arc_wxyz(q0: FloatArray, q1: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The arc :func:`quat_slerp_wxyz` follows from ``q0`` to ``q1``: ``(q0/|q0|, log(q0⁻¹ ⊗ q1))``
+    (the start, unit wxyz, and the rotation vector of the turn, rad). It depends on the two knots only:
+    one arc serves every ``s`` of :func:`quat_slerp_at_wxyz` with the bits of :func:`quat_slerp_wxyz`.
+
+    Raises:
+        So3Error: a quaternion is zero or not finite.
+    """
     q0_unit = quat_normalize_wxyz(q0)
-    delta = quat_log_wxyz(quat_mul_wxyz(quat_conj_wxyz(q0_unit), q1))
+    return q0_unit, quat_log_wxyz(quat_mul_wxyz(quat_conj_wxyz(q0_unit), q1))
+
+
+def quat_slerp_at_wxyz(arc: tuple[FloatArray, FloatArray], s: float) -> FloatArray:
+    """The point ``q0 ⊗ exp(s · φ)`` (normalized) at ``s ∈ [0, 1]`` of an arc ``(q0, φ)`` of
+    :func:`quat_slerp_arc_wxyz`; the caller keeps ``s`` in [0, 1] (:func:`quat_slerp_wxyz` checks it)."""
+    q0_unit, delta = arc
     return quat_normalize_wxyz(quat_mul_wxyz(q0_unit, quat_exp_wxyz(s * delta)))
 
 

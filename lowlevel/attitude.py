@@ -34,6 +34,7 @@ Limits, applied in this order:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,7 +66,10 @@ def wheel_torques_to_body_torque(wheel_torques_nm: FloatArray, axes_matrix: Floa
 def saturate_keep_direction(wheel_torques_nm: FloatArray, torque_max_nm: float) -> tuple[FloatArray, bool]:
     """Scale ``τ`` by ``min(1, τ_max / max|τ_i|)``; returns the torques and whether they were scaled."""
     tau = np.asarray(wheel_torques_nm, dtype=np.float64)
-    peak = float(np.abs(tau).max())
+    values = tau.reshape(-1).tolist()  # in floats: the max of the same |τ_i|, NaN propagated as np.max does
+    peak = max(map(abs, values))
+    if math.isnan(peak) or any(map(math.isnan, values)):
+        peak = math.nan
     if peak <= torque_max_nm:
         return tau.copy(), False
     return tau * (torque_max_nm / peak), True
@@ -77,6 +81,11 @@ def limit_wheel_speed(
     """Zero every torque that would accelerate a wheel already at or beyond ``speed_max`` (rad/s)."""
     tau = np.asarray(wheel_torques_nm, dtype=np.float64)
     speeds = np.asarray(wheel_speeds_rad_s, dtype=np.float64)
+    if tau.shape == speeds.shape == (3,):  # per wheel in floats: the comparisons below, without array temporaries
+        if not any(
+            abs(w) >= speed_max_rad_s and u * w > 0.0 for u, w in zip(tau.tolist(), speeds.tolist(), strict=True)
+        ):
+            return tau.copy(), False
     over = (np.abs(speeds) >= speed_max_rad_s) & (tau * speeds > 0.0)
     if not over.any():
         return tau.copy(), False
@@ -103,6 +112,8 @@ class AttitudeController:
     def __init__(self, gains: AttitudeConfig, axes_matrix: FloatArray, torque_max: float, speed_max: float) -> None:
         self.kp = np.array([gains.kp_roll_pitch, gains.kp_roll_pitch, gains.kp_yaw])
         self.kd = np.array([gains.kd_roll_pitch, gains.kd_roll_pitch, gains.kd_yaw])
+        self._kp: tuple[float, ...] = tuple(self.kp.tolist())
+        self._kd: tuple[float, ...] = tuple(self.kd.tolist())
         self.axes_matrix = np.asarray(axes_matrix, dtype=np.float64)
         self.torque_max = float(torque_max)
         self.speed_max = float(speed_max)
@@ -119,6 +130,36 @@ class AttitudeController:
         rate_error = np.asarray(angular_velocity_actual_body) - np.asarray(angular_velocity_desired_body)
         return -self.kp * error - self.kd * rate_error
 
+    def _body_torque_floats(
+        self,
+        quat_desired_wxyz: FloatArray,
+        angular_velocity_desired_body: FloatArray,
+        quat_actual_wxyz: FloatArray,
+        angular_velocity_actual_body: FloatArray,
+    ) -> FloatArray:
+        """:meth:`body_torque` per component in floats: the same products and differences, in the same
+        order (``q_d* ⊗ q_a`` as :func:`core.so3.quat_mul_wxyz` of :func:`core.so3.quat_conj_wxyz`), so
+        the same bits, without a dozen 3- and 4-element arrays."""
+        dw, dx, dy, dz = np.asarray(quat_desired_wxyz, dtype=np.float64).tolist()
+        pw, px, py, pz = dw, -dx, -dy, -dz
+        qw, qx, qy, qz = np.asarray(quat_actual_wxyz, dtype=np.float64).tolist()
+        ew = pw * qw - px * qx - py * qy - pz * qz
+        sign = -1.0 if ew < 0.0 else 1.0
+        error = (
+            sign * (pw * qx + px * qw + py * qz - pz * qy),
+            sign * (pw * qy - px * qz + py * qw + pz * qx),
+            sign * (pw * qz + px * qy - py * qx + pz * qw),
+        )
+        actual = np.asarray(angular_velocity_actual_body).tolist()
+        desired = np.asarray(angular_velocity_desired_body).tolist()
+        return np.array(
+            [
+                -kp * e - kd * (a - d)
+                for kp, kd, e, a, d in zip(self._kp, self._kd, error, actual, desired, strict=True)
+            ],
+            dtype=np.float64,
+        )
+
     def command(
         self,
         quat_desired_wxyz: FloatArray,
@@ -129,7 +170,7 @@ class AttitudeController:
         feedforward_wheel_torques_nm: FloatArray | None = None,
     ) -> WheelCommand:
         """``τ = sat(−Aᵀ u_body + u_ff)`` then the wheel-speed limit."""
-        u_body = self.body_torque(
+        u_body = self._body_torque_floats(
             quat_desired_wxyz, angular_velocity_desired_body, quat_actual_wxyz, angular_velocity_actual_body
         )
         tau = body_torque_to_wheel_torques(u_body, self.axes_matrix)

@@ -49,6 +49,7 @@ from lowlevel.foot import FootController, FootPhase
 from lowlevel.plan_tracker import PlanTracker
 
 FloatArray = npt.NDArray[np.float64]
+_FLOAT64 = np.dtype(np.float64)
 ControlMode = Literal["plan", "hold", "fault"]
 
 
@@ -105,13 +106,19 @@ def reading_fault(reading: SensorReading, t: float) -> str | None:
             ("wheel_speeds_rad_s", reading.wheel_speeds_rad_s, 3),
             ("foot_deflection_m", reading.foot_deflection_m, 1),
         )
-        quat = np.asarray(reading.quat_wxyz, dtype=np.float64).reshape(-1)
+        checked: list[FloatArray] = []
         for name, value, n in fields:
-            arr = np.asarray(value, dtype=np.float64).reshape(-1)
+            # A backend's float64 vector is checked as it is (no conversion, no copy), anything else converted.
+            if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.ndim == 1:
+                arr = value
+            else:
+                arr = np.asarray(value, dtype=np.float64).reshape(-1)
             if arr.shape != (n,):
                 return f"{name} has shape {arr.shape}, expected ({n},)"
             if not all(map(math.isfinite, arr.tolist())):
                 return f"non-finite {name}: {arr.tolist()}"
+            checked.append(arr)
+        quat = checked[0]
         norm = math.sqrt(float(quat.dot(quat)))  # what np.linalg.norm computes for a 1-D vector
         if not 0.5 < norm < 1.5:
             return f"quat_wxyz is not a rotation (|q| = {norm:.3g})"

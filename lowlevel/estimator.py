@@ -143,10 +143,10 @@ def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
 
 
 def _frozen(values: FloatArray) -> FloatArray:
-    """A read-only copy of ``values``: an :class:`Estimate` is shared by all who ask for it."""
-    out = values.copy()
-    out.flags.writeable = False
-    return out
+    """``values`` made read-only, not copied: an :class:`Estimate` is shared by all who ask for it, and
+    the estimator's state vectors are replaced, never written into (a write into one raises)."""
+    values.flags.writeable = False
+    return values
 
 
 class Estimator:
@@ -253,8 +253,10 @@ class Estimator:
             quat_wxyz, omega = self.calibration.correct_imu(quat_wxyz, omega)
         self._q = quat_normalize_wxyz(quat_wxyz)
         self._omega = omega - self.gyro_bias_body
-        self._wheel_angles = np.asarray(reading.wheel_angles_rad, dtype=np.float64).copy()
-        self._wheel_speeds = np.asarray(reading.wheel_speeds_rad_s, dtype=np.float64).copy()
+        self._wheel_angles = np.array(
+            reading.wheel_angles_rad, dtype=np.float64
+        )  # a copy: the reading is the backend's
+        self._wheel_speeds = np.array(reading.wheel_speeds_rad_s, dtype=np.float64)
 
         deflection = float(reading.foot_deflection_m)
         if dt > 0.0:
@@ -302,12 +304,15 @@ class Estimator:
 
     def _propagate(self, dt: float) -> None:
         """Advance p̂, v̂ by ``dt`` s: ballistic in flight, leg force and leg kinematics in stance."""
-        acc = np.array([0.0, 0.0, -self.gravity])
+        # Per component in floats, the operations (and order) of p + v dt + ½ a dt² and v + a dt on arrays.
+        acc = [0.0, 0.0, -self.gravity]
         if self._contact:
             leg_force = max(0.0, self.stiffness * self._excess)
-            acc = acc + quat_rotate_wxyz(self._q, np.array([0.0, 0.0, leg_force / self.mass]))
-        self._p = self._p + self._v * dt + 0.5 * acc * dt * dt
-        self._v = self._v + acc * dt
+            leg_acc = quat_rotate_wxyz(self._q, np.array([0.0, 0.0, leg_force / self.mass])).tolist()
+            acc = [a + b for a, b in zip(acc, leg_acc, strict=True)]
+        p, v = self._p.tolist(), self._v.tolist()
+        self._p = np.array([pi + vi * dt + 0.5 * ai * dt * dt for pi, vi, ai in zip(p, v, acc, strict=True)])
+        self._v = np.array([vi + ai * dt for vi, ai in zip(v, acc, strict=True)])
         if self._contact and self.config.stance_velocity_tau > 0.0:
             d = np.array([0.0, 0.0, self.foot_offset_z + self._deflection])
             v_leg = -quat_rotate_wxyz(self._q, _cross(self._omega, d) + np.array([0.0, 0.0, self._deflection_rate]))

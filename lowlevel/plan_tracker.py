@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
 
-from core.so3 import quat_slerp_wxyz
+from core.so3 import quat_slerp_arc_wxyz, quat_slerp_at_wxyz
 from lowlevel.errors import PlanError
 
 FloatArray = npt.NDArray[np.float64]
@@ -78,6 +78,9 @@ class _Arrays:
     deadline: float
     flagged: bool
     received: float
+    #: The slerp arc of each interval sampled so far (:func:`core.so3.quat_slerp_arc_wxyz`), by index:
+    #: a 1 kHz loop samples each interval of a plan ~10 times, the arc depends on its two knots only.
+    arcs: dict[int, tuple[FloatArray, FloatArray]] = field(default_factory=dict)
 
 
 def _arrays(plan: PlanLike, received: float | None) -> _Arrays:
@@ -175,7 +178,10 @@ class PlanTracker:
         if p is None or self.is_stale(tau):
             return None
         k, s = _locate(p.times, tau)
-        quat = quat_slerp_wxyz(p.quats_wxyz[k], p.quats_wxyz[k + 1], s)
+        arc = p.arcs.get(k)
+        if arc is None:
+            arc = p.arcs[k] = quat_slerp_arc_wxyz(p.quats_wxyz[k], p.quats_wxyz[k + 1])
+        quat = quat_slerp_at_wxyz(arc, s)  # quat_slerp_wxyz(q_k, q_k+1, s), s in [0, 1] by _locate
         rate = (1.0 - s) * p.angular_velocities_body[k] + s * p.angular_velocities_body[k + 1]
         return PlanSample(
             t=tau,

@@ -92,7 +92,7 @@ TILT_LIMIT_RAD: Final = math.radians(60.0)
 
 
 def _body_z(q: Iterable[float]) -> tuple[float, float, float]:
-    w, x, y, z = (float(c) for c in q)
+    w, x, y, z = map(float, q)
     n2 = w * w + x * x + y * y + z * z
     if not (math.isfinite(n2) and n2 > 0.0):
         raise ValueError(f"not a rotation quaternion: {q!r}")

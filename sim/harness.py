@@ -280,7 +280,7 @@ def _divisor(rate_hz: float, dt: float, what: str) -> int:
 
 
 def _tilt_deg(quat_wxyz: FloatArray) -> float:
-    q = quat_wxyz
+    q = quat_wxyz.tolist()  # Python floats: math.hypot of the same values, without NumPy scalars
     return math.degrees(2.0 * math.atan2(math.hypot(q[1], q[2]), math.hypot(q[0], q[3])))
 
 

@@ -95,6 +95,20 @@ def quantize(value: FloatArray | float, step: float) -> FloatArray:
     return step * np.rint(np.asarray(value, dtype=np.float64) / step)  # np.round(x) is np.rint(x), half to even
 
 
+def quantize_float(value: float, step: float) -> float:
+    """:func:`quantize` of one finite float in Python floats (same bits: ``round`` is half to even and
+    exact, ``copysign`` keeps the sign ``np.rint`` gives a zero); NumPy's for a non-finite one."""
+    scaled = value / step
+    if not math.isfinite(scaled):
+        return float(quantize(value, step))
+    return step * math.copysign(float(round(scaled)), scaled)
+
+
+def quantize_vector(values: FloatArray, step: float) -> FloatArray:
+    """:func:`quantize` of a 1-D float array, per element by :func:`quantize_float` (same bits)."""
+    return np.array([quantize_float(v, step) for v in values.tolist()], dtype=np.float64)
+
+
 class SensorModel:
     """The sensors of one robot: call :meth:`measure` once per physics step of ``dt`` s."""
 
@@ -161,15 +175,16 @@ class SensorModel:
 
         angles = np.asarray(wheel_angles, dtype=np.float64)
         if cfg.quantize:
-            angles = quantize(angles, self.wheel_step_rad)
+            angles = quantize_vector(angles, self.wheel_step_rad)
         if cfg.wheel_speed_source == "difference" and self._prev_wheel_angles is not None:
             speeds = (angles - self._prev_wheel_angles) / self.dt
         else:
             speeds = np.asarray(wheel_speeds, dtype=np.float64)
             if cfg.quantize:
-                speeds = quantize(speeds, self.wheel_step_rad)
+                speeds = quantize_vector(speeds, self.wheel_step_rad)
         self._prev_wheel_angles = angles
-        deflection = float(quantize(foot_deflection, self.foot_step_m)) if cfg.quantize else float(foot_deflection)
+        foot = float(foot_deflection)
+        deflection = quantize_float(foot, self.foot_step_m) if cfg.quantize else foot
         return SensorReading(
             t=float(t),
             imu_quat_wxyz=q_meas,
