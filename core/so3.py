@@ -400,18 +400,23 @@ def quat_rotate_wxyz(q: FloatArray, v: FloatArray) -> FloatArray:
     Raises:
         So3Error: ``q`` is zero or not finite.
     """
+    return np.array(quat_rotate_floats_wxyz(q, float(v[0]), float(v[1]), float(v[2])), dtype=np.float64)
+
+
+def quat_rotate_floats_wxyz(q: FloatArray, vx: float, vy: float, vz: float) -> tuple[float, float, float]:
+    """:func:`quat_rotate_wxyz` of the vector ``(vx, vy, vz)`` as three floats (no arrays, same bits).
+
+    Raises:
+        So3Error: ``q`` is zero or not finite.
+    """
     w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
-    vx, vy, vz = float(v[0]), float(v[1]), float(v[2])
     n2 = w * w + x * x + y * y + z * z
     if not (n2 > 0.0 and math.isfinite(n2)):
         raise So3Error(f"quat_rotate_wxyz: quaternion {[w, x, y, z]} has no rotation (|q|² = {n2})")
     s = 2.0 / n2
     cx, cy, cz = y * vz - z * vy, z * vx - x * vz, x * vy - y * vx
     ccx, ccy, ccz = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx
-    return np.array(
-        (vx + s * (w * cx + ccx), vy + s * (w * cy + ccy), vz + s * (w * cz + ccz)),
-        dtype=np.float64,
-    )
+    return vx + s * (w * cx + ccx), vy + s * (w * cy + ccy), vz + s * (w * cz + ccz)
 
 
 # ----------------------------------------------------------------------------- motion

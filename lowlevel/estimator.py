@@ -58,6 +58,7 @@ r"""State estimation from the robot's sensors (IMU, mocap, encoders); never from
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,7 +66,7 @@ import numpy.typing as npt
 
 from core import messages
 from core.params import Robot
-from core.so3 import quat_normalize_wxyz, quat_rotate_wxyz
+from core.so3 import quat_normalize_wxyz, quat_rotate_floats_wxyz, quat_rotate_wxyz
 from lowlevel.backends.base import SensorReading
 from lowlevel.calibration import Calibration
 from lowlevel.config import EstimatorConfig
@@ -134,12 +135,12 @@ class Estimate:
         )
 
 
-def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
-    """``a × b`` of two 3-vectors, the products and differences of ``np.cross`` (same bits) without
-    its ~20 µs of argument handling."""
-    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
-    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
-    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), dtype=np.float64)
+def _cross(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
+    """``a × b`` of two 3-vectors in floats: the products and differences of ``np.cross`` (same bits)
+    without its ~20 µs of argument handling."""
+    a0, a1, a2 = a
+    b0, b1, b2 = b
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
 def _frozen(values: FloatArray) -> FloatArray:
@@ -304,20 +305,23 @@ class Estimator:
 
     def _propagate(self, dt: float) -> None:
         """Advance p̂, v̂ by ``dt`` s: ballistic in flight, leg force and leg kinematics in stance."""
-        # Per component in floats, the operations (and order) of p + v dt + ½ a dt² and v + a dt on arrays.
+        # Per component in floats, the operations (and order) of the array formulas
+        # p + v dt + ½ a dt², v + a dt and, in stance, v + γ (v_kin − v).
         acc = [0.0, 0.0, -self.gravity]
         if self._contact:
             leg_force = max(0.0, self.stiffness * self._excess)
-            leg_acc = quat_rotate_wxyz(self._q, np.array([0.0, 0.0, leg_force / self.mass])).tolist()
+            leg_acc = quat_rotate_floats_wxyz(self._q, 0.0, 0.0, leg_force / self.mass)
             acc = [a + b for a, b in zip(acc, leg_acc, strict=True)]
         p, v = self._p.tolist(), self._v.tolist()
-        self._p = np.array([pi + vi * dt + 0.5 * ai * dt * dt for pi, vi, ai in zip(p, v, acc, strict=True)])
-        self._v = np.array([vi + ai * dt for vi, ai in zip(v, acc, strict=True)])
+        position = [pi + vi * dt + 0.5 * ai * dt * dt for pi, vi, ai in zip(p, v, acc, strict=True)]
+        velocity = [vi + ai * dt for vi, ai in zip(v, acc, strict=True)]
         if self._contact and self.config.stance_velocity_tau > 0.0:
-            d = np.array([0.0, 0.0, self.foot_offset_z + self._deflection])
-            v_leg = -quat_rotate_wxyz(self._q, _cross(self._omega, d) + np.array([0.0, 0.0, self._deflection_rate]))
+            c0, c1, c2 = _cross(self._omega.tolist(), (0.0, 0.0, self.foot_offset_z + self._deflection))
+            leg = quat_rotate_floats_wxyz(self._q, c0 + 0.0, c1 + 0.0, c2 + self._deflection_rate)
             gain = dt / (self.config.stance_velocity_tau + dt)
-            self._v = self._v + gain * (v_leg - self._v)
+            velocity = [vi + gain * (-li - vi) for vi, li in zip(velocity, leg, strict=True)]
+        self._p = np.array(position)
+        self._v = np.array(velocity)
 
     def _push_history(self) -> None:
         i = self._head

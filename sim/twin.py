@@ -321,40 +321,44 @@ class Twin:
     def _foot_touching(self) -> bool:
         """True when MuJoCo reports a contact between the foot sphere and the floor."""
         d = self.data
+        if d.ncon == 0:
+            return False
+        contact = d.contact  # read once: each attribute read builds new array views
+        geom1, geom2, dist = contact.geom1, contact.geom2, contact.dist
         for i in range(d.ncon):
-            g1, g2 = int(d.contact.geom1[i]), int(d.contact.geom2[i])
-            if {g1, g2} == {self._foot_geom, self._floor_geom} and d.contact.dist[i] <= 0.0:
+            g1, g2 = int(geom1[i]), int(geom2[i])
+            if {g1, g2} == {self._foot_geom, self._floor_geom} and dist[i] <= 0.0:
                 return True
         return False
 
     def _measure(self) -> SensorReading:
-        d = self.data
+        qpos, qvel = self.data.qpos, self.data.qvel  # each MjData attribute read builds a new array view
         r = self._qadr_root
         return self.sensors.measure(
             self.t,
-            d.qpos[r : r + 3],
-            d.qpos[r + 3 : r + 7],
-            d.qvel[self._vadr_root + 3 : self._vadr_root + 6],
-            d.qpos[self._qadr_wheels],
-            d.qvel[self._vadr_wheels],
-            float(d.qpos[self._qadr_foot]),
+            qpos[r : r + 3],
+            qpos[r + 3 : r + 7],
+            qvel[self._vadr_root + 3 : self._vadr_root + 6],
+            qpos[self._qadr_wheels],
+            qvel[self._vadr_wheels],
+            float(qpos[self._qadr_foot]),
         )
 
     def truth(self) -> TruthSample:
         """The exact state now (copies)."""
-        d = self.data
+        qpos, qvel = self.data.qpos, self.data.qvel
         r, v = self._qadr_root, self._vadr_root
         return TruthSample(
             t=self.t,
-            position=d.qpos[r : r + 3].copy(),
-            quat_wxyz=d.qpos[r + 3 : r + 7].copy(),
-            velocity=d.qvel[v : v + 3].copy(),
-            angular_velocity_body=d.qvel[v + 3 : v + 6].copy(),
+            position=qpos[r : r + 3].copy(),
+            quat_wxyz=qpos[r + 3 : r + 7].copy(),
+            velocity=qvel[v : v + 3].copy(),
+            angular_velocity_body=qvel[v + 3 : v + 6].copy(),
             contact=self._contact,
-            wheel_angles=d.qpos[self._qadr_wheels].copy(),
-            wheel_speeds=d.qvel[self._vadr_wheels].copy(),
-            foot_deflection=float(d.qpos[self._qadr_foot]),
-            foot_velocity=float(d.qvel[self._vadr_foot]),
+            wheel_angles=qpos[self._qadr_wheels],  # fancy indexing copies
+            wheel_speeds=qvel[self._vadr_wheels],
+            foot_deflection=float(qpos[self._qadr_foot]),
+            foot_velocity=float(qvel[self._vadr_foot]),
             wheel_torques_applied=self._applied_torques.copy(),
             foot_force_applied=self._applied_foot_force,
             disturbance_force_world=self._applied_disturbance.copy(),

@@ -69,7 +69,7 @@ def test_the_scalar_cross_product_has_the_bits_of_numpys() -> None:
     for a, b in zip(vectors, vectors[1:] + vectors[:1], strict=True):
         with np.errstate(invalid="ignore", over="ignore"):
             expected = np.cross(a, b)
-        got = _cross(a, b)
+        got = np.array(_cross(a.tolist(), b.tolist()))
         assert got.tobytes() == expected.tobytes(), (a, b)
 
 

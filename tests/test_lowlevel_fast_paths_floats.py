@@ -20,6 +20,7 @@ from lowlevel.controller import reading_fault
 from lowlevel.estimator import Estimator
 from lowlevel.plan_tracker import PlanTracker
 from sim.sensors import quantize, quantize_float, quantize_vector
+from sim.twin import Twin
 
 
 def _unit(rng: np.random.Generator, n: int = 4) -> np.ndarray:
@@ -234,3 +235,17 @@ def test_the_reading_check_takes_any_vector_form(quat: object) -> None:
     assert reading_fault(replace(base, quat_wxyz=0.1 * np.asarray(quat)), 0.0) == (
         "quat_wxyz is not a rotation (|q| = 0.1)"
     )
+
+
+def test_a_truth_sample_keeps_its_values_after_the_twin_steps_on(robot: Robot) -> None:
+    """The twin's truth is copies (its wheel arrays by fancy indexing), never views of MuJoCo's state."""
+    twin = Twin(robot)
+    twin.reset(np.array([0.0, 0.0, 0.3]), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), np.array([0.0, 0.0, 2.0]))
+    truth = twin.truth()
+    frozen = {name: np.array(getattr(truth, name)) for name in ("position", "wheel_angles", "wheel_speeds")}
+    for _ in range(50):
+        twin.step(np.array([0.05, -0.05, 0.05]), 0.0)
+    after = twin.truth()
+    for name, value in frozen.items():
+        assert getattr(truth, name).tobytes() == value.tobytes(), name
+        assert getattr(after, name).tobytes() != value.tobytes(), name  # the twin did move
