@@ -108,6 +108,10 @@ def reading_fault(reading: SensorReading, t: float) -> str | None:
         )
         checked: list[FloatArray] = []
         for name, value, n in fields:
+            if n == 1 and type(value) is float:  # a number: what the array's check below finds of it
+                if not math.isfinite(value):
+                    return f"non-finite {name}: {[value]}"
+                continue
             # A backend's float64 vector is checked as it is (no conversion, no copy), anything else converted.
             if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.ndim == 1:
                 arr = value

@@ -17,6 +17,7 @@ its ``deadline``, past its last knot, or held longer than ``max_age`` s since it
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -78,6 +79,9 @@ class _Arrays:
     deadline: float
     flagged: bool
     received: float
+    #: ``times`` and ``angular_velocities_body`` as Python floats (the per-sample arithmetic is on floats).
+    times_list: list[float]
+    rates_list: list[list[float]]
     #: The slerp arc of each interval sampled so far (:func:`core.so3.quat_slerp_arc_wxyz`), by index:
     #: a 1 kHz loop samples each interval of a plan ~10 times, the arc depends on its two knots only.
     arcs: dict[int, tuple[FloatArray, FloatArray]] = field(default_factory=dict)
@@ -113,14 +117,19 @@ def _arrays(plan: PlanLike, received: float | None) -> _Arrays:
     if not (math.isfinite(t) and math.isfinite(deadline)):
         raise PlanError(f"plan.t ({plan.t!r}) and plan.deadline ({plan.deadline!r}) must be finite")
     arrived = t if received is None else float(received)
-    return _Arrays(t, times, modes, quats / norms[:, None], rates, inputs, deadline, bool(plan.flagged), arrived)
+    unit_quats = quats / norms[:, None]
+    flagged = bool(plan.flagged)
+    return _Arrays(
+        t, times, modes, unit_quats, rates, inputs, deadline, flagged, arrived, times.tolist(), rates.tolist()
+    )
 
 
-def _locate(times: FloatArray, tau: float) -> tuple[int, float]:
-    """The interval ``k`` holding τ and the fraction ``s`` ∈ [0, 1] into it (clamped at both ends)."""
+def _locate(times: Sequence[float], tau: float) -> tuple[int, float]:
+    """The interval ``k`` holding τ and the fraction ``s`` ∈ [0, 1] into it (clamped at both ends);
+    ``times`` increasing (``bisect_right`` is ``np.searchsorted(side="right")`` on them)."""
     if tau <= times[0]:
         return 0, 0.0
-    k = min(int(times.searchsorted(tau, side="right")) - 1, times.shape[0] - 2)
+    k = min(bisect.bisect_right(times, tau) - 1, len(times) - 2)
     return k, min(1.0, max(0.0, (tau - times[k]) / (times[k + 1] - times[k])))
 
 
@@ -170,19 +179,20 @@ class PlanTracker:
     def is_stale(self, tau: float) -> bool:
         """True without a usable plan at τ: none, flagged, past its deadline, its end or ``max_age``."""
         p = self._plan
-        return p is None or p.flagged or tau > p.deadline or tau > float(p.times[-1]) or tau - p.received > self.max_age
+        return p is None or p.flagged or tau > p.deadline or tau > p.times_list[-1] or tau - p.received > self.max_age
 
     def sample(self, tau: float) -> PlanSample | None:
         """``(q_d, ω_d, u_ff)`` at τ (s), or ``None`` when the plan is stale (see module doc)."""
         p = self._plan
         if p is None or self.is_stale(tau):
             return None
-        k, s = _locate(p.times, tau)
+        k, s = _locate(p.times_list, tau)
         arc = p.arcs.get(k)
         if arc is None:
             arc = p.arcs[k] = quat_slerp_arc_wxyz(p.quats_wxyz[k], p.quats_wxyz[k + 1])
         quat = quat_slerp_at_wxyz(arc, s)  # quat_slerp_wxyz(q_k, q_k+1, s), s in [0, 1] by _locate
-        rate = (1.0 - s) * p.angular_velocities_body[k] + s * p.angular_velocities_body[k + 1]
+        rates = zip(p.rates_list[k], p.rates_list[k + 1], strict=True)
+        rate = np.array([(1.0 - s) * a + s * b for a, b in rates])  # (1 − s) ω_k + s ω_k+1 per component
         return PlanSample(
             t=tau,
             quat_wxyz=quat,

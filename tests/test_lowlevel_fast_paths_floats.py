@@ -106,13 +106,13 @@ def test_the_slerp_arc_gives_quat_slerp_wxyz_bits() -> None:
 class _Plan:
     """A plan of ``quats`` at knots 10 ms apart from ``t0`` s (the PlanLike fields)."""
 
-    def __init__(self, t0: float, quats: np.ndarray) -> None:
+    def __init__(self, t0: float, quats: np.ndarray, rates: np.ndarray) -> None:
         n = quats.shape[0] - 1
         self.t = t0
         self.times = [t0 + 0.01 * k for k in range(n + 1)]
         self.modes = ["flight"] * (n + 1)
         self.quats_wxyz = quats.tolist()
-        self.angular_velocities_body = np.zeros((n + 1, 3)).tolist()
+        self.angular_velocities_body = rates.tolist()
         self.inputs = np.zeros((n, 3)).tolist()
         self.deadline = t0 + 1.0
         self.flagged = False
@@ -120,22 +120,28 @@ class _Plan:
 
 def test_the_tracker_samples_each_plan_with_its_own_arcs() -> None:
     """Every sample is ``quat_slerp_wxyz`` of the held plan's knots: an interval sampled again reuses its
-    arc, and a new plan (other knots, same interval index) never gets the old plan's."""
+    arc, and a new plan (other knots, same interval index) never gets the old plan's; the interval is
+    NumPy's ``searchsorted`` one and the rate the array interpolation's bits."""
     rng = np.random.default_rng(8)
     tracker = PlanTracker(max_age=1.0)
     for plan_number in range(3):
         quats = np.array([_unit(rng) for _ in range(6)])
-        plan = _Plan(0.0, quats)
+        rates = rng.normal(0.0, 5.0, (6, 3))
+        plan = _Plan(0.0, quats, rates)
         tracker.set_plan(plan, received_t=0.0)
         times = plan.times
         norms = quats / np.linalg.norm(quats, axis=1)[:, None]
-        for tau in (0.0101, 0.0133, 0.0177, 0.0133, 0.031, 0.0499):
+        array_times = np.asarray(times)
+        for tau in (-0.001, 0.0, 0.0101, 0.0133, 0.0177, 0.0133, 0.02, 0.031, 0.0499, 0.05):
             sample = tracker.sample(tau)
             assert sample is not None, (plan_number, tau)
-            k = sample.index
-            s = min(1.0, max(0.0, (tau - times[k]) / (times[k + 1] - times[k])))
+            k = 0 if tau <= times[0] else min(int(array_times.searchsorted(tau, side="right")) - 1, 4)
+            s = 0.0 if tau <= times[0] else min(1.0, max(0.0, (tau - array_times[k]) / (times[k + 1] - times[k])))
+            assert sample.index == k, (plan_number, tau)
             expected = quat_slerp_wxyz(norms[k], norms[k + 1], s)
             assert sample.quat_wxyz.tobytes() == expected.tobytes(), (plan_number, tau)
+            rate = (1.0 - s) * rates[k] + s * rates[k + 1]
+            assert sample.angular_velocity_body.tobytes() == rate.tobytes(), (plan_number, tau)
 
 
 @pytest.mark.parametrize("step", [2.0 * np.pi / 4096, 1e-3 / 8.0, 0.25])
