@@ -272,3 +272,21 @@ def still_state(
         foot_deflection=foot_deflection,
         foot_velocity=0.0,
     )
+
+
+def reading_at(t: float, **fields: object) -> Any:
+    """A :class:`~lowlevel.backends.base.SensorReading` of a robot at rest, upright, at robot time ``t``
+    (s), without mocap, with ``fields`` replaced."""
+    from dataclasses import replace
+
+    from lowlevel.backends.base import SensorReading
+
+    base = SensorReading(
+        t_s=t,
+        quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]),
+        angular_velocity_body=np.zeros(3),
+        wheel_angles_rad=np.zeros(3),
+        wheel_speeds_rad_s=np.zeros(3),
+        foot_deflection_m=0.0,
+    )
+    return replace(base, **fields)  # type: ignore[arg-type]

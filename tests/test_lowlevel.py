@@ -8,18 +8,19 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import msgspec
 import numpy as np
 import pytest
+from support import reading_at
 
 from core import messages, so3
 from core.errors import ConfigError
 from core.params import Robot
 from core.trajectory import FLIP_DURATION_S
 from lowlevel.attitude import limit_wheel_speed, saturate_keep_direction, wheel_torques_to_body_torque
-from lowlevel.backends.base import MocapFix, SensorReading
+from lowlevel.backends.base import MocapFix
 from lowlevel.config import EstimatorConfig, FootConfig, LowlevelConfig, load_lowlevel_config
 from lowlevel.controller import LowlevelController
 from lowlevel.errors import LowlevelError, PlanError
@@ -36,19 +37,6 @@ from sim.twin_backend import TwinBackend, twin_reading
 @pytest.fixture(scope="module")
 def config() -> LowlevelConfig:
     return load_lowlevel_config()
-
-
-def reading_at(t: float, **fields: object) -> SensorReading:
-    """A sensor reading of a robot at rest, upright, with ``fields`` replaced."""
-    base = SensorReading(
-        t_s=t,
-        quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]),
-        angular_velocity_body=np.zeros(3),
-        wheel_angles_rad=np.zeros(3),
-        wheel_speeds_rad_s=np.zeros(3),
-        foot_deflection_m=0.0,
-    )
-    return replace(base, **fields)  # type: ignore[arg-type]
 
 
 def make_plan(

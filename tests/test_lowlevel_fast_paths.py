@@ -5,13 +5,12 @@ NumPy's bits; the reading check names the same faults."""
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
+from support import reading_at
 
 from core.params import Robot
-from lowlevel.backends.base import MocapFix, SensorReading
+from lowlevel.backends.base import MocapFix
 from lowlevel.config import EstimatorConfig
 from lowlevel.controller import reading_fault
 from lowlevel.estimator import Estimator, _cross
@@ -19,28 +18,15 @@ from sim.sensors import quantize
 from sim.twin import ModelError, Twin
 
 
-def _reading(t: float, **fields: object) -> SensorReading:
-    """An upright robot at rest at robot time ``t`` (s), with ``fields`` replaced."""
-    base = SensorReading(
-        t_s=t,
-        quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]),
-        angular_velocity_body=np.zeros(3),
-        wheel_angles_rad=np.zeros(3),
-        wheel_speeds_rad_s=np.zeros(3),
-        foot_deflection_m=0.0,
-    )
-    return replace(base, **fields)  # type: ignore[arg-type]
-
-
 def test_the_shared_estimate_is_rebuilt_after_every_update_and_reset(robot: Robot) -> None:
     estimator = Estimator(robot, EstimatorConfig(), dt=0.001)
     marker = np.array([0.1, -0.2, 0.5]) + np.asarray(robot.sensors.mocap_marker_offset)
-    first = estimator.update(_reading(0.0, mocap=MocapFix(marker, 0.0, 0.0)), 0.0, 0.0)
+    first = estimator.update(reading_at(0.0, mocap=MocapFix(marker, 0.0, 0.0)), 0.0, 0.0)
     assert estimator.estimate is first  # asked again before the next update: the same estimate
     assert first.position_valid and first.position == pytest.approx([0.1, -0.2, 0.5])
 
     spin = np.array([0.3, -0.1, 0.2])
-    second = estimator.update(_reading(0.001, angular_velocity_body=spin, wheel_speeds_rad_s=spin), 0.001, 0.0)
+    second = estimator.update(reading_at(0.001, angular_velocity_body=spin, wheel_speeds_rad_s=spin), 0.001, 0.0)
     assert second is not first and estimator.estimate is second
     assert second.t == 0.001 and second.angular_velocity_body == pytest.approx(spin - estimator.gyro_bias_body)
     assert second.wheel_speeds == pytest.approx(spin)
@@ -55,7 +41,7 @@ def test_the_shared_estimate_is_rebuilt_after_every_update_and_reset(robot: Robo
 
 def test_the_shared_estimate_cannot_be_changed_by_one_of_its_readers(robot: Robot) -> None:
     estimator = Estimator(robot, EstimatorConfig(), dt=0.001)
-    estimate = estimator.update(_reading(0.0), 0.0, 0.0)
+    estimate = estimator.update(reading_at(0.0), 0.0, 0.0)
     for name in ("position", "quat_wxyz", "velocity", "angular_velocity_body", "wheel_angles", "wheel_speeds"):
         with pytest.raises(ValueError, match="read-only"):
             getattr(estimate, name)[0] = 7.0
@@ -94,7 +80,7 @@ def test_quantize_rounds_half_to_even_with_numpys_signed_zeros() -> None:
     ],
 )
 def test_the_reading_check_names_each_fault(fields: dict[str, object], t: float, fault: str | None) -> None:
-    got = reading_fault(_reading(0.0, **fields), t)
+    got = reading_fault(reading_at(0.0, **fields), t)
     if fault is None:
         assert got is None
     else:
