@@ -109,6 +109,7 @@ from service.model import FLIGHT, RobotModel, quat_xyzw_to_wxyz
 from service.mpc_cost import Q_MASK, StageCost, momentum_map
 from service.mpc_horizon import Horizon, LinearizationPoint, body_rates, continuous
 from service.mpc_model import compose_impacts_and_charts
+from service.mpc_prepare import ConstantOrientation
 from service.mpc_result import MpcResult, shift_plan
 from service.mpc_rollout import NativeRolloutRunner, Rollout, add_rollout_time, charts, python_rollout
 from service.native import NativeRollout
@@ -148,6 +149,9 @@ class MpcError(ServiceError, ValueError):
 QP_STATE = layout.QP_STATE
 #: Where θ̇ sits in the QP state (its bounded rows).
 QP_WHEEL_RATES = layout.QP_THETA_DOT
+#: No chart changes (a constant reference orientation: every chart base is q̄ or the current orientation).
+_NO_STEPS = np.zeros(0, dtype=np.intp)
+_NO_STEPS.flags.writeable = False
 
 
 class Mpc:
@@ -174,6 +178,7 @@ class Mpc:
         self._native: NativeRollout | None = None  # the runner's kernel
         self._pass: NativeQpPass | None = None  # the fused QP of a pass (service.native_pass)
         self._qp_state = np.ascontiguousarray(QP_STATE, dtype=np.int32)  # for the native discretization
+        self._constant_orientation = ConstantOrientation()  # a hold's or setpoint's references, cached
         self.config = config
 
     @property
@@ -228,22 +233,18 @@ class Mpc:
         input, unlike a failed solve).
         """
         values = [np.asarray(getattr(state, name), dtype=float) for name in _STATE_FIELDS]
-        if not np.isfinite(np.concatenate([value.ravel() for value in values])).all():
+        flat = np.concatenate([value.ravel() for value in values])
+        if not np.isfinite(flat).all():
             for name, value in zip(_STATE_FIELDS, values, strict=True):  # name the first bad field
                 if not np.all(np.isfinite(value)):
                     raise MpcError(f"Mpc.update: state.{name} = {value.tolist()} is not finite")
-        quat = np.asarray(state.quat_wxyz, dtype=float)
-        norm = float(np.linalg.norm(quat))
+        _, position, quat, velocity, omega, wheel_angles, wheel_speeds, deflection, foot_velocity = values
+        norm = math.sqrt(float(quat @ quat)) if quat.shape == (4,) else float(np.linalg.norm(quat))
         if norm < 1e-6:
             raise MpcError(f"Mpc.update: state.quat_wxyz = {quat.tolist()} has zero norm")
-        quat = quat / norm
-        position = np.asarray(state.position, dtype=float)
-        wheel_angles = np.asarray(state.wheel_angles, dtype=float)
-        q = self.rm.q_from(position, quat, wheel_angles, float(state.foot_deflection))
-        v_body = self.rm.rotation(q).T @ np.asarray(state.velocity, dtype=float)
-        omega = np.asarray(state.angular_velocity_body, dtype=float)
-        wheel_speeds = np.asarray(state.wheel_speeds, dtype=float)
-        v = self.rm.v_from(v_body, omega, wheel_speeds, float(state.foot_velocity))
+        q = self.rm.q_from(position, quat / norm, wheel_angles, float(deflection))
+        v_body = self.rm.rotation(q).T @ velocity
+        v = self.rm.v_from(v_body, omega, wheel_speeds, float(foot_velocity))
         return q, v
 
     def foot_forces(self, state: StateLike, sched: Schedule) -> np.ndarray:
@@ -313,13 +314,14 @@ class Mpc:
         quat_ref = np.asarray(quat_ref, dtype=float)
         wheel_bound = np.maximum(float(self.robot.limits.wheel_speed_max), np.abs(v0[self.rm.wheel_v]))
         pos_ref = clamp_horizontal(np.asarray(pos_ref, dtype=float), q0[layout.Q_POS], self.config.position_error_max_m)
-        if (quat_ref == quat_ref[0]).all():  # a constant orientation (hold, setpoints): ω_ref = 0
-            quat_ref = (quat_ref[:1] / np.linalg.norm(quat_ref[0])).repeat(n + 1, axis=0)
-            omega_ref = np.zeros((n + 1, 3))
+        constant = bool((quat_ref == quat_ref[0]).all())  # a constant orientation (hold, setpoints): ω_ref = 0
+        if constant:
+            quat_ref, omega_ref = self._constant_orientation.arrays(quat_ref[0], n + 1)
         else:
             quat_ref = continuous(quat_ref)
             omega_ref = body_rates(quat_ref, sched.dts)
         bases = self.bases(quat_xyzw_to_wxyz(q0[layout.Q_QUAT]), quat_ref)
+        chart_steps = _NO_STEPS if constant else np.flatnonzero((bases[:-1] != bases[1:]).any(axis=1))
         k_map = self.momentum_map(q0)
         cost_q, cost_ref = self.cost.static(pos_ref, quat_ref, omega_ref, bases, k_map)
         return Horizon(
@@ -336,7 +338,7 @@ class Mpc:
             momentum_map=k_map,
             cost_q=cost_q,
             cost_ref=cost_ref,
-            chart_steps=np.flatnonzero((bases[:-1] != bases[1:]).any(axis=1)),
+            chart_steps=chart_steps,
         )
 
     def affine_model(

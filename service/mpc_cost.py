@@ -54,12 +54,12 @@ def add_momentum_cost(Q: np.ndarray, z_ref: np.ndarray, k: np.ndarray, weight: f
     (flips: ω_ref ≠ 0) need the solve."""
     rates = layout.QP_RATES
     qh = weight * (k.T @ k)
-    qb = Q[:, rates, rates].copy()
-    Q[:, rates, rates] += qh
     rv = z_ref[:, rates]
-    moving = np.flatnonzero((rv != 0.0).any(axis=1))
-    if moving.size:
-        rhs = np.matvec(qb[moving], rv[moving])
+    moving = np.flatnonzero(rv.any(axis=1))
+    qb = Q[moving, rates, rates].copy() if moving.size else None
+    Q[:, rates, rates] += qh
+    if qb is not None:
+        rhs = np.matvec(qb, rv[moving])
         z_ref[moving, rates] = np.matvec(np.linalg.pinv(Q[moving, rates, rates]), rhs)
 
 

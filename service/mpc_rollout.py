@@ -35,6 +35,9 @@ class Rollout:
     native: native.NativeRolloutArrays | None = None  # the native kernel's outputs, its buffer
 
     def finite(self) -> bool:
+        """Every knot ``qs``, ``vs`` is finite."""
+        if self.native is not None:
+            return self.native.finite()
         return bool(np.isfinite(self.qs).all() and np.isfinite(self.vs).all())
 
 

@@ -162,10 +162,30 @@ class Layout:
             self.slices[name] = slice(offset, offset + size)
             offset += size
         self.size = offset
+        sl = self.slices
+        #: where q₀ and v₀ go (row 0 of ``qs`` and ``vs``), and the rows of the other inputs
+        self.q0 = slice(sl["qs"].start, sl["qs"].start + nq)
+        self.v0 = slice(sl["vs"].start, sl["vs"].start + nv)
+        self.inputs, self.forces, self.dts, self.bases = sl["inputs"], sl["forces"], sl["dts"], sl["bases"]
+        #: ``qs`` and ``vs`` together (they are adjacent): one finiteness check of a rollout's knots
+        self.knots = slice(sl["qs"].start, sl["vs"].stop)
+        if sl["vs"].start != sl["qs"].stop:
+            raise NativeError("native rollout layout: qs and vs must be adjacent")
 
     def view(self, buffer: np.ndarray, name: str) -> np.ndarray:
         """Array ``name`` of ``buffer`` (a view, shaped)."""
         return buffer[self.slices[name]].reshape(self.shapes[name])
+
+    def views(self, buffer: np.ndarray, names: tuple[str, ...]) -> list[np.ndarray]:
+        """The arrays ``names`` of ``buffer`` (views, shaped)."""
+        slices, shapes = self.slices, self.shapes
+        return [buffer[slices[name]].reshape(shapes[name]) for name in names]
+
+
+#: The arrays of every rollout, of one with derivatives, of one with the chart model (:class:`Layout`'s names).
+_KNOT_ARRAYS = ("qs", "vs", "taus", "pre_q", "pre_v")
+_DERIVATIVE_ARRAYS = ("acc", "da_dq", "da_dv", "da_dtau")
+_CHART_ARRAYS = ("A", "B", "f", "z", "rot", "impact_rows", "impact_v_plus", "impact_z")
 
 
 @dataclass
@@ -187,6 +207,10 @@ class NativeRolloutArrays:
     buffer: np.ndarray
     address: int
     layout: Layout
+
+    def finite(self) -> bool:
+        """Every knot ``qs``, ``vs`` is finite."""
+        return bool(np.isfinite(self.buffer[self.layout.knots]).all())
 
 
 class ScheduleCodes:
@@ -268,14 +292,13 @@ class NativeRollout:
         n = codes.n
         layout = self.layout(n)
         buffer = np.empty(layout.size)
-        sl = layout.slices
-        buffer[sl["qs"].start : sl["qs"].start + self.nq] = q0
-        buffer[sl["vs"].start : sl["vs"].start + self.nv] = v0
-        buffer[sl["inputs"]] = np.ravel(inputs)
-        buffer[sl["forces"]] = forces
-        buffer[sl["dts"]] = dts
+        buffer[layout.q0] = q0
+        buffer[layout.v0] = v0
+        buffer[layout.inputs] = np.ravel(inputs)
+        buffer[layout.forces] = forces
+        buffer[layout.dts] = dts
         if bases is not None:
-            buffer[sl["bases"]] = np.ravel(bases)
+            buffer[layout.bases] = np.ravel(bases)
         address = buffer.ctypes.data
         status = self._run(
             self._handle,
@@ -289,27 +312,19 @@ class NativeRollout:
         )
         if status != 0:
             raise NativeError(self._error.value.decode(errors="replace"))
-        view = layout.view
+        qs, vs, taus, pre_q, pre_v = layout.views(buffer, _KNOT_ARRAYS)
         derivs = chart_model = None
         if derivatives:
-            derivs = NodeDerivatives(*(view(buffer, name) for name in ("acc", "da_dq", "da_dv", "da_dtau")))
+            derivs = NodeDerivatives(*layout.views(buffer, _DERIVATIVE_ARRAYS))
         if bases is not None:
-            chart_model = ChartModel(
-                A=view(buffer, "A"),
-                B=view(buffer, "B"),
-                f=view(buffer, "f"),
-                z=view(buffer, "z"),
-                rot=view(buffer, "rot"),
-                impacts=ImpactRows(
-                    view(buffer, "impact_rows"), view(buffer, "impact_v_plus"), view(buffer, "impact_z")
-                ),
-            )
+            a, b, f, z, rot, rows, v_plus, impact_z = layout.views(buffer, _CHART_ARRAYS)
+            chart_model = ChartModel(A=a, B=b, f=f, z=z, rot=rot, impacts=ImpactRows(rows, v_plus, impact_z))
         return NativeRolloutArrays(
-            qs=view(buffer, "qs"),
-            vs=view(buffer, "vs"),
-            taus=view(buffer, "taus"),
-            pre_q=view(buffer, "pre_q"),
-            pre_v=view(buffer, "pre_v"),
+            qs=qs,
+            vs=vs,
+            taus=taus,
+            pre_q=pre_q,
+            pre_v=pre_v,
             derivatives=derivs,
             chart_model=chart_model,
             linearize_s=float(buffer[-1]) if derivatives else 0.0,

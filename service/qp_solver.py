@@ -51,13 +51,17 @@ class QpSolver:
         self._solver: osqp.OSQP | None = None
         self._p_pattern: tuple[np.ndarray, np.ndarray] | None = None
         self._a_pattern: tuple[np.ndarray, np.ndarray] | None = None
+        self._a_data: np.ndarray | None = None  # A's values in OSQP (a copy), to skip updating equal ones
         self.setups = 0
+        #: value updates that left A as it was (its values equal the previous QP's)
+        self.a_unchanged = 0
 
     def reset(self) -> None:
         """Forget the factorization and the warm start (the next solve sets up afresh)."""
         self._solver = None
         self._p_pattern = None
         self._a_pattern = None
+        self._a_data = None
 
     def _same_pattern(self, problem: QpProblem) -> bool:
         if self._p_pattern is None or self._a_pattern is None:
@@ -75,6 +79,7 @@ class QpSolver:
             self._solver = solver
             self._p_pattern = (problem.P_csc.indices, problem.P_csc.indptr)
             self._a_pattern = (problem.A_csc.indices, problem.A_csc.indptr)
+            self._a_data = problem.A_csc.data.copy()
             self.setups += 1
         ext = getattr(solver, "_solver", None)  # the compiled solver behind osqp.OSQP's Python wrapper
         if ext is None:
@@ -87,11 +92,18 @@ class QpSolver:
         else:
             # The wrapper's update/solve minus its per-call bookkeeping (constant look-ups, the
             # derivative cache, an info namespace): the same calls into the solver.
+            # A's values are given only when they changed (the screened QP's input rows never do).
             if not fresh:
                 ext.update_data_vec(
                     q=problem.q, l=np.maximum(problem.l, -_OSQP_INFTY), u=np.minimum(problem.u, _OSQP_INFTY)
                 )
-                ext.update_data_mat(P_x=problem.P_csc.data, P_i=None, A_x=problem.A_csc.data, A_i=None)
+                a_data = problem.A_csc.data
+                if self._a_data is not None and np.array_equal(a_data, self._a_data):
+                    self.a_unchanged += 1
+                    ext.update_data_mat(P_x=problem.P_csc.data, P_i=None, A_x=None, A_i=None)
+                else:
+                    self._a_data = a_data.copy()
+                    ext.update_data_mat(P_x=problem.P_csc.data, P_i=None, A_x=a_data, A_i=None)
             if x0 is not None or y0 is not None:
                 ext.warm_start(x0, y0)
             ext.solve()

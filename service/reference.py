@@ -44,7 +44,9 @@ def clamp_horizontal(positions: np.ndarray, position: np.ndarray, max_m: float) 
     if max_m <= 0.0:
         return positions
     offset = positions[:, :2] - position[None, :2]
-    norm = np.linalg.norm(offset, axis=1)
+    norm = np.hypot(offset[:, 0], offset[:, 1])
+    if float(norm.max()) <= max_m:  # every target within max_m: unchanged
+        return positions.copy()
     scale = np.minimum(1.0, max_m / np.maximum(norm, 1e-12))
     out = positions.copy()
     out[:, :2] = position[None, :2] + offset * scale[:, None]

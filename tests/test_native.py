@@ -279,3 +279,16 @@ def test_the_native_discretization_refuses_bad_arguments() -> None:
         nat.discretize(replace(model, A=model.A.transpose(0, 2, 1)), inputs, np.full(n, 0.01), keep)
     with pytest.raises(NativeError, match=r"inputs \(4, 3\)"):
         nat.discretize(model, np.zeros((n, 2)), np.full(n, 0.01), keep)
+
+
+@pytest.mark.parametrize(("name", "row", "col"), [("qs", 0, 0), ("qs", 20, 13), ("vs", 0, 0), ("vs", 20, 9)])
+def test_a_non_finite_knot_anywhere_makes_the_native_rollout_non_finite(name: str, row: int, col: int) -> None:
+    """``Rollout.finite`` of a native rollout checks its knots in the buffer at once: a NaN in the
+    first or last entry of ``qs`` or ``vs`` is seen (and a finite rollout is finite)."""
+    m = Mpc(ROBOT, CONFIG)
+    state = HoppingPlant(m.rm).state()
+    h = m.prepare(state, HoldReference((0.0, 0.0)))
+    roll = m.rollout(h.q0, h.v0, np.zeros((m.n, 3)), h.forces, h.sched, True, h.bases)
+    assert roll.native is not None and roll.finite()
+    getattr(roll, name)[row, col] = np.nan
+    assert not roll.finite()

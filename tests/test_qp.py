@@ -126,6 +126,28 @@ def test_pattern_is_structural_and_update_reuses_setup(formulation: str) -> None
     np.testing.assert_allclose(sol_b.x, cold.x, atol=1e-6)
 
 
+@pytest.mark.parametrize("formulation", ["condensed", "sparse"])
+def test_an_update_with_the_previous_constraint_values_keeps_them_and_new_ones_replace_them(formulation: str) -> None:
+    """A value update gives OSQP A's values only when they changed: a QP whose A rows are the
+    previous one's scaled (the input bounds halved, active) solves as its own cold solve, and a QP
+    with A's values unchanged (a new cost) too, with A left as it was."""
+    builder = QpBuilder(formulation, N)  # type: ignore[arg-type]
+    a = builder.build(**random_system(3))
+    solver = QpSolver(TIGHT)
+    solver.solve(a)
+    data = 2.0 * a.A_csc.data  # every row of A doubled: l ≤ 2 A x ≤ u
+    halved = QpProblem(a.P_csc, a.q, type(a.A_csc)(data, a.A_csc.indices, a.A_csc.indptr, a.A_csc.shape), a.l, a.u)
+    sol = solver.solve(halved)
+    assert solver.a_unchanged == 0
+    cold = solve_once(halved, TIGHT)
+    np.testing.assert_allclose(sol.x, cold.x, atol=1e-6)
+    assert np.max(np.abs(cold.x - solve_once(a, TIGHT).x)) > 1e-2  # the new A changed the solution
+    new_cost = QpProblem(halved.P_csc, 2.0 * a.q, halved.A_csc, a.l, a.u)
+    sol = solver.solve(new_cost)
+    assert solver.a_unchanged == 1 and solver.setups == 1
+    np.testing.assert_allclose(sol.x, solve_once(new_cost, TIGHT).x, atol=1e-6)
+
+
 def test_saved_qp_round_trip_reproduces_the_solve(tmp_path: Path) -> None:
     prob = build_qp("condensed", **random_system(5))
     path = tmp_path / "qp.npz"
