@@ -183,6 +183,12 @@ def _of(setpoint: Setpoint) -> Trajectory:
     return setpoint.trajectory if setpoint.trajectory is not None else _hold(setpoint)
 
 
+def setpoint_trajectory(setpoint: Setpoint) -> Trajectory:
+    """The trajectory a setpoint follows: its own, or its ``position`` held (what the ``reference_*``
+    functions sample; a caller sampling one setpoint often converts it once)."""
+    return _of(setpoint)
+
+
 def reference_positions(setpoint: Setpoint, times: ArrayLike) -> NDArray[np.float64]:
     """Reference xy positions, world m, (n, 2): the setpoint's trajectory, or its ``position`` held."""
     return trajectory_positions(_of(setpoint), times)

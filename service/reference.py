@@ -117,12 +117,18 @@ class SetpointReference:
     """
 
     def __init__(self, setpoint: messages.Setpoint, z: float = 0.5) -> None:
-        self.setpoint = setpoint
+        self._setpoint = setpoint
+        self._trajectory = trajectory.setpoint_trajectory(setpoint)  # converted once (validated)
         self.z = z
         traj = setpoint.trajectory
         self.flip: trajectory.FlipTimer | None = (
             trajectory.FlipTimer(traj) if traj is not None and traj.kind == "flip" else None
         )
+
+    @property
+    def setpoint(self) -> messages.Setpoint:
+        """The setpoint (fixed: a new setpoint is a new reference)."""
+        return self._setpoint
 
     def observe(self, state: StateLike) -> None:
         """Fold in a measured state (its time and contact flag) for the flip timing."""
@@ -137,9 +143,10 @@ class SetpointReference:
     def sample(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = len(times)
         positions = np.empty((n, 3))
-        positions[:, :2] = trajectory.reference_positions(self.setpoint, times)
+        traj = self._trajectory
+        positions[:, :2] = trajectory.trajectory_positions(traj, times)
         positions[:, 2] = self.z
         velocities = np.zeros((n, 3))
-        velocities[:, :2] = trajectory.reference_velocities_xy(self.setpoint, times)
+        velocities[:, :2] = trajectory.trajectory_velocities_xy(traj, times)
         start = None if self.flip is None else self.flip.start
-        return positions, velocities, trajectory.reference_quats_wxyz(self.setpoint, times, start)
+        return positions, velocities, trajectory.trajectory_quats_wxyz(traj, times, start)
