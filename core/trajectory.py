@@ -78,8 +78,9 @@ def _times(times: ArrayLike) -> NDArray[np.float64]:
     return t
 
 
-def _center(traj: Trajectory, n: int) -> NDArray[np.float64]:
-    return np.tile(np.asarray(traj.center, dtype=float), (n, 1))
+def _center(center: tuple[float, float], n: int) -> NDArray[np.float64]:
+    """``center`` (x, y) m at n knots, (n, 2)."""
+    return np.tile(np.asarray(center, dtype=float), (n, 1))
 
 
 def flip_profile(
@@ -115,7 +116,7 @@ def flip_angle_rate(traj: Trajectory, times: ArrayLike, flip_start: float | None
 def trajectory_positions(traj: Trajectory, times: ArrayLike) -> NDArray[np.float64]:
     """Reference xy positions, world m, shape (n, 2)."""
     t = _times(times)
-    c = _center(traj, t.size)
+    c = _center(traj.center, t.size)
     tau = t - traj.t0
     if traj.kind == "square":
         s = 4.0 * np.mod(tau, traj.period) / traj.period
@@ -158,10 +159,15 @@ def trajectory_quats_wxyz(traj: Trajectory, times: ArrayLike, flip_start: float 
     """Reference torso orientations (w, x, y, z), body → world, shape (n, 4); continuous through the flip."""
     t = _times(times)
     if traj.kind != "flip":
-        q = np.zeros((t.size, 4))
-        q[:, 0] = 1.0
-        return q
+        return _upright(t.size)
     return flip_quats_wxyz(flip_angle(traj, t, flip_start), traj.axis)
+
+
+def _upright(n: int) -> NDArray[np.float64]:
+    """The identity orientation (1, 0, 0, 0) at n knots, (n, 4)."""
+    q = np.zeros((n, 4))
+    q[:, 0] = 1.0
+    return q
 
 
 def trajectory_angular_velocities_body(
@@ -175,40 +181,39 @@ def trajectory_angular_velocities_body(
     return omega
 
 
-def _hold(setpoint: Setpoint) -> Trajectory:
-    return Trajectory(kind="hold", center=setpoint.position)
-
-
-def _of(setpoint: Setpoint) -> Trajectory:
-    return setpoint.trajectory if setpoint.trajectory is not None else _hold(setpoint)
-
-
-def setpoint_trajectory(setpoint: Setpoint) -> Trajectory:
-    """The trajectory a setpoint follows: its own, or its ``position`` held (what the ``reference_*``
-    functions sample; a caller sampling one setpoint often converts it once)."""
-    return _of(setpoint)
+# The reference_* functions sample a setpoint without a trajectory (its position held, what the MPC
+# samples on every update) as a hold trajectory about its position, without building and
+# validating one per call (≈ 11 µs each).
 
 
 def reference_positions(setpoint: Setpoint, times: ArrayLike) -> NDArray[np.float64]:
     """Reference xy positions, world m, (n, 2): the setpoint's trajectory, or its ``position`` held."""
-    return trajectory_positions(_of(setpoint), times)
+    if setpoint.trajectory is None:
+        return _center(setpoint.position, _times(times).size)
+    return trajectory_positions(setpoint.trajectory, times)
 
 
 def reference_velocities_xy(setpoint: Setpoint, times: ArrayLike) -> NDArray[np.float64]:
     """Reference xy velocities, world m/s, (n, 2)."""
-    return trajectory_velocities_xy(_of(setpoint), times)
+    if setpoint.trajectory is None:
+        return np.zeros((_times(times).size, 2))
+    return trajectory_velocities_xy(setpoint.trajectory, times)
 
 
 def reference_quats_wxyz(setpoint: Setpoint, times: ArrayLike, flip_start: float | None = None) -> NDArray[np.float64]:
     """Reference torso orientations (w, x, y, z), (n, 4): identity except during and after a flip."""
-    return trajectory_quats_wxyz(_of(setpoint), times, flip_start)
+    if setpoint.trajectory is None:
+        return _upright(_times(times).size)
+    return trajectory_quats_wxyz(setpoint.trajectory, times, flip_start)
 
 
 def reference_angular_velocities_body(
     setpoint: Setpoint, times: ArrayLike, flip_start: float | None = None
 ) -> NDArray[np.float64]:
     """Reference torso angular velocities, body rad/s, (n, 3)."""
-    return trajectory_angular_velocities_body(_of(setpoint), times, flip_start)
+    if setpoint.trajectory is None:
+        return np.zeros((_times(times).size, 3))
+    return trajectory_angular_velocities_body(setpoint.trajectory, times, flip_start)
 
 
 FlipPhase = Literal["idle", "waiting", "prepare", "boost", "turn", "done"]

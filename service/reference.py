@@ -44,9 +44,7 @@ def clamp_horizontal(positions: np.ndarray, position: np.ndarray, max_m: float) 
     if max_m <= 0.0:
         return positions
     offset = positions[:, :2] - position[None, :2]
-    norm = np.hypot(offset[:, 0], offset[:, 1])
-    if float(norm.max()) <= max_m:  # every target within max_m: unchanged
-        return positions.copy()
+    norm = np.linalg.norm(offset, axis=1)
     scale = np.minimum(1.0, max_m / np.maximum(norm, 1e-12))
     out = positions.copy()
     out[:, :2] = position[None, :2] + offset * scale[:, None]
@@ -117,18 +115,12 @@ class SetpointReference:
     """
 
     def __init__(self, setpoint: messages.Setpoint, z: float = 0.5) -> None:
-        self._setpoint = setpoint
-        self._trajectory = trajectory.setpoint_trajectory(setpoint)  # converted once (validated)
+        self.setpoint = setpoint
         self.z = z
         traj = setpoint.trajectory
         self.flip: trajectory.FlipTimer | None = (
             trajectory.FlipTimer(traj) if traj is not None and traj.kind == "flip" else None
         )
-
-    @property
-    def setpoint(self) -> messages.Setpoint:
-        """The setpoint (fixed: a new setpoint is a new reference)."""
-        return self._setpoint
 
     def observe(self, state: StateLike) -> None:
         """Fold in a measured state (its time and contact flag) for the flip timing."""
@@ -143,10 +135,9 @@ class SetpointReference:
     def sample(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = len(times)
         positions = np.empty((n, 3))
-        traj = self._trajectory
-        positions[:, :2] = trajectory.trajectory_positions(traj, times)
+        positions[:, :2] = trajectory.reference_positions(self.setpoint, times)
         positions[:, 2] = self.z
         velocities = np.zeros((n, 3))
-        velocities[:, :2] = trajectory.trajectory_velocities_xy(traj, times)
+        velocities[:, :2] = trajectory.reference_velocities_xy(self.setpoint, times)
         start = None if self.flip is None else self.flip.start
-        return positions, velocities, trajectory.trajectory_quats_wxyz(traj, times, start)
+        return positions, velocities, trajectory.reference_quats_wxyz(self.setpoint, times, start)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from core import trajectory
 from core.messages import Setpoint, State, Trajectory
@@ -49,22 +48,3 @@ def test_setpoint_flip_turns_at_the_liftoff_its_states_show() -> None:
     hold.observe(_state(3.0))
     assert hold.flip is None
     np.testing.assert_allclose(hold.sample(np.array([3.0]))[0][0], [0.5, 0.0, 0.5])
-
-
-@pytest.mark.parametrize("kind", ["hold", "square", "lissajous"])
-def test_a_setpoint_reference_samples_its_setpoint_and_keeps_it(kind: str) -> None:
-    """The reference converts its setpoint once: its samples are the setpoint's
-    (``core.trajectory.reference_*``) at any times, and the setpoint cannot be swapped under it
-    (a new setpoint is a new reference)."""
-    traj = None if kind == "hold" else Trajectory(kind=kind, size=0.5, period=4.0, center=(0.2, -0.1), t0=1.0)
-    setpoint = Setpoint(position=(0.3, 0.4), trajectory=traj)
-    ref = SetpointReference(setpoint, z=0.45)
-    for times in (np.linspace(0.0, 0.2, 21), np.linspace(2.5, 2.7, 21)):
-        positions, velocities, quats = ref.sample(times)
-        np.testing.assert_array_equal(positions[:, :2], trajectory.reference_positions(setpoint, times))
-        np.testing.assert_array_equal(positions[:, 2], 0.45)
-        np.testing.assert_array_equal(velocities[:, :2], trajectory.reference_velocities_xy(setpoint, times))
-        np.testing.assert_array_equal(quats, trajectory.reference_quats_wxyz(setpoint, times))
-    assert ref.setpoint is setpoint
-    with pytest.raises(AttributeError):
-        ref.setpoint = Setpoint(position=(1.0, 1.0))  # type: ignore[misc]

@@ -31,6 +31,30 @@ def test_no_trajectory_holds_the_setpoint() -> None:
     np.testing.assert_array_equal(tr.reference_angular_velocities_body(sp, times), np.zeros((101, 3)))
 
 
+def test_a_held_setpoint_samples_as_the_hold_trajectory_about_its_position() -> None:
+    """Without a trajectory the setpoint is sampled without building one: the same arrays as the
+    hold trajectory about its position, and the same refusal of bad times."""
+    sp = _sp(None, position=(-1.25, 0.5))
+    hold = Trajectory(kind="hold", center=(-1.25, 0.5))
+    for times in (np.linspace(-5.0, 50.0, 101), 3.0, np.zeros(0)):
+        np.testing.assert_array_equal(tr.reference_positions(sp, times), tr.trajectory_positions(hold, times))
+        np.testing.assert_array_equal(tr.reference_velocities_xy(sp, times), tr.trajectory_velocities_xy(hold, times))
+        np.testing.assert_array_equal(tr.reference_quats_wxyz(sp, times, 1.0), tr.trajectory_quats_wxyz(hold, times))
+        np.testing.assert_array_equal(
+            tr.reference_angular_velocities_body(sp, times, 1.0), tr.trajectory_angular_velocities_body(hold, times)
+        )
+    for sample in (
+        tr.reference_positions,
+        tr.reference_velocities_xy,
+        tr.reference_quats_wxyz,
+        tr.reference_angular_velocities_body,
+    ):
+        with pytest.raises(ValueError, match="times"):
+            sample(sp, [0.0, float("nan")])
+        with pytest.raises(ValueError, match="times"):
+            sample(sp, np.zeros((2, 2)))
+
+
 def test_hold_trajectory_holds_its_center() -> None:
     sp = _sp(Trajectory(kind="hold", center=(1.0, 2.0)))
     pos = tr.reference_positions(sp, np.array([0.0, 3.0, 1e4]))
