@@ -30,7 +30,9 @@ class Horizon:
     cable forces per step (N), wheel-rate bounds (N, 3), the momentum map K (3, 10) at the
     measured state, the rollout-independent parts of the stage cost (``cost_q`` (N, 17, 17),
     ``cost_ref`` (N, 17) over the QP state; see :meth:`Mpc.stage_cost_static`), and the steps k whose charts k
-    and k+1 differ (``chart_steps``, empty while the reference orientation is constant)."""
+    and k+1 differ (``chart_steps``, empty while the reference orientation is constant). With a
+    constant reference orientation ``quat_ref``, ``omega_ref`` and the ``"per_node"`` bases are
+    read-only arrays shared with other updates (:mod:`service.mpc_prepare`)."""
 
     sched: Schedule
     q0: np.ndarray
