@@ -18,6 +18,7 @@ import zenoh
 
 from core import messages, topics
 from core.errors import WireError
+from core.publishers import declare_publisher
 from sim.twin import TruthSample
 
 FloatArray = npt.NDArray[np.float64]
@@ -37,9 +38,7 @@ class MocapPublisher:
     """``archer/<robot>/mocap`` publisher; call :meth:`publish` (any thread)."""
 
     def __init__(self, session: zenoh.Session, robot_id: str = topics.DEFAULT_ROBOT_ID) -> None:
-        self._pub: Any = session.declare_publisher(
-            topics.key(robot_id, "mocap"), congestion_control=zenoh.CongestionControl.DROP
-        )
+        self._pub: Any = declare_publisher(session, robot_id, "mocap")
         self.seq = 0
         self.errors = 0
 
@@ -58,9 +57,7 @@ class TruthPublisher:
     """``archer/<robot>/truth`` publisher; call :meth:`publish` (any thread)."""
 
     def __init__(self, session: zenoh.Session, robot_id: str = topics.DEFAULT_ROBOT_ID) -> None:
-        self._pub: Any = session.declare_publisher(
-            topics.key(robot_id, "truth"), congestion_control=zenoh.CongestionControl.DROP
-        )
+        self._pub: Any = declare_publisher(session, robot_id, "truth")
         self.seq = 0
         self.errors = 0
 

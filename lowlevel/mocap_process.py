@@ -37,6 +37,7 @@ import zenoh
 from core import messages, topics
 from core.errors import WireError
 from core.module_names import import_root, qualified
+from core.publishers import declare_publisher
 from lowlevel.mocap_bridge import BodyObservation, ImuReference, SamplePipeline
 from lowlevel.mocap_config import MocapBridgeConfig
 from lowlevel.mocap_frames import heading_rad
@@ -87,12 +88,8 @@ class MocapBridge:
         """Declare the publishers, the ``state`` subscriber and ``alive/mocap``; start the reader."""
         self._entities.append(self.session.declare_subscriber(topics.key(self.robot_id, "state"), self._on_state))
         if self.publish:
-            self._mocap_pub = self.session.declare_publisher(
-                topics.key(self.robot_id, "mocap"), congestion_control=zenoh.CongestionControl.DROP
-            )
-            self._status_pub = self.session.declare_publisher(
-                topics.key(self.robot_id, "mocap_status"), congestion_control=zenoh.CongestionControl.BLOCK
-            )
+            self._mocap_pub = declare_publisher(self.session, self.robot_id, "mocap")
+            self._status_pub = declare_publisher(self.session, self.robot_id, "mocap_status")
             self._entities += [
                 self._mocap_pub,
                 self._status_pub,

@@ -42,6 +42,7 @@ import zenoh
 
 from core import messages, topics
 from core.errors import WireError
+from core.publishers import declare_publisher
 from lowlevel.can_tap import CanTap
 from lowlevel.errors import LowlevelError
 from lowlevel.loop import LOOP_VERBS, LowlevelLoop
@@ -93,13 +94,11 @@ class LowlevelNode:
         self._stop = threading.Event()
         self._service_seen = False
         key = lambda name: topics.key(self.robot_id, name)  # noqa: E731
-        drop, block = zenoh.CongestionControl.DROP, zenoh.CongestionControl.BLOCK
-        self._pub_state = session.declare_publisher(key("state"), congestion_control=drop)
-        self._pub_truth = session.declare_publisher(key("truth"), congestion_control=drop)
-        self._pub_status = session.declare_publisher(key("lowlevel_status"), congestion_control=block)
-        self._pub_can = (
-            session.declare_publisher(key("lowlevel_can"), congestion_control=drop) if self.can_tap else None
-        )
+        publisher = lambda name: declare_publisher(session, self.robot_id, name)  # noqa: E731
+        self._pub_state = publisher("state")
+        self._pub_truth = publisher("truth")
+        self._pub_status = publisher("lowlevel_status")
+        self._pub_can = publisher("lowlevel_can") if self.can_tap else None
         publishers = {"state": self._pub_state, "truth": self._pub_truth, "lowlevel_status": self._pub_status}
         publishers |= {"lowlevel_can": self._pub_can} if self._pub_can is not None else {}
         #: The loop thread's only way to Zenoh (module doc); its ``dropped`` counts are in the status.

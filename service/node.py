@@ -41,6 +41,7 @@ import zenoh
 from core import heap, messages, topics
 from core.errors import WireError
 from core.params import Robot
+from core.publishers import declare_publisher
 from service.config import MpcConfig
 from service.mpc import Mpc
 from service.qp_archive import QpArchive
@@ -119,8 +120,8 @@ class ServiceNode:
             "update_errors": 0,
         }
         key = lambda name: topics.key(self.robot_id, name)  # noqa: E731
-        self._pub_plan = session.declare_publisher(key("plan"), congestion_control=zenoh.CongestionControl.BLOCK)
-        self._pub_stats = session.declare_publisher(key("mpc_stats"), congestion_control=zenoh.CongestionControl.DROP)
+        self._pub_plan = declare_publisher(session, self.robot_id, "plan")
+        self._pub_stats = declare_publisher(session, self.robot_id, "mpc_stats")
         self._entities: list[Any] = [
             session.declare_subscriber(key("state"), self._on_state),
             session.declare_subscriber(key("setpoint"), self._on_setpoint),
