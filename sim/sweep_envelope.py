@@ -275,5 +275,5 @@ def run_envelope(
 def write_envelope_figure(envelope: Envelope, path: Path) -> Path:
     """The per-direction figure (polar bars, N·s) of the envelope."""
     s = envelope.spec
-    title = f"archer bench envelope ({s.limits} limits, {len(s.phases)} phases × {len(s.seeds)} seeds, min)"
+    title = f"archer bench envelope: {s.limits} limits, min over {len(s.phases)} phases × {len(s.seeds)} seeds"
     return plot_largest_impulse(envelope.by_direction(), path, title)

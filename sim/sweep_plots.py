@@ -99,7 +99,7 @@ def plot_largest_impulse(by_direction: dict[float, float], path: Path, title: st
     ax.bar(angles, list(by_direction.values()), width=width, color="tab:blue", alpha=0.7)
     for a, v in zip(angles, by_direction.values(), strict=True):
         ax.annotate(f"{v:.1f}", (a, v), ha="center", va="bottom", fontsize=8)
-    ax.set_title(f"{title}\nlargest survived impulse (N·s) per push direction")
+    ax.set_title(f"{title}\nlargest survived impulse (N·s) per push direction", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
