@@ -286,6 +286,7 @@ def wire_markdown() -> str:
         origin, to = topics.DIRECTIONS.get(topic.name, ("", ""))
         rate = f"{_num(topic.rate_hz)} Hz" if topic.rate_hz is not None else "on change / every update"
         cc = "DROP (latest wins)" if topic.congestion == "drop" else "BLOCK (never dropped)"
+        cc += f", priority {topics.PRIORITY_NAMES[topic.congestion]}"
         msg = topic.message_type.__name__
         rows.append(f"| `{topic.suffix}` | [{msg}](#{msg.lower()}) | {_cell(origin)} → {_cell(to)} | {rate} | {cc} |")
     verbs = ", ".join(f"`{v}`" for v in topics.COMMAND_VERBS)

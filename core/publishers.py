@@ -29,7 +29,7 @@ CONGESTION: Mapping[topics.Congestion, zenoh.CongestionControl] = MappingProxyTy
 )
 #: Zenoh priority of each kind of topic: one pipeline queue for the latest-wins streams, another for the rest.
 PRIORITY: Mapping[topics.Congestion, zenoh.Priority] = MappingProxyType(
-    {"drop": zenoh.Priority.DATA_HIGH, "block": zenoh.Priority.DATA}
+    {kind: getattr(zenoh.Priority, name) for kind, name in topics.PRIORITY_NAMES.items()}
 )
 
 

@@ -50,6 +50,8 @@ DEFAULT_SOCKETCAND_HOST = "127.0.0.1"
 DEFAULT_SOCKETCAND_PORT = 29536
 
 Congestion = Literal["drop", "block"]
+#: Zenoh priority of each kind of topic (:mod:`core.publishers` says why they differ).
+PRIORITY_NAMES: Mapping[Congestion, str] = MappingProxyType({"drop": "DATA_HIGH", "block": "DATA"})
 
 #: Command verbs (queryables at ``archer/<robot_id>/cmd/<verb>``).
 COMMAND_VERBS = ("arm", "disarm", "estop", "reset", "respawn", "set_params", "inject_fault", "replay")
