@@ -60,6 +60,7 @@ from core.messages import (
     Truth,
 )
 from core.params import Robot
+from core.publishers import declare_publisher
 from core.trajectory import reference_positions, reference_quats_wxyz
 from dashboard import panels
 from dashboard.commands import ActionResult, OperatorActions, setpoint_from_click
@@ -189,13 +190,9 @@ class DashboardApp(OperatorActions):
         self._server = start_viser(self.cfg.host, self.cfg.port, label=f"ARCHER · {self.robot_id}", tls=self.tls)
         try:
             self._build()
-            self._publisher = self.session.declare_publisher(
-                topics.key(self.robot_id, "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK
-            )
+            self._publisher = declare_publisher(self.session, self.robot_id, "setpoint")
             self.telemetry.subscribe(self.session)
-            self._notes_publisher = self.session.declare_publisher(
-                topics.key(self.robot_id, "operator_notes"), congestion_control=zenoh.CongestionControl.BLOCK
-            )
+            self._notes_publisher = declare_publisher(self.session, self.robot_id, "operator_notes")
             self._token = self.session.liveliness().declare_token(topics.alive_key(self.robot_id, "dashboard"))
         except BaseException:
             self._server.stop()

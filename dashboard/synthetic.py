@@ -31,6 +31,7 @@ from core import topics
 from core.errors import WireError
 from core.messages import TEXT_MAX, LowlevelStatus, MpcStats, Plan, Setpoint, State, Truth, decode, encode
 from core.params import Robot
+from core.publishers import declare_publisher
 from core.trajectory import FlipTimer
 from service.settings import SetpointSettings, starting_at
 
@@ -159,15 +160,7 @@ class Feeder:
         self._rates = {"state": state_hz, "plan": plan_hz, "lowlevel_status": status_hz, "mpc_stats": plan_hz}
         if truth:
             self._rates["truth"] = state_hz
-        self._pubs = {
-            name: session.declare_publisher(
-                topics.key(robot_id, name),
-                congestion_control=zenoh.CongestionControl.BLOCK
-                if topics.TOPICS[name].congestion == "block"
-                else zenoh.CongestionControl.DROP,
-            )
-            for name in self._rates
-        }
+        self._pubs = {name: declare_publisher(session, robot_id, name) for name in self._rates}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.published = 0

@@ -74,6 +74,7 @@ import msgspec
 import zenoh
 
 from core.messages import LowlevelStatus, Message, RecorderStatus, State, decode, encode
+from core.publishers import declare_publisher
 from core.topics import alive_key, alive_keyexpr
 from deploy.errors import RecorderError
 from deploy.rate_limited_log import RateLimitedLog
@@ -82,7 +83,6 @@ from deploy.recorder_channels import (
     SupervisorTracker,
     derived_channels,
     pose_in_frame,
-    status_key,
     wire_channels,
 )
 from deploy.session_file import SessionFile, SessionFileError
@@ -222,9 +222,7 @@ class Recorder:
             raise RecorderError("recorder: already started")
         self._open_file()
         if self._opt.publish_status:
-            self._publisher = self._session.declare_publisher(
-                status_key(self._opt.robot_id), congestion_control=zenoh.CongestionControl.BLOCK
-            )
+            self._publisher = declare_publisher(self._session, self._opt.robot_id, "recorder_status")
         for index, spec in enumerate(self._channels):
             self._subscribers.append(self._session.declare_subscriber(spec.topic, self._sample_callback(index)))
         self._subscribers.append(

@@ -63,6 +63,7 @@ import zenoh
 from core import topics
 from core.errors import WireError
 from core.messages import CommandReply, CommandRequest, ReplayStatus, decode, encode
+from core.publishers import PRIORITY, declare_publisher
 from deploy.replay_session import _NS, ReplayError, ReplayMessage, SessionFile, Timeline, _check_speed
 
 #: Robot id a replay publishes under when none is given.
@@ -193,10 +194,9 @@ class Replayer:
             block = self._opt.lossless or channel.topic.congestion == "block"
             cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
             self._keys[cid] = key
-            self._publishers[cid] = self._session.declare_publisher(key, congestion_control=cc)
-        self._status_pub = self._session.declare_publisher(
-            topics.key(self.robot_id, "replay_status"), congestion_control=zenoh.CongestionControl.BLOCK
-        )
+            priority = PRIORITY[channel.topic.congestion]
+            self._publishers[cid] = self._session.declare_publisher(key, congestion_control=cc, priority=priority)
+        self._status_pub = declare_publisher(self._session, self.robot_id, "replay_status")
         liveliness = self._session.liveliness()
         self._declared.append(
             liveliness.declare_subscriber(topics.alive_keyexpr(self.robot_id), self._on_alive, history=True)

@@ -17,7 +17,8 @@ from support import free_port
 
 from core import messages, topics
 from core.params import Robot
-from deploy.recorder import Recorder, RecorderOptions, status_key
+from deploy.recorder import Recorder, RecorderOptions
+from deploy.recorder_channels import status_key
 from deploy.zenoh_session import open_session
 from lowlevel.backends import open_backend
 from lowlevel.config import load_lowlevel_config

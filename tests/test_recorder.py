@@ -56,8 +56,8 @@ from deploy.recorder import (
     Recorder,
     RecorderOptions,
     RecorderStatus,
-    status_key,
 )
+from deploy.recorder_channels import status_key
 from deploy.zenoh_session import ephemeral_endpoint, open_session, resolve_config_path
 from hil.config import load_hil_config
 from hil.remote import PlantProcess
