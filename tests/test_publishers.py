@@ -13,6 +13,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -109,3 +110,19 @@ def test_a_state_put_never_waits_behind_a_status_put_stuck_at_a_hung_peer() -> N
         hung.kill()
         hung.wait()
         session.close()
+
+
+def test_no_module_declares_a_publisher_outside_the_table() -> None:
+    """Every publisher comes from :func:`declare_publisher` (``archer replay``'s channels take their topic's
+    congestion and priority by hand: it may replay a "drop" topic lossless)."""
+    root = Path(__file__).resolve().parent.parent
+    allowed = {root / "core" / "publishers.py", root / "deploy" / "replay.py"}
+    found = [
+        f"{path.relative_to(root)}:{number}"
+        for package in ("core", "lowlevel", "service", "sim", "hil", "dashboard", "deploy")
+        for path in sorted((root / package).rglob("*.py"))
+        if path not in allowed
+        for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1)
+        if ".declare_publisher(" in line
+    ]
+    assert not found, f"declare wire publishers with core.publishers.declare_publisher: {found}"
