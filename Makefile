@@ -21,7 +21,8 @@ $(STAMP): requirements.lock pyproject.toml
 # for this machine's vector units.
 NATIVE_DIR := build/native
 NATIVE := $(NATIVE_DIR)/libarcher_native.so
-NATIVE_OBJECTS := $(NATIVE_DIR)/native_rollout.o $(NATIVE_DIR)/native_expm.o $(NATIVE_DIR)/native_condense.o $(NATIVE_DIR)/native_pass.o
+NATIVE_OBJECTS := $(NATIVE_DIR)/native_rollout.o $(NATIVE_DIR)/native_expm.o $(NATIVE_DIR)/native_condense.o $(NATIVE_DIR)/native_pass.o \
+	$(NATIVE_DIR)/native_osqp.o
 CXX ?= g++
 CXXFLAGS_NATIVE := -std=c++17 -fPIC -Wall -Wextra
 NATIVE_DEFINES := -DNDEBUG -DPINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION -DBOOST_MPL_LIMIT_LIST_SIZE=30 \
@@ -43,7 +44,7 @@ $(NATIVE_DIR)/%.o: service/%.cpp | $(NATIVE_DIR)/.compiler
 	$(CXX) -O3 -march=native $(CXXFLAGS_NATIVE) -c $< -o $@
 
 $(NATIVE): $(NATIVE_OBJECTS)
-	@prefix=$(CMEEL_PREFIX); $(CXX) -shared $^ -o $@.tmp -L$$prefix/lib -lpinocchio_default -lboost_serialization \
+	@prefix=$(CMEEL_PREFIX); $(CXX) -shared $^ -o $@.tmp -L$$prefix/lib -lpinocchio_default -lboost_serialization -ldl \
 		-Wl,-rpath,$$prefix/lib
 	@mv $@.tmp $@
 

@@ -106,6 +106,10 @@ class MpcConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     chart: Literal["per_node", "single"] = "per_node"
     formulation: Literal["condensed", "sparse"] = "condensed"
     rollout: Literal["native", "python"] = "native"
+    #: the screened QP solved by one call into the kernel library, on the osqp package's own
+    #: compiled OSQP (:mod:`service.native_osqp`); False, or the kernel or the extension missing:
+    #: the osqp Python API (:class:`service.qp_solver.ScreenedQpSolver`, the reference).
+    native_osqp: bool = True
     wheel_speed_constraints: bool = True
     #: m; > 0: each node's horizontal position target is at most this far from the measured
     #: position (:func:`service.reference.clamp_horizontal`); 0: the reference as sampled.

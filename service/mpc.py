@@ -113,6 +113,7 @@ from service.mpc_prepare import ConstantOrientation
 from service.mpc_result import MpcResult, shift_plan
 from service.mpc_rollout import NativeRolloutRunner, Rollout, add_rollout_time, charts, python_rollout
 from service.native import NativeRollout
+from service.native_osqp import NativeScreenedQpSolver, open_solver
 from service.native_pass import NativeQpPass, PassHorizon
 from service.qp import QpBuilder
 from service.qp_archive import QpArchive
@@ -213,10 +214,16 @@ class Mpc:
         if (
             old is None
             or old.osqp != config.osqp
+            or old.native_osqp != config.native_osqp
             or layout != (old.horizon, old.formulation, old.wheel_speed_constraints)
         ):
             settings = solver_settings(config.formulation, config.osqp.settings())
-            self.solver: QpSolver | ScreenedQpSolver = ScreenedQpSolver(settings, self.builder.wheel_rows_start)
+            native = None
+            if self._native is not None and config.native_osqp:
+                native = open_solver(settings, self.builder.wheel_rows_start)
+            self.solver: QpSolver | ScreenedQpSolver | NativeScreenedQpSolver = (
+                native if native is not None else ScreenedQpSolver(settings, self.builder.wheel_rows_start)
+            )
         self.cost = StageCost(config.weights, self.n, config.chart)
         fused = self._native is not None and config.discretization == "expm" and self.builder.condenser is not None
         self._pass = None

@@ -45,7 +45,7 @@ from service.linearize import ChartModel, ImpactRows, NodeDerivatives
 from service.model import FLIGHT, GROUND, LIFTOFF, TOUCHDOWN, RobotModel
 
 #: The C interface version this module speaks (``archer_native_abi`` in native_rollout.cpp).
-ABI: Final = 7
+ABI: Final = 8
 #: Where ``make native`` puts the library (repository root / build / native).
 DEFAULT_LIBRARY: Final = Path(__file__).resolve().parents[1] / "build" / "native" / "libarcher_native.so"
 #: Environment variable naming another library file.
