@@ -305,16 +305,17 @@ int archer_osqp_pattern(ArcherOsqp* session, int n, int m_full, int m_top, int64
 }
 
 // Solve the QP of the session's pattern (values p_data, q, a_data, l, u; x0 NULL for none) as
-// service.qp_solver.ScreenedQpSolver.solve does. Writes x (n), y (m_full) and
+// service.qp_solver.ScreenedQpSolver.solve does. Writes [x (n), y (m_full)] to xy_out and
 // info = [status, iterations, primal residual, dual residual, solve ms, OSQP ms, screened,
-// full solve]. Returns 0, or OSQP's setup error code (> 0; nothing written), or -1 without a
+// ok (status solved and x finite)]. Returns 0, or OSQP's setup error code (> 0; nothing written), or -1 without a
 // pattern.
 int archer_osqp_solve(ArcherOsqp* session, const double* p_data, const double* q, const double* a_data,
-                      const double* l, const double* u, const double* x0, double* x_out, double* y_out,
-                      double* info) {
+                      const double* l, const double* u, const double* x0, double* xy_out, double* info) {
   if (session->n <= 0) return -1;
   const Api& api = session->api;
   const int n = session->n, m_top = session->m_top, m_full = session->m_full;
+  double* x_out = xy_out;
+  double* y_out = xy_out + n;
   Outcome first, second;
   bool screened = false, full_solve = true;
   if (m_top < m_full) {
@@ -358,7 +359,7 @@ int archer_osqp_solve(ArcherOsqp* session, const double* p_data, const double* q
   info[4] = out.solve_ms + (full_solve ? first.solve_ms : 0.0);
   info[5] = out.osqp_ms + (full_solve ? first.osqp_ms : 0.0);
   info[6] = screened ? 1.0 : 0.0;
-  info[7] = full_solve ? 1.0 : 0.0;
+  info[7] = out.ok ? 1.0 : 0.0;
   return 0;
 }
 

@@ -34,7 +34,7 @@ def _bind(lib: ctypes.CDLL) -> None:
     lib.archer_osqp_pattern.restype = ctypes.c_int
     lib.archer_osqp_pattern.argtypes = [_P] + [ctypes.c_int] * 3 + [ctypes.c_int64, _P, _P, ctypes.c_int64, _P, _P]
     lib.archer_osqp_solve.restype = ctypes.c_int
-    lib.archer_osqp_solve.argtypes = [_P] * 10
+    lib.archer_osqp_solve.argtypes = [_P] * 9
     lib.archer_osqp_counters.restype = None
     lib.archer_osqp_counters.argtypes = [_P, _P]
     lib.archer_osqp_free.restype = None
@@ -143,10 +143,10 @@ class NativeScreenedQpSolver:
         if not self._same_pattern(p, a):
             self._set_pattern(p, a)
         n, m = self._shape
-        x = np.empty(n)
-        y = np.empty(m)
+        xy = np.empty(n + m)  # x and y in one fresh buffer (one address)
         vecs = [np.ascontiguousarray(v, dtype=float) for v in (p.data, problem.q, a.data, problem.l, problem.u)]
-        if any(v.size != size for v, size in zip(vecs, (p.data.size, n, a.data.size, m, m), strict=True)):
+        p_data, q, a_data, lo, hi = vecs
+        if (p_data.size, q.size, a_data.size, lo.size, hi.size) != (p.indices.size, n, a.indices.size, m, m):
             raise NativeError(f"native OSQP: the QP's vectors do not fit its pattern (n {n}, m {m})")
         x0c = None if x0 is None else np.ascontiguousarray(x0, dtype=float)
         if x0c is not None and x0c.size != n:
@@ -155,8 +155,7 @@ class NativeScreenedQpSolver:
             self._handle,
             *(v.ctypes.data for v in vecs),
             None if x0c is None else x0c.ctypes.data,
-            x.ctypes.data,
-            y.ctypes.data,
+            xy.ctypes.data,
             self._info_ptr,
         )
         if status != 0:
@@ -164,23 +163,25 @@ class NativeScreenedQpSolver:
         info = self._info
         qp_status = QpStatus.of_osqp(int(info[0]))
         return QpSolution(
-            x=x,
-            y=y,
+            x=xy[:n],
+            y=xy[n:],
             status=qp_status,
             iterations=int(info[1]),
             primal_residual=float(info[2]),
             dual_residual=float(info[3]),
             solve_ms=float(info[4]),
-            ok=qp_status == QpStatus.SOLVED and bool(np.isfinite(x).all()),
+            ok=bool(info[7]),
             osqp_ms=float(info[5]),
             screened=bool(info[6]),
         )
 
 
-def open_solver(settings: dict[str, Any], first_screened: int) -> NativeScreenedQpSolver | None:
+def open_solver(
+    settings: dict[str, Any], first_screened: int, *, osqp_path: str | None = None
+) -> NativeScreenedQpSolver | None:
     """The native screened solver, or ``None`` with a log line saying why the Python one runs."""
     try:
-        return NativeScreenedQpSolver(settings, first_screened)
+        return NativeScreenedQpSolver(settings, first_screened, osqp_path=osqp_path)
     except (NativeError, ImportError, OSError, AttributeError) as exc:
         _log.warning("native OSQP unavailable, solving with the osqp Python API: %s", exc)
         return None

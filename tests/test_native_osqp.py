@@ -146,7 +146,11 @@ def test_a_missing_extension_or_setting_falls_back_with_a_log_line(caplog: pytes
         NativeScreenedQpSolver({**settings, "rho": 0.2}, 1)
     with caplog.at_level(logging.WARNING, logger="service.native_osqp"):
         assert open_solver({**settings, "rho": 0.2}, 1) is None
-    assert "native OSQP unavailable, solving with the osqp Python API" in caplog.text and "'rho'" in caplog.text
+        assert open_solver(settings, 1, osqp_path="/nonexistent/ext_builtin.so") is None
+    lines = [r.getMessage() for r in caplog.records]
+    prefix = "native OSQP unavailable, solving with the osqp Python API"
+    assert len(lines) == 2 and all(line.startswith(prefix) for line in lines)
+    assert "'rho'" in lines[0] and "dlopen(/nonexistent/ext_builtin.so)" in lines[1]
     m = Mpc(ROBOT, msgspec.structs.replace(CONFIG, native_osqp=False))
     assert type(m.solver) is ScreenedQpSolver
     m.config = CONFIG
