@@ -378,10 +378,11 @@ class Mpc:
 
     def pass_qp(
         self, h: Horizon, roll: Rollout, inputs: np.ndarray, stages: dict[str, float]
-    ) -> tuple[QpProblem, np.ndarray, LinearizationPoint]:
-        """One SQP pass's QP about ``roll`` and its primal warm start: by one native call
-        (:mod:`service.native_pass`) when the pass has no chart change and a native chart model,
-        else :meth:`affine_model`, :meth:`_cost` and the builder (the reference)."""
+    ) -> tuple[QpProblem, np.ndarray, LinearizationPoint, QpSolution | None]:
+        """One SQP pass's QP about ``roll``, its primal warm start, and its solution when solved in
+        the same call: by one native call (:mod:`service.native_pass`, solved too with the native
+        OSQP) when the pass has no chart change and a native chart model, else
+        :meth:`affine_model`, :meth:`_cost` and the builder (the reference; solution None)."""
         fused, arrays = self._pass, roll.native
         if fused is not None and arrays is not None and arrays.chart_model is not None and h.chart_steps.size == 0:
             tic = time.perf_counter()
@@ -390,18 +391,20 @@ class Mpc:
                     PassHorizon(h.cost_q, h.cost_ref, h.vel_ref, self.cost.w_vel, self.u_max, -h.wheel_hi, h.wheel_hi)
                 )
             point = self._point(roll, h.sched)
-            res = fused.run(arrays, np.ascontiguousarray(inputs, dtype=float), list(point.impacts))
-            elapsed_ms = (time.perf_counter() - tic) * 1e3
+            solver = self.solver if isinstance(self.solver, NativeScreenedQpSolver) else None
+            res = fused.run(arrays, np.ascontiguousarray(inputs, dtype=float), list(point.impacts), solver)
+            solve_ms = 0.0 if res.solution is None else res.solution.solve_ms
             stages["discretize"] += res.model_ms
-            stages["qp_build"] += elapsed_ms - res.model_ms
-            return res.problem, self.builder.primal_guess(inputs, None), point
+            stages["qp_solve"] += solve_ms
+            stages["qp_build"] += (time.perf_counter() - tic) * 1e3 - res.model_ms - solve_ms
+            return res.problem, self.builder.primal_guess(inputs, None), point, res.solution
         Ad, Bd, cd, z0s, rots, point = self.affine_model(h, roll, inputs, stages)
         tic = time.perf_counter()
         Q, z_ref = self._cost(rots, h)
         prob = self.builder.build(z0s[0], Ad, Bd, cd, Q, z_ref, self.cost.r, self.u_max, -h.wheel_hi, h.wheel_hi)
         x0 = self.builder.primal_guess(inputs, z0s[1:])
         stages["qp_build"] += (time.perf_counter() - tic) * 1e3
-        return prob, x0, point
+        return prob, x0, point, None
 
     def update(self, state: StateLike, reference: ReferenceLike) -> MpcResult:
         """One MPC update (see the module docstring); never raises on a failed solve."""
@@ -433,13 +436,13 @@ class Mpc:
             if not roll.finite():
                 qp_status = QpStatus.ROLLOUT_NON_FINITE
                 break
-            prob, x0, point = self.pass_qp(h, roll, inputs, stages)
+            prob, x0, point, sol = self.pass_qp(h, roll, inputs, stages)
             self.last_points.append(point)
-
-            tic = time.perf_counter()
             self.last_qp_problems.append(prob)
-            sol = self.solver.solve(prob, x0=x0)
-            stages["qp_solve"] += (time.perf_counter() - tic) * 1e3
+            if sol is None:
+                tic = time.perf_counter()
+                sol = self.solver.solve(prob, x0=x0)
+                stages["qp_solve"] += (time.perf_counter() - tic) * 1e3
             self.last_qp_solutions.append(sol)
             qp_status = sol.status
             iterations += sol.iterations

@@ -137,12 +137,18 @@ class NativeScreenedQpSolver:
             self._pattern = (p.indices, p.indptr, a.indices, a.indptr, *pat[4:])
         return same
 
-    def solve(self, problem: QpProblem, x0: np.ndarray | None = None) -> QpSolution:
-        """Solve ``problem`` as :meth:`service.qp_solver.ScreenedQpSolver.solve` does."""
+    def accept(self, problem: QpProblem) -> tuple[int, int]:
+        """Make ``problem``'s pattern the session's (a new pattern sets both solvers up afresh on
+        their next solve); its ``(n, m)``."""
         p, a = problem.P_csc, problem.A_csc
         if not self._same_pattern(p, a):
             self._set_pattern(p, a)
-        n, m = self._shape
+        return self._shape
+
+    def solve(self, problem: QpProblem, x0: np.ndarray | None = None) -> QpSolution:
+        """Solve ``problem`` as :meth:`service.qp_solver.ScreenedQpSolver.solve` does."""
+        n, m = self.accept(problem)
+        p, a = problem.P_csc, problem.A_csc
         xy = np.empty(n + m)  # x and y in one fresh buffer (one address)
         vecs = [np.ascontiguousarray(v, dtype=float) for v in (p.data, problem.q, a.data, problem.l, problem.u)]
         p_data, q, a_data, lo, hi = vecs
@@ -160,12 +166,27 @@ class NativeScreenedQpSolver:
         )
         if status != 0:
             raise NativeError(f"native OSQP: osqp_setup failed (error {status})")
+        return self.outcome(xy, n)
+
+    @property
+    def handle(self) -> int:
+        """The session (``ArcherOsqp*``) for kernels that solve through it (service.native_pass)."""
+        if self._handle is None:
+            raise NativeError("native OSQP: the session is closed")
+        return self._handle
+
+    @property
+    def info_address(self) -> int:
+        """Where a solve through :attr:`handle` writes its outcome (read by :meth:`outcome`)."""
+        return self._info_ptr
+
+    def outcome(self, xy: np.ndarray, n: int) -> QpSolution:
+        """The last solve's outcome, its ``[x (n), y]`` in ``xy``."""
         info = self._info
-        qp_status = QpStatus.of_osqp(int(info[0]))
         return QpSolution(
             x=xy[:n],
             y=xy[n:],
-            status=qp_status,
+            status=QpStatus.of_osqp(int(info[0])),
             iterations=int(info[1]),
             primal_residual=float(info[2]),
             dual_residual=float(info[3]),

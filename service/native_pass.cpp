@@ -28,6 +28,10 @@ extern "C" int archer_condense(int n, int nx, int nu, int nc, const int32_t* row
                                const double* Ad, const double* Bd, const double* cd, const double* Q, const double* r,
                                const double* rdiag, double* H, double* q, double* wheel_G, double* wheel_g);
 
+struct ArcherOsqp;  // native_osqp.cpp
+extern "C" int archer_osqp_solve(ArcherOsqp* session, const double* p_data, const double* q, const double* a_data,
+                                 const double* l, const double* u, const double* x0, double* xy_out, double* info);
+
 extern "C" {
 
 // The arguments of one pass (service/native_pass.py mirrors this layout). Shapes row-major;
@@ -185,6 +189,18 @@ int archer_qp_pass(const ArcherQpPass* p) {
   p->seconds[0] = std::chrono::duration<double>(t1 - t0).count();
   p->seconds[1] = std::chrono::duration<double>(t2 - t1).count();
   return 0;
+}
+
+// The pass and its QP's screened solve (archer_osqp_solve, native_osqp.cpp, on a session of
+// the builder's pattern) in one call, the inputs as the primal warm start (the condensed
+// formulation's variables are the inputs). 0, the pass's refusal (< 0), -3 for a session
+// without a pattern, or 100 + OSQP's setup error.
+int archer_qp_pass_solve(const ArcherQpPass* p, ArcherOsqp* session, double* xy_out, double* info) {
+  const int status = archer_qp_pass(p);
+  if (status != 0) return status;
+  const int solved = archer_osqp_solve(session, p->p_data, p->q_vec, p->a_data, p->l_vec, p->u_vec, p->inputs, xy_out,
+                                       info);
+  return solved == 0 ? 0 : (solved < 0 ? -3 : 100 + solved);
 }
 
 }  // extern "C"

@@ -21,8 +21,9 @@ import numpy as np
 
 from service import layout
 from service.native import Layout, NativeError, NativeRolloutArrays
+from service.native_osqp import NativeScreenedQpSolver
 from service.qp import QpBuilder
-from service.qp_problem import CscArrays, QpProblem
+from service.qp_problem import CscArrays, QpProblem, QpSolution
 
 _P = ctypes.c_void_p
 
@@ -30,6 +31,7 @@ _P = ctypes.c_void_p
 _REFUSALS: Final = {
     -1: "a step that is not > 0 s or a QP state of another size",
     -2: "an index out of range (QP state, impact step or CSC source)",
+    -3: "an OSQP session without a pattern",
 }
 
 
@@ -104,7 +106,8 @@ class PassHorizon:
 class PassResult:
     """One pass: the QP, the discrete model (Ad, Bd, cd) over the QP state, the stage weights and
     targets used (Q, z_ref), and the wall times (ms) of the model (discretization and impacts)
-    and of the QP (cost, condensing, OSQP's arrays)."""
+    and of the QP (cost, condensing, OSQP's arrays); ``solution`` the QP's when the pass was
+    run with a native solver (warm-started from the inputs), else None."""
 
     problem: QpProblem
     Ad: np.ndarray
@@ -114,6 +117,7 @@ class PassResult:
     z_ref: np.ndarray
     model_ms: float
     qp_ms: float
+    solution: QpSolution | None = None
 
 
 class NativeQpPass:
@@ -137,6 +141,9 @@ class NativeQpPass:
         self._fn = self._lib.archer_qp_pass
         self._fn.restype = ctypes.c_int
         self._fn.argtypes = [ctypes.POINTER(_Args)]
+        self._fn_solve = self._lib.archer_qp_pass_solve
+        self._fn_solve.restype = ctypes.c_int
+        self._fn_solve.argtypes = [ctypes.POINTER(_Args), _P, _P, _P]
         nv = nu * n
         self._keep = np.ascontiguousarray(layout.QP_STATE, dtype=np.int32)
         self._rows = np.ascontiguousarray(builder.cost_rows, dtype=np.int32)
@@ -191,6 +198,8 @@ class NativeQpPass:
             )
         ]
         self.horizon: PassHorizon | None = None
+        #: passes whose QP was solved in the same call (:meth:`run` with a solver)
+        self.solved = 0
 
     def set_horizon(self, h: PassHorizon) -> None:
         """Take the arrays of one update (kept referenced until the next call). Raises
@@ -213,11 +222,19 @@ class NativeQpPass:
             setattr(a, name, arr.ctypes.data)
         self.horizon = h
 
-    def run(self, rollout: NativeRolloutArrays, inputs: np.ndarray, impact_steps: list[int]) -> PassResult:
+    def run(
+        self,
+        rollout: NativeRolloutArrays,
+        inputs: np.ndarray,
+        impact_steps: list[int],
+        solver: NativeScreenedQpSolver | None = None,
+    ) -> PassResult:
         """The QP of one pass about a native rollout with its chart model (``rollout``, of this
-        pass's layout), its inputs (n, 3) N·m and impact steps, in fresh arrays. Raises
-        :class:`NativeError` without a horizon, for another rollout layout, inputs of another
-        shape or a refused call."""
+        pass's layout), its inputs (n, 3) N·m and impact steps, in fresh arrays; given a native
+        ``solver``, also its solution in the same call (``archer_qp_pass_solve``: the solver's
+        :meth:`~service.native_osqp.NativeScreenedQpSolver.solve` with the inputs as the warm
+        start). Raises :class:`NativeError` without a horizon, for another rollout layout, inputs
+        of another shape or a refused call."""
         b = self.builder
         n, nx, nu = b.n, b.nz, b.nu
         if self.horizon is None:
@@ -241,11 +258,6 @@ class NativeQpPass:
         a.ad, a.bd, a.cd, a.q_stage, a.r_stage, a.p_data, a.q_vec, a.a_data, a.l_vec, a.u_vec = (
             base + 8 * offset for offset in offsets[:-1]
         )
-        status = self._fn(ctypes.byref(a))
-        a.inputs = a.a_mat = None  # nothing dangling
-        if status != 0:
-            dts = rollout.layout.view(rollout.buffer, "dts").tolist()
-            raise NativeError(f"native QP pass: refused ({_REFUSALS.get(status, status)}; steps {dts})")
         ad, bd, cd, q_stage, r_stage, p_data, q_vec, a_data, l_vec, u_vec = (
             out[start:stop] for start, stop in itertools.pairwise(offsets)
         )
@@ -256,6 +268,21 @@ class NativeQpPass:
             l=l_vec,
             u=u_vec,
         )
+        solution = None
+        if solver is None:
+            status = self._fn(ctypes.byref(a))
+        else:
+            nx_qp, m = solver.accept(problem)
+            xy = np.empty(nx_qp + m)
+            status = self._fn_solve(ctypes.byref(a), solver.handle, xy.ctypes.data, solver.info_address)
+        a.inputs = a.a_mat = None  # nothing dangling
+        if status != 0:
+            dts = rollout.layout.view(rollout.buffer, "dts").tolist()
+            what = _REFUSALS.get(status, f"osqp_setup error {status - 100}" if status > 100 else status)
+            raise NativeError(f"native QP pass: refused ({what}; steps {dts})")
+        if solver is not None:
+            solution = solver.outcome(xy, nx_qp)
+            self.solved += 1
         return PassResult(
             problem=problem,
             Ad=ad.reshape(n, nx, nx),
@@ -265,4 +292,5 @@ class NativeQpPass:
             z_ref=r_stage.reshape(n, nx),
             model_ms=float(self._seconds[0]) * 1e3,
             qp_ms=float(self._seconds[1]) * 1e3,
+            solution=solution,
         )

@@ -80,6 +80,31 @@ def test_the_native_solve_equals_the_python_path_on_both_passes_of_160_closed_lo
     assert both.native.setups == 1 and both.native.full_solves == both.python.full_solves
 
 
+def test_the_fused_pass_and_solve_equals_the_python_solve_on_150_closed_loop_updates() -> None:
+    """The MPC's own path (each pass's QP built and solved in one native call) against the same
+    MPC solving with the osqp Python API, fed the same 150 closed-loop states: on both passes the
+    same status, iterations and screening, x and y equal, the plans equal, and the solve booked
+    under "qp_solve"."""
+    m, ref = Mpc(ROBOT, CONFIG), Mpc(ROBOT, msgspec.structs.replace(CONFIG, native_osqp=False))
+    assert isinstance(m.solver, NativeScreenedQpSolver) and type(ref.solver) is ScreenedQpSolver
+    plant = HoppingPlant(m.rm)
+    reference = HoldReference((0.0, 0.0))
+    impacts = 0
+    for k in range(150):
+        state = plant.state()
+        got, want = m.update(state, reference), ref.update(state, reference)
+        assert got.status == want.status == PlanStatus.SOLVED and got.stages_ms["qp_solve"] > 0.0
+        assert len(m.last_qp_solutions) == len(ref.last_qp_solutions) == 2
+        for p, (a, b) in enumerate(zip(m.last_qp_solutions, ref.last_qp_solutions, strict=True)):
+            _assert_same_solution(a, b, f"update {k} pass {p}")
+        np.testing.assert_allclose(got.inputs, want.inputs, rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(got.positions, want.positions, rtol=0.0, atol=1e-12)
+        impacts += bool(m.last_points[0].impacts)
+        plant.advance(got.inputs[0], 1.0 / CONFIG.rate_hz)
+    assert impacts > 20 and m.solver.setups == 1
+    assert m._pass is not None and m._pass.solved == 2 * 150  # every pass built and solved in one call
+
+
 def _wheel_active_qp(m: Mpc) -> tuple[QpProblem, np.ndarray]:
     """An MPC QP whose wheel-rate rows are tightened to zero width around 0: the relaxed solution
     violates them, so the full QP is solved."""

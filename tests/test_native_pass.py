@@ -70,7 +70,7 @@ def test_the_fused_pass_builds_the_python_qps_of_150_closed_loop_updates() -> No
         inputs = result.inputs
         roll = m.rollout(h.q0, h.v0, inputs, h.forces, h.sched, True, h.bases)
         stages = dict.fromkeys(STAGES, 0.0)
-        got, x0, point = m.pass_qp(h, roll, inputs, stages)
+        got, x0, point, _ = m.pass_qp(h, roll, inputs, stages)
         _assert_same_problem(got, _python_pass(m, h, roll, inputs))
         np.testing.assert_array_equal(x0, inputs.ravel())
         passes += 1
