@@ -80,12 +80,14 @@ def test_the_native_solve_equals_the_python_path_on_both_passes_of_160_closed_lo
     assert both.native.setups == 1 and both.native.full_solves == both.python.full_solves
 
 
-def test_the_fused_pass_and_solve_equals_the_python_solve_on_150_closed_loop_updates() -> None:
+@pytest.mark.parametrize("wheel_rows", [True, False])
+def test_the_fused_pass_and_solve_equals_the_python_solve_on_150_closed_loop_updates(wheel_rows: bool) -> None:
     """The MPC's own path (each pass's QP built and solved in one native call) against the same
     MPC solving with the osqp Python API, fed the same 150 closed-loop states: on both passes the
     same status, iterations and screening, x and y equal, the plans equal, and the solve booked
-    under "qp_solve"."""
-    m, ref = Mpc(ROBOT, CONFIG), Mpc(ROBOT, msgspec.structs.replace(CONFIG, native_osqp=False))
+    under "qp_solve". Without wheel-rate rows nothing is screened (the full QP only)."""
+    cfg = msgspec.structs.replace(CONFIG, wheel_speed_constraints=wheel_rows)
+    m, ref = Mpc(ROBOT, cfg), Mpc(ROBOT, msgspec.structs.replace(cfg, native_osqp=False))
     assert isinstance(m.solver, NativeScreenedQpSolver) and type(ref.solver) is ScreenedQpSolver
     plant = HoppingPlant(m.rm)
     reference = HoldReference((0.0, 0.0))
@@ -101,7 +103,8 @@ def test_the_fused_pass_and_solve_equals_the_python_solve_on_150_closed_loop_upd
         np.testing.assert_allclose(got.positions, want.positions, rtol=0.0, atol=1e-12)
         impacts += bool(m.last_points[0].impacts)
         plant.advance(got.inputs[0], 1.0 / CONFIG.rate_hz)
-    assert impacts > 20 and m.solver.setups == 1
+    assert impacts > 20 and m.solver.setups == 1 and m.solver.full_solves == ref.solver.full_solves == 0
+    assert all(sol.screened == wheel_rows for sol in m.last_qp_solutions)
     assert m._pass is not None and m._pass.solved == 2 * 150  # every pass built and solved in one call
 
 
