@@ -43,6 +43,7 @@ from service.config import MpcConfig, load_mpc_config
 from service.model import FLIGHT, GROUND, TOUCHDOWN, RobotModel
 from service.mpc import STAGES, Mpc
 from service.mpc_horizon import LinearizationPoint
+from service.native_osqp import NativeScreenedQpSolver
 from service.reference import HoldReference
 
 #: Pre-compression the simulated low level holds in flight, m (the reference's 30 mm).
@@ -254,6 +255,7 @@ def run_mpc_bench(
         "formulation": config.formulation,
         "chart": config.chart,
         "rollout": config.rollout,
+        "osqp": "native" if isinstance(mpc.solver, NativeScreenedQpSolver) else "python",
     }
     return MpcBenchRun(
         summary=summary,

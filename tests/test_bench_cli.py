@@ -31,6 +31,7 @@ def test_bench_mpc_reports_update_stages_and_kernel_floor() -> None:
     result = _bench("mpc", "--updates", "20")
     assert {"update_ms", "stages_ms", "kernel_floor_ms", "ratio_to_floor", "N", "sqp_iterations"} <= set(result)
     assert result["N"] == 20 and result["sqp_iterations"] == 2
+    assert result["rollout"] == result["osqp"] == "native"  # the defaults, the kernel built
     assert 0.0 < result["update_ms"]["p50"] <= result["update_ms"]["p99"]
     assert 0.0 < result["update_paced_ms"]["p50"] <= result["update_paced_ms"]["p99"]
     assert result["ratio_to_floor"] > 1.0  # the floor is part of the update
