@@ -252,10 +252,15 @@ int archer_osqp_setting(ArcherOsqp* session, const char* name, double value) {
 }
 
 // A QP pattern (int64 CSC arrays: P upper triangle n × n, A m_full × n) and the screened rows
-// from m_top on; forgets both solvers. -1 for an index out of range.
+// from m_top on; forgets both solvers. -1 for an index out of range or column pointers that
+// do not start at 0, decrease or end elsewhere than at the entry count.
 int archer_osqp_pattern(ArcherOsqp* session, int n, int m_full, int m_top, int64_t p_nnz, const int64_t* p_indptr,
                         const int64_t* p_indices, int64_t a_nnz, const int64_t* a_indptr, const int64_t* a_indices) {
-  if (n <= 0 || m_full < 0 || m_top < 0 || m_top > m_full || p_indptr[n] != p_nnz || a_indptr[n] != a_nnz) return -1;
+  if (n <= 0 || m_full < 0 || m_top < 0 || m_top > m_full || p_indptr[0] != 0 || a_indptr[0] != 0 ||
+      p_indptr[n] != p_nnz || a_indptr[n] != a_nnz)
+    return -1;
+  for (int c = 0; c < n; ++c)
+    if (p_indptr[c + 1] < p_indptr[c] || a_indptr[c + 1] < a_indptr[c]) return -1;
   for (int64_t k = 0; k < p_nnz; ++k)
     if (p_indices[k] < 0 || p_indices[k] >= n) return -1;
   for (int64_t k = 0; k < a_nnz; ++k)

@@ -117,7 +117,7 @@ class NativeScreenedQpSolver:
             arrays[3].ctypes.data,
         )
         if status != 0:
-            raise NativeError(f"native OSQP: a CSC index out of range (P {p.shape}, A {a.shape})")
+            raise NativeError(f"native OSQP: not a CSC pattern (an index out of range; P {p.shape}, A {a.shape})")
         self._pattern = (p.indices, p.indptr, a.indices, a.indptr, *arrays)
         self._shape = (n, a.shape[0])
 

@@ -19,7 +19,7 @@ from service.model import GROUND
 from service.mpc import Mpc
 from service.native import NativeError, library_path
 from service.native_osqp import NativeScreenedQpSolver, open_solver
-from service.qp_problem import QpProblem, QpSolution
+from service.qp_problem import CscArrays, QpProblem, QpSolution
 from service.qp_solver import ScreenedQpSolver, solver_settings
 from service.reference import HoldReference
 from service.status import PlanStatus, QpStatus
@@ -192,3 +192,7 @@ def test_bad_vectors_and_patterns_are_refused() -> None:
         native.solve(QpProblem(prob.P_csc, np.zeros(3), prob.A_csc, prob.l, prob.u))
     with pytest.raises(NativeError, match="warm start of 3"):
         native.solve(prob, x0=np.zeros(3))
+    bad = CscArrays(prob.A_csc.data, prob.A_csc.indices + 5, prob.A_csc.indptr, prob.A_csc.shape)
+    with pytest.raises(NativeError, match="not a CSC pattern"):
+        native.solve(QpProblem(prob.P_csc, prob.q, bad, prob.l, prob.u))
+    assert native.solve(prob).status == QpStatus.PRIMAL_INFEASIBLE  # the session still works
