@@ -154,6 +154,8 @@ def test_a_qp_that_does_not_solve_reports_the_python_paths_status(first_screened
         got, want = native.solve(_infeasible()), python.solve(_infeasible())
         assert got.status == want.status == QpStatus.PRIMAL_INFEASIBLE and not got.ok
         _assert_same_solution(got, want, "infeasible")
+    # a failed solve is not a warm start: every solve set its solver(s) up afresh
+    assert native.setups == python.relaxed.setups + python.full.setups == (4 if first_screened == 2 else 2)
     cut = msgspec.structs.replace(CONFIG, osqp=OsqpConfig(max_iter=1))
     m, ref = Mpc(ROBOT, cut), Mpc(ROBOT, msgspec.structs.replace(cut, native_osqp=False))
     assert isinstance(m.solver, NativeScreenedQpSolver) and type(ref.solver) is ScreenedQpSolver
