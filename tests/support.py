@@ -290,3 +290,10 @@ def reading_at(t: float, **fields: object) -> Any:
         foot_deflection_m=0.0,
     )
     return replace(base, **fields)  # type: ignore[arg-type]
+
+
+def assert_close_to_scale(got: np.ndarray, want: np.ndarray, what: str, rtol: float = 1e-12) -> None:
+    """``got`` equal to ``want`` within ``rtol`` of ``want``'s largest entry (native kernels sum in
+    another order than NumPy)."""
+    scale = max(float(np.max(np.abs(want))), 1e-300)
+    np.testing.assert_allclose(got, want, rtol=0.0, atol=rtol * scale, err_msg=what)

@@ -9,6 +9,7 @@ from dataclasses import replace
 import msgspec
 import numpy as np
 import pytest
+from support import assert_close_to_scale
 
 from core.params import load_robot
 from service.bench import HoppingPlant
@@ -24,21 +25,14 @@ from service.reference import FlipReference, HoldReference
 
 ROBOT = load_robot("sim")
 CONFIG = load_mpc_config()
-RTOL = 1e-12
-
-
-def _assert_close(got: np.ndarray, want: np.ndarray, what: str) -> None:
-    """Equal to ``RTOL`` relative to the array's largest entry (sums in another order)."""
-    scale = max(float(np.max(np.abs(want))), 1e-300)
-    np.testing.assert_allclose(got, want, rtol=0.0, atol=RTOL * scale, err_msg=what)
 
 
 def _assert_same_problem(got: QpProblem, want: QpProblem) -> None:
     assert got.P_csc.indices is want.P_csc.indices and got.A_csc.indptr is want.A_csc.indptr
     for name in ("P_csc", "A_csc"):
-        _assert_close(getattr(got, name).data, getattr(want, name).data, name)
+        assert_close_to_scale(getattr(got, name).data, getattr(want, name).data, name)
     for name in ("q", "l", "u"):
-        _assert_close(getattr(got, name), getattr(want, name), name)
+        assert_close_to_scale(getattr(got, name), getattr(want, name), name)
 
 
 def _python_pass(m: Mpc, h: Horizon, roll: Rollout, inputs: np.ndarray) -> QpProblem:

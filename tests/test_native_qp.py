@@ -9,6 +9,7 @@ from typing import Any
 import msgspec
 import numpy as np
 import pytest
+from support import assert_close_to_scale
 
 from core.params import load_robot
 from service.bench import HoppingPlant
@@ -25,24 +26,17 @@ from service.reference import HoldReference
 
 ROBOT = load_robot("sim")
 CONFIG = load_mpc_config()
-RTOL = 1e-12
-
-
-def _assert_close(got: np.ndarray, want: np.ndarray, what: str) -> None:
-    """Equal to ``RTOL`` relative to the array's largest entry (the products sum in another order)."""
-    scale = max(float(np.max(np.abs(want))), 1e-300)
-    np.testing.assert_allclose(got, want, rtol=0.0, atol=RTOL * scale, err_msg=what)
 
 
 def _assert_same_problem(got: QpProblem, want: QpProblem) -> None:
     for name in ("indices", "indptr"):
         np.testing.assert_array_equal(getattr(got.P_csc, name), getattr(want.P_csc, name))
         np.testing.assert_array_equal(getattr(got.A_csc, name), getattr(want.A_csc, name))
-    _assert_close(got.P_csc.data, want.P_csc.data, "P")
-    _assert_close(got.q, want.q, "q")
-    _assert_close(got.A_csc.data, want.A_csc.data, "A")
-    _assert_close(got.l, want.l, "l")
-    _assert_close(got.u, want.u, "u")
+    assert_close_to_scale(got.P_csc.data, want.P_csc.data, "P")
+    assert_close_to_scale(got.q, want.q, "q")
+    assert_close_to_scale(got.A_csc.data, want.A_csc.data, "A")
+    assert_close_to_scale(got.l, want.l, "l")
+    assert_close_to_scale(got.u, want.u, "u")
 
 
 def test_the_native_condensing_builds_the_numpy_qps_of_150_closed_loop_updates() -> None:
