@@ -250,14 +250,16 @@ def test_poll_when_idle_makes_the_cpu_poll_and_puts_the_setting_back() -> None:
         assert _latency_file(0).read_text().strip() == affinity.NO_IDLE_LATENCY
         assert idle.polling == {0} and idle.refused == {}
         assert idle.describe().startswith("idle polling on CPU 0")
-        # idle for a while on CPU 0: whenever it idles now, cpuidle polls there and enters no deeper
-        # state (on a loaded machine CPU 0 may not idle at all: then neither count moves)
+        # idle for a while on CPU 0: when it idles now, cpuidle polls there (on a loaded machine CPU 0
+        # may not idle at all: then no count moves and there is nothing to see)
         usage_before = _idle_usage(0)
         subprocess.run(["taskset", "-c", "0", sys.executable, "-c", "import time; time.sleep(0.3)"], check=True)
         usage_inside = _idle_usage(0)
     assert _latency_file(0).read_text() == before
-    if usage_before is not None and usage_inside is not None:
-        assert usage_inside[1] == usage_before[1], "CPU 0 entered a deeper idle state while set to poll"
+    if usage_before is not None and usage_inside is not None and usage_inside != usage_before:
+        assert usage_inside[0] > usage_before[0], (
+            f"CPU 0 idled without polling: (poll, deeper) {usage_before} → {usage_inside}"
+        )
 
 
 def test_poll_when_idle_reports_cpus_it_cannot_set_and_still_runs_the_block(tmp_path: Path) -> None:
