@@ -61,27 +61,39 @@ class MocapBuffer:
         """Nothing to release."""
 
 
+def declare_mocap_subscriber(
+    session: Any, robot_id: str, on_mocap: Callable[[Any], None], on_error: Callable[[], None]
+) -> Any:
+    """Subscribe the ``mocap`` topic of ``robot_id``: each payload decoded and checked as a
+    ``core.messages.Mocap`` goes to ``on_mocap``; one that fails (a ``WireError``) calls ``on_error``."""
+    from core import messages, topics
+    from core.errors import WireError
+
+    def on_sample(sample: Any) -> None:
+        try:
+            msg = messages.decode(sample.payload.to_bytes(), messages.Mocap, key=str(sample.key_expr))
+        except WireError:
+            on_error()
+            return
+        on_mocap(msg)
+
+    return session.declare_subscriber(topics.key(robot_id, "mocap"), on_sample)
+
+
 class ZenohMocapSource(MocapBuffer):
     """A :class:`MocapBuffer` fed by the ``mocap`` topic (``core.messages.Mocap``) of a Zenoh session."""
 
     def __init__(self, session: Any, robot_id: str, *, owns_session: bool = False) -> None:
-        from core import messages, topics
-        from core.errors import WireError
-
         super().__init__()
         self._session = session
         self._owns = owns_session
         self.decode_errors = 0
+        self._sub = declare_mocap_subscriber(
+            session, robot_id, lambda msg: self.push(msg.position, msg.latency), self._count_error
+        )
 
-        def on_sample(sample: Any) -> None:
-            try:
-                msg = messages.decode(sample.payload.to_bytes(), messages.Mocap, key=str(sample.key_expr))
-            except WireError:
-                self.decode_errors += 1
-                return
-            self.push(msg.position, msg.latency)
-
-        self._sub = session.declare_subscriber(topics.key(robot_id, "mocap"), on_sample)
+    def _count_error(self) -> None:
+        self.decode_errors += 1
 
     def close(self) -> None:
         self._sub.undeclare()

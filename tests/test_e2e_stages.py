@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 
 import pytest
-from support import free_port
+from support import free_port, still_state
 
 from core import messages, topics
 from core.params import load_robot
@@ -46,19 +46,7 @@ def test_the_probe_matches_state_plan_and_stats_and_leaves_transport_as_the_rest
             publishers = {name: sender.declare_publisher(topics.key(ROBOT_ID, name)) for name in ("state", "plan")}
             stats_pub = sender.declare_publisher(topics.key(ROBOT_ID, "mpc_stats"))
             service_ms = {"state_decode": 0.1, "state_wait": 0.2, "plan_encode": 0.3, "plan_put": 0.4}
-            state = messages.State(
-                seq=7,
-                t=0.0,
-                position=(0.0, 0.0, 0.55),
-                quat_wxyz=(1.0, 0.0, 0.0, 0.0),
-                velocity=(0.0, 0.0, 0.0),
-                angular_velocity_body=(0.0, 0.0, 0.0),
-                contact=False,
-                wheel_angles=(0.0, 0.0, 0.0),
-                wheel_speeds=(0.0, 0.0, 0.0),
-                foot_deflection=0.03,
-                foot_velocity=0.0,
-            )
+            state = still_state(0.0, seq=7)
             deadline = time.monotonic() + 20.0
             while time.monotonic() < deadline and not probe.samples():
                 publishers["state"].put(messages.encode(state))

@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from core import messages, topics
-from core.errors import WireError
+from core import messages
 from core.messages import PreflightCheck
+from lowlevel.mocap_source import declare_mocap_subscriber
 from lowlevel.preflight.checks import failed, not_run, passed
 from lowlevel.preflight.config import PreflightConfig
 
@@ -29,17 +29,14 @@ class MocapRecorder:
         self.samples: list[tuple[float, tuple[float, float, float], float]] = []
         self.decode_errors = 0
         self.started = time.monotonic()
+        self._sub = declare_mocap_subscriber(session, robot_id, self._on_mocap, self._count_error)
 
-        def on_sample(sample: Any) -> None:
-            try:
-                msg = messages.decode(sample.payload.to_bytes(), messages.Mocap, key=str(sample.key_expr))
-            except WireError:
-                self.decode_errors += 1
-                return
-            with self._lock:
-                self.samples.append((time.monotonic(), msg.position, msg.latency))
+    def _on_mocap(self, msg: messages.Mocap) -> None:
+        with self._lock:
+            self.samples.append((time.monotonic(), msg.position, msg.latency))
 
-        self._sub = session.declare_subscriber(topics.key(robot_id, "mocap"), on_sample)
+    def _count_error(self) -> None:
+        self.decode_errors += 1
 
     def take(self) -> tuple[float, list[tuple[float, tuple[float, float, float], float]]]:
         """(s since the start or the last take, the samples meanwhile); restarts the window."""
