@@ -40,17 +40,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from core.so3 import quat_conj_wxyz, quat_mul_wxyz
 from lowlevel.config import AttitudeConfig
 
 FloatArray = npt.NDArray[np.float64]
-
-
-def attitude_error_wxyz(quat_desired_wxyz: FloatArray, quat_actual_wxyz: FloatArray) -> FloatArray:
-    """``e = σ Im(q_d* ⊗ q_a)`` (dimensionless, body frame of ``q_a``), ``σ`` making ``Re ≥ 0``."""
-    q_err = quat_mul_wxyz(quat_conj_wxyz(quat_desired_wxyz), quat_actual_wxyz)
-    sign = -1.0 if q_err[0] < 0.0 else 1.0
-    return sign * q_err[1:4]
 
 
 def body_torque_to_wheel_torques(u_body: FloatArray, axes_matrix: FloatArray) -> FloatArray:
@@ -125,21 +117,10 @@ class AttitudeController:
         quat_actual_wxyz: FloatArray,
         angular_velocity_actual_body: FloatArray,
     ) -> FloatArray:
-        """``u_body = −Kp e − Kd (ω_a − ω_d)`` N·m, body frame."""
-        error = attitude_error_wxyz(quat_desired_wxyz, quat_actual_wxyz)
-        rate_error = np.asarray(angular_velocity_actual_body) - np.asarray(angular_velocity_desired_body)
-        return -self.kp * error - self.kd * rate_error
-
-    def _body_torque_floats(
-        self,
-        quat_desired_wxyz: FloatArray,
-        angular_velocity_desired_body: FloatArray,
-        quat_actual_wxyz: FloatArray,
-        angular_velocity_actual_body: FloatArray,
-    ) -> FloatArray:
-        """:meth:`body_torque` per component in floats: the same products and differences, in the same
-        order (``q_d* ⊗ q_a`` as :func:`core.so3.quat_mul_wxyz` of :func:`core.so3.quat_conj_wxyz`), so
-        the same bits, without a dozen 3- and 4-element arrays."""
+        """``u_body = −Kp e − Kd (ω_a − ω_d)`` N·m, body frame, with ``e = σ Im(q_d* ⊗ q_a)``
+        (dimensionless, body frame of ``q_a``; ``σ`` makes ``Re ≥ 0``: the short way). Per component in
+        floats, the products in the order of :func:`core.so3.quat_mul_wxyz` of
+        :func:`core.so3.quat_conj_wxyz` (so their bits), without a dozen 3- and 4-element arrays."""
         dw, dx, dy, dz = np.asarray(quat_desired_wxyz, dtype=np.float64).tolist()
         pw, px, py, pz = dw, -dx, -dy, -dz
         qw, qx, qy, qz = np.asarray(quat_actual_wxyz, dtype=np.float64).tolist()
@@ -170,7 +151,7 @@ class AttitudeController:
         feedforward_wheel_torques_nm: FloatArray | None = None,
     ) -> WheelCommand:
         """``τ = sat(−Aᵀ u_body + u_ff)`` then the wheel-speed limit."""
-        u_body = self._body_torque_floats(
+        u_body = self.body_torque(
             quat_desired_wxyz, angular_velocity_desired_body, quat_actual_wxyz, angular_velocity_actual_body
         )
         tau = body_torque_to_wheel_torques(u_body, self.axes_matrix)
