@@ -102,7 +102,9 @@ def test_lockstep_plant_stays_upright_under_the_attitude_hold(
     )
     loop = LowlevelLoop(
         robot,
-        load_lowlevel_config(overrides=["lowlevel.rate_hz=500"]),
+        # mocap arrives on wall time, the lockstep loop runs on SYNC time: on a loaded machine 0.1 s of
+        # robot time can pass between two samples, so the validity window is the bound's widest.
+        load_lowlevel_config(overrides=["lowlevel.rate_hz=500", "lowlevel.estimator.mocap_timeout=0.5"]),
         backend,
         supervisor_config=SupervisorConfig(safe_timeout=60.0),
         autostart=True,
@@ -111,7 +113,12 @@ def test_lockstep_plant_stays_upright_under_the_attitude_hold(
     try:
         loop.start()
         end = time.monotonic() + DEADLINE
-        while loop.supervisor.state != ARMED or not backend._enabled:
+        # A plan starts RUNNING only with a valid position (a fused mocap fix): wait for one first.
+        while (
+            loop.supervisor.state != ARMED
+            or not backend._enabled
+            or not loop.controller.estimator.position_valid(loop.t)
+        ):
             assert time.monotonic() < end, loop.supervisor.faults
             loop.cycle()
         t_enabled = loop.t
