@@ -20,8 +20,8 @@ namespace {
 
 // A vector of doubles (GCC/Clang vector extension): eight in one AVX-512 register where the build
 // machine has them (-march=native), four otherwise (one AVX or two SSE registers); `VecU` loads
-// and stores at any double's address. A tile's 8 columns are kSub vectors; the tiles take as many
-// rows as keep their accumulators in the register file.
+// and stores at any double's address. A tile's kTileCols columns are kSub vectors; the tiles take
+// as many rows as keep their accumulators in the register file.
 #if defined(__AVX512F__)
 constexpr int kLanes = 8;
 constexpr int kTileRows = 8;
@@ -29,13 +29,15 @@ constexpr int kTileRows = 8;
 constexpr int kLanes = 4;
 constexpr int kTileRows = 4;
 #endif
-constexpr int kSub = 8 / kLanes;
+constexpr int kSub = 2;
+constexpr int kTileCols = kSub * kLanes;  // 16 with AVX-512, 8 otherwise
 typedef double Vec __attribute__((vector_size(8 * kLanes)));
 typedef double VecU __attribute__((vector_size(8 * kLanes), aligned(8)));
 
-// Register tiles of R rows x 8 columns: out[r][c0..c0+7] = sum_m a[r][m] in[m][c0..c0+7] (the
-// prediction, R rows of Ad times G_{k-1}; terms in m's order, starting from 0), and
-// h[i0 + r][c0..c0+7] += sum_a g[a][i0 + r] qg[a][c0..c0+7] (the Hessian; terms in a's order).
+// Register tiles of R rows x kTileCols columns (c = c0 .. c0 + kTileCols - 1):
+// out[r][c] = sum_m a[r][m] in[m][c] (the prediction, R rows of Ad times G_{k-1}; terms in m's
+// order, starting from 0), and h[i0 + r][c] += sum_a g[a][i0 + r] qg[a][c] (the Hessian; terms in
+// a's order).
 template <int R>
 inline void predict_tile(const double* a, int lda, const double* in, int nx, int nv, int c0, double* out) {
   Vec acc[R][kSub] = {};
@@ -75,48 +77,48 @@ inline void hessian_tile(const double* const* g, const double* const* qg, int nc
   }
 }
 
-// out (nx rows of width nv) = A G_{k-1} on the columns c < np (in: G_{k-1}, zero from column np
-// on): tiles of 8 columns while they fit in nv (the columns past np they reach get zeros), then
-// one column at a time.
-void predict(const double* A, const double* in, int nx, int nv, int np, double* out) {
-  int c0 = 0;
-  for (; c0 < np && c0 + 8 <= nv; c0 += 8) {
-    int i = 0;
-    for (; i + kTileRows <= nx; i += kTileRows)
-      predict_tile<kTileRows>(A + i * nx, nx, in, nx, nv, c0, out + static_cast<size_t>(i) * nv);
-    for (; i < nx; ++i) predict_tile<1>(A + i * nx, nx, in, nx, nv, c0, out + static_cast<size_t>(i) * nv);
-  }
-  for (; c0 < np; ++c0) {
-    for (int i = 0; i < nx; ++i) {
-      double acc = 0.0;
-      for (int m = 0; m < nx; ++m) acc += A[i * nx + m] * in[static_cast<size_t>(m) * nv + c0];
-      out[static_cast<size_t>(i) * nv + c0] = acc;
-    }
+// Rows i0 .. i0 + R - 1 of predict's tile at column c0, R a run time count up to kMaxTileRows
+// (a remainder of rows is one tile: a single row's accumulator would wait on its own FMAs).
+constexpr int kMaxTileRows = kTileRows + kTileRows / 2;
+void predict_rows(int rows, const double* a, int lda, const double* in, int nx, int nv, int c0, double* out) {
+  switch (rows) {
+#define ARCHER_PREDICT_CASE(R) \
+  case R:                      \
+    predict_tile<R>(a, lda, in, nx, nv, c0, out); \
+    break;
+    ARCHER_PREDICT_CASE(1) ARCHER_PREDICT_CASE(2) ARCHER_PREDICT_CASE(3) ARCHER_PREDICT_CASE(4)
+    ARCHER_PREDICT_CASE(5) ARCHER_PREDICT_CASE(6)
+#if defined(__AVX512F__)
+    ARCHER_PREDICT_CASE(7) ARCHER_PREDICT_CASE(8) ARCHER_PREDICT_CASE(9) ARCHER_PREDICT_CASE(10)
+    ARCHER_PREDICT_CASE(11) ARCHER_PREDICT_CASE(12)
+#endif
+#undef ARCHER_PREDICT_CASE
+    default:
+      break;
   }
 }
 
-// h[:nk, :nk]'s upper triangle += G^T QG (g[a], qg[a]: row a of G_k[rows] and of QG, width nv,
-// zero from column nk on): tiles of kTileRows rows x 8 columns from the diagonal's tile on (they
-// also reach entries below the diagonal, which the caller overwrites, and columns past nk, adding
-// zeros), the rest one entry at a time.
-void update_hessian(const double* const* g, const double* const* qg, int nc, int nk, int nv, double* h) {
-  int i0 = 0;
-  for (; i0 < nk && i0 + kTileRows <= nv; i0 += kTileRows) {
-    int c0 = i0 - i0 % 8;
-    for (; c0 < nk && c0 + 8 <= nv; c0 += 8) hessian_tile<kTileRows>(g, qg, nc, i0, c0, nv, h);
-    for (int i = i0; i < i0 + kTileRows; ++i)
-      for (int c = c0; c < nk; ++c) {
-        double acc = h[static_cast<size_t>(i) * nv + c];
-        for (int a = 0; a < nc; ++a) acc += g[a][i] * qg[a][c];
-        h[static_cast<size_t>(i) * nv + c] = acc;
-      }
+// out (nx rows of width nvp, a multiple of kTileCols) = A G_{k-1} on the columns c < np (in:
+// G_{k-1}, zero from column np on): tiles of kTileCols columns (the columns past np they reach get
+// zeros), rows in
+// tiles of kTileRows, the last up to kMaxTileRows rows in one tile.
+void predict(const double* A, const double* in, int nx, int nvp, int np, double* out) {
+  for (int c0 = 0; c0 < np; c0 += kTileCols) {
+    int i = 0;
+    for (; nx - i > kMaxTileRows; i += kTileRows)
+      predict_tile<kTileRows>(A + i * nx, nx, in, nx, nvp, c0, out + static_cast<size_t>(i) * nvp);
+    predict_rows(nx - i, A + i * nx, nx, in, nx, nvp, c0, out + static_cast<size_t>(i) * nvp);
   }
-  for (int i = i0; i < nk; ++i)
-    for (int c = i; c < nk; ++c) {
-      double acc = h[static_cast<size_t>(i) * nv + c];
-      for (int a = 0; a < nc; ++a) acc += g[a][i] * qg[a][c];
-      h[static_cast<size_t>(i) * nv + c] = acc;
-    }
+}
+
+// h[:nk, :nk]'s upper triangle += G^T QG (g[a], qg[a]: row a of G_k[rows] and of QG, width nvp,
+// a multiple of kTileCols, zero from column nk on; h nvp x nvp): tiles of kTileRows rows x
+// kTileCols columns from
+// the diagonal's tile on (they also reach entries below the diagonal, which the caller ignores,
+// and rows and columns past nk, adding zeros).
+void update_hessian(const double* const* g, const double* const* qg, int nc, int nk, int nvp, double* h) {
+  for (int i0 = 0; i0 < nk; i0 += kTileRows)
+    for (int c0 = i0 - i0 % kTileCols; c0 < nk; c0 += kTileCols) hessian_tile<kTileRows>(g, qg, nc, i0, c0, nvp, h);
 }
 
 }  // namespace
@@ -135,58 +137,66 @@ int archer_condense(int n, int nx, int nu, int nc, const int32_t* rows, int w0, 
     if (rows[a] < 0 || rows[a] >= nx) return -1;
   }
   const int nv = nu * n;
-  std::vector<double> G(2 * static_cast<size_t>(nx) * nv, 0.0);  // G_{k-1} and G_k, (nx, nv) each
+  const int nvp = (nv + kTileCols - 1) / kTileCols * kTileCols;  // the scratch rows' width: whole tiles
+  std::vector<double> G(2 * static_cast<size_t>(nx) * nvp, 0.0);  // G_{k-1} and G_k, (nx, nvp) each
   std::vector<double> g(2 * static_cast<size_t>(nx), 0.0);
-  std::vector<double> QG(static_cast<size_t>(nc) * nv);
+  std::vector<double> QG(static_cast<size_t>(nc) * nvp, 0.0);
+  std::vector<double> Hp(static_cast<size_t>(nvp) * nvp, 0.0);  // H's upper triangle, (nvp, nvp)
   std::vector<double> e(nc);
-  std::vector<const double*> grow(nc), qrow(nc);
+  std::vector<const double*> grow(nc), qrow(nc), q_row(nc);
+  std::vector<double> q_coef(nc);
   double* prev = G.data();
-  double* cur = G.data() + static_cast<size_t>(nx) * nv;
+  double* cur = G.data() + static_cast<size_t>(nx) * nvp;
   double* gprev = g.data();
   double* gcur = g.data() + nx;
   std::memcpy(gprev, z0, sizeof(double) * nx);
-  std::memset(H, 0, sizeof(double) * nv * nv);
   std::memset(q, 0, sizeof(double) * nv);
   for (int k = 0; k < n; ++k) {
     const double* A = Ad + static_cast<size_t>(k) * nx * nx;
     const double* B = Bd + static_cast<size_t>(k) * nx * nu;
     const int nk = nu * (k + 1);  // nonzero columns of G_k
     const int np = nu * k;        // of G_{k-1}
-    predict(A, prev, nx, nv, np, cur);
+    predict(A, prev, nx, nvp, np, cur);
     for (int i = 0; i < nx; ++i) {
       double gi = cd[static_cast<size_t>(k) * nx + i];
       for (int m = 0; m < nx; ++m) {
         const double aim = A[i * nx + m];
         if (aim != 0.0) gi += aim * gprev[m];
       }
-      for (int c = 0; c < nu; ++c) cur[static_cast<size_t>(i) * nv + np + c] = B[i * nu + c];
+      for (int c = 0; c < nu; ++c) cur[static_cast<size_t>(i) * nvp + np + c] = B[i * nu + c];
       gcur[i] = gi;
     }
-    // QG = Q_k[rows, rows] G_k[rows, :nk]; e = (g_k - r_k)[rows]
+    // QG = Q_k[rows, rows] G_k[rows, :nk] over Q's nonzero entries (Q is sparse: diagonal weights
+    // and two small blocks), each tile of QG summed in registers; e = (g_k - r_k)[rows]
     const double* Qk = Q + static_cast<size_t>(k) * nx * nx;
     for (int a = 0; a < nc; ++a) {
-      double* __restrict__ qg = QG.data() + static_cast<size_t>(a) * nv;
-      for (int c = 0; c < nk; ++c) qg[c] = 0.0;
+      int terms = 0;
       for (int b = 0; b < nc; ++b) {
         const double qab = Qk[rows[a] * nx + rows[b]];
-        if (qab == 0.0) continue;  // Q is sparse (diagonal weights and two small blocks)
-        const double* __restrict__ gb = cur + static_cast<size_t>(rows[b]) * nv;
-        for (int c = 0; c < nk; ++c) qg[c] += qab * gb[c];
+        if (qab == 0.0) continue;
+        q_coef[terms] = qab;
+        q_row[terms++] = cur + static_cast<size_t>(rows[b]) * nvp;
+      }
+      double* qg = QG.data() + static_cast<size_t>(a) * nvp;
+      for (int c0 = 0; c0 < nk; c0 += kLanes) {
+        Vec acc{};
+        for (int t = 0; t < terms; ++t) acc += q_coef[t] * *reinterpret_cast<const VecU*>(q_row[t] + c0);
+        *reinterpret_cast<VecU*>(qg + c0) = acc;
       }
       e[a] = gcur[rows[a]] - r[static_cast<size_t>(k) * nx + rows[a]];
     }
     // H[:nk, :nk] upper triangle += G_k[rows]^T QG; q[:nk] += QG^T e
     for (int a = 0; a < nc; ++a) {
-      grow[a] = cur + static_cast<size_t>(rows[a]) * nv;
-      qrow[a] = QG.data() + static_cast<size_t>(a) * nv;
+      grow[a] = cur + static_cast<size_t>(rows[a]) * nvp;
+      qrow[a] = QG.data() + static_cast<size_t>(a) * nvp;
     }
-    update_hessian(grow.data(), qrow.data(), nc, nk, nv, H);
+    update_hessian(grow.data(), qrow.data(), nc, nk, nvp, Hp.data());
     for (int a = 0; a < nc; ++a) {
       const double* __restrict__ qg = qrow[a];
       for (int c = 0; c < nk; ++c) q[c] += qg[c] * e[a];
     }
     for (int rr = 0; rr < nw; ++rr) {
-      std::memcpy(wheel_G + (static_cast<size_t>(k) * nw + rr) * nv, cur + static_cast<size_t>(w0 + rr) * nv,
+      std::memcpy(wheel_G + (static_cast<size_t>(k) * nw + rr) * nv, cur + static_cast<size_t>(w0 + rr) * nvp,
                   sizeof(double) * nv);
       wheel_g[static_cast<size_t>(k) * nw + rr] = gcur[w0 + rr];
     }
@@ -198,9 +208,10 @@ int archer_condense(int n, int nx, int nu, int nc, const int32_t* rows, int w0, 
     gcur = t;
   }
   for (int i = 0; i < nv; ++i) {
-    H[static_cast<size_t>(i) * nv + i] += rdiag[i % nu];
-    for (int j = i; j < nv; ++j) {
-      const double v = 2.0 * H[static_cast<size_t>(i) * nv + j];
+    const double* hp = Hp.data() + static_cast<size_t>(i) * nvp;
+    H[static_cast<size_t>(i) * nv + i] = 2.0 * (hp[i] + rdiag[i % nu]);
+    for (int j = i + 1; j < nv; ++j) {
+      const double v = 2.0 * hp[j];
       H[static_cast<size_t>(i) * nv + j] = v;
       H[static_cast<size_t>(j) * nv + i] = v;
     }

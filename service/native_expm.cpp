@@ -44,7 +44,7 @@ struct Aug {
 // `multiply` take as many rows as keep their accumulators in the register file.
 #if defined(__AVX512F__)
 constexpr int kLanes = 8;
-constexpr int kTileRows = 4;
+constexpr int kTileRows = 8;
 typedef double Vec __attribute__((vector_size(64)));
 #else
 constexpr int kLanes = 4;
@@ -53,14 +53,36 @@ typedef double Vec __attribute__((vector_size(32)));
 #endif
 constexpr int kVecs = kPad / kLanes;
 
+// 1.0 on the augmented columns (kNx .. kPad - 1), 0.0 on the state's.
+struct AugMask {
+  double lanes[kPad];
+  constexpr AugMask() : lanes() {
+    for (int j = 0; j < kPad; ++j) lanes[j] = j < kNx ? 0.0 : 1.0;
+  }
+};
+
+// The sum of a vector's lanes, pairwise (log2(kLanes) dependent additions).
+inline double lane_sum(Vec v) {
+  double t[kLanes];
+  for (int l = 0; l < kLanes; ++l) t[l] = v[l];
+  for (int width = kLanes / 2; width >= 1; width /= 2)
+    for (int l = 0; l < width; ++l) t[l] += t[l + width];
+  return t[0];
+}
+
 // Rows i0 .. i0 + R - 1 of out = a b (see multiply), in registers: each row's kPad columns
 // accumulated over k in a's order, b's row k read once for the R rows.
 template <int R>
 inline void multiply_rows(const Aug& a, const Aug& b, Aug& out, int i0, int first, bool a_eye) {
+  // the augmented columns' term d_b a2: a's row times the mask of those columns (exact: x 1 or x 0)
+  static constexpr int kFirstAug = kNx / kLanes;  // the first vector holding an augmented column
+  alignas(64) static constexpr AugMask kMask{};
+  const Vec* mask = reinterpret_cast<const Vec*>(kMask.lanes);
   Vec acc[R][kVecs];
   for (int r = 0; r < R; ++r) {
-    for (int v = 0; v < kVecs; ++v) acc[r][v] = Vec{} ;
-    for (int j = kNx; j < kPad; ++j) acc[r][j / kLanes][j % kLanes] = b.d * a.top[i0 + r][j];
+    const Vec* ar = reinterpret_cast<const Vec*>(a.top[i0 + r]);
+    for (int v = 0; v < kFirstAug; ++v) acc[r][v] = Vec{};
+    for (int v = kFirstAug; v < kVecs; ++v) acc[r][v] = b.d * (ar[v] * mask[v]);
   }
   for (int k = first; k < kNx; ++k) {
     const Vec* bk = reinterpret_cast<const Vec*>(b.top[k]);
@@ -84,27 +106,39 @@ inline void multiply_rows(const Aug& a, const Aug& b, Aug& out, int i0, int firs
 // when they are zero in X, they are zero in every power of X (a product with a power of X on
 // the left starts at k = 3, `a_eye` false) and [I; 0] in any polynomial with constant term I
 // (`a_eye` true: row i < 3 of b is added instead). `out` may not be `a` or `b`.
+// The rows past the last whole tile join it (a lone row's accumulators would wait on its own
+// FMAs).
 void multiply(const Aug& a, const Aug& b, Aug& out, int first, bool a_eye) {
+  constexpr int kLast = kTileRows + kNx % kTileRows;
   int i = 0;
-  for (; i + kTileRows <= kNx; i += kTileRows) multiply_rows<kTileRows>(a, b, out, i, first, a_eye);
-  for (; i < kNx; ++i) multiply_rows<1>(a, b, out, i, first, a_eye);
+  for (; i + kLast < kNx; i += kTileRows) multiply_rows<kTileRows>(a, b, out, i, first, a_eye);
+  multiply_rows<kLast>(a, b, out, i, first, a_eye);
   out.d = a.d * b.d;
 }
 
-// ||X||_F of the whole augmented matrix (the bottom block d I4 included).
+// ||X||_F of the whole augmented matrix (the bottom block d I4 included), the squares summed in
+// kLanes partial sums (one per vector lane; a single running sum would wait on each addition).
 double frobenius(const Aug& a) {
-  double sum = 4.0 * a.d * a.d;
-  for (int i = 0; i < kNx; ++i)
-    for (int j = 0; j < kPad; ++j) sum += a.top[i][j] * a.top[i][j];
-  return std::sqrt(sum);
+  Vec sum{};
+  for (int i = 0; i < kNx; ++i) {
+    const Vec* row = reinterpret_cast<const Vec*>(a.top[i]);
+    for (int v = 0; v < kVecs; ++v) sum += row[v] * row[v];
+  }
+  return std::sqrt(4.0 * a.d * a.d + lane_sum(sum));
 }
 
-// r = coeff[0] I + coeff[1] X + coeff[2] X^2 + coeff[3] X^3.
-void combine(const Aug& x, const Aug& x2, const Aug& x3, const double coeff[4], Aug& r) {
-  for (int i = 0; i < kNx; ++i)
-    for (int j = 0; j < kPad; ++j) r.top[i][j] = coeff[1] * x.top[i][j] + coeff[2] * x2.top[i][j] + coeff[3] * x3.top[i][j];
-  for (int i = 0; i < kNx; ++i) r.top[i][i] += coeff[0];
-  r.d = coeff[0] + coeff[1] * x.d + coeff[2] * x2.d + coeff[3] * x3.d;
+// r = p + coeff[0] I + coeff[1] X + coeff[2] X^2 + coeff[3] X^3 (`p` may be `r`).
+void combine(const Aug& p, const Aug& x, const Aug& x2, const Aug& x3, const double coeff[4], Aug& r) {
+  for (int i = 0; i < kNx; ++i) {
+    const Vec* pv = reinterpret_cast<const Vec*>(p.top[i]);
+    const Vec* xv = reinterpret_cast<const Vec*>(x.top[i]);
+    const Vec* x2v = reinterpret_cast<const Vec*>(x2.top[i]);
+    const Vec* x3v = reinterpret_cast<const Vec*>(x3.top[i]);
+    Vec* rv = reinterpret_cast<Vec*>(r.top[i]);
+    for (int v = 0; v < kVecs; ++v) rv[v] = pv[v] + (coeff[1] * xv[v] + coeff[2] * x2v[v] + coeff[3] * x3v[v]);
+    r.top[i][i] += coeff[0];
+  }
+  r.d = p.d + (coeff[0] + coeff[1] * x.d + coeff[2] * x2.d + coeff[3] * x3.d);
 }
 
 // exp(x) (the top rows; its bottom rows are [0, I]).
@@ -129,17 +163,13 @@ void expm(const Aug& x, Aug& e) {
     coeff[k] = std::ldexp(1.0 / factorial, -s * k);
   }
   // Horner in X^4: e = B0 + X^4 (B1 + X^4 (B2 + X^4 (B3 + c16 X^4))), B_j = sum_i c_{4j+i} X^i.
-  Aug block;
-  combine(x, x2, x3, coeff + 12, e);
   for (int i = 0; i < kNx; ++i)
-    for (int j = 0; j < kPad; ++j) e.top[i][j] += coeff[16] * x4.top[i][j];
-  e.d += coeff[16] * x4.d;
+    for (int j = 0; j < kPad; ++j) e.top[i][j] = coeff[16] * x4.top[i][j];
+  e.d = coeff[16] * x4.d;
+  combine(e, x, x2, x3, coeff + 12, e);
   for (int j = 2; j >= 0; --j) {
     multiply(x4, e, tmp, first, false);
-    combine(x, x2, x3, coeff + 4 * j, block);
-    for (int i = 0; i < kNx; ++i)
-      for (int c = 0; c < kPad; ++c) e.top[i][c] = tmp.top[i][c] + block.top[i][c];
-    e.d = tmp.d + block.d;
+    combine(tmp, x, x2, x3, coeff + 4 * j, e);
   }
   for (int k = 0; k < s; ++k) {
     multiply(e, e, tmp, first, positions_free);
@@ -171,19 +201,22 @@ int archer_discretize(int n, int nz, int nx, const int32_t* keep, const double* 
     const double* f = f_vec + static_cast<std::ptrdiff_t>(k) * nz;
     const double* z = z0 + static_cast<std::ptrdiff_t>(k) * nz;
     const double* u = u0 + static_cast<std::ptrdiff_t>(k) * kNu;
+    // x.top = h [A B c] with h c = h f - [hA hB] [z; u], the dot products in vector lanes
+    alignas(64) double w[kPad] = {};
+    for (int j = 0; j < kNx; ++j) w[j] = z[keep[j]];
+    for (int j = 0; j < kNu; ++j) w[kNx + j] = u[j];
+    const Vec* wv = reinterpret_cast<const Vec*>(w);
     for (int i = 0; i < kNx; ++i) {
       const double* a_row = a + keep[i] * nz;
       const double* b_row = b + keep[i] * kNu;
-      double c = f[keep[i]];
-      for (int j = 0; j < kNx; ++j) {
-        x.top[i][j] = h * a_row[keep[j]];
-        c -= a_row[keep[j]] * z[keep[j]];
-      }
-      for (int j = 0; j < kNu; ++j) {
-        x.top[i][kNx + j] = h * b_row[j];
-        c -= b_row[j] * u[j];
-      }
-      x.top[i][kCols - 1] = h * c;
+      double* x_row = x.top[i];
+      for (int j = 0; j < kNx; ++j) x_row[j] = h * a_row[keep[j]];
+      for (int j = 0; j < kNu; ++j) x_row[kNx + j] = h * b_row[j];
+      x_row[kCols - 1] = 0.0;
+      const Vec* xv = reinterpret_cast<const Vec*>(x_row);
+      Vec dot = xv[0] * wv[0];
+      for (int v = 1; v < kVecs; ++v) dot += xv[v] * wv[v];
+      x_row[kCols - 1] = h * f[keep[i]] - lane_sum(dot);
     }
     x.d = 0.0;
     expm(x, e);
