@@ -21,6 +21,7 @@
 #include <cstddef>
 #include <cstdint>
 #include <cstring>
+#include <utility>
 
 namespace {
 
@@ -61,28 +62,59 @@ struct AugMask {
   }
 };
 
-// The sum of a vector's lanes, pairwise (log2(kLanes) dependent additions).
+// The sum of a vector's lanes, pairwise in registers: lane l + lane l + kLanes/2, and so on
+// (log2(kLanes) dependent additions).
 inline double lane_sum(Vec v) {
-  double t[kLanes];
-  for (int l = 0; l < kLanes; ++l) t[l] = v[l];
-  for (int width = kLanes / 2; width >= 1; width /= 2)
-    for (int l = 0; l < width; ++l) t[l] += t[l + width];
-  return t[0];
+#if defined(__AVX512F__)
+  const auto v4 = __builtin_shufflevector(v, v, 0, 1, 2, 3) + __builtin_shufflevector(v, v, 4, 5, 6, 7);
+#else
+  const Vec v4 = v;
+#endif
+  const auto v2 = __builtin_shufflevector(v4, v4, 0, 1) + __builtin_shufflevector(v4, v4, 2, 3);
+  return v2[0] + v2[1];
 }
 
-// Rows i0 .. i0 + R - 1 of out = a b (see multiply), in registers: each row's kPad columns
-// accumulated over k in a's order, b's row k read once for the R rows.
+// The identity's top rows (1.0 at (i, i)), to add c I as a vector op.
+struct Eye {
+  double top[kNx][kPad];
+  constexpr Eye() : top() {
+    for (int i = 0; i < kNx; ++i) top[i][i] = 1.0;
+  }
+};
+
+// A Horner block c0 I + c1 X + c2 X^2 + c3 X^3 (coeff = c0 .. c3), added to a product.
+struct Block {
+  const Aug& x;
+  const Aug& x2;
+  const Aug& x3;
+  const double* coeff;
+};
+
+// Rows i0 .. i0 + R - 1 of out = a b (+ the block `add`, see multiply), in registers: each row's
+// kPad columns accumulated over k in a's order, b's row k read once for the R rows.
 template <int R>
-inline void multiply_rows(const Aug& a, const Aug& b, Aug& out, int i0, int first, bool a_eye) {
+inline void multiply_rows(const Aug& a, const Aug& b, Aug& out, int i0, int first, bool a_eye, const Block* add) {
   // the augmented columns' term d_b a2: a's row times the mask of those columns (exact: x 1 or x 0)
   static constexpr int kFirstAug = kNx / kLanes;  // the first vector holding an augmented column
   alignas(64) static constexpr AugMask kMask{};
+  alignas(64) static constexpr Eye kEye{};
   const Vec* mask = reinterpret_cast<const Vec*>(kMask.lanes);
   Vec acc[R][kVecs];
   for (int r = 0; r < R; ++r) {
-    const Vec* ar = reinterpret_cast<const Vec*>(a.top[i0 + r]);
-    for (int v = 0; v < kFirstAug; ++v) acc[r][v] = Vec{};
-    for (int v = kFirstAug; v < kVecs; ++v) acc[r][v] = b.d * (ar[v] * mask[v]);
+    const int i = i0 + r;
+    const Vec* ar = reinterpret_cast<const Vec*>(a.top[i]);
+    if (add != nullptr) {
+      const double* c = add->coeff;
+      const Vec* xv = reinterpret_cast<const Vec*>(add->x.top[i]);
+      const Vec* x2v = reinterpret_cast<const Vec*>(add->x2.top[i]);
+      const Vec* x3v = reinterpret_cast<const Vec*>(add->x3.top[i]);
+      const Vec* eye = reinterpret_cast<const Vec*>(kEye.top[i]);
+      for (int v = 0; v < kVecs; ++v) acc[r][v] = (c[1] * xv[v] + c[2] * x2v[v] + c[3] * x3v[v]) + c[0] * eye[v];
+      for (int v = kFirstAug; v < kVecs; ++v) acc[r][v] += b.d * (ar[v] * mask[v]);
+    } else {
+      for (int v = 0; v < kFirstAug; ++v) acc[r][v] = Vec{};
+      for (int v = kFirstAug; v < kVecs; ++v) acc[r][v] = b.d * (ar[v] * mask[v]);
+    }
   }
   for (int k = first; k < kNx; ++k) {
     const Vec* bk = reinterpret_cast<const Vec*>(b.top[k]);
@@ -105,15 +137,19 @@ inline void multiply_rows(const Aug& a, const Aug& b, Aug& out, int i0, int firs
 // `first`..16 only. Columns 0..2 of the QP state are the positions, on which nothing depends:
 // when they are zero in X, they are zero in every power of X (a product with a power of X on
 // the left starts at k = 3, `a_eye` false) and [I; 0] in any polynomial with constant term I
-// (`a_eye` true: row i < 3 of b is added instead). `out` may not be `a` or `b`.
-// The rows past the last whole tile join it (a lone row's accumulators would wait on its own
-// FMAs).
-void multiply(const Aug& a, const Aug& b, Aug& out, int first, bool a_eye) {
+// (`a_eye` true: row i < 3 of b is added instead). With `add`, out = a b + that Horner block.
+// `out` may not be `a`, `b` or the block's matrices. The rows past the last whole tile join it (a
+// lone row's accumulators would wait on its own FMAs).
+void multiply(const Aug& a, const Aug& b, Aug& out, int first, bool a_eye, const Block* add = nullptr) {
   constexpr int kLast = kTileRows + kNx % kTileRows;
   int i = 0;
-  for (; i + kLast < kNx; i += kTileRows) multiply_rows<kTileRows>(a, b, out, i, first, a_eye);
-  multiply_rows<kLast>(a, b, out, i, first, a_eye);
+  for (; i + kLast < kNx; i += kTileRows) multiply_rows<kTileRows>(a, b, out, i, first, a_eye, add);
+  multiply_rows<kLast>(a, b, out, i, first, a_eye, add);
   out.d = a.d * b.d;
+  if (add != nullptr) {
+    const double* c = add->coeff;
+    out.d += c[0] + c[1] * add->x.d + c[2] * add->x2.d + c[3] * add->x3.d;
+  }
 }
 
 // ||X||_F of the whole augmented matrix (the bottom block d I4 included), the squares summed in
@@ -125,20 +161,6 @@ double frobenius(const Aug& a) {
     for (int v = 0; v < kVecs; ++v) sum += row[v] * row[v];
   }
   return std::sqrt(4.0 * a.d * a.d + lane_sum(sum));
-}
-
-// r = p + coeff[0] I + coeff[1] X + coeff[2] X^2 + coeff[3] X^3 (`p` may be `r`).
-void combine(const Aug& p, const Aug& x, const Aug& x2, const Aug& x3, const double coeff[4], Aug& r) {
-  for (int i = 0; i < kNx; ++i) {
-    const Vec* pv = reinterpret_cast<const Vec*>(p.top[i]);
-    const Vec* xv = reinterpret_cast<const Vec*>(x.top[i]);
-    const Vec* x2v = reinterpret_cast<const Vec*>(x2.top[i]);
-    const Vec* x3v = reinterpret_cast<const Vec*>(x3.top[i]);
-    Vec* rv = reinterpret_cast<Vec*>(r.top[i]);
-    for (int v = 0; v < kVecs; ++v) rv[v] = pv[v] + (coeff[1] * xv[v] + coeff[2] * x2v[v] + coeff[3] * x3v[v]);
-    r.top[i][i] += coeff[0];
-  }
-  r.d = p.d + (coeff[0] + coeff[1] * x.d + coeff[2] * x2.d + coeff[3] * x3.d);
 }
 
 // exp(x) (the top rows; its bottom rows are [0, I]).
@@ -155,26 +177,38 @@ void expm(const Aug& x, Aug& e) {
   const double alpha = std::fmin(std::fmax(d2, d3), std::fmax(d3, d4));
   const int needed = alpha > 0.0 ? static_cast<int>(std::ceil(std::log2(alpha / kTheta16))) : 0;
   const int s = needed > 0 ? needed : 0;
-  // c_k 2^(-s k), c_k = 1/k!
+  // c_k 2^(-s k), c_k = 1/k! (powers of two: the products are exact)
   double coeff[17];
-  double factorial = 1.0;
+  const double scale = std::ldexp(1.0, -s);
+  double factorial = 1.0, power = 1.0;
   for (int k = 0; k <= 16; ++k) {
-    if (k > 0) factorial *= k;
-    coeff[k] = std::ldexp(1.0 / factorial, -s * k);
+    if (k > 0) {
+      factorial *= k;
+      power *= scale;
+    }
+    coeff[k] = (1.0 / factorial) * power;
   }
-  // Horner in X^4: e = B0 + X^4 (B1 + X^4 (B2 + X^4 (B3 + c16 X^4))), B_j = sum_i c_{4j+i} X^i.
+  // Horner in X^4: e = B0 + X^4 (B1 + X^4 (B2 + X^4 (B3 + c16 X^4))), B_j = sum_i c_{4j+i} X^i,
+  // each step one product with its block added (multiply's `add`); the squarings alternate
+  // between two buffers.
+  Aug* cur = &e;
+  Aug* next = &tmp;
+  const double* c = coeff + 12;
   for (int i = 0; i < kNx; ++i)
-    for (int j = 0; j < kPad; ++j) e.top[i][j] = coeff[16] * x4.top[i][j];
-  e.d = coeff[16] * x4.d;
-  combine(e, x, x2, x3, coeff + 12, e);
+    for (int j = 0; j < kPad; ++j)
+      cur->top[i][j] = coeff[16] * x4.top[i][j] + (c[1] * x.top[i][j] + c[2] * x2.top[i][j] + c[3] * x3.top[i][j]);
+  for (int i = 0; i < kNx; ++i) cur->top[i][i] += c[0];
+  cur->d = coeff[16] * x4.d + (c[0] + c[1] * x.d + c[2] * x2.d + c[3] * x3.d);
   for (int j = 2; j >= 0; --j) {
-    multiply(x4, e, tmp, first, false);
-    combine(tmp, x, x2, x3, coeff + 4 * j, e);
+    const Block block{x, x2, x3, coeff + 4 * j};
+    multiply(x4, *cur, *next, first, false, &block);
+    std::swap(cur, next);
   }
   for (int k = 0; k < s; ++k) {
-    multiply(e, e, tmp, first, positions_free);
-    e = tmp;
+    multiply(*cur, *cur, *next, first, positions_free);
+    std::swap(cur, next);
   }
+  if (cur != &e) e = *cur;
 }
 
 }  // namespace
@@ -201,22 +235,26 @@ int archer_discretize(int n, int nz, int nx, const int32_t* keep, const double* 
     const double* f = f_vec + static_cast<std::ptrdiff_t>(k) * nz;
     const double* z = z0 + static_cast<std::ptrdiff_t>(k) * nz;
     const double* u = u0 + static_cast<std::ptrdiff_t>(k) * kNu;
-    // x.top = h [A B c] with h c = h f - [hA hB] [z; u], the dot products in vector lanes
-    alignas(64) double w[kPad] = {};
+    // x.top = h [A B c] with h c = h f - [hA hB] [z; u], the dot products in four partial sums
+    double w[kNx + kNu];
     for (int j = 0; j < kNx; ++j) w[j] = z[keep[j]];
     for (int j = 0; j < kNu; ++j) w[kNx + j] = u[j];
-    const Vec* wv = reinterpret_cast<const Vec*>(w);
     for (int i = 0; i < kNx; ++i) {
       const double* a_row = a + keep[i] * nz;
       const double* b_row = b + keep[i] * kNu;
       double* x_row = x.top[i];
-      for (int j = 0; j < kNx; ++j) x_row[j] = h * a_row[keep[j]];
-      for (int j = 0; j < kNu; ++j) x_row[kNx + j] = h * b_row[j];
-      x_row[kCols - 1] = 0.0;
-      const Vec* xv = reinterpret_cast<const Vec*>(x_row);
-      Vec dot = xv[0] * wv[0];
-      for (int v = 1; v < kVecs; ++v) dot += xv[v] * wv[v];
-      x_row[kCols - 1] = h * f[keep[i]] - lane_sum(dot);
+      double part[4] = {0.0, 0.0, 0.0, 0.0};
+      for (int j = 0; j < kNx; ++j) {
+        const double v = h * a_row[keep[j]];
+        x_row[j] = v;
+        part[j % 4] += v * w[j];
+      }
+      for (int j = 0; j < kNu; ++j) {
+        const double v = h * b_row[j];
+        x_row[kNx + j] = v;
+        part[(kNx + j) % 4] += v * w[kNx + j];
+      }
+      x_row[kCols - 1] = h * f[keep[i]] - ((part[0] + part[2]) + (part[1] + part[3]));
     }
     x.d = 0.0;
     expm(x, e);
