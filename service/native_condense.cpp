@@ -31,6 +31,7 @@ constexpr int kTileRows = 4;
 #endif
 constexpr int kSub = 2;
 constexpr int kTileCols = kSub * kLanes;  // 16 with AVX-512, 8 otherwise
+constexpr int kQgVecs = 2 * kSub;         // Q G's column block: 2 kTileCols (the scratch width's multiple)
 typedef double Vec __attribute__((vector_size(8 * kLanes)));
 typedef double VecU __attribute__((vector_size(8 * kLanes), aligned(8)));
 
@@ -56,24 +57,24 @@ inline void predict_tile(const double* a, int lda, const double* in, int nx, int
   }
 }
 
-template <int R>
+template <int R, int S>
 inline void hessian_tile(const double* const* g, const double* const* qg, int nc, int i0, int c0, int nv, double* h) {
-  Vec acc[R][kSub];
+  Vec acc[R][S];
   for (int r = 0; r < R; ++r) {
     const VecU* hr = reinterpret_cast<const VecU*>(h + static_cast<size_t>(i0 + r) * nv + c0);
-    for (int v = 0; v < kSub; ++v) acc[r][v] = hr[v];
+    for (int v = 0; v < S; ++v) acc[r][v] = hr[v];
   }
   for (int a = 0; a < nc; ++a) {
     const VecU* x = reinterpret_cast<const VecU*>(qg[a] + c0);
-    Vec xv[kSub];
-    for (int v = 0; v < kSub; ++v) xv[v] = x[v];
+    Vec xv[S];
+    for (int v = 0; v < S; ++v) xv[v] = x[v];
     const double* ga = g[a] + i0;
     for (int r = 0; r < R; ++r)
-      for (int v = 0; v < kSub; ++v) acc[r][v] += ga[r] * xv[v];
+      for (int v = 0; v < S; ++v) acc[r][v] += ga[r] * xv[v];
   }
   for (int r = 0; r < R; ++r) {
     VecU* hr = reinterpret_cast<VecU*>(h + static_cast<size_t>(i0 + r) * nv + c0);
-    for (int v = 0; v < kSub; ++v) hr[v] = acc[r][v];
+    for (int v = 0; v < S; ++v) hr[v] = acc[r][v];
   }
 }
 
@@ -112,13 +113,21 @@ void predict(const double* A, const double* in, int nx, int nvp, int np, double*
 }
 
 // h[:nk, :nk]'s upper triangle += G^T QG (g[a], qg[a]: row a of G_k[rows] and of QG, width nvp,
-// a multiple of kTileCols, zero from column nk on; h nvp x nvp): tiles of kTileRows rows x
-// kTileCols columns from
-// the diagonal's tile on (they also reach entries below the diagonal, which the caller ignores,
+// a multiple of kTileCols, zero from column nk on; h nvp x nvp): per kTileRows rows, tiles from
+// the diagonal's vector on to nk, kTileCols columns wide on their grid and one vector wide off it
+// or where fewer remain (they also reach entries below the diagonal, which the caller ignores,
 // and rows and columns past nk, adding zeros).
 void update_hessian(const double* const* g, const double* const* qg, int nc, int nk, int nvp, double* h) {
-  for (int i0 = 0; i0 < nk; i0 += kTileRows)
-    for (int c0 = i0 - i0 % kTileCols; c0 < nk; c0 += kTileCols) hessian_tile<kTileRows>(g, qg, nc, i0, c0, nvp, h);
+  const int end = (nk + kLanes - 1) / kLanes * kLanes;
+  for (int i0 = 0; i0 < nk; i0 += kTileRows) {
+    int c0 = i0 - i0 % kLanes;
+    if (c0 % kTileCols != 0 && c0 < end) {  // one vector to the wide tiles' grid (kTileCols = 2 kLanes)
+      hessian_tile<kTileRows, 1>(g, qg, nc, i0, c0, nvp, h);
+      c0 += kLanes;
+    }
+    for (; c0 + kTileCols <= end; c0 += kTileCols) hessian_tile<kTileRows, kSub>(g, qg, nc, i0, c0, nvp, h);
+    for (; c0 < end; c0 += kLanes) hessian_tile<kTileRows, 1>(g, qg, nc, i0, c0, nvp, h);
+  }
 }
 
 }  // namespace
@@ -137,20 +146,32 @@ int archer_condense(int n, int nx, int nu, int nc, const int32_t* rows, int w0, 
     if (rows[a] < 0 || rows[a] >= nx) return -1;
   }
   const int nv = nu * n;
-  const int nvp = (nv + kTileCols - 1) / kTileCols * kTileCols;  // the scratch rows' width: whole tiles
+  const int nvp = (nv + 2 * kTileCols - 1) / (2 * kTileCols) * (2 * kTileCols);  // scratch width: whole blocks
   std::vector<double> G(2 * static_cast<size_t>(nx) * nvp, 0.0);  // G_{k-1} and G_k, (nx, nvp) each
   std::vector<double> g(2 * static_cast<size_t>(nx), 0.0);
   std::vector<double> QG(static_cast<size_t>(nc) * nvp, 0.0);
   std::vector<double> Hp(static_cast<size_t>(nvp) * nvp, 0.0);  // H's upper triangle, (nvp, nvp)
+  std::vector<double> qp(nvp, 0.0);                               // q, padded
   std::vector<double> e(nc);
-  std::vector<const double*> grow(nc), qrow(nc), q_row(nc);
-  std::vector<double> q_coef(nc);
+  std::vector<const double*> grow(nc), qrow(nc);
+  // Q's pattern over the horizon: per weighted row a, the columns rows[b] where some Q_k is
+  // nonzero (in b's order; the steps' zeros there add exact zeros)
+  std::vector<unsigned char> any_nonzero(static_cast<size_t>(nx) * nx, 0);
+  for (int k = 0; k < n; ++k) {
+    const double* Qk = Q + static_cast<size_t>(k) * nx * nx;
+    for (int i = 0; i < nx * nx; ++i) any_nonzero[i] |= Qk[i] != 0.0;
+  }
+  std::vector<int> term_start(nc + 1, 0), term_col;
+  for (int a = 0; a < nc; ++a) {
+    for (int b = 0; b < nc; ++b)
+      if (any_nonzero[rows[a] * nx + rows[b]]) term_col.push_back(rows[b]);
+    term_start[a + 1] = static_cast<int>(term_col.size());
+  }
   double* prev = G.data();
   double* cur = G.data() + static_cast<size_t>(nx) * nvp;
   double* gprev = g.data();
   double* gcur = g.data() + nx;
   std::memcpy(gprev, z0, sizeof(double) * nx);
-  std::memset(q, 0, sizeof(double) * nv);
   for (int k = 0; k < n; ++k) {
     const double* A = Ad + static_cast<size_t>(k) * nx * nx;
     const double* B = Bd + static_cast<size_t>(k) * nx * nu;
@@ -159,29 +180,27 @@ int archer_condense(int n, int nx, int nu, int nc, const int32_t* rows, int w0, 
     predict(A, prev, nx, nvp, np, cur);
     for (int i = 0; i < nx; ++i) {
       double gi = cd[static_cast<size_t>(k) * nx + i];
-      for (int m = 0; m < nx; ++m) {
-        const double aim = A[i * nx + m];
-        if (aim != 0.0) gi += aim * gprev[m];
-      }
+      for (int m = 0; m < nx; ++m) gi += A[i * nx + m] * gprev[m];
       for (int c = 0; c < nu; ++c) cur[static_cast<size_t>(i) * nvp + np + c] = B[i * nu + c];
       gcur[i] = gi;
     }
-    // QG = Q_k[rows, rows] G_k[rows, :nk] over Q's nonzero entries (Q is sparse: diagonal weights
-    // and two small blocks), each tile of QG summed in registers; e = (g_k - r_k)[rows]
+    // QG = Q_k[rows, rows] G_k[rows, :nk] over Q's pattern (Q is sparse: diagonal weights and
+    // two small blocks), each tile of QG summed in registers; e = (g_k - r_k)[rows]
     const double* Qk = Q + static_cast<size_t>(k) * nx * nx;
     for (int a = 0; a < nc; ++a) {
-      int terms = 0;
-      for (int b = 0; b < nc; ++b) {
-        const double qab = Qk[rows[a] * nx + rows[b]];
-        if (qab == 0.0) continue;
-        q_coef[terms] = qab;
-        q_row[terms++] = cur + static_cast<size_t>(rows[b]) * nvp;
-      }
+      const double* q_a = Qk + rows[a] * nx;
+      const int t0 = term_start[a], t1 = term_start[a + 1];
       double* qg = QG.data() + static_cast<size_t>(a) * nvp;
-      for (int c0 = 0; c0 < nk; c0 += kLanes) {
-        Vec acc{};
-        for (int t = 0; t < terms; ++t) acc += q_coef[t] * *reinterpret_cast<const VecU*>(q_row[t] + c0);
-        *reinterpret_cast<VecU*>(qg + c0) = acc;
+      for (int c0 = 0; c0 < nk; c0 += kQgVecs * kLanes) {  // kQgVecs independent sums per term
+        Vec acc[kQgVecs] = {};
+        for (int t = t0; t < t1; ++t) {
+          const int col = term_col[t];
+          const double coef = q_a[col];
+          const VecU* gv = reinterpret_cast<const VecU*>(cur + static_cast<size_t>(col) * nvp + c0);
+          for (int v = 0; v < kQgVecs; ++v) acc[v] += coef * gv[v];
+        }
+        VecU* out = reinterpret_cast<VecU*>(qg + c0);
+        for (int v = 0; v < kQgVecs; ++v) out[v] = acc[v];
       }
       e[a] = gcur[rows[a]] - r[static_cast<size_t>(k) * nx + rows[a]];
     }
@@ -191,9 +210,11 @@ int archer_condense(int n, int nx, int nu, int nc, const int32_t* rows, int w0, 
       qrow[a] = QG.data() + static_cast<size_t>(a) * nvp;
     }
     update_hessian(grow.data(), qrow.data(), nc, nk, nvp, Hp.data());
-    for (int a = 0; a < nc; ++a) {
-      const double* __restrict__ qg = qrow[a];
-      for (int c = 0; c < nk; ++c) q[c] += qg[c] * e[a];
+    for (int c0 = 0; c0 < nk; c0 += kLanes) {  // in registers, terms in a's order
+      VecU* qv = reinterpret_cast<VecU*>(qp.data() + c0);
+      Vec acc = *qv;
+      for (int a = 0; a < nc; ++a) acc += *reinterpret_cast<const VecU*>(qrow[a] + c0) * e[a];
+      *qv = acc;
     }
     for (int rr = 0; rr < nw; ++rr) {
       std::memcpy(wheel_G + (static_cast<size_t>(k) * nw + rr) * nv, cur + static_cast<size_t>(w0 + rr) * nvp,
@@ -215,7 +236,7 @@ int archer_condense(int n, int nx, int nu, int nc, const int32_t* rows, int w0, 
       H[static_cast<size_t>(i) * nv + j] = v;
       H[static_cast<size_t>(j) * nv + i] = v;
     }
-    q[i] *= 2.0;
+    q[i] = 2.0 * qp[i];
   }
   return 0;
 }
