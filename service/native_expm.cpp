@@ -13,7 +13,8 @@
 // largest; a 5 ms stance node then skips the squarings a 10 ms flight node needs), and every
 // matrix is held as its top 17 rows plus the scalar d of its [0, d I] bottom rows (the
 // augmented rows of X are zero, so every polynomial in X has that form): a product costs
-// 17 x 17 x 21 multiply-adds instead of 21^3.
+// 17 x 17 x 21 multiply-adds instead of 21^3. Each Horner step is one product with its block
+// added in the product's accumulators, the identity last (after the small terms are summed).
 //
 // This file includes neither Eigen nor Pinocchio, so it can be compiled for the build
 // machine's vector units (-march=native) without touching the other file's types.
@@ -64,7 +65,7 @@ struct AugMask {
 
 // The sum of a vector's lanes, pairwise in registers: lane l + lane l + kLanes/2, and so on
 // (log2(kLanes) dependent additions).
-inline double lane_sum(Vec v) {
+inline double lane_sum(const Vec& v) {
 #if defined(__AVX512F__)
   const auto v4 = __builtin_shufflevector(v, v, 0, 1, 2, 3) + __builtin_shufflevector(v, v, 4, 5, 6, 7);
 #else
@@ -108,8 +109,7 @@ inline void multiply_rows(const Aug& a, const Aug& b, Aug& out, int i0, int firs
       const Vec* xv = reinterpret_cast<const Vec*>(add->x.top[i]);
       const Vec* x2v = reinterpret_cast<const Vec*>(add->x2.top[i]);
       const Vec* x3v = reinterpret_cast<const Vec*>(add->x3.top[i]);
-      const Vec* eye = reinterpret_cast<const Vec*>(kEye.top[i]);
-      for (int v = 0; v < kVecs; ++v) acc[r][v] = (c[1] * xv[v] + c[2] * x2v[v] + c[3] * x3v[v]) + c[0] * eye[v];
+      for (int v = 0; v < kVecs; ++v) acc[r][v] = c[1] * xv[v] + c[2] * x2v[v] + c[3] * x3v[v];
       for (int v = kFirstAug; v < kVecs; ++v) acc[r][v] += b.d * (ar[v] * mask[v]);
     } else {
       for (int v = 0; v < kFirstAug; ++v) acc[r][v] = Vec{};
@@ -127,6 +127,10 @@ inline void multiply_rows(const Aug& a, const Aug& b, Aug& out, int i0, int firs
     if (a_eye && i0 + r < first) {
       const Vec* bi = reinterpret_cast<const Vec*>(b.top[i0 + r]);
       for (int v = 0; v < kVecs; ++v) acc[r][v] += bi[v];
+    }
+    if (add != nullptr) {  // the block's c0 I last: the small terms are summed before meeting it
+      const Vec* eye = reinterpret_cast<const Vec*>(kEye.top[i0 + r]);
+      for (int v = 0; v < kVecs; ++v) acc[r][v] += add->coeff[0] * eye[v];
     }
     Vec* o = reinterpret_cast<Vec*>(out.top[i0 + r]);
     for (int v = 0; v < kVecs; ++v) o[v] = acc[r][v];

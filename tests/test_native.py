@@ -10,6 +10,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
+import scipy.linalg
 
 from core.errors import ConfigError
 from core.params import load_robot
@@ -254,6 +255,75 @@ def test_the_native_discretization_of_random_models(positions_free: bool) -> Non
     nat = NativeRollout(RobotModel(ROBOT))
     got = nat.discretize(model, inputs, dts, np.ascontiguousarray(QP_STATE, dtype=np.int32))
     _assert_same_discretization(got, _python_discretization(model, inputs, dts))
+
+
+def _scipy_discretization(model: linearize.ChartModel, inputs: np.ndarray, dts: np.ndarray) -> list[np.ndarray]:
+    """Per node the top rows [Ad | Bd | cd] (17, 21) of scipy's exp(h [[A, B, c], [0, 0, 0]]) over
+    the QP state, c = f - A z - B u (Padé 13 with scaling, an independent algorithm)."""
+    keep = QP_STATE
+    tops = []
+    for k, h in enumerate(dts):
+        a, b = model.A[k][np.ix_(keep, keep)], model.B[k][keep]
+        aug = np.zeros((21, 21))
+        aug[:17, :17], aug[:17, 17:20] = a, b
+        aug[:17, 20] = model.f[k][keep] - a @ model.z[k][keep] - b @ inputs[k]
+        tops.append(scipy.linalg.expm(h * aug)[:17])
+    return tops
+
+
+def _max_relative_error(got: tuple[np.ndarray, ...], tops: list[np.ndarray]) -> float:
+    """The largest error of a node's [Ad | Bd | cd] relative to its largest entry."""
+    ad, bd, cd = got
+    return max(
+        float(np.abs(np.hstack([ad[k], bd[k], cd[k][:, None]]) - top).max() / np.abs(top).max())
+        for k, top in enumerate(tops)
+    )
+
+
+@pytest.mark.parametrize("positions_free", [True, False], ids=["position-columns-zero", "general"])
+def test_the_native_exponential_equals_scipy_across_norms(positions_free: bool) -> None:
+    """Random models with ||h A||_2 from 1e-4 to 100 (the MPC's stance nodes reach about 10):
+    the kernel's [Ad | Bd | cd] equals scipy.linalg.expm of the augmented matrix to 2 ulps of its
+    largest entry up to norm 0.3 (the identity is added after the small terms are summed), and
+    to 4e-15 times the norm beyond (the conditioning of the stiffer exponentials)."""
+    rng = np.random.default_rng(11)
+    keep = np.ascontiguousarray(QP_STATE, dtype=np.int32)
+    nat = NativeRollout(RobotModel(ROBOT))
+    n = 16
+    for norm in (1e-4, 1e-2, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0):
+        a = rng.normal(size=(n, 20, 20))
+        if positions_free:
+            a[:, :, 0:3] = 0.0
+        b, f, z = rng.normal(size=(n, 20, 3)), rng.normal(size=(n, 20)), rng.normal(size=(n + 1, 20))
+        model = linearize.ChartModel(A=a, B=b, f=f, z=z, rot=np.empty(0))
+        inputs = rng.normal(size=(n, 3))
+        dts = np.array([norm / np.linalg.norm(a[k][np.ix_(QP_STATE, QP_STATE)], 2) for k in range(n)])
+        error = _max_relative_error(nat.discretize(model, inputs, dts, keep), _scipy_discretization(model, inputs, dts))
+        assert error <= (4.5e-16 if norm <= 0.3 else 4e-15 * norm), (norm, error)
+
+
+def test_the_native_exponential_equals_scipy_on_the_mpc_nodes() -> None:
+    """The chart models of a hopping stream (the spring's fast mode gives ||h A|| up to ~300 in
+    Frobenius norm): the kernel's discretization equals scipy's to 1e-14 of each node's largest
+    entry."""
+    m = Mpc(ROBOT, CONFIG)
+    assert m._native is not None
+    plant = HoppingPlant(m.rm)
+    reference = HoldReference((0.0, 0.0))
+    keep = np.ascontiguousarray(QP_STATE, dtype=np.int32)
+    worst = 0.0
+    for i in range(60):
+        state = plant.state()
+        result = m.update(state, reference)
+        if i % 5 == 0:
+            h = m.prepare(state, reference)
+            roll = m.rollout(h.q0, h.v0, result.inputs, h.forces, h.sched, True, h.bases)
+            assert roll.chart_model is not None
+            dts = h.sched.dts[: m.n]
+            got = m._native.discretize(roll.chart_model, result.inputs, dts, keep)
+            worst = max(worst, _max_relative_error(got, _scipy_discretization(roll.chart_model, result.inputs, dts)))
+        plant.advance(result.inputs[0], 1.0 / CONFIG.rate_hz)
+    assert worst <= 1e-14, worst
 
 
 def test_the_native_discretization_refuses_bad_arguments() -> None:
