@@ -111,10 +111,12 @@ from service.mpc_horizon import Horizon, LinearizationPoint, body_rates, continu
 from service.mpc_model import compose_impacts_and_charts
 from service.mpc_prepare import ConstantOrientation
 from service.mpc_result import MpcResult, shift_plan
-from service.mpc_rollout import NativeRolloutRunner, Rollout, add_rollout_time, charts, python_rollout
+from service.mpc_rollout import NativeRolloutRunner, Rollout, charts, python_rollout
+from service.mpc_sqp import SqpOutcome, linearization_point, sqp_loop, sqp_native
 from service.native import NativeRollout
 from service.native_osqp import NativeScreenedQpSolver, open_solver
 from service.native_pass import NativeQpPass, PassHorizon
+from service.native_sqp import NativeSqp
 from service.qp import QpBuilder
 from service.qp_archive import QpArchive
 from service.qp_problem import QpProblem, QpSolution
@@ -171,13 +173,12 @@ class Mpc:
         self.rm = RobotModel(robot)
         self.u_max = np.full(3, float(robot.limits.wheel_torque_max))
         self.previous: MpcResult | None = None
-        self.last_points: list[LinearizationPoint] = []
-        self.last_qp_solutions: list[QpSolution] = []
-        self.last_qp_problems: list[QpProblem] = []
+        self._last: SqpOutcome | None = None  # the last update's passes
         self._config: MpcConfig | None = None
         self._runner: NativeRolloutRunner | None = None
         self._native: NativeRollout | None = None  # the runner's kernel
         self._pass: NativeQpPass | None = None  # the fused QP of a pass (service.native_pass)
+        self._sqp: NativeSqp | None = None  # every pass in one call (service.native_sqp)
         self._qp_state = np.ascontiguousarray(QP_STATE, dtype=np.int32)  # for the native discretization
         self._constant_orientation = ConstantOrientation()  # a hold's or setpoint's references, cached
         self.config = config
@@ -227,9 +228,28 @@ class Mpc:
         self.cost = StageCost(config.weights, self.n, config.chart)
         fused = self._native is not None and config.discretization == "expm" and self.builder.condenser is not None
         self._pass = None
+        self._sqp = None
         if fused:
             assert self._native is not None
             self._pass = NativeQpPass(self.builder, self.rm.perm, np.diag(self.cost.r), self._native.layout(self.n))
+            if isinstance(self.solver, NativeScreenedQpSolver) and config.sqp_iterations > 0:
+                assert self._runner is not None
+                self._sqp = NativeSqp(self._runner, self._pass, self.solver, config.sqp_iterations, self.u_max)
+
+    @property
+    def last_points(self) -> list[LinearizationPoint]:
+        """What each SQP pass of the last update linearized about."""
+        return [] if self._last is None else self._last.points()
+
+    @property
+    def last_qp_problems(self) -> list[QpProblem]:
+        """The QP of each SQP pass of the last update."""
+        return [] if self._last is None else self._last.problems()
+
+    @property
+    def last_qp_solutions(self) -> list[QpSolution]:
+        """The solution of each QP of the last update."""
+        return [] if self._last is None else self._last.solutions()
 
     # ------------------------------------------------------------------ pieces
 
@@ -386,11 +406,8 @@ class Mpc:
         fused, arrays = self._pass, roll.native
         if fused is not None and arrays is not None and arrays.chart_model is not None and h.chart_steps.size == 0:
             tic = time.perf_counter()
-            if fused.horizon is None or fused.horizon.cost_q is not h.cost_q:  # the first pass of an update
-                fused.set_horizon(
-                    PassHorizon(h.cost_q, h.cost_ref, h.vel_ref, self.cost.w_vel, self.u_max, -h.wheel_hi, h.wheel_hi)
-                )
-            point = self._point(roll, h.sched)
+            self.set_pass_horizon(h)
+            point = linearization_point(roll, h.sched)
             solver = self.solver if isinstance(self.solver, NativeScreenedQpSolver) else None
             res = fused.run(arrays, np.ascontiguousarray(inputs, dtype=float), list(point.impacts), solver)
             solve_ms = 0.0 if res.solution is None else res.solution.solve_ms
@@ -406,6 +423,15 @@ class Mpc:
         stages["qp_build"] += (time.perf_counter() - tic) * 1e3
         return prob, x0, point, None
 
+    def set_pass_horizon(self, h: Horizon) -> None:
+        """Hand the update's horizon to the fused pass (once per update)."""
+        fused = self._pass
+        assert fused is not None
+        if fused.horizon is None or fused.horizon.cost_q is not h.cost_q:
+            fused.set_horizon(
+                PassHorizon(h.cost_q, h.cost_ref, h.vel_ref, self.cost.w_vel, self.u_max, -h.wheel_hi, h.wheel_hi)
+            )
+
     def update(self, state: StateLike, reference: ReferenceLike) -> MpcResult:
         """One MPC update (see the module docstring); never raises on a failed solve."""
         t_start = time.perf_counter()
@@ -419,48 +445,20 @@ class Mpc:
         inputs = self.guess_inputs(sched)
         stages["schedule"] += (time.perf_counter() - tic) * 1e3
 
-        tic = time.perf_counter()
-        roll = self.rollout(h.q0, h.v0, inputs, h.forces, sched, cfg.sqp_iterations > 0, h.bases)
-        add_rollout_time(stages, roll, time.perf_counter() - tic)
-
         status = PlanStatus.SOLVED
-        qp_status = QpStatus.NONE
-        qp_file = ""
-        iterations = 0
-        residuals = (math.nan, math.nan)
-        good_passes = 0
-        self.last_points = []
-        self.last_qp_solutions = []
-        self.last_qp_problems = []
-        for sqp_pass in range(cfg.sqp_iterations):
-            if not roll.finite():
-                qp_status = QpStatus.ROLLOUT_NON_FINITE
-                break
-            prob, x0, point, sol = self.pass_qp(h, roll, inputs, stages)
-            self.last_points.append(point)
-            self.last_qp_problems.append(prob)
-            if sol is None:
-                tic = time.perf_counter()
-                sol = self.solver.solve(prob, x0=x0)
-                stages["qp_solve"] += (time.perf_counter() - tic) * 1e3
-            self.last_qp_solutions.append(sol)
-            qp_status = sol.status
-            iterations += sol.iterations
-            residuals = (sol.primal_residual, sol.dual_residual)
-            if not sol.ok:
-                qp_file = self._archive(prob, x0, sol.status, state)
-                break
-            candidate = np.minimum(np.maximum(self.builder.inputs(sol.x), -self.u_max), self.u_max)
 
-            tic = time.perf_counter()
-            last_pass = sqp_pass == cfg.sqp_iterations - 1
-            new_roll = self.rollout(h.q0, h.v0, candidate, h.forces, sched, not last_pass, h.bases)
-            add_rollout_time(stages, new_roll, time.perf_counter() - tic)
-            if not new_roll.finite():
-                qp_status = QpStatus.ROLLOUT_NON_FINITE
-                break
-            inputs, roll = candidate, new_roll
-            good_passes += 1
+        def archive(prob: QpProblem, x0: np.ndarray, qp_status: QpStatus) -> str:
+            return self._archive(prob, x0, qp_status, state)
+
+        sqp = self._sqp
+        # the one call while its pass and solver are the MPC's (one swapped in, as tests do: the loop)
+        if sqp is not None and sqp.qp_pass is self._pass and sqp.solver is self.solver and h.chart_steps.size == 0:
+            out = sqp_native(sqp, self, h, inputs, stages, archive)
+        else:
+            out = sqp_loop(self, h, inputs, stages, archive)
+        self._last = out
+        good_passes, qp_status, iterations, residuals = out.good_passes, out.qp_status, out.iterations, out.residuals
+        roll, inputs = out.roll, out.inputs
 
         if good_passes == 0:
             result = self._fallback(state, h, qp_status, iterations, residuals, stages)
@@ -470,7 +468,7 @@ class Mpc:
             flagged = status.flagged
             result = self._result(t0, sched, roll, inputs, status, flagged, qp_status, iterations, residuals, stages)
         result.solve_ms = (time.perf_counter() - t_start) * 1e3
-        result.qp_file = qp_file
+        result.qp_file = out.qp_file
         self.previous = result
         return result
 
@@ -489,12 +487,6 @@ class Mpc:
         """Chart states z (n, 20) of stacked Pinocchio states about stacked bases, and R(q) (n, 3, 3)."""
         return charts(self.rm, qs, vs, bases)
 
-    @staticmethod
-    def _point(roll: Rollout, sched: Schedule) -> LinearizationPoint:
-        """What a pass linearizes about: the rollout's knots and impacts (a rollout is never modified)."""
-        impacts = {k: (str(sched.impacts[k]), qv[0], qv[1]) for k, qv in roll.pre.items()}
-        return LinearizationPoint(sched.modes, roll.qs, roll.vs, roll.taus, impacts)
-
     def _linearize(
         self, roll: Rollout, sched: Schedule, bases: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, LinearizationPoint]:
@@ -502,7 +494,7 @@ class Mpc:
         rm, n = self.rm, self.n
         modes = sched.modes[:n]
         taus = roll.taus
-        point = self._point(roll, sched)
+        point = linearization_point(roll, sched)
         model = roll.chart_model
         if model is not None:  # assembled by the native rollout
             return model.A, model.B, model.f, model.z, model.rot, point

@@ -94,11 +94,30 @@ def python_rollout(
 
 class NativeRolloutRunner:
     """:func:`python_rollout` by the compiled kernel (the same steps); the schedule's codes are
-    converted once per schedule."""
+    converted once per distinct pattern of modes and impacts (a hop meets a handful: the
+    patterns are kept, at most :attr:`CODES_KEPT`)."""
+
+    #: how many mode/impact patterns keep their codes (beyond it the cache starts over)
+    CODES_KEPT = 256
 
     def __init__(self, rm: RobotModel):
         self.kernel = NativeRollout(rm)
         self._codes: tuple[Schedule, native.ScheduleCodes] | None = None
+        self._patterns: dict[tuple[tuple[str, ...], tuple[str | None, ...]], native.ScheduleCodes] = {}
+
+    def codes(self, sched: Schedule, n: int) -> native.ScheduleCodes:
+        """The kernel's codes of the first ``n`` steps of ``sched`` (the same object for the same pattern)."""
+        last = self._codes
+        if last is not None and last[0] is sched:
+            return last[1]
+        key = (sched.modes[:n], sched.impacts)
+        codes = self._patterns.get(key)
+        if codes is None:
+            if len(self._patterns) >= self.CODES_KEPT:
+                self._patterns.clear()
+            codes = self._patterns[key] = native.ScheduleCodes(*key)
+        self._codes = (sched, codes)
+        return codes
 
     def run(
         self,
@@ -111,11 +130,8 @@ class NativeRolloutRunner:
         bases: np.ndarray | None,
     ) -> Rollout:
         """The rollout; with ``derivatives`` and the chart ``bases`` (N+1, 4) also the chart model."""
-        n = len(inputs)
-        codes = self._codes
-        if codes is None or codes[0] is not sched:
-            codes = self._codes = (sched, native.ScheduleCodes(sched.modes[:n], sched.impacts))
-        arr = self.kernel.run(q0, v0, inputs, forces, sched.dts, codes[1], derivatives, bases if derivatives else None)
+        codes = self.codes(sched, len(inputs))
+        arr = self.kernel.run(q0, v0, inputs, forces, sched.dts, codes, derivatives, bases if derivatives else None)
         out = Rollout(
             arr.qs,
             arr.vs,
@@ -125,7 +141,7 @@ class NativeRolloutRunner:
             linearize_s=arr.linearize_s,
             native=arr,
         )
-        for k in codes[1].impact_steps:
+        for k in codes.impact_steps:
             out.pre[k] = (arr.pre_q[k], arr.pre_v[k])
         return out
 

@@ -45,7 +45,7 @@ from service.linearize import ChartModel, ImpactRows, NodeDerivatives
 from service.model import FLIGHT, GROUND, LIFTOFF, TOUCHDOWN, RobotModel
 
 #: The C interface version this module speaks (``archer_native_abi`` in native_rollout.cpp).
-ABI: Final = 8
+ABI: Final = 9
 #: Where ``make native`` puts the library (repository root / build / native).
 DEFAULT_LIBRARY: Final = Path(__file__).resolve().parents[1] / "build" / "native" / "libarcher_native.so"
 #: Environment variable naming another library file.
@@ -225,6 +225,7 @@ class ScheduleCodes:
             self.impacts = np.array([IMPACT_CODES[i] for i in impacts], dtype=np.int32)
         except KeyError as exc:
             raise NativeError(f"native rollout: unknown mode or impact {exc.args[0]!r}") from exc
+        self.modes.flags.writeable = self.impacts.flags.writeable = False  # shared by every rollout of the pattern
         self.n = len(modes)
         self.impact_steps: list[int] = np.flatnonzero(self.impacts).tolist()
         self.modes_address = int(self.modes.ctypes.data)

@@ -182,19 +182,24 @@ class NativeScreenedQpSolver:
 
     def outcome(self, xy: np.ndarray, n: int) -> QpSolution:
         """The last solve's outcome, its ``[x (n), y]`` in ``xy``."""
-        info = self._info
-        return QpSolution(
-            x=xy[:n],
-            y=xy[n:],
-            status=QpStatus.of_osqp(int(info[0])),
-            iterations=int(info[1]),
-            primal_residual=float(info[2]),
-            dual_residual=float(info[3]),
-            solve_ms=float(info[4]),
-            ok=bool(info[7]),
-            osqp_ms=float(info[5]),
-            screened=bool(info[6]),
-        )
+        return solution_of(self._info, xy, n)
+
+
+def solution_of(info: np.ndarray, xy: np.ndarray, n: int) -> QpSolution:
+    """A solve's outcome from its eight ``info`` values (``archer_osqp_solve``'s) and its
+    ``[x (n), y]`` in ``xy``."""
+    return QpSolution(
+        x=xy[:n],
+        y=xy[n:],
+        status=QpStatus.of_osqp(int(info[0])),
+        iterations=int(info[1]),
+        primal_residual=float(info[2]),
+        dual_residual=float(info[3]),
+        solve_ms=float(info[4]),
+        ok=bool(info[7]),
+        osqp_ms=float(info[5]),
+        screened=bool(info[6]),
+    )
 
 
 def open_solver(

@@ -16,7 +16,9 @@
 //    u = [u_max, wheel_hi - g_wheel].
 //
 // The Python path stays the reference (tests/test_native_pass.py holds the two equal).
+#include <algorithm>
 #include <chrono>
+#include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <vector>
@@ -201,6 +203,129 @@ int archer_qp_pass_solve(const ArcherQpPass* p, ArcherOsqp* session, double* xy_
   const int solved = archer_osqp_solve(session, p->p_data, p->q_vec, p->a_data, p->l_vec, p->u_vec, p->inputs, xy_out,
                                        info);
   return solved == 0 ? 0 : (solved < 0 ? -3 : 100 + solved);
+}
+
+}  // extern "C"
+
+// ---------------------------------------------------------------------------------------------
+// Every SQP pass of one update and its final rollout in one call (service/native_sqp.py): what
+// service.mpc.Mpc.update's loop does with the fused pass above, the same calls in the same order,
+//
+//     roll 0 (derivatives + chart model)
+//     for k in 0 .. passes-1:  knots of roll k finite?  pass k + solve  QP ok?
+//                              inputs of roll k+1 = clip(x_k, -u_max, u_max)
+//                              roll k+1 (with the chart model unless k is the last pass)
+//                              knots finite?  k+1 good passes
+//
+// Rollout k lives in rollouts + k * rollout_size (service.native.Layout); pass k writes its
+// arrays into outs + k * out_size, its [x, y] into xy + k * xy_size and its outcome (the eight
+// values of archer_osqp_solve) into info + 8 k.
+extern "C" int archer_rollout_run(void* handle, int n, int derivatives, double* buffer, const int32_t* modes,
+                                  const int32_t* impacts, char* error, int error_size);
+
+extern "C" {
+
+enum ArcherSqpStop { kSqpDone = 0, kSqpRolloutNonFinite = 1, kSqpQpFailed = 2, kSqpPassRefused = 3 };
+
+struct ArcherSqp {
+  int n, nu, passes, n_copies;
+  int64_t rollout_size;          // doubles per rollout buffer
+  int64_t inputs_at;             // where a rollout's inputs (n, nu) start in its buffer
+  int64_t knots_at, knots_size;  // its knots (qs and vs, adjacent)
+  const int64_t* copies;         // (n_copies, 2) [start, size]: rollout 0's regions every rollout starts from
+  const int64_t* in_at;          // (10) a_mat b_mat f_vec z rot dts impact_rows impact_v_plus impact_z pre_v
+  int64_t out_size;              // doubles per pass output
+  const int64_t* out_at;         // (10) ad bd cd q_stage r_stage p_data q_vec a_data l_vec u_vec
+  int64_t xy_size;               // the QP's variables + constraints
+  void* rollout;                 // archer_rollout_new's kernel
+  const int32_t* modes;          // (n) the schedule's codes
+  const int32_t* impacts;        // (n)
+  ArcherOsqp* session;           // a session holding the builder's pattern
+  ArcherQpPass* pass;            // sizes, scratch and the update's horizon set; its buffer pointers are set here
+  const double* u_max;           // (nu) N m
+  double* rollouts;              // (passes + 1, rollout_size), rollout 0's inputs filled
+  double* outs;                  // (passes, out_size)
+  double* xy;                    // (passes, xy_size)
+  double* info;                  // (passes, 8)
+  double* seconds;               // (passes, 2) each pass's model / QP seconds (its `seconds`)
+  double* walls;                 // (2 passes + 1) wall seconds: the rollouts, then the passes
+  int32_t* outcome;              // (4) good passes, QPs solved, ArcherSqpStop, detail
+  char* error;
+  int error_size;
+};
+
+// 0 with the outcome written, or -1 when a rollout threw (the message in `error`).
+int archer_sqp_run(const ArcherSqp* s) {
+  using clock = std::chrono::steady_clock;
+  ArcherQpPass* p = s->pass;
+  const int nv = s->n * s->nu;
+  int32_t* outcome = s->outcome;
+  outcome[0] = outcome[1] = outcome[2] = outcome[3] = 0;
+  auto finite = [s](const double* buffer) {
+    const double* knots = buffer + s->knots_at;
+    for (int64_t i = 0; i < s->knots_size; ++i)
+      if (!std::isfinite(knots[i])) return false;
+    return true;
+  };
+  auto roll = [s](int k, int derivatives) {
+    double* buffer = s->rollouts + k * s->rollout_size;
+    const double* first = s->rollouts;
+    for (int c = 0; c < s->n_copies && k > 0; ++c)
+      std::memcpy(buffer + s->copies[2 * c], first + s->copies[2 * c], sizeof(double) * s->copies[2 * c + 1]);
+    const auto t0 = clock::now();
+    const int status = archer_rollout_run(s->rollout, s->n, derivatives, buffer, s->modes, s->impacts, s->error,
+                                          s->error_size);
+    s->walls[k] = std::chrono::duration<double>(clock::now() - t0).count();
+    return status;
+  };
+  if (roll(0, 2) != 0) return -1;
+  for (int k = 0; k < s->passes; ++k) {
+    double* buffer = s->rollouts + k * s->rollout_size;
+    if (!finite(buffer)) {
+      outcome[2] = kSqpRolloutNonFinite;
+      outcome[3] = k;
+      return 0;
+    }
+    const double** in[10] = {&p->a_mat, &p->b_mat, &p->f_vec, &p->z, &p->rot, &p->dts, &p->impact_rows,
+                             &p->impact_v_plus, &p->impact_z, &p->pre_v};
+    for (int i = 0; i < 10; ++i) *in[i] = buffer + s->in_at[i];
+    p->inputs = buffer + s->inputs_at;
+    double* out = s->outs + k * s->out_size;
+    double** outs[10] = {&p->ad, &p->bd, &p->cd, &p->q_stage, &p->r_stage, &p->p_data, &p->q_vec, &p->a_data,
+                         &p->l_vec, &p->u_vec};
+    for (int i = 0; i < 10; ++i) *outs[i] = out + s->out_at[i];
+    p->seconds = s->seconds + 2 * k;
+    double* xy = s->xy + k * s->xy_size;
+    double* info = s->info + 8 * k;
+    const auto t0 = clock::now();
+    const int status = archer_qp_pass_solve(p, s->session, xy, info);
+    s->walls[s->passes + 1 + k] = std::chrono::duration<double>(clock::now() - t0).count();
+    if (status != 0) {
+      outcome[2] = kSqpPassRefused;
+      outcome[3] = status;
+      return 0;
+    }
+    outcome[1] = k + 1;
+    if (info[7] == 0.0) {
+      outcome[2] = kSqpQpFailed;
+      outcome[3] = k;
+      return 0;
+    }
+    double* next = s->rollouts + (k + 1) * s->rollout_size;
+    double* candidate = next + s->inputs_at;
+    for (int i = 0; i < nv; ++i) {
+      const double u = s->u_max[i % s->nu];
+      candidate[i] = std::min(std::max(xy[i], -u), u);
+    }
+    if (roll(k + 1, k == s->passes - 1 ? 0 : 2) != 0) return -1;
+    if (!finite(next)) {
+      outcome[2] = kSqpRolloutNonFinite;
+      outcome[3] = k + 1;
+      return 0;
+    }
+    outcome[0] = k + 1;
+  }
+  return 0;
 }
 
 }  // extern "C"

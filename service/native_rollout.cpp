@@ -223,7 +223,7 @@ void impact_rows(const Rollout& r, const Eigen::MatrixXd& dvp_dq, const Eigen::M
 extern "C" {
 
 // Version of this C interface; service/native.py refuses a library of another version.
-int archer_native_abi(void) { return 8; }
+int archer_native_abi(void) { return 9; }
 
 // A rollout kernel for the model serialized by pinocchio.Model.saveToString(), with the
 // foot's 3D point contact at `contact_placement` (12 values: the rotation row-major, then
