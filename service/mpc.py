@@ -83,7 +83,10 @@ its reference and take the passes with chart changes (:mod:`service.mpc_model`).
 is z without the wheel angles (``QP_STATE``, 17 of 20: nothing depends on them, tested exact), so
 each node's exponential is 21- instead of 24-dimensional; an impact rewrites only the velocity rows.
 The QP is solved without its wheel-rate rows first (:class:`service.qp_solver.ScreenedQpSolver`),
-and again with them only if the solution violates one.
+and again with them only if the solution violates one. When every pass of an update would take
+that fused pass and the native OSQP, the whole loop of step 3 and the final rollout are one native
+call (:func:`service.mpc_sqp.sqp_native`, :mod:`service.native_sqp`); the pass-by-pass loop
+(:func:`service.mpc_sqp.sqp_loop`) is its reference, bit for bit, and takes every other case.
 
 Failures are data: a QP that is not ``"solved"`` in the first SQP pass (or a
 non-finite rollout) makes :meth:`Mpc.update` return the previous plan shifted in
