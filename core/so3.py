@@ -340,7 +340,17 @@ def quat_to_matrix_wxyz(q: FloatArray) -> FloatArray:
     Raises:
         So3Error: ``q`` is zero or not finite.
     """
-    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    return np.array(quat_to_matrix_rows_wxyz(float(q[0]), float(q[1]), float(q[2]), float(q[3])), dtype=np.float64)
+
+
+def quat_to_matrix_rows_wxyz(
+    w: float, x: float, y: float, z: float
+) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
+    """The rows of :func:`quat_to_matrix_wxyz` of (w, x, y, z), as Python floats (the same arithmetic).
+
+    Raises:
+        So3Error: the quaternion is zero or not finite.
+    """
     n2 = w * w + x * x + y * y + z * z
     if not (n2 > 0.0 and math.isfinite(n2)):
         raise So3Error(f"quat_to_matrix_wxyz: quaternion {[w, x, y, z]} has no rotation (|q|² = {n2})")
@@ -348,13 +358,10 @@ def quat_to_matrix_wxyz(q: FloatArray) -> FloatArray:
     xx, yy, zz = s * x * x, s * y * y, s * z * z
     xy, xz, yz = s * x * y, s * x * z, s * y * z
     wx, wy, wz = s * w * x, s * w * y, s * w * z
-    return np.array(
-        (
-            (1.0 - yy - zz, xy - wz, xz + wy),
-            (xy + wz, 1.0 - xx - zz, yz - wx),
-            (xz - wy, yz + wx, 1.0 - xx - yy),
-        ),
-        dtype=np.float64,
+    return (
+        (1.0 - yy - zz, xy - wz, xz + wy),
+        (xy + wz, 1.0 - xx - zz, yz - wx),
+        (xz - wy, yz + wx, 1.0 - xx - yy),
     )
 
 

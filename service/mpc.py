@@ -104,12 +104,12 @@ from core.params import Robot
 from service import chart, layout, linearize
 from service.config import MpcConfig
 from service.discretize import discretize, discretize_expm
-from service.errors import ServiceError
 from service.model import FLIGHT, RobotModel, quat_xyzw_to_wxyz
 from service.mpc_cost import Q_MASK, StageCost, momentum_map
 from service.mpc_horizon import Horizon, LinearizationPoint, body_rates, continuous
 from service.mpc_model import compose_impacts_and_charts
-from service.mpc_prepare import ConstantOrientation
+from service.mpc_prepare import STATE_FIELDS, ConstantOrientation, initial_state, initial_state_and_schedule
+from service.mpc_prepare import MpcError as MpcError  # re-exported: the MPC's input error
 from service.mpc_result import MpcResult, shift_plan
 from service.mpc_rollout import NativeRolloutRunner, Rollout, add_rollout_time, charts, python_rollout
 from service.native import NativeRollout
@@ -120,27 +120,10 @@ from service.qp_archive import QpArchive
 from service.qp_problem import QpProblem, QpSolution
 from service.qp_solver import QpSolver, ScreenedQpSolver, solver_settings
 from service.reference import ReferenceLike, clamp_horizontal
-from service.schedule import Schedule, StateLike, build_schedule
+from service.schedule import Schedule, StateLike
 from service.status import PlanStatus, QpStatus
 
 STAGES = ("schedule", "linearize", "discretize", "qp_build", "qp_solve", "rollout")
-
-_STATE_FIELDS = (
-    "t",
-    "position",
-    "quat_wxyz",
-    "velocity",
-    "angular_velocity_body",
-    "wheel_angles",
-    "wheel_speeds",
-    "foot_deflection",
-    "foot_velocity",
-)
-
-
-class MpcError(ServiceError, ValueError):
-    """An invalid input to the MPC (a non-finite state); the message names the field."""
-
 
 #: The QP's state: the chart state z (20) without the wheel angles θ = z[THETA]
 #: (:data:`service.layout.QP_STATE`). The dynamics do not depend on them (axisymmetric wheels:
@@ -237,21 +220,8 @@ class Mpc:
         """Pinocchio ``(q, v)`` of a measured state (world velocity rotated into the body frame).
 
         Raises :class:`MpcError` for a non-finite field or a zero quaternion (an invalid
-        input, unlike a failed solve).
-        """
-        values = [np.asarray(getattr(state, name), dtype=float) for name in _STATE_FIELDS]
-        flat = np.concatenate([value.ravel() for value in values])
-        if not np.isfinite(flat).all():
-            for name, value in zip(_STATE_FIELDS, values, strict=True):  # name the first bad field
-                if not np.all(np.isfinite(value)):
-                    raise MpcError(f"Mpc.update: state.{name} = {value.tolist()} is not finite")
-        _, position, quat, velocity, omega, wheel_angles, wheel_speeds, deflection, foot_velocity = values
-        norm = math.sqrt(float(quat @ quat)) if quat.shape == (4,) else float(np.linalg.norm(quat))
-        if norm < 1e-6:
-            raise MpcError(f"Mpc.update: state.quat_wxyz = {quat.tolist()} has zero norm")
-        q = self.rm.q_from(position, quat / norm, wheel_angles, float(deflection))
-        v_body = self.rm.rotation(q).T @ velocity
-        v = self.rm.v_from(v_body, omega, wheel_speeds, float(foot_velocity))
+        input, unlike a failed solve): :func:`service.mpc_prepare.initial_state`."""
+        q, v, _ = initial_state(self.rm, state)
         return q, v
 
     def foot_forces(self, state: StateLike, sched: Schedule) -> np.ndarray:
@@ -259,13 +229,15 @@ class Mpc:
         k = self.rm.spring_stiffness
         hold = 0.0 if bool(state.contact) else max(float(state.foot_deflection), 0.0)
         f_max = self.robot.foot.cable_force_max
-        forces = np.zeros(self.n)
+        force = min(k * hold, f_max)
+        forces = [0.0] * self.n
+        modes, impacts = sched.modes, sched.impacts
         for i in range(self.n):
-            if sched.modes[i] == FLIGHT:
-                forces[i] = min(k * hold, f_max)
-            if sched.impacts[i] is not None:
-                hold = 0.0  # the next flight starts from a lift-off at the hard stop
-        return forces
+            if modes[i] == FLIGHT:
+                forces[i] = force
+            if impacts[i] is not None:
+                force = min(k * 0.0, f_max)  # the next flight starts from a lift-off at the hard stop
+        return np.array(forces)
 
     def momentum_map(self, q: np.ndarray) -> np.ndarray:
         """K (3, 10) at ``q``: :func:`service.mpc_cost.momentum_map`."""
@@ -273,14 +245,14 @@ class Mpc:
 
     def guess_inputs(self, sched: Schedule) -> np.ndarray:
         """The previous plan's inputs, zero-order hold at the new node times (0 past its end)."""
-        u = np.zeros((self.n, 3))
         prev = self.previous
         if prev is None:
-            return u
-        idx = np.searchsorted(prev.times, sched.times[:-1], side="right") - 1
-        valid = (idx >= 0) & (idx < len(prev.inputs))
-        u[valid] = prev.inputs[idx[valid]]
-        return u
+            return np.zeros((self.n, 3))
+        # The plan's inputs between zero rows: row j + 1 holds from prev.times[j] on, row 0 before its
+        # start, the rows after them from the end of its inputs.
+        held = np.zeros((max(len(prev.times), len(prev.inputs) + 1) + 1, 3))
+        held[1 : len(prev.inputs) + 1] = prev.inputs
+        return held[np.searchsorted(prev.times, sched.times[:-1], side="right")]
 
     def rollout(
         self,
@@ -315,11 +287,12 @@ class Mpc:
     def prepare(self, state: StateLike, reference: ReferenceLike) -> Horizon:
         """Schedule, initial state, references, chart bases, foot forces and wheel bounds of one update."""
         n = self.n
-        sched = build_schedule(state, self.robot, self.config.schedule, n)
-        q0, v0 = self.initial_state(state)
+        q0, v0, rot0, speeds, sched = initial_state_and_schedule(self.rm, self.config.schedule, state, n)
         pos_ref, vel_ref, quat_ref = reference.sample(sched.times)
         quat_ref = np.asarray(quat_ref, dtype=float)
-        wheel_bound = np.maximum(float(self.robot.limits.wheel_speed_max), np.abs(v0[self.rm.wheel_v]))
+        speed_max = float(self.robot.limits.wheel_speed_max)
+        wheel_hi = np.empty((n, 3))
+        wheel_hi[:] = [max(speed_max, abs(speed)) for speed in speeds]
         pos_ref = clamp_horizontal(np.asarray(pos_ref, dtype=float), q0[layout.Q_POS], self.config.position_error_max_m)
         constant = bool((quat_ref == quat_ref[0]).all())  # a constant orientation (hold, setpoints): ω_ref = 0
         if constant:
@@ -327,9 +300,12 @@ class Mpc:
         else:
             quat_ref = continuous(quat_ref)
             omega_ref = body_rates(quat_ref, sched.dts)
-        bases = self.bases(quat_xyzw_to_wxyz(q0[layout.Q_QUAT]), quat_ref)
+        if self.config.chart == "single":
+            bases = self.bases(quat_xyzw_to_wxyz(q0[layout.Q_QUAT]), quat_ref)
+        else:
+            bases = quat_ref
         chart_steps = _NO_STEPS if constant else np.flatnonzero((bases[:-1] != bases[1:]).any(axis=1))
-        k_map = self.momentum_map(q0)
+        k_map = momentum_map(self.rm, q0, rot=rot0)
         cost_q, cost_ref = self.cost.static(pos_ref, quat_ref, omega_ref, bases, k_map)
         return Horizon(
             sched=sched,
@@ -341,7 +317,7 @@ class Mpc:
             omega_ref=omega_ref,
             bases=bases,
             forces=self.foot_forces(state, sched),
-            wheel_hi=wheel_bound[None].repeat(n, axis=0),
+            wheel_hi=wheel_hi,
             momentum_map=k_map,
             cost_q=cost_q,
             cost_ref=cost_ref,
@@ -478,7 +454,7 @@ class Mpc:
         """Save a QP that did not solve (when there is an archive); its path, or ``""``."""
         if self.qp_archive is None:
             return ""
-        fields = {name: np.asarray(getattr(state, name), dtype=float).tolist() for name in _STATE_FIELDS}
+        fields = {name: np.asarray(getattr(state, name), dtype=float).tolist() for name in STATE_FIELDS}
         fields["contact"] = bool(getattr(state, "contact", False))
         path = self.qp_archive.save(prob, self.solver.settings, x0, status, float(state.t), fields)
         return "" if path is None else str(path)

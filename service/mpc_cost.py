@@ -36,31 +36,34 @@ Q_MASK[layout.QP_LIN_VEL, layout.QP_LIN_VEL] = True
 Q_MASK[layout.QP_RATES, layout.QP_RATES] = True
 
 
-def momentum_map(rm: RobotModel, q: np.ndarray) -> np.ndarray:
+def momentum_map(rm: RobotModel, q: np.ndarray, *, rot: np.ndarray | None = None) -> np.ndarray:
     """K (3, 10): the angular momentum about the centre of mass in the body frame (N·m·s) is
     ``K @ z[VEL]`` (Pinocchio's centroidal map at ``q``, rotated into the body frame; its
-    linear-velocity columns are zero)."""
+    linear-velocity columns are zero). ``rot``: R(q) (3, 3) if the caller has it."""
     ag = pin.computeCentroidalMap(rm.model, rm.data, q)
-    return (rm.rotation(q).T @ ag[3:6])[:, rm.perm]  # rows 3:6 of the centroidal map: angular
+    return ((rm.rotation(q) if rot is None else rot).T @ ag[3:6])[:, rm.perm]  # rows 3:6 of the centroidal map: angular
 
 
-def add_momentum_cost(Q: np.ndarray, z_ref: np.ndarray, k: np.ndarray, weight: float) -> None:
-    """Add ``weight ‖K z[RATES]‖²`` (angular momentum about the CoM, target 0; ``k`` (3, 7) the
-    rate columns of K; the QP state's rates ω, θ̇, ℓ̇ at ``QP_RATES``) to the stage costs, in place.
-    The QP takes one target per knot, so the rate block's target becomes r' with
-    ``(Q_b + Q_H) r' = Q_b r`` (Q_b the block without the momentum term, Q_H = weight KᵀK):
+def with_momentum_cost(q: np.ndarray, z_ref: np.ndarray, k: np.ndarray, weight: float) -> np.ndarray:
+    """The stage costs ``q`` (N, 17, 17; unchanged) plus ``weight ‖K z[RATES]‖²`` (angular momentum
+    about the CoM, target 0; ``k`` (3, 7) the rate columns of K; the QP state's rates ω, θ̇, ℓ̇ at
+    ``QP_RATES``), a new array; the targets ``z_ref`` are updated in place. The QP takes one target
+    per knot, so the rate block's target becomes r' with ``(Q_b + Q_H) r' = Q_b r`` (Q_b the block
+    without the momentum term, Q_H = weight KᵀK):
     ``(z − r')ᵀ(Q_b + Q_H)(z − r') = (z − r)ᵀ Q_b (z − r) + weight ‖K z‖² + const``
     (exact: the range of Q_b lies in that of Q_b + Q_H). Only knots with a nonzero target
-    (flips: ω_ref ≠ 0) need the solve."""
+    (flips: ω_ref ≠ 0) need the solve. Q_H enters as one (17, 17) term added to every knot, zero
+    outside the rate block (``x + 0 = x`` there)."""
     rates = layout.QP_RATES
-    qh = weight * (k.T @ k)
+    qh = np.zeros(q.shape[1:])
+    np.multiply(k.T @ k, weight, out=qh[rates, rates])
+    out = q + qh
     rv = z_ref[:, rates]
-    moving = np.flatnonzero(rv.any(axis=1))
-    qb = Q[moving, rates, rates].copy() if moving.size else None
-    Q[:, rates, rates] += qh
-    if qb is not None:
-        rhs = np.matvec(qb, rv[moving])
-        z_ref[moving, rates] = np.matvec(np.linalg.pinv(Q[moving, rates, rates]), rhs)
+    if rv.any():
+        moving = np.flatnonzero(rv.any(axis=1))
+        rhs = np.matvec(q[moving, rates, rates], rv[moving])
+        z_ref[moving, rates] = np.matvec(np.linalg.pinv(out[moving, rates, rates]), rhs)
+    return out
 
 
 class StageCost:
@@ -92,15 +95,15 @@ class StageCost:
         not depend on the rollout (all but the linear-velocity block), once per update: references
         per knot (N+1) ``pos_ref`` (m), ``quat_ref`` (wxyz), ``omega_ref`` (rad/s, body), chart
         ``bases`` (N+1, 4), ``k`` the momentum map (3, 10)."""
-        Q = self.q_diagonal.copy()
         z_ref = np.zeros((self.n, layout.NX))
         if self.chart_kind == "single":
             z_ref[:, layout.QP_XI] = chart.chart_xi_batch(quat_ref[1:, [1, 2, 3, 0]], bases[1:])
         z_ref[:, layout.QP_P] = pos_ref[1:]
         z_ref[:, layout.QP_OMEGA] = omega_ref[1:]
-        if self.weights.angular_momentum > 0.0:
-            add_momentum_cost(Q, z_ref, k[:, layout.VEL_RATES], self.weights.angular_momentum)
-        return Q, z_ref
+        weight = self.weights.angular_momentum
+        if weight > 0.0:
+            return with_momentum_cost(self.q_diagonal, z_ref, k[:, layout.VEL_RATES], weight), z_ref
+        return self.q_diagonal.copy(), z_ref
 
     def about(
         self, rots: np.ndarray, cost_q: np.ndarray, cost_ref: np.ndarray, vel_ref: np.ndarray

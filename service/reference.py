@@ -43,11 +43,24 @@ def clamp_horizontal(positions: np.ndarray, position: np.ndarray, max_m: float) 
     that of a ``max_m`` step while a velocity error is braked as before."""
     if max_m <= 0.0:
         return positions
-    offset = positions[:, :2] - position[None, :2]
-    norm = np.linalg.norm(offset, axis=1)
-    scale = np.minimum(1.0, max_m / np.maximum(norm, 1e-12))
+    if (positions == positions[0]).all():  # one target (a hold): the same arithmetic, once
+        x, y, z = positions[0].tolist()
+        px, py = position[:2].tolist()
+        dx, dy = x - px, y - py
+        norm = math.sqrt(dx * dx + dy * dy)
+        if norm > max_m:
+            scale = min(1.0, max_m / max(norm, 1e-12))
+            dx, dy = dx * scale, dy * scale
+        out = np.empty(positions.shape)
+        out[:] = (px + dx, py + dy, z)
+        return out
     out = positions.copy()
-    out[:, :2] = position[None, :2] + offset * scale[:, None]
+    offset = positions[:, :2] - position[:2]
+    square = offset * offset
+    norm = np.sqrt(square[:, 0] + square[:, 1])  # |offset| per row, as np.linalg.norm(offset, axis=1) sums it
+    if norm.max() > max_m:  # else every scale is 1 (offset * 1 = offset)
+        offset *= np.minimum(1.0, max_m / np.maximum(norm, 1e-12))[:, None]
+    np.add(position[:2], offset, out=out[:, :2])
     return out
 
 
@@ -66,10 +79,11 @@ class HoldReference:
 
     def sample(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = len(times)
-        positions = np.tile(np.array([self.xy[0], self.xy[1], self.z]), (n, 1))
-        velocities = np.zeros((n, 3))
-        quats = np.tile(_yaw_quat_wxyz(self.yaw), (n, 1))
-        return positions, velocities, quats
+        positions = np.empty((n, 3))
+        positions[:] = (self.xy[0], self.xy[1], self.z)
+        quats = np.empty((n, 4))
+        quats[:] = (math.cos(0.5 * self.yaw), 0.0, 0.0, math.sin(0.5 * self.yaw))  # _yaw_quat_wxyz(yaw)
+        return positions, np.zeros((n, 3)), quats
 
 
 @dataclass(frozen=True)

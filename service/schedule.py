@@ -39,6 +39,7 @@ impact applied at the end of step k (between node k and node k + 1).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -190,17 +191,45 @@ def stance_duration(
 
 def build_schedule(state: StateLike, robot: Robot, cfg: ScheduleConfig, horizon: int) -> Schedule:
     """The mode schedule for ``horizon`` steps from ``state`` (see the module docstring)."""
-    t0 = float(state.t)
+    return schedule_from_floats(
+        float(state.t),
+        np.asarray(state.quat_wxyz, dtype=float).tolist(),
+        float(np.asarray(state.position, dtype=float)[2]),
+        np.asarray(state.velocity, dtype=float).tolist(),
+        np.asarray(state.angular_velocity_body, dtype=float).tolist(),
+        float(state.foot_deflection),
+        float(state.foot_velocity),
+        bool(state.contact),
+        robot,
+        cfg,
+        horizon,
+    )
+
+
+def schedule_from_floats(
+    t0: float,
+    quat_wxyz: Sequence[float],
+    height_m: float,
+    velocity: Sequence[float],
+    angular_velocity_body: Sequence[float],
+    ell: float,
+    ell_dot: float,
+    contact: bool,
+    robot: Robot,
+    cfg: ScheduleConfig,
+    horizon: int,
+) -> Schedule:
+    """:func:`build_schedule` from the state's fields as Python floats: time (s), orientation (w, x, y, z),
+    torso height p_z (m), world velocity (m/s), body rates (rad/s), deflection ℓ (m), its rate ℓ̇ (m/s)
+    and the contact flag (:func:`foot_height` and :func:`foot_height_rate` evaluated in floats)."""
     g = robot.gravity
-    quat = np.asarray(state.quat_wxyz, dtype=float)
-    rot = so3.quat_to_matrix_wxyz(quat)
-    cos_tilt = max(float(rot[2, 2]), 0.0)
-    ell = float(state.foot_deflection)
-    ell_dot = float(state.foot_velocity)
+    rot = so3.quat_to_matrix_rows_wxyz(*quat_wxyz)
+    r02, r12, r22 = rot[0][2], rot[1][2], rot[2][2]
+    cos_tilt = max(r22, 0.0)
 
     # Predicted events (absolute times) in order, alternating from the current mode.
     events: list[tuple[float, str]] = []
-    if bool(state.contact):
+    if contact:
         mode0 = GROUND
         # In stance the remaining time always comes from the measured spring phase
         # (the touchdown time is not part of the state).
@@ -209,48 +238,53 @@ def build_schedule(state: StateLike, robot: Robot, cfg: ScheduleConfig, horizon:
         events.append((t_lo + cfg.next_touchdown_s, TOUCHDOWN))
     else:
         mode0 = FLIGHT
-        vel = np.asarray(state.velocity, dtype=float)
-        h = foot_height(robot, state.position, quat, ell, rot=rot)
-        hdot = foot_height_rate(robot, quat, vel, state.angular_velocity_body, ell, ell_dot, rot=rot)
+        vx, vy, vz = velocity
+        w0, w1, _ = angular_velocity_body
+        # foot_height and foot_height_rate in floats (the same arithmetic, the dots summed in order)
+        lever = robot.foot.rest_offset_z + ell - robot.foot.contact_radius
+        h = height_m + r22 * lever
+        w_cross_e3_z = rot[2][0] * w1 + rot[2][1] * -w0 + r22 * 0.0  # (R (ω × e₃))_z
+        hdot = vz + w_cross_e3_z * lever + r22 * ell_dot
         t_td = time_to_touchdown(h, hdot, g)
-        v_td = vel - np.array([0.0, 0.0, g * t_td])
-        approach = -float(v_td @ rot[:, 2])
+        approach = -((vx - 0.0) * r02 + (vy - 0.0) * r12 + (vz - g * t_td) * r22)  # −v(t_td) · R e₃
         t_lo = t_td + stance_duration(robot, cfg, ell, max(approach, 0.0), cos_tilt)
         events.append((t0 + t_td, TOUCHDOWN))
         events.append((t0 + t_lo, LIFTOFF))
         events.append((t0 + t_lo + cfg.next_touchdown_s, TOUCHDOWN))
 
-    t_touchdown = next((te for te, kind in events if kind == TOUCHDOWN), None)
-    t_liftoff = next((te for te, kind in events if kind == LIFTOFF), None)
+    # the first predicted touchdown and lift-off (stance: lift-off, touchdown; flight: the other way round)
+    t_liftoff, t_touchdown = (events[0][0], events[1][0]) if contact else (events[1][0], events[0][0])
 
-    times = np.empty(horizon + 1)
-    dts = np.empty(horizon)
+    times = [t0]
+    dts: list[float] = []
     modes: list[str] = [mode0]
-    impacts: list[str | None] = []
-    times[0] = t0
+    impacts: list[str | None] = [None] * horizon
     mode = mode0
+    dt_mode = cfg.dt_flight if mode == FLIGHT else cfg.dt_ground
     ev = 0
+    t_event = events[0][0]
     t = t0
     for k in range(horizon):
-        dt = cfg.dt_flight if mode == FLIGHT else cfg.dt_ground
-        impact: str | None = None
-        if ev < len(events) and events[ev][0] <= t + dt + _EVENT_TOLERANCE_S:
-            dt = max(events[ev][0] - t, cfg.min_step_s)
+        dt = dt_mode
+        if t_event <= t + dt + _EVENT_TOLERANCE_S:
+            dt = max(t_event - t, cfg.min_step_s)
             impact = events[ev][1]
+            impacts[k] = impact
             mode = GROUND if impact == TOUCHDOWN else FLIGHT
+            dt_mode = cfg.dt_flight if mode == FLIGHT else cfg.dt_ground
             ev += 1
             # An event swallowed by the minimum step shifts the later ones by the same amount.
-            lag = t + dt - events[ev - 1][0]
+            lag = t + dt - t_event
             if lag > 0.0:
                 events[ev:] = [(te + lag, kind) for te, kind in events[ev:]]
+            t_event = events[ev][0] if ev < len(events) else math.inf
         t = t + dt
-        dts[k] = dt
-        times[k + 1] = t
+        dts.append(dt)
+        times.append(t)
         modes.append(mode)
-        impacts.append(impact)
     return Schedule(
-        times=times,
-        dts=dts,
+        times=np.array(times, dtype=float),
+        dts=np.array(dts, dtype=float),
         modes=tuple(modes),
         impacts=tuple(impacts),
         t_touchdown=t_touchdown,
