@@ -252,7 +252,7 @@ class Mpc:
         # start, the rows after them from the end of its inputs.
         held = np.zeros((max(len(prev.times), len(prev.inputs) + 1) + 1, 3))
         held[1 : len(prev.inputs) + 1] = prev.inputs
-        return held[np.searchsorted(prev.times, sched.times[:-1], side="right")]
+        return held.take(np.searchsorted(prev.times, sched.times[:-1], side="right"), axis=0)
 
     def rollout(
         self,
@@ -294,9 +294,10 @@ class Mpc:
         wheel_hi = np.empty((n, 3))
         wheel_hi[:] = [max(speed_max, abs(speed)) for speed in speeds]
         pos_ref = clamp_horizontal(np.asarray(pos_ref, dtype=float), q0[layout.Q_POS], self.config.position_error_max_m)
-        constant = bool((quat_ref == quat_ref[0]).all())  # a constant orientation (hold, setpoints): ω_ref = 0
-        if constant:
-            quat_ref, omega_ref = self._constant_orientation.arrays(quat_ref[0], n + 1)
+        arrays = self._constant_orientation.of_samples(quat_ref, n + 1)  # a constant orientation (hold, setpoints)
+        constant = arrays is not None  # ω_ref = 0
+        if arrays is not None:
+            quat_ref, omega_ref = arrays
         else:
             quat_ref = continuous(quat_ref)
             omega_ref = body_rates(quat_ref, sched.dts)
@@ -306,7 +307,7 @@ class Mpc:
             bases = quat_ref
         chart_steps = _NO_STEPS if constant else np.flatnonzero((bases[:-1] != bases[1:]).any(axis=1))
         k_map = momentum_map(self.rm, q0, rot=rot0)
-        cost_q, cost_ref = self.cost.static(pos_ref, quat_ref, omega_ref, bases, k_map)
+        cost_q, cost_ref = self.cost.static(pos_ref, quat_ref, omega_ref, bases, k_map, omega_zero=constant)
         return Horizon(
             sched=sched,
             q0=q0,

@@ -41,10 +41,13 @@ def momentum_map(rm: RobotModel, q: np.ndarray, *, rot: np.ndarray | None = None
     ``K @ z[VEL]`` (Pinocchio's centroidal map at ``q``, rotated into the body frame; its
     linear-velocity columns are zero). ``rot``: R(q) (3, 3) if the caller has it."""
     ag = pin.computeCentroidalMap(rm.model, rm.data, q)
-    return ((rm.rotation(q) if rot is None else rot).T @ ag[3:6])[:, rm.perm]  # rows 3:6 of the centroidal map: angular
+    angular = ag[3:6]  # rows 3:6 of the centroidal map
+    return ((rm.rotation(q) if rot is None else rot).T @ angular).take(rm.perm, axis=1)
 
 
-def with_momentum_cost(q: np.ndarray, z_ref: np.ndarray, k: np.ndarray, weight: float) -> np.ndarray:
+def with_momentum_cost(
+    q: np.ndarray, z_ref: np.ndarray, k: np.ndarray, weight: float, *, rate_targets: bool = True
+) -> np.ndarray:
     """The stage costs ``q`` (N, 17, 17; unchanged) plus ``weight ‖K z[RATES]‖²`` (angular momentum
     about the CoM, target 0; ``k`` (3, 7) the rate columns of K; the QP state's rates ω, θ̇, ℓ̇ at
     ``QP_RATES``), a new array; the targets ``z_ref`` are updated in place. The QP takes one target
@@ -52,14 +55,14 @@ def with_momentum_cost(q: np.ndarray, z_ref: np.ndarray, k: np.ndarray, weight: 
     without the momentum term, Q_H = weight KᵀK):
     ``(z − r')ᵀ(Q_b + Q_H)(z − r') = (z − r)ᵀ Q_b (z − r) + weight ‖K z‖² + const``
     (exact: the range of Q_b lies in that of Q_b + Q_H). Only knots with a nonzero target
-    (flips: ω_ref ≠ 0) need the solve. Q_H enters as one (17, 17) term added to every knot, zero
-    outside the rate block (``x + 0 = x`` there)."""
+    (flips: ω_ref ≠ 0) need the solve; ``rate_targets`` False: the caller knows all are zero. Q_H
+    enters as one (17, 17) term added to every knot, zero outside the rate block (``x + 0 = x`` there)."""
     rates = layout.QP_RATES
     qh = np.zeros(q.shape[1:])
-    np.multiply(k.T @ k, weight, out=qh[rates, rates])
+    qh[rates, rates] = weight * (k.T @ k)
     out = q + qh
     rv = z_ref[:, rates]
-    if rv.any():
+    if rate_targets and rv.any():
         moving = np.flatnonzero(rv.any(axis=1))
         rhs = np.matvec(q[moving, rates, rates], rv[moving])
         z_ref[moving, rates] = np.matvec(np.linalg.pinv(out[moving, rates, rates]), rhs)
@@ -89,20 +92,30 @@ class StageCost:
         self.q_diagonal = np.tile(np.diag(diagonal), (horizon, 1, 1))
 
     def static(
-        self, pos_ref: np.ndarray, quat_ref: np.ndarray, omega_ref: np.ndarray, bases: np.ndarray, k: np.ndarray
+        self,
+        pos_ref: np.ndarray,
+        quat_ref: np.ndarray,
+        omega_ref: np.ndarray,
+        bases: np.ndarray,
+        k: np.ndarray,
+        *,
+        omega_zero: bool = False,
     ) -> tuple[np.ndarray, np.ndarray]:
         """The parts of the stage weights Q (N, 17, 17) and targets (N, 17) of knots 1..N that do
         not depend on the rollout (all but the linear-velocity block), once per update: references
         per knot (N+1) ``pos_ref`` (m), ``quat_ref`` (wxyz), ``omega_ref`` (rad/s, body), chart
-        ``bases`` (N+1, 4), ``k`` the momentum map (3, 10)."""
+        ``bases`` (N+1, 4), ``k`` the momentum map (3, 10); ``omega_zero``: the caller knows
+        ``omega_ref`` is zero (a constant reference orientation)."""
         z_ref = np.zeros((self.n, layout.NX))
         if self.chart_kind == "single":
             z_ref[:, layout.QP_XI] = chart.chart_xi_batch(quat_ref[1:, [1, 2, 3, 0]], bases[1:])
         z_ref[:, layout.QP_P] = pos_ref[1:]
-        z_ref[:, layout.QP_OMEGA] = omega_ref[1:]
+        if not omega_zero:
+            z_ref[:, layout.QP_OMEGA] = omega_ref[1:]
         weight = self.weights.angular_momentum
         if weight > 0.0:
-            return with_momentum_cost(self.q_diagonal, z_ref, k[:, layout.VEL_RATES], weight), z_ref
+            k_rates = k[:, layout.VEL_RATES]
+            return with_momentum_cost(self.q_diagonal, z_ref, k_rates, weight, rate_targets=not omega_zero), z_ref
         return self.q_diagonal.copy(), z_ref
 
     def about(

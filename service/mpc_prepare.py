@@ -55,6 +55,7 @@ class ConstantOrientation:
         self._key: tuple[bytes, int] | None = None
         self._quats = np.empty((0, 4))
         self._rates = np.empty((0, 3))
+        self._sampled: tuple[bytes, int] | None = None  # the last constant samples' bytes and knots
         #: how often the arrays were computed (a new q̄ or N)
         self.computed = 0
 
@@ -67,7 +68,20 @@ class ConstantOrientation:
             quats.flags.writeable = False
             rates.flags.writeable = False
             self._key, self._quats, self._rates = key, quats, rates
+            self._sampled = None
             self.computed += 1
+        return self._quats, self._rates
+
+    def of_samples(self, quats_wxyz: np.ndarray, knots: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """:meth:`arrays` of sampled orientations (rows (w, x, y, z)) if they are all the same, else
+        None. Samples with the bytes of the last constant ones (a hold sampled again) return their
+        arrays without comparing rows."""
+        sampled = (quats_wxyz.tobytes(), knots)
+        if sampled != self._sampled:
+            if not (quats_wxyz == quats_wxyz[0]).all():
+                return None
+            self.arrays(quats_wxyz[0], knots)
+            self._sampled = sampled
         return self._quats, self._rates
 
 

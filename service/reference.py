@@ -43,8 +43,9 @@ def clamp_horizontal(positions: np.ndarray, position: np.ndarray, max_m: float) 
     that of a ``max_m`` step while a velocity error is braked as before."""
     if max_m <= 0.0:
         return positions
-    if (positions == positions[0]).all():  # one target (a hold): the same arithmetic, once
-        x, y, z = positions[0].tolist()
+    first = positions[0]
+    if positions.tobytes() == first.tobytes() * len(positions):  # one target (a hold): the same arithmetic, once
+        x, y, z = first.tolist()
         px, py = position[:2].tolist()
         dx, dy = x - px, y - py
         norm = math.sqrt(dx * dx + dy * dy)

@@ -57,3 +57,25 @@ def test_the_cached_references_are_read_only() -> None:
         quats[0, 0] = 0.5
     with pytest.raises(ValueError, match="read-only"):
         rates[0] = 1.0
+
+
+def test_samples_of_a_constant_orientation_are_recognized_by_value_and_by_their_bytes() -> None:
+    """``of_samples``: None for varying samples (even after a hold's), the arrays of equal rows; the same
+    samples again skip the row comparison but never return another orientation's arrays (another q̄
+    or N computed in between drops the remembered samples)."""
+    cache = ConstantOrientation()
+    hold = np.tile([0.0, 0.0, 0.0, 2.0], (5, 1))
+    quats, rates = cache.of_samples(hold, 5)  # type: ignore[misc]
+    np.testing.assert_array_equal(quats, np.tile([0.0, 0.0, 0.0, 1.0], (5, 1)))
+    np.testing.assert_array_equal(rates, np.zeros((5, 3)))
+    assert cache.of_samples(hold.copy(), 5)[0] is quats  # type: ignore[index]
+    varying = hold.copy()
+    varying[3] = [1.0, 0.0, 0.0, 0.0]
+    assert cache.of_samples(varying, 5) is None
+    other, _ = cache.arrays(np.array([1.0, 0.0, 0.0, 0.0]), 5)
+    again, _ = cache.of_samples(hold, 5)  # type: ignore[misc]
+    np.testing.assert_array_equal(again, quats)
+    assert again is not other and cache.computed == 3
+    assert cache.of_samples(hold, 4) is not None and cache.of_samples(hold, 4)[0].shape == (4, 4)  # type: ignore[index]
+    nan = np.full((5, 4), np.nan)
+    assert cache.of_samples(nan, 5) is None  # NaN rows are not a constant orientation
