@@ -43,8 +43,10 @@ def clamp_horizontal(positions: np.ndarray, position: np.ndarray, max_m: float) 
     that of a ``max_m`` step while a velocity error is braked as before."""
     if max_m <= 0.0:
         return positions
+    if not len(positions):
+        return positions.copy()
     first = positions[0]
-    if positions.tobytes() == first.tobytes() * len(positions):  # one target (a hold): the same arithmetic, once
+    if positions.tobytes() == first.tobytes() * len(positions):  # one target (a hold): its arithmetic once
         x, y, z = first.tolist()
         px, py = position[:2].tolist()
         dx, dy = x - px, y - py

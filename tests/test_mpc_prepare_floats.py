@@ -240,6 +240,7 @@ def test_the_horizontal_clamp_gives_the_array_formulas_bits() -> None:
         np.testing.assert_array_equal(got, _array_clamp(targets, position, max_m))
         assert got is not targets
     assert clamp_horizontal(targets, position, 0.0) is targets
+    assert clamp_horizontal(np.zeros((0, 3)), position, 0.2).shape == (0, 3)
 
 
 def _array_momentum_cost(q: np.ndarray, z_ref: np.ndarray, k: np.ndarray, weight: float) -> np.ndarray:
