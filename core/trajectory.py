@@ -80,7 +80,9 @@ def _times(times: ArrayLike) -> NDArray[np.float64]:
 
 def _center(center: tuple[float, float], n: int) -> NDArray[np.float64]:
     """``center`` (x, y) m at n knots, (n, 2)."""
-    return np.tile(np.asarray(center, dtype=float), (n, 1))
+    out = np.empty((n, 2))
+    out[:] = center
+    return out
 
 
 def flip_profile(

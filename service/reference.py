@@ -152,9 +152,13 @@ class SetpointReference:
     def sample(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = len(times)
         positions = np.empty((n, 3))
-        positions[:, :2] = trajectory.reference_positions(self.setpoint, times)
+        positions[:, :2] = trajectory.reference_positions(self.setpoint, times)  # (checks the times)
         positions[:, 2] = self.z
         velocities = np.zeros((n, 3))
+        if self.setpoint.trajectory is None:  # a held position: zero velocity, upright (core.trajectory's)
+            quats = np.zeros((n, 4))
+            quats[:, 0] = 1.0
+            return positions, velocities, quats
         velocities[:, :2] = trajectory.reference_velocities_xy(self.setpoint, times)
         start = None if self.flip is None else self.flip.start
         return positions, velocities, trajectory.reference_quats_wxyz(self.setpoint, times, start)

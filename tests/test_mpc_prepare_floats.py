@@ -1,7 +1,7 @@
 """The MPC preparation's float shortcuts (per component in Python floats, fewer and smaller arrays)
 give the bits of the array formulas they replaced: the initial state (q, v, R), the schedule, the
 horizontal clamp of the references, the angular-momentum cost, the foot forces, the input guess and
-the hold reference's samples; a state in another form takes the checked path to the same result, and
+the hold and held-setpoint references' samples; a state in another form takes the checked path to the same result, and
 an invalid one is still an MpcError naming its field."""
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import msgspec
 import numpy as np
 import pytest
 
-from core import so3
+from core import so3, trajectory
 from core.params import load_robot
-from core.wire_motion import State
+from core.wire_motion import Setpoint, State
 from service import layout
 from service.bench import HoppingPlant, PlantState
 from service.config import ScheduleConfig, load_mpc_config
@@ -29,7 +29,7 @@ from service.mpc_prepare import (
     rotation_rows_xyzw,
     state_floats,
 )
-from service.reference import HoldReference, clamp_horizontal
+from service.reference import HoldReference, SetpointReference, clamp_horizontal
 from service.schedule import (
     LIFTOFF,
     TOUCHDOWN,
@@ -353,3 +353,20 @@ def test_a_wire_state_and_its_array_state_prepare_the_same_horizon() -> None:
                 np.testing.assert_array_equal(getattr(h, name), getattr(horizons[0], name))
         np.testing.assert_array_equal(horizons[0].sched.times, horizons[2].sched.times)
         assert horizons[0].sched.impacts == horizons[2].sched.impacts
+
+
+def test_a_held_setpoints_samples_are_core_trajectorys() -> None:
+    """Without a trajectory the setpoint reference skips the trajectory calls after the positions (zero
+    velocity, upright): the arrays of ``core.trajectory``'s reference functions; bad times still raise."""
+    setpoint = Setpoint(position=(0.25, -0.4))
+    reference = SetpointReference(setpoint, z=0.47)
+    times = np.linspace(2.0, 2.3, 21)
+    positions, velocities, quats = reference.sample(times)
+    np.testing.assert_array_equal(positions[:, :2], trajectory.reference_positions(setpoint, times))
+    np.testing.assert_array_equal(positions[:, 2], 0.47)
+    np.testing.assert_array_equal(velocities[:, :2], trajectory.reference_velocities_xy(setpoint, times))
+    np.testing.assert_array_equal(velocities[:, 2], 0.0)
+    np.testing.assert_array_equal(quats, trajectory.reference_quats_wxyz(setpoint, times))
+    np.testing.assert_array_equal(trajectory.reference_positions(setpoint, times), np.tile([0.25, -0.4], (21, 1)))
+    with pytest.raises(ValueError, match="finite"):
+        reference.sample(np.array([0.0, math.nan]))
