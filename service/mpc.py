@@ -98,7 +98,6 @@ a later pass keeps the last good pass's inputs (status ``"partial"``; the status
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
