@@ -172,6 +172,25 @@ class Layout:
         if sl["vs"].start != sl["qs"].stop:
             raise NativeError("native rollout layout: qs and vs must be adjacent")
 
+    def fill(
+        self,
+        buffer: np.ndarray,
+        q0: np.ndarray,
+        v0: np.ndarray,
+        inputs: np.ndarray,
+        forces: np.ndarray,
+        dts: np.ndarray,
+        bases: np.ndarray | None,
+    ) -> None:
+        """Write a rollout's inputs into ``buffer`` (q₀ and v₀ as row 0 of the knots; ``bases`` if given)."""
+        buffer[self.q0] = q0
+        buffer[self.v0] = v0
+        buffer[self.inputs] = np.ravel(inputs)
+        buffer[self.forces] = forces
+        buffer[self.dts] = dts
+        if bases is not None:
+            buffer[self.bases] = np.ravel(bases)
+
     def view(self, buffer: np.ndarray, name: str) -> np.ndarray:
         """Array ``name`` of ``buffer`` (a view, shaped)."""
         return buffer[self.slices[name]].reshape(self.shapes[name])
@@ -293,13 +312,7 @@ class NativeRollout:
         n = codes.n
         layout = self.layout(n)
         buffer = np.empty(layout.size)
-        buffer[layout.q0] = q0
-        buffer[layout.v0] = v0
-        buffer[layout.inputs] = np.ravel(inputs)
-        buffer[layout.forces] = forces
-        buffer[layout.dts] = dts
-        if bases is not None:
-            buffer[layout.bases] = np.ravel(bases)
+        layout.fill(buffer, q0, v0, inputs, forces, dts, bases)
         address = buffer.ctypes.data
         status = self._run(
             self._handle,

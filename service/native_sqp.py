@@ -255,13 +255,7 @@ class NativeSqp:
         p = qp_pass._args
         p.n_impacts = len(steps)
         rollouts = np.empty((passes + 1, lay.size))
-        first = rollouts[0]
-        first[lay.q0] = q0
-        first[lay.v0] = v0
-        first[lay.inputs] = np.ravel(inputs)
-        first[lay.forces] = forces
-        first[lay.dts] = dts
-        first[lay.bases] = np.ravel(bases)
+        lay.fill(rollouts[0], q0, v0, inputs, forces, dts, bases)
         outs = np.empty((passes, self.out_offsets[-1]))
         xy = np.empty((passes, self._xy_size))
         info = np.zeros((passes, _INFO))

@@ -4,6 +4,7 @@ rollout it replaces, and its boundary: missing or foreign libraries, bad models,
 from __future__ import annotations
 
 import ctypes
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -215,26 +216,36 @@ def _assert_same_discretization(got: tuple[np.ndarray, ...], expected: tuple[np.
         np.testing.assert_allclose(a / scale, b / scale, rtol=0.0, atol=1e-13, err_msg=name)
 
 
+def _hopping_chart_models(
+    m: Mpc, updates: int, every: int = 1
+) -> Iterator[tuple[linearize.ChartModel, np.ndarray, np.ndarray, tuple[str, ...]]]:
+    """Along ``updates`` closed-loop hopping updates, every ``every``-th: the native chart model
+    about the update's plan, its inputs (n, 3), steps (n,) s and modes."""
+    plant = HoppingPlant(m.rm)
+    reference = HoldReference((0.0, 0.0))
+    for i in range(updates):
+        state = plant.state()
+        result = m.update(state, reference)
+        if i % every == 0:
+            h = m.prepare(state, reference)
+            roll = m.rollout(h.q0, h.v0, result.inputs, h.forces, h.sched, True, h.bases)
+            assert roll.chart_model is not None
+            yield roll.chart_model, result.inputs, h.sched.dts[: m.n], h.sched.modes[: m.n]
+        plant.advance(result.inputs[0], 1.0 / CONFIG.rate_hz)
+
+
 def test_the_native_discretization_equals_the_batched_exponential() -> None:
     """On the chart models of a hopping stream (flight nodes of 10 ms, stance nodes of 5 ms and
     the steps cut at impacts) the kernel's per-node exponential equals discretize_expm's
     batched one to roundoff (the kernel picks the scaling per node, the batch the largest)."""
     m = Mpc(ROBOT, CONFIG)
     assert m._native is not None
-    plant = HoppingPlant(m.rm)
-    reference = HoldReference((0.0, 0.0))
     keep = np.ascontiguousarray(QP_STATE, dtype=np.int32)
     ground_nodes = 0
-    for _ in range(120):
-        state = plant.state()
-        result = m.update(state, reference)
-        h = m.prepare(state, reference)
-        roll = m.rollout(h.q0, h.v0, result.inputs, h.forces, h.sched, True, h.bases)
-        assert roll.chart_model is not None
-        got = m._native.discretize(roll.chart_model, result.inputs, h.sched.dts, keep)
-        _assert_same_discretization(got, _python_discretization(roll.chart_model, result.inputs, h.sched.dts))
-        ground_nodes += h.sched.modes[: m.n].count(GROUND)
-        plant.advance(result.inputs[0], 1.0 / CONFIG.rate_hz)
+    for model, inputs, dts, modes in _hopping_chart_models(m, 120):
+        got = m._native.discretize(model, inputs, dts, keep)
+        _assert_same_discretization(got, _python_discretization(model, inputs, dts))
+        ground_nodes += modes.count(GROUND)
     assert ground_nodes > 50
 
 
@@ -308,21 +319,11 @@ def test_the_native_exponential_equals_scipy_on_the_mpc_nodes() -> None:
     entry."""
     m = Mpc(ROBOT, CONFIG)
     assert m._native is not None
-    plant = HoppingPlant(m.rm)
-    reference = HoldReference((0.0, 0.0))
     keep = np.ascontiguousarray(QP_STATE, dtype=np.int32)
     worst = 0.0
-    for i in range(60):
-        state = plant.state()
-        result = m.update(state, reference)
-        if i % 5 == 0:
-            h = m.prepare(state, reference)
-            roll = m.rollout(h.q0, h.v0, result.inputs, h.forces, h.sched, True, h.bases)
-            assert roll.chart_model is not None
-            dts = h.sched.dts[: m.n]
-            got = m._native.discretize(roll.chart_model, result.inputs, dts, keep)
-            worst = max(worst, _max_relative_error(got, _scipy_discretization(roll.chart_model, result.inputs, dts)))
-        plant.advance(result.inputs[0], 1.0 / CONFIG.rate_hz)
+    for model, inputs, dts, _ in _hopping_chart_models(m, 60, every=5):
+        got = m._native.discretize(model, inputs, dts, keep)
+        worst = max(worst, _max_relative_error(got, _scipy_discretization(model, inputs, dts)))
     assert worst <= 1e-14, worst
 
 
