@@ -278,6 +278,18 @@ class NativeRollout:
         self.nq, self.nv = rm.nq, rm.nv
         self._layouts: dict[int, Layout] = {}
 
+    @property
+    def library(self) -> ctypes.CDLL:
+        """The loaded kernel library (for kernels that call this rollout: :mod:`service.native_sqp`)."""
+        return self._lib
+
+    @property
+    def handle(self) -> int:
+        """The address of this kernel's ``archer_rollout_new`` object."""
+        value = self._handle.value
+        assert value is not None
+        return value
+
     def __del__(self) -> None:
         handle = getattr(self, "_handle", None)
         if handle is not None:

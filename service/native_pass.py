@@ -86,6 +86,11 @@ class _Args(ctypes.Structure):
     ]
 
 
+def refusal(status: int) -> str:
+    """What a non-zero status of ``archer_qp_pass`` / ``archer_qp_pass_solve`` means."""
+    return _REFUSALS.get(status, f"osqp_setup error {status - 100}" if status > 100 else f"status {status}")
+
+
 @dataclass
 class PassHorizon:
     """What every pass of one update reads besides its rollout: the static stage cost ``cost_q``
@@ -201,6 +206,30 @@ class NativeQpPass:
         #: passes whose QP was solved in the same call (:meth:`run` with a solver)
         self.solved = 0
 
+    @property
+    def args_address(self) -> int:
+        """The address of this pass's ``ArcherQpPass`` (for a kernel that runs passes with it:
+        :mod:`service.native_sqp`, which points its buffers at each pass and calls :meth:`detach` after)."""
+        return ctypes.addressof(self._args)
+
+    @property
+    def output_offsets(self) -> list[int]:
+        """Where Ad, Bd, cd, Q, z_ref, P data, q, A data, l, u start in a pass's output (doubles), and its size."""
+        return list(self._out_offsets)
+
+    def set_impact_steps(self, steps: list[int]) -> None:
+        """The impact steps of the next passes (at most n)."""
+        if len(steps) > self.builder.n:
+            raise NativeError(f"native QP pass: {len(steps)} impact steps in {self.builder.n} nodes")
+        self._steps[: len(steps)] = steps
+        self._args.n_impacts = len(steps)
+
+    def detach(self) -> None:
+        """Point the arguments away from a call's buffers again (inputs, the rollout's arrays, the times)."""
+        a = self._args
+        a.inputs = a.a_mat = None
+        a.seconds = self._seconds.ctypes.data
+
     def set_horizon(self, h: PassHorizon) -> None:
         """Take the arrays of one update (kept referenced until the next call). Raises
         :class:`NativeError` for arrays of another shape."""
@@ -243,11 +272,8 @@ class NativeQpPass:
             raise NativeError("native QP pass: needs a rollout of this layout with its chart model")
         if inputs.shape != (n, nu) or inputs.dtype != np.float64 or not inputs.flags.c_contiguous:
             raise NativeError(f"native QP pass: inputs must be C-contiguous float64 ({n}, {nu}), got {inputs.shape}")
-        if len(impact_steps) > n:
-            raise NativeError(f"native QP pass: {len(impact_steps)} impact steps in {n} nodes")
+        self.set_impact_steps(impact_steps)
         a = self._args
-        self._steps[: len(impact_steps)] = impact_steps
-        a.n_impacts = len(impact_steps)
         base = rollout.address
         for field, offset in self._in_offsets:
             setattr(a, field, base + offset)
@@ -275,10 +301,10 @@ class NativeQpPass:
             nx_qp, m = solver.accept(problem)
             xy = np.empty(nx_qp + m)
             status = self._fn_solve(ctypes.byref(a), solver.handle, xy.ctypes.data, solver.info_address)
-        a.inputs = a.a_mat = None  # nothing dangling
+        self.detach()  # nothing dangling
         if status != 0:
             dts = rollout.layout.view(rollout.buffer, "dts").tolist()
-            what = _REFUSALS.get(status, f"osqp_setup error {status - 100}" if status > 100 else status)
+            what = refusal(status)
             raise NativeError(f"native QP pass: refused ({what}; steps {dts})")
         if solver is not None:
             solution = solver.outcome(xy, nx_qp)

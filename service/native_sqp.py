@@ -26,7 +26,7 @@ import numpy as np
 from service.mpc_rollout import NativeRolloutRunner, Rollout
 from service.native import Layout, NativeError, ScheduleCodes
 from service.native_osqp import NativeScreenedQpSolver, solution_of
-from service.native_pass import NativeQpPass
+from service.native_pass import NativeQpPass, refusal
 from service.qp_problem import CscArrays, QpProblem, QpSolution
 from service.schedule import Schedule
 from service.status import QpStatus
@@ -177,7 +177,7 @@ class NativeSqp:
         if u_max.shape != (b.nu,):
             raise NativeError(f"native SQP: u_max of shape {u_max.shape}, expected ({b.nu},)")
         self.runner, self.qp_pass, self.solver, self.passes = runner, qp_pass, solver, passes
-        self._fn = kernel._lib.archer_sqp_run
+        self._fn = kernel.library.archer_sqp_run
         self._fn.restype = ctypes.c_int
         self._fn.argtypes = [ctypes.POINTER(_Args)]
         self._u_max = np.ascontiguousarray(u_max, dtype=float)
@@ -186,7 +186,7 @@ class NativeSqp:
         self._copies = np.array([[s.start, s.stop - s.start] for s in starts], dtype=np.int64)
         self._in_at = np.array([lay.slices[name].start for name in _PASS_INPUTS], dtype=np.int64)
         #: where a pass's ad, bd, cd, Q, z_ref, P data, q, A data, l, u start in its output, and its size
-        self.out_offsets: list[int] = list(qp_pass._out_offsets)
+        self.out_offsets: list[int] = qp_pass.output_offsets
         self._out_at = np.array(self.out_offsets[:10], dtype=np.int64)
         # a problem of the builder's pattern, for the session to take it once
         pp, ap = b.P_pattern, b.A_pattern
@@ -208,8 +208,8 @@ class NativeSqp:
         a.rollout_size, a.inputs_at = lay.size, lay.inputs.start
         a.knots_at, a.knots_size = lay.knots.start, lay.knots.stop - lay.knots.start
         a.out_size, a.xy_size = self.out_offsets[-1], self._xy_size
-        a.rollout = kernel._handle.value
-        a.pass_args = ctypes.addressof(qp_pass._args)
+        a.rollout = kernel.handle
+        a.pass_args = qp_pass.args_address
         a.error_size = len(self._error)
         for name, arr in (
             ("copies", self._copies),
@@ -223,7 +223,6 @@ class NativeSqp:
             setattr(a, name, arr.ctypes.data)
         a.error = ctypes.addressof(self._error)
         self._args = a
-        self._pass_seconds = qp_pass._seconds.ctypes.data
         #: updates run by one call
         self.runs = 0
 
@@ -250,10 +249,7 @@ class NativeSqp:
         codes = self.runner.codes(sched, n)
         if self.solver.accept(self._pattern) != (self.n_variables, self._xy_size - self.n_variables):
             raise NativeError("native SQP: the solver's session holds another pattern")
-        steps = codes.impact_steps
-        qp_pass._steps[: len(steps)] = steps
-        p = qp_pass._args
-        p.n_impacts = len(steps)
+        qp_pass.set_impact_steps(codes.impact_steps)
         rollouts = np.empty((passes + 1, lay.size))
         lay.fill(rollouts[0], q0, v0, inputs, forces, dts, bases)
         outs = np.empty((passes, self.out_offsets[-1]))
@@ -265,13 +261,13 @@ class NativeSqp:
         a.session = self.solver.handle
         a.rollouts, a.outs, a.xy, a.info = rollouts.ctypes.data, outs.ctypes.data, xy.ctypes.data, info.ctypes.data
         status = self._fn(ctypes.byref(a))
-        p.inputs = p.a_mat = None  # nothing dangling into this call's buffers
-        p.seconds = self._pass_seconds  # the pass's own again (the call pointed it at each pass's row)
+        qp_pass.detach()  # nothing dangling into this call's buffers
         if status != 0:
             raise NativeError(self._error.value.decode(errors="replace"))
         good, solved, stop, detail = self._outcome.tolist()
         if stop == PASS_REFUSED:
-            raise NativeError(f"native SQP: pass {solved} refused (status {detail}; steps {np.asarray(dts).tolist()})")
+            steps = np.asarray(dts).tolist()
+            raise NativeError(f"native SQP: pass {solved} refused ({refusal(detail)}; steps {steps})")
         qp_pass.solved += solved
         self.runs += 1
         return SqpRun(

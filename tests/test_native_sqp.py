@@ -172,3 +172,21 @@ def test_the_schedule_codes_are_kept_per_pattern_and_read_only() -> None:
     assert other_codes is not codes and other_codes.impacts[5] != codes.impacts[5]
     with pytest.raises(ValueError, match="read-only"):
         codes.modes[0] = 0
+
+
+def test_after_a_call_the_fused_pass_runs_on_its_own_again() -> None:
+    """The one call points the pass's arguments at its buffers and times; after it the pass is
+    detached: run on its own (as the loop does) it books its own model and QP times."""
+    m = Mpc(ROBOT, CONFIG)
+    state = HoppingPlant(m.rm).state()
+    reference = HoldReference((0.0, 0.0))
+    m.update(state, reference)
+    assert m._sqp is not None and m._sqp.runs == 1 and m._pass is not None
+    h = m.prepare(state, reference)
+    inputs = np.ascontiguousarray(m.guess_inputs(h.sched))
+    roll = m.rollout(h.q0, h.v0, inputs, h.forces, h.sched, True, h.bases)
+    assert roll.native is not None
+    m.set_pass_horizon(h)
+    res = m._pass.run(roll.native, inputs, list(roll.pre))
+    assert res.model_ms > 0.0 and res.qp_ms > 0.0
+    assert m._pass._args.inputs is None and m._pass._args.a_mat is None  # nothing left pointing into a call
