@@ -107,6 +107,7 @@ class _Seen:
         self.bridge: list[messages.MocapStatus] = []
         self.mocap: list[messages.Mocap] = []
         self.contacts: list[bool] = []
+        self.mocap_arrivals: list[float] = []  # time.monotonic() of each ``mocap`` sample (for failure messages)
 
     def subscribe(self, session: Any) -> None:
         for topic, kind, out in (
@@ -119,6 +120,8 @@ class _Seen:
                 msg = messages.decode(sample.payload.to_bytes(), kind)
                 with self.lock:
                     out.append(msg)
+                    if kind is messages.Mocap:
+                        self.mocap_arrivals.append(time.monotonic())
 
             session.declare_subscriber(topics.key(ROBOT, topic), on_sample)
 
@@ -217,13 +220,24 @@ def hil_stack(tmp_path: Path) -> Iterator[_Stack]:
             proc.wait(timeout=10)
 
 
+def _counters(status: messages.MocapStatus | None) -> str:
+    """A bridge status's counters, short (for failure messages)."""
+    if status is None:
+        return "no bridge status"
+    return (
+        f"bridge {status.state} frames {status.frames} published {status.published} dropped "
+        f"{ {k: v for k, v in status.dropped.items() if v} } rate {status.rate_hz:.0f} Hz"
+    )
+
+
 def _assert_up(statuses: list[messages.LowlevelStatus], what: str) -> None:
     """The robot stayed up: no FAULT, never SAFE for its position (mocap), mostly RUNNING."""
     assert statuses, what
     bad = [(s.state, s.reason) for s in statuses if s.state not in ("RUNNING", "SAFE") or "position" in s.reason]
-    assert not bad, (what, bad)
+    assert not bad, f"{what}; first of {len(bad)} bad statuses: {bad[:3]}"
     running = sum(s.state == "RUNNING" for s in statuses)
-    assert running > len(statuses) // 2, (what, [(s.state, s.reason) for s in statuses if s.state != "RUNNING"])
+    not_running = [(s.state, s.reason) for s in statuses if s.state != "RUNNING"]
+    assert running > len(statuses) // 2, f"{what}; {len(not_running)} of {len(statuses)} not RUNNING: {not_running[:3]}"
 
 
 def test_hil_profile_hops_on_natnet_mocap_and_each_mocap_fault_has_its_reaction(hil_stack: _Stack) -> None:
@@ -261,13 +275,17 @@ def test_hil_profile_hops_on_natnet_mocap_and_each_mocap_fault_has_its_reaction(
         before_bridge, before = seen.last_bridge(), seen.last_lowlevel()
         assert before_bridge is not None and before is not None
         with seen.lock:
-            n_status = len(seen.lowlevel)
+            n_status, n_arrivals = len(seen.lowlevel), len(seen.mocap_arrivals)
+        t_inject = time.monotonic()
         stack.inject(kind, **fields)
         time.sleep(2.5)
         stack.inject("clear")
         with seen.lock:
             during = seen.lowlevel[n_status:]
-        _assert_up(during, f"{kind}; bridge before {before_bridge}, now {seen.last_bridge()}")
+            arrivals = seen.mocap_arrivals[n_arrivals:]
+        gaps = [(round(a - t_inject, 3), round(b - a, 3)) for a, b in itertools.pairwise(arrivals) if b - a > 0.04]
+        _assert_up(during, f"{kind}; mocap gaps (s after the injection, s) {gaps}; {_counters(before_bridge)} -> "
+                           f"{_counters(seen.last_bridge())}")  # fmt: skip
         after = seen.last_bridge()
         assert after is not None and after.published > before_bridge.published + 120, kind  # still streaming
         if kind == "mocap_occlusion":
