@@ -77,7 +77,7 @@ class SqpRun:
     """One :meth:`NativeSqp.run`: ``good`` passes (each followed by a finite rollout), ``solved``
     QPs, what it stopped on (``stop``: :data:`DONE`, :data:`ROLLOUT_NON_FINITE` with ``detail``
     the rollout, :data:`QP_FAILED` with ``detail`` the pass), and the call's buffers: rollout k
-    (0 ≤ k ≤ good + 1 or so far) in ``rollouts[k]``, pass k's arrays, ``[x, y]`` and outcome in
+    (k < :attr:`rollouts_run`) in ``rollouts[k]``, pass k's (k < ``solved``) arrays, ``[x, y]`` and outcome in
     ``outs[k]``, ``xy[k]``, ``info[k]``; ``seconds[k]`` pass k's (model, QP) s; ``walls`` the
     wall s of the rollouts (passes + 1), then of the passes."""
 
@@ -97,8 +97,10 @@ class SqpRun:
     @property
     def qp_status(self) -> QpStatus:
         """The loop's ``qp_status``: the last QP's, or ROLLOUT_NON_FINITE when a rollout stopped it."""
-        if self.stop == ROLLOUT_NON_FINITE or self.solved == 0:
-            return QpStatus.ROLLOUT_NON_FINITE if self.stop == ROLLOUT_NON_FINITE else QpStatus.NONE
+        if self.stop == ROLLOUT_NON_FINITE:
+            return QpStatus.ROLLOUT_NON_FINITE
+        if self.solved == 0:
+            return QpStatus.NONE
         return QpStatus.of_osqp(int(self.info[self.solved - 1, 0]))
 
     @property
