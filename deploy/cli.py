@@ -9,7 +9,9 @@ others.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
+import signal
 import sys
 from collections.abc import Iterable, Sequence
 
@@ -59,9 +61,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: The signal on which every ``archer`` process prints all its threads' stacks to stderr and goes on
+#: (``kill -USR1 PID``: where a process that does not answer or exit is waiting).
+STACKS_SIGNAL = signal.SIGUSR1
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()  # core (imported above) pinned BLAS to one thread: core/__init__.py
     args = parser.parse_args(argv)
+    _print_stacks_on_signal()
     try:
         if args.cpus is not None:
             affinity.pin_process(args.cpus)
@@ -71,6 +79,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CoreError as exc:  # every package's root error subclasses CoreError
         print(f"archer {args.command}: error: {exc}", file=sys.stderr)
         return 2
+
+
+def _print_stacks_on_signal() -> None:
+    """:data:`STACKS_SIGNAL` prints every thread's stack to stderr — where stderr is a file: not for an
+    in-process caller whose stderr is captured in memory (the tests' ``capsys``)."""
+    try:
+        faulthandler.register(STACKS_SIGNAL, file=sys.stderr, all_threads=True, chain=False)
+    except (ValueError, RuntimeError):  # io.UnsupportedOperation (no fileno) is a ValueError; stderr None
+        return
 
 
 def cpus_argv(cpus: Iterable[int] | None) -> tuple[str, ...]:

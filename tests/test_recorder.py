@@ -406,6 +406,17 @@ class RecorderProcess:
         wait_for(lambda: any(line.startswith("recording to ") for line in self.out), "'recording to' on stdout")
         return Path(next(line for line in self.out if line.startswith("recording to "))[len("recording to ") :])
 
+    def wait_exit(self, timeout: float = DEADLINE) -> int:
+        """The exit code; a process still running after ``timeout`` s is asked for its threads'
+        stacks (``cli.STACKS_SIGNAL``) and the test fails with them (where it hangs)."""
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.send_signal(cli.STACKS_SIGNAL)
+            time.sleep(1.0)
+            stderr = "\n".join(self.err[-120:])
+            pytest.fail(f"the recorder did not exit within {timeout:g} s; its stderr and threads:\n{stderr}")
+
     def stop(self) -> None:
         if self.proc.poll() is None:
             self.proc.kill()
@@ -493,7 +504,7 @@ def test_unwritable_sessions_dir_keeps_running_not_recording(
         wait_for(lambda: statuses[-1].unrecorded == 5, "5 unrecorded messages in the status")
         assert statuses[-1].counts[TOPICS["setpoint"].key(robot)] == 5
         proc.proc.send_signal(signal.SIGTERM)
-        assert proc.proc.wait(timeout=DEADLINE) == 0
+        assert proc.wait_exit() == 0
         pubs.close()
         sub.undeclare()
     assert any("cannot record into" in line and str(blocker) in line for line in proc.err)
@@ -535,7 +546,7 @@ def test_write_failure_stops_recording_not_the_process_then_sigterm_finishes(
         wait_for(lambda: statuses[-1].recording and statuses[-1].path != str(path), "recording into a new file")
         second = Path(statuses[-1].path)
         proc.proc.send_signal(signal.SIGTERM)
-        assert proc.proc.wait(timeout=DEADLINE) == 0
+        assert proc.wait_exit() == 0
         pubs.close()
         sub.undeclare()
     assert any("cannot write" in line and "not recording" in line for line in proc.err)
@@ -716,3 +727,18 @@ def test_service_plans_and_stats_recorded_as_many_as_the_service_published(robot
     assert summary.dropped == 0 and summary.unrecorded == 0
     assert (summary.topics[plan_key].received, summary.topics[plan_key].written) == (published["plans"],) * 2
     assert (summary.topics[stats_key].received, summary.topics[stats_key].written) == (published["stats"],) * 2
+
+
+def test_an_archer_process_prints_its_threads_on_the_stacks_signal_and_goes_on(
+    tmp_path: Path, recorder_process: Callable[..., RecorderProcess]
+) -> None:
+    """``kill -USR1`` of an ``archer`` process: every thread's stack on stderr (the recorder's writer
+    thread among them), and the process keeps running and exits cleanly after."""
+    proc = recorder_process(free_port(), "r9", tmp_path / "sessions")
+    proc.recording_path()
+    proc.proc.send_signal(cli.STACKS_SIGNAL)
+    wait_for(lambda: any("Current thread" in line for line in proc.err), "the stacks on stderr")
+    wait_for(lambda: any("recorder.py" in line and "_loop" in line for line in proc.err), "the writer thread's frames")
+    assert proc.proc.poll() is None
+    proc.proc.send_signal(signal.SIGTERM)
+    assert proc.wait_exit() == 0
