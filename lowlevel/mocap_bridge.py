@@ -29,7 +29,11 @@ no IMU to compare [4]_  ``checks.imu_max_age_s``    publish, flagged            
 .. [1] libmotioncapture leaves a body its system did not track in this frame out of
    ``rigidBodies`` (OptiTrack's tracking-valid bit, Vicon's occluded flags, Qualisys' NaN).
 .. [2] The torso origin moved more than ``jump_max_m`` × max(1, periods since the last accepted
-   sample at ``rate.expected_hz``) from it. The bridge then holds (drops) until a sample is back
+   sample at ``rate.expected_hz``) from it — or, for a frame that arrived less than half a period
+   after the previous one, × ``checks.backlog_frames``: libmotioncapture's ``waitForNextFrame``
+   returns the newest frame in the socket, so frames the network held and released together
+   (a latency that drops) reach the bridge as one frame that skipped the others, with the motion
+   of all of them and almost no time between arrivals. The bridge then holds (drops) until a sample is back
    within :data:`JUMP_RETURN_FACTOR` × ``jump_max_m`` of the last accepted one (a glitch), or the
    jumped track has stayed self-consistent (each sample within the bound of the previous one) for
    ``checks.jump_reacquire_s``: the body really is there, the sample is accepted with
@@ -162,6 +166,7 @@ class SamplePipeline:
         self._frame_times: deque[float] = deque()
         self._latencies_s: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._t_last_frame: float | None = None
+        self._bunched = False  # this frame came less than half a period after the previous one
         self._visible = False
         self._stalled = False
         self._accepted_p: FloatArray | None = None
@@ -177,6 +182,8 @@ class SamplePipeline:
     def process(self, obs: BodyObservation, imu: ImuReference | None) -> Verdict:
         """Check one frame's observation (``imu`` the latest lowlevel orientation, None without one)."""
         self.frames += 1
+        last, half_period = self._t_last_frame, 0.5 / self.config.rate.expected_hz
+        self._bunched = last is not None and obs.t - last < half_period
         self._t_last_frame = obs.t
         self._stalled = False
         self._frame_times.append(obs.t)
@@ -229,7 +236,13 @@ class SamplePipeline:
         return Verdict(None, flags, marker, torso, q_wt, tilt_error)
 
     def _bound(self, dt: float) -> float:
-        return self.config.checks.jump_max_m * max(1.0, dt * self.config.rate.expected_hz)
+        """The largest displacement ``dt`` s (arrival times) after a sample: ``jump_max_m`` per period,
+        and ``backlog_frames`` periods for a bunched frame (the library may have skipped frames)."""
+        checks = self.config.checks
+        periods = max(1.0, dt * self.config.rate.expected_hz)
+        if self._bunched:
+            periods = max(periods, float(checks.backlog_frames))
+        return checks.jump_max_m * periods
 
     def _jump_ok(self, torso: FloatArray, t: float) -> bool:
         """The jump check; sets ``_reacquired`` when a held track is accepted."""

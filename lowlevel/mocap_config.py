@@ -87,13 +87,16 @@ class ChecksConfig(_Frozen, frozen=True, forbid_unknown_fields=True):
     """Bounds of the sample checks (reactions: :mod:`lowlevel.mocap_bridge`).
 
     ``jump_max_m`` largest torso displacement between two samples one period apart (scaled by the
-    periods elapsed since the last accepted sample); ``jump_reacquire_s`` s a jumped track must stay
+    periods elapsed since the last accepted sample); ``backlog_frames`` the periods a frame arriving
+    less than half a period after the previous one is allowed (the library returns the newest frame
+    of a backlog, skipping the rest); ``jump_reacquire_s`` s a jumped track must stay
     self-consistent before it is accepted as the body's new position; ``tilt_max_deg`` largest
     angle between the gravity directions in the body by mocap and by the IMU (the lowlevel's
     ``state``); ``imu_max_age_s`` older ``state`` samples are not compared (the check is skipped).
     """
 
     jump_max_m: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.05
+    backlog_frames: Annotated[int, msgspec.Meta(ge=1, le=120)] = 8
     jump_reacquire_s: Annotated[float, msgspec.Meta(gt=0.0, le=60.0)] = 0.5
     tilt_max_deg: Annotated[float, msgspec.Meta(gt=0.0, le=180.0)] = 20.0
     imu_max_age_s: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.1

@@ -226,3 +226,39 @@ def test_old_mocap_payload_decodes_with_no_flags() -> None:
     assert msg.flags == 0
     with pytest.raises(messages.WireError):
         messages.decode(b'{"position": [0.0, 0.0, 0.6], "flags": 64}', messages.Mocap)
+
+
+def _moving(
+    n: int, speed_m_s: float, t0: float = 0.0, skip: int = 0, arrival: float | None = None
+) -> list[BodyObservation]:
+    """``n`` frames of a body rising at ``speed_m_s``, one period apart from ``t0``; with ``skip``, one more
+    frame ``skip`` periods of motion after the last, arriving ``arrival`` s after it."""
+    obs = [
+        BodyObservation(
+            t=t0 + i * PERIOD, position_m=np.array([0.0, 0.0, 0.6016 + speed_m_s * i * PERIOD]), quat_wxyz=UPRIGHT
+        )
+        for i in range(n)
+    ]
+    if skip:
+        z = 0.6016 + speed_m_s * (n - 1 + skip) * PERIOD
+        t = obs[-1].t + (PERIOD if arrival is None else arrival)
+        obs.append(BodyObservation(t=t, position_m=np.array([0.0, 0.0, z]), quat_wxyz=UPRIGHT))
+    return obs
+
+
+def test_a_drained_backlog_is_not_a_jump_but_a_jump_still_is() -> None:
+    """libmotioncapture returns the newest frame of a backlog: after a latency drop of 50 ms the bridge
+    sees a frame with 6 periods of motion (1.5 m/s: 7.5 cm) 0.5 ms after the previous one. Bunched
+    like that it is within ``backlog_frames`` periods and accepted; the same step at the normal
+    cadence, or a 0.5 m step bunched, is a jump."""
+    backlog = SamplePipeline(_config(), MARKER)
+    verdicts = _feed(backlog, _moving(10, 1.5, skip=6, arrival=0.0005), UPRIGHT)
+    assert [v.reason for v in verdicts] == [None] * 11 and backlog.dropped["jump"] == 0
+    on_time = SamplePipeline(_config(), MARKER)
+    assert _feed(on_time, _moving(10, 1.5, skip=6), UPRIGHT)[-1].reason == "jump"
+    far = _moving(10, 1.5, skip=6, arrival=0.0005)
+    far[-1] = BodyObservation(t=far[-1].t, position_m=far[-2].position_m + np.array([0.5, 0.0, 0.0]), quat_wxyz=UPRIGHT)
+    bunched_jump = SamplePipeline(_config(), MARKER)
+    assert _feed(bunched_jump, far, UPRIGHT)[-1].reason == "jump"
+    tight = SamplePipeline(_config("mocap.checks.backlog_frames=1"), MARKER)
+    assert _feed(tight, _moving(10, 1.5, skip=6, arrival=0.0005), UPRIGHT)[-1].reason == "jump"
