@@ -279,17 +279,9 @@ def reading_at(t: float, **fields: object) -> Any:
     (s), without mocap, with ``fields`` replaced."""
     from dataclasses import replace
 
-    from lowlevel.backends.base import SensorReading
+    from lowlevel.backends.mock import still_reading
 
-    base = SensorReading(
-        t_s=t,
-        quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]),
-        angular_velocity_body=np.zeros(3),
-        wheel_angles_rad=np.zeros(3),
-        wheel_speeds_rad_s=np.zeros(3),
-        foot_deflection_m=0.0,
-    )
-    return replace(base, **fields)  # type: ignore[arg-type]
+    return replace(still_reading(t), **{"mocap": None, **fields})  # type: ignore[arg-type]
 
 
 def assert_close_to_scale(got: np.ndarray, want: np.ndarray, what: str, rtol: float = 1e-12) -> None:
